@@ -1,0 +1,66 @@
+"""The ``telecath`` command: one sub-command module per subsystem, each with ``register(subparsers)``.
+
+Each registered sub-command sets ``func`` (``args -> int`` exit status) with ``parser.set_defaults``.
+Errors of the :class:`app.errors.TelecathError` family are printed as one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from app import __version__
+from app.errors import TelecathError
+
+__all__ = ["build_parser", "main"]
+
+# Owned by the subsystem named in each module; adding a subsystem adds a line here.
+COMMAND_MODULES = (
+    "app.demo",  # demo
+    "app.surgery_site.cli",  # surgery-site
+    "app.operation_site.cli",  # operation-site
+    "app.sim.cli",  # sim record
+    "app.vision.cli",  # track
+    "app.stereo.cli",  # calibrate, calibrate-stereo, reconstruct
+    "app.wiimote.cli",  # wiimote list|watch|decode, pose
+    "app.net.cli",  # experiment transmission
+    "app.sessions.cli",  # sessions create|list|export
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="telecath",
+        description="Tele-operated catheter training: coordinates instead of images.",
+    )
+    parser.add_argument("--version", action="version", version=f"telecath {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for DEBUG)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(func(args) or 0)
+    except TelecathError as exc:
+        print(f"telecath {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

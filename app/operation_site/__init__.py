@@ -1,0 +1,1 @@
+"""operation_site."""

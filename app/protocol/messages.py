@@ -1,0 +1,193 @@
+"""JSON messages: commands, clock sync, and rare control/status (docs/protocol.md, "JSON messages").
+
+Every message is one JSON object in a WebSocket text frame with a ``type`` tag and the protocol version
+``v``. :func:`parse_message` validates with pydantic and raises :class:`ProtocolError` whose text names the
+field that was wrong; callers answer with an :class:`ErrorMsg` and keep the connection.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from app.errors import ProtocolError
+
+__all__ = [
+    "MAX_MESSAGE_BYTES",
+    "PROTOCOL_VERSION",
+    "ChartMsg",
+    "CommandMsg",
+    "ErrorMsg",
+    "EventMsg",
+    "HelloMsg",
+    "LinkMsg",
+    "Message",
+    "PingMsg",
+    "PongMsg",
+    "StatusMsg",
+    "StopMsg",
+    "dump_message",
+    "parse_message",
+]
+
+PROTOCOL_VERSION = 1
+MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a chart PNG fits; anything larger is refused before parsing
+
+Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
+Seq = Annotated[int, Field(ge=0, le=2**32 - 1)]
+# Structural bounds only: the manipulator's own limits (ManipulatorLimits) are checked at the surgery site.
+Speed = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+    v: Literal[1] = PROTOCOL_VERSION
+
+
+class CommandMsg(_Msg):
+    """Master handle -> slave: target speeds. Sent at the handle's rate (and at least every heartbeat)."""
+
+    type: Literal["command"] = "command"
+    seq: Seq
+    insert_mm_s: Speed
+    rotate_deg_s: Speed
+    t_client_ns: Int64
+    t_relayed_ns: Int64 | None = None  # set by the operation site when it forwards the command
+    source: str = Field(default="keyboard", max_length=32)
+
+
+class StopMsg(_Msg):
+    """Stop both axes now (emergency stop from any master)."""
+
+    type: Literal["stop"] = "stop"
+    seq: Seq
+    reason: str = Field(default="operator stop", max_length=200)
+    t_client_ns: Int64 = 0
+
+
+class PingMsg(_Msg):
+    """Clock sync request: ``t0_ns`` is the sender's clock when sent."""
+
+    type: Literal["ping"] = "ping"
+    id: Seq
+    t0_ns: Int64
+
+
+class PongMsg(_Msg):
+    """Clock sync answer: ``t1_ns`` when the ping was received, ``t2_ns`` when the pong was sent
+    (answerer's clock). offset = ((t1 - t0) + (t2 - t3)) / 2, delay = (t3 - t0) - (t2 - t1)."""
+
+    type: Literal["pong"] = "pong"
+    id: Seq
+    t0_ns: Int64
+    t1_ns: Int64
+    t2_ns: Int64
+
+
+class HelloMsg(_Msg):
+    """First message on every stream, from the server: who it is and what the stream carries."""
+
+    type: Literal["hello"] = "hello"
+    site: Literal["surgery", "operation"]
+    image_size: tuple[int, int]  # (width, height) px of the tracked camera
+    fps: float
+    cameras: tuple[str, ...] = ()
+    limits: dict[str, float] = Field(default_factory=dict)
+
+
+class ChartMsg(_Msg):
+    """The navigation chart (Canny edges of a reference image, paper II.A), sent once per session."""
+
+    type: Literal["chart"] = "chart"
+    width: int = Field(ge=1, le=8192)
+    height: int = Field(ge=1, le=8192)
+    png_b64: str
+    camera: str = "front"
+
+
+class StatusMsg(_Msg):
+    """Slow-rate state: manipulator, watchdog, counters (about 2 Hz)."""
+
+    type: Literal["status"] = "status"
+    t_ns: Int64
+    state: dict[str, Any] = Field(default_factory=dict)
+
+
+class EventMsg(_Msg):
+    """Something happened that every participant must see (a stop and its reason, a re-arm, a hand-off)."""
+
+    type: Literal["event"] = "event"
+    kind: str = Field(max_length=64)
+    detail: str = Field(default="", max_length=500)
+    t_ns: Int64 = 0
+
+
+class ErrorMsg(_Msg):
+    """Answer to a bad inbound message. The connection stays open."""
+
+    type: Literal["error"] = "error"
+    code: str
+    detail: str
+    count: int = Field(ge=0)  # bad messages on this connection so far
+
+
+class LinkMsg(_Msg):
+    """Operation site -> browsers: the state of the link to the surgery site."""
+
+    type: Literal["link"] = "link"
+    state: Literal["connecting", "up", "down"]
+    detail: str = ""
+    surgery: str = ""
+
+
+Message = Annotated[
+    CommandMsg | StopMsg | PingMsg | PongMsg | HelloMsg | ChartMsg | StatusMsg | EventMsg | ErrorMsg | LinkMsg,
+    Field(discriminator="type"),
+]
+_ADAPTER: TypeAdapter[Message] = TypeAdapter(Message)
+_TYPES = ("command", "stop", "ping", "pong", "hello", "chart", "status", "event", "error", "link")
+
+
+def parse_message(text: str | bytes, allowed: tuple[type[BaseModel], ...] | None = None) -> Message:
+    """Parse and validate one JSON message.
+
+    ``allowed`` restricts the accepted types (e.g. the control socket takes commands, stops and pings only).
+    Raises :class:`ProtocolError` with a code (``too_large``, ``bad_json``, ``unknown_type``, ``bad_version``,
+    ``invalid``, ``not_allowed``) and a sentence naming what was wrong.
+    """
+    if len(text) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"message of {len(text)} bytes exceeds {MAX_MESSAGE_BYTES}", "too_large")
+    try:
+        raw = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ProtocolError(f"not JSON: {exc}", "bad_json") from exc
+    if not isinstance(raw, dict):
+        raise ProtocolError(f"a message must be a JSON object, got {type(raw).__name__}", "bad_json")
+    kind = raw.get("type")
+    if kind not in _TYPES:
+        raise ProtocolError(f"unknown message type {kind!r}; expected one of {', '.join(_TYPES)}", "unknown_type")
+    if raw.get("v", PROTOCOL_VERSION) != PROTOCOL_VERSION:
+        raise ProtocolError(
+            f"protocol version {raw.get('v')!r} is not supported (this build speaks {PROTOCOL_VERSION})", "bad_version"
+        )
+    if "image_size" in raw and isinstance(raw["image_size"], list):
+        raw["image_size"] = tuple(raw["image_size"])  # JSON has no tuples; strict mode wants one
+    if "cameras" in raw and isinstance(raw["cameras"], list):
+        raw["cameras"] = tuple(raw["cameras"])
+    try:
+        msg = _ADAPTER.validate_python(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"][1:]) or "message"
+        raise ProtocolError(f"{kind}: field '{where}': {first['msg']} (got {first.get('input')!r})", "invalid") from exc
+    if allowed is not None and not isinstance(msg, allowed):
+        names = ", ".join(sorted(t.model_fields["type"].default for t in allowed))
+        raise ProtocolError(f"message type {kind!r} is not accepted here; this socket takes {names}", "not_allowed")
+    return msg
+
+
+def dump_message(msg: BaseModel) -> str:
+    """Serialise a message to its JSON text."""
+    return msg.model_dump_json()

@@ -1,0 +1,1 @@
+"""surgery_site."""
