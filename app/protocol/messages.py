@@ -95,6 +95,11 @@ class HelloMsg(_Msg):
     fps: float
     cameras: tuple[str, ...] = ()
     limits: dict[str, float] = Field(default_factory=dict)
+    # Per camera name: {"K": 9 floats row-major, "dist": [k1, k2, p1, p2, k3], "size": [w, h],
+    # "T_world_camera": 16 floats row-major (camera -> world, mm)}. Lets the operation site map 2D and
+    # left-camera 3D coordinates into the phantom's world frame (docs/protocol.md).
+    camera_models: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    phantom: str = ""  # name of the phantom both sites load (the operation site rebuilds the same model)
 
 
 class ChartMsg(_Msg):
