@@ -19,8 +19,10 @@ __all__ = [
     "PROTOCOL_VERSION",
     "ChartMsg",
     "CommandMsg",
+    "DrawnMsg",
     "ErrorMsg",
     "EventMsg",
+    "FeedbackModeMsg",
     "HelloMsg",
     "LinkMsg",
     "Message",
@@ -138,6 +140,28 @@ class ErrorMsg(_Msg):
     count: int = Field(ge=0)  # bad messages on this connection so far
 
 
+class DrawnMsg(_Msg):
+    """Browser -> operation site: when a telemetry frame was received and drawn (next animation frame).
+
+    Times are the browser's clock (``performance.timeOrigin + performance.now()`` in ns); ``offset_ns`` is the
+    browser's current estimate of operation-site clock minus browser clock, within ``offset_error_ns``.
+    """
+
+    type: Literal["drawn"] = "drawn"
+    frame_id: Seq
+    t_received_ns: Int64
+    t_drawn_ns: Int64
+    offset_ns: Int64 = 0
+    offset_error_ns: Int64 = 0
+
+
+class FeedbackModeMsg(_Msg):
+    """Choose the visual feedback: coordinates (default) or JPEG images (the paper's baseline)."""
+
+    type: Literal["feedback_mode"] = "feedback_mode"
+    mode: Literal["coordinates", "images", "both"]
+
+
 class LinkMsg(_Msg):
     """Operation site -> browsers: the state of the link to the surgery site."""
 
@@ -148,11 +172,35 @@ class LinkMsg(_Msg):
 
 
 Message = Annotated[
-    CommandMsg | StopMsg | PingMsg | PongMsg | HelloMsg | ChartMsg | StatusMsg | EventMsg | ErrorMsg | LinkMsg,
+    CommandMsg
+    | StopMsg
+    | PingMsg
+    | PongMsg
+    | HelloMsg
+    | ChartMsg
+    | StatusMsg
+    | EventMsg
+    | ErrorMsg
+    | LinkMsg
+    | DrawnMsg
+    | FeedbackModeMsg,
     Field(discriminator="type"),
 ]
 _ADAPTER: TypeAdapter[Message] = TypeAdapter(Message)
-_TYPES = ("command", "stop", "ping", "pong", "hello", "chart", "status", "event", "error", "link")
+_TYPES = (
+    "command",
+    "stop",
+    "ping",
+    "pong",
+    "hello",
+    "chart",
+    "status",
+    "event",
+    "error",
+    "link",
+    "drawn",
+    "feedback_mode",
+)
 
 
 def parse_message(text: str | bytes, allowed: tuple[type[BaseModel], ...] | None = None) -> Message:
