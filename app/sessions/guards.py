@@ -1,0 +1,83 @@
+"""Command guards: sequence numbers against replay and reordering, and rate / acceleration limits.
+
+Pure: time is passed in. The surgery site keeps one :class:`SequenceGuard` for its whole lifetime, across
+reconnections, and tells each new control connection the last sequence it accepted (so an operation site
+that restarted continues above it, while a replayed old command is refused).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from app.errors import SafetyError
+
+__all__ = ["CommandRateLimit", "RateLimited", "ReplayRefused", "SequenceGuard", "SlewLimit"]
+
+
+class ReplayRefused(SafetyError):
+    """A command's sequence number is not above the last accepted one (replayed or reordered)."""
+
+
+class RateLimited(SafetyError):
+    """Commands arrive faster than the allowed rate."""
+
+
+class SequenceGuard:
+    """Accept strictly increasing sequence numbers only."""
+
+    def __init__(self, last_seq: int = -1) -> None:
+        self.last_seq = last_seq
+        self.refused = 0
+
+    def accept(self, seq: int) -> None:
+        if seq <= self.last_seq:
+            self.refused += 1
+            raise ReplayRefused(
+                f"command seq {seq} is not above the last accepted {self.last_seq}: replayed or reordered, refused"
+            )
+        self.last_seq = seq
+
+
+@dataclass(slots=True)
+class CommandRateLimit:
+    """Token bucket: ``rate_hz`` sustained, ``burst`` at once. A master sends about 30 Hz."""
+
+    rate_hz: float = 120.0
+    burst: float = 30.0
+    _tokens: float = -1.0
+    _t_ns: int = 0
+
+    def take(self, now_ns: int) -> None:
+        if self._tokens < 0:
+            self._tokens, self._t_ns = self.burst, now_ns
+        self._tokens = min(self.burst, self._tokens + (now_ns - self._t_ns) * 1e-9 * self.rate_hz)
+        self._t_ns = now_ns
+        if self._tokens < 1.0:
+            raise RateLimited(f"more than {self.rate_hz:.0f} commands/s; slow the master down")
+        self._tokens -= 1.0
+
+
+@dataclass(slots=True)
+class SlewLimit:
+    """Refuse a speed step larger than ``max_accel`` allows since the last accepted command.
+
+    A stop (target 0) is always allowed: decelerating is what the manipulator does safely by itself.
+    """
+
+    max_accel: float  # units/s^2
+    max_step: float  # a step allowed regardless of the time since the last command (keyboard on/off)
+    _last: float = 0.0
+    _t_ns: int | None = None
+
+    def check(self, value: float, now_ns: int) -> None:
+        if value == 0.0 or (abs(value) <= abs(self._last) and value * self._last >= 0):
+            self._last, self._t_ns = value, now_ns
+            return
+        dt = 0.0 if self._t_ns is None else max(0.0, (now_ns - self._t_ns) * 1e-9)
+        allowed = self.max_step + self.max_accel * dt
+        if abs(value - self._last) > allowed:
+            raise SafetyError(
+                f"speed step {value - self._last:+.2f} exceeds {allowed:.2f} allowed "
+                f"(acceleration limit {self.max_accel:g}/s²); ramp the handle more gently"
+            )
+        self._last, self._t_ns = value, now_ns

@@ -1,0 +1,158 @@
+"""Sessions, invitations and the control token (pure: time and randomness are passed in or injectable).
+
+An instructor creates a session and gets one invitation token per role. Tokens are 256-bit random
+(``secrets.token_urlsafe(32)``); the registry keeps only their SHA-256 and compares in constant time, so a
+leaked database or log line does not leak a working token. Invitation links carry the token in the URL
+*fragment* (``/#join=...``), which browsers never send to the server, so it never reaches an access log.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+from app.errors import ConfigError
+from app.sessions.roles import Action, PermissionDenied, Role, check
+
+__all__ = ["ControlChange", "Participant", "Session", "SessionRegistry", "Unauthorized"]
+
+
+class Unauthorized(PermissionDenied):
+    """The token is unknown, or belongs to another session."""
+
+
+def _digest(token: str) -> bytes:
+    return hashlib.sha256(token.encode("utf-8")).digest()
+
+
+@dataclass(frozen=True, slots=True)
+class Participant:
+    participant_id: str
+    session_id: str
+    name: str
+    role: Role
+    joined_ns: int
+    connected: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class ControlChange:
+    """A hand-off, as recorded and shown to everyone."""
+
+    session_id: str
+    t_ns: int
+    by: str  # participant id of who did it
+    holder: str | None  # new holder's participant id, None when revoked
+    action: Action
+
+
+@dataclass(slots=True)
+class Session:
+    session_id: str
+    name: str
+    created_ns: int
+    token_digests: dict[Role, bytes]
+    participants: dict[str, Participant] = field(default_factory=dict)
+    controller: str | None = None
+
+    def public(self) -> dict[str, object]:
+        """What every participant may see: who is here and who has control (no tokens)."""
+        return {
+            "session_id": self.session_id,
+            "name": self.name,
+            "controller": self.controller,
+            "participants": [
+                {"id": p.participant_id, "name": p.name, "role": p.role.value, "connected": p.connected}
+                for p in self.participants.values()
+            ],
+        }
+
+
+class SessionRegistry:
+    """All sessions of one operation site. Not thread-safe: call it from the site's event loop."""
+
+    def __init__(self, token_factory: Callable[[], str] | None = None) -> None:
+        self._new_token = token_factory or (lambda: secrets.token_urlsafe(32))
+        self._sessions: dict[str, Session] = {}
+
+    # -- sessions -------------------------------------------------------------------------------------------
+    def create(self, name: str, now_ns: int, session_id: str | None = None) -> tuple[Session, dict[Role, str]]:
+        """Create a session; returns it and the invitation token of each role (shown once, never stored)."""
+        if not name or len(name) > 100:
+            raise ConfigError("a session needs a name of 1 to 100 characters")
+        sid = session_id or secrets.token_hex(4)
+        if sid in self._sessions:
+            raise ConfigError(f"session {sid!r} exists already")
+        tokens = {role: self._new_token() for role in Role}
+        self._sessions[sid] = Session(sid, name, now_ns, {r: _digest(t) for r, t in tokens.items()})
+        return self._sessions[sid], tokens
+
+    def sessions(self) -> list[Session]:
+        return list(self._sessions.values())
+
+    def get(self, session_id: str) -> Session:
+        try:
+            return self._sessions[session_id]
+        except KeyError:
+            raise Unauthorized(f"no session {session_id!r}") from None
+
+    def authenticate(self, token: str) -> tuple[Session, Role]:
+        """Find the session and role an invitation token belongs to, or raise :class:`Unauthorized`."""
+        d = _digest(token)
+        for s in self._sessions.values():
+            for role, digest in s.token_digests.items():
+                if hmac.compare_digest(d, digest):
+                    return s, role
+        raise Unauthorized("unknown or expired invitation token; ask the instructor for a new link")
+
+    # -- participants ---------------------------------------------------------------------------------------
+    def join(self, token: str, name: str, now_ns: int) -> Participant:
+        session, role = self.authenticate(token)
+        pid = secrets.token_hex(6)
+        p = Participant(pid, session.session_id, (name or role.value)[:40], role, now_ns)
+        session.participants[pid] = p
+        return p
+
+    def leave(self, participant: Participant, now_ns: int) -> ControlChange | None:
+        """Mark a participant gone. If they held control, control falls back to nobody (motion stops)."""
+        s = self.get(participant.session_id)
+        if participant.participant_id in s.participants:
+            s.participants[participant.participant_id] = replace(participant, connected=False)
+        if s.controller == participant.participant_id:
+            s.controller = None
+            return ControlChange(s.session_id, now_ns, participant.participant_id, None, Action.REVOKE_CONTROL)
+        return None
+
+    def has_control(self, participant: Participant) -> bool:
+        return self.get(participant.session_id).controller == participant.participant_id
+
+    def check(self, participant: Participant, action: Action) -> None:
+        """Raise :class:`PermissionDenied` unless ``participant`` may do ``action`` now."""
+        check(participant.role, action, self.has_control(participant))
+
+    # -- control hand-off -----------------------------------------------------------------------------------
+    def grant(self, by: Participant, to_id: str, now_ns: int) -> ControlChange:
+        self.check(by, Action.GRANT_CONTROL)
+        s = self.get(by.session_id)
+        target = s.participants.get(to_id)
+        if target is None or not target.connected:
+            raise PermissionDenied(f"participant {to_id!r} is not connected to this session")
+        if target.role is Role.OBSERVER:
+            raise PermissionDenied("observers cannot hold control; invite them as trainees")
+        s.controller = to_id
+        return ControlChange(s.session_id, now_ns, by.participant_id, to_id, Action.GRANT_CONTROL)
+
+    def take(self, by: Participant, now_ns: int) -> ControlChange:
+        self.check(by, Action.TAKE_CONTROL)
+        s = self.get(by.session_id)
+        s.controller = by.participant_id
+        return ControlChange(s.session_id, now_ns, by.participant_id, by.participant_id, Action.TAKE_CONTROL)
+
+    def revoke(self, by: Participant, now_ns: int) -> ControlChange:
+        self.check(by, Action.REVOKE_CONTROL)
+        s = self.get(by.session_id)
+        s.controller = None
+        return ControlChange(s.session_id, now_ns, by.participant_id, None, Action.REVOKE_CONTROL)

@@ -1,0 +1,52 @@
+"""Replay/reorder refusal and rate limits."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from app.errors import SafetyError
+from app.sessions.guards import CommandRateLimit, RateLimited, ReplayRefused, SequenceGuard, SlewLimit
+
+
+@given(st.lists(st.integers(0, 2**32 - 1), max_size=60))
+def test_sequence_guard_accepts_exactly_the_strictly_increasing_prefix_maxima(seqs: list[int]) -> None:
+    g = SequenceGuard()
+    best = -1
+    for s in seqs:
+        if s > best:
+            g.accept(s)
+            best = s
+        else:
+            with pytest.raises(ReplayRefused, match="replayed or reordered"):
+                g.accept(s)
+    assert g.last_seq == best
+
+
+def test_guard_continues_across_connections() -> None:
+    g = SequenceGuard()
+    g.accept(10)
+    g2 = SequenceGuard(last_seq=g.last_seq)  # the surgery site tells the new link where it stands
+    with pytest.raises(ReplayRefused):
+        g2.accept(10)
+    g2.accept(11)
+
+
+def test_rate_limit() -> None:
+    rl = CommandRateLimit(rate_hz=10, burst=3)
+    t = 0
+    for _ in range(3):
+        rl.take(t)
+    with pytest.raises(RateLimited):
+        rl.take(t)
+    rl.take(t + 100_000_000)  # 100 ms later one token is back
+
+
+def test_slew_limit() -> None:
+    sl = SlewLimit(max_accel=100.0, max_step=10.0)
+    sl.check(10.0, 0)  # a key press: one allowed step
+    with pytest.raises(SafetyError, match="acceleration limit"):
+        sl.check(25.0, 1_000_000)  # +15 within 1 ms
+    sl.check(20.0, 1_000_000)
+    sl.check(0.0, 1_000_001)  # stopping is always allowed

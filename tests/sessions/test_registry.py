@@ -1,0 +1,95 @@
+"""Sessions, invitations and control hand-off."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+
+from app.errors import ConfigError
+from app.sessions.registry import SessionRegistry, Unauthorized
+from app.sessions.roles import Action, PermissionDenied, Role
+
+
+@pytest.fixture
+def reg() -> SessionRegistry:
+    counter = itertools.count()
+    return SessionRegistry(token_factory=lambda: f"tok-{next(counter):04d}-" + "x" * 32)
+
+
+def test_create_gives_one_distinct_token_per_role(reg: SessionRegistry) -> None:
+    s, tokens = reg.create("class A", now_ns=1)
+    assert set(tokens) == set(Role)
+    assert len(set(tokens.values())) == 3
+    for role, token in tokens.items():
+        assert reg.authenticate(token) == (s, role)
+    # Only digests are kept.
+    assert all(token.encode() not in d for d in s.token_digests.values() for token in tokens.values())
+
+
+def test_real_tokens_are_unguessable() -> None:
+    s, tokens = SessionRegistry().create("x", 0)
+    assert all(len(t) >= 43 for t in tokens.values())  # 32 random bytes, base64url
+
+
+def test_unknown_token_refused(reg: SessionRegistry) -> None:
+    reg.create("class A", 1)
+    with pytest.raises(Unauthorized, match="unknown or expired"):
+        reg.join("not-a-token", "eve", 2)
+
+
+def test_tokens_do_not_cross_sessions(reg: SessionRegistry) -> None:
+    a, ta = reg.create("A", 1)
+    b, tb = reg.create("B", 1)
+    p = reg.join(tb[Role.TRAINEE], "bob", 2)
+    assert p.session_id == b.session_id != a.session_id
+
+
+def test_bad_names_refused(reg: SessionRegistry) -> None:
+    with pytest.raises(ConfigError):
+        reg.create("", 0)
+
+
+def test_hand_off(reg: SessionRegistry) -> None:
+    s, t = reg.create("A", 0)
+    inst = reg.join(t[Role.INSTRUCTOR], "dr. i", 1)
+    tr1 = reg.join(t[Role.TRAINEE], "t1", 1)
+    tr2 = reg.join(t[Role.TRAINEE], "t2", 1)
+    obs = reg.join(t[Role.OBSERVER], "o", 1)
+
+    with pytest.raises(PermissionDenied):
+        reg.check(tr1, Action.COMMAND)
+    change = reg.grant(inst, tr1.participant_id, 2)
+    assert change.holder == tr1.participant_id and s.controller == tr1.participant_id
+    reg.check(tr1, Action.COMMAND)
+    with pytest.raises(PermissionDenied):
+        reg.check(tr2, Action.COMMAND)
+    # Exactly one holder: granting to another takes it from the first.
+    reg.grant(inst, tr2.participant_id, 3)
+    with pytest.raises(PermissionDenied):
+        reg.check(tr1, Action.COMMAND)
+    reg.check(tr2, Action.COMMAND)
+    # Trainees cannot hand control around; observers cannot receive it.
+    with pytest.raises(PermissionDenied):
+        reg.grant(tr2, tr1.participant_id, 4)
+    with pytest.raises(PermissionDenied, match="observers cannot hold control"):
+        reg.grant(inst, obs.participant_id, 4)
+    # The instructor takes it, then revokes it.
+    reg.take(inst, 5)
+    reg.check(inst, Action.COMMAND)
+    reg.revoke(inst, 6)
+    assert s.controller is None
+    with pytest.raises(PermissionDenied):
+        reg.check(inst, Action.COMMAND)
+
+
+def test_controller_leaving_drops_control(reg: SessionRegistry) -> None:
+    s, t = reg.create("A", 0)
+    inst = reg.join(t[Role.INSTRUCTOR], "i", 1)
+    tr = reg.join(t[Role.TRAINEE], "t", 1)
+    reg.grant(inst, tr.participant_id, 2)
+    change = reg.leave(tr, 3)
+    assert change is not None and change.holder is None and s.controller is None
+    assert s.public()["participants"][1]["connected"] is False
+    with pytest.raises(PermissionDenied, match="not connected"):
+        reg.grant(inst, tr.participant_id, 4)

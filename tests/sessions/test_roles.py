@@ -1,0 +1,38 @@
+"""The role matrix: each role x each action, with and without control, allowed or refused with a reason."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.sessions.roles import Action, PermissionDenied, Role, check, is_allowed
+
+EXPECTED = {
+    # role: (allowed without control, extra allowed with control)
+    Role.INSTRUCTOR: (set(Action) - {Action.COMMAND}, {Action.COMMAND}),
+    Role.TRAINEE: ({Action.VIEW, Action.REPLAY}, {Action.COMMAND, Action.STOP, Action.ARM}),
+    Role.OBSERVER: ({Action.VIEW, Action.REPLAY}, set()),
+}
+
+
+@pytest.mark.parametrize("role", list(Role))
+@pytest.mark.parametrize("action", list(Action))
+@pytest.mark.parametrize("has_control", [False, True])
+def test_matrix(role: Role, action: Action, has_control: bool) -> None:
+    base, extra = EXPECTED[role]
+    expected = action in base or (has_control and action in extra)
+    assert is_allowed(role, action, has_control) is expected
+    if expected:
+        check(role, action, has_control)
+    else:
+        with pytest.raises(PermissionDenied) as err:
+            check(role, action, has_control)
+        assert str(err.value)  # a reason a person can read
+
+
+def test_refusal_reasons_say_what_to_do() -> None:
+    with pytest.raises(PermissionDenied, match="ask the instructor"):
+        check(Role.TRAINEE, Action.COMMAND, False)
+    with pytest.raises(PermissionDenied, match="observers cannot move"):
+        check(Role.OBSERVER, Action.COMMAND, True)
+    with pytest.raises(PermissionDenied, match="trainees may not grant control"):
+        check(Role.TRAINEE, Action.GRANT_CONTROL, True)
