@@ -28,7 +28,7 @@ def test_create_gives_one_distinct_token_per_role(reg: SessionRegistry) -> None:
 
 
 def test_real_tokens_are_unguessable() -> None:
-    s, tokens = SessionRegistry().create("x", 0)
+    _s, tokens = SessionRegistry().create("x", 0)
     assert all(len(t) >= 43 for t in tokens.values())  # 32 random bytes, base64url
 
 
@@ -39,7 +39,7 @@ def test_unknown_token_refused(reg: SessionRegistry) -> None:
 
 
 def test_tokens_do_not_cross_sessions(reg: SessionRegistry) -> None:
-    a, ta = reg.create("A", 1)
+    a, _ta = reg.create("A", 1)
     b, tb = reg.create("B", 1)
     p = reg.join(tb[Role.TRAINEE], "bob", 2)
     assert p.session_id == b.session_id != a.session_id

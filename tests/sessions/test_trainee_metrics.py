@@ -39,7 +39,9 @@ def test_jumps_and_lost_frames_are_not_path() -> None:
 
 def test_retractions_from_speed_when_no_depth() -> None:
     speed = [10, 10, -8, -8, 10, -9, 10]
-    m = compute_metrics(list(range(7)), [None] * 7, speed, [None] * 7, [None] * 7, [None] * 7, settings=MetricSettings())
+    m = compute_metrics(
+        list(range(7)), [None] * 7, speed, [None] * 7, [None] * 7, [None] * 7, settings=MetricSettings()
+    )
     assert m.retractions == 2
 
 
