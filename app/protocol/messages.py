@@ -19,17 +19,21 @@ __all__ = [
     "PROTOCOL_VERSION",
     "ChartMsg",
     "CommandMsg",
+    "ControlMsg",
     "DrawnMsg",
     "ErrorMsg",
     "EventMsg",
     "FeedbackModeMsg",
     "HelloMsg",
+    "JoinMsg",
     "LinkMsg",
     "Message",
     "PingMsg",
     "PongMsg",
+    "SessionStateMsg",
     "StatusMsg",
     "StopMsg",
+    "WelcomeMsg",
     "dump_message",
     "parse_message",
 ]
@@ -162,6 +166,40 @@ class FeedbackModeMsg(_Msg):
     mode: Literal["coordinates", "images", "both"]
 
 
+class JoinMsg(_Msg):
+    """Browser -> operation site, the first message on ``/ws``: the invitation token and a display name.
+
+    The token travels in the message body (never in a URL, so it never reaches an access log)."""
+
+    type: Literal["join"] = "join"
+    token: str = Field(min_length=16, max_length=256)
+    name: str = Field(default="", max_length=40)
+
+
+class WelcomeMsg(_Msg):
+    """Operation site -> browser after a successful join: who you are in which session."""
+
+    type: Literal["welcome"] = "welcome"
+    participant_id: str
+    role: Literal["instructor", "trainee", "observer"]
+    session: dict[str, Any]
+
+
+class ControlMsg(_Msg):
+    """Browser -> operation site: session and safety actions (checked against the role matrix)."""
+
+    type: Literal["control"] = "control"
+    action: Literal["grant", "revoke", "take", "arm", "emergency_stop"]
+    target: str | None = Field(default=None, max_length=64)  # participant id, for grant
+
+
+class SessionStateMsg(_Msg):
+    """Operation site -> browsers of a session: who is connected, who holds control, armed or not."""
+
+    type: Literal["session"] = "session"
+    state: dict[str, Any]
+
+
 class LinkMsg(_Msg):
     """Operation site -> browsers: the state of the link to the surgery site."""
 
@@ -183,7 +221,11 @@ Message = Annotated[
     | ErrorMsg
     | LinkMsg
     | DrawnMsg
-    | FeedbackModeMsg,
+    | FeedbackModeMsg
+    | JoinMsg
+    | WelcomeMsg
+    | ControlMsg
+    | SessionStateMsg,
     Field(discriminator="type"),
 ]
 _ADAPTER: TypeAdapter[Message] = TypeAdapter(Message)
@@ -200,6 +242,10 @@ _TYPES = (
     "link",
     "drawn",
     "feedback_mode",
+    "join",
+    "welcome",
+    "control",
+    "session",
 )
 
 
