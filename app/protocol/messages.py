@@ -62,6 +62,8 @@ class CommandMsg(_Msg):
     t_client_ns: Int64
     t_relayed_ns: Int64 | None = None  # set by the operation site when it forwards the command
     source: str = Field(default="keyboard", max_length=32)
+    # Dead-man: True only while the operator's input is held (key down, Wiimote B). False -> zero speed.
+    deadman: bool = True
 
 
 class StopMsg(_Msg):
