@@ -1,0 +1,247 @@
+"""The operation site's session logic in one place (pure: time passed in; no sockets).
+
+The ``/ws`` handler calls :meth:`SessionService.join` with the first message, then routes every message of
+that participant through :meth:`command` or :meth:`control`; what comes back says what to send to whom and
+what to forward to the surgery site. Checks happen here, on the server, for every message.
+
+One rig, one mover: control is exclusive across *all* sessions of the site, since they share the manipulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pydantic import BaseModel
+
+from app.errors import SafetyError
+from app.interfaces import ManipulatorLimits
+from app.protocol.messages import (
+    CommandMsg,
+    ControlMsg,
+    EventMsg,
+    JoinMsg,
+    SessionStateMsg,
+    StatusMsg,
+    StopMsg,
+    WelcomeMsg,
+)
+from app.protocol.telemetry import Telemetry
+from app.sessions.guards import CommandRateLimit, SequenceGuard
+from app.sessions.recorder import Recorder
+from app.sessions.registry import ControlChange, Participant, Session, SessionRegistry
+from app.sessions.roles import Action, PermissionDenied, Role
+
+__all__ = ["Outbound", "SessionService"]
+
+
+@dataclass(frozen=True, slots=True)
+class Outbound:
+    """A message for the browsers of ``session_id`` (all of them when ``participant_id`` is None)."""
+
+    session_id: str
+    msg: BaseModel
+    participant_id: str | None = None
+
+
+@dataclass(slots=True)
+class _Guards:
+    seq: SequenceGuard = field(default_factory=SequenceGuard)
+    rate: CommandRateLimit = field(default_factory=CommandRateLimit)
+
+
+class SessionService:
+    def __init__(
+        self,
+        registry: SessionRegistry,
+        limits: ManipulatorLimits,
+        base_url: str,
+        recorder: Recorder | None = None,
+    ) -> None:
+        self.registry = registry
+        self.limits = limits
+        self.base_url = base_url.rstrip("/")
+        self.recorder = recorder
+        self._guards: dict[str, _Guards] = {}
+        self.armed = True
+        self.disarm_reason = ""
+
+    # -- sessions -------------------------------------------------------------------------------------------
+    def create(self, name: str, now_ns: int, session_id: str | None = None) -> tuple[Session, dict[str, str]]:
+        """A new session and its invitation links (token in the fragment: never sent to a server log)."""
+        session, tokens = self.registry.create(name, now_ns, session_id)
+        if self.recorder is not None:
+            self.recorder.start_session(session.session_id, name, now_ns)
+        return session, {role.value: f"{self.base_url}/#join={tok}" for role, tok in tokens.items()}
+
+    def state(self, session: Session) -> SessionStateMsg:
+        holder = self._controller()
+        return SessionStateMsg(
+            state={
+                **session.public(),
+                "armed": self.armed,
+                "disarm_reason": self.disarm_reason,
+                "rig_controller": holder.participant_id if holder else None,
+            }
+        )
+
+    def _controller(self) -> Participant | None:
+        for s in self.registry.sessions():
+            if s.controller is not None:
+                return s.participants[s.controller]
+        return None
+
+    # -- joining and leaving --------------------------------------------------------------------------------
+    def join(self, msg: JoinMsg, now_ns: int) -> tuple[Participant, list[Outbound]]:
+        p = self.registry.join(msg.token, msg.name, now_ns)
+        self._guards[p.participant_id] = _Guards()
+        s = self.registry.get(p.session_id)
+        welcome = WelcomeMsg(participant_id=p.participant_id, role=p.role.value, session=s.public())
+        self._event(
+            p.session_id, now_ns, "join", {"participant": p.participant_id, "name": p.name, "role": p.role.value}
+        )
+        return p, [Outbound(s.session_id, welcome, p.participant_id), Outbound(s.session_id, self.state(s))]
+
+    def leave(self, p: Participant, now_ns: int) -> tuple[list[Outbound], StopMsg | None]:
+        """A browser left. If it held control, control drops and the manipulator is stopped."""
+        change = self.registry.leave(p, now_ns)
+        self._guards.pop(p.participant_id, None)
+        self._event(p.session_id, now_ns, "leave", {"participant": p.participant_id})
+        out = [Outbound(p.session_id, self.state(self.registry.get(p.session_id)))]
+        stop = None
+        if change is not None:
+            self._record_change(change)
+            stop = StopMsg(seq=0, reason=f"controller {p.name} disconnected", t_client_ns=now_ns)
+            out.append(
+                Outbound(p.session_id, EventMsg(kind="control", detail=f"{p.name} left: control released", t_ns=now_ns))
+            )
+        return out, stop
+
+    # -- commands -------------------------------------------------------------------------------------------
+    def command(self, p: Participant, msg: CommandMsg | StopMsg, now_ns: int) -> CommandMsg | StopMsg:
+        """Check a browser's command; return what to forward, or raise a :class:`SafetyError` to answer."""
+        action = Action.COMMAND if isinstance(msg, CommandMsg) else Action.STOP
+        g = self._guards.setdefault(p.participant_id, _Guards())
+        try:
+            self.registry.check(p, action)
+            g.rate.take(now_ns)
+            g.seq.accept(msg.seq)
+            if isinstance(msg, CommandMsg):
+                if abs(msg.insert_mm_s) > self.limits.max_insert_mm_s:
+                    raise SafetyError(
+                        f"insert {msg.insert_mm_s:g} mm/s is beyond the limit ±{self.limits.max_insert_mm_s:g} mm/s"
+                    )
+                if abs(msg.rotate_deg_s) > self.limits.max_rotate_deg_s:
+                    raise SafetyError(
+                        f"rotate {msg.rotate_deg_s:g} deg/s is beyond the limit ±{self.limits.max_rotate_deg_s:g} deg/s"
+                    )
+        except SafetyError as exc:
+            self._record_command(p, msg, now_ns, accepted=False, reason=str(exc))
+            raise
+        self._record_command(p, msg, now_ns, accepted=True)
+        return msg
+
+    def _record_command(
+        self, p: Participant, msg: CommandMsg | StopMsg, now_ns: int, accepted: bool, reason: str = ""
+    ) -> None:
+        if self.recorder is None:
+            return
+        if isinstance(msg, CommandMsg):
+            self.recorder.command(
+                p.session_id,
+                now_ns,
+                p.participant_id,
+                "command",
+                msg.insert_mm_s,
+                msg.rotate_deg_s,
+                msg.seq,
+                accepted,
+                reason,
+            )
+        else:
+            self.recorder.command(
+                p.session_id, now_ns, p.participant_id, "stop", None, None, msg.seq, accepted, reason or msg.reason
+            )
+
+    # -- control and safety actions -------------------------------------------------------------------------
+    def control(self, p: Participant, msg: ControlMsg, now_ns: int) -> tuple[list[Outbound], list[BaseModel]]:
+        """Apply a session/safety action. Returns (messages for browsers, messages for the surgery site)."""
+        to_surgery: list[BaseModel] = []
+        s = self.registry.get(p.session_id)
+        if msg.action in ("grant", "take"):
+            holder = self._controller()
+            if holder is not None and holder.session_id != p.session_id:
+                raise PermissionDenied("the manipulator is controlled from another session; wait for it to end")
+            if msg.action == "grant":
+                if not msg.target:
+                    raise PermissionDenied("grant needs a target participant id")
+                change = self.registry.grant(p, msg.target, now_ns)
+            else:
+                change = self.registry.take(p, now_ns)
+            self._record_change(change)
+            # A new mover starts from standstill: the old mover's last speeds must not carry over.
+            to_surgery.append(StopMsg(seq=0, reason="control handed over", t_client_ns=now_ns))
+        elif msg.action == "revoke":
+            change = self.registry.revoke(p, now_ns)
+            self._record_change(change)
+            to_surgery.append(StopMsg(seq=0, reason="control revoked", t_client_ns=now_ns))
+        elif msg.action == "arm":
+            self.registry.check(p, Action.ARM)
+            to_surgery.append(msg)
+        elif msg.action == "emergency_stop":
+            self.registry.check(p, Action.EMERGENCY_STOP)
+            to_surgery.append(msg)
+        self._event(p.session_id, now_ns, f"control.{msg.action}", {"by": p.participant_id, "target": msg.target})
+        return [Outbound(s.session_id, self.state(s))], to_surgery
+
+    def surgery_event(self, msg: EventMsg) -> list[Outbound]:
+        """An event from the surgery site (stop, arm, force limit): record it in every session, show everyone."""
+        out = []
+        for s in self.registry.sessions():
+            self._event(s.session_id, msg.t_ns, f"surgery.{msg.kind}", msg.detail)
+            out += [Outbound(s.session_id, msg), Outbound(s.session_id, self.state(s))]
+        return out
+
+    def surgery_status(self, msg: StatusMsg) -> list[Outbound]:
+        """The surgery site's status is the authority on arming; tell the sessions when it changes."""
+        armed = msg.state.get("armed")
+        if not isinstance(armed, bool) or armed == self.armed:
+            return []
+        self.armed, self.disarm_reason = armed, str(msg.state.get("disarm_reason", ""))
+        return [Outbound(s.session_id, self.state(s)) for s in self.registry.sessions()]
+
+    # -- recording ------------------------------------------------------------------------------------------
+    def record_telemetry(self, frame: Telemetry, raw: bytes, t_ns: int, delay_ms: float | None) -> None:
+        """Record a frame into every session with someone connected (before it is fanned out)."""
+        if self.recorder is None:
+            return
+        for s in self.registry.sessions():
+            if any(pp.connected for pp in s.participants.values()):
+                m = frame.manip
+                self.recorder.telemetry(
+                    s.session_id,
+                    t_ns,
+                    frame.frame_id,
+                    frame.tip_px,
+                    frame.speed_px_s,
+                    frame.moving,
+                    raw,
+                    force_n=frame.force_n,
+                    depth_mm=m.depth_mm if m else None,
+                    rotation_deg=m.rotation_deg if m else None,
+                    delay_ms=delay_ms,
+                )
+
+    def _record_change(self, change: ControlChange) -> None:
+        self._event(
+            change.session_id,
+            change.t_ns,
+            "control_change",
+            {"by": change.by, "holder": change.holder, "action": change.action.value},
+        )
+
+    def _event(self, session_id: str, t_ns: int, kind: str, detail: dict[str, object] | str) -> None:
+        if self.recorder is not None:
+            self.recorder.event(session_id, t_ns, kind, detail)  # type: ignore[arg-type]
+
+    def role_of(self, p: Participant) -> Role:
+        return p.role

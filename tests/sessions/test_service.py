@@ -1,0 +1,109 @@
+"""The session service: join, role checks on every command, replay refusal, hand-off stops, recording."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from app.errors import SafetyError
+from app.interfaces import ManipulatorLimits
+from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, StatusMsg, StopMsg
+from app.sessions.guards import ReplayRefused
+from app.sessions.recorder import Recorder, iter_telemetry, list_sessions, open_recording
+from app.sessions.registry import SessionRegistry, Unauthorized
+from app.sessions.roles import PermissionDenied
+from app.sessions.service import SessionService
+
+
+def token(link: str) -> str:
+    return link.split("#join=", 1)[1]
+
+
+@pytest.fixture
+def svc(tmp_path: Path) -> Iterator[SessionService]:
+    rec = Recorder(tmp_path / "r.sqlite")
+    yield SessionService(SessionRegistry(), ManipulatorLimits(), "http://127.0.0.1:8800/", recorder=rec)
+    rec.close()
+
+
+def cmd(seq: int, insert: float = 5.0) -> CommandMsg:
+    return CommandMsg(seq=seq, insert_mm_s=insert, rotate_deg_s=0.0, t_client_ns=0)
+
+
+def test_links_carry_the_token_in_the_fragment(svc: SessionService) -> None:
+    _, links = svc.create("A", 0)
+    assert set(links) == {"instructor", "trainee", "observer"}
+    for link in links.values():
+        assert link.startswith("http://127.0.0.1:8800/#join=") and "?" not in link
+
+
+def test_full_flow(svc: SessionService) -> None:
+    s, links = svc.create("A", 0)
+    inst, out = svc.join(JoinMsg(token=token(links["instructor"]), name="Dr I"), 1)
+    assert out[0].msg.type == "welcome" and out[0].participant_id == inst.participant_id
+    tr, _ = svc.join(JoinMsg(token=token(links["trainee"]), name="T"), 2)
+    obs, _ = svc.join(JoinMsg(token=token(links["observer"]), name="O"), 3)
+
+    for p in (inst, tr, obs):  # nobody holds control yet
+        with pytest.raises(PermissionDenied):
+            svc.command(p, cmd(1), 10)
+    out, to_surgery = svc.control(inst, ControlMsg(action="grant", target=tr.participant_id), 11)
+    assert isinstance(to_surgery[0], StopMsg)  # a hand-off starts from standstill
+    assert out[0].msg.state["controller"] == tr.participant_id
+    assert svc.command(tr, cmd(2), 12).seq == 2
+    with pytest.raises(ReplayRefused):
+        svc.command(tr, cmd(2), 13)
+    with pytest.raises(SafetyError, match="beyond the limit"):
+        svc.command(tr, cmd(3, insert=1e3), 14)
+    with pytest.raises(PermissionDenied):
+        svc.command(obs, cmd(4), 15)
+    with pytest.raises(PermissionDenied):
+        svc.control(tr, ControlMsg(action="emergency_stop"), 16)
+    _, fwd = svc.control(inst, ControlMsg(action="emergency_stop"), 17)
+    assert fwd == [ControlMsg(action="emergency_stop")]
+    # The controller leaving stops the manipulator and frees control.
+    out, stop = svc.leave(tr, 18)
+    assert stop is not None and s.controller is None
+
+
+def test_one_mover_across_sessions(svc: SessionService) -> None:
+    _, la = svc.create("A", 0)
+    _, lb = svc.create("B", 0)
+    ia, _ = svc.join(JoinMsg(token=token(la["instructor"])), 1)
+    ib, _ = svc.join(JoinMsg(token=token(lb["instructor"])), 1)
+    svc.control(ia, ControlMsg(action="take"), 2)
+    with pytest.raises(PermissionDenied, match="another session"):
+        svc.control(ib, ControlMsg(action="take"), 3)
+
+
+def test_bad_token(svc: SessionService) -> None:
+    svc.create("A", 0)
+    with pytest.raises(Unauthorized):
+        svc.join(JoinMsg(token="x" * 43), 1)
+
+
+def test_status_updates_arming(svc: SessionService) -> None:
+    _s, links = svc.create("A", 0)
+    svc.join(JoinMsg(token=token(links["observer"])), 1)
+    out = svc.surgery_status(StatusMsg(t_ns=5, state={"armed": False, "disarm_reason": "watchdog"}))
+    assert out and out[0].msg.state["armed"] is False and out[0].msg.state["disarm_reason"] == "watchdog"
+    assert svc.surgery_status(StatusMsg(t_ns=6, state={"armed": False})) == []
+
+
+def test_recording(svc: SessionService, tmp_path: Path) -> None:
+    from app.protocol.telemetry import Telemetry
+
+    s, links = svc.create("A", 0)
+    svc.join(JoinMsg(token=token(links["observer"])), 1)
+    for i in range(3):
+        f = Telemetry(
+            frame_id=i, t_capture_ns=i, t_processed_ns=i, t_sent_ns=i, tip_px=(1.0, 2.0), speed_px_s=0.0, moving=False
+        )
+        svc.record_telemetry(f, b"raw", 100 + i, 1.5)
+    assert svc.recorder is not None
+    db = open_recording(svc.recorder.path)
+    assert len(list(iter_telemetry(db, s.session_id))) == 3
+    assert list_sessions(db)[0].events >= 1
+    db.close()
