@@ -1,11 +1,112 @@
-"""Sub-commands of this subsystem (placeholder until the subsystem registers its commands)."""
+"""``telecath demo``: both sites in one process on loopback, linked, with the chart page ready to open.
+
+The surgery site starts first (its port may be 0 = any free one), then the operation site linked to it.
+Ctrl-C (or SIGTERM) stops the operation site, then the surgery site, each cleanly through its lifespan.
+Defaults: surgery 8700, operation 8800 on 127.0.0.1; the link token is ``TELECATH_LINK_TOKEN`` or, if unset,
+a fresh random one (both sites are in this process, so nobody has to type it).
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
+import os
+import secrets
+import signal
+from collections.abc import Callable
+from dataclasses import dataclass
 
-__all__ = ["register"]
+from app.errors import ConfigError
+from app.operation_site.server import create_app as create_operation_app
+from app.operation_site.serving import QuietServer, bound_port, make_config
+from app.operation_site.settings import DEFAULT_OPERATION_PORT, OperationSettings
+from app.surgery_site.cli import add_surgery_arguments, settings_from_args
+from app.surgery_site.server import create_app as create_surgery_app
+from app.surgery_site.settings import DEFAULT_SURGERY_PORT
+from app.surgery_site.world import make_tracker, make_world
+
+__all__ = ["DemoUrls", "register", "run_demo"]
+
+
+@dataclass(frozen=True, slots=True)
+class DemoUrls:
+    page: str
+    surgery: str
+    operation: str
+
+
+async def _start(server: QuietServer, what: str) -> asyncio.Task[None]:
+    task = asyncio.get_running_loop().create_task(server.serve(), name=f"serve-{what}")
+    while not server.started:
+        if task.done():
+            exc = task.exception()
+            raise ConfigError(
+                f"the {what} site could not start on {server.config.host}:{server.config.port} "
+                f"({exc or 'address in use?'}); choose another port"
+            )
+        await asyncio.sleep(0.01)
+    return task
+
+
+async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Callable[[DemoUrls], None]) -> None:
+    """Run both sites until ``stop`` is set. ``on_ready`` gets the URLs once both listen."""
+    token = os.environ.get("TELECATH_LINK_TOKEN") or secrets.token_urlsafe(24)
+    s_settings = settings_from_args(args, host=args.host, port=args.surgery_port, link_token=token)
+    world = make_world(s_settings)
+    s_app = create_surgery_app(s_settings, world, make_tracker(s_settings, world))
+    s_server = QuietServer(make_config(s_app, args.host, args.surgery_port))
+    s_task = await _start(s_server, "surgery")
+    try:
+        surgery_url = f"ws://{args.host}:{bound_port(s_server)}"
+        o_settings = OperationSettings(
+            link_token=token, surgery_url=surgery_url, host=args.host, port=args.operation_port
+        )
+        o_server = QuietServer(make_config(create_operation_app(o_settings), args.host, args.operation_port))
+        o_task = await _start(o_server, "operation")
+        try:
+            port = bound_port(o_server)
+            on_ready(
+                DemoUrls(
+                    page=f"http://{args.host}:{port}/", surgery=surgery_url, operation=f"ws://{args.host}:{port}/ws"
+                )
+            )
+            await stop.wait()
+        finally:
+            o_server.should_exit = True
+            await o_task
+    finally:
+        s_server.should_exit = True
+        await s_task
+
+
+def _run(args: argparse.Namespace) -> int:
+    def ready(urls: DemoUrls) -> None:
+        print(f"telecath demo: surgery site {urls.surgery}, operation site {urls.operation}")
+        print(f"open {urls.page}  (arrow keys drive the catheter, Space stops; Ctrl-C quits)", flush=True)
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, stop.set)
+        await run_demo(args, stop, ready)
+
+    asyncio.run(main())
+    print("telecath demo: stopped", flush=True)
+    return 0
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add this subsystem's sub-commands to ``telecath``."""
+    """Add ``demo`` to ``telecath``."""
+    p = sub.add_parser(
+        "demo",
+        help="run both sites on loopback and print the page URL",
+        description="Start the surgery and the operation site on loopback, linked, and print the URL to open.",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address both sites bind (default 127.0.0.1)")
+    p.add_argument("--surgery-port", type=int, default=DEFAULT_SURGERY_PORT, help="default 8700; 0 = any free")
+    p.add_argument("--operation-port", type=int, default=DEFAULT_OPERATION_PORT, help="default 8800; 0 = any free")
+    add_surgery_arguments(p, prefix="surgery-")
+    p.set_defaults(func=_run)

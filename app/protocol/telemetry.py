@@ -38,9 +38,11 @@ __all__ = [
     "Shape",
     "Stages",
     "Telemetry",
+    "append_relay",
     "decode_telemetry",
     "encode_telemetry",
     "quantise_shape",
+    "stamp_sent",
 ]
 
 TELEMETRY_VERSION = 1
@@ -248,6 +250,23 @@ def append_relay(frame: bytes, relay: Relay) -> bytes:
     return frame + _section(
         TAG_RELAY, _RELAY.pack(relay.t_received_ns, relay.t_relayed_ns, relay.offset_ns, relay.offset_error_ns)
     )
+
+
+_SENT_OFFSET = 24
+_I64 = struct.Struct("<q")
+
+
+def stamp_sent(frame: bytes, t_sent_ns: int) -> bytes:
+    """Return ``frame`` with its head's ``t_sent_ns`` replaced (the sender stamps each socket's copy just
+    before handing it over, so one encoding serves every subscriber)."""
+    if len(frame) < HEAD_SIZE:
+        raise ProtocolError(
+            f"telemetry frame truncated: {len(frame)} bytes, the head alone is {HEAD_SIZE}", "truncated"
+        )
+    _check_int("t_sent_ns", t_sent_ns, _I64_MIN, _I64_MAX)
+    out = bytearray(frame)
+    _I64.pack_into(out, _SENT_OFFSET, t_sent_ns)
+    return bytes(out)
 
 
 def _expect(tag: int, payload: memoryview, size: int) -> None:

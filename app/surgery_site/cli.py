@@ -1,11 +1,61 @@
-"""Sub-commands of this subsystem (placeholder until the subsystem registers its commands)."""
+"""``telecath surgery-site``: serve the surgery site (frame source + tracker + manipulator)."""
 
 from __future__ import annotations
 
 import argparse
+import os
 
-__all__ = ["register"]
+import uvicorn
+
+from app.operation_site.serving import make_config
+from app.surgery_site.server import create_app
+from app.surgery_site.settings import SOURCES, SurgerySettings
+from app.surgery_site.world import make_tracker, make_world
+
+__all__ = ["add_surgery_arguments", "register", "settings_from_args"]
+
+
+def add_surgery_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """The surgery site's flags (``prefix`` lets the demo add them as ``--surgery-...``)."""
+    if not prefix:
+        p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1; TELECATH_SURGERY_HOST)")
+        p.add_argument("--port", type=int, default=None, help="port (default 8700, 0 = free; TELECATH_SURGERY_PORT)")
+    p.add_argument("--source", choices=SOURCES, default=None, help="frame source + manipulator (default simple)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate (default 30; TELECATH_FPS)")
+    p.add_argument(
+        "--watchdog-ms", type=int, default=None, help="stop if no command for this long while moving (default 500)"
+    )
+
+
+def settings_from_args(args: argparse.Namespace, **extra: object) -> SurgerySettings:
+    """Settings from the environment, then the flags, then ``extra`` (the demo's overrides)."""
+    overrides: dict[str, object] = {
+        "host": getattr(args, "host", None),
+        "port": getattr(args, "port", None),
+        "source": args.source,
+        "fps": args.fps,
+        "watchdog_ms": args.watchdog_ms,
+    }
+    overrides.update(extra)
+    return SurgerySettings.from_env(os.environ, **overrides)
+
+
+def _run(args: argparse.Namespace) -> int:
+    settings = settings_from_args(args)
+    world = make_world(settings)
+    app = create_app(settings, world, make_tracker(settings, world))
+    print(f"telecath surgery site on ws://{settings.host}:{settings.port} (source {settings.source})", flush=True)
+    uvicorn.Server(make_config(app, settings.host, settings.port, log_level="info")).run()
+    return 0
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add this subsystem's sub-commands to ``telecath``."""
+    """Add ``surgery-site`` to ``telecath``."""
+    p = sub.add_parser(
+        "surgery-site",
+        help="serve the surgery site (needs TELECATH_LINK_TOKEN)",
+        description="Serve the surgery site: telemetry on /ws/telemetry, commands on /ws/control. "
+        "Both require the link token from TELECATH_LINK_TOKEN (docs/configuration.md).",
+    )
+    add_surgery_arguments(p)
+    p.set_defaults(func=_run)

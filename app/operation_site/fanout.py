@@ -1,0 +1,140 @@
+"""Fan-out of one live stream to many WebSocket clients without letting a slow one delay the others.
+
+Each client has one latest-value slot for binary telemetry (newest wins: a stalled client skips stale frames)
+and a small FIFO for JSON control messages (link, hello, chart, status, event, error), which are never dropped:
+a client whose control FIFO overflows is too far behind to be useful and is disconnected. One sender task per
+client does all the awaiting (stack.md: a plain loop of ``await send_bytes`` let one stalled client delay every
+client by seconds). Used by both sites: the surgery site's ``/ws/telemetry`` and the operation site's ``/ws``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections import deque
+from collections.abc import Awaitable, Callable, Iterable
+
+__all__ = ["Client", "Fanout"]
+
+log = logging.getLogger(__name__)
+
+SendBytes = Callable[[bytes], Awaitable[None]]
+SendText = Callable[[str], Awaitable[None]]
+
+
+class Client:
+    """One receiver: a telemetry slot, a control FIFO and the sender task that drains them."""
+
+    def __init__(
+        self,
+        name: str,
+        send_bytes: SendBytes,
+        send_text: SendText,
+        prepare: Callable[[bytes], bytes] | None = None,
+        max_control: int = 256,
+    ) -> None:
+        self.name = name
+        self._send_bytes = send_bytes
+        self._send_text = send_text
+        self._prepare = prepare
+        self._slot: bytes | None = None
+        self._control: deque[str] = deque()
+        self._max_control = max_control
+        self._wake = asyncio.Event()
+        self.sent_frames = 0
+        self.dropped_frames = 0
+        self.sent_messages = 0
+        self.closed = asyncio.Event()
+        self.close_reason = ""
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._run(), name=f"sender-{self.name}")
+
+    def offer_frame(self, raw: bytes) -> None:
+        """Replace the slot's frame (counting the one it replaces as dropped). Never blocks."""
+        if self._slot is not None:
+            self.dropped_frames += 1
+        self._slot = raw
+        self._wake.set()
+
+    def offer_json(self, text: str) -> None:
+        """Queue a control message (kept in order, never dropped)."""
+        if self.closed.is_set():
+            return
+        if len(self._control) >= self._max_control:
+            self._close(f"{len(self._control)} control messages pending: client too slow")
+            return
+        self._control.append(text)
+        self._wake.set()
+
+    async def _run(self) -> None:
+        try:
+            while True:
+                await self._wake.wait()
+                self._wake.clear()
+                while self._control:
+                    await self._send_text(self._control.popleft())
+                    self.sent_messages += 1
+                raw, self._slot = self._slot, None
+                if raw is not None:
+                    await self._send_bytes(self._prepare(raw) if self._prepare else raw)
+                    self.sent_frames += 1
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # the socket went away: the endpoint's receive loop notices and removes us
+            self._close(f"send failed: {type(exc).__name__}: {exc}")
+
+    def _close(self, reason: str) -> None:
+        if not self.closed.is_set():
+            self.close_reason = reason
+            log.info("client %s: closing: %s", self.name, reason)
+            self.closed.set()
+
+    async def aclose(self) -> None:
+        self._close(self.close_reason or "closed")
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+
+
+class Fanout:
+    """The set of clients of one stream. All methods run on the server's loop."""
+
+    def __init__(self, prepare: Callable[[bytes], bytes] | None = None, max_control: int = 256) -> None:
+        self._clients: set[Client] = set()
+        self._prepare = prepare
+        self._max_control = max_control
+        self._seq = 0
+
+    def add(self, send_bytes: SendBytes, send_text: SendText, initial: Iterable[str] = (), name: str = "") -> Client:
+        """Register a client; ``initial`` control messages go out before any frame."""
+        self._seq += 1
+        client = Client(name or f"c{self._seq}", send_bytes, send_text, self._prepare, self._max_control)
+        for text in initial:
+            client.offer_json(text)
+        self._clients.add(client)
+        client.start()
+        return client
+
+    async def remove(self, client: Client) -> None:
+        self._clients.discard(client)
+        await client.aclose()
+
+    def publish_frame(self, raw: bytes) -> None:
+        for c in self._clients:
+            c.offer_frame(raw)
+
+    def publish_json(self, text: str) -> None:
+        for c in tuple(self._clients):
+            c.offer_json(text)
+
+    @property
+    def clients(self) -> tuple[Client, ...]:
+        return tuple(self._clients)
+
+    async def aclose(self) -> None:
+        for c in tuple(self._clients):
+            await self.remove(c)

@@ -1,0 +1,46 @@
+"""Running the sites' ASGI apps with uvicorn: one worker, per-message deflate off (stack.md), loopback default.
+
+:class:`QuietServer` leaves signal handling to its caller, so the demo can run two servers in one loop and stop
+both on one Ctrl-C, and tests can run servers in threads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Generator
+from typing import Any
+
+import uvicorn
+
+__all__ = ["QuietServer", "bound_port", "make_config"]
+
+
+def make_config(app: Any, host: str, port: int, log_level: str = "warning") -> uvicorn.Config:
+    """uvicorn settings for a telecath site (one worker; no deflate on telemetry)."""
+    return uvicorn.Config(
+        app,
+        host=host,
+        port=port,
+        log_level=log_level,
+        lifespan="on",
+        ws_per_message_deflate=False,
+        ws_max_size=2**21,
+        access_log=False,
+        timeout_graceful_shutdown=2,
+    )
+
+
+class QuietServer(uvicorn.Server):
+    """A uvicorn server that does not install signal handlers; stop it with ``should_exit = True``."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Generator[None, None, None]:
+        yield
+
+
+def bound_port(server: uvicorn.Server) -> int:
+    """The TCP port a started server listens on (resolves port 0)."""
+    for s in server.servers:
+        for sock in s.sockets:
+            return int(sock.getsockname()[1])
+    raise RuntimeError("the server is not listening yet")

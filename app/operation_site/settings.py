@@ -1,0 +1,75 @@
+"""Settings of the operation site: one frozen object built once in the CLI from flags and the environment.
+
+Every variable is documented in ``docs/configuration.md``. Nothing below the CLI reads the environment.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlsplit
+
+from app.errors import ConfigError
+from app.surgery_site.settings import check_token
+
+__all__ = ["DEFAULT_OPERATION_PORT", "STATIC_DIR", "OperationSettings"]
+
+DEFAULT_OPERATION_PORT = 8800
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+
+
+@dataclass(frozen=True, slots=True)
+class OperationSettings:
+    """``surgery_url`` is the surgery site's base WebSocket URL (``ws://HOST:PORT``); the link opens
+    ``/ws/telemetry`` and ``/ws/control`` under it. Back-off doubles from ``backoff_initial_s`` up to
+    ``backoff_max_s`` while the surgery site is unreachable."""
+
+    link_token: str
+    surgery_url: str = "ws://127.0.0.1:8700"
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_OPERATION_PORT
+    static_dir: Path = STATIC_DIR
+    backoff_initial_s: float = 0.1
+    backoff_max_s: float = 2.0
+    ping_interval_s: float = 0.5
+    open_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        check_token(self.link_token)
+        parts = urlsplit(self.surgery_url)
+        if parts.scheme not in ("ws", "wss") or not parts.hostname:
+            raise ConfigError(f"--surgery must be ws://HOST:PORT or wss://HOST:PORT, got {self.surgery_url!r}")
+        if not (0 <= self.port <= 65535):
+            raise ConfigError(f"--port must be in [0, 65535], got {self.port}")
+        for name in ("backoff_initial_s", "backoff_max_s", "ping_interval_s", "open_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 < v <= 60):
+                raise ConfigError(f"{name} must be in (0, 60] s, got {v}")
+        if not self.static_dir.is_dir():
+            raise ConfigError(f"static folder {self.static_dir} does not exist; reinstall telecath")
+
+    @property
+    def telemetry_url(self) -> str:
+        return self.surgery_url.rstrip("/") + "/ws/telemetry"
+
+    @property
+    def control_url(self) -> str:
+        return self.surgery_url.rstrip("/") + "/ws/control"
+
+    @classmethod
+    def from_env(cls, env: Mapping[str, str], **overrides: object) -> OperationSettings:
+        """Build from ``TELECATH_*`` variables, then CLI overrides (``None`` values ignored)."""
+        values: dict[str, object] = {"link_token": env.get("TELECATH_LINK_TOKEN", "")}
+        if env.get("TELECATH_SURGERY_URL"):
+            values["surgery_url"] = env["TELECATH_SURGERY_URL"]
+        if env.get("TELECATH_OPERATION_HOST"):
+            values["host"] = env["TELECATH_OPERATION_HOST"]
+        if env.get("TELECATH_OPERATION_PORT"):
+            try:
+                values["port"] = int(env["TELECATH_OPERATION_PORT"])
+            except ValueError as exc:
+                raise ConfigError(f"TELECATH_OPERATION_PORT={env['TELECATH_OPERATION_PORT']!r} is not a port") from exc
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**values)  # type: ignore[arg-type]

@@ -1,0 +1,310 @@
+/* telecath operation-site page: navigation chart, live tip and path, link state, delay readout, master handle.
+ * Connects to /ws of the page's own origin. Page state for tests and tools: window.telecath. */
+(function () {
+  "use strict";
+  const P = window.TelecathProtocol;
+  const COMMAND_PERIOD_MS = 33; // ~30 Hz while a control is held
+  const HEARTBEAT_MS = 250; // zero commands after release, so the stop is repeated even if one is lost
+  const HEARTBEAT_FOR_MS = 2000;
+  const DELAY_WINDOW_NS = 1e9;
+  const MAX_PATH = 20000;
+  const KEYS = { ArrowUp: [1, 0], ArrowDown: [-1, 0], ArrowLeft: [0, -1], ArrowRight: [0, 1] };
+
+  const state = {
+    link: "connecting", linkDetail: "", socket: "closed", hello: null, chartLoaded: false,
+    tip: null, path: [], delayMs: null, delayP99Ms: null, framesReceived: 0, framesDrawn: 0, lastFrameId: null,
+    lastFrame: null, offsetNs: null, offsetErrorNs: null, command: { insert_mm_s: 0, rotate_deg_s: 0 },
+    commandsSent: 0, stopsSent: 0, errors: [], events: [], gamepad: null, fps: 0,
+  };
+  window.telecath = state;
+
+  const $ = (id) => document.getElementById(id);
+  const canvas = $("chart");
+  const ctx = canvas.getContext("2d");
+  let chartLayer = null; // offscreen canvas with the tinted edges
+  let ws = null;
+  let retryMs = 200;
+  let seq = 0;
+  let pingId = 0;
+  const pings = new Map();
+  const clockSamples = []; // {offset, delay} of the last 16 pings (operation clock minus browser clock)
+  const delays = []; // {t, d} browser-clock receive time and capture->received delay, ns
+  const drawnQueue = [];
+  const frameTimes = [];
+  const held = new Set();
+
+  const nowNs = () => (performance.timeOrigin + performance.now()) * 1e6;
+
+  // ---- socket -------------------------------------------------------------------------------------------------
+  function connect() {
+    const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws";
+    ws = new WebSocket(url);
+    ws.binaryType = "arraybuffer";
+    state.socket = "connecting";
+    ws.onopen = () => { state.socket = "open"; retryMs = 200; ping(); };
+    ws.onclose = () => {
+      state.socket = "closed";
+      setLink("down", "operation site unreachable");
+      setTimeout(connect, retryMs);
+      retryMs = Math.min(retryMs * 2, 2000);
+    };
+    ws.onmessage = (ev) => {
+      const t = nowNs();
+      if (typeof ev.data === "string") onJson(ev.data, t);
+      else onFrame(ev.data, t);
+    };
+  }
+
+  function send(text) {
+    if (ws && ws.readyState === WebSocket.OPEN) { ws.send(text); return true; }
+    return false;
+  }
+
+  function ping() {
+    pingId = (pingId + 1) % 4294967296;
+    const t0 = nowNs();
+    pings.set(pingId, t0);
+    if (pings.size > 32) pings.delete(pings.keys().next().value);
+    send(P.makePing(pingId, t0));
+  }
+  let pingsSent = 0;
+  (function pingLoop() {
+    if (state.socket === "open") { ping(); pingsSent++; }
+    setTimeout(pingLoop, pingsSent < 5 ? 100 : 500);
+  })();
+
+  function onPong(m, t3) {
+    if (!pings.has(m.id)) return;
+    pings.delete(m.id);
+    const offset = ((m.t1_ns - m.t0_ns) + (m.t2_ns - t3)) / 2;
+    const delay = (t3 - m.t0_ns) - (m.t2_ns - m.t1_ns);
+    if (delay < 0) return;
+    clockSamples.push({ offset, delay });
+    if (clockSamples.length > 16) clockSamples.shift();
+    const best = clockSamples.reduce((a, b) => (b.delay < a.delay ? b : a));
+    state.offsetNs = best.offset;
+    state.offsetErrorNs = best.delay / 2;
+  }
+
+  function setLink(s, detail) {
+    state.link = s;
+    state.linkDetail = detail || "";
+    const el = $("link");
+    el.textContent = s;
+    el.className = "badge link-" + s;
+    el.title = detail || "";
+  }
+
+  function logEvent(text, cls) {
+    state.events.push(text);
+    if (state.events.length > 50) state.events.shift();
+    const li = document.createElement("li");
+    li.textContent = text;
+    if (cls) li.className = cls;
+    const ol = $("events");
+    ol.prepend(li);
+    while (ol.children.length > 30) ol.lastChild.remove();
+  }
+
+  function onJson(text, t) {
+    let m;
+    try { m = P.parseMessage(text); } catch (e) { logEvent("bad message: " + e.message, "error"); return; }
+    switch (m.type) {
+      case "pong": onPong(m, t); break;
+      case "link": setLink(m.state, m.detail); break;
+      case "hello":
+        state.hello = m;
+        canvas.width = m.image_size[0];
+        canvas.height = m.image_size[1];
+        break;
+      case "chart": loadChart(m); break;
+      case "event": logEvent(`${m.kind}: ${m.detail}`, m.kind.includes("stop") ? "error" : ""); break;
+      case "error":
+        state.errors.push(m);
+        if (state.errors.length > 50) state.errors.shift();
+        logEvent(`error ${m.code}: ${m.detail}`, "error");
+        break;
+      case "status": state.status = m.state; break;
+      default: break;
+    }
+  }
+
+  function loadChart(m) {
+    const img = new Image();
+    img.onload = () => {
+      const off = document.createElement("canvas");
+      off.width = m.width;
+      off.height = m.height;
+      const c = off.getContext("2d");
+      c.drawImage(img, 0, 0);
+      const data = c.getImageData(0, 0, m.width, m.height);
+      const px = data.data;
+      for (let i = 0; i < px.length; i += 4) { // edges (white) -> accent colour; the rest transparent
+        const on = px[i] > 127;
+        px[i] = 92; px[i + 1] = 200; px[i + 2] = 255; px[i + 3] = on ? 255 : 0;
+      }
+      c.putImageData(data, 0, 0);
+      chartLayer = off;
+      state.chartLoaded = true;
+    };
+    img.src = "data:image/png;base64," + m.png_b64;
+  }
+
+  function onFrame(buf, tRecv) {
+    let f;
+    try { f = P.decodeTelemetry(buf); } catch (e) { logEvent("bad frame: " + e.message, "error"); return; }
+    state.framesReceived++;
+    state.lastFrameId = f.frame_id;
+    state.lastFrame = f;
+    state.lastFrameSize = buf.byteLength;
+    frameTimes.push(tRecv);
+    while (frameTimes.length && frameTimes[0] < tRecv - 1e9) frameTimes.shift();
+    state.fps = frameTimes.length;
+    if (f.tip_px) {
+      const last = state.path[state.path.length - 1];
+      if (!last || Math.hypot(last[0] - f.tip_px[0], last[1] - f.tip_px[1]) >= 0.5) {
+        state.path.push(f.tip_px);
+        if (state.path.length > MAX_PATH) state.path.shift();
+      }
+    }
+    state.tip = f.tip_px;
+    // capture -> received: both ends mapped onto the operation site's clock
+    // (surgery -> operation by the RELAY offset, browser -> operation by our own ping/pong offset).
+    if (f.relay && f.relay.offset_error_ns >= 0 && state.offsetNs !== null) {
+      const d = tRecv + state.offsetNs - (f.t_capture_ns + f.relay.offset_ns);
+      delays.push({ t: tRecv, d });
+      while (delays.length && delays[0].t < tRecv - DELAY_WINDOW_NS) delays.shift();
+      const sorted = delays.map((x) => x.d).sort((a, b) => a - b);
+      state.delayMs = sorted[Math.floor(sorted.length / 2)] / 1e6;
+      state.delayP99Ms = sorted[Math.min(sorted.length - 1, Math.floor(sorted.length * 0.99))] / 1e6;
+    }
+    drawnQueue.push({ id: f.frame_id, t: tRecv });
+  }
+
+  // ---- drawing ------------------------------------------------------------------------------------------------
+  function draw() {
+    const w = canvas.width, h = canvas.height;
+    ctx.fillStyle = "#05090d";
+    ctx.fillRect(0, 0, w, h);
+    if (chartLayer) ctx.drawImage(chartLayer, 0, 0);
+    const path = state.path;
+    if (path.length > 1) {
+      ctx.strokeStyle = "rgba(255, 179, 71, 0.9)";
+      ctx.lineWidth = 2;
+      ctx.beginPath();
+      ctx.moveTo(path[0][0], path[0][1]);
+      for (let i = 1; i < path.length; i++) ctx.lineTo(path[i][0], path[i][1]);
+      ctx.stroke();
+    }
+    if (state.tip) {
+      ctx.fillStyle = "#ff4d4d";
+      ctx.beginPath();
+      ctx.arc(state.tip[0], state.tip[1], 6, 0, 2 * Math.PI);
+      ctx.fill();
+      ctx.strokeStyle = "#fff";
+      ctx.lineWidth = 1.5;
+      ctx.stroke();
+    }
+    state.framesDrawn++;
+  }
+
+  function updateReadouts() {
+    const f = state.lastFrame;
+    $("delay").textContent = state.delayMs === null ? "delay — ms" : `delay ${state.delayMs.toFixed(1)} ms`;
+    $("fps").textContent = `${state.fps} fps`;
+    if (!f) return;
+    $("tip").textContent = f.tip_px ? `${f.tip_px[0].toFixed(1)}, ${f.tip_px[1].toFixed(1)} px` : "lost";
+    $("speed").textContent = f.speed_mm_s !== null ? `${f.speed_mm_s.toFixed(1)} mm/s` : `${f.speed_px_s.toFixed(1)} px/s`;
+    $("force").textContent = f.force_n !== null ? `${f.force_n.toFixed(2)} N` : "—";
+    if (f.manip) {
+      $("depth").textContent = `${f.manip.depth_mm.toFixed(1)} mm`;
+      $("rotation").textContent = `${f.manip.rotation_deg.toFixed(0)}°`;
+    }
+  }
+
+  function animate() {
+    pollGamepad();
+    draw();
+    const drawnAt = nowNs();
+    while (drawnQueue.length) { // one DrawnMsg for the newest frame drawn; the skipped ones were never shown
+      const d = drawnQueue.pop();
+      drawnQueue.length = 0;
+      send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs || 0, state.offsetErrorNs || 0));
+    }
+    updateReadouts();
+    requestAnimationFrame(animate);
+  }
+
+  // ---- master handle ------------------------------------------------------------------------------------------
+  let padAxes = [0, 0];
+  function pollGamepad() {
+    const pads = navigator.getGamepads ? navigator.getGamepads() : [];
+    let found = null;
+    for (const g of pads) if (g && g.connected) { found = g; break; }
+    if (!found) { padAxes = [0, 0]; state.gamepad = null; return; }
+    const dz = (v) => (Math.abs(v) < 0.15 ? 0 : v);
+    padAxes = [-dz(found.axes[1] || 0), dz(found.axes[0] || 0)]; // stick up = insert, right = rotate +
+    if (found.buttons[0] && found.buttons[0].pressed) stop("gamepad stop button");
+    state.gamepad = found.id;
+    $("gamepad").textContent = "gamepad: " + found.id;
+  }
+
+  function target() {
+    const lim = (state.hello && state.hello.limits) || {};
+    const vIns = 0.5 * (lim.max_insert_mm_s || 20);
+    const vRot = 0.5 * (lim.max_rotate_deg_s || 180);
+    let ins = 0, rot = 0;
+    for (const k of held) { if (KEYS[k]) { ins += KEYS[k][0]; rot += KEYS[k][1]; } }
+    ins = Math.max(-1, Math.min(1, ins + padAxes[0]));
+    rot = Math.max(-1, Math.min(1, rot + padAxes[1]));
+    return { insert_mm_s: ins * vIns, rotate_deg_s: rot * vRot, source: padAxes[0] || padAxes[1] ? "gamepad" : "keyboard" };
+  }
+
+  let lastActive = -Infinity, lastSent = -Infinity, wasActive = false;
+  function commandTick() {
+    const now = performance.now();
+    const t = target();
+    const active = t.insert_mm_s !== 0 || t.rotate_deg_s !== 0;
+    state.command = { insert_mm_s: t.insert_mm_s, rotate_deg_s: t.rotate_deg_s };
+    $("command").textContent = `${t.insert_mm_s.toFixed(1)} mm/s · ${t.rotate_deg_s.toFixed(0)} °/s`;
+    let due = false;
+    if (active) { due = true; lastActive = now; }
+    else if (wasActive) due = true; // released: send the zero at once
+    else if (now - lastActive < HEARTBEAT_FOR_MS && now - lastSent >= HEARTBEAT_MS) due = true;
+    wasActive = active;
+    if (due && state.link === "up") {
+      seq = (seq + 1) % 4294967296;
+      if (send(P.makeCommand(seq, t.insert_mm_s, t.rotate_deg_s, nowNs(), t.source))) { state.commandsSent++; lastSent = now; }
+    }
+  }
+  setInterval(commandTick, COMMAND_PERIOD_MS);
+
+  function stop(reason) {
+    seq = (seq + 1) % 4294967296;
+    held.clear();
+    if (send(P.makeStop(seq, reason, nowNs()))) state.stopsSent++;
+  }
+
+  window.addEventListener("keydown", (e) => {
+    if (e.code === "Space") { e.preventDefault(); if (!e.repeat) stop("operator stop (Space)"); return; }
+    if (KEYS[e.code]) { e.preventDefault(); held.add(e.code); }
+  });
+  window.addEventListener("keyup", (e) => { if (KEYS[e.code]) { e.preventDefault(); held.delete(e.code); } });
+  window.addEventListener("blur", () => held.clear());
+  document.addEventListener("visibilitychange", () => { if (document.hidden) held.clear(); });
+  for (const b of document.querySelectorAll(".pad button")) {
+    const key = b.dataset.key;
+    b.addEventListener("pointerdown", (e) => {
+      e.preventDefault();
+      if (key === "Space") { stop("operator stop (button)"); return; }
+      held.add(key); b.classList.add("active");
+    });
+    const up = () => { held.delete(key); b.classList.remove("active"); };
+    b.addEventListener("pointerup", up);
+    b.addEventListener("pointerleave", up);
+    b.addEventListener("pointercancel", up);
+  }
+
+  connect();
+  requestAnimationFrame(animate);
+})();

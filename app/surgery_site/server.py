@@ -1,0 +1,375 @@
+"""The surgery site's server: telemetry out on ``/ws/telemetry``, commands in on ``/ws/control``.
+
+Both sockets require the link token (``Authorization: Bearer <token>``); others are closed with code 1008 and
+a reason. The connection sequence, message sizes and error codes are in docs/protocol.md. Threads: the frame
+source and the tracking pipeline run on the capture thread (:mod:`capture_loop`); everything else runs on the
+server's loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import dataclasses
+import hmac
+import importlib
+import logging
+import time
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import FastAPI, WebSocket
+from fastapi.responses import JSONResponse
+from starlette.websockets import WebSocketDisconnect
+
+from app.errors import ProtocolError, SafetyError, TelecathError
+from app.interfaces import Frame, ManipulatorState, ShapeReconstructor, Tracker
+from app.operation_site.fanout import Client, Fanout
+from app.protocol.messages import (
+    ChartMsg,
+    CommandMsg,
+    ErrorMsg,
+    EventMsg,
+    HelloMsg,
+    PingMsg,
+    PongMsg,
+    StatusMsg,
+    StopMsg,
+    dump_message,
+    parse_message,
+)
+from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
+from app.surgery_site.capture_loop import CaptureLoop
+from app.surgery_site.pipeline import CommandRecord, Pipeline
+from app.surgery_site.settings import SurgerySettings
+from app.surgery_site.watchdog import Watchdog
+
+__all__ = ["SurgerySite", "authorize", "chart_message", "create_app"]
+
+log = logging.getLogger(__name__)
+
+CLOSE_POLICY = 1008
+WATCHDOG_TICK_S = 0.02
+
+
+async def authorize(ws: WebSocket, token: str) -> bool:
+    """Accept ``ws`` and check its bearer token; on a mismatch close it with 1008 and a reason, return False."""
+    scheme, _, given = ws.headers.get("authorization", "").partition(" ")
+    await ws.accept()
+    if scheme.lower() == "bearer" and given and hmac.compare_digest(given.encode(), token.encode()):
+        return True
+    reason = "wrong link token" if given else "missing link token: send 'Authorization: Bearer <token>'"
+    log.warning("refused %s from %s: %s", ws.url.path, ws.client, reason)
+    await ws.close(code=CLOSE_POLICY, reason=f"{reason} (set TELECATH_LINK_TOKEN on both sites)")
+    return False
+
+
+def _edges_png(image: np.ndarray) -> bytes:
+    """The navigation chart: Canny edges of the reference image (paper II.A, master side)."""
+    chart: Any = None
+    try:
+        chart_mod = importlib.import_module("app.vision.chart")
+        chart = chart_mod.navigation_chart(image)
+    except ImportError:
+        pass
+    if isinstance(chart, bytes | bytearray):
+        return bytes(chart)
+    if chart is None:
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        chart = cv2.Canny(cv2.GaussianBlur(grey, (5, 5), 1.4), 40, 120)
+    ok, png = cv2.imencode(".png", np.asarray(chart, dtype=np.uint8))
+    if not ok:
+        raise TelecathError("could not encode the navigation chart as PNG")
+    return png.tobytes()
+
+
+def chart_message(image: np.ndarray, camera: str = "front") -> ChartMsg:
+    h, w = image.shape[:2]
+    return ChartMsg(width=w, height=h, png_b64=base64.b64encode(_edges_png(image)).decode("ascii"), camera=camera)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class SurgerySite:
+    """The surgery site's state and loops; one per app. ``world`` is a FrameSource and a Manipulator."""
+
+    def __init__(
+        self,
+        settings: SurgerySettings,
+        world: Any,
+        tracker: Tracker,
+        reconstructor: ShapeReconstructor | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.settings = settings
+        self.world = world
+        self.clock_ns = clock_ns
+        self.pipeline = Pipeline(
+            tracker,
+            reconstructor if settings.use_stereo else None,
+            clock_ns=clock_ns,
+            mm_per_px=getattr(world, "mm_per_px", None),
+        )
+        self.fanout = Fanout(prepare=lambda raw: stamp_sent(raw, self.clock_ns()))
+        self.watchdog = Watchdog(settings.watchdog_ms)
+        self.last_command = CommandRecord()
+        self.latest: Telemetry | None = None
+        self.frames = 0
+        self.bad_messages = 0
+        self.commands = 0
+        self.control_clients = 0
+        self.capture_error: str | None = None
+        self.hello = self._make_hello()
+        self.chart = chart_message(self._reference())
+        self._capture: CaptureLoop[tuple[Telemetry, bytes]] | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+
+    # ---- set-up -----------------------------------------------------------------------------------------------
+    def _reference(self) -> np.ndarray:
+        if hasattr(self.world, "reference_image"):
+            return np.asarray(self.world.reference_image("front"))
+        return np.asarray(self.world.grab(self.clock_ns()).images["front"])
+
+    def _make_hello(self) -> HelloMsg:
+        ref = self._reference()
+        models = self.world.camera_models() if hasattr(self.world, "camera_models") else {}
+        return HelloMsg(
+            site="surgery",
+            image_size=(int(ref.shape[1]), int(ref.shape[0])),
+            fps=float(self.world.fps),
+            cameras=tuple(self.world.camera_names),
+            limits={k: float(v) for k, v in dataclasses.asdict(self.world.limits).items()},
+            camera_models=_jsonable(models),
+            phantom=str(getattr(self.world, "phantom", "") or self.settings.phantom),
+        )
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._capture = CaptureLoop(self.world, loop, self._process, self._deliver, self._on_capture_error)
+        self._capture.start()
+        self._tasks.append(loop.create_task(self._supervise(), name="surgery-supervisor"))
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        if self._capture is not None:
+            await asyncio.to_thread(self._capture.stop)
+        await self.fanout.aclose()
+        with contextlib.suppress(TelecathError):
+            self.world.stop("surgery site shutting down", self.clock_ns())
+        self.world.close()
+
+    # ---- capture thread -------------------------------------------------------------------------------------------
+    def _process(self, frame: Frame) -> tuple[Telemetry, bytes]:
+        state: ManipulatorState = self.world.update(self.clock_ns())
+        telemetry = self.pipeline.process(frame, state, self.last_command)
+        return telemetry, encode_telemetry(telemetry)
+
+    # ---- loop ---------------------------------------------------------------------------------------------------
+    def _deliver(self, item: tuple[Telemetry, bytes]) -> None:
+        self.latest, raw = item
+        self.frames += 1
+        self.fanout.publish_frame(raw)
+
+    def _on_capture_error(self, exc: BaseException) -> None:
+        self.capture_error = f"{type(exc).__name__}: {exc}"
+        self.broadcast(EventMsg(kind="source_failed", detail=self.capture_error[:500], t_ns=self.clock_ns()))
+
+    def broadcast(self, msg: EventMsg | StatusMsg) -> None:
+        self.fanout.publish_json(dump_message(msg))
+
+    async def _supervise(self) -> None:
+        """Watchdog (every 20 ms) and status (at ``status_hz``)."""
+        status_every_ns = int(1e9 / self.settings.status_hz)
+        next_status = self.clock_ns()
+        while True:
+            await asyncio.sleep(WATCHDOG_TICK_S)
+            now = self.clock_ns()
+            state: ManipulatorState = self.world.update(now)
+            moving = (
+                state.commanded_insert_mm_s != 0
+                or state.commanded_rotate_deg_s != 0
+                or abs(state.insert_mm_s) > 1e-9
+                or abs(state.rotate_deg_s) > 1e-9
+            )
+            reason = self.watchdog.check(now, moving)
+            if reason is not None:
+                log.warning("stopping: %s", reason)
+                self.world.stop(reason, now)
+                self.broadcast(EventMsg(kind="watchdog_stop", detail=reason, t_ns=now))
+            if now >= next_status:
+                next_status = now + status_every_ns
+                self.broadcast(StatusMsg(t_ns=now, state=self.status(state)))
+
+    def status(self, state: ManipulatorState | None = None) -> dict[str, Any]:
+        s = state or self.world.update(self.clock_ns())
+        return {
+            "depth_mm": s.depth_mm,
+            "rotation_deg": s.rotation_deg,
+            "insert_mm_s": s.insert_mm_s,
+            "rotate_deg_s": s.rotate_deg_s,
+            "commanded_insert_mm_s": s.commanded_insert_mm_s,
+            "commanded_rotate_deg_s": s.commanded_rotate_deg_s,
+            "stopped_reason": s.stopped_reason,
+            "frames": self.frames,
+            "subscribers": len(self.fanout.clients),
+            "control_clients": self.control_clients,
+            "commands": self.commands,
+            "bad_messages": self.bad_messages,
+            "watchdog_fired": self.watchdog.fired_count,
+            "watchdog_ms": self.settings.watchdog_ms,
+            "last_command_seq": self.last_command.seq,
+            "capture_error": self.capture_error,
+        }
+
+    # ---- commands -------------------------------------------------------------------------------------------------
+    def apply(self, msg: CommandMsg | StopMsg, now_ns: int) -> None:
+        """Apply a command or stop. Raises :class:`SafetyError` when the manipulator refuses it."""
+        self.watchdog.feed(now_ns)
+        if isinstance(msg, StopMsg):
+            self.world.stop(msg.reason, now_ns)
+            self.broadcast(EventMsg(kind="stop", detail=msg.reason, t_ns=now_ns))
+        else:
+            self.world.command(msg.insert_mm_s, msg.rotate_deg_s, now_ns)
+            self.commands += 1
+        self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns())
+
+
+async def _close_when_dropped(client: Client, ws: WebSocket) -> None:
+    await client.closed.wait()
+    with contextlib.suppress(Exception):
+        await ws.close(code=1013, reason=client.close_reason[:120])
+
+
+async def _serve_telemetry(site: SurgerySite, ws: WebSocket) -> None:
+    if not await authorize(ws, site.settings.link_token):
+        return
+    client = site.fanout.add(
+        ws.send_bytes, ws.send_text, initial=(dump_message(site.hello), dump_message(site.chart)), name="telemetry"
+    )
+    watcher = asyncio.create_task(_close_when_dropped(client, ws))
+    bad = 0
+    try:
+        while True:
+            message = await ws.receive()
+            t1 = site.clock_ns()
+            if message["type"] == "websocket.disconnect":
+                break
+            try:
+                text = message.get("text")
+                if text is None:
+                    raise ProtocolError("binary messages are not accepted on /ws/telemetry; send JSON text", "binary")
+                msg = parse_message(text, allowed=(PingMsg,))
+            except ProtocolError as exc:
+                bad += 1
+                site.bad_messages += 1
+                client.offer_json(dump_message(ErrorMsg(code=exc.code, detail=str(exc), count=bad)))
+                continue
+            assert isinstance(msg, PingMsg)
+            client.offer_json(dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns())))
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        watcher.cancel()
+        await site.fanout.remove(client)
+
+
+async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
+    if not await authorize(ws, site.settings.link_token):
+        return
+    site.control_clients += 1
+    bad = 0
+    try:
+        while True:
+            message = await ws.receive()
+            t1 = site.clock_ns()
+            if message["type"] == "websocket.disconnect":
+                break
+            text = message.get("text")
+            try:
+                if text is None:
+                    raise ProtocolError("binary messages are not accepted on /ws/control; send JSON text", "binary")
+                msg = parse_message(text, allowed=(CommandMsg, StopMsg, PingMsg))
+                if isinstance(msg, PingMsg):
+                    await ws.send_text(
+                        dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns()))
+                    )
+                    continue
+                assert isinstance(msg, CommandMsg | StopMsg)
+                site.apply(msg, t1)
+            except (ProtocolError, SafetyError) as exc:
+                bad += 1
+                site.bad_messages += 1
+                code = exc.code if isinstance(exc, ProtocolError) else "refused"
+                await ws.send_text(dump_message(ErrorMsg(code=code, detail=str(exc)[:1000], count=bad)))
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        site.control_clients -= 1
+
+
+def create_app(
+    settings: SurgerySettings,
+    world: Any,
+    tracker: Tracker,
+    reconstructor: ShapeReconstructor | None = None,
+    clock_ns: Callable[[], int] = time.monotonic_ns,
+) -> FastAPI:
+    """The surgery site as an ASGI app. The capture thread starts and stops with the app's lifespan;
+    ``app.state.site`` is the :class:`SurgerySite` (for tests and the demo)."""
+    site = SurgerySite(settings, world, tracker, reconstructor, clock_ns)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await site.start()
+        try:
+            yield
+        finally:
+            await site.stop()
+
+    app = FastAPI(title="telecath surgery site", lifespan=lifespan)
+    app.state.site = site
+
+    @app.websocket("/ws/telemetry")
+    async def telemetry(ws: WebSocket) -> None:
+        await _serve_telemetry(site, ws)
+
+    @app.websocket("/ws/control")
+    async def control(ws: WebSocket) -> None:
+        await _serve_control(site, ws)
+
+    @app.get("/api/truth")
+    async def truth() -> JSONResponse:
+        if not hasattr(site.world, "truth"):
+            return JSONResponse({"error": "this source has no ground truth"}, status_code=404)
+        return JSONResponse(_jsonable(site.world.truth()))
+
+    @app.get("/api/status")
+    async def status() -> JSONResponse:
+        return JSONResponse(_jsonable(site.status()))
+
+    @app.get("/healthz")
+    async def healthz() -> JSONResponse:
+        ok = site.capture_error is None
+        return JSONResponse(
+            {"ok": ok, "site": "surgery", "frames": site.frames, "error": site.capture_error},
+            status_code=200 if ok else 503,
+        )
+
+    return app
