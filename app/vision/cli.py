@@ -1,11 +1,109 @@
-"""Sub-commands of this subsystem (placeholder until the subsystem registers its commands)."""
+"""``telecath track``: run the paper's 2D tracker offline over a video file or a folder of images.
+
+Writes one CSV row per frame: ``frame,t,tip_x,tip_y,speed,moving`` (t in seconds from the frame rate, tip in
+pixels with origin top-left, speed in px/s along the catheter axis (positive = advancing), moving 0/1; tip and
+speed are empty while the tip is lost).
+"""
 
 from __future__ import annotations
 
 import argparse
+import csv
+import logging
+import time
+from pathlib import Path
 
-__all__ = ["register"]
+from app.errors import ConfigError, InputFileError, TrackingError
+from app.vision.preprocess import Roi
+from app.vision.reader import iter_frames, video_fps
+from app.vision.tracker import PaperTracker
+
+__all__ = ["register", "run_track"]
+
+log = logging.getLogger("telecath.track")
+
+
+def _parse_xy(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise ConfigError(f"--first-tip must be 'x,y' in pixels, got {text!r}") from exc
+    return x, y
+
+
+def run_track(
+    input_path: Path,
+    out: Path,
+    roi: Roi | None = None,
+    first_tip: tuple[float, float] | None = None,
+    fps: float | None = None,
+) -> dict[str, float]:
+    """Track every frame of ``input_path`` into CSV ``out``; returns a summary (frames, lost, fps...)."""
+    rate = fps or video_fps(input_path) or 30.0
+    tracker = PaperTracker(roi=roi, first_tip=first_tip)
+    n = lost = moving = 0
+    busy = 0.0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame", "t", "tip_x", "tip_y", "speed", "moving"])
+        for fr in iter_frames(input_path, rate):
+            t0 = time.perf_counter()
+            try:
+                obs = tracker.track(fr.image, fr.t_ns)
+            except TrackingError as exc:
+                raise InputFileError(f"frame {fr.index} ({fr.name}): {exc}") from exc
+            busy += time.perf_counter() - t0
+            n += 1
+            t_s = f"{fr.t_ns / 1e9:.6f}"
+            if obs.tip_px is None:
+                lost += 1
+                w.writerow([fr.index, t_s, "", "", "", 0])
+            else:
+                moving += obs.moving
+                w.writerow(
+                    [
+                        fr.index,
+                        t_s,
+                        f"{obs.tip_px[0]:.3f}",
+                        f"{obs.tip_px[1]:.3f}",
+                        f"{obs.speed_px_s:.3f}",
+                        int(obs.moving),
+                    ]
+                )
+    return {
+        "frames": n,
+        "lost": lost,
+        "moving": moving,
+        "fps_input": rate,
+        "track_fps": n / busy if busy > 0 else 0.0,
+    }
+
+
+def _handler(args: argparse.Namespace) -> int:
+    roi = Roi.parse(args.roi) if args.roi else None
+    first = _parse_xy(args.first_tip) if args.first_tip else None
+    if args.fps is not None and args.fps <= 0:
+        raise ConfigError(f"--fps must be > 0, got {args.fps}")
+    summary = run_track(Path(args.input), Path(args.out), roi=roi, first_tip=first, fps=args.fps)
+    print(
+        f"tracked {summary['frames']} frames at {summary['fps_input']:g} fps -> {args.out}: "
+        f"{summary['lost']} lost, {summary['moving']} moving; tracker {summary['track_fps']:.0f} frames/s"
+    )
+    return 0
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add this subsystem's sub-commands to ``telecath``."""
+    """Add ``telecath track``."""
+    p = sub.add_parser(
+        "track",
+        help="track the catheter tip in a video or image folder (paper II.A) into a CSV",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("input", help="video file, or folder of images sorted by name")
+    p.add_argument("--out", required=True, help="CSV to write (frame,t,tip_x,tip_y,speed,moving)")
+    p.add_argument("--roi", help="region of interest x,y,w,h in pixels (default: whole frame)")
+    p.add_argument("--first-tip", help="first tip guess x,y in pixels (default: found automatically)")
+    p.add_argument("--fps", type=float, help="frame rate for t (default: the video's, else 30)")
+    p.set_defaults(func=_handler)

@@ -1,0 +1,153 @@
+"""Automatic (re-)acquisition of the catheter tip from the whole region of interest.
+
+Used on the first frame (no manual tip click needed) and when the widened search of
+:func:`app.vision.time_gradient.search_window` has grown to the whole ROI. The paper starts from "the previous
+valid catheter tip"; it does not say where the first one comes from, so this follows common practice for
+guide-wire tracking: the catheter is the largest *thin, elongated* dark structure (blobs such as bubbles and
+glints are compact and rejected), and its tip is its free end — the end geodesically farthest (along the tube)
+from where it enters the view (the pixels touching the ROI border). Without such an entry, the end farther
+from the ROI border wins.
+
+Runs at half resolution (a few ms on 640x480) and returns a coarse tip plus the body-to-tip axis; the tracker
+refines it with the ordinary sub-pixel stage.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import TrackingError
+from app.vision.preprocess import Roi, crop_grey
+
+__all__ = ["AcquireSettings", "Acquisition", "acquire"]
+
+Image = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True, slots=True)
+class AcquireSettings:
+    """``scale``: downsampling of the ROI (2 = half resolution). ``background_ksize``/``threshold``: the
+    adaptive threshold at that scale. ``min_length_px``: shortest catheter (full-resolution px) worth taking.
+    ``max_half_width_px``: widest tube half-width (full-res px); fatter blobs are not a catheter.
+    ``min_elongation``: area / (pi * half-width^2) at least this."""
+
+    scale: int = 2
+    background_ksize: int = 15
+    threshold: int = 22
+    min_length_px: float = 12.0
+    max_half_width_px: float = 8.0
+    min_elongation: float = 4.0
+
+    def __post_init__(self) -> None:
+        if self.scale < 1 or self.background_ksize % 2 == 0 or self.background_ksize < 3:
+            raise TrackingError("AcquireSettings: scale >= 1 and an odd background_ksize >= 3")
+
+
+@dataclass(frozen=True, slots=True)
+class Acquisition:
+    """A coarse tip (frame px), the unit body-to-tip axis, and the catheter length found (px)."""
+
+    tip: tuple[float, float]
+    axis: tuple[float, float]
+    length_px: float
+
+
+_N8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+def _geodesic(mask: npt.NDArray[np.bool_], seeds: list[tuple[int, int]]) -> tuple[dict[tuple[int, int], int], dict]:
+    """Breadth-first geodesic distance (8-connected steps) inside ``mask`` from ``seeds``; with parents."""
+    h, w = mask.shape
+    dist: dict[tuple[int, int], int] = {}
+    parent: dict[tuple[int, int], tuple[int, int] | None] = {}
+    q: deque[tuple[int, int]] = deque()
+    for p in seeds:
+        dist[p] = 0
+        parent[p] = None
+        q.append(p)
+    while q:
+        y, x = q.popleft()
+        d = dist[(y, x)] + 1
+        for dy, dx in _N8:
+            ny, nx = y + dy, x + dx
+            if 0 <= ny < h and 0 <= nx < w and mask[ny, nx] and (ny, nx) not in dist:
+                dist[(ny, nx)] = d
+                parent[(ny, nx)] = (y, x)
+                q.append((ny, nx))
+    return dist, parent
+
+
+def acquire(image: Image, roi: Roi, settings: AcquireSettings, roi_mask: Image | None = None) -> Acquisition | None:
+    """Find the catheter and its free end in ``roi`` of ``image``; ``None`` when there is no catheter."""
+    grey = crop_grey(image, roi.x, roi.y, roi.x + roi.w, roi.y + roi.h)
+    if roi_mask is not None:
+        m = roi_mask[roi.y : roi.y + roi.h, roi.x : roi.x + roi.w]
+        grey = np.where(m > 0, grey, 255).astype(np.uint8)
+    k = settings.scale
+    small = cv2.resize(grey, (max(1, roi.w // k), max(1, roi.h // k)), interpolation=cv2.INTER_AREA) if k > 1 else grey
+    small = cv2.GaussianBlur(small, (3, 3), 0)
+    b = settings.background_ksize
+    bg = cv2.blur(small, (b, b), borderType=cv2.BORDER_REPLICATE)
+    binary = (cv2.subtract(bg, small) > settings.threshold).view(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    if n <= 1:
+        return None
+    dt = cv2.distanceTransform(binary, cv2.DIST_L2, 3)
+    best: tuple[float, int] | None = None
+    min_area = settings.min_length_px / k
+    max_hw = settings.max_half_width_px / k
+    for lab in range(1, n):
+        area = float(stats[lab, cv2.CC_STAT_AREA])
+        if area < min_area:
+            continue
+        hw = float(dt[labels == lab].max())
+        if hw > max_hw + 0.5 or area < settings.min_elongation * np.pi * max(hw, 1.0) ** 2:
+            continue
+        if best is None or area > best[0]:
+            best = (area, lab)
+    if best is None:
+        return None
+    lab = best[1]
+    comp = labels == lab
+    ys, xs = np.nonzero(comp)
+    sh, sw = comp.shape
+    edge = (ys <= 0) | (xs <= 0) | (ys >= sh - 1) | (xs >= sw - 1)
+    if edge.any():
+        # where the catheter crosses the ROI border: one crossing is its entry; two or more mean the tip is
+        # outside the ROI (or hidden), so there is no free end to report
+        rim = np.zeros(comp.shape, np.uint8)
+        rim[ys[edge], xs[edge]] = 1
+        if cv2.connectedComponents(rim, connectivity=8)[0] - 1 > 1:
+            return None
+        seeds = [(int(y), int(x)) for y, x in zip(ys[edge], xs[edge], strict=True)]
+        dist, parent = _geodesic(comp, seeds)
+        end = max(dist, key=dist.__getitem__)
+    else:
+        dist0, _ = _geodesic(comp, [(int(ys[0]), int(xs[0]))])
+        a = max(dist0, key=dist0.__getitem__)
+        dist_a, _ = _geodesic(comp, [a])
+        c = max(dist_a, key=dist_a.__getitem__)
+
+        def border_dist(p: tuple[int, int]) -> int:
+            return min(p[0], p[1], sh - 1 - p[0], sw - 1 - p[1])
+
+        end, start = (a, c) if border_dist(a) >= border_dist(c) else (c, a)
+        dist, parent = _geodesic(comp, [start])
+    # walk back along the parents for the axis
+    back = end
+    steps = max(2, round(settings.min_length_px / k))
+    for _ in range(steps):
+        p = parent.get(back)
+        if p is None:
+            break
+        back = p
+    vy, vx = float(end[0] - back[0]), float(end[1] - back[1])
+    norm = float(np.hypot(vx, vy))
+    axis = (vx / norm, vy / norm) if norm > 0 else (1.0, 0.0)
+    tip = (roi.x + (end[1] + 0.5) * k - 0.5, roi.y + (end[0] + 0.5) * k - 0.5)
+    return Acquisition(tip=tip, axis=axis, length_px=float(dist[end]) * k)

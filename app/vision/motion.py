@@ -1,0 +1,249 @@
+"""Stage 5 of the paper's tracker (II.A, Fig. 3): motion detection.
+
+"The motion-detection algorithm extracts the linear speed vector of the catheter (along the catheter axis) as
+well as the tip position. It also generates a true/false flag called motion flag which is true when any motion is
+detected."
+
+- :func:`locate_tip` finds the tip in a pre-processed window. Time gradients vanish when the catheter stands
+  still, so the position comes from *appearance* (the catheter is a dark tube): the thresholded component nearest
+  the previous tip, its free end along the catheter axis, then a sub-pixel fit — the darkness summed across the
+  tube along the axis falls to half of the tube's level at the end of the tube, interpolated linearly; the lateral
+  position is the darkness centroid across the axis just behind the end. ``tip_offset_px`` moves that end back
+  to where the tube's centreline ends (a round-capped tube is dark a little beyond it), measured on the simulator.
+- :class:`MotionEstimator` turns the fixes into the velocity (least squares over the last frames, with their
+  capture times), its signed component along the axis (positive = advancing), and the motion flag from the
+  post-filtered gradient area near the tip and the speed.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import TrackingError
+from app.vision.postfilter import GradientSummary
+from app.vision.preprocess import Preprocessed
+
+__all__ = ["MotionEstimate", "MotionEstimator", "MotionSettings", "TipFix", "TipSettings", "locate_tip"]
+
+
+@dataclass(frozen=True, slots=True)
+class TipSettings:
+    """Tip-localisation parameters.
+
+    ``min_area_px``: smallest thresholded component that can be the catheter. ``gate_px``: how far from the
+    predicted tip the nearest catheter pixel may be. ``axis_px``: length of tube behind the tip used for the
+    axis (PCA). ``profile_back_px``/``profile_fwd_px``: extent of the sub-pixel profile behind/ahead of the
+    coarse end. ``half_width_px``: half-width of the band summed across the tube. ``tip_offset_px``: distance
+    from the half-darkness end of the tube back to the centreline tip (see module docstring).
+    ``border_px``: a coarse end this close to the window edge (axis pointing out) may continue outside it:
+    the tracker widens the window, or, at the ROI edge, reports the tip lost (it left the ROI).
+    """
+
+    min_area_px: int = 6
+    gate_px: float = 12.0
+    axis_px: float = 10.0
+    profile_back_px: float = 9.0
+    profile_fwd_px: float = 5.0
+    half_width_px: int = 4
+    tip_offset_px: float = 0.0
+    border_px: float = 1.5
+
+    def __post_init__(self) -> None:
+        if self.min_area_px < 1 or self.gate_px <= 0 or self.axis_px < 2 or self.half_width_px < 1:
+            raise TrackingError("TipSettings: min_area_px >= 1, gate_px > 0, axis_px >= 2, half_width_px >= 1")
+        if self.profile_back_px < 3 or self.profile_fwd_px < 1:
+            raise TrackingError("TipSettings: profile_back_px >= 3 and profile_fwd_px >= 1")
+
+
+@dataclass(frozen=True, slots=True)
+class TipFix:
+    """A tip found in one frame: position (frame px, sub-pixel), unit axis pointing from body to tip,
+    the tube's darkness level (grey levels summed across it) and the coarse (whole-pixel) end, frame px."""
+
+    tip: tuple[float, float]
+    axis: tuple[float, float]
+    level: float
+    end: tuple[float, float]
+
+
+_PROFILE_STEP = 0.5
+
+
+def _unit(vx: float, vy: float) -> tuple[float, float] | None:
+    n = float(np.hypot(vx, vy))
+    return None if n < 1e-9 else (vx / n, vy / n)
+
+
+def locate_tip(
+    pre: Preprocessed,
+    predicted: tuple[float, float],
+    axis: tuple[float, float] | None,
+    settings: TipSettings,
+) -> TipFix | None:
+    """Find the catheter's free end in ``pre`` near ``predicted`` (frame px); ``axis`` is the previous unit
+    body-to-tip direction (``None`` = unknown: taken from the component's principal direction, pointing away
+    from its centroid). Returns ``None`` when no catheter is near enough."""
+    win = pre.window
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(pre.binary, connectivity=8)
+    if n <= 1:
+        return None
+    ys, xs = np.nonzero(labels)
+    lab = labels[ys, xs]
+    ok = stats[lab, cv2.CC_STAT_AREA] >= settings.min_area_px
+    if not ok.any():
+        return None
+    ys, xs, lab = ys[ok], xs[ok], lab[ok]
+    px, py = predicted[0] - win.x0, predicted[1] - win.y0
+    d2 = (xs - px) ** 2 + (ys - py) ** 2
+    i = int(np.argmin(d2))
+    if d2[i] > settings.gate_px**2:
+        return None
+    sel = lab == lab[i]
+    cx, cy = xs[sel].astype(np.float64), ys[sel].astype(np.float64)
+
+    ax = axis
+    if ax is None:
+        ax = _principal_axis(cx, cy, None)
+        if ax is None:
+            return None
+        # point away from the component's centroid, towards the end nearest the prediction
+        if (px - cx.mean()) * ax[0] + (py - cy.mean()) * ax[1] < 0:
+            ax = (-ax[0], -ax[1])
+    # coarse end, then the local axis from the tube behind it, then the coarse end again along that axis
+    for _ in range(2):
+        s = (cx - px) * ax[0] + (cy - py) * ax[1]
+        j = int(np.argmax(s))
+        ex, ey = cx[j], cy[j]
+        near = (cx - ex) ** 2 + (cy - ey) ** 2 <= settings.axis_px**2
+        new_ax = _principal_axis(cx[near], cy[near], ax)
+        if new_ax is None:
+            break
+        ax = new_ax
+    s = (cx - px) * ax[0] + (cy - py) * ax[1]
+    j = int(np.argmax(s))
+    ex, ey = float(cx[j]), float(cy[j])
+
+    fix = _subpixel_end(pre.dark, ex, ey, ax, settings)
+    if fix is None:
+        return None
+    tx, ty, level = fix
+    return TipFix(tip=(tx + win.x0, ty + win.y0), axis=ax, level=level, end=(ex + win.x0, ey + win.y0))
+
+
+def _principal_axis(
+    x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], like: tuple[float, float] | None
+) -> tuple[float, float] | None:
+    if x.size < 3:
+        return like
+    dx, dy = x - x.mean(), y - y.mean()
+    sxx, syy, sxy = float((dx * dx).mean()), float((dy * dy).mean()), float((dx * dy).mean())
+    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+    ax = (float(np.cos(theta)), float(np.sin(theta)))
+    spread = np.hypot(sxx - syy, 2 * sxy)
+    if spread < 0.5:  # a round blob: no direction of its own
+        return like
+    if like is not None and ax[0] * like[0] + ax[1] * like[1] < 0:
+        ax = (-ax[0], -ax[1])
+    return ax
+
+
+def _subpixel_end(
+    dark: npt.NDArray[np.uint8], ex: float, ey: float, ax: tuple[float, float], s: TipSettings
+) -> tuple[float, float, float] | None:
+    """Fit the tube end along ``ax`` through the coarse end (ex, ey) of window ``dark``."""
+    ss = np.arange(-s.profile_back_px, s.profile_fwd_px + 1e-9, _PROFILE_STEP, dtype=np.float32)
+    uu = np.arange(-s.half_width_px, s.half_width_px + 1, 1.0, dtype=np.float32)
+    nx, ny = -ax[1], ax[0]
+    mx = (ex + ss[None, :] * ax[0] + uu[:, None] * nx).astype(np.float32)
+    my = (ey + ss[None, :] * ax[1] + uu[:, None] * ny).astype(np.float32)
+    samp = cv2.remap(dark, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    profile = samp.sum(axis=0)
+    back = ss <= -2.0
+    level = float(np.median(profile[back]))
+    if level <= 0:
+        return None
+    half = 0.5 * level
+    # last index (going forward from the body) where the profile is still above half
+    start = int(np.argmax(ss >= -2.0))
+    k = start
+    while k + 1 < ss.size and profile[k + 1] >= half:
+        k += 1
+    if k + 1 < ss.size:
+        p0, p1 = float(profile[k]), float(profile[k + 1])
+        frac = (p0 - half) / (p0 - p1) if p0 != p1 else 0.0
+        s_end = float(ss[k]) + frac * _PROFILE_STEP
+    else:
+        s_end = float(ss[-1])
+    # lateral centroid just behind the end
+    cols = (ss >= s_end - 4.0) & (ss <= s_end - 1.0)
+    if cols.any():
+        wgt = samp[:, cols].sum(axis=1)
+        tot = float(wgt.sum())
+        u_c = float((wgt * uu).sum() / tot) if tot > 0 else 0.0
+    else:
+        u_c = 0.0
+    s_tip = s_end - s.tip_offset_px
+    return ex + s_tip * ax[0] + u_c * nx, ey + s_tip * ax[1] + u_c * ny, level
+
+
+@dataclass(frozen=True, slots=True)
+class MotionSettings:
+    """Speed and motion-flag parameters.
+
+    ``fit_frames``: fixes used for the least-squares velocity. ``min_area_px``: post-filtered gradient pixels
+    for the motion flag. ``min_speed_px_s``: a fitted speed along the axis above this also raises the flag
+    (slow motion whose frame-to-frame change is under the noise). ``mm_per_px``: image scale at the phantom,
+    when a calibration gives it (fills ``speed_mm_s``).
+    """
+
+    fit_frames: int = 4
+    min_area_px: int = 3
+    min_speed_px_s: float = 4.0
+    mm_per_px: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.fit_frames < 2:
+            raise TrackingError(f"MotionSettings.fit_frames must be >= 2, got {self.fit_frames}")
+        if self.mm_per_px is not None and not self.mm_per_px > 0:
+            raise TrackingError(f"MotionSettings.mm_per_px must be > 0, got {self.mm_per_px}")
+
+
+@dataclass(frozen=True, slots=True)
+class MotionEstimate:
+    velocity_px_s: tuple[float, float]
+    speed_px_s: float
+    speed_mm_s: float | None
+    moving: bool
+
+
+class MotionEstimator:
+    """Velocity, axial speed and motion flag from successive tip fixes (one :meth:`update` per frame)."""
+
+    def __init__(self, settings: MotionSettings) -> None:
+        self.settings = settings
+        self._hist: deque[tuple[int, float, float]] = deque(maxlen=settings.fit_frames)
+
+    def reset(self) -> None:
+        self._hist.clear()
+
+    def update(self, t_ns: int, fix: TipFix, gradient: GradientSummary | None) -> MotionEstimate:
+        self._hist.append((t_ns, fix.tip[0], fix.tip[1]))
+        vx = vy = 0.0
+        if len(self._hist) >= 2:
+            h = np.asarray(self._hist, dtype=np.float64)
+            t = (h[:, 0] - h[-1, 0]) * 1e-9
+            tc = t - t.mean()
+            den = float((tc * tc).sum())
+            if den > 0:
+                vx = float((tc * (h[:, 1] - h[:, 1].mean())).sum() / den)
+                vy = float((tc * (h[:, 2] - h[:, 2].mean())).sum() / den)
+        speed = vx * fix.axis[0] + vy * fix.axis[1]
+        s = self.settings
+        moving = (gradient is not None and gradient.area >= s.min_area_px) or abs(speed) >= s.min_speed_px_s
+        mm = speed * s.mm_per_px if s.mm_per_px is not None else None
+        return MotionEstimate(velocity_px_s=(vx, vy), speed_px_s=speed, speed_mm_s=mm, moving=bool(moving))

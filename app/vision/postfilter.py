@@ -1,0 +1,81 @@
+"""Stage 4 of the paper's tracker (II.A, Fig. 3): the post-gradient filters.
+
+"The post-gradient filters suppress the noise in the gradient image and make it useful for the
+motion-detection algorithm." Three filters on the signed time gradient of a window:
+
+1. a magnitude threshold above the sensor noise of a frame difference (``noise_level``);
+2. support masking: only changes on or next to the catheter (the union of both frames' adaptive-threshold
+   images, dilated by ``support_dilate`` px) count, so lighting flicker, glints and bubbles elsewhere in the
+   window do not;
+3. a morphological opening (3x3) that removes the isolated pixels left by noise.
+
+What comes out is the *motion mask* and a few numbers the motion-detection stage uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import TrackingError
+
+__all__ = ["GradientSummary", "PostfilterSettings", "postfilter"]
+
+Image = npt.NDArray[np.uint8]
+
+_K3 = np.ones((3, 3), np.uint8)
+
+
+@dataclass(frozen=True, slots=True)
+class PostfilterSettings:
+    """``noise_level``: grey levels of darkness change below which a pixel is noise (about 4 sigma of the
+    difference of two blurred noisy frames on the simulator). ``support_dilate``: px of catheter neighbourhood
+    kept. ``open``: apply the 3x3 opening."""
+
+    noise_level: int = 10
+    support_dilate: int = 2
+    open: bool = True
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.noise_level <= 254:
+            raise TrackingError(f"PostfilterSettings.noise_level must be in 1..254, got {self.noise_level}")
+        if self.support_dilate < 0:
+            raise TrackingError(f"PostfilterSettings.support_dilate must be >= 0, got {self.support_dilate}")
+
+
+@dataclass(frozen=True, slots=True)
+class GradientSummary:
+    """``mask``: uint8 0/1 motion pixels of the window. ``area``: their count. ``advance``/``retreat``: summed
+    positive/negative gradient on the mask (grey levels x px; catheter arriving / leaving)."""
+
+    mask: Image
+    area: int
+    advance: float
+    retreat: float
+
+
+def postfilter(
+    gradient: npt.NDArray[np.int16],
+    support_now: Image,
+    support_before: Image,
+    settings: PostfilterSettings,
+) -> GradientSummary:
+    """Suppress noise in a signed gradient window; ``support_*`` are the 0/1 catheter masks of both frames."""
+    if gradient.shape != support_now.shape or gradient.shape != support_before.shape:
+        raise TrackingError("postfilter needs the gradient and both support masks of one window shape")
+    strong = (np.abs(gradient) > settings.noise_level).view(np.uint8)
+    support = cv2.bitwise_or(support_now, support_before)
+    if settings.support_dilate > 0:
+        k = 2 * settings.support_dilate + 1
+        support = cv2.dilate(support, np.ones((k, k), np.uint8))
+    mask = cv2.bitwise_and(strong, support)
+    if settings.open and mask.shape[0] >= 3 and mask.shape[1] >= 3:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
+    area = int(cv2.countNonZero(mask))
+    if area == 0:
+        return GradientSummary(mask=mask, area=0, advance=0.0, retreat=0.0)
+    g = gradient[mask > 0].astype(np.float64)
+    return GradientSummary(mask=mask, area=area, advance=float(g[g > 0].sum()), retreat=float(-g[g < 0].sum()))

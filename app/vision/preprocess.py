@@ -1,0 +1,196 @@
+"""Stage 1 of the paper's tracker (II.A, Fig. 3): the pre-process filters.
+
+Three filters, applied to a *window* of the frame (the neighbourhood of the previous tip that the time-gradient
+stage will search; the whole region of interest when the tip is lost), never to the whole 640x480 frame on the
+ordinary path — that is what keeps the tracker above 1,000 frames/s:
+
+1. noise suppression: a small Gaussian blur;
+2. masking: pixels outside the region of interest (a rectangle, optionally a free-form mask of the phantom)
+   are forced to "no catheter";
+3. contrast improvement by adaptive thresholding: the local background is the box mean over
+   ``background_ksize`` pixels (``cv2.adaptiveThreshold``'s MEAN_C rule); the *darkness* image is how much
+   darker than its background each pixel is (the catheter is a dark tube on a bright, unevenly lit phantom),
+   and the binary image is darkness > ``threshold``. The continuous darkness image is kept because the
+   sub-pixel tip and the time gradients are measured on it, not on the thresholded bits.
+
+The window is cropped with a margin of half the background kernel, so the local means near the window edge are
+the same as they would be on the full frame (no border artefacts that move with the window).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import TrackingError
+
+__all__ = [
+    "PreprocessSettings",
+    "Preprocessed",
+    "Roi",
+    "Window",
+    "check_image",
+    "crop_grey",
+    "preprocess",
+    "to_grey",
+]
+
+Image = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True, slots=True)
+class PreprocessSettings:
+    """Parameters of the pre-process filters (defaults measured on the simulator's front view).
+
+    ``blur_ksize``: odd Gaussian kernel for noise suppression (3 keeps a 4-px catheter sharp, halves the
+    sensor noise). ``background_ksize``: odd box size of the local background mean (the adaptive threshold's
+    block; several catheter widths so the tube does not darken its own background much).
+    ``threshold``: grey levels darker than the local background for a pixel to count as catheter.
+    """
+
+    blur_ksize: int = 3
+    background_ksize: int = 21
+    threshold: int = 22
+
+    def __post_init__(self) -> None:
+        for name in ("blur_ksize", "background_ksize"):
+            v = getattr(self, name)
+            if v < 1 or v % 2 == 0:
+                raise TrackingError(f"PreprocessSettings.{name} must be a positive odd integer, got {v}")
+        if not 1 <= self.threshold <= 254:
+            raise TrackingError(f"PreprocessSettings.threshold must be in 1..254, got {self.threshold}")
+
+
+@dataclass(frozen=True, slots=True)
+class Roi:
+    """The region of interest (the phantom), a rectangle in pixels: x, y, width, height (origin top-left)."""
+
+    x: int
+    y: int
+    w: int
+    h: int
+
+    def __post_init__(self) -> None:
+        if self.w <= 0 or self.h <= 0 or self.x < 0 or self.y < 0:
+            raise TrackingError(f"ROI needs x, y >= 0 and w, h > 0, got {self.x},{self.y},{self.w},{self.h}")
+
+    @classmethod
+    def parse(cls, text: str) -> Roi:
+        """Parse ``"x,y,w,h"`` (the CLI's ``--roi``)."""
+        try:
+            x, y, w, h = (int(float(v)) for v in text.split(","))
+        except ValueError as exc:
+            raise TrackingError(f"ROI must be 'x,y,w,h' in pixels, got {text!r}") from exc
+        return cls(x, y, w, h)
+
+    def clip(self, width: int, height: int) -> Roi:
+        """This ROI intersected with a ``width`` x ``height`` image; raises when they do not overlap."""
+        x0, y0 = min(self.x, width), min(self.y, height)
+        x1, y1 = min(self.x + self.w, width), min(self.y + self.h, height)
+        if x1 <= x0 or y1 <= y0:
+            raise TrackingError(f"ROI {self.x},{self.y},{self.w},{self.h} lies outside the {width}x{height} image")
+        return Roi(x0, y0, x1 - x0, y1 - y0)
+
+    def contains(self, x: float, y: float) -> bool:
+        return self.x <= x < self.x + self.w and self.y <= y < self.y + self.h
+
+
+@dataclass(frozen=True, slots=True)
+class Window:
+    """A half-open pixel rectangle ``[x0, x1) x [y0, y1)`` of the frame that a stage works on."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+
+    @classmethod
+    def around(cls, cx: float, cy: float, half: int, roi: Roi) -> Window:
+        """The square of half-size ``half`` centred on (cx, cy), clipped to ``roi`` (may become small)."""
+        ix, iy = round(cx), round(cy)
+        x0 = max(roi.x, min(ix - half, roi.x + roi.w - 1))
+        y0 = max(roi.y, min(iy - half, roi.y + roi.h - 1))
+        x1 = min(roi.x + roi.w, max(ix + half + 1, x0 + 1))
+        y1 = min(roi.y + roi.h, max(iy + half + 1, y0 + 1))
+        return cls(x0, y0, x1, y1)
+
+    @classmethod
+    def of_roi(cls, roi: Roi) -> Window:
+        return cls(roi.x, roi.y, roi.x + roi.w, roi.y + roi.h)
+
+    @property
+    def width(self) -> int:
+        return self.x1 - self.x0
+
+    @property
+    def height(self) -> int:
+        return self.y1 - self.y0
+
+
+@dataclass(frozen=True, slots=True)
+class Preprocessed:
+    """The pre-processed window: ``dark`` (uint8, H x W of the window) grey levels darker than the local
+    background; ``binary`` (uint8 0/1) the adaptive threshold of it; ``window`` where it sits in the frame."""
+
+    dark: Image
+    binary: Image
+    window: Window
+
+
+def check_image(image: object) -> Image:
+    """Return ``image`` if it is a uint8 (H, W) or (H, W, 3|4) array, else raise :class:`TrackingError`."""
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        raise TrackingError("the tracker needs uint8 images (H, W) grey or (H, W, 3) BGR")
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4)):
+        if image.shape[0] < 8 or image.shape[1] < 8:
+            raise TrackingError(f"image of shape {image.shape} is too small to track in (min 8x8)")
+        return image
+    raise TrackingError(f"the tracker got an image of shape {image.shape}; pass (H, W) grey or (H, W, 3) BGR")
+
+
+def to_grey(image: Image) -> Image:
+    """Grey view of a grey/BGR/BGRA image (no copy for grey)."""
+    if image.ndim == 2:
+        return image
+    code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+    return np.asarray(cv2.cvtColor(image, code), dtype=np.uint8)
+
+
+def crop_grey(image: Image, x0: int, y0: int, x1: int, y1: int) -> Image:
+    """Grey crop ``[y0:y1, x0:x1]`` of a grey or colour frame, converting only the crop (cheap)."""
+    return to_grey(image[y0:y1, x0:x1])
+
+
+def preprocess(
+    image: Image,
+    window: Window,
+    settings: PreprocessSettings,
+    roi_mask: Image | None = None,
+) -> Preprocessed:
+    """Run the three pre-process filters on ``window`` of ``image`` (grey or BGR frame).
+
+    ``roi_mask`` (uint8 H x W of the frame, non-zero inside the phantom) masks free-form regions; the
+    rectangular ROI is applied by the caller choosing ``window`` inside it.
+    """
+    h, w = image.shape[:2]
+    m = settings.background_ksize // 2 + settings.blur_ksize // 2
+    ex0, ey0 = max(0, window.x0 - m), max(0, window.y0 - m)
+    ex1, ey1 = min(w, window.x1 + m), min(h, window.y1 + m)
+    grey = crop_grey(image, ex0, ey0, ex1, ey1)
+    k = settings.blur_ksize
+    smooth = cv2.GaussianBlur(grey, (k, k), 0) if k > 1 else grey
+    b = settings.background_ksize
+    background = cv2.blur(smooth, (b, b), borderType=cv2.BORDER_REPLICATE)
+    dark_full = cv2.subtract(background, smooth)
+    sy, sx = window.y0 - ey0, window.x0 - ex0
+    dark = dark_full[sy : sy + window.height, sx : sx + window.width]
+    if roi_mask is not None:
+        mask = roi_mask[window.y0 : window.y1, window.x0 : window.x1]
+        dark = np.where(mask > 0, dark, 0).astype(np.uint8)
+    else:
+        dark = np.ascontiguousarray(dark)
+    binary = (dark > settings.threshold).view(np.uint8)
+    return Preprocessed(dark=dark, binary=binary, window=window)

@@ -1,0 +1,263 @@
+"""The paper's real-time 2D catheter-tip tracker (II.A, Fig. 3), assembled from its stages.
+
+Per frame: the frame queue takes the frame (:mod:`app.vision.frame_queue`); the search window is the
+neighbourhood of the previous valid tip (:func:`app.vision.time_gradient.search_window`); the pre-process
+filters run on that window of the current frame and of a queued earlier frame (:mod:`app.vision.preprocess`);
+the tip is found by appearance in the current window (:func:`app.vision.motion.locate_tip`) — so a still tip is
+still reported where it is; the time gradient of the two windows (:func:`app.vision.time_gradient.time_gradient`)
+goes through the post-gradient filters (:mod:`app.vision.postfilter`) into the motion flag, and the tip history
+into the speed along the catheter axis (:class:`app.vision.motion.MotionEstimator`).
+
+When no catheter is near the prediction the tip is reported lost (``tip_px=None``), the window doubles each
+frame, and once it covers the whole ROI the tip is re-acquired from it (:mod:`app.vision.acquire`), which is also
+how the very first tip is found (or from ``first_tip`` when given). A tip whose tube runs out of the ROI is lost
+until it comes back.
+
+Use::
+
+    tracker = PaperTracker()                       # whole frame as ROI, automatic first tip
+    obs = tracker.track(image, frame.t_capture_ns)  # one call per frame, capture order
+
+or, live, ``tracker.push(image, t)`` from the capture side and ``tracker.process(now_ns)`` from the processing
+side: the queue keeps only the newest frame and ``tracker.queue.dropped``/``behind`` say when it fell behind.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import TrackingError
+from app.interfaces import TipObservation
+from app.vision.acquire import AcquireSettings, acquire
+from app.vision.frame_queue import FrameQueue, QueuedFrame
+from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings, locate_tip
+from app.vision.postfilter import GradientSummary, PostfilterSettings, postfilter
+from app.vision.preprocess import Preprocessed, PreprocessSettings, Roi, Window, check_image, preprocess
+from app.vision.time_gradient import GradientSettings, search_window, time_gradient
+
+__all__ = ["PaperTracker", "TrackerSettings"]
+
+Image = npt.NDArray[np.uint8]
+_Found = tuple[TipFix | None, Window, Preprocessed | None]
+
+
+@dataclass(frozen=True, slots=True)
+class TrackerSettings:
+    """All tracker parameters; every stage's defaults are documented on its settings class and in
+    docs/tracking.md (chosen by measuring on the simulator, bench/tracking.py).
+
+    ``history_len``: processed frames the queue keeps for the gradients. ``max_age_ns``: a frame older than this
+    when processed marks the queue ``behind`` (live use). ``first_tip_half_px``: search half-size around a
+    user-given first tip.
+    """
+
+    preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
+    gradient: GradientSettings = field(default_factory=GradientSettings)
+    postfilter: PostfilterSettings = field(default_factory=PostfilterSettings)
+    tip: TipSettings = field(default_factory=TipSettings)
+    motion: MotionSettings = field(default_factory=MotionSettings)
+    acquire: AcquireSettings = field(default_factory=AcquireSettings)
+    history_len: int = 3
+    max_age_ns: int | None = 100_000_000
+    first_tip_half_px: int = 40
+
+
+class PaperTracker:
+    """Implements :class:`app.interfaces.Tracker`. ``roi``: the phantom's rectangle (default: whole frame);
+    ``roi_mask``: optional free-form mask (uint8, frame size, non-zero inside); ``first_tip``: optional first tip
+    guess (px), otherwise found automatically."""
+
+    def __init__(
+        self,
+        settings: TrackerSettings | None = None,
+        roi: Roi | None = None,
+        roi_mask: Image | None = None,
+        first_tip: tuple[float, float] | None = None,
+    ) -> None:
+        self.settings = settings or TrackerSettings()
+        self._roi_arg = roi
+        self._roi_mask = roi_mask
+        self._first_tip = first_tip
+        s = self.settings
+        self.queue = FrameQueue(history_len=max(2, s.history_len, s.gradient.span + 1), max_age_ns=s.max_age_ns)
+        self._motion = MotionEstimator(s.motion)
+        self.reset()
+
+    # -- state -------------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget everything (a new stream): the next frame is acquired from scratch."""
+        self.queue.clear()
+        self._motion.reset()
+        self._shape: tuple[int, ...] | None = None
+        self._roi: Roi | None = None
+        self._tip: tuple[float, float] | None = None
+        self._axis: tuple[float, float] | None = None
+        self._velocity: tuple[float, float] = (0.0, 0.0)
+        self._last_t: int | None = None
+        self._lost = 0
+        self._have_tip = False
+        self.frames = 0
+        self.last_window: Window | None = None
+        self.last_gradient: GradientSummary | None = None
+
+    @property
+    def roi(self) -> Roi | None:
+        return self._roi
+
+    # -- Tracker protocol --------------------------------------------------------------------------------------
+    def track(self, image: Image, t_capture_ns: int) -> TipObservation:
+        """Process one frame (capture order) and return what the tracker says about it."""
+        self.push(image, t_capture_ns)
+        obs = self.process(None)
+        assert obs is not None
+        return obs
+
+    def push(self, image: Image, t_capture_ns: int) -> None:
+        """Hand in a frame (capture side). Validates it; the newest pending frame wins."""
+        img = check_image(image)
+        if self._shape is None:
+            self._start(img)
+        elif img.shape != self._shape:
+            raise TrackingError(
+                f"frame {self.frames + self.queue.pending} has shape {img.shape}, but this stream started with "
+                f"{self._shape}; call reset() before changing the image size"
+            )
+        self.queue.push(img, int(t_capture_ns))
+
+    def process(self, now_ns: int | None) -> TipObservation | None:
+        """Process the newest pending frame (``None`` if none is pending)."""
+        qf = self.queue.take(now_ns)
+        if qf is None:
+            return None
+        self.frames += 1
+        return self._step(qf)
+
+    # -- internals ---------------------------------------------------------------------------------------------
+    def _start(self, img: Image) -> None:
+        h, w = img.shape[:2]
+        self._shape = img.shape
+        self._roi = (self._roi_arg or Roi(0, 0, w, h)).clip(w, h)
+        if self._roi_mask is not None and self._roi_mask.shape[:2] != (h, w):
+            raise TrackingError(f"ROI mask has shape {self._roi_mask.shape[:2]}, frames are {(h, w)}")
+
+    def _lose(self, t: int) -> TipObservation:
+        self._lost += 1
+        self._velocity = (0.0, 0.0)
+        self._motion.reset()
+        self._last_t = t
+        return TipObservation(tip_px=None, speed_px_s=0.0, moving=False, lost_frames=self._lost)
+
+    def _step(self, qf: QueuedFrame) -> TipObservation:
+        s = self.settings
+        roi = self._roi
+        assert roi is not None
+        t = qf.t_capture_ns
+        dt = (t - self._last_t) * 1e-9 if self._last_t is not None else 0.0
+        if not self._have_tip:
+            fix, window, pre = self._initial_fix(qf.image, roi)
+        else:
+            assert self._tip is not None
+            window, covers = search_window(self._tip, self._velocity, dt, self._lost, roi, s.gradient)
+            if covers:
+                fix, window, pre = self._acquire_fix(qf.image, roi)
+            else:
+                pred = (self._tip[0] + self._velocity[0] * dt, self._tip[1] + self._velocity[1] * dt)
+                fix, window, pre = self._fix_in(qf.image, window, pred, self._axis, roi)
+        if fix is None or pre is None:
+            self.last_window = window
+            return self._lose(t)
+
+        grad = self._gradient(qf, pre)
+        if self._lost:
+            self._motion.reset()
+        est = self._motion.update(t, fix, grad)
+        self._tip, self._axis, self._velocity = fix.tip, fix.axis, est.velocity_px_s
+        self._have_tip = True
+        self._lost = 0
+        self._last_t = t
+        self.last_window, self.last_gradient = window, grad
+        return TipObservation(
+            tip_px=fix.tip,
+            speed_px_s=est.speed_px_s,
+            moving=est.moving,
+            velocity_px_s=est.velocity_px_s,
+            speed_mm_s=est.speed_mm_s,
+            lost_frames=0,
+        )
+
+    def _initial_fix(self, image: Image, roi: Roi) -> _Found:
+        if self._first_tip is not None and self.frames == 1:
+            half = self.settings.first_tip_half_px
+            window = Window.around(self._first_tip[0], self._first_tip[1], half, roi)
+            found = self._fix_in(image, window, self._first_tip, None, roi)
+            if found[0] is not None:
+                return found
+        return self._acquire_fix(image, roi)
+
+    def _acquire_fix(self, image: Image, roi: Roi) -> _Found:
+        acq = acquire(image, roi, self.settings.acquire, self._roi_mask)
+        if acq is None:
+            return None, Window.of_roi(roi), None
+        half = self.settings.gradient.base_half_px
+        window = Window.around(acq.tip[0], acq.tip[1], half, roi)
+        return self._fix_in(image, window, acq.tip, acq.axis, roi)
+
+    def _fix_in(
+        self,
+        image: Image,
+        window: Window,
+        predicted: tuple[float, float],
+        axis: tuple[float, float] | None,
+        roi: Roi,
+    ) -> _Found:
+        """Locate the tip in ``window``; widen it while the tube runs out of it (not out of the ROI)."""
+        s = self.settings
+        for _ in range(4):
+            pre = preprocess(image, window, s.preprocess, self._roi_mask)
+            fix = locate_tip(pre, predicted, axis, s.tip)
+            if fix is None:
+                return None, window, None
+            side = _exit_side(fix, window, s.tip.border_px)
+            if side is None:
+                return fix, window, pre
+            if _roi_side(window, roi, side):
+                return None, window, None  # the tube leaves the ROI there: the tip is outside it
+            half = max(window.width, window.height)
+            window = Window.around(fix.end[0], fix.end[1], half, roi)
+            predicted, axis = fix.end, fix.axis
+        return None, window, None
+
+    def _gradient(self, qf: QueuedFrame, now: Preprocessed) -> GradientSummary | None:
+        s = self.settings
+        prev = self.queue.previous(s.gradient.span)
+        if prev is None or prev.index == qf.index:
+            return None
+        before = preprocess(prev.image, now.window, s.preprocess, self._roi_mask)
+        g = time_gradient(now.dark, before.dark)
+        return postfilter(g, now.binary, before.binary, s.postfilter)
+
+
+def _exit_side(fix: TipFix, w: Window, border: float) -> str | None:
+    ex, ey = fix.end
+    ax, ay = fix.axis
+    if ex <= w.x0 + border and ax < -0.3:
+        return "left"
+    if ex >= w.x1 - 1 - border and ax > 0.3:
+        return "right"
+    if ey <= w.y0 + border and ay < -0.3:
+        return "top"
+    if ey >= w.y1 - 1 - border and ay > 0.3:
+        return "bottom"
+    return None
+
+
+def _roi_side(w: Window, roi: Roi, side: str) -> bool:
+    return {
+        "left": w.x0 <= roi.x,
+        "right": w.x1 >= roi.x + roi.w,
+        "top": w.y0 <= roi.y,
+        "bottom": w.y1 >= roi.y + roi.h,
+    }[side]

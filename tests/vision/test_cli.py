@@ -1,0 +1,105 @@
+"""``telecath track`` on a short recorded video and image folders, and its errors on malformed input."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from app.cli import main
+
+from .synth import CURVE, background, render
+
+BG = background()
+
+
+def _frames(n: int = 24) -> list[tuple[np.ndarray, tuple[float, float]]]:
+    rng = np.random.default_rng(7)
+    lengths = [330 + 2.0 * i for i in range(n // 2)] + [330 + 2.0 * (n // 2)] * (n - n // 2)
+    return [render(CURVE, length, bg=BG, rng=rng) for length in lengths]
+
+
+def _read(path: Path) -> list[dict[str, str]]:
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_track_video(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    frames = _frames()
+    video = tmp_path / "front.avi"
+    vw = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"MJPG"), 30.0, (640, 480), isColor=True)
+    assert vw.isOpened()
+    for img, _ in frames:
+        vw.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    vw.release()
+    out = tmp_path / "tips.csv"
+    assert main(["track", str(video), "--out", str(out)]) == 0
+    assert "tracked 24 frames" in capsys.readouterr().out
+    rows = _read(out)
+    assert list(rows[0]) == ["frame", "t", "tip_x", "tip_y", "speed", "moving"]
+    assert len(rows) == 24 and rows[3]["frame"] == "3" and float(rows[3]["t"]) == pytest.approx(0.1)
+    for row, (_, truth) in zip(rows, frames, strict=True):
+        assert row["tip_x"] != ""
+        # MJPG compression and the round cap: a loose bound; the benchmark measures the real error
+        assert np.hypot(float(row["tip_x"]) - truth[0], float(row["tip_y"]) - truth[1]) < 3.0
+    assert [r["moving"] for r in rows[3:11]] == ["1"] * 8 and [r["moving"] for r in rows[16:]] == ["0"] * 8
+    assert float(rows[8]["speed"]) == pytest.approx(60.0, rel=0.2)  # 2 px/frame at 30 fps
+
+
+def test_track_folder_with_roi_first_tip_and_fps(tmp_path: Path) -> None:
+    frames = _frames(6)
+    for i, (img, _) in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"{i:06d}.png"), img)
+    out = tmp_path / "o" / "tips.csv"
+    truth = frames[0][1]
+    args = ["track", str(tmp_path), "--out", str(out), "--roi", "0,100,640,380", "--fps", "10"]
+    assert main([*args, "--first-tip", f"{truth[0]:.0f},{truth[1]:.0f}"]) == 0
+    rows = _read(out)
+    assert len(rows) == 6 and float(rows[5]["t"]) == pytest.approx(0.5)
+    assert abs(float(rows[0]["tip_x"]) - truth[0]) < 2.5
+
+
+def test_lost_tip_gives_empty_cells(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), render(CURVE, 0.0, bg=BG, rng=rng)[0])
+    out = tmp_path / "tips.csv"
+    assert main(["track", str(tmp_path), "--out", str(out)]) == 0
+    assert [(r["tip_x"], r["tip_y"], r["moving"]) for r in _read(out)] == [("", "", "0")] * 3
+
+
+def _err(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
+    assert main(argv) == 2
+    return capsys.readouterr().err
+
+
+def test_malformed_input_gives_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "tips.csv")
+    assert "does not exist" in _err(capsys, ["track", str(tmp_path / "nope.avi"), "--out", out])
+    bad = tmp_path / "garbage.avi"
+    bad.write_bytes(b"this is not a video" * 100)
+    err = _err(capsys, ["track", str(bad), "--out", out])
+    assert "garbage.avi" in err and ("cannot open" in err or "no readable frames" in err)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("no images here")
+    assert "holds no images" in _err(capsys, ["track", str(empty), "--out", out])
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    img = _frames(1)[0][0]
+    cv2.imwrite(str(mixed / "000.png"), img)
+    cv2.imwrite(str(mixed / "001.png"), img)
+    cv2.imwrite(str(mixed / "002.png"), img[:240, :320])
+    err = _err(capsys, ["track", str(mixed), "--out", out])
+    assert "frame 2 (002.png) is 320x240" in err and "640x480" in err
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    cv2.imwrite(str(corrupt / "000.png"), img)
+    (corrupt / "001.png").write_bytes(b"\x89PNG broken")
+    assert "frame 1: cannot read image" in _err(capsys, ["track", str(corrupt), "--out", out])
+    assert "ROI must be" in _err(capsys, ["track", str(mixed), "--out", out, "--roi", "1,2,3"])
+    assert "--first-tip" in _err(capsys, ["track", str(mixed), "--out", out, "--first-tip", "abc"])
+    assert "--fps" in _err(capsys, ["track", str(mixed), "--out", out, "--fps", "0"])
