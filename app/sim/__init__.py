@@ -1,1 +1,4 @@
-"""sim."""
+"""The simulator: phantom, catheter + manipulator, cameras, renderer, ground truth (docs/simulator.md).
+
+Entry point for the surgery site and the demo: :class:`app.sim.world.SimWorld`.
+"""
