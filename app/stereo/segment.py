@@ -1,0 +1,270 @@
+"""Separate the catheter from the vessel model and trace its 2D centerline (paper II.B, "feature regions").
+
+The paper first separates the catheter from the other objects (the blood-vessel model), then takes its contour
+with Canny plus a dilation. Here the catheter is a dark tube on a bright phantom, so:
+
+1. :func:`catheter_mask`: the brightest colour channel (``max(B, G, R)``: a red or translucent vessel stays
+   bright in its own colour, the dark tube is dark in all three) below ``dark_max``, a small opening, and the
+   largest connected component (specks and the dark vessel rim are dropped);
+2. :func:`catheter_contour`: Canny on the mask's neighbourhood plus one dilation — the paper's feature region
+   (the block-matching method only keeps disparities inside it);
+3. :func:`trace_centerline`: skeleton of the mask, its longest path, each point moved to the darkness-weighted
+   centre of the tube across it (sub-pixel), ends extended to the mask's sub-pixel end, ordered from the
+   insertion end (nearest the image border) to the tip.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+from scipy import sparse
+from scipy.ndimage import map_coordinates
+from scipy.sparse.csgraph import dijkstra
+from skimage.morphology import skeletonize
+
+from app.errors import TrackingError
+
+__all__ = [
+    "Blob",
+    "Centerline2D",
+    "SegmentParams",
+    "brightness",
+    "catheter_contour",
+    "catheter_mask",
+    "trace_centerline",
+]
+
+F64 = npt.NDArray[np.float64]
+U8 = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True, slots=True)
+class SegmentParams:
+    """Segmentation settings. ``dark_max``: the tube's pixels are at most this bright (0-255, brightest
+    channel); ``min_area_px``: smaller blobs are not a catheter; ``step_px``: spacing of centerline samples."""
+
+    dark_max: int = 90
+    min_area_px: int = 30
+    step_px: float = 2.0
+    profile_halfwidth_px: int = 6
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Centerline2D:
+    """An ordered sub-pixel 2D centerline: ``points_px`` (N, 2), insertion end first, tip last.
+
+    ``tangent`` (N, 2) are unit tangents, ``halfwidth_px`` the tube's measured half width (median).
+    """
+
+    points_px: F64
+    tangent: F64
+    halfwidth_px: float
+
+
+def brightness(image: U8) -> U8:
+    """The brightest channel of a BGR image (a grey image is returned as is)."""
+    if image.ndim == 2:
+        return image
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise TrackingError(f"expected an (H, W) grey or (H, W, 3) BGR image, got shape {image.shape}")
+    return np.asarray(cv2.max(cv2.max(image[:, :, 0], image[:, :, 1]), image[:, :, 2]), np.uint8)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Blob:
+    """The catheter's mask cropped to its bounding box (plus a margin): ``mask`` (h, w) 0/255 at ``(x0, y0)``
+    of an image of ``shape`` (H, W). :meth:`full` gives the whole-image mask."""
+
+    mask: U8
+    x0: int
+    y0: int
+    shape: tuple[int, int]
+
+    def full(self) -> U8:
+        out = np.zeros(self.shape, np.uint8)
+        h, w = self.mask.shape
+        out[self.y0 : self.y0 + h, self.x0 : self.x0 + w] = self.mask
+        return out
+
+
+def catheter_mask(bright: U8, params: SegmentParams = SegmentParams()) -> Blob | None:
+    """The catheter's mask in a brightness image (largest dark component), or ``None`` when none is visible.
+
+    The components are found on a half-size image (4x fewer pixels; the 2 mm tube stays connected), then the
+    winner is labelled again at full size inside its box.
+    """
+    H, W = bright.shape
+    small = cv2.resize(bright, (W // 2, H // 2), interpolation=cv2.INTER_AREA)
+    _, dark = cv2.threshold(small, params.dark_max, 255, cv2.THRESH_BINARY_INV)
+    n, _labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    if n <= 1:
+        return None
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    best = int(np.argmax(areas)) + 1
+    if 4 * areas[best - 1] < params.min_area_px:
+        return None
+    pad = params.profile_halfwidth_px + 4
+    x, y, w, h = (2 * int(v) for v in stats[best, :4])
+    x0, y0, x1, y1 = max(x - pad, 0), max(y - pad, 0), min(x + w + pad, W), min(y + h + pad, H)
+    _, full = cv2.threshold(bright[y0:y1, x0:x1], params.dark_max, 255, cv2.THRESH_BINARY_INV)
+    n2, labels, stats2, _ = cv2.connectedComponentsWithStats(full, connectivity=8)
+    if n2 <= 1:
+        return None
+    best2 = int(np.argmax(stats2[1:, cv2.CC_STAT_AREA])) + 1
+    crop = np.where(labels == best2, np.uint8(255), np.uint8(0))
+    return Blob(mask=crop, x0=x0, y0=y0, shape=(H, W))
+
+
+def catheter_contour(mask: U8, dilate_px: int = 2) -> U8:
+    """The paper's feature region: Canny edges of the segmented catheter, dilated by ``dilate_px``."""
+    edges = cv2.Canny(mask, 50, 150)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+    return np.asarray(cv2.dilate(edges, k), np.uint8)
+
+
+_OFFSETS = ((0, 1), (1, -1), (1, 0), (1, 1))
+
+
+def _longest_path(skel: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
+    """Pixel coordinates (N, 2) as (row, col) of the longest geodesic path through a skeleton."""
+    rr, cc = np.nonzero(skel)
+    n = len(rr)
+    if n < 2:
+        return np.stack([rr, cc], axis=1)
+    index = -np.ones(skel.shape, np.intp)
+    index[rr, cc] = np.arange(n)
+    h, w = skel.shape
+    src, dst, wt = [], [], []
+    for dr, dc in _OFFSETS:
+        r2, c2 = rr + dr, cc + dc
+        ok = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+        j = np.full(n, -1, np.intp)
+        j[ok] = index[r2[ok], c2[ok]]
+        m = j >= 0
+        src.append(np.nonzero(m)[0])
+        dst.append(j[m])
+        wt.append(np.full(int(m.sum()), float(np.hypot(dr, dc))))
+    s, d, wv = np.concatenate(src), np.concatenate(dst), np.concatenate(wt)
+    g = sparse.coo_matrix((wv, (s, d)), shape=(n, n)).tocsr()
+    dist0 = dijkstra(g, directed=False, indices=0)
+    dist0[~np.isfinite(dist0)] = -1
+    a = int(np.argmax(dist0))
+    dist_a, pred = dijkstra(g, directed=False, indices=a, return_predecessors=True)
+    dist_a[~np.isfinite(dist_a)] = -1
+    b = int(np.argmax(dist_a))
+    path = [b]
+    while path[-1] != a:
+        path.append(int(pred[path[-1]]))
+    idx = np.asarray(path[::-1], np.intp)
+    return np.stack([rr[idx], cc[idx]], axis=1)
+
+
+def _resample(pts: F64, step: float) -> F64:
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return pts[:1]
+    n = max(2, int(np.ceil(s[-1] / step)) + 1)
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
+
+
+def _smooth(pts: F64, sigma: float) -> F64:
+    if len(pts) < 3:
+        return pts
+    k = int(max(1, round(3 * sigma)))
+    x = np.arange(-k, k + 1)
+    g = np.exp(-0.5 * (x / sigma) ** 2)
+    g /= g.sum()
+    pad = np.concatenate([np.repeat(pts[:1], k, 0), pts, np.repeat(pts[-1:], k, 0)])
+    return np.stack([np.convolve(pad[:, i], g, mode="valid") for i in range(2)], axis=1)
+
+
+def _tangents(pts: F64) -> F64:
+    t = np.gradient(pts, axis=0) if len(pts) > 1 else np.array([[1.0, 0.0]])
+    return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+
+
+def _extend_end(bright: F64, p: F64, t: F64, level: float, max_px: float) -> F64:
+    """March from ``p`` along ``t`` until the brightness crosses ``level``; the sub-pixel crossing."""
+    s = np.arange(0.0, max_px, 0.25)
+    q = p[None, :] + s[:, None] * t[None, :]
+    v = map_coordinates(bright, [q[:, 1], q[:, 0]], order=1, mode="nearest")
+    above = np.nonzero(v > level)[0]
+    if len(above) == 0 or above[0] == 0:
+        return p
+    i = int(above[0])
+    f = (level - v[i - 1]) / max(v[i] - v[i - 1], 1e-9)
+    return np.asarray(p + (s[i - 1] + f * 0.25) * t, np.float64)
+
+
+def trace_centerline(bright: U8, blob: Blob, params: SegmentParams = SegmentParams()) -> Centerline2D | None:
+    """Ordered sub-pixel centerline of the masked catheter (see the module docstring), or ``None``."""
+    if int(np.count_nonzero(blob.mask)) < params.min_area_px:
+        return None
+    h, w = blob.shape
+    x0, y0 = blob.x0, blob.y0
+    mh, mw = blob.mask.shape
+    # Work in the blob's box (plus room to march past the ends): no whole-image copies per frame.
+    m = 4 * params.profile_halfwidth_px
+    bx0, by0 = max(x0 - m, 0), max(y0 - m, 0)
+    bx1, by1 = min(x0 + mw + m, w), min(y0 + mh + m, h)
+    box = bright[by0:by1, bx0:bx1].astype(np.float64)
+    off = np.array([bx0, by0], np.float64)
+    skel = skeletonize(blob.mask > 0)
+    rc = _longest_path(skel)
+    if len(rc) < 3:
+        return None
+    pts = np.stack([rc[:, 1] + x0, rc[:, 0] + y0], axis=1).astype(np.float64)
+    pts = _resample(_smooth(pts, 2.0), params.step_px)
+    if len(pts) < 3:
+        return None
+    tan = _tangents(_smooth(pts, 2.0))
+    nrm = np.stack([-tan[:, 1], tan[:, 0]], axis=1)
+    # Sub-pixel centre across the tube: midpoint of the two half-contrast edge crossings of the dark run that
+    # contains the skeleton point (a neighbouring dark structure, e.g. a vessel wall line, cannot pull it).
+    img = box
+    pts = pts - off
+    hw = params.profile_halfwidth_px
+    o = np.arange(-hw, hw + 0.25, 0.5)
+    q = pts[:, None, :] + o[None, :, None] * nrm[:, None, :]
+    prof = map_coordinates(img, [q[..., 1].ravel(), q[..., 0].ravel()], order=1, mode="nearest").reshape(q.shape[:2])
+    lo, hi = prof.min(axis=1), prof.max(axis=1)
+    level = 0.5 * (lo + hi)
+    outside = prof >= level[:, None]
+    c = len(o) // 2
+    rows = np.arange(len(pts))
+    has_l = outside[:, :c].any(axis=1)
+    ia = c - 1 - np.argmax(outside[:, :c][:, ::-1], axis=1)  # last outside sample left of centre
+    has_r = outside[:, c + 1 :].any(axis=1)
+    ib = c + 1 + np.argmax(outside[:, c + 1 :], axis=1)  # first outside sample right of centre
+    good = has_l & has_r & ~outside[:, c] & (hi - lo > 10.0)
+    ia1, ib1 = np.minimum(ia + 1, len(o) - 1), np.maximum(ib - 1, 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fa = (prof[rows, ia] - level) / (prof[rows, ia] - prof[rows, ia1])
+        fb = (level - prof[rows, ib1]) / (prof[rows, ib] - prof[rows, ib1])
+    xa = o[ia] + np.clip(np.nan_to_num(fa), 0, 1) * 0.5
+    xb = o[ib1] + np.clip(np.nan_to_num(fb), 0, 1) * 0.5
+    shift = np.where(good, np.clip(0.5 * (xa + xb), -1.5, 1.5), 0.0)
+    pts = pts + shift[:, None] * nrm
+    halfwidth = float(np.median(0.5 * (xb - xa)[good])) if good.any() else 1.0
+    bg_level = float(np.median(level[good])) if good.any() else float(params.dark_max)
+    pts = _smooth(pts, 1.0)
+    tan = _tangents(_smooth(pts, 2.0))
+    first = _extend_end(img, pts[0], -tan[0], bg_level, 4 * hw)
+    last = _extend_end(img, pts[-1], tan[-1], bg_level, 4 * hw)
+    pts = np.vstack([first, pts, last]) + off
+    pts = _resample(pts, params.step_px)
+    if len(pts) < 3:
+        return None
+
+    # Order: the insertion end is the end nearer the image border.
+    def border(p: F64) -> float:
+        return float(min(p[0], p[1], w - 1 - p[0], h - 1 - p[1]))
+
+    if border(pts[-1]) < border(pts[0]):
+        pts = pts[::-1]
+    return Centerline2D(points_px=pts, tangent=_tangents(_smooth(pts, 2.0)), halfwidth_px=halfwidth)
