@@ -1,0 +1,56 @@
+"""The chart page in Debian Chromium: it loads, draws the navigation chart, and ArrowUp advances the drawn tip."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+
+def _state(page: Any) -> dict[str, Any]:
+    return page.evaluate(
+        "() => ({link: telecath.link, tip: telecath.tip, chart: telecath.chartLoaded, frames: telecath.framesReceived,"
+        " delay: telecath.delayMs, sent: telecath.commandsSent, path: telecath.path.length})"
+    )
+
+
+def _chart_pixels(page: Any) -> int:
+    """How many canvas pixels carry the chart's edge colour (the page tints edges 92,200,255)."""
+    return page.evaluate(
+        """() => { const c = document.getElementById('chart'); const d = c.getContext('2d')
+              .getImageData(0, 0, c.width, c.height).data; let n = 0;
+              for (let i = 0; i < d.length; i += 4) if (d[i] === 92 && d[i+1] === 200 && d[i+2] === 255) n++;
+              return n; }"""
+    )
+
+
+def test_page_draws_chart_and_arrowup_advances_tip(
+    sites: Any, page: Any, tmp_path: Path, tmo: Callable[[float], float]
+) -> None:
+    page.goto(sites.operation.base_url + "/")
+    t = int(tmo(10) * 1000)
+    page.wait_for_function("() => window.telecath && telecath.link === 'up' && telecath.chartLoaded", timeout=t)
+    page.wait_for_function("() => telecath.framesReceived > 5 && telecath.tip !== null", timeout=t)
+    assert _chart_pixels(page) > 500, "the canvas does not show the chart's edges"
+    before = _state(page)["tip"]
+    truth_before = sites.surgery.site.world.truth()["depth_mm"]
+
+    page.keyboard.down("ArrowUp")
+    page.wait_for_function(f"() => telecath.tip && telecath.tip[0] > {before[0] + 15}", timeout=t)
+    page.keyboard.up("ArrowUp")
+
+    after = _state(page)
+    assert after["sent"] > 0
+    assert sites.surgery.site.world.truth()["depth_mm"] > truth_before + 2
+    assert after["path"] >= 2
+    page.wait_for_function("() => telecath.delayMs !== null", timeout=t)
+    delay = page.evaluate("() => telecath.delayMs")
+    assert 0 < delay < 500, f"implausible loopback delay readout {delay} ms"
+    assert "delay" in page.inner_text("#delay")
+    shot = tmp_path / "chart.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 5000

@@ -1,0 +1,207 @@
+"""Shared fixtures: real uvicorn servers on ephemeral loopback ports, linked telecath sites, Chromium.
+
+Reuse them from any test folder:
+- ``serve(app) -> Served`` starts a real uvicorn server for ``app`` on 127.0.0.1, port 0, in a background
+  thread and stops it at teardown (``served.stop()`` stops it earlier; ``serve(app, port=p)`` rebinds a port).
+- ``surgery(**settings)`` / ``operation(surgery_served)`` build and serve the two sites; ``sites`` is a linked
+  pair with the link up. ``link_token`` is the token both use.
+- ``browser`` (session) and ``page`` drive /usr/bin/chromium through Playwright with the team's launch args.
+- ``tmo(seconds)`` scales a timeout by ``TELECATH_TEST_TIMEOUT_FACTOR``; ``wait_until(pred, seconds, what)``
+  waits for a condition (no sleeps as synchronisation).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import pytest
+
+from app.operation_site.server import create_app as create_operation_app
+from app.operation_site.serving import QuietServer, bound_port, make_config
+from app.operation_site.settings import OperationSettings
+from app.surgery_site.server import create_app as create_surgery_app
+from app.surgery_site.settings import SurgerySettings
+from app.surgery_site.simple_world import SimpleWorld
+from app.surgery_site.world import make_tracker
+
+TIMEOUT_FACTOR = float(os.environ.get("TELECATH_TEST_TIMEOUT_FACTOR", "1"))
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+TEST_TOKEN = "test-link-token-0123456789"
+
+
+def scaled(seconds: float) -> float:
+    """A timeout scaled by TELECATH_TEST_TIMEOUT_FACTOR."""
+    return seconds * TIMEOUT_FACTOR
+
+
+def wait_until(predicate: Callable[[], Any], seconds: float, what: str, interval_s: float = 0.005) -> Any:
+    """Poll ``predicate`` until it returns something truthy (returned), or fail after ``seconds`` (scaled)."""
+    deadline = time.monotonic() + scaled(seconds)
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {scaled(seconds):.1f} s waiting for {what}")
+        time.sleep(interval_s)
+
+
+@pytest.fixture
+def tmo() -> Callable[[float], float]:
+    """``tmo(seconds)``: a timeout scaled by TELECATH_TEST_TIMEOUT_FACTOR."""
+    return scaled
+
+
+@pytest.fixture
+def wait() -> Callable[..., Any]:
+    """``wait(predicate, seconds, what)``: :func:`wait_until` as a fixture (test folders cannot import this)."""
+    return wait_until
+
+
+@dataclass
+class Served:
+    """A running server: ``base_url`` (http://127.0.0.1:PORT), ``ws_url`` (ws://...), the app and a stop()."""
+
+    app: Any
+    port: int
+    server: QuietServer
+    thread: threading.Thread
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    @property
+    def site(self) -> Any:
+        return self.app.state.site
+
+    def stop(self) -> None:
+        if self.thread.is_alive():
+            self.server.should_exit = True
+            self.thread.join(scaled(10))
+            assert not self.thread.is_alive(), "server did not stop within 10 s"
+
+
+def start_server(app: Any, port: int = 0) -> Served:
+    """Start ``app`` under uvicorn on 127.0.0.1:``port`` in a thread; returns once it listens."""
+    server = QuietServer(make_config(app, "127.0.0.1", port))
+    failure: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            server.run()
+        except BaseException as exc:  # SystemExit from a failed bind included
+            failure.append(exc)
+
+    thread = threading.Thread(target=run, name=f"uvicorn-{port}", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + scaled(10)
+    while not server.started:
+        if failure or not thread.is_alive():
+            raise RuntimeError(f"server failed to start on port {port}: {failure[:1]}")
+        if time.monotonic() > deadline:
+            raise RuntimeError("server did not start within 10 s")
+        time.sleep(0.005)
+    return Served(app=app, port=bound_port(server), server=server, thread=thread)
+
+
+@pytest.fixture
+def serve() -> Iterator[Callable[..., Served]]:
+    started: list[Served] = []
+
+    def _serve(app: Any, port: int = 0) -> Served:
+        s = start_server(app, port)
+        started.append(s)
+        return s
+
+    yield _serve
+    for s in reversed(started):
+        s.stop()
+
+
+@pytest.fixture
+def link_token() -> str:
+    return TEST_TOKEN
+
+
+@pytest.fixture
+def surgery(serve: Callable[..., Served], link_token: str) -> Callable[..., Served]:
+    """``surgery(port=0, **settings) -> Served``: a surgery site with the simple world."""
+
+    def _make(port: int = 0, world: Any = None, **kw: Any) -> Served:
+        settings = SurgerySettings(link_token=kw.pop("link_token", link_token), port=port, **kw)
+        world = world or SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
+        return serve(create_surgery_app(settings, world, make_tracker(settings, world)), port)
+
+    return _make
+
+
+@pytest.fixture
+def operation(serve: Callable[..., Served], link_token: str) -> Callable[..., Served]:
+    """``operation(surgery_served_or_url, components=(), **settings) -> Served``: an operation site linked to it."""
+
+    def _make(target: Served | str, components: tuple[Any, ...] = (), **kw: Any) -> Served:
+        url = target.ws_url if isinstance(target, Served) else target
+        kw.setdefault("backoff_max_s", 0.5)
+        settings = OperationSettings(link_token=kw.pop("link_token", link_token), surgery_url=url, port=0, **kw)
+        return serve(create_operation_app(settings, components))
+
+    return _make
+
+
+@dataclass
+class Sites:
+    surgery: Served
+    operation: Served
+
+
+@pytest.fixture
+def sites(surgery: Callable[..., Served], operation: Callable[..., Served]) -> Sites:
+    """A surgery site and an operation site on loopback with the link up."""
+    s = surgery()
+    o = operation(s)
+    wait_until(lambda: o.site.link.up and o.site.latest_chart() is not None, 10, "the link to come up")
+    return Sites(surgery=s, operation=o)
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    """Debian Chromium through Playwright (never skipped: the browser must be installed)."""
+    from playwright.sync_api import sync_playwright
+
+    assert os.path.exists(CHROMIUM), f"{CHROMIUM} is missing: apt-get install -y chromium (scripts/test does it)"
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture
+def page(browser: Any) -> Iterator[Any]:
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    pg = context.new_page()
+    try:
+        yield pg
+    finally:
+        context.close()
