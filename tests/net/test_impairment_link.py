@@ -161,6 +161,7 @@ def test_impossible_settings_refused_and_old_kept(bad: dict[str, object]) -> Non
         before = proxy.settings
         with pytest.raises(ConfigError) as err:
             proxy.update(bad)
+        proxy.close()
         assert str(err.value)  # names what was wrong
         assert proxy.settings == before
         assert proxy._down.settings == before.down and proxy._up.settings == before.up
@@ -169,8 +170,10 @@ def test_impossible_settings_refused_and_old_kept(bad: dict[str, object]) -> Non
 
 
 def test_error_messages_name_the_field() -> None:
+    proxy = ImpairmentProxy("127.0.0.1", 9)
     with pytest.raises(ConfigError, match=r"down\.delay_ms must be in \[0"):
-        ImpairmentProxy("127.0.0.1", 9).update({"down": {"delay_ms": -5}})
+        proxy.update({"down": {"delay_ms": -5}})
+    proxy.close()
     with pytest.raises(ConfigError, match="bandwidth_kbit_s must be in"):
         DirectionSettings(bandwidth_kbit_s=0)
     with pytest.raises(ConfigError, match="loss_pct"):

@@ -1,0 +1,247 @@
+"""The instructor dashboard: a :class:`DelayMonitor` component and the FastAPI routes that show it.
+
+The operation site wires it in with (see docs/delay.md, "Wiring")::
+
+    monitor = DelayMonitor(proxy=proxy_or_None, send_feedback_mode=callable_or_None)
+    app = create_app(settings, components=[..., monitor])       # a Component: subscribes on start
+    app.include_router(dashboard_router(monitor))                # before the static mount at "/"
+
+Routes: ``/dashboard`` (the page), ``/dashboard.js``, ``/vendor/uPlot.*``, ``/api/delays`` (summaries and
+plot series), ``/api/delays.csv`` (the delay log), ``/api/link`` (GET settings/presets/counters; POST a preset
+or settings), ``/api/feedback_mode`` (GET/POST), ``/metrics`` (Prometheus text).
+
+The monitor only copies timestamps into the pure :class:`~app.net.delay_stats.DelayTracker` on the loop
+(microseconds per frame) and never awaits, as :class:`TelemetrySubscriber` requires.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any, Literal
+
+from fastapi import APIRouter, Request
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
+from pydantic import BaseModel
+
+from app.errors import ConfigError
+from app.net.delay_stats import DelayTracker, image_inputs, rows_to_csv, telemetry_inputs
+from app.net.impairment import ImpairmentProxy
+from app.net.link_settings import link_settings_from_dict
+from app.net.metrics import CONTENT_TYPE, render_metrics
+from app.net.presets import PRESETS, preset
+from app.operation_site.components import SiteContext
+from app.protocol.image_frame import ImageFrame
+from app.protocol.messages import CommandMsg, DrawnMsg, FeedbackModeMsg
+from app.protocol.telemetry import Telemetry
+
+__all__ = ["DEFAULT_TRAINEE", "DelayMonitor", "ImpairmentComponent", "dashboard_router"]
+
+log = logging.getLogger(__name__)
+
+STATIC = Path(__file__).resolve().parent.parent / "static"
+DEFAULT_TRAINEE = "browser"
+Mode = Literal["coordinates", "images", "both"]
+
+
+class DelayMonitor:
+    """Collects delays of every frame, drawn report and command of the operation site (one per site).
+
+    ``send_feedback_mode`` is awaited with a :class:`FeedbackModeMsg` when the dashboard switches modes (the
+    operation site forwards it to the surgery site). ``proxy`` is the impairment link, if one runs.
+    """
+
+    name = "delay"
+
+    def __init__(
+        self,
+        *,
+        proxy: ImpairmentProxy | None = None,
+        send_feedback_mode: Callable[[FeedbackModeMsg], Awaitable[None]] | None = None,
+        window_s: float = 10.0,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.clock_ns = clock_ns
+        self.tracker = DelayTracker(window_ns=int(window_s * 1e9), t0_ns=clock_ns())
+        self.proxy = proxy
+        self.send_feedback_mode = send_feedback_mode
+        self.mode: Mode = "coordinates"
+        self._ctx: SiteContext | None = None
+        self.bad_inputs = 0
+
+    # -- Component ---------------------------------------------------------------------------------------------
+    async def start(self, ctx: SiteContext) -> None:
+        self._ctx = ctx
+        ctx.subscribe(self)
+
+    async def stop(self) -> None:
+        if self._ctx is not None:
+            self._ctx.unsubscribe(self)
+            self._ctx = None
+
+    # -- TelemetrySubscriber -----------------------------------------------------------------------------------
+    def on_telemetry(self, frame: Telemetry, raw: bytes) -> None:
+        if frame.relay is None:
+            return
+        self.tracker.on_frame(**telemetry_inputs(frame), nbytes=len(raw), now_ns=self.clock_ns())
+
+    def on_image(self, frame: ImageFrame, raw: bytes) -> None:
+        """An image frame (binary kind 2) relayed to the browsers, relay block set."""
+        self.tracker.on_frame(**image_inputs(frame), nbytes=len(raw), now_ns=self.clock_ns())
+
+    def on_message(self, msg: BaseModel) -> None:
+        """Messages from the site; a DrawnMsg or CommandMsg without a client name counts for ``"browser"``."""
+        self.on_browser_message(msg, DEFAULT_TRAINEE)
+
+    def on_browser_message(self, msg: BaseModel, client: str) -> None:
+        """A message from the browser of trainee ``client`` (drawn reports, commands, mode switches)."""
+        now = self.clock_ns()
+        if isinstance(msg, DrawnMsg):
+            self.tracker.on_drawn(
+                client,
+                frame_id=msg.frame_id,
+                t_received_ns=msg.t_received_ns,
+                t_drawn_ns=msg.t_drawn_ns,
+                offset_ns=msg.offset_ns,
+                offset_error_ns=msg.offset_error_ns,
+                mode=getattr(msg, "mode", None),
+                now_ns=now,
+            )
+        elif isinstance(msg, CommandMsg):
+            self.tracker.on_command(client, seq=msg.seq, t_client_ns=msg.t_client_ns, now_ns=now)
+        elif isinstance(msg, FeedbackModeMsg):
+            self.mode = msg.mode
+
+    # -- views -------------------------------------------------------------------------------------------------
+    def delays(self) -> dict[str, Any]:
+        now = self.clock_ns()
+        out = self.tracker.snapshot(now)
+        out["series"] = self.tracker.series(now)
+        out["mode"] = self.mode
+        out["link"] = self.proxy.stats() if self.proxy is not None else None
+        return out
+
+    def link_state(self) -> dict[str, Any]:
+        return {
+            "available": self.proxy is not None,
+            "settings": self.proxy.settings.to_dict() if self.proxy is not None else None,
+            "stats": self.proxy.stats() if self.proxy is not None else None,
+            "presets": {name: p.to_dict() for name, p in PRESETS.items()},
+        }
+
+    def set_link(self, body: object) -> dict[str, Any]:
+        """Apply ``{"preset": name}`` or settings (see :func:`link_settings_from_dict`). ConfigError if bad."""
+        if self.proxy is None:
+            raise ConfigError("no impairment link runs on this site; start it with --impair PRESET")
+        if isinstance(body, dict) and "preset" in body:
+            name = body["preset"]
+            if not isinstance(name, str):
+                raise ConfigError(f"preset must be a name, one of {', '.join(PRESETS)}")
+            self.proxy.update(preset(name))
+        else:
+            self.proxy.update(link_settings_from_dict(body, self.proxy.settings))
+        return self.link_state()
+
+    async def set_mode(self, mode: str) -> None:
+        if mode not in ("coordinates", "images", "both"):
+            raise ConfigError(f"feedback mode must be coordinates, images or both, got {mode!r}")
+        msg = FeedbackModeMsg(mode=mode)  # type: ignore[arg-type]
+        if self.send_feedback_mode is not None:
+            await self.send_feedback_mode(msg)
+        self.mode = msg.mode
+
+
+class ImpairmentComponent:
+    """Runs an :class:`ImpairmentProxy` with the operation site's lifetime (a :class:`Component`)."""
+
+    name = "link-impairment"
+
+    def __init__(self, proxy: ImpairmentProxy) -> None:
+        self.proxy = proxy
+
+    async def start(self, ctx: SiteContext) -> None:
+        await self.proxy.start()
+
+    async def stop(self) -> None:
+        await self.proxy.stop()
+
+
+def _bad(exc: Exception, status: int = 400) -> JSONResponse:
+    return JSONResponse({"error": str(exc)}, status_code=status)
+
+
+async def _json_body(request: Request) -> object:
+    try:
+        return await request.json()
+    except ValueError as exc:
+        raise ConfigError(f"the body must be JSON: {exc}") from exc
+
+
+def dashboard_router(monitor: DelayMonitor) -> APIRouter:
+    """The dashboard's routes bound to ``monitor``. Include it before any catch-all static mount."""
+    r = APIRouter()
+
+    @r.get("/dashboard", include_in_schema=False)
+    async def page() -> FileResponse:
+        return FileResponse(STATIC / "dashboard.html", media_type="text/html")
+
+    @r.get("/dashboard.js", include_in_schema=False)
+    async def script() -> FileResponse:
+        return FileResponse(STATIC / "dashboard.js", media_type="text/javascript")
+
+    @r.get("/vendor/{name}", include_in_schema=False)
+    async def vendor(name: str) -> Response:
+        allowed = {"uPlot.iife.min.js": "text/javascript", "uPlot.min.css": "text/css"}
+        if name not in allowed:
+            return PlainTextResponse("not found", status_code=404)
+        return FileResponse(STATIC / "vendor" / name, media_type=allowed[name])
+
+    @r.get("/api/delays")
+    async def delays() -> JSONResponse:
+        return JSONResponse(monitor.delays())
+
+    @r.get("/api/delays.csv")
+    async def delays_csv() -> Response:
+        return Response(
+            rows_to_csv(monitor.tracker.log),
+            media_type="text/csv",
+            headers={"Content-Disposition": 'attachment; filename="telecath-delays.csv"'},
+        )
+
+    @r.get("/api/link")
+    async def get_link() -> JSONResponse:
+        return JSONResponse(monitor.link_state())
+
+    @r.post("/api/link")
+    async def post_link(request: Request) -> JSONResponse:
+        try:
+            return JSONResponse(monitor.set_link(await _json_body(request)))
+        except ConfigError as exc:
+            return _bad(exc, 409 if monitor.proxy is None else 400)
+
+    @r.get("/api/feedback_mode")
+    async def get_mode() -> JSONResponse:
+        return JSONResponse({"mode": monitor.mode})
+
+    @r.post("/api/feedback_mode")
+    async def post_mode(request: Request) -> JSONResponse:
+        try:
+            body = await _json_body(request)
+            mode = body.get("mode") if isinstance(body, dict) else None
+            await monitor.set_mode(mode)  # type: ignore[arg-type]
+        except ConfigError as exc:
+            return _bad(exc)
+        except Exception as exc:  # the site could not forward it (link down): say so, keep serving
+            log.warning("feedback mode switch failed: %s", exc)
+            return _bad(exc, 503)
+        return JSONResponse({"mode": monitor.mode})
+
+    @r.get("/metrics")
+    async def metrics() -> Response:
+        now = monitor.clock_ns()
+        link = monitor.proxy.stats() if monitor.proxy is not None else None
+        return Response(render_metrics(monitor.tracker.snapshot(now), link), media_type=CONTENT_TYPE)
+
+    return r
