@@ -1,11 +1,125 @@
-"""Sub-commands of this subsystem (placeholder until the subsystem registers its commands)."""
+"""``telecath sim record|chessboard|snapshot``: data sets from the simulator (docs/simulator.md)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from app.errors import ConfigError
 
 __all__ = ["register"]
 
 
+def _cameras(text: str) -> tuple[str, ...]:
+    from app.sim.world import CAMERA_NAMES
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in CAMERA_NAMES]
+    if bad or not names:
+        raise ConfigError(f"--cameras: unknown camera(s) {bad or text!r}; choose from {','.join(CAMERA_NAMES)}")
+    return names
+
+
+def _hard(args: argparse.Namespace) -> object:
+    from app.sim.render import HardCases
+
+    return HardCases(
+        bubbles=args.bubbles,
+        epipolar_aligned=args.epipolar_aligned,
+        timing_offset_ms=args.timing_offset_ms,
+        refraction=args.refraction,
+    )
+
+
+def _record(args: argparse.Namespace) -> int:
+    from app.sim.record import read_script, record
+    from app.sim.render import RenderSettings
+
+    if not args.seconds > 0:
+        raise ConfigError("--seconds must be > 0")
+    script = read_script(args.script) if args.script else None
+    meta = record(
+        args.out,
+        args.seconds,
+        script,
+        seed=args.seed,
+        cameras=_cameras(args.cameras),
+        hard=_hard(args),  # type: ignore[arg-type]
+        render=RenderSettings(style=args.style),
+        png=not args.no_png,
+    )
+    print(f"wrote {meta['frames']} frames x {len(meta['cameras'])} cameras ({','.join(meta['cameras'])}) to {args.out}")  # type: ignore[arg-type]
+    return 0
+
+
+def _chessboard(args: argparse.Namespace) -> int:
+    from app.sim.record import write_chessboard
+
+    if args.views < 1:
+        raise ConfigError("--views must be >= 1")
+    write_chessboard(args.out, args.views, args.square_mm, args.seed, _cameras(args.cameras))
+    print(f"wrote {args.views} chessboard views (8x6 inner corners, {args.square_mm:g} mm) to {args.out}")
+    return 0
+
+
+def _snapshot(args: argparse.Namespace) -> int:
+    import cv2
+
+    from app.sim.catheter import rotation_for_branch
+    from app.sim.render import RenderSettings
+    from app.sim.world import SimWorld
+
+    world = SimWorld(
+        ("front", "left", "right"), seed=args.seed, render=RenderSettings(style=args.style), initial_depth_mm=0.0
+    )
+    # Steer the tip into the left common carotid, as an operator would: point away while passing the
+    # left subclavian, then turn towards the carotid.
+    target = rotation_for_branch(world.tree, "left_common_carotid")
+    world.catheter.rotation_deg = target + 180.0
+    world.catheter.advance(165.0)
+    world.catheter.rotation_deg = target
+    world.catheter.advance(args.depth_mm - 165.0)
+    frame = world.grab(0)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, img in frame.images.items():
+        cv2.imwrite(str(out / f"sim_{name}.png"), img)
+    print(f"wrote sim_front.png, sim_left.png, sim_right.png to {out} (tip in {frame.truth['branch']})")  # type: ignore[index]
+    return 0
+
+
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add this subsystem's sub-commands to ``telecath``."""
+    """Add ``telecath sim ...``."""
+    p = sub.add_parser("sim", help="simulator data sets: record, chessboard, snapshot")
+    s = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
+    s.required = True
+
+    r = s.add_parser("record", help="record frames, videos, ground truth, calibration and phantom")
+    r.add_argument("--seconds", type=float, default=10.0, help="simulated seconds to record (default 10)")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--script", help="commands JSON lines {t, insert_mm_s, rotate_deg_s} (default: a 10 s tour)")
+    r.add_argument("--seed", type=int, default=0, help="random seed (noise, bubbles); same seed = same data")
+    r.add_argument("--cameras", default="front,left,right", help="comma list of front,left,right")
+    r.add_argument("--style", choices=("silicone", "xray"), default="silicone")
+    r.add_argument("--no-png", action="store_true", help="videos and truth only")
+    for q in (r,):
+        q.add_argument("--bubbles", type=int, default=0, help="hard case: N drifting bubbles/glints")
+        q.add_argument("--epipolar-aligned", action="store_true", help="hard case: level stereo baseline")
+        q.add_argument("--timing-offset-ms", type=float, default=0.0, help="hard case: right camera earlier")
+        q.add_argument("--refraction", action="store_true", help="hard case: refraction through the wall")
+    r.set_defaults(func=_record)
+
+    c = s.add_parser("chessboard", help="render 8x6-corner chessboard views for calibration")
+    c.add_argument("--views", type=int, default=20)
+    c.add_argument("--out", required=True)
+    c.add_argument("--square-mm", type=float, default=25.0)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--cameras", default="left,right")
+    c.set_defaults(func=_chessboard)
+
+    n = s.add_parser("snapshot", help="write one picture per camera (docs/img/sim_*.png)")
+    n.add_argument("--out", default="docs/img")
+    n.add_argument("--seed", type=int, default=0)
+    n.add_argument("--depth-mm", type=float, default=215.0)
+    n.add_argument("--style", choices=("silicone", "xray"), default="silicone")
+    n.set_defaults(func=_snapshot)

@@ -1,0 +1,230 @@
+"""Recorded data sets from the simulator: frames, videos, ground truth, calibration, phantom (adapter: file I/O).
+
+Layout of ``telecath sim record --out DIR``::
+
+    DIR/meta.json                 seed, fps, cameras, frame count, hard cases, render settings
+    DIR/commands.jsonl            the command script that was played (reproducible with the same seed)
+    DIR/truth.jsonl               one ground-truth object per frame (keys: app/sim/truth.py), frame order
+    DIR/<camera>/000001.png ...   every frame of every camera (BGR PNG)
+    DIR/<camera>.avi              the same frames as an MJPG video at the camera's fps
+    DIR/calib/<camera>.yaml       OpenCV FileStorage: camera_matrix, distortion_coefficients, image_width,
+                                  image_height, T_camera_world (4x4 mm, world -> camera), fps
+    DIR/phantom.json, phantom.stl the vessel tree and its watertight surface mesh
+
+Commands script: JSON lines ``{"t": 1.5, "insert_mm_s": 5, "rotate_deg_s": 0}`` or ``{"t": 9, "stop": "why"}``,
+applied at time ``t`` (seconds from the start) in order.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app.errors import InputFileError, SafetyError
+from app.sim.cameras import CameraModel
+from app.sim.chessboard import chessboard_views
+from app.sim.mesh import export_mesh, phantom_mesh
+from app.sim.phantom import save_phantom
+from app.sim.render import HardCases, RenderSettings
+from app.sim.truth import truth_to_json
+from app.sim.world import SimWorld
+
+__all__ = [
+    "Command",
+    "default_script",
+    "read_script",
+    "record",
+    "write_calibration",
+    "write_chessboard",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    t_s: float
+    insert_mm_s: float = 0.0
+    rotate_deg_s: float = 0.0
+    stop: str | None = None
+
+
+def read_script(path: str | Path) -> list[Command]:
+    """Parse a commands JSON-lines file; raises :class:`InputFileError` naming the bad line."""
+    p = Path(path)
+    try:
+        lines = p.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(f"cannot read command script {str(p)!r}: {exc}") from exc
+    out: list[Command] = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            raw = json.loads(line)
+            if not isinstance(raw, dict):
+                raise ValueError("not an object")
+            cmd = Command(
+                float(raw["t"]),
+                float(raw.get("insert_mm_s", 0.0)),
+                float(raw.get("rotate_deg_s", 0.0)),
+                str(raw["stop"]) if "stop" in raw else None,
+            )
+        except (ValueError, KeyError, TypeError) as exc:
+            raise InputFileError(
+                f'{p}:{n}: expected {{"t": seconds, "insert_mm_s": .., "rotate_deg_s": ..}}, got {line!r} ({exc})'
+            ) from exc
+        if not np.isfinite(cmd.t_s) or cmd.t_s < 0:
+            raise InputFileError(f"{p}:{n}: t must be a time >= 0 s")
+        out.append(cmd)
+    return sorted(out, key=lambda c: c.t_s)
+
+
+def default_script() -> list[Command]:
+    """Insert, turn the tip, go on and come back: shows every motion in ten seconds."""
+    return [
+        Command(0.0, 10.0, 0.0),
+        Command(3.0, 10.0, 60.0),
+        Command(6.0, 0.0, -90.0),
+        Command(7.0, -8.0, 0.0),
+        Command(9.0, 0.0, 0.0),
+    ]
+
+
+def write_calibration(cam: CameraModel, path: Path) -> None:
+    """One camera as OpenCV FileStorage YAML (the names OpenCV's calibration samples use)."""
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    try:
+        fs.write("camera_name", cam.name)
+        fs.write("image_width", int(cam.size[0]))
+        fs.write("image_height", int(cam.size[1]))
+        fs.write("camera_matrix", cam.K)
+        fs.write("distortion_coefficients", cam.dist.reshape(1, -1))
+        fs.write("T_camera_world", cam.T_camera_world)
+        fs.write("fps", float(cam.fps))
+    finally:
+        fs.release()
+
+
+def record(
+    out_dir: str | Path,
+    seconds: float,
+    script: Sequence[Command] | None = None,
+    *,
+    seed: int = 0,
+    cameras: Iterable[str] = ("front", "left", "right"),
+    hard: HardCases | None = None,
+    render: RenderSettings | None = None,
+    png: bool = True,
+    video: bool = True,
+    initial_depth_mm: float = 40.0,
+) -> dict[str, object]:
+    """Run the simulator for ``seconds`` of simulated time and write the data set; returns the meta dict."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    world = SimWorld(cameras, seed=seed, hard=hard, render=render, initial_depth_mm=initial_depth_mm)
+    cmds = list(script) if script is not None else default_script()
+    fps = world.fps
+    n_frames = max(1, round(seconds * fps))
+    (out / "calib").mkdir(exist_ok=True)
+    for name, cam in world.camera_models().items():
+        write_calibration(cam, out / "calib" / f"{name}.yaml")
+    save_phantom(world.tree, out / "phantom.json")
+    export_mesh(phantom_mesh(world.tree), out / "phantom.stl")
+    with (out / "commands.jsonl").open("w", encoding="utf-8") as f:
+        for c in cmds:
+            d: dict[str, object] = {"t": c.t_s, "insert_mm_s": c.insert_mm_s, "rotate_deg_s": c.rotate_deg_s}
+            if c.stop is not None:
+                d = {"t": c.t_s, "stop": c.stop}
+            f.write(json.dumps(d) + "\n")
+    writers: dict[str, cv2.VideoWriter] = {}
+    if png:
+        for name in world.camera_names:
+            (out / name).mkdir(exist_ok=True)
+    if video:
+        for name in world.camera_names:
+            w, h = world.camera_models()[name].size
+            vw = cv2.VideoWriter(str(out / f"{name}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h), True)
+            if not vw.isOpened():
+                raise InputFileError(f"cannot open an MJPG video writer for {out / f'{name}.avi'}")
+            writers[name] = vw
+    refused = 0
+    pending = list(cmds)
+    try:
+        with (out / "truth.jsonl").open("w", encoding="utf-8") as tf:
+            for k in range(n_frames):
+                t_ns = round(k * 1e9 / fps)
+                while pending and pending[0].t_s * 1e9 <= t_ns:
+                    c = pending.pop(0)
+                    c_ns = round(c.t_s * 1e9)
+                    if c.stop is not None:
+                        world.stop(c.stop, c_ns)
+                        continue
+                    try:
+                        world.command(c.insert_mm_s, c.rotate_deg_s, c_ns)
+                    except SafetyError:
+                        refused += 1
+                frame = world.grab(t_ns)
+                assert frame.truth is not None
+                tf.write(json.dumps(truth_to_json(frame.truth)) + "\n")
+                for name, img in frame.images.items():
+                    bgr = img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+                    if png:
+                        cv2.imwrite(str(out / name / f"{k + 1:06d}.png"), bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                    if name in writers:
+                        writers[name].write(bgr)
+    finally:
+        for vw in writers.values():
+            vw.release()
+    meta: dict[str, object] = {
+        "seed": seed,
+        "fps": fps,
+        "frames": n_frames,
+        "seconds": n_frames / fps,
+        "cameras": list(world.camera_names),
+        "phantom": world.phantom_name,
+        "hard_cases": asdict(world.hard),
+        "render": asdict(world.settings),
+        "refused_commands": refused,
+        "camera_models": world.hello_camera_models(),
+    }
+    (out / "meta.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
+    return meta
+
+
+def write_chessboard(
+    out_dir: str | Path,
+    views: int = 20,
+    square_mm: float = 25.0,
+    seed: int = 0,
+    cameras: Sequence[str] = ("left", "right"),
+) -> dict[str, object]:
+    """Write ``DIR/<camera>/view_NN.png`` chessboard images, ``DIR/truth.json`` (poses and corners) and the
+    true calibration ``DIR/calib/<camera>.yaml``."""
+    from app.sim.world import default_cameras
+
+    out = Path(out_dir)
+    models = {n: m for n, m in default_cameras().items() if n in cameras}
+    vs = chessboard_views(models, views, square_mm, seed)
+    (out / "calib").mkdir(parents=True, exist_ok=True)
+    for name, cam in models.items():
+        (out / name).mkdir(exist_ok=True)
+        write_calibration(cam, out / "calib" / f"{name}.yaml")
+    truth = []
+    for i, v in enumerate(vs):
+        for name, img in v.images.items():
+            cv2.imwrite(str(out / name / f"view_{i:02d}.png"), img)
+        truth.append(
+            {
+                "view": i,
+                "T_world_board": v.T_world_board.tolist(),
+                "T_camera_board": {n: T.tolist() for n, T in v.T_camera_board.items()},
+                "corners_px": {n: np.round(c, 4).tolist() for n, c in v.corners_px.items()},
+            }
+        )
+    meta = {"pattern_size": [8, 6], "square_mm": square_mm, "views": truth, "cameras": list(models)}
+    (out / "truth.json").write_text(json.dumps(meta), encoding="utf-8")
+    return meta
