@@ -4,7 +4,7 @@ The operation site wires it in with (see docs/delay.md, "Wiring")::
 
     monitor = DelayMonitor(proxy=proxy_or_None, send_feedback_mode=callable_or_None)
     app = create_app(settings, components=[..., monitor])       # a Component: subscribes on start
-    app.include_router(dashboard_router(monitor))                # before the static mount at "/"
+    install_dashboard(app, monitor)                              # routes ahead of the static mount at "/"
 
 Routes: ``/dashboard`` (the page), ``/dashboard.js``, ``/vendor/uPlot.*``, ``/api/delays`` (summaries and
 plot series), ``/api/delays.csv`` (the delay log), ``/api/link`` (GET settings/presets/counters; POST a preset
@@ -22,7 +22,7 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any, Literal
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel
 
@@ -37,7 +37,7 @@ from app.protocol.image_frame import ImageFrame
 from app.protocol.messages import CommandMsg, DrawnMsg, FeedbackModeMsg
 from app.protocol.telemetry import Telemetry
 
-__all__ = ["DEFAULT_TRAINEE", "DelayMonitor", "ImpairmentComponent", "dashboard_router"]
+__all__ = ["DEFAULT_TRAINEE", "DelayMonitor", "ImpairmentComponent", "dashboard_router", "install_dashboard"]
 
 log = logging.getLogger(__name__)
 
@@ -245,3 +245,9 @@ def dashboard_router(monitor: DelayMonitor) -> APIRouter:
         return Response(render_metrics(monitor.tracker.snapshot(now), link), media_type=CONTENT_TYPE)
 
     return r
+
+
+def install_dashboard(app: FastAPI, monitor: DelayMonitor) -> None:
+    """Add the dashboard's routes to ``app`` *ahead of* its other routes, so a catch-all static mount at
+    ``/`` (the operation site's) does not shadow them. Safe to call after the app was built."""
+    app.router.routes[0:0] = dashboard_router(monitor).routes

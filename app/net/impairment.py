@@ -130,7 +130,9 @@ class ImpairmentProxy:
         self._down = Shaper(self._settings.down, random.Random(rng.random()))
         self._max_queued = max_queued_bytes
         self._server: asyncio.Server | None = None
+        self._lsock: socket.socket | None = self._bind()
         self._tasks: set[asyncio.Task[None]] = set()
+        self._handlers: set[asyncio.Task[Any]] = set()  # asyncio's own connection tasks: let them end
         self._writers: set[asyncio.StreamWriter] = set()
         self.counters: dict[str, dict[str, int]] = {
             "up": {"bytes_in": 0, "bytes_out": 0},
@@ -144,9 +146,32 @@ class ImpairmentProxy:
 
     @property
     def port(self) -> int:
-        if self._server is None:
-            raise RuntimeError("proxy not started")
-        return int(self._server.sockets[0].getsockname()[1])
+        """The listening port, known from construction (bound and listening at once, served by start())."""
+        if self._lsock is None:
+            raise RuntimeError("proxy stopped")
+        return int(self._lsock.getsockname()[1])
+
+    @property
+    def url_host_port(self) -> str:
+        """``127.0.0.1:<port>``, to put in the operation site's surgery URL instead of the surgery site's."""
+        return f"{self._listen[0]}:{self.port}"
+
+    def _bind(self) -> socket.socket:
+        # Small receive buffers, set before listen/connect so the TCP window is small from the start: the
+        # proxy's back-pressure then reaches the sender after ~64 KiB instead of after megabytes.
+        host, port = self._listen
+        host = "127.0.0.1" if host == "localhost" else host
+        lsock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+        lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        lsock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
+        try:
+            lsock.bind((host, port))
+        except OSError as exc:
+            lsock.close()
+            raise ConfigError(f"the impairment proxy cannot listen on {host}:{port}: {exc}; pick another port") from exc
+        lsock.listen(64)
+        lsock.setblocking(False)
+        return lsock
 
     def update(self, settings: LinkSettings | dict[str, Any]) -> LinkSettings:
         """Apply new settings now (a dict is validated against the current ones first).
@@ -169,16 +194,17 @@ class ImpairmentProxy:
         return out
 
     async def start(self) -> None:
-        # Small receive buffers, set before listen/connect so the TCP window is small from the start: the
-        # proxy's back-pressure then reaches the sender after ~64 KiB instead of after megabytes.
-        host, port = self._listen
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        lsock = socket.socket(family, socket.SOCK_STREAM)
-        lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        lsock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
-        lsock.bind((host if host != "localhost" else "127.0.0.1", port))
-        self._server = await asyncio.start_server(self._handle, sock=lsock)
+        """Serve the socket bound in the constructor (connections made before now wait in the backlog)."""
+        if self._lsock is None:
+            raise RuntimeError("proxy already stopped")
+        self._server = await asyncio.start_server(self._handle, sock=self._lsock)
         log.info("link: listening on %s:%d -> %s:%d", self._listen[0], self.port, *self.target)
+
+    def close(self) -> None:
+        """Release the listening socket of a proxy that was never started (stop() does this otherwise)."""
+        if self._server is None and self._lsock is not None:
+            self._lsock.close()
+            self._lsock = None
 
     async def stop(self) -> None:
         if self._server is not None:
@@ -190,10 +216,15 @@ class ImpairmentProxy:
         for t in list(self._tasks):
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
+        if self._handlers:
+            await asyncio.wait(list(self._handlers), timeout=2.0)
         if self._server is not None:
             with contextlib.suppress(Exception):
                 await self._server.wait_closed()
             self._server = None
+        if self._lsock is not None:
+            self._lsock.close()
+            self._lsock = None
 
     async def __aenter__(self) -> ImpairmentProxy:
         await self.start()
@@ -222,7 +253,10 @@ class ImpairmentProxy:
         return await asyncio.open_connection(sock=sock)
 
     async def _handle(self, c_reader: asyncio.StreamReader, c_writer: asyncio.StreamWriter) -> None:
-        self._tasks.add(asyncio.current_task())  # type: ignore[arg-type]
+        me = asyncio.current_task()
+        if me is not None:
+            self._handlers.add(me)
+            me.add_done_callback(self._handlers.discard)
         self.connections += 1
         peer = c_writer.get_extra_info("peername")
         try:
@@ -248,6 +282,8 @@ class ImpairmentProxy:
         try:
             # When either side's writer finishes (its source closed and the queue drained), close both.
             await asyncio.wait([tasks[1], tasks[3]], return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:
+            pass  # the loop is shutting down: close quietly (asyncio logs a cancelled connection task)
         finally:
             for w in (c_writer, s_writer):
                 w.close()

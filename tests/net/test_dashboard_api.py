@@ -3,7 +3,6 @@ CSV export, link presets and settings (bad ones refused, old kept), feedback mod
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import csv
 import io
@@ -135,7 +134,7 @@ def test_without_a_proxy_link_post_is_refused(serve: Callable[..., Any]) -> None
         assert c.get("/api/link").json()["available"] is False
 
 
-def test_monitor_handles_site_messages_without_client_names() -> None:
+def test_monitor_handles_site_messages_without_client_names(arun: Callable[..., Any]) -> None:
     async def run() -> int:
         site = FakeSite()
         monitor = DelayMonitor()
@@ -157,4 +156,4 @@ def test_monitor_handles_site_messages_without_client_names() -> None:
         await monitor.stop()
         return monitor.tracker.snapshot(monitor.clock_ns())["trainees"]["browser"]["metrics"]["feedback"]["count"]
 
-    assert asyncio.run(run()) == 1
+    assert arun(run()) == 1

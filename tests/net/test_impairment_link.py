@@ -7,6 +7,7 @@ import asyncio
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 import pytest
 
@@ -46,20 +47,20 @@ async def _round_trips(settings: LinkSettings, n: int, tmo: Callable[[float], fl
     return rtts
 
 
-def test_adds_configured_one_way_delays(tmo: Callable[[float], float]) -> None:
+def test_adds_configured_one_way_delays(tmo: Callable[[float], float], arun: Callable[..., Any]) -> None:
     s = LinkSettings(up=DirectionSettings(delay_ms=30.0), down=DirectionSettings(delay_ms=15.0))
-    rtts = asyncio.run(_round_trips(s, 8, tmo))
+    rtts = arun(_round_trips(s, 8, tmo))
     med = statistics.median(rtts)
     assert min(rtts) >= 45.0, rtts  # never faster than the configured 30 + 15 ms
     assert med <= 45.0 + 15.0 * tmo(1), rtts
 
 
-def test_transparent_link_adds_little(tmo: Callable[[float], float]) -> None:
-    rtts = asyncio.run(_round_trips(LinkSettings(), 20, tmo))
+def test_transparent_link_adds_little(tmo: Callable[[float], float], arun: Callable[..., Any]) -> None:
+    rtts = arun(_round_trips(LinkSettings(), 20, tmo))
     assert statistics.median(rtts) < 5.0 * tmo(1), rtts
 
 
-def test_bandwidth_limit_sets_the_transfer_time(tmo: Callable[[float], float]) -> None:
+def test_bandwidth_limit_sets_the_transfer_time(tmo: Callable[[float], float], arun: Callable[..., Any]) -> None:
     payload = bytes(range(256)) * 1000  # 256 kB
 
     async def run() -> tuple[float, bytes]:
@@ -80,13 +81,13 @@ def test_bandwidth_limit_sets_the_transfer_time(tmo: Callable[[float], float]) -
             writer.close()
         return dt, got
 
-    dt, got = asyncio.run(run())
+    dt, got = arun(run())
     assert got == payload
     expected = len(payload) * 8 / 8000e3  # 0.256 s
     assert expected * 0.9 <= dt <= expected * 1.25 + 0.05 * tmo(1), dt
 
 
-def test_jitter_never_reorders_bytes(tmo: Callable[[float], float]) -> None:
+def test_jitter_never_reorders_bytes(tmo: Callable[[float], float], arun: Callable[..., Any]) -> None:
     async def run() -> bytes:
         async def sink(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
             for i in range(200):
@@ -103,16 +104,16 @@ def test_jitter_never_reorders_bytes(tmo: Callable[[float], float]) -> None:
             writer.close()
         return got
 
-    assert asyncio.run(run()) == b"".join(f"{i:05d}".encode() for i in range(200))
+    assert arun(run()) == b"".join(f"{i:05d}".encode() for i in range(200))
 
 
-def test_loss_becomes_stalls(tmo: Callable[[float], float]) -> None:
+def test_loss_becomes_stalls(tmo: Callable[[float], float], arun: Callable[..., Any]) -> None:
     s = LinkSettings(up=DirectionSettings(loss_pct=100.0, stall_ms=40.0))
-    rtts = asyncio.run(_round_trips(s, 4, tmo))
+    rtts = arun(_round_trips(s, 4, tmo))
     assert min(rtts) >= 40.0, rtts
 
 
-def test_back_pressure_reaches_the_sender(tmo: Callable[[float], float]) -> None:
+def test_back_pressure_reaches_the_sender(tmo: Callable[[float], float], arun: Callable[..., Any]) -> None:
     """On a slow link the proxy holds at most its queue; the rest waits in the sender's buffers."""
 
     async def run() -> tuple[int, int, int]:
@@ -137,7 +138,7 @@ def test_back_pressure_reaches_the_sender(tmo: Callable[[float], float]) -> None
             writer.close()
         return held, taken, pending
 
-    held, taken, pending = asyncio.run(run())
+    held, taken, pending = arun(run())
     assert held <= 32 * 1024 + CHUNK_BYTES  # the proxy holds at most its queue
     assert taken < 1_000_000  # and stopped reading: most of the 4 MB never left the sender's side
     assert pending > 0  # whose own transport is back-pressured
@@ -155,7 +156,7 @@ def test_back_pressure_reaches_the_sender(tmo: Callable[[float], float]) -> None
         {"down": {"latency": 3}},
     ],
 )
-def test_impossible_settings_refused_and_old_kept(bad: dict[str, object]) -> None:
+def test_impossible_settings_refused_and_old_kept(bad: dict[str, object], arun: Callable[..., Any]) -> None:
     async def run() -> None:
         proxy = ImpairmentProxy("127.0.0.1", 9, preset("inter-city"))
         before = proxy.settings
@@ -166,7 +167,7 @@ def test_impossible_settings_refused_and_old_kept(bad: dict[str, object]) -> Non
         assert proxy.settings == before
         assert proxy._down.settings == before.down and proxy._up.settings == before.up
 
-    asyncio.run(run())
+    arun(run())
 
 
 def test_error_messages_name_the_field() -> None:
@@ -180,7 +181,9 @@ def test_error_messages_name_the_field() -> None:
         DirectionSettings(loss_pct=150)
 
 
-def test_live_update_applies_and_listens_on_loopback_only(tmo: Callable[[float], float]) -> None:
+def test_live_update_applies_and_listens_on_loopback_only(
+    tmo: Callable[[float], float], arun: Callable[..., Any]
+) -> None:
     with pytest.raises(ConfigError, match="loopback"):
         ImpairmentProxy("127.0.0.1", 9, listen_host="0.0.0.0")
 
@@ -201,7 +204,7 @@ def test_live_update_applies_and_listens_on_loopback_only(tmo: Callable[[float],
             writer.close()
         return fast, slow
 
-    fast, slow = asyncio.run(run())
+    fast, slow = arun(run())
     assert slow >= 50.0 > fast
 
 
