@@ -38,7 +38,7 @@ class AcquireSettings:
 
     scale: int = 2
     background_ksize: int = 15
-    threshold: int = 22
+    threshold: int = 45
     min_length_px: float = 12.0
     max_half_width_px: float = 8.0
     min_elongation: float = 4.0

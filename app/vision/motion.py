@@ -40,7 +40,8 @@ class TipSettings:
     axis (PCA). ``profile_back_px``/``profile_fwd_px``: extent of the sub-pixel profile behind/ahead of the
     coarse end. ``half_width_px``: half-width of the band summed across the tube. ``tip_offset_px``: distance
     from the half-darkness end of the tube back to the centreline tip (see module docstring).
-    ``border_px``: a coarse end this close to the window edge (axis pointing out) may continue outside it:
+    ``profile_floor``: darkness subtracted before the sub-pixel fit, so faint vessel walls beside the tube do
+    not add to its profile. ``border_px``: a coarse end this close to the window edge (axis pointing out) may continue outside it:
     the tracker widens the window, or, at the ROI edge, reports the tip lost (it left the ROI).
     """
 
@@ -52,6 +53,7 @@ class TipSettings:
     half_width_px: int = 4
     tip_offset_px: float = 0.0
     border_px: float = 1.5
+    profile_floor: float = 0.0
 
     def __post_init__(self) -> None:
         if self.min_area_px < 1 or self.gate_px <= 0 or self.axis_px < 2 or self.half_width_px < 1:
@@ -162,6 +164,8 @@ def _subpixel_end(
     mx = (ex + ss[None, :] * ax[0] + uu[:, None] * nx).astype(np.float32)
     my = (ey + ss[None, :] * ax[1] + uu[:, None] * ny).astype(np.float32)
     samp = cv2.remap(dark, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    if s.profile_floor > 0:
+        samp = np.maximum(samp - np.float32(s.profile_floor), np.float32(0))
     profile = samp.sum(axis=0)
     back = ss <= -2.0
     level = float(np.median(profile[back]))
@@ -244,6 +248,9 @@ class MotionEstimator:
                 vy = float((tc * (h[:, 2] - h[:, 2].mean())).sum() / den)
         speed = vx * fix.axis[0] + vy * fix.axis[1]
         s = self.settings
-        moving = (gradient is not None and gradient.area >= s.min_area_px) or abs(speed) >= s.min_speed_px_s
+        # any motion: the gradient near the tip, or a fitted velocity (either direction: a rotating angled tip
+        # moves sideways) too slow for the frame-to-frame gradient to pass the noise
+        fast = float(np.hypot(vx, vy)) >= s.min_speed_px_s
+        moving = (gradient is not None and gradient.area >= s.min_area_px) or fast
         mm = speed * s.mm_per_px if s.mm_per_px is not None else None
         return MotionEstimate(velocity_px_s=(vx, vy), speed_px_s=speed, speed_mm_s=mm, moving=bool(moving))

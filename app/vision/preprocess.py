@@ -48,12 +48,13 @@ class PreprocessSettings:
     ``blur_ksize``: odd Gaussian kernel for noise suppression (3 keeps a 4-px catheter sharp, halves the
     sensor noise). ``background_ksize``: odd box size of the local background mean (the adaptive threshold's
     block; several catheter widths so the tube does not darken its own background much).
-    ``threshold``: grey levels darker than the local background for a pixel to count as catheter.
+    ``threshold``: grey levels darker than the local background for a pixel to count as catheter (the
+    simulator's catheter is ~120-150 darker, its vessel walls at most ~30: 50 keeps the walls out).
     """
 
     blur_ksize: int = 3
     background_ksize: int = 21
-    threshold: int = 22
+    threshold: int = 50
 
     def __post_init__(self) -> None:
         for name in ("blur_ksize", "background_ksize"):

@@ -24,7 +24,7 @@ side: the queue keeps only the newest frame and ``tracker.queue.dropped``/``behi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -68,7 +68,8 @@ class TrackerSettings:
 class PaperTracker:
     """Implements :class:`app.interfaces.Tracker`. ``roi``: the phantom's rectangle (default: whole frame);
     ``roi_mask``: optional free-form mask (uint8, frame size, non-zero inside); ``first_tip``: optional first tip
-    guess (px), otherwise found automatically."""
+    guess (px), otherwise found automatically; ``mm_per_px``: image scale at the phantom (fills ``speed_mm_s``;
+    overrides ``settings.motion.mm_per_px``)."""
 
     def __init__(
         self,
@@ -76,8 +77,12 @@ class PaperTracker:
         roi: Roi | None = None,
         roi_mask: Image | None = None,
         first_tip: tuple[float, float] | None = None,
+        mm_per_px: float | None = None,
     ) -> None:
-        self.settings = settings or TrackerSettings()
+        s = settings or TrackerSettings()
+        if mm_per_px is not None:
+            s = replace(s, motion=replace(s.motion, mm_per_px=mm_per_px))
+        self.settings = s
         self._roi_arg = roi
         self._roi_mask = roi_mask
         self._first_tip = first_tip

@@ -18,7 +18,7 @@ def test_dark_bar_is_found_and_background_is_not() -> None:
     pre = preprocess(img, Window(0, 200, 640, 280), S)
     assert pre.dark.shape == pre.binary.shape == (80, 640)
     rows = pre.binary[:, 20:280].mean(axis=1)
-    assert rows[38:42].min() > 0.95  # the bar (y = 238..242 in the frame)
+    assert rows[39:42].min() > 0.95  # the bar (y = 238..242 in the frame, edge rows partly covered)
     assert rows[:30].max() < 0.01 and rows[50:].max() < 0.01
     assert pre.binary[:, 320:].sum() == 0  # beyond the tip
     assert pre.dark[40, 100] > 60  # grey levels darker than the local background

@@ -1,0 +1,223 @@
+"""Benchmark of the paper's 2D tracker (seed 000, II.A) against simulator ground truth and two baselines.
+
+Runs: per seed, a scripted session driven through ``SimWorld.command`` only (as the operation site would):
+insert, pause, pull back, rotate towards a branch, insert into it, pause, pull back, change branch, insert again
+— speeds and durations drawn from the seed. Frames of the ``front`` camera are rendered first (rendering is
+not timed), then each tracker runs over the same frames on one thread (``cv2.setNumThreads(1)``).
+
+Reported per tracker: tip error (median, p95, max px, over frames where the truth tip is visible and the
+tracker gives one), lost frames (truth visible, no tip) overall and after the first second, motion-flag accuracy
+against the truth ``moving``, and throughput (frames/s of ``track`` alone, best of the timing passes).
+
+    .venv/bin/python bench/tracking.py            # 4 seeds, ~25 s of simulated session each
+    .venv/bin/python bench/tracking.py --quick    # 1 seed, shorter
+
+Writes ``bench/results/tracking.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app.interfaces import Tracker
+from app.sim.catheter import rotation_for_branch
+from app.sim.world import SimWorld
+from app.vision.baseline import DarkBlobTracker, FullFrameGradientTracker
+from app.vision.tracker import PaperTracker
+
+FPS = 30.0
+RESULTS = Path(__file__).resolve().parent / "results" / "tracking.json"
+BRANCHES = ("left_subclavian", "left_common_carotid", "brachiocephalic")
+
+
+@dataclass(frozen=True)
+class Run:
+    seed: int
+    images: list[np.ndarray]
+    tip_px: np.ndarray  # (N, 2)
+    visible: np.ndarray  # (N,) bool
+    moving: np.ndarray  # (N,) bool
+    branches: list[str]
+
+
+def _script(rng: np.random.Generator, quick: bool) -> list[tuple[float, float, float, str | None]]:
+    """(duration s, insert mm/s, rotate deg/s, target branch to rotate to or None)."""
+    b1, b2 = rng.choice(BRANCHES, size=2, replace=False)
+    v = lambda lo, hi: float(rng.uniform(lo, hi))  # noqa: E731
+    steps: list[tuple[float, float, float, str | None]] = [
+        (v(2.5, 3.5), v(8, 12), 0.0, None),  # up the descending aorta
+        (v(0.6, 1.2), 0.0, 0.0, None),  # pause
+        (v(0.8, 1.2), -v(4, 8), 0.0, None),  # pull back
+        (v(0.4, 0.8), 0.0, 0.0, None),
+        (0.0, 0.0, 0.0, str(b1)),  # rotate towards the first branch
+        (v(5.0, 6.0), v(10, 15), 0.0, None),  # through the arch into it
+        (v(0.6, 1.0), 0.0, 0.0, None),
+        (v(2.5, 3.5), -v(10, 15), 0.0, None),  # pull back out of the branch
+    ]
+    if not quick:
+        steps += [
+            (0.0, 0.0, 0.0, str(b2)),  # change branch
+            (v(3.0, 4.0), v(8, 14), 0.0, None),
+            (v(0.6, 1.0), 0.0, 0.0, None),
+            (v(1.0, 1.5), -v(3, 6), v(-40, 40), None),  # slow pull-back while turning
+            (v(0.5, 0.8), 0.0, 0.0, None),
+        ]
+    return steps
+
+
+def simulate(seed: int, quick: bool) -> Run:
+    rng = np.random.default_rng(seed)
+    world = SimWorld(cameras=("front",), seed=seed)
+    images: list[np.ndarray] = []
+    tips, vis, mov, br = [], [], [], []
+    i = 0
+
+    def grab() -> None:
+        nonlocal i
+        f = world.grab(round(i * 1e9 / FPS))
+        c = f.truth["cameras"]["front"]  # type: ignore[index]
+        images.append(f.images["front"])
+        tips.append(np.asarray(c["tip_px"], float))
+        vis.append(bool(c["tip_visible"]))
+        mov.append(bool(f.truth["moving"]))  # type: ignore[index]
+        br.append(str(f.truth["branch"]))  # type: ignore[index]
+        i += 1
+
+    for dur, ins, rot, target in _script(rng, quick):
+        now = round(i * 1e9 / FPS)
+        if target is not None:
+            cur = float(world.truth(now)["rotation_deg"])  # type: ignore[arg-type]
+            goal = rotation_for_branch(world.tree, target)
+            delta = (goal - cur + 180.0) % 360.0 - 180.0
+            rate = math.copysign(float(rng.uniform(60, 120)), delta)
+            world.command(0.0, rate, now)
+            for _ in range(max(1, round(abs(delta) / abs(rate) * FPS))):
+                grab()
+            world.command(0.0, 0.0, round(i * 1e9 / FPS))
+            continue
+        world.command(ins, rot, now)
+        for _ in range(round(dur * FPS)):
+            grab()
+    world.command(0.0, 0.0, round(i * 1e9 / FPS))
+    return Run(seed, images, np.array(tips), np.array(vis), np.array(mov), br)
+
+
+def evaluate(make: type | object, run: Run, passes: int) -> dict[str, object]:
+    best = math.inf
+    obs = []
+    for _ in range(passes):
+        tracker: Tracker = make() if callable(make) else make  # type: ignore[assignment]
+        t0 = time.perf_counter()
+        obs = [tracker.track(img, round(k * 1e9 / FPS)) for k, img in enumerate(run.images)]
+        best = min(best, time.perf_counter() - t0)
+    n = len(run.images)
+    got = np.array([o.tip_px is not None for o in obs])
+    est = np.array([o.tip_px if o.tip_px is not None else (np.nan, np.nan) for o in obs], float)
+    err = np.hypot(*(est - run.tip_px).T)
+    ok = run.visible & got
+    lost = run.visible & ~got
+    first_s = np.arange(n) >= round(FPS)
+    flag = np.array([o.moving for o in obs]) == run.moving
+    return {
+        "frames": n,
+        "errors": err[ok],
+        "lost": int(lost.sum()),
+        "lost_after_1s": int((lost & first_s).sum()),
+        "false_tip": int((~run.visible & got).sum()),
+        "flag_right": int(flag.sum()),
+        "fps": n / best,
+    }
+
+
+def summarize(parts: list[dict[str, object]]) -> dict[str, float]:
+    errs = np.concatenate([p["errors"] for p in parts])  # type: ignore[misc]
+    frames = sum(int(p["frames"]) for p in parts)  # type: ignore[call-overload]
+    return {
+        "frames": frames,
+        "median_px": float(np.median(errs)) if errs.size else math.nan,
+        "p95_px": float(np.percentile(errs, 95)) if errs.size else math.nan,
+        "max_px": float(errs.max()) if errs.size else math.nan,
+        "lost_frames": sum(int(p["lost"]) for p in parts),  # type: ignore[call-overload]
+        "lost_after_1s": sum(int(p["lost_after_1s"]) for p in parts),  # type: ignore[call-overload]
+        "false_tip_frames": sum(int(p["false_tip"]) for p in parts),  # type: ignore[call-overload]
+        "flag_accuracy": sum(int(p["flag_right"]) for p in parts) / frames,  # type: ignore[call-overload]
+        "fps_median": float(np.median([float(p["fps"]) for p in parts])),  # type: ignore[arg-type]
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="one seed, a shorter session")
+    ap.add_argument("--seeds", type=int, default=None, help="number of seeds (default 4, --quick 1)")
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    n_seeds = args.seeds or (1 if args.quick else 4)
+    passes = 2 if args.quick else 3
+    t0 = time.perf_counter()
+    runs = [simulate(100 + k, args.quick) for k in range(n_seeds)]
+    render_s = time.perf_counter() - t0
+    trackers: dict[str, object] = {
+        "paper (ROI time gradient)": PaperTracker,
+        "baseline: full-frame time gradient": FullFrameGradientTracker,
+        "baseline: whole-frame dark blob": DarkBlobTracker,
+    }
+    try:  # the simple detector the surgery site started with, when present
+        from app.surgery_site.detector import DarkTipDetector
+
+        trackers["baseline: surgery-site DarkTipDetector"] = DarkTipDetector
+    except ImportError:
+        pass
+    results = {name: summarize([evaluate(make, r, passes) for r in runs]) for name, make in trackers.items()}
+    targets = {"median_px": 1.0, "p95_px": 3.0, "flag_accuracy": 0.98, "lost_after_1s": 0, "fps_median": 1000.0}
+    paper = results["paper (ROI time gradient)"]
+    head = f"{'tracker':38s} {'med px':>7s} {'p95 px':>7s} {'max px':>7s} {'lost':>5s} {'lost>1s':>7s} "
+    head += f"{'flag %':>7s} {'frames/s':>9s} {'x paper':>8s}"
+    print(f"{sum(len(r.images) for r in runs)} frames, {n_seeds} seed(s), rendered in {render_s:.1f} s (untimed)")
+    print(head)
+    print("-" * len(head))
+    for name, r in results.items():
+        ratio = r["fps_median"] / paper["fps_median"]
+        print(
+            f"{name:38s} {r['median_px']:7.3f} {r['p95_px']:7.3f} {r['max_px']:7.2f} {r['lost_frames']:5d} "
+            f"{r['lost_after_1s']:7d} {100 * r['flag_accuracy']:7.2f} {r['fps_median']:9.0f} {ratio:8.2f}"
+        )
+    met = {
+        "median_px": paper["median_px"] <= targets["median_px"],
+        "p95_px": paper["p95_px"] <= targets["p95_px"],
+        "flag_accuracy": paper["flag_accuracy"] >= targets["flag_accuracy"],
+        "lost_after_1s": paper["lost_after_1s"] <= targets["lost_after_1s"],
+        "fps_median": paper["fps_median"] >= targets["fps_median"],
+    }
+    print("targets met:", ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in met.items()))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "bench": "tracking",
+        "quick": args.quick,
+        "seeds": [r.seed for r in runs],
+        "frames": sum(len(r.images) for r in runs),
+        "fps_camera": FPS,
+        "image_size": [640, 480],
+        "threads": 1,
+        "machine": {"python": sys.version.split()[0], "platform": platform.platform(), "opencv": cv2.__version__},
+        "results": results,
+        "targets": targets,
+        "targets_met": met,
+    }
+    args.out.write_text(json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
