@@ -1,0 +1,260 @@
+"""OpenIGTLink bridge benchmark: per-message sizes, and the delay the bridge adds against the browser path.
+
+    .venv/bin/python bench/igtl.py [--quick] [--fps 60] [--frames N]
+
+Sizes: bytes on the wire (58-byte header included) of each message of one frame with a 90-point shape, and
+of the telemetry frame itself for comparison.
+
+Delay: this process plays the operation site's relay step. Per frame it takes ``t0 = monotonic_ns()``, offers
+the raw telemetry to the real browser fan-out (:class:`app.operation_site.fanout.Fanout`, newest-wins, over a
+WebSocket - the browser-path stand-in) and hands the decoded frame to :class:`app.igtl.bridge.IgtlBridge`
+(``on_telemetry``), exactly the order of ``OperationSite._on_frame``. A child process holds one WebSocket
+client and one raw OpenIGTLink TCP client on 127.0.0.1 and stamps ``monotonic_ns()`` (CLOCK_MONOTONIC, the
+same clock across processes) when each frame is complete: the telemetry message for the WebSocket, the
+frame's last OpenIGTLink message (``CatheterShape``) for the bridge. Reported: median and p99 of
+``t_received - t0`` per path and the difference (the extra delay of the bridge path). Encoding cost per frame
+(all four messages + CRC-64) is measured alone in-process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app.igtl.bridge import DEVICE_SHAPE, DEVICE_TIP, IgtlBridge, frame_messages  # noqa: E402
+from app.igtl.frames import RAS_FROM_LPS  # noqa: E402
+from app.igtl.header import RawMessage, StreamReader, timestamp_from_unix_ns  # noqa: E402
+from app.igtl.messages import Status, StatusCode, Transform, decode, encode_message  # noqa: E402
+from app.protocol.telemetry import Relay, Telemetry, decode_telemetry, encode_telemetry, quantise_shape  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results" / "igtl.json"
+
+
+def shape_points(n: int = 90) -> np.ndarray:
+    s = np.linspace(0.0, 1.0, n)
+    return np.stack([10 + 60 * s, -20 + 15 * np.sin(3 * s), 300 + 40 * s**2], axis=1)
+
+
+def make_frame(frame_id: int, t_ns: int, pts: np.ndarray) -> Telemetry:
+    # the tip's x carries the frame id so the OpenIGTLink client can match frames (RAS x = -id)
+    return Telemetry(
+        frame_id=frame_id,
+        t_capture_ns=t_ns,
+        t_processed_ns=t_ns,
+        t_sent_ns=t_ns,
+        tip_px=(320.0, 240.0),
+        speed_px_s=12.0,
+        moving=True,
+        tip_mm=(float(frame_id), float(pts[-1, 1]), float(pts[-1, 2])),
+        shape=quantise_shape(pts),
+        relay=Relay(t_ns, t_ns, 0, 1000),
+    )
+
+
+def sizes() -> dict[str, int]:
+    pts = shape_points(90)
+    frame = make_frame(1, 0, pts)
+    ts = timestamp_from_unix_ns(time.time_ns())
+    out = {dev: len(encode_message(m, dev, timestamp=ts)) for dev, m in frame_messages(frame, RAS_FROM_LPS)}
+    out["STATUS TelecathLink (link up)"] = len(
+        encode_message(Status(int(StatusCode.OK), 0, "up", "ws://127.0.0.1:8700"), "TelecathLink")
+    )
+    out["frame total (4 messages)"] = sum(v for k, v in out.items() if not k.startswith("STATUS"))
+    out["telemetry frame (browser path, same frame)"] = len(encode_telemetry(frame))
+    return out
+
+
+def encode_cost_us(n: int = 300) -> float:
+    pts = shape_points(90)
+    frame = make_frame(1, 0, pts)
+    t = []
+    for _ in range(n):
+        t0 = time.perf_counter_ns()
+        b"".join(encode_message(m, d, timestamp=1) for d, m in frame_messages(frame, RAS_FROM_LPS))
+        t.append(time.perf_counter_ns() - t0)
+    return statistics.median(t) / 1000
+
+
+# ---- child: the clients -------------------------------------------------------------------------------------
+async def client_main(igtl_port: int, ws_port: int, n_frames: int) -> None:
+    from websockets.asyncio.client import connect
+
+    got_ws: dict[int, int] = {}
+    got_igtl: dict[int, int] = {}
+
+    async def ws_reader() -> None:
+        async with connect(f"ws://127.0.0.1:{ws_port}", max_size=None) as ws:
+            async for data in ws:
+                now = time.monotonic_ns()
+                if isinstance(data, bytes):
+                    f = decode_telemetry(data)
+                    got_ws[f.frame_id] = now
+                    if f.frame_id >= n_frames:
+                        return
+
+    async def igtl_reader() -> None:
+        r, w = await asyncio.open_connection("127.0.0.1", igtl_port)
+        stream = StreamReader()
+        fid = -1
+        while data := await r.read(65536):
+            stream.feed(data)
+            for ev in stream.events():
+                now = time.monotonic_ns()
+                if not isinstance(ev, RawMessage):
+                    continue
+                if ev.header.device_name == DEVICE_TIP:
+                    m = decode(ev)
+                    assert isinstance(m, Transform)
+                    fid = round(-m.matrix[0, 3])
+                elif ev.header.device_name == DEVICE_SHAPE and fid > 0:
+                    got_igtl[fid] = now
+                    if fid >= n_frames:
+                        w.close()
+                        return
+
+    print("ready", flush=True)
+    await asyncio.wait_for(asyncio.gather(ws_reader(), igtl_reader()), timeout=60 + n_frames / 10)
+    print(json.dumps({"ws": got_ws, "igtl": got_igtl}), flush=True)
+
+
+# ---- parent: the operation site's relay step ---------------------------------------------------------------
+class _Site:
+    def __init__(self) -> None:
+        self.subs: list[Any] = []
+
+    def subscribe(self, s: Any) -> None:
+        self.subs.append(s)
+
+    def unsubscribe(self, s: Any) -> None:
+        self.subs.remove(s)
+
+    async def send_command(self, msg: Any, *, origin: str) -> None:
+        pass
+
+    def latest_hello(self) -> None:
+        return None
+
+    def latest_chart(self) -> None:
+        return None
+
+
+def _stats(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs)
+    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": len(a)}
+
+
+async def delay_run(n_frames: int, fps: float) -> dict[str, Any]:
+    from websockets.asyncio.server import serve
+
+    from app.operation_site.fanout import Fanout
+
+    fanout = Fanout()
+    ws_connected = asyncio.Event()
+
+    async def handler(ws: Any) -> None:
+        client = fanout.add(ws.send, ws.send, name="bench-browser")
+        ws_connected.set()
+        await ws.wait_closed()
+        await fanout.remove(client)
+
+    site = _Site()
+    bridge = IgtlBridge(0)
+    await bridge.start(site)  # type: ignore[arg-type]
+    async with serve(handler, "127.0.0.1", 0) as ws_server:
+        ws_port = next(iter(ws_server.sockets)).getsockname()[1]
+        child = await asyncio.create_subprocess_exec(
+            sys.executable,
+            __file__,
+            "--client",
+            str(bridge.port),
+            str(ws_port),
+            str(n_frames),
+            stdout=subprocess.PIPE,
+        )
+        assert child.stdout is not None
+        assert (await child.stdout.readline()).strip() == b"ready"
+        await asyncio.wait_for(bridge.server.wait_clients(1), 10)
+        await asyncio.wait_for(ws_connected.wait(), 10)
+        pts = shape_points(90)
+        t0: dict[int, int] = {}
+        period = 1.0 / fps
+        start = time.monotonic()
+        for i in range(1, n_frames + 1):
+            now = time.monotonic_ns()
+            frame = make_frame(i, now, pts)
+            raw = encode_telemetry(frame)  # the relayed bytes (RELAY appended) as the browsers get them
+            t = time.monotonic_ns()
+            fanout.publish_frame(raw)
+            bridge.on_telemetry(decode_telemetry(raw), raw)
+            t0[i] = t
+            await asyncio.sleep(max(0.0, start + i * period - time.monotonic()))  # pacing at fps, not sync
+        line = await asyncio.wait_for(child.stdout.readline(), 60)
+        await child.wait()
+    await bridge.stop()
+    await fanout.aclose()
+    got = json.loads(line)
+    ws_d = [(got["ws"][str(i)] - t0[i]) / 1000 for i in t0 if str(i) in got["ws"]]
+    ig_d = [(got["igtl"][str(i)] - t0[i]) / 1000 for i in t0 if str(i) in got["igtl"]]
+    both = [i for i in t0 if str(i) in got["ws"] and str(i) in got["igtl"]]
+    extra = [(got["igtl"][str(i)] - got["ws"][str(i)]) / 1000 for i in both]
+    return {
+        "frames_pushed": n_frames,
+        "fps": fps,
+        "browser_ws": _stats(ws_d),
+        "igtl_tcp": _stats(ig_d),
+        "extra_igtl_minus_ws": _stats(extra),
+        "ratio_median_igtl_over_ws": float(np.median(ig_d) / np.median(ws_d)),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="300 frames (5 s at 60 fps)")
+    ap.add_argument("--fps", type=float, default=60.0)
+    ap.add_argument("--frames", type=int, default=None)
+    ap.add_argument("--client", nargs=3, type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.client:
+        asyncio.run(client_main(*args.client))
+        return 0
+    n = args.frames or (300 if args.quick else 1800)
+    sz = sizes()
+    enc = encode_cost_us()
+    delay = asyncio.run(delay_run(n, args.fps))
+    print("OpenIGTLink message sizes (bytes on the wire, header included; 90-point shape)")
+    for k, v in sz.items():
+        print(f"  {k:<44} {v:>6}")
+    print(f"\nencoding one frame (4 messages + CRC-64): median {enc:.0f} µs")
+    n_pushed = delay["frames_pushed"]
+    print(f"\ndelay from arrival at the subscriber to complete receipt, {n_pushed} frames at {args.fps:g} fps")
+    print(f"  {'path':<34} {'median µs':>10} {'p99 µs':>10} {'n':>6}")
+    for key, label in (
+        ("browser_ws", "browser path (Fanout -> WebSocket)"),
+        ("igtl_tcp", "OpenIGTLink bridge (TCP)"),
+        ("extra_igtl_minus_ws", "extra: igtl - ws, same frame"),
+    ):
+        s = delay[key]
+        print(f"  {label:<34} {s['median_us']:>10.0f} {s['p99_us']:>10.0f} {s['n']:>6}")
+    print(f"  ratio of medians igtl / ws: {delay['ratio_median_igtl_over_ws']:.2f}")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(
+        json.dumps({"sizes_bytes": sz, "encode_frame_median_us": enc, "delay": delay, "quick": args.quick}, indent=2)
+    )
+    print(f"\nwrote {RESULTS.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
