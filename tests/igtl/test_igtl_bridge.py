@@ -119,6 +119,12 @@ def test_bad_messages_refused_with_status_and_connection_survives() -> None:
         await c.send(good)
         cmds = await site.wait_commands(1)
         assert isinstance(cmds[0][0], CommandMsg) and cmds[0][1].startswith("igtl:127.0.0.1:")
+        # a v3 message (extended header + metadata) is understood as well: 7 mm along z -> 5 mm/s
+        m = np.eye(4)
+        m[2, 3] = 7.0
+        await c.send(encode_message(Transform(m), "TelecathHandle", version=2, metadata={"tool": "stylus"}))
+        cmds = await site.wait_commands(2)
+        assert isinstance(cmds[1][0], CommandMsg) and cmds[1][0].insert_mm_s == 5.0
         site.push(telemetry(3, tip_mm=(0.0, 0.0, 50.0)))
         raw, _ = await c.recv_until(DEVICE_TIP)
         # an absurd body size is refused too (what follows it is then skipped, by design)
@@ -216,7 +222,9 @@ def test_client_that_stops_reading_delays_nobody() -> None:
             raw, tip = await fast.recv_until(DEVICE_TIP, seconds=2)
             assert isinstance(tip, Transform) and tip.matrix[0, 3] == -float(i)
         assert len(arrivals) == n_frames
-        assert max(push_ns) < 20_000_000 * timeout(1)  # on_telemetry returns at once
+        # on_telemetry returns at once: the browser stand-in, called right after it, is not held up
+        assert sorted(push_ns)[len(push_ns) // 2] < 1_000_000 * timeout(1)
+        assert max(push_ns) < 20_000_000 * timeout(1)
         stats = {s["peer"]: s for s in bridge.server.stats()}
         slow = next(s for p, s in stats.items() if p.endswith(f":{stalled.getsockname()[1]}"))
         assert int(slow["overwritten"]) > 0  # stale frames were replaced, not queued
