@@ -1,0 +1,134 @@
+"""The viser scene as an operation-site component, with real viser and real WebSocket viewers on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+from scene_fakes import FakeSite, Viewer, await_for, identity_hello, telemetry
+
+from app.protocol.messages import HelloMsg, LinkMsg
+from app.scene.manual_wiimote import ManualWiimote
+from app.scene.scene import SceneServer, SceneSettings
+from app.scene.scene_gui import NODE_NAMES
+from app.scene.vessels import demo_tree, tube_mesh
+
+
+def _scene(**kw: object) -> SceneServer:
+    tree = demo_tree()
+    return SceneServer(SceneSettings(**kw), phantom=tree, mesh=tube_mesh(tree))  # type: ignore[arg-type]
+
+
+def _catheter(tree, i):
+    return tree.points[tree.path_to(i)]
+
+
+async def _run_scene_session() -> None:
+    sc = _scene()
+    site = FakeSite(identity_hello())
+    await sc.start(site)
+    try:
+        assert site.subscribers == [sc]
+        tree = sc.tree
+        async with Viewer(sc.port) as v:
+            await await_for(lambda: v.of("ReplayDoneMessage"), 10, "the scene replay")
+            created = {m.get("name") for m in v.messages if m["type"].endswith("Message") and "props" in m}
+            assert set(NODE_NAMES) <= created, created
+            assert len(v.of("MeshMessage", "/phantom")) == 1
+            await await_for(lambda: len(sc._clients) == 1, 5, "the viewer to register")
+            # Telemetry arrives: the tip node moves to the world tip (left camera = world here).
+            shape = _catheter(tree, 40)
+            sc.on_telemetry(telemetry(1, tip=tuple(shape[-1]), shape=shape, age_ns=80_000_000, speed_mm_s=10.0), b"")
+
+            def tip_at(p):
+                m = v.of("SetPositionMessage", "/catheter/tip")
+                return bool(m) and np.allclose(m[-1]["position"], p, atol=1e-4)
+
+            await await_for(lambda: tip_at(shape[-1]), 5, "the tip update")
+            # The ghost: 10 mm/s along the tip direction for the frame's age (>= 80 ms) -> ~0.8 mm ahead.
+            ghost = await await_for(lambda: v.of("SetPositionMessage", "/catheter/ghost"), 5, "a ghost update")
+            ahead = float(np.dot(np.asarray(ghost[-1]["position"]) - shape[-1], tree.tangent(40)))
+            assert 0.75 < ahead < 2.0, ahead
+            # More frames: the mesh is never re-sent; one spline update per frame at most.
+            for k in range(2, 12):
+                sh = _catheter(tree, 40 + k)
+                sc.on_telemetry(telemetry(k, tip=tuple(sh[-1]), shape=sh), b"")
+                await await_for(lambda k=k: sc.stats.sent and sc.stats.sent[-1][0] == k, 5, f"frame {k}")
+            await await_for(lambda: tip_at(sh[-1]), 5, "the newest tip")
+            assert len(v.of("MeshMessage", "/phantom")) == 1
+            # Fly-through: this viewer's camera goes to the tip, looking down the vessel.
+            cv = sc._clients[next(iter(sc._clients))]
+            cv.mode = "fly-through"
+            sc._wake.set()
+            cam = await await_for(
+                lambda: [m for m in v.of("SetCameraPositionMessage") if not m["initial"]], 5, "a fly-through camera"
+            )
+            look = await await_for(
+                lambda: [m for m in v.of("SetCameraLookAtMessage") if not m["initial"]], 5, "a look-at"
+            )
+            eye, at = np.asarray(cam[-1]["position"]), np.asarray(look[-1]["look_at"])
+            assert np.linalg.norm(eye - sh[-1]) < 10.0 and tree.inside(eye)
+            before = (at - eye) / np.linalg.norm(at - eye)
+            assert float(before @ tree.tangent(51)) > 0.95
+            # The simulated Wiimote turns the view: neutral, then 30 degrees to the right.
+            wm = ManualWiimote()
+            wm.buttons.add("a")
+            sc.on_pose(wm.sample(time.monotonic_ns()))
+            wm.buttons.clear()
+            wm.yaw_deg = 30.0
+            sc.on_pose(wm.sample(time.monotonic_ns()))
+
+            def turned():
+                la = [m for m in v.of("SetCameraLookAtMessage") if not m["initial"]][-1]["look_at"]
+                ps = [m for m in v.of("SetCameraPositionMessage") if not m["initial"]][-1]["position"]
+                d = np.asarray(la) - np.asarray(ps)
+                ang = np.degrees(np.arccos(np.clip(d @ before / np.linalg.norm(d), -1, 1)))
+                return ang if 25.0 < ang < 31.0 else None
+
+            await await_for(turned, 5, "the view to turn ~30 degrees (smoothed)")
+            # Link state and bad input: a hello with broken camera models is ignored, the scene keeps serving.
+            sc.on_message(LinkMsg(state="up"))
+            sc.on_message(
+                HelloMsg(site="surgery", image_size=(640, 480), fps=30.0, camera_models={"left": {"K": [1.0]}})
+            )
+            n = sc.stats.ticks
+            sc.on_telemetry(telemetry(99, tip=(1.0, 2.0, 3.0)), b"")
+            await await_for(lambda: sc.stats.ticks > n, 5, "a tick after the bad hello")
+            assert sc.stats.last_source == "none"  # no usable camera model -> nothing mapped, nothing broke
+            await await_for(lambda: "up" in sc.gui["status"].content, 5, "the link panel")
+    finally:
+        await sc.stop()
+    assert site.subscribers == []
+
+
+def test_scene_builds_updates_and_flies() -> None:
+    asyncio.run(asyncio.wait_for(_run_scene_session(), 40))
+
+
+async def _run_handle() -> None:
+    sc = _scene()
+    site = FakeSite(identity_hello())
+    await sc.start(site)
+    try:
+        wm = ManualWiimote()
+        sc.on_pose(wm.sample(0))
+        wm.buttons.add("b")
+        wm.push_mm = 13.0
+        sc.on_pose(wm.sample(10_000_000))
+        await asyncio.sleep(0)  # let the loop run the submitted send (no command expected: handle off)
+        assert site.commands == []
+        sc.enable_handle(True)
+        site.commands.clear()
+        sc.on_pose(wm.sample(20_000_000))  # press edge: neutral here, (0, 0)
+        wm.push_mm = 26.0
+        sc.on_pose(wm.sample(60_000_000))
+        await await_for(lambda: len(site.commands) >= 2, 5, "two wiimote commands")
+        (c0, o0), (c1, o1) = site.commands[:2]
+        assert o0 == o1 == "wiimote" and c0.insert_mm_s == 0.0 and c1.insert_mm_s == 20.0
+    finally:
+        await sc.stop()
+
+
+def test_wiimote_handle_goes_through_the_site_context() -> None:
+    asyncio.run(asyncio.wait_for(_run_handle(), 30))
