@@ -196,9 +196,10 @@ def rectify_maps(st: StereoCalibration) -> RectifyMaps:
 def remap_pair(
     maps: RectifyMaps, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8]
 ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
-    """Rectify a distorted image pair (bilinear)."""
-    rl = cv2.remap(left, maps.left[0], maps.left[1], cv2.INTER_LINEAR)
-    rr = cv2.remap(right, maps.right[0], maps.right[1], cv2.INTER_LINEAR)
+    """Rectify a distorted image pair (bilinear). Pixels outside the source are white (255), so the border
+    of the rectified view is not mistaken for the dark catheter."""
+    rl = cv2.remap(left, maps.left[0], maps.left[1], cv2.INTER_LINEAR, borderValue=255)
+    rr = cv2.remap(right, maps.right[0], maps.right[1], cv2.INTER_LINEAR, borderValue=255)
     return rl, rr
 
 

@@ -1,0 +1,17 @@
+%YAML 1.2
+---
+# seed paper 000 Tables I and II, left camera (640x480); rms = the paper's reported 0.7197 px
+image_width: 640
+image_height: 480
+camera_matrix: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 991.74000000000001, 0., 319.5, 0., 991.74000000000001, 239.5,
+       0., 0., 1. ]
+distortion_coefficients: !!opencv-matrix
+   rows: 1
+   cols: 5
+   dt: d
+   data: [ -0.19700000000000001, 0.628, 0., 0., 0. ]
+rms: 0.71970000000000001
