@@ -38,7 +38,7 @@ class Client:
         self._send_bytes = send_bytes
         self._send_text = send_text
         self._prepare = prepare
-        self._slot: bytes | None = None
+        self._slots: dict[int, bytes] = {}  # one latest-value slot per stream (binary kind: telemetry, image)
         self._control: deque[str] = deque()
         self._max_control = max_control
         self._wake = asyncio.Event()
@@ -52,11 +52,12 @@ class Client:
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run(), name=f"sender-{self.name}")
 
-    def offer_frame(self, raw: bytes) -> None:
-        """Replace the slot's frame (counting the one it replaces as dropped). Never blocks."""
-        if self._slot is not None:
+    def offer_frame(self, raw: bytes, stream: int = 1) -> None:
+        """Replace the stream's slot (counting the frame it replaces as dropped). Never blocks.
+        ``stream`` keeps kinds apart (1 telemetry, 2 images) so a big image never displaces a pose."""
+        if stream in self._slots:
             self.dropped_frames += 1
-        self._slot = raw
+        self._slots[stream] = raw
         self._wake.set()
 
     def offer_json(self, text: str) -> None:
@@ -77,10 +78,15 @@ class Client:
                 while self._control:
                     await self._send_text(self._control.popleft())
                     self.sent_messages += 1
-                raw, self._slot = self._slot, None
-                if raw is not None:
+                for stream in sorted(self._slots):
+                    raw = self._slots.pop(stream, None)
+                    if raw is None:
+                        continue
                     await self._send_bytes(self._prepare(raw) if self._prepare else raw)
                     self.sent_frames += 1
+                    if self._control:  # a control message arrived meanwhile: it goes first
+                        self._wake.set()
+                        break
         except asyncio.CancelledError:
             raise
         except Exception as exc:  # the socket went away: the endpoint's receive loop notices and removes us
@@ -123,9 +129,9 @@ class Fanout:
         self._clients.discard(client)
         await client.aclose()
 
-    def publish_frame(self, raw: bytes) -> None:
+    def publish_frame(self, raw: bytes, stream: int = 1) -> None:
         for c in self._clients:
-            c.offer_frame(raw)
+            c.offer_frame(raw, stream)
 
     def publish_json(self, text: str) -> None:
         for c in tuple(self._clients):

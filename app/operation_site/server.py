@@ -27,6 +27,7 @@ from app.operation_site.components import Component, TelemetrySubscriber
 from app.operation_site.fanout import Client, Fanout
 from app.operation_site.link import SurgeryLink
 from app.operation_site.settings import OperationSettings
+from app.protocol.image_frame import KIND_IMAGE, add_relay, peek_kind
 from app.protocol.messages import (
     ChartMsg,
     CommandMsg,
@@ -112,20 +113,26 @@ class OperationSite:
         await self.fanout.aclose()
 
     # ---- link callbacks (on the loop) -----------------------------------------------------------------------------
-    def _on_frame(self, raw: bytes, t_received_ns: int) -> None:
-        try:
-            frame = decode_telemetry(raw)
-        except ProtocolError as exc:
-            self.bad_frames += 1
-            log.warning("dropped a bad telemetry frame from the surgery site: %s", exc)
-            return
+    def _relay(self, t_received_ns: int) -> Relay:
         err = self.link.clock.error_ns
-        relay = Relay(
+        return Relay(
             t_received_ns=t_received_ns,
             t_relayed_ns=self.clock_ns(),
             offset_ns=-self.link.clock.offset_ns,  # operation minus surgery
-            offset_error_ns=err if err is not None else -1,
+            offset_error_ns=err if err is not None else -1,  # -1: not synchronised yet
         )
+
+    def _on_frame(self, raw: bytes, t_received_ns: int) -> None:
+        try:
+            if peek_kind(raw) == KIND_IMAGE:  # JPEG feedback (the paper's baseline): relayed on its own slot
+                self.fanout.publish_frame(add_relay(raw, self._relay(t_received_ns)), KIND_IMAGE)
+                return
+            frame = decode_telemetry(raw)
+        except ProtocolError as exc:
+            self.bad_frames += 1
+            log.warning("dropped a bad binary frame from the surgery site: %s", exc)
+            return
+        relay = self._relay(t_received_ns)
         out = append_relay(raw, relay)
         self.fanout.publish_frame(out)
         self.frames_relayed += 1

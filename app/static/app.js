@@ -152,7 +152,8 @@
 
   function onFrame(buf, tRecv) {
     let f;
-    try { f = P.decodeTelemetry(buf); } catch (e) { logEvent("bad frame: " + e.message, "error"); return; }
+    try { f = P.decodeBinary(buf); } catch (e) { logEvent("bad frame: " + e.message, "error"); return; }
+    if (f.kind === P.KIND_IMAGE) { state.imagesReceived = (state.imagesReceived || 0) + 1; state.lastImage = f; return; }
     state.framesReceived++;
     state.lastFrameId = f.frame_id;
     state.lastFrame = f;
@@ -274,7 +275,8 @@
     wasActive = active;
     if (due && state.link === "up") {
       seq = (seq + 1) % 4294967296;
-      if (send(P.makeCommand(seq, t.insert_mm_s, t.rotate_deg_s, nowNs(), t.source))) { state.commandsSent++; lastSent = now; }
+      // deadman: true only while a control is held; the release and the heartbeats after it carry false.
+      if (send(P.makeCommand(seq, t.insert_mm_s, t.rotate_deg_s, nowNs(), t.source, active))) { state.commandsSent++; lastSent = now; }
     }
   }
   setInterval(commandTick, COMMAND_PERIOD_MS);

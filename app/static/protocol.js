@@ -18,8 +18,12 @@
   const TAG = { FORCE: 0x01, TIP3D: 0x02, SHAPE: 0x03, STAGES: 0x04, VELOCITY: 0x05, MANIP: 0x06, RELAY: 0x10 };
   const SECTION_SIZE = { 0x01: 4, 0x02: 12, 0x04: 8, 0x05: 12, 0x06: 20, 0x10: 32 };
   const SHAPE_HEAD = 18; // f32 quantum, 3 x f32 origin, u16 n
+  const KIND_IMAGE = 2;
+  const IMAGE_HEAD_SIZE = 37;
+  const IMAGE_FLAG_RELAY = 0x0001;
   const MESSAGE_TYPES = [
     "command", "stop", "ping", "pong", "hello", "chart", "status", "event", "error", "link", "drawn", "feedback_mode",
+    "join", "welcome", "control", "session",
   ];
   // Required fields per JSON message type (beyond v and type); optional ones have defaults on the Python side.
   const REQUIRED = {
@@ -35,6 +39,10 @@
     link: ["state"],
     drawn: ["frame_id", "t_received_ns", "t_drawn_ns"],
     feedback_mode: ["mode"],
+    join: ["token"],
+    welcome: ["participant_id", "role", "session"],
+    control: ["action"],
+    session: ["state"],
   };
 
   class ProtocolError extends Error {
@@ -148,6 +156,56 @@
     return t;
   }
 
+  /** The binary kind of a message (1 telemetry, 2 image) without decoding it. */
+  function peekKind(data) {
+    const dv = toView(data);
+    if (dv.byteLength < 2) throw new ProtocolError(`binary message of ${dv.byteLength} bytes has no head`, "truncated");
+    return dv.getUint8(1);
+  }
+
+  /** Decode an image frame (binary kind 2, app/protocol/image_frame.py): head, camera name, optional relay, JPEG. */
+  function decodeImageFrame(data, opts) {
+    const big = !!(opts && opts.bigint);
+    const dv = toView(data);
+    const n = dv.byteLength;
+    const i64 = (off) => (big ? dv.getBigInt64(off, true) : Number(dv.getBigInt64(off, true)));
+    if (n < IMAGE_HEAD_SIZE) throw new ProtocolError(`image frame truncated: ${n} bytes, the head alone is ${IMAGE_HEAD_SIZE}`, "truncated");
+    if (dv.getUint8(0) !== 1) throw new ProtocolError(`image frame version ${dv.getUint8(0)} is not supported`, "bad_version");
+    if (dv.getUint8(1) !== KIND_IMAGE) throw new ProtocolError(`binary message kind ${dv.getUint8(1)} is not an image frame (2)`, "unknown_type");
+    const flags = dv.getUint16(2, true);
+    const camLen = dv.getUint8(36);
+    if (camLen < 1 || camLen > 32) throw new ProtocolError(`camera name length ${camLen} outside 1..32`, "out_of_range");
+    let off = IMAGE_HEAD_SIZE;
+    if (n < off + camLen) throw new ProtocolError("image frame truncated inside the camera name", "truncated");
+    let camera = "";
+    for (let i = 0; i < camLen; i++) camera += String.fromCharCode(dv.getUint8(off + i));
+    off += camLen;
+    let relay = null;
+    if (flags & IMAGE_FLAG_RELAY) {
+      if (n < off + 32) throw new ProtocolError("image frame truncated inside the relay block", "truncated");
+      relay = { t_received_ns: i64(off), t_relayed_ns: i64(off + 8), offset_ns: i64(off + 16), offset_error_ns: i64(off + 24) };
+      off += 32;
+    }
+    if (n < off + 2 || dv.getUint8(off) !== 0xff || dv.getUint8(off + 1) !== 0xd8) {
+      throw new ProtocolError("image frame payload is not a JPEG (no FF D8 start marker)", "bad_jpeg");
+    }
+    const width = dv.getUint16(32, true), height = dv.getUint16(34, true);
+    if (width === 0 || height === 0) throw new ProtocolError(`image size ${width}x${height} is empty`, "out_of_range");
+    return {
+      kind: KIND_IMAGE, frame_id: dv.getUint32(4, true), t_capture_ns: i64(8), t_encoded_ns: i64(16), t_sent_ns: i64(24),
+      width, height, camera, relay, jpeg: new Uint8Array(dv.buffer, dv.byteOffset + off, n - off),
+    };
+  }
+
+  /** Decode any binary message: telemetry (kind 1) or image frame (kind 2); the result has ``kind``. */
+  function decodeBinary(data, opts) {
+    const kind = peekKind(data);
+    if (kind === KIND_IMAGE) return decodeImageFrame(data, opts);
+    const t = decodeTelemetry(data, opts);
+    t.kind = KIND_TELEMETRY;
+    return t;
+  }
+
   /** Encode a telemetry object (the shape decodeTelemetry returns; times Number or BigInt). For tools/tests. */
   function encodeTelemetry(t) {
     const sections = [];
@@ -235,16 +293,22 @@
 
   const int = (v) => Math.round(Number(v));
   const msg = (type, fields) => JSON.stringify(Object.assign({ v: PROTOCOL_VERSION, type: type }, fields));
-  const makeCommand = (seq, insertMmS, rotateDegS, tClientNs, source) =>
-    msg("command", { seq: seq, insert_mm_s: +insertMmS, rotate_deg_s: +rotateDegS, t_client_ns: int(tClientNs), source: source || "keyboard" });
+  const makeCommand = (seq, insertMmS, rotateDegS, tClientNs, source, deadman) =>
+    msg("command", {
+      seq: seq, insert_mm_s: +insertMmS, rotate_deg_s: +rotateDegS, t_client_ns: int(tClientNs), source: source || "keyboard",
+      deadman: deadman === undefined ? true : !!deadman,
+    });
   const makeStop = (seq, reason, tClientNs) => msg("stop", { seq: seq, reason: reason || "operator stop", t_client_ns: int(tClientNs || 0) });
   const makePing = (id, t0Ns) => msg("ping", { id: id, t0_ns: int(t0Ns) });
   const makeDrawn = (frameId, tReceivedNs, tDrawnNs, offsetNs, offsetErrorNs) =>
     msg("drawn", { frame_id: frameId, t_received_ns: int(tReceivedNs), t_drawn_ns: int(tDrawnNs), offset_ns: int(offsetNs || 0), offset_error_ns: int(offsetErrorNs || 0) });
   const makeFeedbackMode = (mode) => msg("feedback_mode", { mode: mode });
+  const makeJoin = (token, name) => msg("join", { token: token, name: name || "" });
+  const makeControl = (action, target) => msg("control", target == null ? { action: action } : { action: action, target: target });
 
   return {
-    PROTOCOL_VERSION, TELEMETRY_VERSION, KIND_TELEMETRY, HEAD_SIZE, FLAG_MOVING, FLAG_TIP_VALID, TAG, MESSAGE_TYPES, REQUIRED,
-    ProtocolError, decodeTelemetry, encodeTelemetry, parseMessage, makeCommand, makeStop, makePing, makeDrawn, makeFeedbackMode,
+    PROTOCOL_VERSION, TELEMETRY_VERSION, KIND_TELEMETRY, KIND_IMAGE, HEAD_SIZE, IMAGE_HEAD_SIZE, FLAG_MOVING, FLAG_TIP_VALID,
+    TAG, MESSAGE_TYPES, REQUIRED, ProtocolError, decodeTelemetry, decodeImageFrame, decodeBinary, peekKind, encodeTelemetry,
+    parseMessage, makeCommand, makeStop, makePing, makeDrawn, makeFeedbackMode, makeJoin, makeControl,
   };
 });

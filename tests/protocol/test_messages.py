@@ -1,0 +1,112 @@
+"""JSON messages: property round-trips of every type, and rejection of each kind of malformed input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pydantic import BaseModel
+
+from app.errors import ProtocolError
+from app.protocol import messages as m
+
+i64 = st.integers(-(2**63), 2**63 - 1)
+u32 = st.integers(0, 2**32 - 1)
+speed = st.floats(-1e4, 1e4, allow_nan=False)
+text = st.text(max_size=30)
+jsonish = st.dictionaries(st.text(max_size=8), st.none() | st.booleans() | st.integers(-1000, 1000) | text, max_size=4)
+
+MESSAGES: dict[type[BaseModel], st.SearchStrategy[BaseModel]] = {
+    m.CommandMsg: st.builds(
+        m.CommandMsg, seq=u32, insert_mm_s=speed, rotate_deg_s=speed, t_client_ns=i64,
+        t_relayed_ns=st.none() | i64, source=st.text(max_size=32), deadman=st.booleans(),
+    ),
+    m.StopMsg: st.builds(m.StopMsg, seq=u32, reason=st.text(max_size=200), t_client_ns=i64),
+    m.PingMsg: st.builds(m.PingMsg, id=u32, t0_ns=i64),
+    m.PongMsg: st.builds(m.PongMsg, id=u32, t0_ns=i64, t1_ns=i64, t2_ns=i64),
+    m.HelloMsg: st.builds(
+        m.HelloMsg, site=st.sampled_from(["surgery", "operation"]),
+        image_size=st.tuples(st.integers(1, 8192), st.integers(1, 8192)), fps=st.floats(1, 240),
+        cameras=st.lists(st.sampled_from(["front", "left", "right"]), max_size=3).map(tuple),
+        limits=st.dictionaries(st.text(max_size=10), st.floats(-1e6, 1e6), max_size=3),
+        camera_models=st.dictionaries(st.sampled_from(["front", "left"]), jsonish, max_size=2), phantom=text,
+    ),
+    m.ChartMsg: st.builds(m.ChartMsg, width=st.integers(1, 8192), height=st.integers(1, 8192), png_b64=text),
+    m.StatusMsg: st.builds(m.StatusMsg, t_ns=i64, state=jsonish),
+    m.EventMsg: st.builds(m.EventMsg, kind=st.text(max_size=64), detail=st.text(max_size=500), t_ns=i64),
+    m.ErrorMsg: st.builds(m.ErrorMsg, code=text, detail=text, count=st.integers(0, 10**9)),
+    m.LinkMsg: st.builds(m.LinkMsg, state=st.sampled_from(["connecting", "up", "down"]), detail=text, surgery=text),
+    m.DrawnMsg: st.builds(
+        m.DrawnMsg, frame_id=u32, t_received_ns=i64, t_drawn_ns=i64, offset_ns=i64, offset_error_ns=i64
+    ),
+    m.FeedbackModeMsg: st.builds(m.FeedbackModeMsg, mode=st.sampled_from(["coordinates", "images", "both"])),
+    m.JoinMsg: st.builds(m.JoinMsg, token=st.text(min_size=16, max_size=64), name=st.text(max_size=40)),
+    m.WelcomeMsg: st.builds(
+        m.WelcomeMsg, participant_id=text, role=st.sampled_from(["instructor", "trainee", "observer"]), session=jsonish
+    ),
+    m.ControlMsg: st.builds(
+        m.ControlMsg, action=st.sampled_from(["grant", "revoke", "take", "arm", "emergency_stop"]),
+        target=st.none() | st.text(max_size=64),
+    ),
+    m.SessionStateMsg: st.builds(m.SessionStateMsg, state=jsonish),
+}  # fmt: skip
+
+
+def test_every_message_type_has_a_strategy() -> None:
+    """A new message type must be added here (and to protocol.js and docs/protocol.md)."""
+    union = m.Message.__origin__.__args__  # type: ignore[attr-defined]
+    assert set(union) == set(MESSAGES)
+    assert {t.model_fields["type"].default for t in union} == set(m._TYPES)
+
+
+@pytest.mark.parametrize("kind", list(MESSAGES), ids=lambda k: k.__name__)
+@given(data=st.data())
+def test_round_trip(kind: type[BaseModel], data: st.DataObject) -> None:
+    msg = data.draw(MESSAGES[kind])
+    text = m.dump_message(msg)
+    assert m.parse_message(text) == msg
+    assert m.parse_message(text.encode()) == msg
+
+
+CMD = {"type": "command", "v": 1, "seq": 1, "insert_mm_s": 1.0, "rotate_deg_s": 0.0, "t_client_ns": 0}
+
+
+@pytest.mark.parametrize(
+    ("raw", "code"),
+    [
+        ('{"type": "command", "v": 1, "seq": 1', "bad_json"),  # truncated
+        ("[1, 2]", "bad_json"),
+        (b"\xff\xfe", "bad_json"),  # not UTF-8
+        ('{"v": 1}', "unknown_type"),
+        ('{"type": "teleport", "v": 1}', "unknown_type"),
+        (json.dumps({**CMD, "v": 2}), "bad_version"),
+        (json.dumps({**CMD, "seq": "1"}), "invalid"),  # wrong type (strict: no coercion)
+        (json.dumps({**CMD, "insert_mm_s": "fast"}), "invalid"),
+        (json.dumps({**CMD, "seq": -1}), "invalid"),  # out of range
+        (json.dumps({**CMD, "insert_mm_s": 1e5}), "invalid"),
+        (json.dumps({**CMD, "t_client_ns": 2**63}), "invalid"),
+        (json.dumps({**CMD, "extra": 1}), "invalid"),  # unknown field
+        (json.dumps({k: v for k, v in CMD.items() if k != "seq"}), "invalid"),  # missing field
+        ('{"type": "command", "v": 1, "seq": 1, "insert_mm_s": NaN, "rotate_deg_s": 0, "t_client_ns": 0}', "invalid"),
+        ('{"type": "ping", "v": 1, "id": 1, "t0_ns": 0, "pad": "' + "x" * (1 << 20) + '"}', "too_large"),
+    ],
+)
+def test_malformed_messages_are_refused_with_a_code(raw: str | bytes, code: str) -> None:
+    with pytest.raises(ProtocolError) as info:
+        m.parse_message(raw)
+    assert info.value.code == code
+    assert str(info.value)
+
+
+def test_allowed_restricts_types() -> None:
+    hello = m.dump_message(m.HelloMsg(site="surgery", image_size=(1, 1), fps=1.0))
+    with pytest.raises(ProtocolError) as info:
+        m.parse_message(hello, allowed=(m.CommandMsg, m.PingMsg))
+    assert info.value.code == "not_allowed" and "command, ping" in str(info.value)
+
+
+def test_error_text_names_the_field() -> None:
+    with pytest.raises(ProtocolError, match="rotate_deg_s"):
+        m.parse_message(json.dumps({**CMD, "rotate_deg_s": None}))
