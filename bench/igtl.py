@@ -88,8 +88,17 @@ def encode_cost_us(n: int = 300) -> float:
 
 
 # ---- child: the clients -------------------------------------------------------------------------------------
-async def client_main(igtl_port: int, ws_port: int, n_frames: int) -> None:
+async def client_main(igtl_port: int, ws_port: int, n_frames: int, stalled: int) -> None:
+    import socket
+
     from websockets.asyncio.client import connect
+
+    hold = []
+    if stalled:  # an OpenIGTLink client that connects and never reads
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.connect(("127.0.0.1", igtl_port))
+        hold.append(sock)
 
     got_ws: dict[int, int] = {}
     got_igtl: dict[int, int] = {}
@@ -127,6 +136,7 @@ async def client_main(igtl_port: int, ws_port: int, n_frames: int) -> None:
     print("ready", flush=True)
     await asyncio.wait_for(asyncio.gather(ws_reader(), igtl_reader()), timeout=60 + n_frames / 10)
     print(json.dumps({"ws": got_ws, "igtl": got_igtl}), flush=True)
+    await asyncio.to_thread(sys.stdin.readline)  # keep the stalled client connected until the parent has looked
 
 
 # ---- parent: the operation site's relay step ---------------------------------------------------------------
@@ -155,7 +165,7 @@ def _stats(xs: list[float]) -> dict[str, float]:
     return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": len(a)}
 
 
-async def delay_run(n_frames: int, fps: float) -> dict[str, Any]:
+async def delay_run(n_frames: int, fps: float, stalled: bool = False) -> dict[str, Any]:
     from websockets.asyncio.server import serve
 
     from app.operation_site.fanout import Fanout
@@ -181,11 +191,13 @@ async def delay_run(n_frames: int, fps: float) -> dict[str, Any]:
             str(bridge.port),
             str(ws_port),
             str(n_frames),
+            str(int(stalled)),
+            stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
         )
         assert child.stdout is not None
         assert (await child.stdout.readline()).strip() == b"ready"
-        await asyncio.wait_for(bridge.server.wait_clients(1), 10)
+        await asyncio.wait_for(bridge.server.wait_clients(2 if stalled else 1), 10)
         await asyncio.wait_for(ws_connected.wait(), 10)
         pts = shape_points(90)
         t0: dict[int, int] = {}
@@ -201,6 +213,10 @@ async def delay_run(n_frames: int, fps: float) -> dict[str, Any]:
             t0[i] = t
             await asyncio.sleep(max(0.0, start + i * period - time.monotonic()))  # pacing at fps, not sync
         line = await asyncio.wait_for(child.stdout.readline(), 60)
+        overwritten = sum(int(x["overwritten"]) for x in bridge.server.stats())  # the child still holds on
+        assert child.stdin is not None
+        child.stdin.write(b"bye\n")
+        await child.stdin.drain()
         await child.wait()
     await bridge.stop()
     await fanout.aclose()
@@ -212,6 +228,8 @@ async def delay_run(n_frames: int, fps: float) -> dict[str, Any]:
     return {
         "frames_pushed": n_frames,
         "fps": fps,
+        "stalled_igtl_client": stalled,
+        "igtl_frames_overwritten": overwritten,
         "browser_ws": _stats(ws_d),
         "igtl_tcp": _stats(ig_d),
         "extra_igtl_minus_ws": _stats(extra),
@@ -224,7 +242,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="300 frames (5 s at 60 fps)")
     ap.add_argument("--fps", type=float, default=60.0)
     ap.add_argument("--frames", type=int, default=None)
-    ap.add_argument("--client", nargs=3, type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--client", nargs=4, type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.client:
         asyncio.run(client_main(*args.client))
@@ -233,24 +251,39 @@ def main() -> int:
     sz = sizes()
     enc = encode_cost_us()
     delay = asyncio.run(delay_run(n, args.fps))
+    stalled = asyncio.run(delay_run(n, args.fps, stalled=True))
     print("OpenIGTLink message sizes (bytes on the wire, header included; 90-point shape)")
     for k, v in sz.items():
         print(f"  {k:<44} {v:>6}")
     print(f"\nencoding one frame (4 messages + CRC-64): median {enc:.0f} µs")
-    n_pushed = delay["frames_pushed"]
-    print(f"\ndelay from arrival at the subscriber to complete receipt, {n_pushed} frames at {args.fps:g} fps")
-    print(f"  {'path':<34} {'median µs':>10} {'p99 µs':>10} {'n':>6}")
-    for key, label in (
-        ("browser_ws", "browser path (Fanout -> WebSocket)"),
-        ("igtl_tcp", "OpenIGTLink bridge (TCP)"),
-        ("extra_igtl_minus_ws", "extra: igtl - ws, same frame"),
-    ):
-        s = delay[key]
-        print(f"  {label:<34} {s['median_us']:>10.0f} {s['p99_us']:>10.0f} {s['n']:>6}")
-    print(f"  ratio of medians igtl / ws: {delay['ratio_median_igtl_over_ws']:.2f}")
+    for run, title in ((delay, "baseline"), (stalled, "with a second OpenIGTLink client that never reads")):
+        print(f"\ndelay, arrival at the subscriber -> complete receipt, {n} frames at {args.fps:g} fps: {title}")
+        print(f"  {'path':<34} {'median µs':>10} {'p99 µs':>10} {'n':>6}")
+        for key, label in (
+            ("browser_ws", "browser path (Fanout -> WebSocket)"),
+            ("igtl_tcp", "OpenIGTLink bridge (TCP)"),
+            ("extra_igtl_minus_ws", "extra: igtl - ws, same frame"),
+        ):
+            st = run[key]
+            print(f"  {label:<34} {st['median_us']:>10.0f} {st['p99_us']:>10.0f} {st['n']:>6}")
+        print(f"  ratio of medians igtl / ws: {run['ratio_median_igtl_over_ws']:.2f}")
+        if run["stalled_igtl_client"]:
+            print(f"  frames overwritten for the stalled client (newest wins): {run['igtl_frames_overwritten']}")
+    ratio = stalled["browser_ws"]["median_us"] / delay["browser_ws"]["median_us"]
+    print(f"\nbrowser path median with / without a stalled OpenIGTLink client: {ratio:.2f}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(
-        json.dumps({"sizes_bytes": sz, "encode_frame_median_us": enc, "delay": delay, "quick": args.quick}, indent=2)
+        json.dumps(
+            {
+                "sizes_bytes": sz,
+                "encode_frame_median_us": enc,
+                "delay": delay,
+                "delay_with_stalled_igtl_client": stalled,
+                "browser_median_ratio_stalled_over_baseline": ratio,
+                "quick": args.quick,
+            },
+            indent=2,
+        )
     )
     print(f"\nwrote {RESULTS.relative_to(ROOT)}")
     return 0
