@@ -198,7 +198,7 @@ class ImpairmentProxy:
         if self._lsock is None:
             raise RuntimeError("proxy already stopped")
         self._server = await asyncio.start_server(self._handle, sock=self._lsock)
-        log.info("link: listening on %s:%d -> %s:%d", self._listen[0], self.port, *self.target)
+        log.debug("link: listening on %s:%d -> %s:%d", self._listen[0], self.port, *self.target)
 
     def close(self) -> None:
         """Release the listening socket of a proxy that was never started (stop() does this otherwise)."""

@@ -1,0 +1,385 @@
+"""The paper's transmission experiment (III.D, Fig. 12) on the simulator, through the impairment link.
+
+The paper sent 100 camera images (about 90,939 B each) and their coordinates (about 17,038 B each) from
+Takamatsu to Beijing, five times, and compared the images' transmission time with the *sum* of coordinate
+extraction and coordinate transmission. Here, per run:
+
+* ``images``: each frame is JPEG-encoded (the camera's output; encoding time is reported apart, as the paper
+  had its images already) and sent;
+* ``coordinates``: the 2D tracker runs on the frame (extraction, counted), the result plus the catheter's 3D
+  shape is packed as a telemetry frame (the shape comes from the simulator's ground truth in place of the
+  stereo reconstruction: same size on the wire; its compute time is not counted) and sent.
+
+Every message crosses a real TCP connection through :class:`~app.net.impairment.ImpairmentProxy` on loopback,
+one at a time (stop-and-wait, as files are sent one after another); a frame's transmission time is from the
+first byte written to the last byte read by the receiver (one process: one clock). The pure parts
+(:func:`summarise`, :func:`format_table`, :func:`bar_chart`) are separate from the asyncio runner.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import statistics
+import struct
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import ConfigError
+from app.net.impairment import ImpairmentProxy
+from app.net.jpeg_feedback import DEFAULT_QUALITY, encode_jpeg
+from app.net.link_settings import LinkSettings
+from app.protocol.telemetry import Telemetry, encode_telemetry, quantise_shape
+
+__all__ = [
+    "PAPER_BYTES",
+    "ExperimentConfig",
+    "bar_chart",
+    "format_table",
+    "run_experiment",
+    "summarise",
+    "synthetic_frames",
+]
+
+log = logging.getLogger(__name__)
+
+PAPER_BYTES = {"images": 90_939, "coordinates": 17_038}
+_LEN = struct.Struct("<I")
+Image = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True, slots=True)
+class ExperimentConfig:
+    frames: int = 100
+    runs: int = 5
+    link: LinkSettings = field(default_factory=LinkSettings)
+    quality: int = DEFAULT_QUALITY
+    seed: int = 0
+    source: str = "sim"  # "sim" (app.sim.world.SimWorld) or "synthetic"
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.frames <= 100_000:
+            raise ConfigError(f"--frames must be in 1..100000, got {self.frames}")
+        if not 1 <= self.runs <= 1000:
+            raise ConfigError(f"--runs must be in 1..1000, got {self.runs}")
+        if self.source not in ("sim", "synthetic"):
+            raise ConfigError(f"--source must be sim or synthetic, got {self.source!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class _Frame:
+    image: Image
+    t_capture_ns: int
+    shape_mm: npt.NDArray[np.float64] | None
+
+
+# ---- frames ---------------------------------------------------------------------------------------------------
+
+
+def synthetic_frames(n: int, seed: int = 0, size: tuple[int, int] = (640, 480)) -> Iterator[_Frame]:
+    """Textured grey frames with a dark catheter advancing along a curve (when the simulator is absent)."""
+    w, h = size
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = (150 + 30 * np.sin(xx / 37.0) * np.cos(yy / 53.0) + rng.normal(0, 6, (h, w))).clip(0, 255)
+    for i in range(n):
+        img = base.astype(np.uint8)
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        length = 100 + 3 * i
+        pts = np.array([(50 + t, h // 2 + 60 * math.sin(t / 90.0)) for t in range(0, length, 4)], np.int32)
+        cv2.polylines(img, [pts], False, (30, 30, 30), 5)
+        shape = np.column_stack([pts.astype(np.float64) * 0.1, np.zeros(len(pts))])
+        yield _Frame(img, i * 33_333_333, shape)
+
+
+def sim_frames(n: int, seed: int = 0) -> Iterator[_Frame]:
+    """Frames of the simulator's front camera while the catheter is inserted at 5 mm/s (30 fps sim time)."""
+    from app.sim.world import SimWorld  # lazy: the simulator is optional for this module
+
+    world = SimWorld(cameras=("front",), seed=seed)
+    world.command(5.0, 0.0, 0)
+    for i in range(n):
+        t = i * 33_333_333
+        world.update(t)
+        f = world.grab(t)
+        shape = None
+        if f.truth is not None and f.truth.get("shape_world_mm") is not None:
+            shape = np.asarray(f.truth["shape_world_mm"], dtype=np.float64)
+        yield _Frame(np.asarray(f.images["front"]), t, shape)
+
+
+def _tracker() -> Callable[[Image, int], Any]:
+    try:
+        from app.vision.tracker import PaperTracker
+
+        return PaperTracker().track
+    except ImportError:  # pragma: no cover - the vision helper's tracker is part of the repo
+        from app.surgery_site.detector import DarkTipDetector
+
+        return DarkTipDetector().track  # type: ignore[no-any-return]
+
+
+def coordinates_payload(obs: Any, frame_id: int, f: _Frame) -> bytes:
+    """The coordinates message of one frame: tip, velocity and the 3D shape, as a telemetry frame."""
+    shape = quantise_shape(f.shape_mm) if f.shape_mm is not None and len(f.shape_mm) else None
+    return encode_telemetry(
+        Telemetry(
+            frame_id=frame_id,
+            t_capture_ns=f.t_capture_ns,
+            t_processed_ns=f.t_capture_ns,
+            t_sent_ns=0,
+            tip_px=obs.tip_px,
+            speed_px_s=float(obs.speed_px_s),
+            moving=bool(obs.moving),
+            velocity_px_s=obs.velocity_px_s,
+            shape=shape,
+        )
+    )
+
+
+# ---- transport (asyncio adapter) ------------------------------------------------------------------------------
+
+
+class _Receiver:
+    """A loopback TCP server reading length-prefixed messages and stamping when each one is complete."""
+
+    def __init__(self) -> None:
+        self.done: asyncio.Queue[tuple[int, int]] = asyncio.Queue()
+        self.server: asyncio.Server | None = None
+
+    async def start(self) -> int:
+        self.server = await asyncio.start_server(self._handle, "127.0.0.1", 0)
+        return int(self.server.sockets[0].getsockname()[1])
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                head = await reader.readexactly(_LEN.size)
+                (n,) = _LEN.unpack(head)
+                await reader.readexactly(n)
+                self.done.put_nowait((time.perf_counter_ns(), n))
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        finally:
+            writer.close()
+
+    async def stop(self) -> None:
+        if self.server is not None:
+            self.server.close()
+            await self.server.wait_closed()
+
+
+async def _send_all(payloads: list[bytes], port: int, recv: _Receiver, tick: Callable[[], None]) -> list[float]:
+    """Send each payload, waiting until the receiver has it all; returns per-message times (ms)."""
+    _reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    times = []
+    try:
+        for p in payloads:
+            t0 = time.perf_counter_ns()
+            writer.write(_LEN.pack(len(p)) + p)
+            await writer.drain()
+            t_done, n = await asyncio.wait_for(recv.done.get(), 120)
+            assert n == len(p)
+            times.append((t_done - t0) / 1e6)
+            tick()
+    finally:
+        writer.close()
+    return times
+
+
+async def _run_async(cfg: ExperimentConfig, frames: list[_Frame], tick: Callable[[], None]) -> dict[str, Any]:
+    recv = _Receiver()
+    port = await recv.start()
+    runs = []
+    try:
+        async with ImpairmentProxy("127.0.0.1", port, cfg.link, seed=cfg.seed) as proxy:
+            for _run in range(cfg.runs):
+                # images: encode (reported apart), then transmit
+                jpegs, enc_ms = [], []
+                for f in frames:
+                    t0 = time.perf_counter_ns()
+                    jpegs.append(encode_jpeg(f.image, cfg.quality))
+                    enc_ms.append((time.perf_counter_ns() - t0) / 1e6)
+                img_tx = await _send_all(jpegs, proxy.port, recv, tick)
+                # coordinates: extract (tracker, counted) + pack, then transmit
+                track = _tracker()
+                coords, ext_ms = [], []
+                for i, f in enumerate(frames):
+                    t0 = time.perf_counter_ns()
+                    obs = track(f.image, f.t_capture_ns)
+                    coords.append(coordinates_payload(obs, i, f))
+                    ext_ms.append((time.perf_counter_ns() - t0) / 1e6)
+                co_tx = await _send_all(coords, proxy.port, recv, tick)
+                runs.append(
+                    {
+                        "images": {"bytes": [len(j) for j in jpegs], "encode_ms": enc_ms, "transmit_ms": img_tx},
+                        "coordinates": {"bytes": [len(c) for c in coords], "extract_ms": ext_ms, "transmit_ms": co_tx},
+                    }
+                )
+    finally:
+        await recv.stop()
+    return {"runs": runs}
+
+
+def run_experiment(cfg: ExperimentConfig, progress: bool = True) -> dict[str, Any]:
+    """Run the experiment; returns the JSON-ready result (see :func:`summarise`)."""
+    from tqdm import tqdm
+
+    source = cfg.source
+    if source == "sim":
+        try:
+            frames = list(sim_frames(cfg.frames, cfg.seed))
+        except ImportError as exc:
+            log.warning("simulator unavailable (%s); using synthetic frames", exc)
+            source = "synthetic"
+    if source == "synthetic":
+        frames = list(synthetic_frames(cfg.frames, cfg.seed))
+    bar = tqdm(total=2 * cfg.frames * cfg.runs, desc="transmission", unit="msg", disable=not progress, leave=False)
+    try:
+        raw = asyncio.run(_run_async(cfg, frames, lambda: bar.update(1)))
+    finally:
+        bar.close()
+    return summarise(raw, cfg, source)
+
+
+# ---- pure summaries -------------------------------------------------------------------------------------------
+
+
+def _stats(v: list[float]) -> dict[str, float]:
+    s = sorted(v)
+    return {
+        "median": statistics.median(s),
+        "p99": s[min(len(s) - 1, math.ceil(0.99 * len(s)) - 1)],
+        "mean": statistics.fmean(s),
+    }
+
+
+def summarise(raw: dict[str, Any], cfg: ExperimentConfig, source: str) -> dict[str, Any]:
+    """Per run and per mode: bytes per frame, per-frame and total times; the paper's figures beside them."""
+    runs = []
+    for r in raw["runs"]:
+        im, co = r["images"], r["coordinates"]
+        img_total = sum(im["transmit_ms"])
+        co_total = sum(co["extract_ms"]) + sum(co["transmit_ms"])
+        runs.append(
+            {
+                "images": {
+                    "bytes_per_frame": statistics.fmean(im["bytes"]),
+                    "total_ms": img_total,
+                    "per_frame_ms": [round(x, 3) for x in im["transmit_ms"]],
+                    "encode_ms_total": sum(im["encode_ms"]),
+                },
+                "coordinates": {
+                    "bytes_per_frame": statistics.fmean(co["bytes"]),
+                    "total_ms": co_total,
+                    "extract_ms_total": sum(co["extract_ms"]),
+                    "transmit_ms_total": sum(co["transmit_ms"]),
+                    "per_frame_ms": [round(a + b, 3) for a, b in zip(co["extract_ms"], co["transmit_ms"], strict=True)],
+                },
+                "ratio_time": img_total / co_total if co_total else math.inf,
+            }
+        )
+    modes: dict[str, Any] = {}
+    for mode in ("images", "coordinates"):
+        per = [x for r in runs for x in r[mode]["per_frame_ms"]]
+        modes[mode] = {
+            "bytes_per_frame": statistics.fmean(r[mode]["bytes_per_frame"] for r in runs),
+            "total_ms_per_run": [round(r[mode]["total_ms"], 3) for r in runs],
+            "per_frame_ms": _stats(per),
+            "paper_bytes_per_frame": PAPER_BYTES[mode],
+        }
+    return {
+        "experiment": "transmission (paper III.D, Fig. 12)",
+        "frames": cfg.frames,
+        "runs_count": cfg.runs,
+        "source": source,
+        "jpeg_quality": cfg.quality,
+        "link": cfg.link.to_dict(),
+        **modes,
+        "bytes_ratio": modes["images"]["bytes_per_frame"] / modes["coordinates"]["bytes_per_frame"],
+        "paper_bytes_ratio": PAPER_BYTES["images"] / PAPER_BYTES["coordinates"],
+        "runs": runs,
+    }
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The result as a plain-text table (one line per run, then bytes and per-frame medians)."""
+    lines = [
+        f"transmission experiment: {result['frames']} frames x {result['runs_count']} runs, "
+        f"link {result['link']['name']}, source {result['source']}, JPEG q{result['jpeg_quality']}",
+        f"{'run':>4} {'images total s':>15} {'coords total s':>15} {'(extract s)':>12} {'images/coords':>14}",
+    ]
+    for i, r in enumerate(result["runs"], 1):
+        lines.append(
+            f"{i:>4} {r['images']['total_ms'] / 1e3:>15.3f} {r['coordinates']['total_ms'] / 1e3:>15.3f} "
+            f"{r['coordinates']['extract_ms_total'] / 1e3:>12.3f} {r['ratio_time']:>14.2f}"
+        )
+    im, co = result["images"], result["coordinates"]
+    lines.append(
+        f"bytes/frame: images {im['bytes_per_frame']:,.0f} B, coordinates {co['bytes_per_frame']:,.0f} B "
+        f"(ratio {result['bytes_ratio']:.1f}x; paper 90,939 B vs 17,038 B = {result['paper_bytes_ratio']:.1f}x)"
+    )
+    lines.append(
+        f"per frame: images median {im['per_frame_ms']['median']:.2f} ms p99 {im['per_frame_ms']['p99']:.2f} ms; "
+        f"coordinates (extract + send) median {co['per_frame_ms']['median']:.2f} ms "
+        f"p99 {co['per_frame_ms']['p99']:.2f} ms"
+    )
+    return "\n".join(lines)
+
+
+def bar_chart(result: dict[str, Any], size: tuple[int, int] = (900, 520)) -> Image:
+    """A Fig. 12-like bar chart (BGR image): per run, images' transmission time beside coordinates'
+    extraction + transmission time, in seconds."""
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    left, right, top, bottom = 80, 20, 60, 70
+    runs = result["runs"]
+    vmax = max(max(r["images"]["total_ms"], r["coordinates"]["total_ms"]) for r in runs) / 1e3 or 1.0
+    vmax *= 1.15
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(img, f"Transmission of {result['frames']} frames, link {result['link']['name']}", (left, 30),
+                font, 0.65, (0, 0, 0), 1, cv2.LINE_AA)  # fmt: skip
+    y0, y1 = h - bottom, top
+    cv2.line(img, (left, y0), (w - right, y0), (0, 0, 0), 1)
+    cv2.line(img, (left, y0), (left, y1), (0, 0, 0), 1)
+    for k in range(6):
+        v = vmax * k / 5
+        y = int(y0 - (y0 - y1) * k / 5)
+        cv2.line(img, (left - 5, y), (left, y), (0, 0, 0), 1)
+        cv2.putText(img, f"{v:.2f}", (8, y + 5), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "s", (left - 30, y1 - 10), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    group = (w - left - right) / len(runs)
+    bw = max(4, int(group * 0.3))
+    colours = {"images": (180, 110, 40), "coordinates": (60, 160, 240)}
+    for i, r in enumerate(runs):
+        cx = left + group * (i + 0.5)
+        for j, mode in enumerate(("images", "coordinates")):
+            v = r[mode]["total_ms"] / 1e3
+            x = int(cx + (j - 1) * bw - 2 + j * 4)
+            y = int(y0 - (y0 - y1) * v / vmax)
+            cv2.rectangle(img, (x, y), (x + bw, y0), colours[mode], -1)
+        cv2.putText(img, f"run {i + 1}", (int(cx - 25), y0 + 22), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    for j, mode in enumerate(("images", "coordinates (extraction + transmission)")):
+        x = left + 10 + j * 260
+        cv2.rectangle(img, (x, h - 30), (x + 18, h - 14), colours["images" if j == 0 else "coordinates"], -1)
+        cv2.putText(img, mode, (x + 24, h - 16), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+def write_outputs(result: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:
+    """Write ``transmission.json`` and ``transmission.png`` into ``out_dir``; returns both paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    jpath, ppath = out_dir / "transmission.json", out_dir / "transmission.png"
+    jpath.write_text(json.dumps(result, indent=1))
+    if not cv2.imwrite(str(ppath), bar_chart(result)):
+        raise ConfigError(f"cannot write {ppath}; check that --out is a writable folder")
+    return jpath, ppath
