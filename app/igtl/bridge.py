@@ -16,7 +16,7 @@ device                    type         content (RAS, mm; see :mod:`app.igtl.fram
 Instead the STATUS ``TelecathTracking`` turns to NOT_FOUND ("no 3D tip") and back to OK when 3D returns.
 Link state (``LinkMsg``) goes out as STATUS ``TelecathLink`` (up = OK, connecting = NOT_READY, down =
 TIMEOUT; also sent to clients that connect later), events (``EventMsg``: stops, re-arms) as STATUS
-``TelecathEvent`` (kinds containing "stop" = PANIC, others OK).
+``TelecathEvent`` (:func:`event_code`: stops = PANIC, failures = UNKNOWN_ERROR, others OK).
 
 Timestamps: the frame's capture time ``t_capture_ns`` (surgery-site monotonic clock) plus the RELAY
 section's ``offset_ns`` gives the capture instant on the operation site's monotonic clock; adding the
@@ -76,6 +76,7 @@ __all__ = [
     "IgtlBridge",
     "PoseHook",
     "capture_unix_ns",
+    "event_code",
     "frame_messages",
 ]
 
@@ -93,6 +94,17 @@ DEVICE_TRACKING = "TelecathTracking"
 PoseHook = Callable[[str, npt.NDArray[np.float64]], None]
 
 _LINK_CODES = {"up": StatusCode.OK, "connecting": StatusCode.NOT_READY, "down": StatusCode.TIMEOUT}
+
+
+def event_code(kind: str) -> StatusCode:
+    """STATUS code of an event: stops (``stop``, ``watchdog_stop``) are PANIC (emergency), failures
+    (``source_failed``) UNKNOWN_ERROR, anything else (re-arm, hand-off) OK."""
+    k = kind.lower()
+    if "stop" in k:
+        return StatusCode.PANIC
+    if "fail" in k or "error" in k:
+        return StatusCode.UNKNOWN_ERROR
+    return StatusCode.OK
 
 
 def capture_unix_ns(frame: Telemetry, arrival_mono_ns: int, wall_minus_mono_ns: int) -> int:
@@ -218,8 +230,7 @@ class IgtlBridge:
             text = msg.detail or msg.surgery
             self._status(DEVICE_LINK, Status(int(code), 0, msg.state, text), sticky=True)
         elif isinstance(msg, EventMsg):
-            code = StatusCode.PANIC if "stop" in msg.kind.lower() else StatusCode.OK
-            self._status(DEVICE_EVENT, Status(int(code), 0, msg.kind[:20], msg.detail))
+            self._status(DEVICE_EVENT, Status(int(event_code(msg.kind)), 0, msg.kind[:20], msg.detail))
 
     def _status(self, device: str, status: Status, *, sticky: bool = False) -> None:
         ts = timestamp_from_unix_ns(self._wall_ns())

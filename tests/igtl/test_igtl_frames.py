@@ -17,6 +17,7 @@ from app.igtl.bridge import (
     DEVICE_SHAPE,
     DEVICE_TIP,
     capture_unix_ns,
+    event_code,
     frame_messages,
 )
 from app.igtl.handle import HandleMapper, HandleMapping
@@ -147,3 +148,11 @@ def test_handle_deadman_and_rate_limit() -> None:
     assert not h.poll(500)  # only once
     assert h.update(_pose(10), 600) == (0.0, 0.0)  # re-engage: the new pose is the reference, no jump
     assert h.release() and not h.release()
+
+
+def test_event_codes() -> None:
+    from app.igtl.messages import StatusCode
+
+    assert event_code("stop") == event_code("watchdog_stop") == StatusCode.PANIC
+    assert event_code("source_failed") == StatusCode.UNKNOWN_ERROR
+    assert event_code("control") == StatusCode.OK
