@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.wiimote.camera import IRCamera
-from app.wiimote.pose import Pose, initial_pose, reprojection_jacobian
+from app.wiimote.pose import Pose, initial_pose
 from app.wiimote.rotation import exp_so3
 
 __all__ = ["CalibratedSolver", "refine_lm"]
@@ -26,39 +26,81 @@ __all__ = ["CalibratedSolver", "refine_lm"]
 F64 = npt.NDArray[np.float64]
 
 
+def _residual_jacobian(R: F64, t: F64, M: F64, img: F64, cam: IRCamera) -> tuple[F64, F64, bool]:
+    """Residuals (2N,) = projection - measurement and their Jacobian (2N, 6) w.r.t. (δθ, δt), R' = exp(δθ) R.
+
+    Written out by hand (no einsum) because at 4 points numpy's per-call overhead is the cost."""
+    RM = M @ R.T
+    X = RM + t
+    z = X[:, 2]
+    ok = bool((z > 1e-6).all())
+    iz = 1.0 / np.where(z > 1e-6, z, 1e-6)
+    x = X[:, 0] * iz
+    y = X[:, 1] * iz
+    n = len(M)
+    r = np.empty(2 * n)
+    r[0::2] = cam.fx * x + cam.cx - img[:, 0]
+    r[1::2] = cam.fy * y + cam.cy - img[:, 1]
+    a, b, c = RM[:, 0], RM[:, 1], RM[:, 2]
+    fu, fv = cam.fx * iz, cam.fy * iz
+    J = np.empty((2 * n, 6))
+    J[0::2, 0] = -fu * x * b
+    J[0::2, 1] = fu * (c + x * a)
+    J[0::2, 2] = -fu * b
+    J[0::2, 3] = fu
+    J[0::2, 4] = 0.0
+    J[0::2, 5] = -fu * x
+    J[1::2, 0] = -fv * (c + y * b)
+    J[1::2, 1] = fv * y * a
+    J[1::2, 2] = fv * a
+    J[1::2, 3] = 0.0
+    J[1::2, 4] = fv
+    J[1::2, 5] = -fv * y
+    return r, J, ok
+
+
 def refine_lm(
-    pose: Pose, image_px: F64, object_mm: F64, camera: IRCamera, max_iter: int = 20, tol: float = 1e-10
+    pose: Pose,
+    image_px: F64,
+    object_mm: F64,
+    camera: IRCamera,
+    max_iter: int = 20,
+    tol_rad: float = 1e-9,
+    tol_mm: float = 1e-6,
+    rel_tol: float = 1e-6,
 ) -> tuple[Pose, float]:
-    """Levenberg-Marquardt on the reprojection energy; returns the pose and its energy (px²)."""
+    """Levenberg-Marquardt on the reprojection energy; returns the pose and its energy (px²).
+
+    Stops when a step moves less than ``tol_rad`` / ``tol_mm`` (1e-9 rad is 1.5e-6 px at 1.5 m) or lowers the
+    energy by less than ``rel_tol`` of it (a pose change far below the noise), so a warm start from the previous
+    frame takes 2-3 iterations."""
     R, t = pose.R, pose.t
-    uv, J = reprojection_jacobian(pose, object_mm, camera)
-    r = (uv - image_px).reshape(-1)
+    r, J, _ = _residual_jacobian(R, t, object_mm, image_px, camera)
     energy = float(r @ r)
-    lam = 1e-3
+    lam = 1e-6
+    eye = np.eye(6)
     for _ in range(max_iter):
-        JtJ = J.T @ J
+        H = J.T @ J
         g = J.T @ r
         try:
-            d = -np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-9), g)
+            d = -np.linalg.solve(H + lam * (eye * H.diagonal() + 1e-12 * eye), g)
         except np.linalg.LinAlgError:
             break
         Rn = exp_so3(d[:3]) @ R
         tn = t + d[3:]
-        cand = Pose(Rn, tn)
-        uvn, Jn = reprojection_jacobian(cand, object_mm, camera)
-        if not np.isfinite(uvn).all() or (cand.transform(object_mm)[:, 2] <= 0).any():
-            lam *= 10
-            continue
-        rn = (uvn - image_px).reshape(-1)
+        rn, Jn, ok = _residual_jacobian(Rn, tn, object_mm, image_px, camera)
         en = float(rn @ rn)
-        if en <= energy:
-            converged = energy - en <= tol * max(energy, 1e-12) or float(d @ d) < 1e-16
-            R, t, J, r, energy = Rn, tn, Jn, rn, en
-            lam = max(lam * 0.3, 1e-9)
-            if converged:
+        small = abs(d[0]) + abs(d[1]) + abs(d[2]) < tol_rad and abs(d[3]) + abs(d[4]) + abs(d[5]) < tol_mm
+        if ok and en <= energy:
+            gain = energy - en
+            R, t, r, J, energy = Rn, tn, rn, Jn, en
+            lam = max(lam * 0.1, 1e-9)
+            if small or gain <= rel_tol * energy:
                 break
+        elif small or (ok and en <= energy * (1 + 1e-12) + 1e-18):
+            break  # at the minimum: the step is below rounding
         else:
-            lam *= 10
+            lam = max(lam, 1e-4) * 10
             if lam > 1e8:
                 break
     return Pose(R, t), energy

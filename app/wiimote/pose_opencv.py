@@ -56,7 +56,14 @@ class OpenCVSolver:
             if not ok:
                 return None
             R, _ = cv2.Rodrigues(rv)
-            return Pose(R, tv.reshape(3))
+            pose = Pose(R, tv.reshape(3))
+            # SQPnP with only 4 points now and then returns a far-off minimum (hundreds of px, seen with
+            # OpenCV 5.1); when a guess exists, keep whichever of it (refined) and SQPnP fits better.
+            if initial is not None and reprojection_error(pose, img, obj, camera) > 2.0:
+                alt = _refine(initial, img, obj, camera)
+                if reprojection_error(alt, img, obj, camera) < reprojection_error(pose, img, obj, camera):
+                    return alt
+            return pose
         sv = np.linalg.svd(obj - obj.mean(axis=0), compute_uv=False)
         if sv[2] > 0.01 * sv[0]:
             raise ConfigError("--method ippe needs a planar beacon (all 4 LEDs in one plane); use sqpnp")
