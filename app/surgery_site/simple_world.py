@@ -72,8 +72,14 @@ def vessel_path_px(step_px: float = 1.0) -> npt.NDArray[np.float64]:
     return np.column_stack([np.interp(targets, s, dense[:, 0]), np.interp(targets, s, dense[:, 1])])
 
 
-def _approach(v: float, target: float, max_dv: float) -> float:
-    return target if abs(target - v) <= max_dv else v + math.copysign(max_dv, target - v)
+def _ramp(v: float, target: float, accel: float, dt: float) -> tuple[float, float]:
+    """Exact constant-acceleration ramp from ``v`` towards ``target``: (speed after ``dt``, distance covered)."""
+    gap = target - v
+    t_acc = min(dt, abs(gap) / accel) if accel > 0 else 0.0
+    # Reaches the target within dt (then cruises), or ends the step still accelerating.
+    v_end = target if t_acc < dt or abs(gap) <= accel * dt else v + math.copysign(accel * dt, gap)
+    dist = 0.5 * (v + v_end) * t_acc + v_end * (dt - t_acc)
+    return v_end, dist
 
 
 class SimpleWorld:
@@ -213,16 +219,14 @@ class SimpleWorld:
         dt = max(0, now_ns - self._t_ns) / 1e9  # calls from two threads may arrive slightly out of order
         self._t_ns = max(self._t_ns, now_ns)
         if dt > 0:
-            v0 = self._v_ins
-            self._v_ins = _approach(v0, self._cmd_ins, lim.max_insert_accel_mm_s2 * dt)
-            depth = self._depth + 0.5 * (v0 + self._v_ins) * dt
+            self._v_ins, dist = _ramp(self._v_ins, self._cmd_ins, lim.max_insert_accel_mm_s2, dt)
+            depth = self._depth + dist
             if depth <= lim.min_depth_mm or depth >= lim.max_depth_mm:
                 depth = min(max(depth, lim.min_depth_mm), lim.max_depth_mm)
                 self._v_ins = 0.0
             self._depth = depth
-            r0 = self._v_rot
-            self._v_rot = _approach(r0, self._cmd_rot, lim.max_rotate_accel_deg_s2 * dt)
-            self._rot = (self._rot + 0.5 * (r0 + self._v_rot) * dt + 180.0) % 360.0 - 180.0
+            self._v_rot, turn = _ramp(self._v_rot, self._cmd_rot, lim.max_rotate_accel_deg_s2, dt)
+            self._rot = (self._rot + turn + 180.0) % 360.0 - 180.0
         at_end = self._depth >= lim.max_depth_mm and self._cmd_ins > 0
         # A toy load cell: viscous friction plus a push against the end of the vessel.
         force = 0.02 * abs(self._v_ins) + (0.5 if at_end else 0.0)

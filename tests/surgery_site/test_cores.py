@@ -1,0 +1,187 @@
+"""Pure parts of the surgery site: watchdog, simple world (limits, kinematics), detector vs ground truth,
+pipeline with a fake clock, settings, the capture thread's single hand-over."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from app.errors import ConfigError, DeviceError, SafetyError, TrackingError
+from app.interfaces import Frame, FrameSource, Manipulator, ManipulatorLimits, Shape3D, Tracker
+from app.surgery_site.capture_loop import CaptureLoop
+from app.surgery_site.detector import DarkTipDetector
+from app.surgery_site.pipeline import CommandRecord, Pipeline
+from app.surgery_site.settings import SurgerySettings
+from app.surgery_site.simple_world import SimpleWorld
+from app.surgery_site.watchdog import Watchdog
+from app.surgery_site.world import make_world
+
+MS = 1_000_000
+S = 1_000_000_000
+TOKEN = "test-link-token-0123456789"
+
+
+def test_watchdog_fires_once_only_while_moving() -> None:
+    w = Watchdog(100)
+    assert w.check(0, moving=False) is None
+    w.feed(0)
+    assert w.check(99 * MS, moving=True) is None
+    reason = w.check(100 * MS, moving=True)
+    assert reason is not None and "no command for 100 ms" in reason
+    assert w.check(500 * MS, moving=True) is None  # once per quiet spell
+    w.feed(600 * MS)
+    assert w.check(800 * MS, moving=False) is None  # idle: never fires
+    assert w.check(800 * MS, moving=True) is not None
+    assert w.fired_count == 2
+    assert Watchdog(50).check(0, moving=True) is not None  # moving with no command ever: stop
+
+
+def test_world_implements_both_interfaces() -> None:
+    world = SimpleWorld(now_ns=0)
+    assert isinstance(world, FrameSource) and isinstance(world, Manipulator)
+    f = world.grab(0)
+    assert f.images["front"].shape == (480, 640) and f.images["front"].dtype == np.uint8
+    assert world.reference_image("front").shape == (480, 640)
+    assert world.truth()["frame_id"] == 1
+    with pytest.raises(DeviceError):
+        world.reference_image("left")
+
+
+def test_world_refuses_out_of_range_commands() -> None:
+    world = SimpleWorld(limits=ManipulatorLimits(max_insert_mm_s=10, max_rotate_deg_s=90), now_ns=0)
+    for ins, rot in ((10.5, 0), (-11, 0), (0, 91), (float("nan"), 0), (0, float("inf"))):
+        with pytest.raises(SafetyError):
+            world.command(ins, rot, 0)
+    world.command(10, -90, 0)  # at the limit is fine
+
+
+def test_world_respects_acceleration_and_only_moves_under_command() -> None:
+    lim = ManipulatorLimits(max_insert_mm_s=20, max_insert_accel_mm_s2=100)
+    world = SimpleWorld(limits=lim, now_ns=0, start_depth_mm=20)
+    assert world.update(10 * S).depth_mm == 20  # no command: no motion
+    world.command(20, 0, 10 * S)
+    st = world.update(10 * S + 100 * MS)
+    assert st.insert_mm_s == pytest.approx(10.0)  # 100 mm/s² for 0.1 s
+    st = world.update(11 * S)
+    assert st.insert_mm_s == pytest.approx(20.0)
+    # depth = 20 + ramp (0.2 s, 2 mm) + 0.8 s at 20 mm/s = 38 mm
+    assert st.depth_mm == pytest.approx(38.0, abs=1e-6)
+    world.stop("test", 11 * S)
+    st = world.update(11 * S + 300 * MS)
+    assert st.insert_mm_s == 0 and st.stopped_reason == "test"
+
+
+def test_world_clamps_at_the_end_of_the_vessel() -> None:
+    world = SimpleWorld(now_ns=0)
+    world.command(20, 0, 0)
+    st = world.update(60 * S)
+    assert st.depth_mm == world.limits.max_depth_mm and st.insert_mm_s == 0
+    assert st.force_n is not None and st.force_n > 0.4  # pushing against the end
+
+
+@pytest.fixture
+def moving_frames() -> Iterator[tuple[SimpleWorld, list]]:
+    world = SimpleWorld(now_ns=0)
+    world.command(15, 0, 0)
+    yield world, [world.grab(i * S // 30) for i in range(1, 200)]
+
+
+def test_detector_tracks_tip_within_a_pixel_of_truth(moving_frames: tuple[SimpleWorld, list]) -> None:
+    world, frames = moving_frames
+    det = DarkTipDetector(mm_per_px=world.mm_per_px)
+    assert isinstance(det, Tracker)
+    errs, speeds = [], []
+    for f in frames:
+        obs = det.track(f.images["front"], f.t_capture_ns)
+        assert obs.tip_px is not None
+        errs.append(np.hypot(obs.tip_px[0] - f.truth["tip_px"][0], obs.tip_px[1] - f.truth["tip_px"][1]))
+        speeds.append(obs.speed_mm_s)
+    assert max(errs) < 1.0, f"worst tip error {max(errs):.2f} px"
+    assert np.median(speeds[-100:]) == pytest.approx(15.0, rel=0.1)  # true speed 15 mm/s, along the axis
+    assert all(obs > 0 for obs in speeds[-100:])
+
+
+def test_detector_reports_lost_tip_and_bad_input() -> None:
+    det = DarkTipDetector()
+    blank = np.full((480, 640), 150, np.uint8)
+    assert det.track(blank, 0).tip_px is None
+    assert det.track(blank, 1).lost_frames == 2
+    with pytest.raises(TrackingError):
+        det.track(np.zeros((4, 4), np.float32), 0)  # type: ignore[arg-type]
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 1000
+
+    def __call__(self) -> int:
+        self.t += 7
+        return self.t
+
+
+class LineShape:
+    def reconstruct(self, left: np.ndarray, right: np.ndarray) -> Shape3D:
+        pts = np.column_stack([np.arange(10.0), np.zeros(10), np.full(10, 300.0)])
+        return Shape3D(points_mm=pts, tip_mm=(9.0, 0.0, 300.0))
+
+
+def test_pipeline_builds_every_section_with_stage_times() -> None:
+    world = SimpleWorld(now_ns=0)
+    clock = FakeClock()
+    p = Pipeline(DarkTipDetector(), LineShape(), clock_ns=clock, mm_per_px=world.mm_per_px)
+    f = world.grab(500)
+    st = world.update(500)
+    t = p.process(f, st, CommandRecord(seq=5, t_applied_ns=400))
+    # No stereo images: no 3D, and the 3D stage "ends" when the 2D one does.
+    assert t.shape is None and t.tip_mm is None and t.stages.t_3d_done_ns == t.t_processed_ns
+    tiny = np.zeros((2, 2), np.uint8)
+    f3 = Frame(f.frame_id, f.t_capture_ns, {**f.images, "left": tiny, "right": tiny}, f.truth)
+    t3 = p.process(f3, st, CommandRecord(seq=5, t_applied_ns=400))
+    assert t3.t_capture_ns == 500 and t3.t_processed_ns < t3.stages.t_3d_done_ns
+    assert t3.tip_mm == (9.0, 0.0, 300.0) and t3.shape is not None and len(t3.shape.q) == 10
+    assert t3.manip.last_command_seq == 5 and t3.manip.t_last_command_applied_ns == 400
+    assert t3.force_n == st.force_n and t3.velocity_px_s is not None and t3.speed_mm_s is not None
+
+
+def test_settings_validate_and_read_the_environment() -> None:
+    s = SurgerySettings.from_env({"TELECATH_LINK_TOKEN": TOKEN, "TELECATH_WATCHDOG_MS": "250"}, port=None, fps=60.0)
+    assert s.watchdog_ms == 250 and s.fps == 60.0 and s.port == 8700
+    for env, kw in (
+        ({}, {}),
+        ({"TELECATH_LINK_TOKEN": "short"}, {}),
+        ({"TELECATH_LINK_TOKEN": TOKEN}, {"source": "webcam"}),
+        ({"TELECATH_LINK_TOKEN": TOKEN, "TELECATH_FPS": "fast"}, {}),
+        ({"TELECATH_LINK_TOKEN": TOKEN}, {"watchdog_ms": 5}),
+    ):
+        with pytest.raises(ConfigError):
+            SurgerySettings.from_env(env, **kw)
+    assert isinstance(make_world(s), SimpleWorld)
+
+
+def test_capture_loop_hands_each_frame_over_once_on_the_loop() -> None:
+    world = SimpleWorld(fps=100, now_ns=0)
+    got: list[tuple[int, bool]] = []
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        done = asyncio.Event()
+        loop_thread = threading.get_ident()
+
+        def deliver(frame_id: int) -> None:
+            got.append((frame_id, threading.get_ident() == loop_thread))
+            if len(got) == 10:
+                done.set()
+
+        cap = CaptureLoop(world, loop, lambda f: f.frame_id, deliver)
+        cap.start()
+        await asyncio.wait_for(done.wait(), 5)
+        await asyncio.to_thread(cap.stop)
+        assert not cap.alive
+
+    asyncio.run(main())
+    assert [g[0] for g in got[:10]] == list(range(1, 11))
+    assert all(on_loop for _, on_loop in got)
