@@ -51,7 +51,7 @@ TARGET_ROT_DEG = 0.05
 def render(beacon: Beacon, seconds: float, noise_px: float, seed: int) -> list[tuple[int, np.ndarray, Pose, bool]]:
     """Frames (t_ns, points_px, true T_cam_beacon, in_hold) through the real encoder + decoder."""
     sim = SimulatedWiimote(beacon, noise_px=noise_px, seed=seed, trajectory=robot_sweep)
-    for out in rp.ir_init_sequence(rp.IR_MODE_EXTENDED) + [rp.encode_report_mode(0x33)]:
+    for out in [*rp.ir_init_sequence(rp.IR_MODE_EXTENDED), rp.encode_report_mode(0x33)]:
         sim.handle_output(out)
     frames = []
     for k in range(int(seconds * 100)):

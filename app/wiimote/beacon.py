@@ -9,7 +9,8 @@ An asymmetric, non-coplanar layout is recommended: a planar 4-LED beacon has a t
 ambiguous. :data:`DEFAULT_BEACON` is asymmetric (no two LED distances are equal), about 310 mm across, with one
 LED on a 250 mm stalk in front of the plane of the other three: the tilt (rotation about x and y) of a 4-point
 pose is observed only through perspective, so out-of-plane depth is what buys rotation accuracy (its
-Cramér-Rao bound at 1.5 m and 0.58 px is 0.16° about x/y against 0.68° for a 60 mm stalk; ``bench/pose.py``). :data:`PLANAR_BEACON` is supported too (use ``--method ippe``).
+Cramér-Rao bound at 1.5 m and 0.58 px is 0.16° about x/y against 0.68° for a 60 mm stalk; ``bench/pose.py``).
+:data:`PLANAR_BEACON` is supported too (use ``--method ippe``).
 
 File format: ``{"leds_mm": [[x, y, z], [x, y, z], [x, y, z], [x, y, z]]}``.
 """
