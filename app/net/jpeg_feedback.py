@@ -6,14 +6,26 @@ Pure: no clocks (the caller stamps ``t_encoded_ns``), no sockets. The surgery si
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 import numpy.typing as npt
 
 from app.errors import ConfigError, ProtocolError, TrackingError
-from app.protocol.image_frame import ImageFrame, encode_image_frame
+from app.interfaces import Frame
+from app.protocol.image_frame import ImageFrame, add_relay, decode_image_frame, encode_image_frame
+from app.protocol.telemetry import Relay
 
-__all__ = ["DEFAULT_QUALITY", "decode_jpeg", "encode_jpeg", "image_frame_for"]
+__all__ = [
+    "DEFAULT_QUALITY",
+    "decode_jpeg",
+    "encode_jpeg",
+    "image_frame_for",
+    "image_frames_for_capture",
+    "relay_image_frame",
+    "wants_images",
+]
 
 DEFAULT_QUALITY = 90  # cv2's default is 95; 90 gives about 90 kB for a textured 640x480 frame like the paper's
 
@@ -66,3 +78,49 @@ def image_frame_for(
             jpeg=data,
         )
     )
+
+
+# ---- hooks for the sites (foundation wires them; docs/delay.md, "Image mode") ---------------------------------
+
+
+def wants_images(mode: str) -> bool:
+    """Whether the surgery site sends image frames in feedback ``mode`` (coordinates | images | both)."""
+    return mode in ("images", "both")
+
+
+def image_frames_for_capture(
+    frame: Frame,
+    *,
+    clock_ns: Callable[[], int],
+    cameras: tuple[str, ...] = ("front",),
+    quality: int = DEFAULT_QUALITY,
+) -> list[bytes]:
+    """Surgery site, capture thread, image mode: one image frame (kind 2) per camera of ``frame`` present in
+    ``cameras``, ``t_encoded_ns`` stamped by ``clock_ns`` after each encoding, ``t_sent_ns`` 0 (the fan-out's
+    ``stamp_sent`` sets it per socket: it sits at byte 24 as in telemetry). Publish them on stream 2 so the
+    newest image never waits behind, nor replaces, the newest telemetry frame."""
+    out = []
+    for cam in cameras:
+        img = frame.images.get(cam)
+        if img is None:
+            continue
+        data = encode_jpeg(np.asarray(img), quality)
+        out.append(
+            image_frame_for(
+                img,
+                frame_id=frame.frame_id & 0xFFFFFFFF,
+                camera=cam,
+                t_capture_ns=frame.t_capture_ns,
+                t_encoded_ns=clock_ns(),
+                jpeg=data,
+            )
+        )
+    return out
+
+
+def relay_image_frame(raw: bytes, relay: Relay) -> tuple[ImageFrame, bytes]:
+    """Operation site, on the loop: decode an image frame from the surgery site and set its relay block.
+    Returns the decoded frame (relay included, for subscribers) and the bytes to fan out to browsers.
+    Raises :class:`ProtocolError` if ``raw`` is not a valid image frame (drop it and keep serving)."""
+    out = add_relay(raw, relay)
+    return decode_image_frame(out), out

@@ -94,3 +94,21 @@ def test_jpeg_encode_decode_and_quality() -> None:
         encode_jpeg(img, 0)
     with pytest.raises(ProtocolError):
         decode_jpeg(b"\xff\xd8garbage")
+
+
+def test_site_hooks_build_and_relay_image_frames() -> None:
+    from app.interfaces import Frame
+    from app.net.jpeg_feedback import image_frames_for_capture, relay_image_frame, wants_images
+    from app.protocol.telemetry import stamp_sent
+
+    img = np.full((48, 64, 3), 120, np.uint8)
+    frame = Frame(frame_id=5, t_capture_ns=1000, images={"front": img, "left": img})
+    raws = image_frames_for_capture(frame, clock_ns=lambda: 2000, cameras=("front", "right"))
+    assert len(raws) == 1  # "right" is not in the frame
+    sent = stamp_sent(raws[0], 3000)  # the fan-out's stamp works on image frames too (t_sent_ns at byte 24)
+    f, out = relay_image_frame(sent, Relay(4000, 4100, 7, 8))
+    assert (f.frame_id, f.t_capture_ns, f.t_encoded_ns, f.t_sent_ns) == (5, 1000, 2000, 3000)
+    assert f.relay == Relay(4000, 4100, 7, 8) and decode_image_frame(out) == f
+    assert wants_images("both") and wants_images("images") and not wants_images("coordinates")
+    with pytest.raises(ProtocolError):
+        relay_image_frame(b"\x01\x01" + bytes(60), Relay(0, 0, 0, 0))
