@@ -277,7 +277,10 @@ class IgtlBridge:
         device = raw.header.device_name
         if isinstance(msg, Position):
             m = np.eye(4)
-            m[:3, :3] = frames.matrix_from_quaternion_xyzw(msg.quaternion_xyzw)
+            try:
+                m[:3, :3] = frames.matrix_from_quaternion_xyzw(msg.quaternion_xyzw)
+            except ProtocolError as exc:
+                return Status(int(StatusCode.UNKNOWN_ERROR), 0, exc.code, f"POSITION {device!r}: {exc}")
             m[:3, 3] = msg.position_mm
             msg = Transform(m)
         if isinstance(msg, Status):
@@ -286,6 +289,9 @@ class IgtlBridge:
         if not isinstance(msg, Transform):
             log.debug("ignoring %s %r from %s", raw.header.type, device, client.peer)
             return None
+        if not np.all(np.isfinite(msg.matrix)):
+            log.warning("non-finite %s %r from %s refused", raw.header.type, device, client.peer)
+            return Status(int(StatusCode.UNKNOWN_ERROR), 0, "bad_value", f"{device!r}: matrix is not finite")
         if device == self.handle.device_name:
             mapper = self._mappers.setdefault(client.peer, HandleMapper(self.handle))
             speeds = mapper.update(msg.matrix, self._mono_ns())

@@ -158,8 +158,13 @@ def quaternion_xyzw_from_matrix(r: npt.ArrayLike) -> tuple[float, float, float, 
 
 
 def matrix_from_quaternion_xyzw(q: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """Rotation matrix (3, 3) of a quaternion (x, y, z, w); normalises it first."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    """Rotation matrix (3, 3) of a quaternion (x, y, z, w); normalises it first. Raises
+    :class:`ProtocolError` (``bad_value``) for a zero or non-finite quaternion."""
+    v = np.asarray(q, dtype=np.float64)
+    n = float(np.linalg.norm(v))
+    if not (math.isfinite(n) and n > 1e-9):
+        raise ProtocolError(f"quaternion {tuple(v.tolist())} is zero or not finite", "bad_value")
+    x, y, z, w = v / n
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],

@@ -93,12 +93,14 @@ class IgtlServer:
         on_disconnect: OnDisconnect | None = None,
         max_clients: int = 64,
         send_buffer_bytes: int = 64 * 1024,
+        max_inbound_body: int = 1 << 20,
     ) -> None:
         self._host, self._port = host, port
         self._on_message = on_message
         self._on_disconnect = on_disconnect
         self._max_clients = max_clients
         self._sndbuf = send_buffer_bytes
+        self._max_inbound = max_inbound_body  # telecath only takes small messages; bounds memory per client
         self._server: asyncio.Server | None = None
         self._clients: set[_Client] = set()
         self._sticky: dict[Hashable, bytes] = {}
@@ -232,7 +234,7 @@ class IgtlServer:
             c.log.info("send to %s failed: %s", c.info.peer, exc)
 
     async def _read_loop(self, c: _Client) -> None:
-        stream = StreamReader()
+        stream = StreamReader(self._max_inbound)
         try:
             while data := await c.reader.read(65536):
                 stream.feed(data)

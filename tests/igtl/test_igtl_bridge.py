@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import struct
 import time
 from collections.abc import Awaitable, Callable
 
@@ -91,6 +92,11 @@ def test_v3_headers_carry_frame_id_metadata() -> None:
     run(main)
 
 
+def encode_nan(m: np.ndarray) -> bytes:
+    """TRANSFORM content with non-finite values (telecath's encoder refuses to make one)."""
+    return struct.pack(">12f", *m[:3, 0], *m[:3, 1], *m[:3, 2], *m[:3, 3])
+
+
 def _handle(z: float) -> bytes:
     m = np.eye(4)
     m[2, 3] = z
@@ -127,6 +133,15 @@ def test_bad_messages_refused_with_status_and_connection_survives() -> None:
         assert isinstance(cmds[1][0], CommandMsg) and cmds[1][0].insert_mm_s == 5.0
         site.push(telemetry(3, tip_mm=(0.0, 0.0, 50.0)))
         raw, _ = await c.recv_until(DEVICE_TIP)
+        # values that decode but make no pose: a zero quaternion, a NaN matrix
+        await c.send(pack_message("POSITION", "TelecathHandle", b"\x00" * 28))
+        raw, st = await c.recv_until(REPLY_DEVICE)
+        assert isinstance(st, Status) and st.error_name == "bad_value"
+        nan = np.eye(4)
+        nan[0, 3] = np.nan
+        await c.send(pack_message("TRANSFORM", "FlyCamera", encode_nan(nan)))
+        raw, st = await c.recv_until(REPLY_DEVICE)
+        assert isinstance(st, Status) and st.error_name == "bad_value"
         # an absurd body size is refused too (what follows it is then skipped, by design)
         await c.send(cases[4][0])
         raw, st = await c.recv_until(REPLY_DEVICE)
