@@ -86,7 +86,6 @@ def test_fanout_stalled_client_skips_stale_frames_without_delaying_others() -> N
         gate.clear()
         for k in range(7):
             fan.publish_json(f"event {k}")
-        for _ in range(10):
             await asyncio.sleep(0)
         assert b.closed.is_set() and "too slow" in b.close_reason
         assert texts[-7:] == [f"event {k}" for k in range(7)] and not a.closed.is_set()
