@@ -55,7 +55,7 @@ class BMParams:
     outlier_px: float = 1.5
     isolate_px: int = 3
     bandwidth_px: float = 6.0
-    n_points: int = 64
+    n_points: int = 80
 
 
 def _isolate(img: U8, mask: U8, grow_px: int) -> U8:

@@ -98,7 +98,9 @@ def loop_zhang(F: npt.ArrayLike, size: tuple[int, int]) -> LoopZhang:
 
     def cost(t: float) -> float:
         z = np.array([np.cos(t), np.sin(t)])
-        return float(z @ A1 @ z / (z @ B1 @ z) + z @ A2 @ z / (z @ B2 @ z))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = float(z @ A1 @ z / (z @ B1 @ z) + z @ A2 @ z / (z @ B2 @ z))
+        return c if np.isfinite(c) else float("inf")  # z along a degenerate direction (w through the origin)
 
     grid = np.linspace(0.0, np.pi, 181)
     t0 = float(grid[int(np.argmin([cost(t) for t in grid]))])

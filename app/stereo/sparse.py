@@ -43,7 +43,7 @@ class SparseParams:
     segment: SegmentParams = field(default_factory=SegmentParams)
     min_weight: float = 0.2
     bandwidth_px: float = 6.0
-    n_points: int = 64
+    n_points: int = 80
 
 
 @dataclass(frozen=True, slots=True, eq=False)

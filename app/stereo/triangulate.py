@@ -34,7 +34,7 @@ def triangulate_rectified(st: StereoCalibration, x: npt.ArrayLike, y: npt.ArrayL
     h = np.stack([xa, ya, da, np.ones_like(xa)], axis=1) @ st.Q.T
     with np.errstate(divide="ignore", invalid="ignore"):
         p = h[:, :3] / h[:, 3:4]
-    p[~(h[:, 3] > 0)] = np.nan
+    p[~(h[:, 3] > abs(st.Q[3, 2]) * 1e-6)] = np.nan  # W = (d - offset) / b: at least 1e-6 px
     return np.asarray(p @ st.R1, np.float64)  # row-vector form of R1^T @ p
 
 
