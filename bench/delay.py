@@ -1,0 +1,387 @@
+"""Delay benchmark (issue 8): where the milliseconds go, on loopback, with the real servers.
+
+    .venv/bin/python bench/delay.py [--quick]
+
+1. Software-added feedback delay at 30 fps, transparent link (configured link delay 0): capture -> drawn,
+   (a) in headless Chromium on the real chart page (drawn = the next animation frame, reported by the page),
+   (b) with a WebSocket client standing in for the browser (drawn = received; no display wait).
+   Target: median <= 3 ms, p99 <= 10 ms.
+2. Bytes per frame: coordinates (telemetry frames as the operation site relays them) vs images (JPEG q90 of
+   the simulator's front camera, binary kind 2). Target: >= 100x smaller.
+3. Poor link (preset ``poor-link``): coordinates through the real servers vs the link's own delay for tiny
+   probes measured in the same run (the baseline); image frames streamed at 30 fps through the same link with
+   newest-wins sending (the servers' image mode is not wired yet: a stand-in sender). Target: coordinates p99
+   <= link p99 + 10 ms while the image stream's delay grows.
+4. Clock offset error bound on loopback (operation site <- surgery site; stand-in browser <- operation site).
+   Target: <= 1 ms.
+
+Writes bench/results/delay.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from websockets.asyncio.client import connect  # noqa: E402
+
+from app.net.clock import ClockSync  # noqa: E402
+from app.net.dashboard import DelayMonitor, ImpairmentComponent  # noqa: E402
+from app.net.impairment import ImpairmentProxy  # noqa: E402
+from app.net.jpeg_feedback import image_frames_for_capture  # noqa: E402
+from app.net.presets import preset  # noqa: E402
+from app.operation_site.server import create_app as create_operation_app  # noqa: E402
+from app.operation_site.serving import QuietServer, bound_port, make_config  # noqa: E402
+from app.operation_site.settings import OperationSettings  # noqa: E402
+from app.protocol.messages import DrawnMsg, PingMsg, PongMsg, dump_message, parse_message  # noqa: E402
+from app.protocol.telemetry import decode_telemetry  # noqa: E402
+from app.surgery_site.server import create_app as create_surgery_app  # noqa: E402
+from app.surgery_site.settings import SurgerySettings  # noqa: E402
+from app.surgery_site.simple_world import SimpleWorld  # noqa: E402
+from app.surgery_site.world import make_tracker  # noqa: E402
+
+TOKEN = "bench-link-token-0123456789"
+CHROMIUM_ARGS = [
+    "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
+]  # fmt: skip
+
+
+def q(values: list[float], p: float) -> float:
+    s = sorted(values)
+    if not s:
+        return float("nan")
+    k = (len(s) - 1) * p / 100
+    lo = int(k)
+    hi = min(lo + 1, len(s) - 1)
+    return s[lo] + (s[hi] - s[lo]) * (k - lo)
+
+
+def stats(values: list[float]) -> dict[str, float]:
+    return {"n": len(values), "median": round(q(values, 50), 3), "p99": round(q(values, 99), 3),
+            "max": round(max(values), 3) if values else float("nan")}  # fmt: skip
+
+
+class Served:
+    def __init__(self, app: Any) -> None:
+        self.app = app
+        self.server = QuietServer(make_config(app, "127.0.0.1", 0))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        deadline = time.monotonic() + 20
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("server did not start")
+            time.sleep(0.01)
+        self.port = bound_port(self.server)
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(10)
+
+
+def wait_for(pred: Callable[[], Any], seconds: float, what: str) -> None:
+    deadline = time.monotonic() + seconds
+    while not pred():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+def start_sites(link: str | None) -> tuple[Served, Served, DelayMonitor, ImpairmentProxy | None]:
+    settings = SurgerySettings(link_token=TOKEN, port=0, fps=30.0)
+    world = SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
+    surgery = Served(create_surgery_app(settings, world, make_tracker(settings, world)))
+    proxy = None
+    components: list[Any] = []
+    url = f"ws://127.0.0.1:{surgery.port}"
+    if link is not None:
+        proxy = ImpairmentProxy("127.0.0.1", surgery.port, preset(link), seed=1)
+        components.append(ImpairmentComponent(proxy))
+        url = f"ws://{proxy.url_host_port}"
+    monitor = DelayMonitor(proxy=proxy)
+    components.append(monitor)
+    op = Served(
+        create_operation_app(
+            OperationSettings(link_token=TOKEN, surgery_url=url, port=0, backoff_max_s=0.5), tuple(components)
+        )
+    )
+    wait_for(lambda: op.app.state.site.link.up, 20, "the link")
+    return surgery, op, monitor, proxy
+
+
+async def standin_browser(port: int, seconds: float, report: bool = True) -> dict[str, Any]:
+    """A WebSocket client in place of the browser: 'draws' on receipt, reports drawn, syncs its clock."""
+    feedback: list[float] = []
+    sizes: list[int] = []
+    sync = ClockSync()
+    pings: dict[int, int] = {}
+    async with connect(f"ws://127.0.0.1:{port}/ws", compression=None, max_size=None) as ws:
+        end = time.monotonic() + seconds
+        next_ping = 0.0
+        pid = 0
+        while time.monotonic() < end:
+            if time.monotonic() >= next_ping:
+                pid += 1
+                pings[pid] = time.monotonic_ns()
+                await ws.send(dump_message(PingMsg(id=pid, t0_ns=pings[pid])))
+                next_ping = time.monotonic() + 0.2
+            try:
+                msg = await asyncio.wait_for(ws.recv(), 0.5)
+            except TimeoutError:
+                continue
+            t_recv = time.monotonic_ns()
+            if isinstance(msg, bytes):
+                if msg[1] != 1:
+                    continue
+                t = decode_telemetry(msg)
+                if t.relay is None:
+                    continue
+                sizes.append(len(msg))
+                # browser clock = operation clock + (-offset); the stand-in shares the machine's monotonic clock
+                t_cap_op = t.t_capture_ns + t.relay.offset_ns
+                off = -sync.offset_ns
+                feedback.append((t_recv + off - t_cap_op) / 1e6)
+                if report:
+                    await ws.send(
+                        dump_message(
+                            DrawnMsg(
+                                frame_id=t.frame_id,
+                                t_received_ns=t_recv,
+                                t_drawn_ns=t_recv,
+                                offset_ns=off,
+                                offset_error_ns=sync.error_ns or 0,
+                            )
+                        )
+                    )
+            else:
+                m = parse_message(msg)
+                if isinstance(m, PongMsg) and m.id in pings:
+                    sync.add_sample(pings.pop(m.id), m.t1_ns, m.t2_ns, t_recv)
+    return {"feedback_ms": feedback, "bytes": sizes, "clock_error_ns": sync.error_ns}
+
+
+def run_async(coro: Any) -> Any:
+    out: list[Any] = []
+    t = threading.Thread(target=lambda: out.append(asyncio.run(coro)))
+    t.start()
+    t.join()
+    return out[0]
+
+
+def part_transparent(seconds: float) -> dict[str, Any]:
+    surgery, op, monitor, _ = start_sites(None)
+    try:
+        standin = run_async(standin_browser(op.port, seconds, report=False))
+        chromium: dict[str, Any] = {}
+        try:
+            from playwright.sync_api import sync_playwright
+
+            with sync_playwright() as pw:
+                b = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
+                page = b.new_page()
+                page.goto(f"http://127.0.0.1:{op.port}/")
+                page.wait_for_function("() => window.telecath && telecath.framesReceived > 10", timeout=20000)
+                n0 = len(monitor.tracker.log)
+                time.sleep(seconds)  # measuring window, not synchronisation
+                rows = [r for r in list(monitor.tracker.log)[n0:] if r.kind == "frame"]
+                b.close()
+            fb = [r.values["feedback"] for r in rows]
+            pre_draw = [r.values["feedback"] - r.values["draw"] for r in rows]
+            chromium = {
+                "feedback_ms": stats(fb),
+                "capture_to_received_ms": stats(pre_draw),
+                "draw_wait_ms": stats([r.values["draw"] for r in rows]),
+                "track_ms": stats([r.values["track"] for r in rows if "track" in r.values]),
+                "clock_error_ms": stats([r.clock_error_ms for r in rows]),
+            }
+        except Exception as exc:  # Chromium missing or failing: the stand-in figure remains
+            chromium = {"error": f"{type(exc).__name__}: {exc}"}
+        site_err = op.app.state.site.link.clock.error_ns
+        return {
+            "standin": {
+                "feedback_ms": stats(standin["feedback_ms"]),
+                "clock_error_ms": (standin["clock_error_ns"] or 0) / 1e6,
+            },
+            "chromium": chromium,
+            "site_clock_error_ms": (site_err or 0) / 1e6,
+            "coordinates_bytes_per_frame": statistics.fmean(standin["bytes"]) if standin["bytes"] else None,
+        }
+    finally:
+        op.stop()
+        surgery.stop()
+
+
+def image_bytes_per_frame(n: int = 10) -> float:
+    try:
+        from app.sim.world import SimWorld
+
+        world = SimWorld(cameras=("front",))
+        world.command(5.0, 0.0, 0)
+        sizes = []
+        for i in range(n):
+            t = i * 33_333_333
+            world.update(t)
+            sizes += [len(b) for b in image_frames_for_capture(world.grab(t), clock_ns=time.monotonic_ns)]
+        return statistics.fmean(sizes)
+    except ImportError:
+        from app.net.experiment import synthetic_frames
+        from app.net.jpeg_feedback import encode_jpeg
+
+        return statistics.fmean(len(encode_jpeg(f.image)) + 48 for f in synthetic_frames(n))
+
+
+async def stream_through(link: str, payload: bytes, seconds: float, fps: float = 30.0) -> dict[str, Any]:
+    """Frames of ``payload`` size at ``fps`` through a fresh proxy with ``link``; newest-wins sending (a frame
+    is skipped while the previous one is still in the sender's buffer). Delay = capture -> last byte in."""
+    arrivals: asyncio.Queue[int] = asyncio.Queue()
+    n = len(payload)
+
+    async def sink(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                head = await reader.readexactly(8)
+                await reader.readexactly(n - 8)
+                arrivals.put_nowait(int.from_bytes(head, "little"))
+                _ = time.monotonic_ns()
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+
+    delays: list[float] = []
+
+    async def collect() -> None:
+        while True:
+            t_cap = await arrivals.get()
+            delays.append((time.monotonic_ns() - t_cap) / 1e6)
+
+    server = await asyncio.start_server(sink, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    collector = asyncio.create_task(collect())
+    sent = skipped = 0
+    async with ImpairmentProxy("127.0.0.1", port, preset(link), seed=2) as proxy:
+        _, writer = await asyncio.open_connection("127.0.0.1", proxy.port)
+        end = time.monotonic() + seconds
+        period = 1 / fps
+        nxt = time.monotonic()
+        while time.monotonic() < end:
+            nxt += period
+            if writer.transport.get_write_buffer_size() > 0:
+                skipped += 1  # the previous frame is still queued: newest wins, this one is dropped
+            else:
+                writer.write(time.monotonic_ns().to_bytes(8, "little") + payload[8:])
+                sent += 1
+            await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+        await asyncio.sleep(1.0)  # let the last frames arrive
+        writer.close()
+    collector.cancel()
+    server.close()
+    first, last = delays[: len(delays) // 4 or 1], delays[-(len(delays) // 4 or 1) :]
+    return {
+        **stats(delays),
+        "sent": sent,
+        "skipped": skipped,
+        "delivered_fps": round(len(delays) / seconds, 2),
+        "first_quarter_median": round(q(first, 50), 3),
+        "last_quarter_median": round(q(last, 50), 3),
+    }
+
+
+def part_poor_link(seconds: float, image_bytes: int) -> dict[str, Any]:
+    surgery, op, _, _ = start_sites("poor-link")
+    try:
+
+        async def both() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+            return await asyncio.gather(
+                standin_browser(op.port, seconds),
+                stream_through("poor-link", bytes(16), seconds),  # the link's own delay (baseline)
+                stream_through("poor-link", bytes(image_bytes), seconds),
+            )
+
+        coords, probe, images = run_async(both())
+        return {
+            "link": preset("poor-link").to_dict(),
+            "coordinates_feedback_ms": stats(coords["feedback_ms"]),
+            "link_probe_ms": probe,
+            "images_stream_ms": images,
+            "coordinates_fps": round(len(coords["feedback_ms"]) / seconds, 2),
+        }
+    finally:
+        op.stop()
+        surgery.stop()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="short run (about 25 s)")
+    args = ap.parse_args()
+    secs = 4.0 if args.quick else 12.0
+    t0 = time.time()
+    tr = part_transparent(secs)
+    img_b = image_bytes_per_frame()
+    co_b = tr["coordinates_bytes_per_frame"] or float("nan")
+    poor = part_poor_link(secs * 1.5, int(img_b))
+    sa, ch = tr["standin"]["feedback_ms"], tr["chromium"]
+    pc, pp, pi = poor["coordinates_feedback_ms"], poor["link_probe_ms"], poor["images_stream_ms"]
+    checks = {
+        "software_feedback_standin_median_le_3ms": sa["median"] <= 3.0,
+        "software_feedback_standin_p99_le_10ms": sa["p99"] <= 10.0,
+        "software_feedback_chromium_median_le_3ms": ch.get("feedback_ms", {}).get("median", 99) <= 3.0,
+        "software_feedback_chromium_p99_le_10ms": ch.get("feedback_ms", {}).get("p99", 99) <= 10.0,
+        "bytes_ratio_ge_100": img_b / co_b >= 100,
+        "poor_link_coordinates_p99_le_link_p99_plus_10ms": pc["p99"] <= pp["p99"] + 10.0,
+        "poor_link_coordinates_median_le_link_median_plus_10ms": pc["median"] <= pp["median"] + 10.0,
+        "poor_link_images_grow": pi["median"] > pp["median"] + 50,
+        "clock_error_le_1ms": tr["site_clock_error_ms"] <= 1.0 and tr["standin"]["clock_error_ms"] <= 1.0,
+    }
+    result = {
+        "quick": args.quick,
+        "seconds_per_part": secs,
+        "transparent": tr,
+        "bytes_per_frame": {"coordinates": co_b, "images": img_b, "ratio": img_b / co_b},
+        "poor_link": poor,
+        "checks": checks,
+        "wall_s": round(time.time() - t0, 1),
+    }
+    out = ROOT / "bench" / "results" / "delay.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+
+    def row(name: str, s: dict[str, Any]) -> str:
+        return f"{name:<58} {s.get('median', float('nan')):>9.2f} {s.get('p99', float('nan')):>9.2f} {s.get('n', 0):>6}"
+
+    print(f"{'delay (ms) — loopback, 30 fps':<58} {'median':>9} {'p99':>9} {'n':>6}")
+    print(row("software-added feedback, stand-in browser (capture->recv)", sa))
+    if "feedback_ms" in ch:
+        print(row("software-added feedback, Chromium (capture->drawn)", ch["feedback_ms"]))
+        print(row("  of which capture->received in Chromium", ch["capture_to_received_ms"]))
+        print(row("  of which received->drawn (next animation frame)", ch["draw_wait_ms"]))
+        print(row("  of which capture->tracked (surgery site)", ch["track_ms"]))
+    else:
+        print(f"Chromium part failed: {ch.get('error')}")
+    print(row("poor link: coordinates feedback (real servers)", pc))
+    print(row("poor link: the link itself (16-byte probes, baseline)", pp))
+    print(row(f"poor link: image stream ({img_b:,.0f} B/frame, newest wins)", pi))
+    print(f"bytes/frame: coordinates {co_b:,.0f} B, images {img_b:,.0f} B, ratio {img_b / co_b:.0f}x")
+    print(f"image stream delivered {pi['delivered_fps']} fps of 30 (sent {pi['sent']}, skipped {pi['skipped']}); "
+          f"coordinates {poor['coordinates_fps']} fps")  # fmt: skip
+    print(f"clock offset error bound: sites {tr['site_clock_error_ms']:.3f} ms, "
+          f"stand-in browser {tr['standin']['clock_error_ms']:.3f} ms")  # fmt: skip
+    for k, v in checks.items():
+        print(f"  {'PASS' if v else 'FAIL'} {k}")
+    print(f"wrote {out.relative_to(ROOT)} ({result['wall_s']} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
