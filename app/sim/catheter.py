@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.ndimage import gaussian_filter1d
 
 from app.errors import PhantomError, SafetyError
 from app.interfaces import ManipulatorLimits, ManipulatorState
@@ -57,7 +58,7 @@ class CatheterSpec:
     friction_n: float = 0.05  # base sliding friction (N) at speed
     friction_per_rad_n: float = 0.05  # added per radian of total turning of the inserted path
     friction_speed_mm_s: float = 2.0  # friction reaches ~76 % at this speed (tanh)
-    wall_stiffness_n_mm: float = 0.05  # contact force per mm pushed beyond a dead end
+    wall_stiffness_n_mm: float = 0.15  # contact force per mm pushed beyond a dead end (catheter buckles)
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,6 +138,20 @@ class Catheter:
             seg = np.diff(self.path_points, axis=0)
             seglen = np.linalg.norm(seg, axis=1)
         self.path_s = np.concatenate([[0.0], np.cumsum(seglen)])
+        # A catheter cuts the corner at a bifurcation instead of kinking: smooth the positions (sigma ~3 mm,
+        # well inside the parent lumen at the ostium; ~0.15 mm inwards on the arch), keep the arc-length
+        # parametrisation of the centerlines so bifurcation positions stay exact.
+        if len(self.path_points) > 4:
+            sigma = 3.0 / max(float(np.median(seglen)), 1e-6)
+            n = min(len(self.path_points) - 1, int(4 * sigma) + 1)
+            p = self.path_points
+            # point-reflect the ends so straight ends stay straight and keep their length
+            padded = np.concatenate([2 * p[0] - p[n:0:-1], p, 2 * p[-1] - p[-2 : -n - 2 : -1]])
+            smooth = gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[n : n + len(p)]
+            smooth[0] = p[0]
+            self.path_points = smooth
+            seg = np.diff(self.path_points, axis=0)
+            seglen = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
         self._tangents = seg / seglen[:, None]
         self._normals = _transport(self._tangents, np.array([1.0, 0.0, 0.0]))
         turn = np.arccos(np.clip(np.einsum("ij,ij->i", self._tangents[:-1], self._tangents[1:]), -1.0, 1.0))
@@ -158,7 +173,10 @@ class Catheter:
 
     @property
     def at_dead_end(self) -> bool:
-        return self.depth_mm >= self.path_length_mm - 1e-9 and not self.tree.children(self._legs[-1].branch.name)
+        b = self._legs[-1].branch
+        last = len(b.points_mm) - 1
+        at_end = self.depth_mm >= self.path_length_mm - 1e-9
+        return at_end and not any(c.parent_index == last for c in self.tree.children(b.name))
 
     def turning_rad(self, depth_mm: float | None = None) -> float:
         """Total turning angle of the path from the insertion point to ``depth_mm`` (the tip by default)."""

@@ -208,17 +208,19 @@ class CameraRenderer:
         x0, y0, x1, y1 = roi
         ss = max(1, int(self.settings.supersample))
         canvas = np.full(((y1 - y0) * ss, (x1 - x0) * ss), 255, np.uint8)
-        pts = px.copy()
-        # End the polyline one radius before the apex so the round cap ends at the apex (the true tip).
+        pts, z = px.copy(), z.copy()
+        # End the polyline one radius before the apex so the round cap ends at the apex (the true tip):
+        # drop the points closer than a radius to the apex and put the last one a radius back.
         if len(pts) >= 2:
-            d = pts[-1] - pts[-2]
             k = len(pts) - 2
             while k > 0 and np.linalg.norm(pts[-1] - pts[k]) < rpx[-1]:
                 k -= 1
             d = pts[-1] - pts[k]
             n = float(np.linalg.norm(d))
             if n > 1e-9:
-                pts[-1] = pts[-1] - d / n * min(rpx[-1], n)
+                end = pts[-1] - d / n * min(rpx[-1], n)
+                pts = np.vstack([pts[: k + 1], end])
+                z = np.append(z[: k + 1], z[-1])
         c = np.round(((pts - np.array([x0, y0]) + 0.5) * ss - 0.5) * (1 << _SHIFT)).astype(np.int32)
         chunk = 6
         order = []
@@ -226,7 +228,7 @@ class CameraRenderer:
             j = min(len(c), i + chunk + 1)
             order.append((float(np.mean(z[i:j])), i, j))
         order.sort(reverse=True)  # far first
-        line = cv2.LINE_AA if ss == 1 else cv2.LINE_8
+        line = cv2.LINE_AA  # anti-aliased even when supersampled: edges move continuously with the truth
         r_mean = float(np.mean(rpx))
         th_rim = max(1, round(2.0 * r_mean * ss))
         th_core = max(1, round(1.1 * r_mean * ss))
