@@ -110,3 +110,16 @@ def test_allowed_restricts_types() -> None:
 def test_error_text_names_the_field() -> None:
     with pytest.raises(ProtocolError, match="rotate_deg_s"):
         m.parse_message(json.dumps({**CMD, "rotate_deg_s": None}))
+
+
+def test_protocol_doc_covers_every_message_and_its_example_frame() -> None:
+    """docs/protocol.md is what third parties write clients from: it must name every type and its examples parse."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text()
+    for kind in m._TYPES:
+        assert f"**{kind}**" in doc, f"docs/protocol.md does not document {kind!r}"
+    examples = [line.strip() for line in doc.splitlines() if line.startswith('    {"v":1')]
+    assert {json.loads(e)["type"] for e in examples} == set(m._TYPES) - {"feedback_mode"}
+    for e in examples:
+        m.parse_message(e)

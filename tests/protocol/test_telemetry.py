@@ -181,3 +181,13 @@ def test_quantise_refuses_bad_shapes() -> None:
     for bad in (np.zeros((0, 3)), np.zeros((3, 2)), np.full((2, 3), np.nan), np.array([[0, 0, 0], [1e4, 0, 0]])):
         with pytest.raises(ProtocolError):
             quantise_shape(bad, 0.05)
+
+
+def test_protocol_doc_example_frame_is_what_the_encoder_writes() -> None:
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text()
+    block = doc.split("### 3.4 Example", 1)[1].split("## 4.", 1)[0]
+    hex_lines = [ln.strip() for ln in block.splitlines() if ln.startswith("    ")]
+    raw = bytes.fromhex("".join(hex_lines).replace(" ", ""))
+    assert raw == encode_telemetry(Telemetry(1, 10, 20, 30, (320.5, 240.25), 12.5, True))
