@@ -17,6 +17,7 @@ detected."
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -41,8 +42,8 @@ class TipSettings:
     coarse end. ``half_width_px``: half-width of the band summed across the tube. ``tip_offset_px``: distance
     from the half-darkness end of the tube back to the centreline tip (see module docstring).
     ``profile_floor``: darkness subtracted before the sub-pixel fit, so faint vessel walls beside the tube do
-    not add to its profile. ``border_px``: a coarse end this close to the window edge (axis pointing out) may continue outside it:
-    the tracker widens the window, or, at the ROI edge, reports the tip lost (it left the ROI).
+    not add to its profile. ``border_px``: a coarse end this close to the window edge (axis pointing out)
+    may continue outside it: the tracker widens the window, or, at the ROI edge, reports the tip lost.
     """
 
     min_area_px: int = 6
@@ -94,7 +95,7 @@ def locate_tip(
     n, labels, stats, _ = cv2.connectedComponentsWithStats(pre.binary, connectivity=8)
     if n <= 1:
         return None
-    ys, xs = np.nonzero(labels)
+    ys, xs = np.nonzero(pre.binary)
     lab = labels[ys, xs]
     ok = stats[lab, cv2.CC_STAT_AREA] >= settings.min_area_px
     if not ok.any():
@@ -114,7 +115,7 @@ def locate_tip(
         if ax is None:
             return None
         # point away from the component's centroid, towards the end nearest the prediction
-        if (px - cx.mean()) * ax[0] + (py - cy.mean()) * ax[1] < 0:
+        if (px - cx.sum() / cx.size) * ax[0] + (py - cy.sum() / cy.size) * ax[1] < 0:
             ax = (-ax[0], -ax[1])
     # coarse end, then the local axis from the tube behind it, then the coarse end again along that axis
     for _ in range(2):
@@ -140,15 +141,15 @@ def locate_tip(
 def _principal_axis(
     x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], like: tuple[float, float] | None
 ) -> tuple[float, float] | None:
-    if x.size < 3:
+    n = x.size
+    if n < 3:
         return like
-    dx, dy = x - x.mean(), y - y.mean()
-    sxx, syy, sxy = float((dx * dx).mean()), float((dy * dy).mean()), float((dx * dy).mean())
-    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)
-    ax = (float(np.cos(theta)), float(np.sin(theta)))
-    spread = np.hypot(sxx - syy, 2 * sxy)
-    if spread < 0.5:  # a round blob: no direction of its own
+    dx, dy = x - x.sum() / n, y - y.sum() / n
+    sxx, syy, sxy = float(dx.dot(dx)) / n, float(dy.dot(dy)) / n, float(dx.dot(dy)) / n
+    if math.hypot(sxx - syy, 2 * sxy) < 0.5:  # a round blob: no direction of its own
         return like
+    theta = 0.5 * math.atan2(2 * sxy, sxx - syy)
+    ax = (math.cos(theta), math.sin(theta))
     if like is not None and ax[0] * like[0] + ax[1] * like[1] < 0:
         ax = (-ax[0], -ax[1])
     return ax
@@ -168,7 +169,8 @@ def _subpixel_end(
         samp = np.maximum(samp - np.float32(s.profile_floor), np.float32(0))
     profile = samp.sum(axis=0)
     back = ss <= -2.0
-    level = float(np.median(profile[back]))
+    pb = profile[back]
+    level = float(np.partition(pb, pb.size // 2)[pb.size // 2])  # median of the tube behind the end
     if level <= 0:
         return None
     half = 0.5 * level
@@ -205,8 +207,8 @@ class MotionSettings:
     when a calibration gives it (fills ``speed_mm_s``).
     """
 
-    fit_frames: int = 4
-    min_area_px: int = 3
+    fit_frames: int = 3
+    min_area_px: int = 2
     min_speed_px_s: float = 4.0
     mm_per_px: float | None = None
 
@@ -238,19 +240,22 @@ class MotionEstimator:
     def update(self, t_ns: int, fix: TipFix, gradient: GradientSummary | None) -> MotionEstimate:
         self._hist.append((t_ns, fix.tip[0], fix.tip[1]))
         vx = vy = 0.0
-        if len(self._hist) >= 2:
-            h = np.asarray(self._hist, dtype=np.float64)
-            t = (h[:, 0] - h[-1, 0]) * 1e-9
-            tc = t - t.mean()
-            den = float((tc * tc).sum())
+        n = len(self._hist)
+        if n >= 2:  # least-squares slope of x(t), y(t) over the last fixes (a handful: plain Python is fastest)
+            t_last = self._hist[-1][0]
+            ts = [(h[0] - t_last) * 1e-9 for h in self._hist]
+            tm = sum(ts) / n
+            xm = sum(h[1] for h in self._hist) / n
+            ym = sum(h[2] for h in self._hist) / n
+            den = sum((t - tm) ** 2 for t in ts)
             if den > 0:
-                vx = float((tc * (h[:, 1] - h[:, 1].mean())).sum() / den)
-                vy = float((tc * (h[:, 2] - h[:, 2].mean())).sum() / den)
+                vx = sum((t - tm) * (h[1] - xm) for t, h in zip(ts, self._hist, strict=True)) / den
+                vy = sum((t - tm) * (h[2] - ym) for t, h in zip(ts, self._hist, strict=True)) / den
         speed = vx * fix.axis[0] + vy * fix.axis[1]
         s = self.settings
         # any motion: the gradient near the tip, or a fitted velocity (either direction: a rotating angled tip
         # moves sideways) too slow for the frame-to-frame gradient to pass the noise
-        fast = float(np.hypot(vx, vy)) >= s.min_speed_px_s
+        fast = math.hypot(vx, vy) >= s.min_speed_px_s
         moving = (gradient is not None and gradient.area >= s.min_area_px) or fast
         mm = speed * s.mm_per_px if s.mm_per_px is not None else None
         return MotionEstimate(velocity_px_s=(vx, vy), speed_px_s=speed, speed_mm_s=mm, moving=bool(moving))

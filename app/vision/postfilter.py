@@ -7,7 +7,9 @@ motion-detection algorithm." Three filters on the signed time gradient of a wind
 2. support masking: only changes on or next to the catheter (the union of both frames' adaptive-threshold
    images, dilated by ``support_dilate`` px) count, so lighting flicker, glints and bubbles elsewhere in the
    window do not;
-3. a morphological opening (3x3) that removes the isolated pixels left by noise.
+3. despeckling: a pixel counts only with at least ``min_neighbours`` of its 8 neighbours also above the
+   threshold, which removes the isolated pixels left by noise but keeps the 1-px-thin rim a slowly moving tube
+   end leaves (a 3x3 morphological opening, ``open=True``, removes those too: measured worse on the simulator).
 
 What comes out is the *motion mask* and a few numbers the motion-detection stage uses.
 """
@@ -31,13 +33,15 @@ _K3 = np.ones((3, 3), np.uint8)
 
 @dataclass(frozen=True, slots=True)
 class PostfilterSettings:
-    """``noise_level``: grey levels of darkness change below which a pixel is noise (about 4 sigma of the
-    difference of two blurred noisy frames on the simulator). ``support_dilate``: px of catheter neighbourhood
-    kept. ``open``: apply the 3x3 opening."""
+    """``noise_level``: grey levels of darkness change below which a pixel is noise (about 4.5 sigma of the
+    difference of two pre-processed frames with the simulator's sensor noise, sigma 2 before the blur; raise
+    it for noisier cameras). ``support_dilate``: px of catheter
+    neighbourhood kept. ``min_neighbours``: despeckling (0 = off). ``open``: 3x3 opening instead."""
 
-    noise_level: int = 10
+    noise_level: int = 5
     support_dilate: int = 2
-    open: bool = True
+    min_neighbours: int = 1
+    open: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.noise_level <= 254:
@@ -74,6 +78,9 @@ def postfilter(
     mask = cv2.bitwise_and(strong, support)
     if settings.open and mask.shape[0] >= 3 and mask.shape[1] >= 3:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
+    elif settings.min_neighbours > 0:
+        count = cv2.filter2D(mask, -1, _K3, borderType=cv2.BORDER_CONSTANT)  # self + neighbours (0/1 values)
+        mask = cv2.bitwise_and(mask, (count > settings.min_neighbours).view(np.uint8))
     area = int(cv2.countNonZero(mask))
     if area == 0:
         return GradientSummary(mask=mask, area=0, advance=0.0, retreat=0.0)

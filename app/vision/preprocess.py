@@ -122,6 +122,12 @@ class Window:
     def of_roi(cls, roi: Roi) -> Window:
         return cls(roi.x, roi.y, roi.x + roi.w, roi.y + roi.h)
 
+    def intersect(self, other: Window) -> Window | None:
+        """The common part of two windows, ``None`` when they do not overlap."""
+        x0, y0 = max(self.x0, other.x0), max(self.y0, other.y0)
+        x1, y1 = min(self.x1, other.x1), min(self.y1, other.y1)
+        return Window(x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
     @property
     def width(self) -> int:
         return self.x1 - self.x0
@@ -139,6 +145,16 @@ class Preprocessed:
     dark: Image
     binary: Image
     window: Window
+
+    def crop(self, window: Window) -> Preprocessed:
+        """The part of this result inside ``window`` (which must lie inside :attr:`window`). Exact: the filters
+        give the same values whatever window they ran on."""
+        w = self.window
+        if not (w.x0 <= window.x0 and w.y0 <= window.y0 and window.x1 <= w.x1 and window.y1 <= w.y1):
+            raise TrackingError(f"{window} is not inside {w}")
+        ys = slice(window.y0 - w.y0, window.y1 - w.y0)
+        xs = slice(window.x0 - w.x0, window.x1 - w.x0)
+        return Preprocessed(dark=self.dark[ys, xs], binary=self.binary[ys, xs], window=window)
 
 
 def check_image(image: object) -> Image:

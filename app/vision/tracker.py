@@ -107,6 +107,7 @@ class PaperTracker:
         self.frames = 0
         self.last_window: Window | None = None
         self.last_gradient: GradientSummary | None = None
+        self._pres: dict[int, Preprocessed] = {}
 
     @property
     def roi(self) -> Roi | None:
@@ -237,10 +238,19 @@ class PaperTracker:
 
     def _gradient(self, qf: QueuedFrame, now: Preprocessed) -> GradientSummary | None:
         s = self.settings
+        self._pres[qf.index] = now
+        for k in [k for k in self._pres if k <= qf.index - self.queue.history_len]:
+            del self._pres[k]
         prev = self.queue.previous(s.gradient.span)
         if prev is None or prev.index == qf.index:
             return None
-        before = preprocess(prev.image, now.window, s.preprocess, self._roi_mask)
+        cached = self._pres.get(prev.index)
+        common = cached.window.intersect(now.window) if cached is not None else None
+        if cached is not None and common is not None and common.width >= 8 and common.height >= 8:
+            # the earlier frame was pre-processed on an overlapping window already: reuse it (exact)
+            now, before = now.crop(common), cached.crop(common)
+        else:
+            before = preprocess(prev.image, now.window, s.preprocess, self._roi_mask)
         g = time_gradient(now.dark, before.dark)
         return postfilter(g, now.binary, before.binary, s.postfilter)
 
