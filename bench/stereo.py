@@ -1,0 +1,237 @@
+"""Stereo benchmark (issue 5): calibration, rectification, 3D shape and throughput against the simulator's truth.
+
+    .venv/bin/python bench/stereo.py            # full run (~2 min)
+    .venv/bin/python bench/stereo.py --quick    # short run (~40 s)
+
+1. Calibration: Zhang + stereo calibration from ~20 rendered chessboard views per working distance, compared
+   with the cameras the simulator used (focal %, principal point px, within the reported 3 sigma?, RMS px);
+   baseline: the paper's reported 0.7197 px.
+2. Rectification: row error of true projections (OpenCV's rectification vs the paper's Loop-Zhang), and the
+   distortion each introduces (midline skew, aspect, area).
+3. Shape: simulated frames of a catheter advancing and turning through the arch at 400, 500 and 600 mm;
+   sparse epipolar matching vs the paper's block matching on the same frames: centerline RMS / max (mm, each
+   reconstructed point to the true polyline), tip error (mm), CPU time of the whole stereo step on one core
+   (``time.thread_time``, ``cv2.setNumThreads(1)``), the wire size and the error the wire encoding adds.
+
+Writes ``bench/results/stereo.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app.sim.cameras import paper_stereo_pair  # noqa: E402
+from app.sim.chessboard import chessboard_views  # noqa: E402
+from app.sim.world import SimWorld  # noqa: E402
+from app.stereo.calibration import Detection, detect_corners  # noqa: E402
+from app.stereo.loop_zhang import compare_rectifications, loop_zhang  # noqa: E402
+from app.stereo.reconstruct import StereoReconstructor  # noqa: E402
+from app.stereo.sparse import SparseParams  # noqa: E402
+from app.stereo.stereo_calibration import StereoResult, calibrate_stereo, epipolar_errors  # noqa: E402
+from app.stereo.wire import shape_section_bytes, to_wire, wire_error_mm  # noqa: E402
+
+PAPER_RMS_PX = 0.7197
+TIP3D_BYTES = 15
+
+
+def _dense(p: np.ndarray, step: float = 0.1) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    s = np.r_[0, np.cumsum(seg)]
+    t = np.arange(0, s[-1], step)
+    return np.stack([np.interp(t, s, p[:, k]) for k in range(3)], axis=1)
+
+
+def calibrate(distance: float, n_views: int, seed: int) -> tuple[StereoResult, dict[str, object], tuple]:
+    left, right = paper_stereo_pair(distance_mm=distance)
+    t0 = time.perf_counter()
+    views = chessboard_views({"left": left, "right": right}, n_views=n_views, seed=seed)
+    dl = [Detection(f"l{i}", detect_corners(v.images["left"], (8, 6))) for i, v in enumerate(views)]
+    dr = [Detection(f"r{i}", detect_corners(v.images["right"], (8, 6))) for i, v in enumerate(views)]
+    res = calibrate_stereo(dl, dr, (8, 6), 25.0, (640, 480))
+    out: dict[str, object] = {"distance_mm": distance, "views": n_views, "seconds": time.perf_counter() - t0}
+    for side, cam, mono in (("left", left, res.left), ("right", right, res.right)):
+        K, std = mono.camera.K, mono.camera.std
+        err = np.array([K[0, 0] - cam.K[0, 0], K[1, 1] - cam.K[1, 1], K[0, 2] - cam.K[0, 2], K[1, 2] - cam.K[1, 2]])
+        out[side] = {
+            "focal_err_pct": float(100 * max(abs(err[0]) / cam.K[0, 0], abs(err[1]) / cam.K[1, 1])),
+            "pp_err_px": float(np.hypot(err[2], err[3])),
+            "within_3sigma": bool(np.all(np.abs(err) <= 3 * std[:4])),
+            "rms_px": float(mono.rms_px),
+            "rejected": len(mono.rejected),
+        }
+    T_rl = right.T_camera_world @ left.T_world_camera
+    out["stereo_rms_px"] = float(res.stereo.rms)
+    out["baseline_err_mm"] = float(abs(res.stereo.baseline_mm - np.linalg.norm(T_rl[:3, 3])))
+    # Rectification: rows of true projections of points around the arch.
+    rng = np.random.default_rng(seed)
+    X = np.c_[rng.uniform(-60, 60, 400), rng.uniform(-70, 50, 400), rng.uniform(-60, 60, 400)]
+    from app.sim.cameras import project_points
+
+    pl, _ = project_points(left, X)
+    pr, _ = project_points(right, X)
+    ok = np.all((pl > 2) & (pl < [637, 477]) & (pr > 2) & (pr < [637, 477]), axis=1)
+    e_cv = epipolar_errors(res.stereo, pl[ok], pr[ok])
+    lz = loop_zhang(res.stereo.F, res.stereo.size)
+    ul = cv2.undistortPoints(pl[ok].reshape(-1, 1, 2), res.stereo.left.K, res.stereo.left.dist, P=res.stereo.left.K)
+    ur = cv2.undistortPoints(pr[ok].reshape(-1, 1, 2), res.stereo.right.K, res.stereo.right.dist, P=res.stereo.right.K)
+    e_lz = np.abs(cv2.perspectiveTransform(ul, lz.H1)[:, 0, 1] - cv2.perspectiveTransform(ur, lz.H2)[:, 0, 1])
+    dist = compare_rectifications(res.stereo)
+    out["rectification"] = {
+        "opencv": {"row_err_max_px": float(e_cv.max()), "row_err_rms_px": float(np.sqrt(np.mean(e_cv**2)))},
+        "loop_zhang": {"row_err_max_px": float(e_lz.max()), "row_err_rms_px": float(np.sqrt(np.mean(e_lz**2)))},
+        "distortion": {
+            m: {s: {"skew_deg": d.skew_deg, "aspect": d.aspect, "area": d.area} for s, d in sides.items()}
+            for m, sides in dist.items()
+        },
+    }
+    return res, out, (left, right)
+
+
+def shape_run(res: StereoResult, cams: tuple, n_frames: int, seed: int) -> dict[str, object]:
+    left, right = cams
+    world = SimWorld(
+        cameras=("left", "right"), camera_models={"left": left, "right": right}, initial_depth_mm=90.0, seed=seed
+    )
+    frames = []
+    t = 0
+    for i in range(n_frames):
+        world.command(12.0, 45.0 if (i // 10) % 2 == 0 else -45.0, t)
+        t += 250_000_000
+        world.update(t)
+        frames.append(world.grab(t))
+    cv2.setNumThreads(1)
+    out: dict[str, object] = {}
+    dense_rec = StereoReconstructor(res.stereo, sparse=replace(SparseParams(), n_points=600))
+    for method in ("sparse", "bm"):
+        rec = StereoReconstructor(res.stereo, method=method)  # type: ignore[arg-type]
+        rec.reconstruct(frames[0].images["left"], frames[0].images["right"])  # warm up
+        rms, mx, tip, cpu, wire_b, wire_add, found = [], [], [], [], [], [], 0
+        for f in frames:
+            t0 = time.thread_time()
+            shape = rec.reconstruct(f.images["left"], f.images["right"])
+            q = to_wire(shape) if shape is not None else None
+            cpu.append(time.thread_time() - t0)
+            if shape is None or q is None:
+                continue
+            found += 1
+            td = _dense(np.asarray(f.truth["shape_mm"]))
+            d = np.min(np.linalg.norm(shape.points_mm[:, None, :] - td[None], axis=2), axis=1)
+            rms.append(float(np.sqrt(np.mean(d**2))))
+            mx.append(float(d.max()))
+            tip.append(float(np.linalg.norm(np.asarray(shape.tip_mm) - np.asarray(f.truth["tip_mm"]))))
+            wire_b.append(shape_section_bytes(q[0]) + TIP3D_BYTES)
+            if method == "sparse":
+                dense = dense_rec.reconstruct(f.images["left"], f.images["right"])
+                if dense is not None:
+                    wire_add.append(wire_error_mm(dense.points_mm, q[0]))
+        cpu_ms = 1e3 * np.asarray(cpu)
+        out[method] = {
+            "frames": len(frames),
+            "found": found,
+            "centerline_rms_mm_median": float(np.median(rms)),
+            "centerline_rms_mm_p90": float(np.percentile(rms, 90)),
+            "centerline_max_mm_median": float(np.median(mx)),
+            "tip_err_mm_median": float(np.median(tip)),
+            "tip_err_mm_p90": float(np.percentile(tip, 90)),
+            "cpu_ms_median": float(np.median(cpu_ms)),
+            "cpu_ms_p99": float(np.percentile(cpu_ms, 99)),
+            "fps_one_core": float(1e3 / np.median(cpu_ms)),
+            "wire_bytes_max": int(max(wire_b)),
+            "wire_added_rms_mm_max": float(max(wire_add)) if wire_add else None,
+        }
+    cv2.setNumThreads(-1)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer frames (~40 s)")
+    ap.add_argument("--views", type=int, default=20)
+    args = ap.parse_args()
+    n_frames = 16 if args.quick else 48
+    distances = (400.0, 500.0, 600.0)
+    results: dict[str, object] = {"quick": args.quick, "paper_rms_px": PAPER_RMS_PX, "runs": []}
+    print(
+        f"stereo benchmark ({'quick' if args.quick else 'full'}): {args.views} chessboard views, "
+        f"{n_frames} frames per distance, one core"
+    )
+    for i, dist in enumerate(distances):
+        res, cal, cams = calibrate(dist, args.views, seed=100 + i)
+        shape = shape_run(res, cams, n_frames, seed=7 + i)
+        results["runs"].append({"calibration": cal, "shape": shape})  # type: ignore[union-attr]
+    runs = results["runs"]  # type: ignore[assignment]
+
+    print("\n== calibration vs the simulator's cameras (targets: focal <= 0.3 %, pp <= 3 px, RMS <= 0.7197 px)")
+    print(f"{'dist mm':>8} {'cam':>6} {'focal %':>8} {'pp px':>7} {'3σ ok':>6} {'RMS px':>7} {'rej':>4}")
+    for r in runs:
+        c = r["calibration"]
+        for side in ("left", "right"):
+            s = c[side]
+            print(
+                f"{c['distance_mm']:8.0f} {side:>6} {s['focal_err_pct']:8.3f} {s['pp_err_px']:7.2f} "
+                f"{s['within_3sigma']!s:>6} {s['rms_px']:7.3f} {s['rejected']:4d}"
+            )
+        print(f"{'':8} {'stereo':>6} RMS {c['stereo_rms_px']:.3f} px, baseline error {c['baseline_err_mm']:.3f} mm")
+
+    print("\n== rectification (true projections; row error px) and its distortion (skew deg / aspect / area)")
+    print(f"{'dist mm':>8} {'method':>11} {'row max':>8} {'row rms':>8}   {'left':>24}   {'right':>24}")
+    for r in runs:
+        c = r["calibration"]
+        rect = c["rectification"]
+        for m in ("opencv", "loop_zhang"):
+            dd = rect["distortion"][m]
+            fmt = [f"{dd[s]['skew_deg']:6.2f} {dd[s]['aspect']:6.3f} {dd[s]['area']:6.3f}" for s in ("left", "right")]
+            print(
+                f"{c['distance_mm']:8.0f} {m:>11} {rect[m]['row_err_max_px']:8.4f} {rect[m]['row_err_rms_px']:8.4f}"
+                f"   {fmt[0]:>24}   {fmt[1]:>24}"
+            )
+
+    print("\n== 3D shape vs truth (targets: tip median <= 1.0 mm, centerline RMS <= 1.5 mm, >= 100 fps, <= 600 B)")
+    print(
+        f"{'dist mm':>8} {'method':>7} {'found':>6} {'cl RMS':>7} {'cl p90':>7} {'cl max':>7} {'tip med':>8} "
+        f"{'tip p90':>8} {'ms/frame':>9} {'p99 ms':>7} {'fps':>6} {'wire B':>7} {'wire +mm':>9}"
+    )
+    for r in runs:
+        dist = r["calibration"]["distance_mm"]
+        for m in ("sparse", "bm"):
+            s = r["shape"][m]
+            add = s["wire_added_rms_mm_max"]
+            cells = [
+                f"{dist:8.0f}",
+                f"{m:>7}",
+                f"{s['found']:3d}/{s['frames']:<2d}",
+                f"{s['centerline_rms_mm_median']:7.2f}",
+                f"{s['centerline_rms_mm_p90']:7.2f}",
+                f"{s['centerline_max_mm_median']:7.2f}",
+                f"{s['tip_err_mm_median']:8.2f}",
+                f"{s['tip_err_mm_p90']:8.2f}",
+                f"{s['cpu_ms_median']:9.2f}",
+                f"{s['cpu_ms_p99']:7.2f}",
+                f"{s['fps_one_core']:6.0f}",
+                f"{s['wire_bytes_max']:7d}",
+                "" if add is None else f"{add:9.3f}",
+            ]
+            print(" ".join(cells))
+    ratio = np.median([r["shape"]["bm"]["cpu_ms_median"] / r["shape"]["sparse"]["cpu_ms_median"] for r in runs])
+    print(f"\nblock matching / sparse CPU time: {ratio:.2f}x (median over distances)")
+    results["bm_over_sparse_cpu"] = float(ratio)
+    out = ROOT / "bench" / "results" / "stereo.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {out.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
