@@ -32,9 +32,11 @@ from app.stereo.model import StereoCalibration
 from app.stereo.sparse import SparseParams, sparse_reconstruct
 from app.stereo.stereo_calibration import rectify_maps
 
-__all__ = ["METHODS", "StereoReconstructor", "check_pair", "to_world"]
+__all__ = ["METHODS", "SIM_STEREO_YAML", "StereoReconstructor", "check_pair", "sim_reconstructor", "to_world"]
 
 METHODS = ("sparse", "bm")
+#: The simulator's stereo pair, calibrated from its rendered chessboard views (``python -m app.stereo.simcal``).
+SIM_STEREO_YAML = Path(__file__).resolve().parents[2] / "calibration" / "sim_stereo.yaml"
 U8 = npt.NDArray[np.uint8]
 
 
@@ -88,6 +90,16 @@ class StereoReconstructor:
         if self._bm is not None:
             return self._bm.reconstruct(left, right)
         return sparse_reconstruct(self.stereo, left, right, self._sparse)
+
+
+def sim_reconstructor(method: Literal["sparse", "bm"] = "sparse") -> StereoReconstructor:
+    """The reconstructor for the simulator's live stereo pair (``SimWorld`` cameras ``"left"``/``"right"``).
+
+    Its shapes are in the sim's left camera frame; the world pose of that camera is
+    ``app.sim.cameras.paper_stereo_pair()[0].T_world_camera`` (also sent in the hello's
+    ``camera_models["left"]["T_world_camera"]``), see :func:`to_world`.
+    """
+    return StereoReconstructor(SIM_STEREO_YAML, method=method)
 
 
 def to_world(shape: Shape3D, T_world_left: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:

@@ -75,3 +75,20 @@ def test_unknown_method_and_missing_calibration(tmp_path) -> None:
         StereoReconstructor(tmp_path / "x.yaml", method="sgbm")  # type: ignore[arg-type]
     with pytest.raises(CalibrationError, match="does not exist"):
         StereoReconstructor(tmp_path / "x.yaml")
+
+
+def test_live_sim_pair_with_the_shipped_calibration_and_hello_pose(sim_frames) -> None:
+    """What the surgery site runs: the shipped sim_stereo.yaml; the operation site places the shape with the
+    left camera's T_world_camera from the hello message."""
+    from app.sim.world import SimWorld
+    from app.stereo.reconstruct import sim_reconstructor
+
+    rec = sim_reconstructor()
+    world = SimWorld(cameras=("left", "right"), initial_depth_mm=150.0, seed=2)
+    T_world_left = np.asarray(world.hello_camera_models()["left"]["T_world_camera"]).reshape(4, 4)
+    f = world.grab(0)
+    shape = rec.reconstruct(f.images["left"], f.images["right"])
+    assert shape is not None
+    pts_w, tip_w = to_world(shape, T_world_left)
+    assert np.linalg.norm(tip_w - np.asarray(f.truth["tip_world_mm"])) < 2.0
+    assert _errors(shape, f.truth)[0] < 1.5
