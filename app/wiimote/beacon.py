@@ -1,15 +1,17 @@
 """The 4-LED IR beacon the Wiimote looks at: geometry, JSON file format, recommended layouts.
 
-Beacon frame (where ``leds_mm`` live): x right, y up, z out of the beacon's front toward the user, mm,
-origin at the beacon's reference point. A Wiimote in front of the beacon looking at it has its camera
-z axis along -z of the beacon frame.
+Beacon frame (where ``leds_mm`` live): the frame an OpenCV camera looking straight at the beacon would have:
+x right, y down, z away from the user (into the beacon), mm, origin at the beacon's reference point. The user
+and the Wiimote are at negative z; a Wiimote pointing straight at the beacon has the identity rotation
+relative to it (so rotations stay far from the 180° flip of Rodrigues vectors and quaternion signs).
 
 An asymmetric, non-coplanar layout is recommended: a planar 4-LED beacon has a two-fold pose ambiguity
 (Schweighofer & Pinz, TPAMI 2006) that grows with distance, and a symmetric layout makes the LED identities
 ambiguous. :data:`DEFAULT_BEACON` is asymmetric (no two LED distances are equal), about 310 mm across, with one
-LED on a 250 mm stalk in front of the plane of the other three: the tilt (rotation about x and y) of a 4-point
-pose is observed only through perspective, so out-of-plane depth is what buys rotation accuracy (its
-Cramér-Rao bound at 1.5 m and 0.58 px is 0.16° about x/y against 0.68° for a 60 mm stalk; ``bench/pose.py``).
+LED on a 250 mm stalk in front of the plane of the other three (toward the user, z = -250): the tilt (rotation
+about x and y) of a 4-point pose is observed only through perspective, so out-of-plane depth is what buys
+rotation accuracy (its Cramér-Rao bound at 1.5 m and 0.58 px is 0.16° about x/y against 0.68° for a 60 mm
+stalk; ``bench/pose.py``).
 :data:`PLANAR_BEACON` is supported too (use ``--method ippe``).
 
 File format: ``{"leds_mm": [[x, y, z], [x, y, z], [x, y, z], [x, y, z]]}``.
@@ -80,5 +82,5 @@ def load_beacon(path: str | Path) -> Beacon:
         raise InputFileError(f'beacon file {path}: expected {{"leds_mm": [[x, y, z] x 4]}} in mm ({exc})') from exc
 
 
-DEFAULT_BEACON = Beacon(((-150.0, -90.0, 0.0), (160.0, -70.0, 0.0), (-50.0, 120.0, 0.0), (40.0, 10.0, 250.0)))
-PLANAR_BEACON = Beacon(((-150.0, -90.0, 0.0), (160.0, -70.0, 0.0), (-50.0, 120.0, 0.0), (100.0, 80.0, 0.0)))
+DEFAULT_BEACON = Beacon(((-150.0, 90.0, 0.0), (160.0, 70.0, 0.0), (-50.0, -120.0, 0.0), (40.0, -10.0, -250.0)))
+PLANAR_BEACON = Beacon(((-150.0, 90.0, 0.0), (160.0, 70.0, 0.0), (-50.0, -120.0, 0.0), (100.0, -80.0, 0.0)))

@@ -9,9 +9,9 @@ with ``shuffle="per_frame"``). The accelerometer reports gravity through the EEP
 also serves to memory reads. Output reports from the host are answered like the device does: acks (0x22),
 status (0x20, after which continuous reporting pauses until the host re-sends 0x12), memory reads (0x21).
 
-Hand pose: ``position_mm`` of the Wiimote's IR camera in the beacon frame (x right, y up, z toward the user)
-and ``roll/pitch/yaw`` in degrees relative to the neutral pose (camera looking straight at the beacon along -z,
-image up = beacon up): ``R_beacon_cam = N @ Ry(yaw) @ Rx(pitch) @ Rz(roll)`` with ``N = diag(1, -1, -1)``
+Hand pose: the Wiimote's IR camera position in the beacon frame (x right, y down, z into the beacon; the user
+is at negative z, e.g. ``z_mm = -1500``) and ``roll/pitch/yaw`` in degrees relative to the neutral pose (camera
+looking straight at the beacon, axes parallel to the beacon's): ``R_beacon_cam = Ry(yaw) @ Rx(pitch) @ Rz(roll)``
 (yaw about the camera's y axis, pitch about its x axis, roll about its optical axis).
 
 :class:`SimulatedWiimote` is the pure core (``now_ns`` passed in). :meth:`SimulatedWiimote.open` returns a
@@ -44,7 +44,7 @@ __all__ = ["SIM_CALIBRATION", "HandPose", "SimulatedHid", "SimulatedWiimote", "r
 
 F64 = npt.NDArray[np.float64]
 PERIOD_NS = 10_000_000  # 100 Hz
-NEUTRAL = np.diag([1.0, -1.0, -1.0])
+NEUTRAL = np.eye(3)
 # The calibration block of a real Wiimote (xwiimote doc/eeprom.dump, EEPROM 0x0016).
 SIM_CALIBRATION = bytes([0x84, 0x82, 0x86, 0x30, 0x9F, 0x9D, 0x9F, 0x02, 0x40, 0x2E])
 
@@ -55,7 +55,7 @@ class HandPose:
 
     x_mm: float = 0.0
     y_mm: float = 0.0
-    z_mm: float = 1500.0
+    z_mm: float = -1500.0
     roll_deg: float = 0.0
     pitch_deg: float = 0.0
     yaw_deg: float = 0.0
@@ -78,18 +78,18 @@ def robot_sweep(t_s: float) -> HandPose:
     Mimics the paper's Scorbot evaluation (section 3): known poses, held still while measured.
     """
     stations = [
-        HandPose(0, 0, 1500, 0, 0, 0),
-        HandPose(150, 0, 1500, 0, 0, 0),
-        HandPose(150, 100, 1200, 0, 5, 0),
-        HandPose(-150, 100, 1000, 10, 0, -5),
-        HandPose(-150, -100, 1300, 0, -5, 5),
-        HandPose(0, -100, 1700, -10, 0, 0),
-        HandPose(100, 50, 2000, 0, 3, 3),
-        HandPose(-100, 50, 1800, 5, -3, -3),
-        HandPose(0, 0, 1100, 0, 8, 0),
-        HandPose(0, 0, 1100, 0, 0, 8),
-        HandPose(50, -50, 1400, 15, 0, 0),
-        HandPose(0, 0, 1500, 0, 0, 0),
+        HandPose(0, 0, -1500, 0, 0, 0),
+        HandPose(150, 0, -1500, 0, 0, 0),
+        HandPose(150, 100, -1200, 0, 5, 0),
+        HandPose(-150, 100, -1000, 10, 0, -5),
+        HandPose(-150, -100, -1300, 0, -5, 5),
+        HandPose(0, -100, -1700, -10, 0, 0),
+        HandPose(100, 50, -2000, 0, 3, 3),
+        HandPose(-100, 50, -1800, 5, -3, -3),
+        HandPose(0, 0, -1100, 0, 8, 0),
+        HandPose(0, 0, -1100, 0, 0, 8),
+        HandPose(50, -50, -1400, 15, 0, 0),
+        HandPose(0, 0, -1500, 0, 0, 0),
     ]
     hold, move = 1.2, 0.8
     seg = hold + move
@@ -127,6 +127,7 @@ class SimulatedWiimote:
         self._rng = np.random.default_rng(seed)
         self._lock = threading.RLock()
         self._trajectory = trajectory
+        self._traj_t0: int | None = None
         self._hand = HandPose()
         self._buttons: set[str] = set()
         self._mode = 0x30
@@ -184,15 +185,19 @@ class SimulatedWiimote:
                 h.x_mm + dx, h.y_mm + dy, h.z_mm + dz, h.roll_deg + droll, h.pitch_deg + dpitch, h.yaw_deg + dyaw
             )
 
-    def set_trajectory(self, trajectory: Callable[[float], HandPose] | None) -> None:
-        """Follow ``trajectory(t_s)`` (seconds of the ``now_ns`` clock) instead of the live pose."""
+    def set_trajectory(self, trajectory: Callable[[float], HandPose] | None, t0_ns: int | None = None) -> None:
+        """Follow ``trajectory(t_s)`` instead of the live pose; ``t_s`` counts from ``t0_ns`` (default: the
+        first time the device is asked for a pose, so a live run starts at the beginning of the script)."""
         with self._lock:
             self._trajectory = trajectory
+            self._traj_t0 = t0_ns
 
     def hand_pose(self, now_ns: int | None = None) -> HandPose:
         with self._lock:
             if self._trajectory is not None and now_ns is not None:
-                return self._trajectory(now_ns * 1e-9)
+                if self._traj_t0 is None:
+                    self._traj_t0 = now_ns
+                return self._trajectory((now_ns - self._traj_t0) * 1e-9)
             return self._hand
 
     def press(self, *names: str) -> None:
@@ -300,9 +305,9 @@ class SimulatedWiimote:
         return out, T_bc
 
     def accel_raw(self, pose_beacon_cam: Pose) -> rp.Accel:
-        """Gravity seen by the accelerometer. Beacon y is up, so the specific force is +y (1 g); Wiimote body axes
-        from camera axes: x_body = -x_cam, y_body = z_cam (pointing direction), z_body = -y_cam (wiibrew)."""
-        f_cam = pose_beacon_cam.R.T @ np.array([0.0, 1.0, 0.0])
+        """Gravity seen by the accelerometer. Beacon y is down, so the specific force is -y (1 g up); Wiimote body
+        axes from camera axes: x_body = -x_cam, y_body = z_cam (pointing direction), z_body = -y_cam (wiibrew)."""
+        f_cam = pose_beacon_cam.R.T @ np.array([0.0, -1.0, 0.0])
         g = np.array([-f_cam[0], f_cam[2], -f_cam[1]])
         cal = rp.AccelCalibration.from_bytes(SIM_CALIBRATION)
         raw = [int(np.clip(round(cal.zero[i] + g[i] * (cal.one[i] - cal.zero[i])), 0, 1023)) for i in range(3)]

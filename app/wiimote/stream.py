@@ -1,11 +1,12 @@
 """What the 3D scene consumes: filtered Wiimote poses delivered on the asyncio loop.
 
 **Frame of** :class:`PoseSample`: the Wiimote's (its IR camera's) pose relative to the beacon, ``T_beacon_wiimote``.
-``position_mm`` is the camera centre in the beacon frame (x right, y up, z out of the beacon toward the user,
+``position_mm`` is the camera centre in the beacon frame (x right, y down, z into the beacon, away from the user;
 mm; see :mod:`app.wiimote.beacon`); ``quat_wxyz`` (w first) rotates camera-frame vectors into the beacon frame,
 the camera frame being OpenCV's (x right, y down, z = viewing direction). Holding the Wiimote 1.5 m in front
-of the beacon and pointing at it gives ``position_mm ≈ (0, 0, 1500)`` and ``quat_wxyz ≈ (0, 1, 0, 0)`` (a half
-turn about x: camera y down = beacon -y, camera z forward = beacon -z). ``valid`` is False while there is no
+of the beacon and pointing straight at it gives ``position_mm ≈ (0, 0, -1500)`` and ``quat_wxyz ≈ (1, 0, 0, 0)``.
+Moving the hand right/down/toward the beacon increases x/y/z; yaw/pitch/roll are rotations about the camera's
+y/x/z axes (:class:`app.wiimote.simulated.HandPose`). ``valid`` is False while there is no
 pose (fewer than 3 LEDs seen, not yet acquired); the pose fields then repeat the last valid pose (or the
 neutral pose before the first), and ``buttons`` stay live.
 
@@ -14,7 +15,7 @@ Usage (the scene helper)::
     sim = SimulatedWiimote()                       # or: WiimoteReader(hid_opener())
     stream = WiimotePoseStream(sim)                # default beacon, calibrated solver, Kalman filter
     stream.start(asyncio.get_running_loop(), on_sample)   # on_sample(PoseSample) runs on the loop
-    sim.nudge(dz=-10)                              # keyboard steering, thread-safe
+    sim.nudge(dz=10)                               # 10 mm toward the beacon; thread-safe
     stream.latest()                                # newest PoseSample or None
     stream.stop()
 
@@ -49,7 +50,7 @@ __all__ = ["NEUTRAL_QUAT_WXYZ", "PoseSample", "WiimotePoseStream"]
 
 log = logging.getLogger("telecath.wiimote.stream")
 F64 = npt.NDArray[np.float64]
-NEUTRAL_QUAT_WXYZ = np.array([0.0, 1.0, 0.0, 0.0])
+NEUTRAL_QUAT_WXYZ = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -110,7 +111,7 @@ class WiimotePoseStream:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._callback: Callable[[PoseSample], None] | None = None
         self._half: rp.DataReport | None = None
-        self._last_valid: tuple[F64, F64] = (np.array([0.0, 0.0, 1500.0]), NEUTRAL_QUAT_WXYZ.copy())
+        self._last_valid: tuple[F64, F64] = (np.array([0.0, 0.0, -1500.0]), NEUTRAL_QUAT_WXYZ.copy())
         self.state = "idle"
         self.samples = 0
 
