@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -81,6 +82,22 @@ class SimWorld:
         self._t0_ns: int | None = None
         self._bubbles = self._make_bubbles(np.random.default_rng(seed + 17), self.hard.bubbles)
 
+    @classmethod
+    def from_settings(cls, settings: Any) -> SimWorld:
+        """The world the surgery site builds for ``--source sim`` (duck-typed ``SurgerySettings``).
+
+        Renders ``front`` only, or ``front, left, right`` when ``settings.use_stereo``; ``settings.phantom``
+        may name a phantom file (JSON/STL/OBJ) or be empty for the default EVE-like arch.
+        """
+        phantom = None
+        name = str(getattr(settings, "phantom", "") or "")
+        if name and name != "eve_arch":
+            from app.sim.phantom import load_phantom
+
+            phantom = load_phantom(name)
+        cams = CAMERA_NAMES if getattr(settings, "use_stereo", False) else ("front",)
+        return cls(cams, phantom, limits=getattr(settings, "limits", None), fps=float(getattr(settings, "fps", 30.0)))
+
     # --------------------------------------------------------------------------------- FrameSource
     @property
     def camera_names(self) -> tuple[str, ...]:
@@ -93,6 +110,18 @@ class SimWorld:
     @property
     def phantom_name(self) -> str:
         return self.tree.name
+
+    @property
+    def phantom(self) -> str:
+        """The phantom's name (what ``HelloMsg.phantom`` carries)."""
+        return self.tree.name
+
+    @property
+    def mm_per_px(self) -> float:
+        """Image scale of the first camera at the phantom's mid-plane (world origin), mm per pixel."""
+        cam = self._models[self._names[0]]
+        z = float(cam.T_camera_world[2, 3])
+        return z / float(cam.K[0, 0])
 
     def camera_models(self) -> dict[str, CameraModel]:
         """Camera name -> its exact model (the truth the calibration should recover)."""
@@ -126,9 +155,12 @@ class SimWorld:
         r = self._renderer(name)
         return r.render([], self.catheter.spec.radius_mm, np.random.default_rng(12345))
 
-    def truth(self, now_ns: int) -> dict[str, object]:
-        """Ground truth at ``now_ns`` without rendering (keys in :mod:`app.sim.truth`)."""
+    def truth(self, now_ns: int | None = None) -> dict[str, object]:
+        """Ground truth at ``now_ns`` (default: the last time the world was advanced to), without rendering
+        (keys in :mod:`app.sim.truth`)."""
         with self._lock:
+            if now_ns is None:
+                now_ns = self.manipulator.state().t_ns
             t = self._truth(now_ns)
             t["frame_id"] = self._frame_id
             return t
