@@ -183,9 +183,12 @@ def sites(surgery: Callable[..., Served], operation: Callable[..., Served]) -> S
     return Sites(surgery=s, operation=o)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    """Debian Chromium through Playwright (never skipped: the browser must be installed)."""
+    """Debian Chromium through Playwright (never skipped: the browser must be installed).
+
+    Module scope, not session: Playwright's sync API keeps an asyncio loop running in the main thread while it
+    lives, which would break every later test that calls ``asyncio.run``."""
     from playwright.sync_api import sync_playwright
 
     assert os.path.exists(CHROMIUM), f"{CHROMIUM} is missing: apt-get install -y chromium (scripts/test does it)"
