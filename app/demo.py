@@ -14,8 +14,9 @@ import contextlib
 import os
 import secrets
 import signal
+import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from app.errors import ConfigError
 from app.operation_site.server import create_app as create_operation_app
@@ -31,9 +32,22 @@ __all__ = ["DemoUrls", "register", "run_demo"]
 
 @dataclass(frozen=True, slots=True)
 class DemoUrls:
+    """``page`` opens the chart (with an instructor invitation when the site has sessions);
+    ``invitations`` maps a role to its page URL (empty without sessions)."""
+
     page: str
     surgery: str
     operation: str
+    invitations: dict[str, str] = field(default_factory=dict)
+
+
+def _invitations(site: object, base: str) -> dict[str, str]:
+    """Create the demo's training session when the operation site has sessions (docs/sessions.md)."""
+    sessions = getattr(site, "sessions", None)
+    if sessions is None:
+        return {}
+    _, links = sessions.create("demo", time.monotonic_ns())
+    return {role: base + "#join=" + link.split("#join=", 1)[1] for role, link in links.items()}
 
 
 async def _start(server: QuietServer, what: str) -> asyncio.Task[None]:
@@ -62,13 +76,19 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
         o_settings = OperationSettings(
             link_token=token, surgery_url=surgery_url, host=args.host, port=args.operation_port
         )
-        o_server = QuietServer(make_config(create_operation_app(o_settings), args.host, args.operation_port))
+        o_app = create_operation_app(o_settings)
+        o_server = QuietServer(make_config(o_app, args.host, args.operation_port))
         o_task = await _start(o_server, "operation")
         try:
             port = bound_port(o_server)
+            base = f"http://{args.host}:{port}/"
+            invitations = _invitations(o_app.state.site, base)
             on_ready(
                 DemoUrls(
-                    page=f"http://{args.host}:{port}/", surgery=surgery_url, operation=f"ws://{args.host}:{port}/ws"
+                    page=invitations.get("instructor", base),
+                    surgery=surgery_url,
+                    operation=f"ws://{args.host}:{port}/ws",
+                    invitations=invitations,
                 )
             )
             await stop.wait()
@@ -83,6 +103,9 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
 def _run(args: argparse.Namespace) -> int:
     def ready(urls: DemoUrls) -> None:
         print(f"telecath demo: surgery site {urls.surgery}, operation site {urls.operation}")
+        for role, url in urls.invitations.items():
+            if role != "instructor":
+                print(f"  {role} invitation: {url}")
         print(f"open {urls.page}  (arrow keys drive the catheter, Space stops; Ctrl-C quits)", flush=True)
 
     async def main() -> None:

@@ -34,6 +34,10 @@
   const held = new Set();
 
   const nowNs = () => (performance.timeOrigin + performance.now()) * 1e6;
+  // An invitation (docs/sessions.md) rides in the URL fragment, which browsers never send to a server:
+  // /#join=TOKEN. When present it is the first message on every (re)connection.
+  const joinToken = new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
+  state.joined = !joinToken;
 
   // ---- socket -------------------------------------------------------------------------------------------------
   function connect() {
@@ -41,7 +45,12 @@
     ws = new WebSocket(url);
     ws.binaryType = "arraybuffer";
     state.socket = "connecting";
-    ws.onopen = () => { state.socket = "open"; retryMs = 200; ping(); };
+    ws.onopen = () => {
+      state.socket = "open";
+      retryMs = 200;
+      if (joinToken) send(P.makeJoin(joinToken, "browser"));
+      ping();
+    };
     ws.onclose = () => {
       state.socket = "closed";
       setLink("down", "operation site unreachable");
@@ -125,6 +134,13 @@
         logEvent(`error ${m.code}: ${m.detail}`, "error");
         break;
       case "status": state.status = m.state; break;
+      case "welcome":
+        state.joined = true;
+        state.role = m.role;
+        state.participantId = m.participant_id;
+        logEvent(`joined as ${m.role}`);
+        break;
+      case "session": state.session = m.state; break;
       default: break;
     }
   }

@@ -100,6 +100,8 @@ def _jsonable(value: Any) -> Any:
         return value.tolist()
     if isinstance(value, np.generic):
         return value.item()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _jsonable(dataclasses.asdict(value))
     return value
 
 
@@ -145,7 +147,13 @@ class SurgerySite:
 
     def _make_hello(self) -> HelloMsg:
         ref = self._reference()
-        models = self.world.camera_models() if hasattr(self.world, "camera_models") else {}
+        models: Any = {}
+        if hasattr(self.world, "hello_camera_models"):  # the simulator's ready-made HelloMsg form
+            models = self.world.hello_camera_models()
+        elif hasattr(self.world, "camera_models"):
+            models = {
+                name: m.to_hello() if hasattr(m, "to_hello") else m for name, m in self.world.camera_models().items()
+            }
         return HelloMsg(
             site="surgery",
             image_size=(int(ref.shape[1]), int(ref.shape[0])),
