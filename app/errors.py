@@ -69,4 +69,8 @@ class InputFileError(TelecathError):
 
 
 class SafetyError(TelecathError):
-    """A command was refused by a safety rule (limits, dead-man, watchdog, not armed)."""
+    """A command was refused by a safety rule (limits, dead-man, watchdog, not armed).
+
+    ``code`` is the error code sent back in an ErrorMsg; subclasses refine it."""
+
+    code = "refused"

@@ -4,7 +4,9 @@ Reuse them from any test folder:
 - ``serve(app) -> Served`` starts a real uvicorn server for ``app`` on 127.0.0.1, port 0, in a background
   thread and stops it at teardown (``served.stop()`` stops it earlier; ``serve(app, port=p)`` rebinds a port).
 - ``surgery(**settings)`` / ``operation(surgery_served)`` build and serve the two sites; ``sites`` is a linked
-  pair with the link up. ``link_token`` is the token both use.
+  pair with the link up. ``link_token`` is the token both use. The operation site comes with one session:
+  ``served.tokens[role]`` are its invitation tokens, ``served.join_url(role)`` the page URL that joins it
+  (the first instructor to join holds control).
 - ``browser`` (session) and ``page`` drive /usr/bin/chromium through Playwright with the team's launch args.
 - ``tmo(seconds)`` scales a timeout by ``TELECATH_TEST_TIMEOUT_FACTOR``; ``wait_until(pred, seconds, what)``
   waits for a condition (no sleeps as synchronisation).
@@ -16,7 +18,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
@@ -81,6 +83,11 @@ class Served:
     port: int
     server: QuietServer
     thread: threading.Thread
+    tokens: dict[str, str] = field(default_factory=dict)  # operation site: invitation token per role
+
+    def join_url(self, role: str = "instructor") -> str:
+        """The page URL with an invitation (operation site; the token rides in the fragment)."""
+        return f"{self.base_url}/#join={self.tokens[role]}"
 
     @property
     def base_url(self) -> str:
@@ -163,7 +170,11 @@ def operation(serve: Callable[..., Served], link_token: str) -> Callable[..., Se
         url = target.ws_url if isinstance(target, Served) else target
         kw.setdefault("backoff_max_s", 0.5)
         settings = OperationSettings(link_token=kw.pop("link_token", link_token), surgery_url=url, port=0, **kw)
-        return serve(create_operation_app(settings, components))
+        served = serve(create_operation_app(settings, components))
+        # Every browser must join a session: make one and keep its invitation tokens (before any browser).
+        _, links = served.site.sessions.create("test session", time.monotonic_ns())
+        served.tokens = {role: link.split("#join=", 1)[1] for role, link in links.items()}
+        return served
 
     return _make
 

@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import secrets
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Iterable
@@ -23,6 +24,7 @@ from pydantic import BaseModel
 from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError
+from app.interfaces import ManipulatorLimits
 from app.operation_site.components import Component, TelemetrySubscriber
 from app.operation_site.fanout import Client, Fanout
 from app.operation_site.link import SurgeryLink
@@ -31,24 +33,34 @@ from app.protocol.image_frame import KIND_IMAGE, add_relay, peek_kind
 from app.protocol.messages import (
     ChartMsg,
     CommandMsg,
+    ControlMsg,
     DrawnMsg,
     ErrorMsg,
+    EventMsg,
     FeedbackModeMsg,
     HelloMsg,
+    JoinMsg,
     LinkMsg,
     PingMsg,
     PongMsg,
+    StatusMsg,
     StopMsg,
     dump_message,
     parse_message,
 )
 from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
+from app.sessions.api import make_router
+from app.sessions.recorder import Recorder
+from app.sessions.registry import Participant, SessionRegistry
+from app.sessions.roles import PermissionDenied
+from app.sessions.service import Outbound, SessionService
 
 __all__ = ["OperationSite", "create_app"]
 
 log = logging.getLogger(__name__)
 
-BROWSER_ACCEPTS = (CommandMsg, StopMsg, PingMsg, DrawnMsg, FeedbackModeMsg)
+BROWSER_ACCEPTS = (CommandMsg, StopMsg, PingMsg, DrawnMsg, FeedbackModeMsg, ControlMsg)
+CLOSE_POLICY = 1008
 
 
 class OperationSite:
@@ -74,6 +86,17 @@ class OperationSite:
         self.bad_messages = 0
         self.commands_forwarded = 0
         self.drawn: deque[DrawnMsg] = deque(maxlen=600)
+        # Sessions: who may do what (docs/security.md). The key creates sessions; keep it out of logs.
+        self.instructor_key = settings.instructor_key or secrets.token_urlsafe(24)
+        self.recorder = Recorder(settings.db_path) if settings.db_path is not None else None
+        self.sessions = SessionService(
+            SessionRegistry(),
+            ManipulatorLimits(),
+            settings.public_url or f"http://{settings.host}:{settings.port}",
+            recorder=self.recorder,
+        )
+        self.participants: dict[str, tuple[Participant, Client]] = {}
+        self._next_seq = 1  # commands are re-sequenced on the site link (continuing above the surgery site's)
 
     # ---- SiteContext ----------------------------------------------------------------------------------------------
     def subscribe(self, subscriber: TelemetrySubscriber) -> None:
@@ -85,8 +108,14 @@ class OperationSite:
             self._subscribers.remove(subscriber)
 
     async def send_command(self, msg: CommandMsg | StopMsg, *, origin: str) -> None:
+        """Forward to the surgery site. Every master (browsers, OpenIGTLink, Wiimote) numbers its own
+        commands; on the site link they are re-numbered from one counter, so the surgery site can refuse
+        anything replayed or out of order. Stops go with seq 0: a stop is always safe to apply."""
         if isinstance(msg, CommandMsg):
-            msg = msg.model_copy(update={"t_relayed_ns": self.clock_ns()})
+            msg = msg.model_copy(update={"t_relayed_ns": self.clock_ns(), "seq": self._next_seq})
+            self._next_seq += 1
+        else:
+            msg = msg.model_copy(update={"seq": 0})
         log.debug("command from %s: %s", origin, msg)
         await self.link.send(msg)
         self.commands_forwarded += 1
@@ -111,6 +140,8 @@ class OperationSite:
                 log.exception("component %s failed to stop", getattr(c, "name", c))
         await self.link.stop()
         await self.fanout.aclose()
+        if self.recorder is not None:
+            self.recorder.close()
 
     # ---- link callbacks (on the loop) -----------------------------------------------------------------------------
     def _relay(self, t_received_ns: int) -> Relay:
@@ -134,9 +165,14 @@ class OperationSite:
             return
         relay = self._relay(t_received_ns)
         out = append_relay(raw, relay)
+        frame = dataclasses.replace(frame, relay=relay)
+        # Recorded before it is fanned out: whatever a browser saw is on disk (app/sessions/recorder.py).
+        delay_ms = None
+        if relay.offset_error_ns >= 0:
+            delay_ms = (t_received_ns - (frame.t_capture_ns + relay.offset_ns)) / 1e6
+        self.sessions.record_telemetry(frame, out, t_received_ns, delay_ms)
         self.fanout.publish_frame(out)
         self.frames_relayed += 1
-        frame = dataclasses.replace(frame, relay=relay)
         self.latest = frame
         for sub in tuple(self._subscribers):
             try:
@@ -156,8 +192,23 @@ class OperationSite:
             self._hello = msg
         elif isinstance(msg, ChartMsg):
             self._chart = msg
+        elif isinstance(msg, StatusMsg):
+            last = msg.state.get("last_command_seq")
+            if isinstance(last, int) and last >= self._next_seq:
+                self._next_seq = last + 1
+            self.deliver(self.sessions.surgery_status(msg))
+        elif isinstance(msg, EventMsg):
+            self.sessions.surgery_event(msg)
         self.fanout.publish_json(dump_message(msg))
         self._notify(msg)
+
+    def deliver(self, outbound: Iterable[Outbound]) -> None:
+        """Send session messages to the browsers they are for."""
+        for o in outbound:
+            text = dump_message(o.msg)
+            for pid, (p, client) in tuple(self.participants.items()):
+                if p.session_id == o.session_id and o.participant_id in (None, pid):
+                    client.offer_json(text)
 
     def _on_state(self, msg: LinkMsg) -> None:
         self.fanout.publish_json(dump_message(msg))
@@ -184,6 +235,9 @@ class OperationSite:
             ],
             "drawn_reports": len(self.drawn),
             "components": [getattr(c, "name", type(c).__name__) for c in self.components],
+            "sessions": len(self.sessions.registry.sessions()),
+            "participants": len(self.participants),
+            "recording": str(self.recorder.path) if self.recorder is not None else None,
         }
 
 
@@ -193,9 +247,74 @@ async def _close_when_dropped(client: Client, ws: WebSocket) -> None:
         await ws.close(code=1013, reason=client.close_reason[:120])
 
 
+def origin_allowed(ws: WebSocket, allowed: tuple[str, ...]) -> bool:
+    """Browsers send ``Origin``: accept the site's own origin and configured ones (cross-site WebSocket
+    hijacking defence). Non-browser clients send none; they still need an invitation token."""
+    origin = ws.headers.get("origin")
+    if origin is None:
+        return True
+    host = ws.headers.get("host", "")
+    return origin in allowed or origin.split("://", 1)[-1] == host
+
+
+async def _join(site: OperationSite, ws: WebSocket) -> tuple[Participant, list[Outbound]] | None:
+    """The first message must be a JoinMsg with a valid invitation token; else refuse and close (1008)."""
+    try:
+        message = await asyncio.wait_for(ws.receive(), site.settings.join_timeout_s)
+        if message["type"] == "websocket.disconnect":
+            return None
+        text = message.get("text")
+        if text is None:
+            raise ProtocolError("send a JSON join message first", "unauthorized")
+        msg = parse_message(text, allowed=(JoinMsg,))
+        assert isinstance(msg, JoinMsg)
+        return site.sessions.join(msg, site.clock_ns())
+    except (ProtocolError, PermissionDenied, TimeoutError) as exc:
+        detail = str(exc) or "no join message in time"
+        if isinstance(exc, ProtocolError) and exc.code == "not_allowed":
+            detail = "join first: the first message must be {'type': 'join', 'token': <invitation token>}"
+        log.warning("refused a browser from %s: %s", ws.client, detail)
+        with contextlib.suppress(Exception):
+            await ws.send_text(dump_message(ErrorMsg(code="unauthorized", detail=detail[:1000], count=1)))
+            await ws.close(code=CLOSE_POLICY, reason=detail[:120])
+        return None
+
+
+async def _handle(site: OperationSite, p: Participant, client: Client, msg: BaseModel, t1: int) -> None:
+    if isinstance(msg, PingMsg):
+        client.offer_json(dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns())))
+    elif isinstance(msg, CommandMsg | StopMsg):
+        checked = site.sessions.command(p, msg, t1)
+        await site.send_command(checked, origin=f"browser:{p.name}")
+    elif isinstance(msg, ControlMsg):
+        outbound, to_surgery = site.sessions.control(p, msg, t1)
+        site.deliver(outbound)
+        for m in to_surgery:
+            if isinstance(m, StopMsg):
+                await site.send_command(m, origin=f"session:{p.name}")
+            else:
+                await site.link.send(m)  # arm / emergency stop: the surgery site's supervisor acts on it
+    elif isinstance(msg, DrawnMsg):
+        site.drawn.append(msg)
+        site._notify(msg)
+    else:
+        site._notify(msg)
+
+
 async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     await ws.accept()
-    client = site.fanout.add(ws.send_bytes, ws.send_text, initial=site.initial_messages(), name="browser")
+    if not origin_allowed(ws, site.settings.allowed_origins):
+        reason = f"origin {ws.headers.get('origin')!r} is not allowed (set TELECATH_ALLOWED_ORIGINS)"
+        log.warning("refused a browser: %s", reason)
+        await ws.close(code=CLOSE_POLICY, reason=reason[:120])
+        return
+    joined = await _join(site, ws)
+    if joined is None:
+        return
+    p, outbound = joined
+    client = site.fanout.add(ws.send_bytes, ws.send_text, initial=site.initial_messages(), name=p.name)
+    site.participants[p.participant_id] = (p, client)
+    site.deliver(outbound)
     watcher = asyncio.create_task(_close_when_dropped(client, ws))
     bad = 0
     try:
@@ -208,28 +327,23 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
             try:
                 if text is None:
                     raise ProtocolError("binary messages are not accepted from browsers; send JSON text", "binary")
-                msg = parse_message(text, allowed=BROWSER_ACCEPTS)
-                if isinstance(msg, PingMsg):
-                    client.offer_json(
-                        dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns()))
-                    )
-                elif isinstance(msg, CommandMsg | StopMsg):
-                    await site.send_command(msg, origin=f"browser:{client.name}")
-                elif isinstance(msg, DrawnMsg):
-                    site.drawn.append(msg)
-                    site._notify(msg)
-                else:
-                    site._notify(msg)
+                await _handle(site, p, client, parse_message(text, allowed=BROWSER_ACCEPTS), t1)
             except (ProtocolError, SafetyError) as exc:
                 bad += 1
                 site.bad_messages += 1
-                code = exc.code if isinstance(exc, ProtocolError) else "link_down"
+                code = exc.code
                 client.offer_json(dump_message(ErrorMsg(code=code, detail=str(exc)[:1000], count=bad)))
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
         watcher.cancel()
+        site.participants.pop(p.participant_id, None)
         await site.fanout.remove(client)
+        outbound, stop = site.sessions.leave(p, site.clock_ns())
+        site.deliver(outbound)
+        if stop is not None:
+            with contextlib.suppress(SafetyError):
+                await site.send_command(stop, origin="session")
 
 
 def create_app(
@@ -263,6 +377,8 @@ def create_app(
     @app.get("/healthz")
     async def healthz() -> JSONResponse:
         return JSONResponse({"ok": True, "site": "operation", "link": site.link.state.state})
+
+    app.include_router(make_router(site.sessions, site.instructor_key, site.clock_ns))
 
     app.mount("/", StaticFiles(directory=settings.static_dir, html=True), name="static")
     return app

@@ -35,6 +35,13 @@ class OperationSettings:
     backoff_max_s: float = 2.0
     ping_interval_s: float = 0.5
     open_timeout_s: float = 5.0
+    # Training sessions (docs/sessions.md). The instructor key creates sessions; empty = a random one made at
+    # start (printed by the CLI). ``db_path`` records every session (SQLite, WAL); None = no recording.
+    instructor_key: str = ""
+    db_path: Path | None = None
+    public_url: str = ""  # base of invitation links; default http://HOST:PORT
+    allowed_origins: tuple[str, ...] = ()  # browser origins besides the site's own (e.g. a reverse proxy)
+    join_timeout_s: float = 10.0
 
     def __post_init__(self) -> None:
         check_token(self.link_token)
@@ -43,7 +50,9 @@ class OperationSettings:
             raise ConfigError(f"--surgery must be ws://HOST:PORT or wss://HOST:PORT, got {self.surgery_url!r}")
         if not (0 <= self.port <= 65535):
             raise ConfigError(f"--port must be in [0, 65535], got {self.port}")
-        for name in ("backoff_initial_s", "backoff_max_s", "ping_interval_s", "open_timeout_s"):
+        if self.instructor_key and len(self.instructor_key) < 16:
+            raise ConfigError("TELECATH_INSTRUCTOR_KEY must be at least 16 characters (or unset for a random one)")
+        for name in ("backoff_initial_s", "backoff_max_s", "ping_interval_s", "open_timeout_s", "join_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 60):
                 raise ConfigError(f"{name} must be in (0, 60] s, got {v}")
@@ -64,6 +73,16 @@ class OperationSettings:
         values: dict[str, object] = {"link_token": env.get("TELECATH_LINK_TOKEN", "")}
         if env.get("TELECATH_SURGERY_URL"):
             values["surgery_url"] = env["TELECATH_SURGERY_URL"]
+        if env.get("TELECATH_INSTRUCTOR_KEY"):
+            values["instructor_key"] = env["TELECATH_INSTRUCTOR_KEY"]
+        if env.get("TELECATH_DB"):
+            values["db_path"] = Path(env["TELECATH_DB"])
+        if env.get("TELECATH_PUBLIC_URL"):
+            values["public_url"] = env["TELECATH_PUBLIC_URL"]
+        if env.get("TELECATH_ALLOWED_ORIGINS"):
+            values["allowed_origins"] = tuple(
+                o.strip() for o in env["TELECATH_ALLOWED_ORIGINS"].split(",") if o.strip()
+            )
         if env.get("TELECATH_OPERATION_HOST"):
             values["host"] = env["TELECATH_OPERATION_HOST"]
         if env.get("TELECATH_OPERATION_PORT"):

@@ -17,9 +17,13 @@ __all__ = ["CommandRateLimit", "RateLimited", "ReplayRefused", "SequenceGuard", 
 class ReplayRefused(SafetyError):
     """A command's sequence number is not above the last accepted one (replayed or reordered)."""
 
+    code = "replayed"
+
 
 class RateLimited(SafetyError):
     """Commands arrive faster than the allowed rate."""
+
+    code = "rate_limited"
 
 
 class SequenceGuard:

@@ -23,6 +23,8 @@ __all__ = ["ControlChange", "Participant", "Session", "SessionRegistry", "Unauth
 class Unauthorized(PermissionDenied):
     """The token is unknown, or belongs to another session."""
 
+    code = "unauthorized"
+
 
 def _digest(token: str) -> bytes:
     return hashlib.sha256(token.encode("utf-8")).digest()

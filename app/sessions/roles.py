@@ -37,6 +37,8 @@ class Action(StrEnum):
 class PermissionDenied(SafetyError):
     """The participant's role (or lack of control) does not allow the action."""
 
+    code = "forbidden"
+
 
 # (role, needs control) -> allowed actions. "control" rows apply only to the participant holding control.
 MATRIX: dict[Role, frozenset[Action]] = {

@@ -95,6 +95,9 @@ class SessionService:
         p = self.registry.join(msg.token, msg.name, now_ns)
         self._guards[p.participant_id] = _Guards()
         s = self.registry.get(p.session_id)
+        if p.role is Role.INSTRUCTOR and self._controller() is None:
+            # Nobody moves the rig: the instructor holds control until handing it to a trainee.
+            self._record_change(self.registry.take(p, now_ns))
         welcome = WelcomeMsg(participant_id=p.participant_id, role=p.role.value, session=s.public())
         self._event(
             p.session_id, now_ns, "join", {"participant": p.participant_id, "name": p.name, "role": p.role.value}
@@ -193,13 +196,11 @@ class SessionService:
         self._event(p.session_id, now_ns, f"control.{msg.action}", {"by": p.participant_id, "target": msg.target})
         return [Outbound(s.session_id, self.state(s))], to_surgery
 
-    def surgery_event(self, msg: EventMsg) -> list[Outbound]:
-        """An event from the surgery site (stop, arm, force limit): record it in every session, show everyone."""
-        out = []
-        for s in self.registry.sessions():
-            self._event(s.session_id, msg.t_ns, f"surgery.{msg.kind}", msg.detail)
-            out += [Outbound(s.session_id, msg), Outbound(s.session_id, self.state(s))]
-        return out
+    def surgery_event(self, msg: EventMsg) -> None:
+        """An event from the surgery site (stop, arm, force limit): recorded in every session. The site has
+        already shown it to every browser."""
+        for sess in self.registry.sessions():
+            self._event(sess.session_id, msg.t_ns, f"surgery.{msg.kind}", msg.detail)
 
     def surgery_status(self, msg: StatusMsg) -> list[Outbound]:
         """The surgery site's status is the authority on arming; tell the sessions when it changes."""

@@ -26,6 +26,8 @@ __all__ = ["NotArmed", "SafetyEvent", "SafetySupervisor"]
 class NotArmed(SafetyError):
     """A moving command arrived while the manipulator is disarmed."""
 
+    code = "not_armed"
+
 
 @dataclass(frozen=True, slots=True)
 class SafetyEvent:

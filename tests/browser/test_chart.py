@@ -31,7 +31,7 @@ def _chart_pixels(page: Any) -> int:
 def test_page_draws_chart_and_arrowup_advances_tip(
     sites: Any, page: Any, tmp_path: Path, tmo: Callable[[float], float]
 ) -> None:
-    page.goto(sites.operation.base_url + "/")
+    page.goto(sites.operation.join_url())
     t = int(tmo(10) * 1000)
     page.wait_for_function("() => window.telecath && telecath.link === 'up' && telecath.chartLoaded", timeout=t)
     page.wait_for_function("() => telecath.framesReceived > 5 && telecath.tip !== null", timeout=t)

@@ -15,13 +15,27 @@ import numpy as np
 from websockets.sync.client import ClientConnection, connect
 
 from app.interfaces import Frame, Shape3D
-from app.protocol.messages import CommandMsg, PingMsg, dump_message
+from app.protocol.messages import CommandMsg, JoinMsg, PingMsg, dump_message
 from app.protocol.telemetry import decode_telemetry
 from app.surgery_site.simple_world import SimpleWorld
 
 
-def browser_ws(url: str) -> ClientConnection:
-    return connect(url + "/ws", compression=None, open_timeout=5)
+class _Joined:
+    """A browser stand-in that has joined the site's test session (context manager)."""
+
+    def __init__(self, served: Any, role: str) -> None:
+        self.conn = connect(served.ws_url + "/ws", compression=None, open_timeout=5)
+        self.conn.send(dump_message(JoinMsg(token=served.tokens[role], name=f"test-{role}")))
+
+    def __enter__(self) -> ClientConnection:
+        return self.conn
+
+    def __exit__(self, *exc: object) -> None:
+        self.conn.close()
+
+
+def browser_ws(served: Any, role: str = "instructor") -> _Joined:
+    return _Joined(served, role)
 
 
 def recv_json(c: ClientConnection, pred: Callable[[dict[str, Any]], bool], timeout: float) -> dict[str, Any]:
@@ -47,7 +61,7 @@ def command(seq: int, insert: float) -> str:
 
 
 def test_browser_gets_state_and_relayed_frames(sites: Any, tmo: Callable[[float], float]) -> None:
-    with browser_ws(sites.operation.ws_url) as b:
+    with browser_ws(sites.operation) as b:
         first = [json.loads(b.recv(timeout=tmo(5))) for _ in range(3)]
         assert [m["type"] for m in first] == ["link", "hello", "chart"]
         assert first[0]["state"] == "up"
@@ -62,7 +76,7 @@ def test_browser_gets_state_and_relayed_frames(sites: Any, tmo: Callable[[float]
 
 def test_command_from_browser_moves_catheter(sites: Any, tmo: Callable[[float], float]) -> None:
     world = sites.surgery.site.world
-    with browser_ws(sites.operation.ws_url) as b:
+    with browser_ws(sites.operation) as b:
         start = recv_frame(b, tmo(5))
         frame, seq = start, 0
         deadline = time.monotonic() + tmo(5)
@@ -77,7 +91,7 @@ def test_command_from_browser_moves_catheter(sites: Any, tmo: Callable[[float], 
 
 
 def test_browser_ping_pong_uses_operation_clock(sites: Any, tmo: Callable[[float], float]) -> None:
-    with browser_ws(sites.operation.ws_url) as b:
+    with browser_ws(sites.operation) as b:
         t0 = time.monotonic_ns()
         b.send(dump_message(PingMsg(id=3, t0_ns=t0)))
         pong = recv_json(b, lambda d: d["type"] == "pong", tmo(5))
@@ -95,7 +109,7 @@ def test_malformed_browser_messages_answered_and_socket_kept(sites: Any, tmo: Ca
         b"\x00" * 50,
     ]
     codes = []
-    with browser_ws(sites.operation.ws_url) as b:
+    with browser_ws(sites.operation) as b:
         for n, text in enumerate(bad, 1):
             b.send(text)
             err = recv_json(b, lambda d: d["type"] == "error", tmo(5))
@@ -113,7 +127,7 @@ def test_reconnects_after_surgery_site_restart(
     port = s1.port
     o = operation(s1)
     wait(lambda: o.site.link.up, 10, "the link to come up")
-    with browser_ws(o.ws_url) as b:
+    with browser_ws(o) as b:
         recv_frame(b, tmo(5))
         s1.stop()
         recv_json(b, lambda d: d["type"] == "link" and d["state"] == "down", tmo(5))
@@ -142,8 +156,17 @@ class BigShape:
         return Shape3D(points_mm=pts, tip_mm=(100.0, 0.0, 300.0))
 
 
-def _stalled_client(port: int) -> socket.socket:
-    """A WebSocket client that completes the handshake and then never reads (tiny receive buffer)."""
+def _masked_text_frame(text: str) -> bytes:
+    """One client-to-server WebSocket text frame (RFC 6455: clients mask)."""
+    payload = text.encode()
+    mask = os.urandom(4)
+    n = len(payload)
+    head = bytes([0x81]) + (bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + n.to_bytes(2, "big"))
+    return head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+
+
+def _stalled_client(port: int, token: str) -> socket.socket:
+    """A WebSocket client that completes the handshake, joins, and then never reads (tiny receive buffer)."""
     s = socket.socket()
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 2048)
     s.connect(("127.0.0.1", port))
@@ -153,6 +176,7 @@ def _stalled_client(port: int) -> socket.socket:
         f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
     )
     assert b"101" in s.recv(12)
+    s.sendall(_masked_text_frame(dump_message(JoinMsg(token=token, name="stalled"))))
     return s
 
 
@@ -169,13 +193,13 @@ def test_stalled_browser_does_not_delay_another(
     s = serve(create_app(settings, world, make_tracker(settings, world), BigShape()))
     o = operation(s)
     wait(lambda: o.site.link.up, 10, "the link to come up")
-    stalled = _stalled_client(o.port)
+    stalled = _stalled_client(o.port, o.tokens["observer"])
 
     def stalled_dropped() -> int:
         return max((c.dropped_frames for c in o.site.fanout.clients), default=0)
 
     try:
-        with browser_ws(o.ws_url) as b:
+        with browser_ws(o) as b:
             f = recv_frame(b, tmo(5))
             assert f.shape is not None and len(f.shape.q) == 4000
             delays, ids = [], []

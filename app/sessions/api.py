@@ -1,0 +1,105 @@
+"""HTTP routes of training sessions, mounted by the operation site.
+
+- ``POST /api/sessions`` (instructor key) — create a session; returns its invitation links.
+- ``GET /api/sessions`` (instructor key) — sessions with who is connected and who has control.
+- ``GET /api/recordings/{session_id}`` (an invitation token of that session, or the instructor key) — the
+  recording for the replay page: telemetry rows, events, the chart and the trainee metrics.
+- ``GET /api/recordings/{session_id}/export.csv`` (instructor token of that session, or the key).
+
+Every call carries ``Authorization: Bearer <secret>``; secrets are never accepted in the query string, so they
+never land in an access log.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Callable
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Header, HTTPException
+from fastapi.responses import PlainTextResponse
+from pydantic import BaseModel, Field
+
+from app.errors import InputFileError
+from app.sessions.export import export_csv, export_json
+from app.sessions.recorder import open_recording
+from app.sessions.registry import Unauthorized
+from app.sessions.roles import Role
+from app.sessions.service import SessionService
+
+__all__ = ["make_router"]
+
+
+class CreateSession(BaseModel):
+    name: str = Field(min_length=1, max_length=100)
+
+
+def _bearer(authorization: str | None) -> str:
+    if not authorization or not authorization.startswith("Bearer "):
+        raise HTTPException(401, "send 'Authorization: Bearer <instructor key or invitation token>'")
+    return authorization[7:].strip()
+
+
+def make_router(service: SessionService, instructor_key: str, clock_ns: Callable[[], int]) -> APIRouter:
+    router = APIRouter()
+
+    def is_key(secret: str) -> bool:
+        return hmac.compare_digest(secret.encode(), instructor_key.encode())
+
+    def require_key(authorization: str | None) -> None:
+        if not is_key(_bearer(authorization)):
+            raise HTTPException(403, "wrong instructor key (printed by the operation site at start)")
+
+    def require_session(authorization: str | None, session_id: str, roles: set[Role]) -> None:
+        secret = _bearer(authorization)
+        if is_key(secret):
+            return
+        try:
+            session, role = service.registry.authenticate(secret)
+        except Unauthorized as exc:
+            raise HTTPException(403, str(exc)) from exc
+        if session.session_id != session_id or role not in roles:
+            raise HTTPException(403, "this invitation does not give access to that recording")
+
+    @router.post("/api/sessions")
+    def create(body: CreateSession, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
+        require_key(authorization)
+        session, links = service.create(body.name, clock_ns())
+        return {"session_id": session.session_id, "name": session.name, "links": links}
+
+    @router.get("/api/sessions")
+    def sessions(authorization: Annotated[str | None, Header()] = None) -> list[dict[str, Any]]:
+        require_key(authorization)
+        return [service.state(s).state for s in service.registry.sessions()]
+
+    def _db() -> Any:
+        if service.recorder is None:
+            raise HTTPException(404, "this operation site is not recording (start it with --db PATH)")
+        try:
+            return open_recording(service.recorder.path)
+        except InputFileError as exc:
+            raise HTTPException(404, str(exc)) from exc
+
+    @router.get("/api/recordings/{session_id}")
+    def recording(session_id: str, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
+        require_session(authorization, session_id, set(Role))
+        db = _db()
+        try:
+            return export_json(db, session_id)
+        except InputFileError as exc:
+            raise HTTPException(404, str(exc)) from exc
+        finally:
+            db.close()
+
+    @router.get("/api/recordings/{session_id}/export.csv", response_class=PlainTextResponse)
+    def export(session_id: str, authorization: Annotated[str | None, Header()] = None) -> str:
+        require_session(authorization, session_id, {Role.INSTRUCTOR})
+        db = _db()
+        try:
+            return export_csv(db, session_id)
+        except InputFileError as exc:
+            raise HTTPException(404, str(exc)) from exc
+        finally:
+            db.close()
+
+    return router
