@@ -85,6 +85,8 @@ class Served:
                 raise RuntimeError("server did not start")
             time.sleep(0.01)
         self.port = bound_port(self.server)
+        self.join_token: str | None = None
+        self.join_url = ""
 
     def stop(self) -> None:
         self.server.should_exit = True
@@ -118,16 +120,25 @@ def start_sites(link: str | None) -> tuple[Served, Served, DelayMonitor, Impairm
         )
     )
     wait_for(lambda: op.app.state.site.link.up, 20, "the link")
+    site = op.app.state.site
+    op.join_token = None
+    op.join_url = f"http://127.0.0.1:{op.port}/"
+    if hasattr(site, "sessions"):  # every browser joins a session with an invitation token
+        _, links = site.sessions.create("delay bench", time.monotonic_ns())
+        op.join_url = links["trainee"].replace(links["trainee"].split("/#", 1)[0], f"http://127.0.0.1:{op.port}")
+        op.join_token = links["trainee"].split("#join=", 1)[1]
     return surgery, op, monitor, proxy
 
 
-async def standin_browser(port: int, seconds: float, report: bool = True) -> dict[str, Any]:
+async def standin_browser(port: int, seconds: float, report: bool = True, token: str | None = None) -> dict[str, Any]:
     """A WebSocket client in place of the browser: 'draws' on receipt, reports drawn, syncs its clock."""
     feedback: list[float] = []
     sizes: list[int] = []
     sync = ClockSync()
     pings: dict[int, int] = {}
     async with connect(f"ws://127.0.0.1:{port}/ws", compression=None, max_size=None) as ws:
+        if token is not None:
+            await ws.send(json.dumps({"type": "join", "token": token, "name": "stand-in"}))
         end = time.monotonic() + seconds
         next_ping = 0.0
         pid = 0
@@ -183,7 +194,7 @@ def run_async(coro: Any) -> Any:
 def part_transparent(seconds: float) -> dict[str, Any]:
     surgery, op, monitor, _ = start_sites(None)
     try:
-        standin = run_async(standin_browser(op.port, seconds, report=False))
+        standin = run_async(standin_browser(op.port, seconds, report=False, token=op.join_token))
         chromium: dict[str, Any] = {}
         try:
             from playwright.sync_api import sync_playwright
@@ -191,7 +202,7 @@ def part_transparent(seconds: float) -> dict[str, Any]:
             with sync_playwright() as pw:
                 b = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
                 page = b.new_page()
-                page.goto(f"http://127.0.0.1:{op.port}/")
+                page.goto(op.join_url)
                 page.wait_for_function("() => window.telecath && telecath.framesReceived > 10", timeout=20000)
                 n0 = len(monitor.tracker.log)
                 time.sleep(seconds)  # measuring window, not synchronisation
@@ -303,7 +314,7 @@ def part_poor_link(seconds: float, image_bytes: int) -> dict[str, Any]:
 
         async def both() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
             return await asyncio.gather(
-                standin_browser(op.port, seconds),
+                standin_browser(op.port, seconds, token=op.join_token),
                 stream_through("poor-link", bytes(16), seconds),  # the link's own delay (baseline)
                 stream_through("poor-link", bytes(image_bytes), seconds),
             )

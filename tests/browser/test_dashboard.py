@@ -43,7 +43,7 @@ def test_dashboard_plots_update_with_real_delays(
     ctx = browser.new_context(viewport={"width": 1280, "height": 900})
     try:
         trainee = ctx.new_page()
-        trainee.goto(o.base_url + "/")
+        trainee.goto(o.join_url("trainee") if hasattr(o, "join_url") else o.base_url + "/")
         dash = ctx.new_page()
         dash.goto(o.base_url + "/dashboard")
         t = int(tmo(15) * 1000)

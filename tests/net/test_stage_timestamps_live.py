@@ -4,6 +4,7 @@ them into non-negative stage delays."""
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from typing import Any
@@ -24,6 +25,9 @@ def test_relayed_frames_have_monotone_complete_stages(
     wait(lambda: o.site.link.up and o.site.link.clock.synced, 10, "the link and clock sync")
     frames = []
     with connect(f"{o.ws_url}/ws", compression=None, max_size=None, open_timeout=tmo(5)) as ws:
+        token = getattr(o, "tokens", {}).get("trainee")
+        if token is not None:  # sessions: the first message joins with an invitation token
+            ws.send(json.dumps({"type": "join", "token": token, "name": "stand-in"}))
         deadline = time.monotonic() + tmo(10)
         while len(frames) < 30 and time.monotonic() < deadline:
             msg = ws.recv(timeout=tmo(5))
