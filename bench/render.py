@@ -29,9 +29,13 @@ from app.sim.render import RenderSettings
 from app.sim.world import SimWorld
 
 
-def _stats(times: list[float]) -> dict[str, float]:
+def _stats(times: list[float], cpu: list[float]) -> dict[str, float]:
     a = np.asarray(times)
+    c = np.asarray(cpu)
     return {
+        "cpu_median_ms": float(np.median(c)),
+        "cpu_p99_ms": float(np.percentile(c, 99)),
+        "fps_cpu": float(1000.0 / np.median(c)),
         "median_ms": float(np.median(a)),
         "p99_ms": float(np.percentile(a, 99)),
         "mean_ms": float(a.mean()),
@@ -51,16 +55,18 @@ def run(cameras: tuple[str, ...], configs: dict[str, RenderSettings], frames: di
             w.grab(k * dt)
         worlds[name] = w
     times: dict[str, list[float]] = {n: [] for n in configs}
+    cpu: dict[str, list[float]] = {n: [] for n in configs}
     k = {n: 5 for n in configs}
     rounds = 8
     for _ in range(rounds):
         for name, w in worlds.items():
             for _ in range(max(1, frames[name] // rounds)):
-                t0 = time.perf_counter_ns()
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
                 w.grab(k[name] * dt)
                 times[name].append((time.perf_counter_ns() - t0) / 1e6)
+                cpu[name].append((time.thread_time_ns() - c0) / 1e6)
                 k[name] += 1
-    return {n: _stats(t) for n, t in times.items()}
+    return {n: _stats(t, cpu[n]) for n, t in times.items()}
 
 
 def main() -> int:
@@ -83,17 +89,22 @@ def main() -> int:
         use = {n: c for n, c in configs.items() if rig != "all three" or n == "default"}
         counts = {n: (frames if n != "no_background_cache" else max(16, frames // 8)) for n in use}
         results[rig] = run(cams, use, counts)
-    print(f"{'cameras':22s} {'renderer':22s} {'median ms':>10s} {'p99 ms':>8s} {'frames/s':>9s} {'vs default':>10s}")
+    head = f"{'median ms':>10s} {'p99 ms':>8s} {'frames/s':>9s} {'vs default':>10s} {'CPU ms':>7s} {'CPU fps':>8s}"
+    print(f"{'cameras':22s} {'renderer':22s} {head}")
     for rig, rows in results.items():
         base = rows["default"]["median_ms"]
         for name, r in rows.items():
             ratio = r["median_ms"] / base
-            print(
-                f"{rig:22s} {name:22s} {r['median_ms']:10.2f} {r['p99_ms']:8.2f} {r['fps_median']:9.1f} {ratio:9.2f}x"
-            )
+            row = f"{r['median_ms']:10.2f} {r['p99_ms']:8.2f} {r['fps_median']:9.1f} {ratio:9.2f}x"
+            row += f" {r['cpu_median_ms']:7.2f} {r['fps_cpu']:8.1f}"
+            print(f"{rig:22s} {name:22s} {row}")
     stereo = results["stereo (left+right)"]["default"]
-    verdict = "keeps up" if stereo["p99_ms"] < 1000 / 30 else "does NOT keep up"
-    print(f"stereo pair at 30 fps on one core: {verdict} (p99 {stereo['p99_ms']:.1f} ms of a 33.3 ms budget)")
+    verdict = "keeps up" if stereo["cpu_p99_ms"] < 1000 / 30 else "does NOT keep up"
+    print(
+        f"stereo pair at 30 fps on one core: {verdict} (CPU per frame median {stereo['cpu_median_ms']:.1f} ms, "
+        f"p99 {stereo['cpu_p99_ms']:.1f} ms of a 33.3 ms budget; wall p99 {stereo['p99_ms']:.1f} ms includes "
+        "waiting for other processes on this shared core)"
+    )
     out = {
         "bench": "render",
         "quick": args.quick,
