@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -179,9 +179,10 @@ async def _json_body(request: Request) -> object:
         raise ConfigError(f"the body must be JSON: {exc}") from exc
 
 
-def dashboard_router(monitor: DelayMonitor) -> APIRouter:
-    """The dashboard's routes bound to ``monitor``. Include it before any catch-all static mount."""
-    r = APIRouter()
+def dashboard_router(monitor: DelayMonitor, dependencies: Sequence[Any] = ()) -> APIRouter:
+    """The dashboard's routes bound to ``monitor``. Include it before any catch-all static mount.
+    ``dependencies`` (FastAPI ``Depends(...)``) guard every route, e.g. the sessions' instructor check."""
+    r = APIRouter(dependencies=list(dependencies))
 
     @r.get("/dashboard", include_in_schema=False)
     async def page() -> FileResponse:
@@ -247,7 +248,7 @@ def dashboard_router(monitor: DelayMonitor) -> APIRouter:
     return r
 
 
-def install_dashboard(app: FastAPI, monitor: DelayMonitor) -> None:
+def install_dashboard(app: FastAPI, monitor: DelayMonitor, dependencies: Sequence[Any] = ()) -> None:
     """Add the dashboard's routes to ``app`` *ahead of* its other routes, so a catch-all static mount at
     ``/`` (the operation site's) does not shadow them. Safe to call after the app was built."""
-    app.router.routes[0:0] = dashboard_router(monitor).routes
+    app.router.routes[0:0] = dashboard_router(monitor, dependencies).routes

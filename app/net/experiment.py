@@ -125,7 +125,7 @@ def _tracker() -> Callable[[Image, int], Any]:
     except ImportError:  # pragma: no cover - the vision helper's tracker is part of the repo
         from app.surgery_site.detector import DarkTipDetector
 
-        return DarkTipDetector().track  # type: ignore[no-any-return]
+        return DarkTipDetector().track
 
 
 def coordinates_payload(obs: Any, frame_id: int, f: _Frame) -> bytes:
@@ -199,7 +199,7 @@ async def _send_all(payloads: list[bytes], port: int, recv: _Receiver, tick: Cal
 async def _run_async(cfg: ExperimentConfig, frames: list[_Frame], tick: Callable[[], None]) -> dict[str, Any]:
     recv = _Receiver()
     port = await recv.start()
-    runs = []
+    runs: list[dict[str, Any]] = []
     try:
         async with ImpairmentProxy("127.0.0.1", port, cfg.link, seed=cfg.seed) as proxy:
             for _run in range(cfg.runs):
@@ -265,7 +265,7 @@ def _stats(v: list[float]) -> dict[str, float]:
 
 def summarise(raw: dict[str, Any], cfg: ExperimentConfig, source: str) -> dict[str, Any]:
     """Per run and per mode: bytes per frame, per-frame and total times; the paper's figures beside them."""
-    runs = []
+    runs: list[dict[str, Any]] = []
     for r in raw["runs"]:
         im, co = r["images"], r["coordinates"]
         img_total = sum(im["transmit_ms"])

@@ -157,3 +157,20 @@ def test_monitor_handles_site_messages_without_client_names(arun: Callable[..., 
         return monitor.tracker.snapshot(monitor.clock_ns())["trainees"]["browser"]["metrics"]["feedback"]["count"]
 
     assert arun(run()) == 1
+
+
+def test_routes_can_be_guarded(serve: Callable[..., Any]) -> None:
+    from fastapi import Depends, Header, HTTPException
+
+    from app.net.dashboard import install_dashboard
+
+    def instructor(x_key: str = Header(default="")) -> None:
+        if x_key != "sesame":
+            raise HTTPException(status_code=403, detail="instructors only")
+
+    monitor = DelayMonitor()
+    app = FastAPI()
+    install_dashboard(app, monitor, dependencies=[Depends(instructor)])
+    with httpx.Client(base_url=serve(app).base_url, timeout=10) as c:
+        assert c.get("/api/delays").status_code == 403
+        assert c.get("/api/delays", headers={"x-key": "sesame"}).status_code == 200
