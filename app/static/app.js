@@ -68,6 +68,7 @@
     if (ws && ws.readyState === WebSocket.OPEN) { ws.send(text); return true; }
     return false;
   }
+  state.send = send; // for session.js (control hand-off, arm, emergency stop)
 
   function ping() {
     pingId = (pingId + 1) % 4294967296;

@@ -1,0 +1,68 @@
+/* telecath session panel: who is connected, who holds control, hand-off, arm and emergency stop.
+ * Reads the state app.js keeps in window.telecath (role, participantId, session) and sends control messages
+ * with telecath.send. The server checks every action against the role matrix; the buttons shown here are a
+ * convenience, not the defence (docs/security.md). */
+(function () {
+  "use strict";
+  const P = window.TelecathProtocol;
+  const T = window.telecath;
+  const $ = (id) => document.getElementById(id);
+  let rendered = "";
+
+  function control(action, target) { if (T.send) T.send(P.makeControl(action, target)); }
+
+  $("take-control").onclick = () => control("take");
+  $("revoke-control").onclick = () => control("revoke");
+  $("arm").onclick = () => control("arm");
+  $("estop").onclick = () => control("emergency_stop");
+  document.addEventListener("keydown", (e) => { // Escape = emergency stop for the instructor
+    if (e.code === "Escape" && T.role === "instructor") control("emergency_stop");
+  });
+
+  function render() {
+    const s = T.session;
+    $("join-needed").hidden = !!T.role || T.socket !== "open";
+    if (!s || !T.role) { requestAnimationFrame(render); return; }
+    const key = JSON.stringify([s, T.role, T.participantId]);
+    if (key !== rendered) {
+      rendered = key;
+      $("session-panel").hidden = false;
+      $("session-name").textContent = s.name ? `“${s.name}”` : "";
+      const holder = s.participants.find((p) => p.id === s.controller);
+      const me = s.participants.find((p) => p.id === T.participantId);
+      const iHold = s.controller === T.participantId;
+      T.hasControl = iHold;
+      $("session-me").textContent = `you: ${me ? me.name : "?"} (${T.role})` + (iHold ? " — you have control" : "");
+      $("session-armed").textContent = s.armed ? "manipulator armed" : `DISARMED: ${s.disarm_reason || ""}`;
+      $("session-armed").className = s.armed ? "help" : "help disarmed";
+      const ul = $("participants");
+      ul.replaceChildren();
+      for (const p of s.participants) {
+        const li = document.createElement("li");
+        if (!p.connected) li.className = "gone";
+        const name = document.createElement("span");
+        name.textContent = p.name;
+        if (p.id === s.controller) name.className = "holder";
+        const role = document.createElement("span");
+        role.className = "role";
+        role.textContent = p.role + (p.id === s.controller ? " · control" : "");
+        li.append(name, role);
+        if (T.role === "instructor" && p.connected && p.role !== "observer" && p.id !== s.controller) {
+          const b = document.createElement("button");
+          b.textContent = "give control";
+          b.dataset.grant = p.id;
+          b.onclick = () => control("grant", p.id);
+          li.append(b);
+        }
+        ul.append(li);
+      }
+      for (const b of document.querySelectorAll("#session-actions button")) {
+        const roles = b.dataset.role.split(" ");
+        b.hidden = !(roles.includes(T.role) || (roles.includes("controller") && iHold));
+      }
+      T.controllerName = holder ? holder.name : null;
+    }
+    requestAnimationFrame(render);
+  }
+  requestAnimationFrame(render);
+})();
