@@ -148,7 +148,9 @@ def test_pipeline_builds_every_section_with_stage_times() -> None:
 
 
 def test_settings_validate_and_read_the_environment() -> None:
-    s = SurgerySettings.from_env({"TELECATH_LINK_TOKEN": TOKEN, "TELECATH_WATCHDOG_MS": "250"}, port=None, fps=60.0)
+    s = SurgerySettings.from_env(
+        {"TELECATH_LINK_TOKEN": TOKEN, "TELECATH_WATCHDOG_MS": "250", "TELECATH_SOURCE": "simple"}, port=None, fps=60.0
+    )
     assert s.watchdog_ms == 250 and s.fps == 60.0 and s.port == 8700
     for env, kw in (
         ({}, {}),
