@@ -24,7 +24,7 @@ from app.wiimote.camera import IRCamera
 from app.wiimote.pose import Pose
 from app.wiimote.rotation import exp_so3, log_so3, matrix_to_quat, quat_mul, quat_to_matrix
 
-__all__ = ["KalmanSettings", "PoseKalman", "measurement_cov"]
+__all__ = ["KalmanSettings", "PoseKalman", "cov_beacon_cam_from_information", "measurement_cov"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -59,6 +59,26 @@ def measurement_cov(pose_beacon_cam: Pose, leds_mm: F64, camera: IRCamera, sigma
         return sigma_px**2 * np.linalg.pinv(H)
 
 
+def cov_beacon_cam_from_information(pose_cam_beacon: Pose, info: F64, sigma_px: float) -> F64:
+    """:func:`measurement_cov` from a solver's JᵀJ over ``T_cam_beacon``'s (δθ_L, δt) (``R' = exp(δθ) R``).
+
+    With ``T_beacon_cam = (Rᵀ, -Rᵀt)``: ``δθ_R = -δθ_L`` and ``δp = -Rᵀ δt - Rᵀ[t]× δθ_L``; the covariance is
+    mapped through that Jacobian A: ``σ² A (JᵀJ)⁻¹ Aᵀ``.
+    """
+    R, t = pose_cam_beacon.R, pose_cam_beacon.t
+    Rt = R.T
+    A = np.zeros((6, 6))
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    A[0:3, 0:3] = -Rt @ tx
+    A[0:3, 3:6] = -Rt
+    A[3:6, 0:3] = -np.eye(3)
+    try:
+        C = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        C = np.linalg.pinv(info)
+    return sigma_px**2 * (A @ C @ A.T)
+
+
 @dataclass(frozen=True, slots=True)
 class KalmanSettings:
     """Process noise and gating.
@@ -88,6 +108,7 @@ class PoseKalman:
         self.P = np.eye(12)
         self._I = np.eye(12)
         self._q_cache: tuple[float, F64] | None = None
+        self._f_cache: tuple[float, F64] | None = None
         self._idx = np.array([0, 1, 2, 6, 7, 8])
         self.resets = 0  # re-initialisations (gap, gate or singular innovation), for diagnostics
         self.last_chi2 = float("nan")
@@ -136,10 +157,13 @@ class PoseKalman:
         dq = np.array([math.cos(ang), *(half * (math.sin(ang) / ang if ang > 1e-12 else 1.0))])
         self.q = quat_mul(self.q, dq)
         self.q /= np.linalg.norm(self.q)
-        F = self._I.copy()
-        F[0:3, 3:6] = np.eye(3) * dt
+        if self._f_cache is None or self._f_cache[0] != dt:
+            F0 = self._I.copy()
+            F0[0:3, 3:6] = np.eye(3) * dt
+            F0[6:9, 9:12] = np.eye(3) * dt
+            self._f_cache = (dt, F0)
+        F = self._f_cache[1].copy()
         F[6:9, 6:9] = exp_so3(-self.w * dt)
-        F[6:9, 9:12] = np.eye(3) * dt
         self.P = F @ self.P @ F.T + self._process_noise(dt)
 
     def update(self, t_ns: int, meas: Pose, cov: F64) -> Pose:
@@ -169,9 +193,8 @@ class PoseKalman:
         dth = dx[6:9]
         self.q = matrix_to_quat(Rn @ exp_so3(dth))
         self.w = self.w + dx[9:12]
-        IKH = self._I.copy()
-        IKH[:, idx] -= K
-        self.P = IKH @ Pm @ IKH.T + K @ cov @ K.T  # Joseph form: stays symmetric positive definite
+        P = Pm - K @ Pm[idx, :]
+        self.P = 0.5 * (P + P.T)  # symmetrised: the short form is as good as Joseph's at this conditioning
         return self.pose()
 
     def _init(self, t_ns: int, meas: Pose, cov: F64) -> Pose:

@@ -6,6 +6,7 @@ benchmarked is what runs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,7 +15,7 @@ import numpy.typing as npt
 from app.wiimote.beacon import Beacon
 from app.wiimote.camera import PAPER_CAMERA, IRCamera
 from app.wiimote.correspondence import CorrespondenceTracker
-from app.wiimote.kalman import PoseKalman, measurement_cov
+from app.wiimote.kalman import PoseKalman, cov_beacon_cam_from_information, measurement_cov
 from app.wiimote.pose import Pose, PoseSolver, reprojection_error
 from app.wiimote.pose_calibrated import CalibratedSolver
 from app.wiimote.pose_dual_quaternion import DualQuaternionSolver
@@ -99,7 +100,11 @@ class PosePipeline:
         pose = self.solver.solve(a.image_px, obj, self.camera, initial=a.guess)
         if pose is None:
             return FrameResult(t_ns, None, None, n, a.mode)
-        err = reprojection_error(pose, a.image_px, obj, self.camera)
+        info = getattr(self.solver, "last_information", None)
+        if info is not None:  # the solver's own fit: no second projection
+            err = math.sqrt(max(self.solver.last_energy, 0.0) / len(obj))  # type: ignore[attr-defined]
+        else:
+            err = reprojection_error(pose, a.image_px, obj, self.camera)
         if not err <= self.max_reproj_px:
             self._last = None  # lost: the next frame with 4 blobs re-acquires
             if self.kalman is not None:
@@ -109,6 +114,9 @@ class PosePipeline:
         filtered = pose
         if self.kalman is not None:
             meas = pose.inverse()
-            cov = measurement_cov(meas, obj, self.camera, self.sigma_px)
+            if info is not None:
+                cov = cov_beacon_cam_from_information(pose, info, self.sigma_px)
+            else:
+                cov = measurement_cov(meas, obj, self.camera, self.sigma_px)
             filtered = self.kalman.update(t_ns, meas, cov).inverse()
         return FrameResult(t_ns, pose, filtered, n, a.mode, err, tuple(int(i) for i in a.led_index))

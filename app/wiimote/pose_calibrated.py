@@ -106,18 +106,65 @@ def refine_lm(
     return Pose(R, t), energy
 
 
+def gauss_newton(
+    pose: Pose,
+    image_px: F64,
+    object_mm: F64,
+    camera: IRCamera,
+    max_iter: int = 4,
+    tol_rad: float = 1e-7,
+    tol_mm: float = 1e-4,
+) -> tuple[Pose, float, F64] | None:
+    """Plain Gauss-Newton from a close guess (the tracked/predicted pose): 1-3 iterations at 100 Hz.
+
+    Returns (pose, energy px², JᵀJ at the solution) or ``None`` if it does not settle (the caller then runs
+    :func:`refine_lm`). The energy is the linearised prediction ``|r + J d|²`` of the last step, exact to second
+    order in a step that is already below ``tol`` (1e-7 rad is 1.5e-4 px at 1.5 m).
+    """
+    R, t = pose.R, pose.t
+    for _ in range(max_iter):
+        r, J, ok = _residual_jacobian(R, t, object_mm, image_px, camera)
+        if not ok:
+            return None
+        H = J.T @ J
+        try:
+            d = -np.linalg.solve(H, J.T @ r)
+        except np.linalg.LinAlgError:
+            return None
+        R = exp_so3(d[:3]) @ R
+        t = t + d[3:]
+        if abs(d[0]) + abs(d[1]) + abs(d[2]) < tol_rad and abs(d[3]) + abs(d[4]) + abs(d[5]) < tol_mm:
+            e = r + J @ d
+            return Pose(R, t), float(e @ e), H
+    return None
+
+
 class CalibratedSolver:
-    """Paper section 2.1 (calibrated camera, reprojection energy). See the module docstring."""
+    """Paper section 2.1 (calibrated camera, reprojection energy). See the module docstring.
+
+    With a guess (tracking) it runs :func:`gauss_newton` and falls back to Levenberg-Marquardt; without one it
+    starts LM from POSIT / both IPPE poses. After each solve ``last_energy`` (px²) and ``last_information``
+    (JᵀJ over (δθ, δt), ``R' = exp(δθ) R``; ``None`` after LM) describe the fit, so the pipeline need not
+    recompute them.
+    """
 
     name = "calibrated"
 
     def __init__(self, max_iter: int = 20) -> None:
         self.max_iter = max_iter
+        self.last_energy = float("nan")
+        self.last_information: F64 | None = None
 
     def solve(self, image_px: F64, object_mm: F64, camera: IRCamera, initial: Pose | None = None) -> Pose | None:
         n = len(image_px)
+        self.last_information = None
         if n < 3 or (n == 3 and initial is None):
             return None
+        if initial is not None:
+            fast = gauss_newton(initial, image_px, object_mm, camera)
+            if fast is not None:
+                self.last_energy, self.last_information = fast[1], fast[2]
+                return fast[0]
         starts = [initial] if initial is not None else initial_pose(image_px, object_mm, camera)
         best: tuple[Pose, float] | None = None
         for s in starts:
@@ -126,4 +173,5 @@ class CalibratedSolver:
                 best = (p, e)
         if best is None or not np.isfinite(best[1]):
             return None
+        self.last_energy = best[1]
         return best[0]
