@@ -91,7 +91,7 @@ class FakeSite:
             handler = getattr(sub, "on_browser_message", None)
             for name in self.trainees:
                 if handler is not None:
-                    handler(CommandMsg(seq=i + 1, insert_mm_s=1.0, rotate_deg_s=0.0, t_client_ns=cap - 40 * MS), name)
+                    handler(CommandMsg(seq=i, insert_mm_s=1.0, rotate_deg_s=0.0, t_client_ns=cap - 40 * MS), name)
             sub.on_telemetry(t, raw)
             for name in self.trainees:
                 b_recv = recv + MS + round(r.uniform(0, 1) * MS)

@@ -22,7 +22,7 @@
   function makePlot(id, names, unit, extra) {
     const el = $(id);
     const series = [{ label: "t (s)" }].concat(names.map((n, i) => Object.assign(
-      { label: LABELS[n] || n, stroke: COLORS[i % COLORS.length], width: 1.5, points: { show: false } },
+      { label: LABELS[n] || n, stroke: COLORS[i % COLORS.length], width: 1.5, points: { show: false }, spanGaps: true },
       (extra && extra[n]) || {})));
     const opts = { width: width(el), height: 220, series, axes: axes(unit), scales: { x: { time: false } },
       legend: { live: true } };
@@ -94,6 +94,20 @@
       if (!v.count) row.className = "muted";
     }
     $("tname").textContent = state.trainee || "—";
+    const where = $("where");
+    where.textContent = "";
+    const parts0 = STAGES.map((k, i) => [k, metrics[k] && metrics[k].median, COLORS[i % COLORS.length]])
+      .filter(([, v]) => v !== null && v !== undefined && v > 0);
+    const total = parts0.reduce((a, [, v]) => a + v, 0);
+    for (const [k, v, c] of parts0) {
+      const seg = document.createElement("div");
+      seg.style.flex = `${v} 0 0`;
+      seg.style.background = c;
+      seg.title = `${LABELS[k] || k}: ${fmt(v)} ms`;
+      seg.textContent = v / total > 0.08 ? `${k} ${fmt(v)}` : "";
+      seg.dataset.stage = k;
+      where.appendChild(seg);
+    }
     $("window").textContent = d.window_s;
     const lost = d.site.frames_lost || {};
     const rates = tr ? tr.rates : d.site.rates;

@@ -66,6 +66,8 @@ def test_dashboard_plots_update_with_real_delays(
         )
         fb = [r for r in rows if r[0].startswith("feedback")]
         assert fb and float(fb[0][1]) > 0, rows
+        stages = dash.eval_on_selector_all("#where div", "ds => ds.map(d => d.dataset.stage)")
+        assert "track" in stages and "draw" in stages, stages  # the where-the-ms-go bar shows the stages
 
         dash.select_option("#preset", "china-japan")
         wait(lambda: proxy.settings.name == "china-japan", 5, "the preset to reach the proxy")
