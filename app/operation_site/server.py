@@ -192,6 +192,7 @@ class OperationSite:
             self._hello = msg
         elif isinstance(msg, ChartMsg):
             self._chart = msg
+            self.sessions.on_chart(msg, self.clock_ns())
         elif isinstance(msg, StatusMsg):
             last = msg.state.get("last_command_seq")
             if isinstance(last, int) and last >= self._next_seq:

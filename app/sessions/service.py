@@ -16,6 +16,7 @@ from pydantic import BaseModel
 from app.errors import SafetyError
 from app.interfaces import ManipulatorLimits
 from app.protocol.messages import (
+    ChartMsg,
     CommandMsg,
     ControlMsg,
     EventMsg,
@@ -64,6 +65,7 @@ class SessionService:
         self._guards: dict[str, _Guards] = {}
         self.armed = True
         self.disarm_reason = ""
+        self.chart: ChartMsg | None = None  # recorded into each session so its replay has the same chart
 
     # -- sessions -------------------------------------------------------------------------------------------
     def create(self, name: str, now_ns: int, session_id: str | None = None) -> tuple[Session, dict[str, str]]:
@@ -71,6 +73,8 @@ class SessionService:
         session, tokens = self.registry.create(name, now_ns, session_id)
         if self.recorder is not None:
             self.recorder.start_session(session.session_id, name, now_ns)
+            if self.chart is not None:
+                self._record_chart(session.session_id, now_ns, self.chart)
         return session, {role.value: f"{self.base_url}/#join={tok}" for role, tok in tokens.items()}
 
     def state(self, session: Session) -> SessionStateMsg:
@@ -201,6 +205,17 @@ class SessionService:
         already shown it to every browser."""
         for sess in self.registry.sessions():
             self._event(sess.session_id, msg.t_ns, f"surgery.{msg.kind}", msg.detail)
+
+    def on_chart(self, msg: ChartMsg, now_ns: int) -> None:
+        """The navigation chart arrived (once per link): keep it and record it in every session."""
+        if self.chart == msg:
+            return
+        self.chart = msg
+        for sess in self.registry.sessions():
+            self._record_chart(sess.session_id, now_ns, msg)
+
+    def _record_chart(self, session_id: str, now_ns: int, msg: ChartMsg) -> None:
+        self._event(session_id, now_ns, "chart", msg.model_dump(include={"width", "height", "png_b64", "camera"}))
 
     def surgery_status(self, msg: StatusMsg) -> list[Outbound]:
         """The surgery site's status is the authority on arming; tell the sessions when it changes."""

@@ -28,6 +28,8 @@
       rendered = key;
       $("session-panel").hidden = false;
       $("session-name").textContent = s.name ? `“${s.name}”` : "";
+      const token = new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
+      $("replay-link").href = `/replay.html#join=${encodeURIComponent(token)}&session=${encodeURIComponent(s.session_id)}`;
       const holder = s.participants.find((p) => p.id === s.controller);
       const me = s.participants.find((p) => p.id === T.participantId);
       const iHold = s.controller === T.participantId;
