@@ -1,0 +1,233 @@
+"""Loopback delay benchmark: capture at the surgery site -> received by a client, through the operation site's
+relay vs directly from the surgery site (the baseline, same run, same frames).
+
+Starts ``telecath demo`` in a subprocess (both sites on 127.0.0.1, free ports), then in this process:
+- a browser-like client on the operation site's ``/ws`` that syncs its clock to the operation site with
+  ping/pong and computes, per frame, ``(t_received + offset_b) - (t_capture + relay.offset_ns)``: the
+  same formula as the page (docs/protocol.md, section 6);
+- a direct client on the surgery site's ``/ws/telemetry`` (link token) that syncs to the surgery site;
+- a master handle sending insert/retract commands at 30 Hz through the operation site, so the catheter moves.
+All three run on one machine, so the raw monotonic difference is also printed as a check of the clock maths.
+
+    .venv/bin/python bench/loopback.py [--quick] [--seconds N]
+
+Prints a table and writes bench/results/loopback.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from websockets.asyncio.client import ClientConnection, connect
+
+from app.net.clock import ClockSync
+from app.protocol.messages import CommandMsg, JoinMsg, PingMsg, PongMsg, dump_message, parse_message
+from app.protocol.telemetry import decode_telemetry
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results" / "loopback.json"
+
+
+async def _pinger(ws: ClientConnection, pings: dict[int, int], stop: asyncio.Event) -> None:
+    i = 0
+    while not stop.is_set():
+        i += 1
+        pings[i] = time.monotonic_ns()
+        await ws.send(dump_message(PingMsg(id=i, t0_ns=pings[i])))
+        await asyncio.sleep(0.1 if i < 5 else 0.5)
+
+
+async def _client(
+    url: str, headers: dict[str, str], relayed: bool, stop: asyncio.Event, warmup_s: float, join: str | None
+) -> dict:
+    clock = ClockSync()
+    pings: dict[int, int] = {}
+    est, raw, sizes, proc_ns = [], [], [], []
+    t_start = time.monotonic() + warmup_s
+    async with connect(url, additional_headers=headers, compression=None) as ws:
+        if join:
+            await ws.send(dump_message(JoinMsg(token=join, name="bench-observer")))
+        ping_task = asyncio.create_task(_pinger(ws, pings, stop))
+        try:
+            while not stop.is_set():
+                try:
+                    data = await asyncio.wait_for(ws.recv(), 0.5)
+                except TimeoutError:
+                    continue
+                t = time.monotonic_ns()
+                if isinstance(data, str):
+                    msg = parse_message(data)
+                    if isinstance(msg, PongMsg) and msg.id in pings:
+                        clock.add_sample(pings.pop(msg.id), msg.t1_ns, msg.t2_ns, t)
+                    continue
+                f = decode_telemetry(data)
+                if time.monotonic() < t_start or not clock.synced:
+                    continue
+                # clock.offset_ns = server minus this client.
+                if relayed:
+                    assert f.relay is not None
+                    if f.relay.offset_error_ns < 0:
+                        continue
+                    est.append((t + clock.offset_ns) - (f.t_capture_ns + f.relay.offset_ns))
+                else:
+                    est.append((t + clock.offset_ns) - f.t_capture_ns)
+                raw.append(t - f.t_capture_ns)
+                sizes.append(len(data))
+                proc_ns.append(f.t_sent_ns - f.t_capture_ns)  # surgery site: capture -> tracked -> on the socket
+        finally:
+            ping_task.cancel()
+    return {"est_ns": est, "raw_ns": raw, "sizes": sizes, "proc_ns": proc_ns, "clock_error_ns": clock.error_ns}
+
+
+async def _driver(url: str, stop: asyncio.Event, join: str | None, joined: asyncio.Event) -> int:
+    sent = 0
+    async with connect(url, compression=None) as ws:
+        if join:
+            await ws.send(dump_message(JoinMsg(token=join, name="bench-driver")))
+        joined.set()
+        while not stop.is_set():
+            direction = 1.0 if (sent // 60) % 2 == 0 else -1.0  # 2 s in, 2 s out
+            sent += 1
+            await ws.send(
+                dump_message(
+                    CommandMsg(
+                        seq=sent, insert_mm_s=8.0 * direction, rotate_deg_s=30.0, t_client_ns=time.monotonic_ns()
+                    )
+                )
+            )
+            await asyncio.sleep(1 / 30)
+            while True:  # drain what the operation site sends us, without measuring
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.0001)
+                except TimeoutError:
+                    break
+    return sent
+
+
+def _stats(values_ns: list[int]) -> dict[str, float]:
+    a = np.asarray(values_ns, dtype=np.float64) / 1e6
+    return {
+        "n": int(a.size),
+        "median_ms": float(np.median(a)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
+
+
+async def _run(seconds: float, env: dict[str, str], source: str) -> dict[str, Any]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "demo", "--surgery-port", "0", "--operation-port", "0", "--source", source],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
+    try:
+        surgery = operation = None
+        invitations: dict[str, str] = {}
+        deadline = time.monotonic() + 30
+        assert proc.stdout is not None
+        while True:  # the "open URL" line comes last
+            line = await asyncio.to_thread(proc.stdout.readline)
+            if not line or time.monotonic() > deadline:
+                raise RuntimeError("telecath demo did not start")
+            m = re.search(r"surgery site (ws://\S+), operation site (ws://\S+)", line)
+            if m:
+                surgery, operation = m.group(1), m.group(2)
+            if inv := re.search(r"(\w+) invitation: \S+#join=(\S+)", line):
+                invitations[inv.group(1)] = inv.group(2)
+            if line.startswith("open "):
+                if tok := re.search(r"#join=(\S+)", line):
+                    invitations["instructor"] = tok.group(1)
+                break
+        assert surgery is not None and operation is not None
+        stop = asyncio.Event()
+        joined = asyncio.Event()
+        token = env["TELECATH_LINK_TOKEN"]
+        # The driver joins first (as the instructor it holds control); the measuring client observes.
+        driver = asyncio.create_task(_driver(operation, stop, invitations.get("instructor"), joined))
+        await joined.wait()
+        tasks = [
+            asyncio.create_task(_client(operation, {}, True, stop, 1.0, invitations.get("observer"))),
+            asyncio.create_task(
+                _client(surgery + "/ws/telemetry", {"Authorization": f"Bearer {token}"}, False, stop, 1.0, None)
+            ),
+            driver,
+        ]
+        await asyncio.sleep(seconds + 1.0)
+        stop.set()
+        relayed, direct, commands = await asyncio.gather(*tasks)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return {"relayed": relayed, "direct": direct, "commands": commands}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="5 s instead of 30 s")
+    ap.add_argument("--seconds", type=float, default=None)
+    ap.add_argument("--source", default="simple", help="surgery-site source (simple = the 2D phantom, sim = simulator)")
+    args = ap.parse_args()
+    seconds = args.seconds or (5.0 if args.quick else 30.0)
+    env = {**os.environ, "TELECATH_LINK_TOKEN": secrets.token_urlsafe(24), "PYTHONUNBUFFERED": "1"}
+    out = asyncio.run(_run(seconds, env, args.source))
+    rows = {
+        "relayed (operation /ws, RELAY + ping offsets)": _stats(out["relayed"]["est_ns"]),
+        "relayed, raw same-machine clock": _stats(out["relayed"]["raw_ns"]),
+        "direct (surgery /ws/telemetry, baseline)": _stats(out["direct"]["est_ns"]),
+        "direct, raw same-machine clock": _stats(out["direct"]["raw_ns"]),
+        "surgery site only: capture -> sent (processing)": _stats(out["direct"]["proc_ns"]),
+    }
+    base = rows["direct (surgery /ws/telemetry, baseline)"]
+    rel = rows["relayed (operation /ws, RELAY + ping offsets)"]
+    sizes_rel = sorted(set(out["relayed"]["sizes"]))
+    sizes_dir = sorted(set(out["direct"]["sizes"]))
+    print(
+        f"loopback delay, capture -> client received, source {args.source}, {seconds:.0f} s at 30 fps, "
+        f"{out['commands']} commands sent, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    )
+    print(f"{'path':52s} {'n':>5s} {'median ms':>10s} {'p99 ms':>8s} {'max ms':>8s}")
+    for name, r in rows.items():
+        print(f"{name:52s} {r['n']:5d} {r['median_ms']:10.2f} {r['p99_ms']:8.2f} {r['max_ms']:8.2f}")
+    ratio_med = rel["median_ms"] / base["median_ms"] if base["median_ms"] > 0 else float("nan")
+    ratio_p99 = rel["p99_ms"] / base["p99_ms"] if base["p99_ms"] > 0 else float("nan")
+    print(f"relay hop: median x{ratio_med:.2f}, p99 x{ratio_p99:.2f} of the direct baseline")
+    print(f"frame bytes: direct {sizes_dir}, relayed {sizes_rel} (RELAY section adds 35)")
+    result = {
+        "benchmark": "loopback",
+        "seconds": seconds,
+        "source": args.source,
+        "load_average_1min": os.getloadavg()[0],
+        "fps": 30,
+        "commands_sent": out["commands"],
+        "rows": rows,
+        "ratio_relayed_over_direct": {"median": ratio_med, "p99": ratio_p99},
+        "frame_bytes": {"direct": sizes_dir, "relayed": sizes_rel},
+        "clock_error_ns": {"relayed": out["relayed"]["clock_error_ns"], "direct": out["direct"]["clock_error_ns"]},
+        "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
+    }
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {RESULTS.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
