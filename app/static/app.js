@@ -4,8 +4,11 @@
   "use strict";
   const P = window.TelecathProtocol;
   const COMMAND_PERIOD_MS = 33; // ~30 Hz while a control is held
-  const HEARTBEAT_MS = 250; // zero commands after release, so the stop is repeated even if one is lost
-  const HEARTBEAT_FOR_MS = 2000;
+  // After a release, zero commands keep coming at the full rate for a second: the stop is repeated if one is
+  // lost, and the surgery site's watchdog (which acts while the catheter still moves, i.e. while it decelerates)
+  // keeps hearing from us. Idle after that: the watchdog does not act on a catheter at rest.
+  const HEARTBEAT_MS = COMMAND_PERIOD_MS;
+  const HEARTBEAT_FOR_MS = 1000;
   const DELAY_WINDOW_NS = 1e9;
   const MAX_PATH = 20000;
   const KEYS = { ArrowUp: [1, 0], ArrowDown: [-1, 0], ArrowLeft: [0, -1], ArrowRight: [0, 1] };
