@@ -138,11 +138,11 @@ class Catheter:
             seg = np.diff(self.path_points, axis=0)
             seglen = np.linalg.norm(seg, axis=1)
         self.path_s = np.concatenate([[0.0], np.cumsum(seglen)])
-        # A catheter cuts the corner at a bifurcation instead of kinking: smooth the positions (sigma ~3 mm,
-        # well inside the parent lumen at the ostium; ~0.15 mm inwards on the arch), keep the arc-length
+        # A catheter cuts the corner at a bifurcation instead of kinking: smooth the positions (sigma ~5 mm,
+        # well inside the parent lumen at the ostium; ~0.4 mm inwards on the arch), keep the arc-length
         # parametrisation of the centerlines so bifurcation positions stay exact.
         if len(self.path_points) > 4:
-            sigma = 3.0 / max(float(np.median(seglen)), 1e-6)
+            sigma = 5.0 / max(float(np.median(seglen)), 1e-6)
             n = min(len(self.path_points) - 1, int(4 * sigma) + 1)
             p = self.path_points
             # point-reflect the ends so straight ends stay straight and keep their length

@@ -165,7 +165,7 @@ def default_phantom() -> VesselTree:
     """An EVE-like aortic arch (world frame above), built from smooth curves and sampled at 1 mm.
 
     - ``descending_aorta`` (root): from the insertion point (distal end, y = +130 mm) up to the arch,
-      radius 11 -> 12.5 mm (22-25 mm diameter).
+      radius 11 -> 13.5 mm (22-27 mm diameter).
     - ``aortic_arch``: over the arch (radius of curvature 30 mm, rising 10 mm towards the camera) and down the
       ascending aorta to the aortic root (a dead end), radius 13.5 -> 15 mm (27-30 mm diameter).
     - ``left_subclavian`` (10 -> 8.5 mm diameter), ``left_common_carotid`` (9 -> 8 mm) and
@@ -183,7 +183,7 @@ def default_phantom() -> VesselTree:
         np.array([-20.0, 62.0, -16.0]),
     )
     arch_full = _resample(np.concatenate([arch, asc[1:]]))
-    desc_r = _taper(len(desc), 11.0, 12.5)
+    desc_r = _taper(len(desc), 11.0, 13.5)
     n_arch = len(arch_full)
     arch_r = np.interp(np.arange(n_arch), [0, n_arch * 0.5, n_arch - 1], [13.5, 14.0, 15.0])
     branches = [
