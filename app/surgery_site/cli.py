@@ -9,8 +9,8 @@ import uvicorn
 
 from app.operation_site.serving import make_config
 from app.surgery_site.server import create_app
-from app.surgery_site.settings import SOURCES, SurgerySettings
-from app.surgery_site.world import make_tracker, make_world
+from app.surgery_site.settings import DEFAULT_WATCHDOG_MS, TRACKERS, SurgerySettings
+from app.surgery_site.world import make_reconstructor, make_tracker, make_world
 
 __all__ = ["add_surgery_arguments", "register", "settings_from_args"]
 
@@ -20,11 +20,38 @@ def add_surgery_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
     if not prefix:
         p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1; TELECATH_SURGERY_HOST)")
         p.add_argument("--port", type=int, default=None, help="port (default 8700, 0 = free; TELECATH_SURGERY_PORT)")
-    p.add_argument("--source", choices=SOURCES, default=None, help="frame source + manipulator (default simple)")
+    p.add_argument(
+        "--source",
+        default=None,
+        help="frame source + manipulator: sim (default; the simulator), simple (2D stand-in), camera:INDEX or "
+        "video:PATH (real frames; the manipulator is a simulated stand-in, no robot is driven); TELECATH_SOURCE",
+    )
+    p.add_argument(
+        "--tracker", choices=TRACKERS, default=None, help="2D tracker: paper, simple (dark tip) or auto (default)"
+    )
     p.add_argument("--fps", type=float, default=None, help="frame rate (default 30; TELECATH_FPS)")
     p.add_argument(
-        "--watchdog-ms", type=int, default=None, help="stop if no command for this long while moving (default 500)"
+        "--watchdog-ms",
+        type=int,
+        default=None,
+        help=f"stop and disarm if no command for this long while moving (default {DEFAULT_WATCHDOG_MS})",
     )
+    p.add_argument(
+        "--stereo",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="render/reconstruct the left/right pair and send the 3D shape (default on)",
+    )
+    p.add_argument(
+        "--stereo-calibration",
+        default=None,
+        help="stereo calibration YAML (default calibration/sim_stereo.yaml for the sim)",
+    )
+    p.add_argument("--stereo-every", type=int, default=None, help="reconstruct every Nth frame (default 1)")
+    p.add_argument(
+        "--force-limit-n", type=float, default=None, help="stop insertion at this load-cell force (default 1.5 N)"
+    )
+    p.add_argument("--jpeg-quality", type=int, default=None, help="JPEG quality in image feedback mode (default 90)")
 
 
 def settings_from_args(args: argparse.Namespace, **extra: object) -> SurgerySettings:
@@ -33,8 +60,14 @@ def settings_from_args(args: argparse.Namespace, **extra: object) -> SurgerySett
         "host": getattr(args, "host", None),
         "port": getattr(args, "port", None),
         "source": args.source,
+        "tracker": getattr(args, "tracker", None),
         "fps": args.fps,
         "watchdog_ms": args.watchdog_ms,
+        "use_stereo": getattr(args, "stereo", None),
+        "stereo_calibration": getattr(args, "stereo_calibration", None),
+        "stereo_every": getattr(args, "stereo_every", None),
+        "force_limit_n": getattr(args, "force_limit_n", None),
+        "jpeg_quality": getattr(args, "jpeg_quality", None),
     }
     overrides.update(extra)
     return SurgerySettings.from_env(os.environ, **overrides)
@@ -43,8 +76,13 @@ def settings_from_args(args: argparse.Namespace, **extra: object) -> SurgerySett
 def _run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     world = make_world(settings)
-    app = create_app(settings, world, make_tracker(settings, world))
-    print(f"telecath surgery site on ws://{settings.host}:{settings.port} (source {settings.source})", flush=True)
+    reconstructor = make_reconstructor(settings, world)
+    app = create_app(settings, world, make_tracker(settings, world), reconstructor)
+    stereo = "stereo on" if reconstructor is not None else "stereo off"
+    print(
+        f"telecath surgery site on ws://{settings.host}:{settings.port} (source {settings.source}, {stereo})",
+        flush=True,
+    )
     uvicorn.Server(make_config(app, settings.host, settings.port, log_level="info")).run()
     return 0
 

@@ -2,7 +2,10 @@
 
 2D tracking on the ``"front"`` image (section II.A), optional stereo shape reconstruction on ``"left"`` and
 ``"right"`` (section II.B), then one :class:`~app.protocol.telemetry.Telemetry` with the VELOCITY, FORCE,
-MANIP and STAGES sections. Pure given its parts and a clock: the caller passes ``clock_ns`` (the adapter
+MANIP and STAGES sections (TIP3D and SHAPE when the stereo step found the catheter; STAGES' ``t_3d_done_ns``
+equals ``t_processed_ns`` on frames without a stereo step). With ``stereo_every=N`` the stereo step runs on
+every Nth frame only (frame ids divisible by N), for machines that cannot reconstruct at the full frame rate.
+Pure given its parts and a clock: the caller passes ``clock_ns`` (the adapter
 passes ``time.monotonic_ns``; tests pass a fake), so stage timestamps are testable.
 """
 
@@ -41,6 +44,7 @@ class Pipeline:
         camera: str = "front",
         mm_per_px: float | None = None,
         shape_quantum_mm: float = 0.05,
+        stereo_every: int = 1,
     ) -> None:
         self.tracker = tracker
         self.reconstructor = reconstructor
@@ -48,6 +52,7 @@ class Pipeline:
         self.camera = camera
         self.mm_per_px = mm_per_px
         self.shape_quantum_mm = shape_quantum_mm
+        self.stereo_every = max(1, int(stereo_every))
         self.errors = 0
 
     def process(self, frame: Frame, manip: ManipulatorState | None, last: CommandRecord) -> Telemetry:
@@ -59,7 +64,8 @@ class Pipeline:
         t_processed = self.clock_ns()
         tip_mm = shape = None
         t_3d = t_processed
-        if self.reconstructor is not None and "left" in frame.images and "right" in frame.images:
+        stereo_due = frame.frame_id % self.stereo_every == 0
+        if self.reconstructor is not None and stereo_due and "left" in frame.images and "right" in frame.images:
             try:
                 s3 = self.reconstructor.reconstruct(frame.images["left"], frame.images["right"])
             except TrackingError as exc:  # a bad stereo frame costs the 3D part of this frame only

@@ -12,11 +12,40 @@ from dataclasses import dataclass, field
 from app.errors import ConfigError
 from app.interfaces import ManipulatorLimits
 
-__all__ = ["DEFAULT_SURGERY_PORT", "MIN_TOKEN_LENGTH", "SOURCES", "SurgerySettings", "check_token"]
+__all__ = [
+    "DEFAULT_SURGERY_PORT",
+    "DEFAULT_WATCHDOG_MS",
+    "FEEDBACK_MODES",
+    "MIN_TOKEN_LENGTH",
+    "SOURCES",
+    "TRACKERS",
+    "SurgerySettings",
+    "check_source",
+    "check_token",
+]
 
 DEFAULT_SURGERY_PORT = 8700
 MIN_TOKEN_LENGTH = 8
-SOURCES = ("simple", "sim")
+#: Named sources; real cameras are ``camera:INDEX`` or ``video:PATH`` (see :func:`check_source`).
+SOURCES = ("sim", "simple")
+SOURCE_PREFIXES = ("camera:", "video:")
+TRACKERS = ("auto", "paper", "simple")
+FEEDBACK_MODES = ("coordinates", "images", "both")
+# 100 ms: the page sends commands every 33 ms while a control is held, so three in a row must be lost before
+# the watchdog fires; checked every 20 ms, the stop comes at most 120 ms after the last command (issue 9's
+# target is 150 ms when the link is cut).
+DEFAULT_WATCHDOG_MS = 100
+
+
+def check_source(source: str) -> str:
+    """Return ``source`` if it names a frame source (``sim``, ``simple``, ``camera:INDEX``, ``video:PATH``)."""
+    if source in SOURCES:
+        return source
+    if source.startswith("camera:") and source[7:].isdigit():
+        return source
+    if source.startswith("video:") and source[6:]:
+        return source
+    raise ConfigError(f"--source {source!r} is unknown; choose sim, simple, camera:INDEX (e.g. camera:0) or video:PATH")
 
 
 def check_token(token: str, where: str = "TELECATH_LINK_TOKEN") -> str:
@@ -35,25 +64,50 @@ def check_token(token: str, where: str = "TELECATH_LINK_TOKEN") -> str:
 class SurgerySettings:
     """Everything the surgery site is configured with.
 
-    ``watchdog_ms``: if no command arrives for this long while the catheter is moving, the manipulator stops.
-    ``use_stereo``: run the shape reconstructor on "left"/"right" images when the source has them.
+    ``source``: ``sim`` (the simulator, default), ``simple`` (the 2D stand-in), ``camera:INDEX`` or
+    ``video:PATH`` (real frames, stand-in manipulator; :mod:`app.surgery_site.world`).
+    ``tracker``: ``paper`` (:class:`app.vision.tracker.PaperTracker`), ``simple`` (the dark-tip detector) or
+    ``auto`` (simple for ``--source simple``, whose synthetic look it is exact for; paper otherwise).
+    ``watchdog_ms``: if no command arrives for this long while a motion is commanded, stop and disarm.
+    ``use_stereo``: render the left/right pair (sim) and reconstruct the 3D shape when the source has them.
+    ``stereo_calibration``: the stereo calibration file ("" = ``calibration/sim_stereo.yaml`` for the sim).
+    ``stereo_every``: reconstruct every Nth frame (1 = every frame; raise it on a machine too slow for 30 fps).
+    ``force_limit_n``: load-cell force at which the site stops insertion (below the manipulator's own
+    ``max_force_n`` hard stop, so the site's softer rule acts first).
+    ``jpeg_quality``: image feedback mode's JPEG quality (1..100).
     """
 
     link_token: str
     host: str = "127.0.0.1"
     port: int = DEFAULT_SURGERY_PORT
-    source: str = "simple"
+    source: str = "sim"
+    tracker: str = "auto"
     fps: float = 30.0
-    watchdog_ms: int = 500
+    watchdog_ms: int = DEFAULT_WATCHDOG_MS
     status_hz: float = 2.0
     use_stereo: bool = True
+    stereo_calibration: str = ""
+    stereo_every: int = 1
+    force_limit_n: float = 1.5
+    jpeg_quality: int = 90
     phantom: str = ""
+    seed: int = 0
     limits: ManipulatorLimits = field(default_factory=ManipulatorLimits)
 
     def __post_init__(self) -> None:
         check_token(self.link_token)
-        if self.source not in SOURCES:
-            raise ConfigError(f"--source {self.source!r} is unknown; choose one of {', '.join(SOURCES)}")
+        check_source(self.source)
+        if self.tracker not in TRACKERS:
+            raise ConfigError(f"--tracker {self.tracker!r} is unknown; choose one of {', '.join(TRACKERS)}")
+        if not (1 <= self.stereo_every <= 100):
+            raise ConfigError(f"--stereo-every must be in [1, 100] frames, got {self.stereo_every}")
+        if not (math.isfinite(self.force_limit_n) and 0 < self.force_limit_n <= self.limits.max_force_n):
+            raise ConfigError(
+                f"--force-limit-n must be in (0, {self.limits.max_force_n:g}] N (the manipulator's hard stop), "
+                f"got {self.force_limit_n}"
+            )
+        if not (1 <= self.jpeg_quality <= 100):
+            raise ConfigError(f"--jpeg-quality must be in [1, 100], got {self.jpeg_quality}")
         if not (0 <= self.port <= 65535):
             raise ConfigError(f"--port must be in [0, 65535], got {self.port}")
         if not (math.isfinite(self.fps) and 1 <= self.fps <= 240):
@@ -72,6 +126,9 @@ class SurgerySettings:
             "TELECATH_SURGERY_HOST": ("host", str),
             "TELECATH_SURGERY_PORT": ("port", int),
             "TELECATH_SOURCE": ("source", str),
+            "TELECATH_TRACKER": ("tracker", str),
+            "TELECATH_STEREO_CALIBRATION": ("stereo_calibration", str),
+            "TELECATH_FORCE_LIMIT_N": ("force_limit_n", float),
             "TELECATH_FPS": ("fps", float),
             "TELECATH_WATCHDOG_MS": ("watchdog_ms", int),
             "TELECATH_PHANTOM": ("phantom", str),
