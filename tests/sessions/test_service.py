@@ -46,7 +46,8 @@ def test_full_flow(svc: SessionService) -> None:
     tr, _ = svc.join(JoinMsg(token=token(links["trainee"]), name="T"), 2)
     obs, _ = svc.join(JoinMsg(token=token(links["observer"]), name="O"), 3)
 
-    for p in (inst, tr, obs):  # nobody holds control yet
+    assert s.controller == inst.participant_id  # the first instructor holds control
+    for p in (tr, obs):
         with pytest.raises(PermissionDenied):
             svc.command(p, cmd(1), 10)
     out, to_surgery = svc.control(inst, ControlMsg(action="grant", target=tr.participant_id), 11)
@@ -71,9 +72,8 @@ def test_full_flow(svc: SessionService) -> None:
 def test_one_mover_across_sessions(svc: SessionService) -> None:
     _, la = svc.create("A", 0)
     _, lb = svc.create("B", 0)
-    ia, _ = svc.join(JoinMsg(token=token(la["instructor"])), 1)
+    svc.join(JoinMsg(token=token(la["instructor"])), 1)  # takes the free rig
     ib, _ = svc.join(JoinMsg(token=token(lb["instructor"])), 1)
-    svc.control(ia, ControlMsg(action="take"), 2)
     with pytest.raises(PermissionDenied, match="another session"):
         svc.control(ib, ControlMsg(action="take"), 3)
 
