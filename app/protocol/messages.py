@@ -8,7 +8,7 @@ field that was wrong; callers answer with an :class:`ErrorMsg` and keep the conn
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
@@ -38,7 +38,7 @@ __all__ = [
     "parse_message",
 ]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION: Final = 1  # Final: mypy reads it as Literal[1]
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a chart PNG fits; anything larger is refused before parsing
 
 Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
