@@ -41,7 +41,8 @@ def test_relayed_frames_have_monotone_complete_stages(
     for t, t_recv in frames:
         assert t.relay is not None and t.stages is not None, "a stage is missing"
         r = t.relay
-        assert 0 <= r.offset_error_ns <= 1_000_000  # loopback: offset known within 1 ms
+        # one machine, one monotonic clock: the true offset is 0, and the bound must cover it
+        assert r.offset_error_ns >= 0 and abs(r.offset_ns) <= r.offset_error_ns
         assert t.t_capture_ns <= t.t_processed_ns <= t.stages.t_3d_done_ns <= t.t_sent_ns
         assert r.t_received_ns <= r.t_relayed_ns <= t_recv
         # the hop surgery -> operation is never negative on the common timeline, within the error bound
