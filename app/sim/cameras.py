@@ -62,7 +62,8 @@ class CameraModel:
         import cv2
 
         rvec, _ = cv2.Rodrigues(self.T_camera_world[:3, :3])
-        return rvec.reshape(3, 1), self.T_camera_world[:3, 3].reshape(3, 1).copy(), self.K.copy(), self.dist.copy()
+        r: F64 = np.asarray(rvec, dtype=np.float64).reshape(3, 1)
+        return r, self.T_camera_world[:3, 3].reshape(3, 1).copy(), self.K.copy(), self.dist.copy()
 
     def to_hello(self) -> dict[str, Any]:
         """The dict :class:`app.protocol.messages.HelloMsg` ``camera_models`` documents."""

@@ -217,7 +217,8 @@ class Catheter:
         d = pts[min(k, len(pts) - 1)] - pts[0]
         d = d - tangent * float(d @ tangent)
         nrm = float(np.linalg.norm(d))
-        return d / nrm if nrm > 1e-9 else d
+        out: F64 = d / nrm if nrm > 1e-9 else d
+        return out
 
     def _choose(self, s_j: float, kids: list[Branch], forced: bool) -> Branch | None:
         t, _ = self._frame(np.array([s_j]))

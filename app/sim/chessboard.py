@@ -53,7 +53,8 @@ def _rot(rx: float, ry: float, rz: float) -> F64:
     Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
+    R: F64 = Rz @ Ry @ Rx
+    return R
 
 
 class _Rays:
@@ -69,6 +70,17 @@ class _Rays:
                 yd = (v + oy - K[1, 2]) / K[1, 1]
                 xd = (u + ox - K[0, 2] - K[0, 1] * yd) / K[0, 0]
                 self.rays.append(undistort_normalized(xd, yd, cam.dist))
+
+
+_RAYS: dict[bytes, _Rays] = {}
+
+
+def _rays(cam: CameraModel) -> _Rays:
+    """Cached per intrinsics (inverting the distortion for every sub-pixel takes a while)."""
+    key = cam.K.tobytes() + cam.dist.tobytes() + bytes(str(cam.size), "ascii")
+    if key not in _RAYS:
+        _RAYS[key] = _Rays(cam)
+    return _RAYS[key]
 
 
 def _shade(cam: CameraModel, rays: _Rays, T_cb: F64, square: float, rng: np.random.Generator) -> npt.NDArray[np.uint8]:
@@ -96,7 +108,7 @@ def _shade(cam: CameraModel, rays: _Rays, T_cb: F64, square: float, rng: np.rand
     img = cv2.GaussianBlur((img * light).astype(np.float32), (0, 0), 0.5)
     img = img + rng.normal(0.0, 2.0, size=img.shape)
     grey = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    return np.asarray(cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
 
 
 def chessboard_views(
@@ -115,7 +127,7 @@ def chessboard_views(
     rng = np.random.default_rng(seed)
     obj = board_object_points(square_mm)
     centre_board = np.array([(PATTERN_SIZE[0] - 1) * square_mm / 2, (PATTERN_SIZE[1] - 1) * square_mm / 2, 0.0])
-    rays = {name: _Rays(cam) for name, cam in cameras.items()}
+    rays = {name: _rays(cam) for name, cam in cameras.items()}
     views: list[ChessboardView] = []
     tries = 0
     while len(views) < n_views:

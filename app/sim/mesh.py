@@ -60,7 +60,8 @@ def phantom_mesh(tree: VesselTree, voxel_mm: float = 1.0) -> Mesh:
     from skimage.measure import marching_cubes
 
     field, lo = _field(tree, voxel_mm)
-    verts, faces, _normals, _values = marching_cubes(field, level=0.0, spacing=(voxel_mm,) * 3)
+    mc = marching_cubes(field, level=0.0, spacing=(voxel_mm,) * 3)  # type: ignore[no-untyped-call]
+    verts, faces = mc[0], mc[1]
     verts = (verts + lo).astype(np.float32)
     # skimage orders triangles so that normals point towards increasing values (inside): flip to outward.
     faces = faces[:, ::-1].astype(np.int32)

@@ -147,7 +147,7 @@ def record(
     if video:
         for name in world.camera_names:
             w, h = world.camera_models()[name].size
-            vw = cv2.VideoWriter(str(out / f"{name}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h), True)
+            vw = cv2.VideoWriter(str(out / f"{name}.avi"), cv2.VideoWriter.fourcc(*"MJPG"), fps, (w, h), True)
             if not vw.isOpened():
                 raise InputFileError(f"cannot open an MJPG video writer for {out / f'{name}.avi'}")
             writers[name] = vw

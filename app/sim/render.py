@@ -124,8 +124,8 @@ class CameraRenderer:
                 cv2.circle(mask, c, round(r * ss * 16), 255, -1, cv2.LINE_8, _SHIFT)
         inside = cv2.distanceTransform(mask, cv2.DIST_L2, 5) / ss
         outside = cv2.distanceTransform(255 - mask, cv2.DIST_L2, 5) / ss
-        inside = cv2.resize(inside, (w, h), interpolation=cv2.INTER_AREA)
-        outside = cv2.resize(outside, (w, h), interpolation=cv2.INTER_AREA)
+        inside = np.asarray(cv2.resize(inside, (w, h), interpolation=cv2.INTER_AREA), dtype=np.float64)
+        outside = np.asarray(cv2.resize(outside, (w, h), interpolation=cv2.INTER_AREA), dtype=np.float64)
         lumen = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
         if st.style == "xray":
             trans = 1.0 - 0.22 * lumen - 0.10 * np.exp(-((inside - 1.5) ** 2) / 4.0) * lumen
@@ -141,7 +141,7 @@ class CameraRenderer:
             )
         bg = light * trans
         bg = cv2.GaussianBlur(bg.astype(np.float32), (0, 0), 0.6)
-        return bg.astype(np.float32)
+        return np.asarray(bg, dtype=np.float32)
 
     def background(self) -> npt.NDArray[np.float32]:
         """(H, W) float32 grey levels of the phantom without catheter, before noise."""
@@ -200,8 +200,8 @@ class CameraRenderer:
             cv2.add(img, self._noise_pos[k, oy : oy + h, ox : ox + w], dst=img)
             cv2.subtract(img, self._noise_neg[(k + 1) % 3, oy : oy + h, ox : ox + w], dst=img)
         if st.color:
-            return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        return img
+            return np.asarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
+        return np.asarray(img, dtype=np.uint8)
 
     def _tube_factor(self, px: F64, z: F64, rpx: F64, roi: tuple[int, int, int, int]) -> npt.NDArray[np.float32]:
         """Transmission factor (0..1) of the tube in the ROI, painter-ordered, supersampled."""
@@ -237,7 +237,7 @@ class CameraRenderer:
             cv2.polylines(canvas, [seg], False, 62, th_rim, line, _SHIFT)
             cv2.polylines(canvas, [seg], False, 38, th_core, line, _SHIFT)
         if ss > 1:
-            canvas = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+            canvas = np.asarray(cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA), np.uint8)
         return canvas.astype(np.float32) * (1.0 / 255.0)
 
     def _draw_bubbles(self, img: U8, bg_f: npt.NDArray[np.float32], centers: F64, radius_mm: float) -> None:
@@ -256,7 +256,7 @@ class CameraRenderer:
             hl = (cc[0] - int(r * 0.3 * ss * 16), cc[1] - int(r * 0.3 * ss * 16))
             cv2.circle(canvas, hl, round(max(0.4, r * 0.25) * ss * 16), 255, -1, cv2.LINE_8, _SHIFT)
             if ss > 1:
-                canvas = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+                canvas = np.asarray(cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA), np.uint8)
             glint = canvas.astype(np.float32) / 200.0
             roi = (slice(y0, y1), slice(x0, x1))
             img[roi] = np.clip(img[roi].astype(np.float32) * glint + 0.5, 0, 255).astype(np.uint8)

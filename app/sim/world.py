@@ -218,7 +218,8 @@ class SimWorld:
 
     def _shape_at(self, dt_s: float, st: ManipulatorState) -> tuple[F64, F64]:
         """Shape ``dt_s`` seconds before the current state (extrapolated back along the same path)."""
-        d = self.catheter.depth_mm - float(st.extra.get("tip_speed_mm_s", 0.0)) * dt_s
+        speed = st.extra.get("tip_speed_mm_s", 0.0)
+        d = self.catheter.depth_mm - float(speed) * dt_s  # type: ignore[arg-type]
         return self.catheter.shape_with_axis(d, st.rotation_deg - st.rotate_deg_s * dt_s)
 
     def _truth(self, now_ns: int) -> dict[str, object]:
@@ -226,7 +227,7 @@ class SimWorld:
         st = self.manipulator.update(now_ns)
         shape, axis = self.catheter.shape_with_axis()
         tip = shape[-1]
-        speed = float(st.extra["tip_speed_mm_s"])
+        speed = float(st.extra["tip_speed_mm_s"])  # type: ignore[arg-type]
         truth: dict[str, object] = {
             "t_ns": int(now_ns),
             "phantom": self.tree.name,

@@ -154,7 +154,7 @@ class VideoCaptureSource:
             ok, img = cap.retrieve()
             if not ok or img is None:
                 raise DeviceError(f"camera {name!r}: could not decode the frame")
-            images[name] = img
+            images[name] = np.asarray(img, dtype=np.uint8)
         self._frame_id += 1
         return Frame(self._frame_id, t_ns, images, None)
 

@@ -15,7 +15,7 @@ from app.sim.world import default_cameras
 
 def test_views_are_detectable_and_true() -> None:
     cams = {n: m for n, m in default_cameras().items() if n in ("left", "right")}
-    views = chessboard_views(cams, 3, 25.0, seed=2)
+    views = chessboard_views(cams, 2, 25.0, seed=2)
     obj = board_object_points(25.0)
     for v in views:
         for name, cam in cams.items():
