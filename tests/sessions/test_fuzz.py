@@ -1,0 +1,159 @@
+"""Fuzzing every inbound message type against live servers (hypothesis, thousands of cases).
+
+For each case: send it, then a ping with a fresh id, and read until that ping's pong. The server must answer
+every message that is not valid for that socket with an ``error`` (counted), never crash, and keep the
+connection: the pong proves it is still serving."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from websockets.sync.client import ClientConnection, connect
+
+from app.errors import ProtocolError
+from app.operation_site.server import BROWSER_ACCEPTS
+from app.operation_site.server import create_app as create_operation_app
+from app.operation_site.settings import OperationSettings
+from app.protocol.messages import JoinMsg, PingMsg, dump_message, parse_message
+from app.surgery_site.server import create_app as create_surgery_app
+from app.surgery_site.settings import SurgerySettings
+from app.surgery_site.simple_world import SimpleWorld
+from app.surgery_site.world import make_tracker
+from tests.conftest import TEST_TOKEN, scaled, start_server, wait_until
+
+TYPES = [
+    "command", "stop", "ping", "pong", "hello", "chart", "status", "event", "error", "link", "drawn",
+    "feedback_mode", "join", "welcome", "control", "session", "nonsense",
+]  # fmt: skip
+FIELDS = [
+    "seq", "insert_mm_s", "rotate_deg_s", "t_client_ns", "id", "t0_ns", "t1_ns", "reason", "action", "target",
+    "mode", "frame_id", "token", "deadman", "v", "state", "kind",
+]  # fmt: skip
+values = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(2**70), max_value=2**70),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.text(max_size=40),
+    st.lists(st.integers(), max_size=3),
+    st.dictionaries(st.text(max_size=5), st.integers(), max_size=2),
+)
+objects = st.builds(
+    lambda t, fields, v: json.dumps({"type": t, "v": v, **fields}),
+    st.sampled_from(TYPES),
+    st.dictionaries(st.sampled_from(FIELDS), values, max_size=6),
+    st.sampled_from([1, 1, 1, 2, "1"]),
+)
+garbage = st.one_of(
+    st.text(max_size=60),
+    st.binary(max_size=80),
+    st.builds(json.dumps, st.recursive(values, lambda c: st.lists(c, max_size=3), max_leaves=5)),
+)
+cases = st.one_of(objects, objects, garbage)
+
+
+class Probe:
+    """One live connection and the bookkeeping of what came back."""
+
+    def __init__(self, conn: ClientConnection, allowed: tuple[type, ...]) -> None:
+        self.conn = conn
+        self.allowed = allowed
+        self.ping_id = 1_000_000
+        self.errors = 0
+
+    def expect_bad(self, case: str | bytes) -> bool:
+        if isinstance(case, bytes):
+            return True
+        try:
+            parse_message(case, allowed=self.allowed)
+        except ProtocolError:
+            return True
+        return False  # valid: it may still be refused (role, replay, limits), with an error, which is fine
+
+    def send_and_check(self, case: str | bytes) -> None:
+        bad = self.expect_bad(case)
+        self.conn.send(case)
+        self.ping_id += 1
+        self.conn.send(dump_message(PingMsg(id=self.ping_id, t0_ns=time.monotonic_ns())))
+        errors = 0
+        deadline = time.monotonic() + scaled(5)
+        while True:
+            assert time.monotonic() < deadline, f"no pong after {case!r}: the connection stopped serving"
+            m = self.conn.recv(timeout=scaled(5))
+            if isinstance(m, bytes):
+                continue
+            d = json.loads(m)
+            if d["type"] == "error":
+                errors += 1
+                assert d["detail"] and d["code"]
+            elif d["type"] == "pong" and d["id"] == self.ping_id:
+                break
+        if bad:
+            assert errors >= 1, f"{case!r} was not answered with an error"
+        self.errors += errors
+
+
+@pytest.fixture(scope="module")
+def live() -> Iterator[dict[str, Any]]:
+    s_settings = SurgerySettings(link_token=TEST_TOKEN, port=0, source="simple")
+    world = SimpleWorld(limits=s_settings.limits, fps=s_settings.fps, now_ns=time.monotonic_ns())
+    s = start_server(create_surgery_app(s_settings, world, make_tracker(s_settings, world)))
+    o_settings = OperationSettings(link_token=TEST_TOKEN, surgery_url=s.ws_url, port=0)
+    o = start_server(create_operation_app(o_settings))
+    wait_until(lambda: o.site.link.up, 10, "the link")
+    _, links = o.site.sessions.create("fuzz", time.monotonic_ns())
+    try:
+        yield {"surgery": s, "operation": o, "token": links["instructor"].split("#join=")[1]}
+    finally:
+        o.stop()
+        s.stop()
+
+
+FUZZ = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@FUZZ
+@given(case=cases)
+def test_fuzz_browser_socket(live: dict[str, Any], case: str | bytes) -> None:
+    probe = live.setdefault("browser_probe", None)
+    if probe is None:
+        conn = connect(live["operation"].ws_url + "/ws", compression=None, open_timeout=5, max_size=None)
+        conn.send(dump_message(JoinMsg(token=live["token"], name="fuzzer")))
+        probe = live["browser_probe"] = Probe(conn, BROWSER_ACCEPTS)
+    probe.send_and_check(case)
+
+
+@FUZZ
+@given(case=cases)
+def test_fuzz_surgery_control_socket(live: dict[str, Any], case: str | bytes) -> None:
+    from app.protocol.messages import CommandMsg, ControlMsg, FeedbackModeMsg, StopMsg
+
+    probe = live.setdefault("control_probe", None)
+    if probe is None:
+        conn = connect(
+            live["surgery"].ws_url + "/ws/control",
+            additional_headers={"Authorization": f"Bearer {TEST_TOKEN}"},
+            compression=None,
+            open_timeout=5,
+            max_size=None,
+        )
+        probe = live["control_probe"] = Probe(conn, (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg))
+    probe.send_and_check(case)
+
+
+def test_servers_survived(live: dict[str, Any]) -> None:
+    """After the fuzzing both sites are still linked and streaming."""
+    o = live["operation"]
+    wait_until(lambda: o.site.link.up, 10, "the link after fuzzing")
+    n = o.site.frames_relayed
+    wait_until(lambda: o.site.frames_relayed > n + 5, 10, "telemetry after fuzzing")
+    for key in ("browser_probe", "control_probe"):
+        probe = live.get(key)
+        if probe is not None:
+            probe.conn.close()
