@@ -11,6 +11,7 @@ lint:
 	bash scripts/setup
 	.venv/bin/ruff check app tests bench
 	.venv/bin/ruff format --check app tests bench
+	.venv/bin/mypy
 
 format:
 	.venv/bin/ruff format app tests bench
