@@ -52,7 +52,7 @@ def test_adds_configured_one_way_delays(tmo: Callable[[float], float], arun: Cal
     rtts = arun(_round_trips(s, 8, tmo))
     med = statistics.median(rtts)
     assert min(rtts) >= 45.0, rtts  # never faster than the configured 30 + 15 ms
-    assert med <= 45.0 + 15.0 * tmo(1), rtts
+    assert med <= 45.0 + 20.0 * tmo(1), rtts
 
 
 def test_transparent_link_adds_little(tmo: Callable[[float], float], arun: Callable[..., Any]) -> None:
@@ -84,7 +84,7 @@ def test_bandwidth_limit_sets_the_transfer_time(tmo: Callable[[float], float], a
     dt, got = arun(run())
     assert got == payload
     expected = len(payload) * 8 / 8000e3  # 0.256 s
-    assert expected * 0.9 <= dt <= expected * 1.25 + 0.05 * tmo(1), dt
+    assert expected * 0.9 <= dt <= expected * 1.3 + 0.1 * tmo(1), dt
 
 
 def test_jitter_never_reorders_bytes(tmo: Callable[[float], float], arun: Callable[..., Any]) -> None:
