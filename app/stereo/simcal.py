@@ -1,13 +1,13 @@
 """Calibrate the simulator's stereo pair from its rendered chessboard views (how ``calibration/sim_stereo.yaml``
 is made), and the true extrinsics to compare with.
 
-Regenerate the file (about 10 s)::
+Regenerate the file (about 20 s)::
 
-    .venv/bin/python -m app.stereo.simcal --views 20 --seed 0 --out calibration/sim_stereo.yaml
+    .venv/bin/python -m app.stereo.simcal --views 40 --seed 0 --out calibration/sim_stereo.yaml
 
 which is the same as rendering the views to disk and calibrating them as a user would::
 
-    telecath sim chessboard --views 20 --out /tmp/cb
+    telecath sim chessboard --views 40 --out /tmp/cb
     telecath calibrate-stereo --left /tmp/cb/left --right /tmp/cb/right --inner 8x6 --square-mm 25 \\
         --out calibration/sim_stereo.yaml
 
@@ -68,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from app.stereo.calib_io import write_stereo
 
     ap = argparse.ArgumentParser(description="calibrate the simulator's stereo pair from its chessboard views")
-    ap.add_argument("--views", type=int, default=20)
+    ap.add_argument("--views", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="calibration/sim_stereo.yaml")
     args = ap.parse_args(argv)

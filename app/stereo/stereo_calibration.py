@@ -14,14 +14,14 @@ images, :func:`rectify_points` maps a few pixels (what the sparse method needs, 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
 from app.errors import CalibrationError
-from app.stereo.calibration import CalibrationResult, Detection, board_points, calibrate_camera
+from app.stereo.calibration import CalibrationResult, Detection, board_points, calibrate_camera, calibration_flags
 from app.stereo.model import CameraCalibration, StereoCalibration
 
 __all__ = [
@@ -114,8 +114,8 @@ def calibrate_stereo(
     """Calibrate a stereo pair from paired views (``left[i]`` and ``right[i]`` show the board at one pose).
 
     Each camera is calibrated alone (views where it missed the board are rejected for it), then the pairs
-    that both cameras kept give ``R, T, E, F``; a pair whose stereo RMS error is an outlier is dropped and the
-    extrinsics re-estimated. Raises :class:`CalibrationError` when fewer than 3 pairs remain.
+    that both cameras kept refine both cameras and give ``R, T, E, F``; a pair whose stereo RMS error is an
+    outlier is dropped and the pair re-calibrated. Raises :class:`CalibrationError` when fewer than 3 pairs remain.
     """
     if len(left) != len(right):
         raise CalibrationError(
@@ -143,6 +143,10 @@ def calibrate_stereo(
         else:
             rejected.append((pair, "rejected by the " + ("left" if dl.name not in corners_l else "right") + " camera"))
     obj = board_points(inner, square_mm)
+    # Joint refinement: the per-camera solutions start it; both views of every pose then constrain all
+    # parameters together (on the simulator this halves the principal-point error of 20 views, and the 3D
+    # shape error with it, compared with holding the intrinsics fixed).
+    flags = cv2.CALIB_USE_INTRINSIC_GUESS | calibration_flags(k3)
     while True:
         if len(names) < 3:
             raise CalibrationError(f"only {len(names)} view pairs usable by both cameras (need >= 3); take more views")
@@ -158,12 +162,12 @@ def calibrate_stereo(
                 size,
                 np.eye(3),
                 np.zeros((3, 1)),
-                flags=cv2.CALIB_FIX_INTRINSIC,
+                flags=flags,
                 criteria=_LM,
             )
         except cv2.error as exc:
             raise CalibrationError(f"OpenCV stereo calibration failed ({exc}); add more varied view pairs") from exc
-        rms, _k1, _d1, _k2, _d2, R, T, E, F, _rv, _tv, per_view = res
+        rms, K1, D1, K2, D2, R, T, E, F, _rv, _tv, per_view = res
         per_pair = np.asarray(per_view, np.float64).reshape(len(names), -1).mean(axis=1)
         limit = max(outlier_min_px, outlier_factor * float(np.median(per_pair)))
         worst = int(np.argmax(per_pair))
@@ -171,10 +175,21 @@ def calibrate_stereo(
             break
         rejected.append((names[worst], f"outlier: pair RMS {per_pair[worst]:.2f} px > {limit:.2f} px"))
         del names[worst], pl[worst], pr[worst]
-    st = rectify(mono_l.camera, mono_r.camera, R, T, E, F, rms=float(rms), alpha=alpha)
+    # Intrinsics from the joint solution; the standard deviations stay those of the per-camera solutions (an
+    # upper bound: the joint solution has more constraints).
+    cam_l = replace(mono_l.camera, K=np.asarray(K1, np.float64), dist=_dist5(D1))
+    cam_r = replace(mono_r.camera, K=np.asarray(K2, np.float64), dist=_dist5(D2))
+    st = rectify(cam_l, cam_r, R, T, E, F, rms=float(rms), alpha=alpha)
     return StereoResult(
         stereo=st, left=mono_l, right=mono_r, used=tuple(names), per_pair_rms_px=per_pair, rejected=tuple(rejected)
     )
+
+
+def _dist5(d: npt.ArrayLike) -> F64:
+    out = np.zeros(5)
+    v = np.asarray(d, np.float64).ravel()[:5]
+    out[: v.size] = v
+    return out
 
 
 @dataclass(frozen=True, slots=True, eq=False)
