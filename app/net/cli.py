@@ -40,7 +40,8 @@ def _link(args: argparse.Namespace) -> int:
         async with ImpairmentProxy(
             args.target_host, args.target_port, preset(args.preset), listen_port=args.port
         ) as proxy:
-            print(f"impairment link 127.0.0.1:{proxy.port} -> {args.target_host}:{args.target_port} ({args.preset})", flush=True)
+            target = f"{args.target_host}:{args.target_port}"
+            print(f"impairment link 127.0.0.1:{proxy.port} -> {target} ({args.preset})", flush=True)
             await asyncio.Event().wait()
 
     with contextlib.suppress(KeyboardInterrupt):
