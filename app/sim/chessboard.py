@@ -69,7 +69,7 @@ class _Rays:
                 v, u = np.mgrid[0:h, 0:w].astype(np.float64)
                 yd = (v + oy - K[1, 2]) / K[1, 1]
                 xd = (u + ox - K[0, 2] - K[0, 1] * yd) / K[0, 0]
-                self.rays.append(undistort_normalized(xd, yd, cam.dist))
+                self.rays.append(undistort_normalized(xd, yd, cam.dist, iterations=10))
 
 
 _RAYS: dict[bytes, _Rays] = {}

@@ -92,7 +92,8 @@ class CameraRenderer:
         self._bg_u8 = np.clip(self._bg_f + 0.5, 0, 255).astype(np.uint8)
         rng = np.random.default_rng(seed + 7919)
         pad = 32
-        bank = rng.normal(0.0, settings.noise_sigma, size=(3, h + pad, w + pad))
+        sigma = settings.noise_sigma * (3.0 if settings.style == "xray" else 1.0)  # quantum noise of X-ray
+        bank = rng.normal(0.0, sigma, size=(3, h + pad, w + pad))
         self._noise_pos = np.clip(bank, 0, 255).astype(np.uint8)
         self._noise_neg = np.clip(-bank, 0, 255).astype(np.uint8)
         self._pad = pad
@@ -140,7 +141,7 @@ class CameraRenderer:
                 + 0.04 * np.exp(-((inside - wall_px - 1.5) ** 2) / 1.5) * lumen
             )
         bg = light * trans
-        bg = cv2.GaussianBlur(bg.astype(np.float32), (0, 0), 0.6)
+        bg = cv2.GaussianBlur(bg.astype(np.float32), (0, 0), 1.2 if st.style == "xray" else 0.6)
         return np.asarray(bg, dtype=np.float32)
 
     def background(self) -> npt.NDArray[np.float32]:
@@ -252,7 +253,7 @@ class CameraRenderer:
             canvas = np.full(((y1 - y0) * ss, (x1 - x0) * ss), 200, np.uint8)  # 200 = no change
             cc = (round(((u - x0 + 0.5) * ss - 0.5) * 16), round(((v - y0 + 0.5) * ss - 0.5) * 16))
             cv2.circle(canvas, cc, round(r * ss * 16), 55, -1, cv2.LINE_8, _SHIFT)
-            cv2.circle(canvas, cc, round(r * 0.55 * ss * 16), 150, -1, cv2.LINE_8, _SHIFT)
+            cv2.circle(canvas, cc, round(r * 0.5 * ss * 16), 110, -1, cv2.LINE_8, _SHIFT)
             hl = (cc[0] - int(r * 0.3 * ss * 16), cc[1] - int(r * 0.3 * ss * 16))
             cv2.circle(canvas, hl, round(max(0.4, r * 0.25) * ss * 16), 255, -1, cv2.LINE_8, _SHIFT)
             if ss > 1:
