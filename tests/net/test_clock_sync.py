@@ -6,7 +6,7 @@ from __future__ import annotations
 import random
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.net.clock import ClockSync
@@ -82,6 +82,7 @@ def test_unsynced_and_impossible_samples() -> None:
         ClockSync(window=0)
 
 
+@settings(deadline=None)  # a loaded 2-core CI must not turn slowness into failures
 @given(
     st.integers(-(10**12), 10**12),
     st.lists(st.tuples(st.integers(0, 50 * MS), st.integers(0, 50 * MS), st.integers(0, MS)), min_size=1, max_size=30),

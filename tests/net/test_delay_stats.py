@@ -8,7 +8,7 @@ import io
 import math
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.net.delay_stats import FRAME_METRICS, DelayTracker, rows_to_csv, telemetry_inputs
@@ -123,6 +123,7 @@ def test_series_and_csv() -> None:
     assert frames[0]["encode"] == ""
 
 
+@settings(deadline=None)  # a loaded 2-core CI must not turn slowness into failures
 @given(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=200))
 def test_percentile_bounds(values: list[float]) -> None:
     v = sorted(values)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.errors import ConfigError, ProtocolError
@@ -35,6 +35,7 @@ frames = st.builds(
 )
 
 
+@settings(deadline=None)  # a loaded 2-core CI must not turn slowness into failures
 @given(frames)
 def test_round_trip(f: ImageFrame) -> None:
     data = encode_image_frame(f)
@@ -42,6 +43,7 @@ def test_round_trip(f: ImageFrame) -> None:
     assert decode_image_frame(data) == f
 
 
+@settings(deadline=None)  # a loaded 2-core CI must not turn slowness into failures
 @given(frames, st.builds(Relay, i64, i64, i64, i64))
 def test_add_relay_sets_or_replaces_the_block(f: ImageFrame, r: Relay) -> None:
     out = decode_image_frame(add_relay(encode_image_frame(f), r))
