@@ -50,11 +50,13 @@ class AcquireSettings:
 
 @dataclass(frozen=True, slots=True)
 class Acquisition:
-    """A coarse tip (frame px), the unit body-to-tip axis, and the catheter length found (px)."""
+    """A coarse tip (frame px), the unit body-to-tip axis, the catheter length found (px), and the other end
+    (the insertion side, frame px) when the catheter lies wholly inside the ROI."""
 
     tip: tuple[float, float]
     axis: tuple[float, float]
     length_px: float
+    entry: tuple[float, float] | None = None
 
 
 _N8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
@@ -82,8 +84,17 @@ def _geodesic(mask: npt.NDArray[np.bool_], seeds: list[tuple[int, int]]) -> tupl
     return dist, parent
 
 
-def acquire(image: Image, roi: Roi, settings: AcquireSettings, roi_mask: Image | None = None) -> Acquisition | None:
-    """Find the catheter and its free end in ``roi`` of ``image``; ``None`` when there is no catheter."""
+def acquire(
+    image: Image,
+    roi: Roi,
+    settings: AcquireSettings,
+    roi_mask: Image | None = None,
+    entry_hint: tuple[float, float] | None = None,
+) -> Acquisition | None:
+    """Find the catheter and its free end in ``roi`` of ``image``; ``None`` when there is no catheter.
+
+    ``entry_hint`` (frame px): where the insertion end was seen before (the tracker remembers it from the first
+    acquisition); when the catheter does not cross the ROI border, the end farther from it is the tip."""
     grey = crop_grey(image, roi.x, roi.y, roi.x + roi.w, roi.y + roi.h)
     if roi_mask is not None:
         m = roi_mask[roi.y : roi.y + roi.h, roi.x : roi.x + roi.w]
@@ -136,7 +147,15 @@ def acquire(image: Image, roi: Roi, settings: AcquireSettings, roi_mask: Image |
         def border_dist(p: tuple[int, int]) -> int:
             return min(p[0], p[1], sh - 1 - p[0], sw - 1 - p[1])
 
-        end, start = (a, c) if border_dist(a) >= border_dist(c) else (c, a)
+        if entry_hint is not None:
+            hx, hy = (entry_hint[0] - roi.x) / k, (entry_hint[1] - roi.y) / k
+
+            def hint_d2(p: tuple[int, int]) -> float:
+                return (p[1] - hx) ** 2 + (p[0] - hy) ** 2
+
+            end, start = (a, c) if hint_d2(a) >= hint_d2(c) else (c, a)
+        else:
+            end, start = (a, c) if border_dist(a) >= border_dist(c) else (c, a)
         dist, parent = _geodesic(comp, [start])
     # walk back along the parents for the axis
     back = end
@@ -150,4 +169,7 @@ def acquire(image: Image, roi: Roi, settings: AcquireSettings, roi_mask: Image |
     norm = float(np.hypot(vx, vy))
     axis = (vx / norm, vy / norm) if norm > 0 else (1.0, 0.0)
     tip = (roi.x + (end[1] + 0.5) * k - 0.5, roi.y + (end[0] + 0.5) * k - 0.5)
-    return Acquisition(tip=tip, axis=axis, length_px=float(dist[end]) * k)
+    entry = None
+    if not edge.any():
+        entry = (roi.x + (start[1] + 0.5) * k - 0.5, roi.y + (start[0] + 0.5) * k - 0.5)
+    return Acquisition(tip=tip, axis=axis, length_px=float(dist[end]) * k, entry=entry)

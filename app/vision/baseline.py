@@ -4,10 +4,11 @@
   (same adaptive-threshold filter as the tracker, over the whole frame), the largest dark component, and its
   tip as the component pixel farthest from the component's end nearest the image border (the insertion side).
   Whole-pixel tip, speed from frame-to-frame differences, moving = speed above a threshold.
-- :class:`FullFrameGradientTracker`: the paper's pipeline *without* the neighbourhood restriction: every stage
-  (pre-process, time gradient, post-filter) runs on the whole frame, the tip is the free end of the component
-  nearest the previous tip, and the motion flag is the post-filtered gradient area of the whole frame. This is
-  what the search window buys: speed, and immunity to motion elsewhere (bubbles, glints).
+- :class:`FullFrameGradientTracker`: the paper's pipeline *without* the neighbourhood restriction for the
+  gradients: every filter stage (pre-process, time gradient, post-filter) runs on the whole frame and the motion
+  flag is the post-filtered gradient area of the whole frame; the tip is still located in the neighbourhood of
+  the previous one (cropped from the full-frame result). This is what the search window buys: speed, and a
+  motion flag that ignores changes elsewhere (bubbles, glints).
 
 Both implement :class:`app.interfaces.Tracker`.
 """
@@ -100,9 +101,13 @@ class FullFrameGradientTracker:
         if self._tip is None:
             acq = acquire(img, roi, s.acquire)
             if acq is not None:
-                fix = locate_tip(pre, acq.tip, acq.axis, s.tip)
+                near = Window.around(acq.tip[0], acq.tip[1], s.gradient.base_half_px, roi)
+                fix = locate_tip(pre.crop(near), acq.tip, acq.axis, s.tip)
         else:
-            fix = locate_tip(pre, self._tip, self._axis, s.tip)
+            # the tip itself is still looked for near the previous one (as the paper's tracker does): this
+            # baseline measures what full-frame gradients cost and how they flag motion, not a different locator
+            near = Window.around(self._tip[0], self._tip[1], s.gradient.base_half_px, roi)
+            fix = locate_tip(pre.crop(near), self._tip, self._axis, s.tip)
         if fix is None:
             self._lost += 1
             self._tip = None

@@ -209,7 +209,7 @@ class MotionSettings:
 
     fit_frames: int = 3
     min_area_px: int = 2
-    min_speed_px_s: float = 4.0
+    min_speed_px_s: float = 6.0
     mm_per_px: float | None = None
 
     def __post_init__(self) -> None:

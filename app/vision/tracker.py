@@ -108,6 +108,7 @@ class PaperTracker:
         self.last_window: Window | None = None
         self.last_gradient: GradientSummary | None = None
         self._pres: dict[int, Preprocessed] = {}
+        self._entry: tuple[float, float] | None = None
 
     @property
     def roi(self) -> Roi | None:
@@ -204,9 +205,11 @@ class PaperTracker:
         return self._acquire_fix(image, roi)
 
     def _acquire_fix(self, image: Image, roi: Roi) -> _Found:
-        acq = acquire(image, roi, self.settings.acquire, self._roi_mask)
+        acq = acquire(image, roi, self.settings.acquire, self._roi_mask, entry_hint=self._entry)
         if acq is None:
             return None, Window.of_roi(roi), None
+        if self._entry is None and acq.entry is not None:
+            self._entry = acq.entry  # the insertion end does not move: it disambiguates later re-acquisitions
         half = self.settings.gradient.base_half_px
         window = Window.around(acq.tip[0], acq.tip[1], half, roi)
         return self._fix_in(image, window, acq.tip, acq.axis, roi)
