@@ -1,4 +1,15 @@
-"""Pushing fly-through camera poses to viser clients, cheaply (the design is in docs/scene.md).
+"""Fly-through cameras for many viser clients (the design and its measurements are in docs/scene.md).
+
+Three paths, chosen by ``SceneSettings.camera_path``:
+
+- ``follow`` (default): the fly-through eye is a *shared* scene node (``/flythrough/wiimote``, and
+  ``/flythrough/base`` without the Wiimote's steering), updated once per telemetry frame in the same batched
+  broadcast as the catheter. Each browser in fly-through mode runs a small follower (installed once, on entering
+  the mode, with viser's ``RunJavascriptMessage``) that copies that node's world pose into its own camera every
+  animation frame and adds its own look offsets. Python work per frame is O(1) in the number of viewers and
+  there is no per-client camera message at all.
+- ``direct``: per-client camera messages, queued cheaply (below).
+- ``handle``: viser's public ``client.camera`` setters (the measured baseline).
 
 viser's public ``client.camera.position`` / ``look_at`` / ``up_direction`` setters each re-derive the camera
 orientation with ``tf.SO3`` maths and queue one or two messages, so one pose costs ~4 messages and three
@@ -23,9 +34,63 @@ from viser import _messages
 
 from app.scene.flythrough import CameraPose
 
-__all__ = ["CameraPath", "CameraSender", "direct_path_available"]
+__all__ = ["CameraPath", "CameraSender", "direct_path_available", "follow_js", "run_js", "unfollow_js"]
 
-CameraPath = Literal["direct", "handle"]
+CameraPath = Literal["follow", "direct", "handle"]
+
+FOLLOW_NODES = {"wiimote": "/flythrough/wiimote", "mouse": "/flythrough/base"}
+
+# The browser side of the "follow" path. Reads the node's world pose from viser's scene graph
+# (window.__viserMutable, which viser 1.1.1 exposes for its own end-to-end tests) and sets the camera-controls
+# target; three.js classes are taken from the node itself (the page has no global THREE).
+_FOLLOW_JS = """
+(() => {
+  const w = window;
+  const st = w.__telecathFly || (w.__telecathFly = {frames: 0});
+  Object.assign(st, {active: true, node: %(node)s, yaw: %(yaw)r, pitch: %(pitch)r, ahead: %(ahead)r});
+  if (st.loop) return;
+  st.loop = true;
+  const step = () => {
+    requestAnimationFrame(step);
+    if (!st.active) return;
+    const m = w.__viserMutable;
+    if (!m || !m.cameraControl) return;
+    const obj = m.nodeRefFromName[st.node];
+    if (!obj) return;
+    obj.updateWorldMatrix(true, false);
+    const V = obj.position.constructor, Q = obj.quaternion.constructor;
+    const p = new V(), q = new Q();
+    obj.getWorldPosition(p);
+    obj.getWorldQuaternion(q);
+    const y = st.yaw * Math.PI / 180, t = st.pitch * Math.PI / 180;
+    // OpenCV camera axes (x right, y down, z forward): yaw to the right, then pitch up.
+    const f = new V(Math.cos(t) * Math.sin(y), -Math.sin(t), Math.cos(t) * Math.cos(y)).applyQuaternion(q);
+    const a = p.clone().add(f.multiplyScalar(st.ahead));
+    m.cameraControl.setLookAt(p.x, p.y, p.z, a.x, a.y, a.z, false);
+    st.frames += 1;
+    st.eye = [p.x, p.y, p.z];
+  };
+  requestAnimationFrame(step);
+})();
+"""
+
+
+def follow_js(steer: str, yaw_deg: float, pitch_deg: float, ahead_mm: float) -> str:
+    """The follower for a client steering with ``steer`` ("wiimote" or "mouse") plus its own look offsets."""
+    import json
+
+    node = json.dumps(FOLLOW_NODES.get(steer, FOLLOW_NODES["wiimote"]))
+    return _FOLLOW_JS % {"node": node, "yaw": float(yaw_deg), "pitch": float(pitch_deg), "ahead": float(ahead_mm)}
+
+
+def unfollow_js() -> str:
+    return "window.__telecathFly && (window.__telecathFly.active = false);"
+
+
+def run_js(client: viser.ClientHandle, source: str) -> None:
+    """Run ``source`` in one client's page (viser's own mechanism for plotly.js; private in 1.1.1)."""
+    client._websock_connection.queue_message(_messages.RunJavascriptMessage(source=source))
+    client.flush()
 
 
 def direct_path_available(client: viser.ClientHandle) -> bool:
@@ -38,7 +103,7 @@ class CameraSender:
 
     def __init__(self, client: viser.ClientHandle, path: CameraPath = "direct") -> None:
         self.client = client
-        self.path: CameraPath = path if path == "handle" or direct_path_available(client) else "handle"
+        self.path: CameraPath = path if path != "direct" or direct_path_available(client) else "handle"
         self.last: CameraPose | None = None
         self.sent = 0
         self.skipped = 0

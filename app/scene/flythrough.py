@@ -40,7 +40,7 @@ F64 = npt.NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True)
 class FlyThroughConfig:
-    back_mm: float = 6.0
+    back_mm: float = 1.0  # inside the drawn tip sphere: the view starts at the tip (paper 001, section 4)
     look_ahead_mm: float = 25.0
     max_yaw_deg: float = 75.0
     max_pitch_deg: float = 60.0
@@ -195,11 +195,10 @@ class FlyThroughCamera:
             fwd = normalize(self._fwd + a * (fwd_t - self._fwd), fallback=fwd_t)
             eye = self._clamp(eye, np.asarray(tip_mm, dtype=np.float64))
         self._eye, self._fwd, self._t_ns = eye, fwd, now_ns
-        R = look_rotation(fwd, c.world_up if self.pose is None else self.pose.up)
-        # Keep the horizon level with the world up unless looking straight up/down.
-        R_level = look_rotation(fwd, c.world_up)
-        if abs(float(fwd @ normalize(c.world_up))) < 0.98:
-            R = R_level
+        # Keep the horizon level with the world up, unless looking (nearly) straight up or down: then keep the
+        # previous screen-up so the view does not spin.
+        level = abs(float(fwd @ normalize(c.world_up))) < 0.98
+        R = look_rotation(fwd, c.world_up if level or self.pose is None else self.pose.up)
         up = -R[:, 1]
         self.pose = CameraPose(position=eye, look_at=eye + fwd * c.look_ahead_mm, up=up, wxyz=quat_from_matrix(R))
         return self.pose

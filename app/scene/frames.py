@@ -30,6 +30,7 @@ __all__ = [
     "Vec3",
     "apply_T",
     "axis_angle_from_quat",
+    "cross",
     "invert_T",
     "look_rotation",
     "make_T",
@@ -114,8 +115,15 @@ def look_rotation(forward: npt.ArrayLike, up: npt.ArrayLike) -> npt.NDArray[np.f
         alt = np.eye(3)[int(np.argmin(np.abs(z)))]
         y = -(alt - float(alt @ z) * z)
     y = normalize(y)
-    x = np.cross(y, z)
+    x = cross(y, z)
     return np.stack([x, y, z], axis=1)
+
+
+def cross(a: npt.ArrayLike, b: npt.ArrayLike) -> Vec3:
+    """3-vector cross product (np.cross costs ~20x more on single vectors)."""
+    a0, a1, a2 = np.asarray(a, dtype=np.float64)
+    b0, b1, b2 = np.asarray(b, dtype=np.float64)
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def quat_mul(a: npt.ArrayLike, b: npt.ArrayLike) -> npt.NDArray[np.float64]:

@@ -62,8 +62,8 @@ class SceneSettings:
     mesh_path: str | None = None  # a user's STL/OBJ/PLY in the world frame (mm) instead of the phantom's
     mesh_opacity: float = 0.3
     max_update_hz: float = 60.0  # scene ticks at most this often (telemetry is 30-60 Hz)
-    camera_path: CameraPath = "direct"
-    camera_hz: float = 30.0  # fly-through camera pushes per client at most this often
+    camera_path: CameraPath = "follow"  # see app/scene/camera_sync.py and docs/scene.md
+    camera_hz: float = 60.0  # fly-through camera pushes per client at most this often
     predict: bool = True
     max_horizon_s: float = DEFAULT_MAX_HORIZON_S
     catheter_max_points: int = 200
@@ -98,6 +98,7 @@ class _ClientView:
     pitch_deg: float = 0.0
     sender: Any = None  # CameraSender, created lazily (needs viser)
     last_push_ns: int = 0
+    apply_mode: Callable[[str], None] | None = None  # what the client's "View mode" dropdown does
 
 
 class SceneServer:
@@ -134,6 +135,7 @@ class SceneServer:
         self._ctx: Any = None
         self._site_loop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
+        self._gui_lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
@@ -150,6 +152,7 @@ class SceneServer:
         self._last_frame: Telemetry | None = None
         self._clients: dict[int, _ClientView] = {}
         self._fly: dict[tuple[str, float, float], FlyThroughCamera] = {}
+        self._follow_sent: dict[str, Any] = {}
         self.steering = WiimoteSteering(self.settings.handle.pose_is_beacon_in_device)
         self.handle = WiimoteHandle(self.settings.handle)
         self._handle_enabled = False
@@ -208,11 +211,32 @@ class SceneServer:
         scene_gui.build_scene(self, mesh)
         scene_gui.build_gui(self)
         server.on_client_connect(lambda client: scene_gui.on_client(self, client))
-        server.on_client_disconnect(lambda client: self._clients.pop(client.client_id, None))
+        server.on_client_disconnect(self._on_disconnect)
         self._stop.clear()
         self._worker = threading.Thread(target=self._run, name="telecath-scene", daemon=True)
         self._worker.start()
         log.info("scene: viser 3D view on %s", f"http://{s.host}:{server.get_port()}/")
+
+    @property
+    def viewer_ids(self) -> tuple[int, ...]:
+        """viser client ids of the connected viewers."""
+        return tuple(self._clients)
+
+    def set_view_mode(self, client_id: int, mode: ViewMode) -> None:
+        """Switch one viewer between "overview" and "fly-through", as its View-mode dropdown does."""
+        if mode not in ("overview", "fly-through"):
+            raise ConfigError(f"view mode must be 'overview' or 'fly-through', got {mode!r}")
+        cv = self._clients.get(client_id)
+        if cv is None or cv.apply_mode is None:
+            raise ConfigError(f"no viewer with id {client_id}; connected: {self.viewer_ids}")
+        cv.apply_mode(mode)
+        widgets = self.gui.get(f"client{client_id}")
+        if widgets is not None and widgets["mode"].value != mode:
+            widgets["mode"].value = mode
+
+    def _on_disconnect(self, client: Any) -> None:
+        self._clients.pop(client.client_id, None)
+        self.gui.pop(f"client{client.client_id}", None)
 
     async def stop(self) -> None:
         if self._ctx is not None:
@@ -397,16 +421,23 @@ class SceneServer:
                     self._path_dirty = True
             with self.server.atomic():
                 scene_gui.update_catheter(self, frame, now)
+                follow_sent = self._update_follow_nodes(now)
             self.server.flush()
             self.stats.sent.append((frame.frame_id, t_arr, self._clock()))
             self.stats.ticks += 1
             self.stats.tick_ms.append((time.perf_counter_ns() - t0) / 1e6)
+        else:
+            with self.server.atomic():
+                follow_sent = self._update_follow_nodes(now)
+            if follow_sent:
+                self.server.flush()
         if now - self._last_gui_ns >= 1e9 / self.settings.gui_hz:
             self._last_gui_ns = now
             scene_gui.update_panels(self, now)
-        t1 = time.perf_counter_ns()
-        if self._push_cameras(now):
-            self.stats.camera_ms.append((time.perf_counter_ns() - t1) / 1e6)
+        if self.settings.camera_path != "follow":
+            t1 = time.perf_counter_ns()
+            if self._push_cameras(now):
+                self.stats.camera_ms.append((time.perf_counter_ns() - t1) / 1e6)
 
     def _apply_hello(self, hello: HelloMsg) -> None:
         try:
@@ -427,16 +458,52 @@ class SceneServer:
         age = frame_delay(f, now_ns).age_ns
         return predict_tip(v.tip, self._vel.velocity, None if age is None else age * 1e-9, self.settings.max_horizon_s)
 
+    def _fly_pose(self, key: tuple[str, float, float], yaw: float, pitch: float, now_ns: int) -> Any:
+        """The smoothed camera of view ``key`` (one smoothing state per key) turned by ``yaw``/``pitch``."""
+        v = self._view
+        assert v is not None and v.tip is not None
+        tip_dir = v.tip_dir if v.tip_dir is not None else np.array([1.0, 0.0, 0.0])
+        cam = self._fly.get(key)
+        if cam is None:
+            cam = self._fly[key] = FlyThroughCamera(self.settings.flythrough, self.tree)
+        return cam.update(v.tip, tip_dir, yaw, pitch, now_ns)
+
+    def _update_follow_nodes(self, now_ns: int) -> bool:
+        """``follow`` path: move the shared eye nodes (call inside ``server.atomic()``). True if any moved."""
+        if self.settings.camera_path != "follow" or self._view is None or self._view.tip is None:
+            return False
+        if not any(c.mode == "fly-through" for c in list(self._clients.values())):
+            return False
+        t0 = time.perf_counter_ns()
+        with self._lock:
+            wy, wp = self.steering.yaw_deg, self.steering.pitch_deg
+        moved = False
+        views = [("/flythrough/wiimote", ("wiimote", wy, wp))]
+        if any(c.mode == "fly-through" and c.steer == "mouse" for c in list(self._clients.values())):
+            views.append(("/flythrough/base", ("mouse", 0.0, 0.0)))
+        for name, (steer, yaw, pitch) in views:
+            pose = self._fly_pose(("follow", 0.0, 0.0 if steer == "wiimote" else 1.0), yaw, pitch, now_ns)
+            if pose.close_to(self._follow_sent.get(name)):
+                continue
+            node = self.nodes[name]
+            node.position = tuple(float(x) for x in pose.position)
+            node.wxyz = tuple(float(x) for x in pose.wxyz)
+            self._follow_sent[name] = pose
+            moved = True
+        if moved:
+            self.stats.camera_sends += 1
+            self.stats.camera_ms.append((time.perf_counter_ns() - t0) / 1e6)
+        return moved
+
     def _push_cameras(self, now_ns: int) -> bool:
         """Send each fly-through client its camera (rate-limited, change-gated). True if any client is flying."""
         v = self._view
         flying = [(cid, cv) for cid, cv in list(self._clients.items()) if cv.mode == "fly-through"]
         if not flying or v is None or v.tip is None:
             return False
-        tip_dir = v.tip_dir if v.tip_dir is not None else np.array([1.0, 0.0, 0.0])
         with self._lock:
             wy, wp = self.steering.yaw_deg, self.steering.pitch_deg
-        min_gap = 1e9 / max(1.0, self.settings.camera_hz) * 0.9
+        min_gap = 1e9 / max(1.0, self.settings.camera_hz) * 0.8
         poses: dict[tuple[str, float, float], Any] = {}
         used: set[tuple[str, float, float]] = set()
         for _cid, cv in flying:
@@ -446,23 +513,16 @@ class SceneServer:
             used.add(key)
             pose = poses.get(key)
             if pose is None:
-                cam = self._fly.get(key)
-                if cam is None:
-                    cam = self._fly[key] = FlyThroughCamera(self.settings.flythrough, self.tree)
                 yaw, pitch = key[1], key[2]
                 if cv.steer == "wiimote":
                     yaw, pitch = yaw + wy, pitch + wp
-                pose = poses[key] = cam.update(v.tip, tip_dir, yaw, pitch, now_ns)
+                pose = poses[key] = self._fly_pose(key, yaw, pitch, now_ns)
             if cv.sender.send(pose):
                 self.stats.camera_sends += 1
             else:
                 self.stats.camera_skips += 1
             cv.last_push_ns = now_ns
-        for key in [
-            k
-            for k in self._fly
-            if k not in used and not any((c.steer, round(c.yaw_deg, 1), round(c.pitch_deg, 1)) == k for _, c in flying)
-        ]:
+        for key in [k for k in self._fly if k[0] != "follow" and k not in used]:
             del self._fly[key]
         return True
 

@@ -13,7 +13,7 @@ import numpy.typing as npt
 import viser
 
 from app.protocol.telemetry import Telemetry
-from app.scene.camera_sync import CameraSender
+from app.scene.camera_sync import CameraSender, follow_js, run_js, unfollow_js
 from app.scene.flythrough import CameraPose
 from app.scene.frames import look_rotation, quat_from_matrix
 from app.scene.manual_wiimote import ManualWiimote
@@ -24,8 +24,15 @@ if TYPE_CHECKING:
 
 __all__ = ["NODE_NAMES", "build_gui", "build_scene", "on_client", "overview_pose", "update_catheter", "update_panels"]
 
-NODE_NAMES = ("/phantom", "/catheter/shape", "/catheter/tip", "/catheter/ghost", "/catheter/path")
-TIP_RADIUS_MM = 2.0
+NODE_NAMES = (
+    "/phantom",
+    "/catheter/shape",
+    "/catheter/tip",
+    "/catheter/ghost",
+    "/catheter/path",
+    "/flythrough/wiimote",
+)
+TIP_RADIUS_MM = 2.0  # the fly-through eye sits inside it (back_mm < radius), so it never blocks the view
 UP = np.array([0.0, -1.0, 0.0])  # the simulator's world is y-down
 
 
@@ -38,7 +45,7 @@ def overview_pose(sc: SceneServer) -> CameraPose:
         lo, hi = v.min(axis=0).astype(np.float64), v.max(axis=0).astype(np.float64)
     c = (lo + hi) / 2.0
     ext = float(np.max(hi - lo))
-    eye = c + np.array([0.15, -0.35, -1.6]) * ext
+    eye = c + np.array([0.1, -0.25, -1.05]) * ext
     R = look_rotation(c - eye, UP)
     return CameraPose(position=eye, look_at=c, up=UP.copy(), wxyz=quat_from_matrix(R))
 
@@ -59,7 +66,7 @@ def build_scene(sc: SceneServer, mesh: tuple[npt.NDArray[np.float32], npt.NDArra
     )
     start = sc.tree.points[:2].astype(np.float32) if sc.tree is not None else np.zeros((2, 3), np.float32)
     sc.nodes["/catheter/shape"] = scene.add_spline_catmull_rom(
-        "/catheter/shape", points=start, thickness=1.6, color=(30, 30, 40), visible=False
+        "/catheter/shape", points=start, thickness=2.0, color=(235, 235, 245), visible=False
     )
     sc.nodes["/catheter/tip"] = scene.add_icosphere(
         "/catheter/tip", radius=TIP_RADIUS_MM, color=(60, 200, 60), position=tuple(start[-1]), visible=False
@@ -67,6 +74,9 @@ def build_scene(sc: SceneServer, mesh: tuple[npt.NDArray[np.float32], npt.NDArra
     sc.nodes["/catheter/ghost"] = scene.add_icosphere(
         "/catheter/ghost", radius=TIP_RADIUS_MM, color=(40, 180, 255), opacity=0.45, visible=False
     )
+    # The shared fly-through eyes of the "follow" camera path (invisible frames; browsers copy their pose).
+    for name in ("/flythrough/wiimote", "/flythrough/base"):
+        sc.nodes[name] = scene.add_frame(name, show_axes=False)
     sc.nodes["/catheter/path"] = scene.add_line_segments(
         "/catheter/path",
         points=np.zeros((1, 2, 3), np.float32),
@@ -267,8 +277,8 @@ def on_client(sc: SceneServer, client: viser.ClientHandle) -> None:
     from app.scene.scene import _ClientView
 
     cv: _ClientView = _ClientView(sender=CameraSender(client, sc.settings.camera_path))
-    sc._clients[client.client_id] = cv
-    with sc.gui["view_folder"]:
+    # viser runs connect callbacks concurrently in its thread pool; a folder context admits one at a time.
+    with sc._gui_lock, sc.gui["view_folder"]:
         mode = client.gui.add_dropdown("View mode", ("overview", "fly-through"), initial_value="overview")
         steer = client.gui.add_dropdown(
             "Steer with",
@@ -283,30 +293,49 @@ def on_client(sc: SceneServer, client: viser.ClientHandle) -> None:
     def to_overview() -> None:
         _set_camera(client, overview_pose(sc))
 
-    @mode.on_update
-    def _(_: Any) -> None:
-        cv.mode = mode.value  # type: ignore[assignment]
+    follow = sc.settings.camera_path == "follow"
+
+    def refollow() -> None:
+        if follow and cv.mode == "fly-through":
+            run_js(client, follow_js(cv.steer, cv.yaw_deg, cv.pitch_deg, sc.settings.flythrough.look_ahead_mm))
+
+    def apply_mode(value: str) -> None:
+        if value == cv.mode:
+            return
+        cv.mode = value  # type: ignore[assignment]
         cv.sender.forget()
         if cv.mode == "overview":
+            if follow:
+                run_js(client, unfollow_js())
             to_overview()
         else:
             client.camera.near = 0.3
             client.camera.fov = np.deg2rad(sc.settings.flythrough.fov_deg)
+            refollow()
         sc._wake.set()
+
+    cv.apply_mode = apply_mode
+
+    @mode.on_update
+    def _(_: Any) -> None:
+        apply_mode(mode.value)
 
     @steer.on_update
     def _(_: Any) -> None:
         cv.steer = steer.value  # type: ignore[assignment]
+        refollow()
         sc._wake.set()
 
     @yaw.on_update
     def _(_: Any) -> None:
         cv.yaw_deg = float(yaw.value)
+        refollow()
         sc._wake.set()
 
     @pitch.on_update
     def _(_: Any) -> None:
         cv.pitch_deg = float(pitch.value)
+        refollow()
         sc._wake.set()
 
     @reset.on_click
@@ -317,6 +346,8 @@ def on_client(sc: SceneServer, client: viser.ClientHandle) -> None:
         else:
             yaw.value = 0
             pitch.value = 0
+            refollow()
         sc._wake.set()
 
     sc.gui[f"client{client.client_id}"] = {"mode": mode, "steer": steer, "yaw": yaw, "pitch": pitch, "reset": reset}
+    sc._clients[client.client_id] = cv

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from scene_fakes import FakeSite, identity_hello
+
+from tests.scene.scene_fakes import FakeSite, identity_hello
 
 
 @pytest.fixture

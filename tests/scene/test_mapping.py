@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-from scene_fakes import telemetry
 
 from app.errors import CalibrationError
 from app.protocol.messages import HelloMsg
 from app.scene.mapping import TelemetryMapper, camera_infos
 from app.scene.vessels import tree_from_phantom
+from tests.scene.scene_fakes import telemetry
 
 sim_cameras = pytest.importorskip("app.sim.cameras")
 sim_phantom = pytest.importorskip("app.sim.phantom")

@@ -6,13 +6,15 @@ import asyncio
 import time
 
 import numpy as np
-from scene_fakes import FakeSite, Viewer, await_for, identity_hello, telemetry
+import pytest
 
 from app.protocol.messages import HelloMsg, LinkMsg
+from app.scene.frames import matrix_from_quat
 from app.scene.manual_wiimote import ManualWiimote
 from app.scene.scene import SceneServer, SceneSettings
 from app.scene.scene_gui import NODE_NAMES
 from app.scene.vessels import demo_tree, tube_mesh
+from tests.scene.scene_fakes import FakeSite, Viewer, await_for, identity_hello, telemetry
 
 
 def _scene(**kw: object) -> SceneServer:
@@ -24,8 +26,8 @@ def _catheter(tree, i):
     return tree.points[tree.path_to(i)]
 
 
-async def _run_scene_session() -> None:
-    sc = _scene()
+async def _run_scene_session(camera_path: str) -> None:
+    sc = _scene(camera_path=camera_path)
     site = FakeSite(identity_hello())
     await sc.start(site)
     try:
@@ -58,18 +60,32 @@ async def _run_scene_session() -> None:
             await await_for(lambda: tip_at(sh[-1]), 5, "the newest tip")
             assert len(v.of("MeshMessage", "/phantom")) == 1
             # Fly-through: this viewer's camera goes to the tip, looking down the vessel.
-            cv = sc._clients[next(iter(sc._clients))]
-            cv.mode = "fly-through"
-            sc._wake.set()
-            cam = await await_for(
-                lambda: [m for m in v.of("SetCameraPositionMessage") if not m["initial"]], 5, "a fly-through camera"
-            )
-            look = await await_for(
-                lambda: [m for m in v.of("SetCameraLookAtMessage") if not m["initial"]], 5, "a look-at"
-            )
-            eye, at = np.asarray(cam[-1]["position"]), np.asarray(look[-1]["look_at"])
+            (cid,) = sc.viewer_ids
+            sc.set_view_mode(cid, "fly-through")
+            if camera_path == "follow":
+                # One shared eye node for every flying viewer, and a follower script for this viewer only.
+                await await_for(lambda: v.of("RunJavascriptMessage"), 5, "the follower script")
+                assert "/flythrough/wiimote" in v.of("RunJavascriptMessage")[-1]["source"]
+
+                def eye_and_forward():
+                    ps = v.of("SetPositionMessage", "/flythrough/wiimote")
+                    qs = v.of("SetOrientationMessage", "/flythrough/wiimote")
+                    if not ps or not qs:
+                        return None
+                    return np.asarray(ps[-1]["position"]), matrix_from_quat(qs[-1]["wxyz"])[:, 2]
+            else:
+
+                def eye_and_forward():
+                    ps = [m for m in v.of("SetCameraPositionMessage") if not m["initial"]]
+                    ls = [m for m in v.of("SetCameraLookAtMessage") if not m["initial"]]
+                    if not ps or not ls:
+                        return None
+                    e = np.asarray(ps[-1]["position"])
+                    d = np.asarray(ls[-1]["look_at"]) - e
+                    return e, d / np.linalg.norm(d)
+
+            eye, before = await await_for(eye_and_forward, 5, "a fly-through camera")
             assert np.linalg.norm(eye - sh[-1]) < 10.0 and tree.inside(eye)
-            before = (at - eye) / np.linalg.norm(at - eye)
             assert float(before @ tree.tangent(51)) > 0.95
             # The simulated Wiimote turns the view: neutral, then 30 degrees to the right.
             wm = ManualWiimote()
@@ -80,10 +96,8 @@ async def _run_scene_session() -> None:
             sc.on_pose(wm.sample(time.monotonic_ns()))
 
             def turned():
-                la = [m for m in v.of("SetCameraLookAtMessage") if not m["initial"]][-1]["look_at"]
-                ps = [m for m in v.of("SetCameraPositionMessage") if not m["initial"]][-1]["position"]
-                d = np.asarray(la) - np.asarray(ps)
-                ang = np.degrees(np.arccos(np.clip(d @ before / np.linalg.norm(d), -1, 1)))
+                _e, d = eye_and_forward()
+                ang = np.degrees(np.arccos(np.clip(d @ before, -1, 1)))
                 return ang if 25.0 < ang < 31.0 else None
 
             await await_for(turned, 5, "the view to turn ~30 degrees (smoothed)")
@@ -102,8 +116,9 @@ async def _run_scene_session() -> None:
     assert site.subscribers == []
 
 
-def test_scene_builds_updates_and_flies() -> None:
-    asyncio.run(asyncio.wait_for(_run_scene_session(), 40))
+@pytest.mark.parametrize("camera_path", ["follow", "direct"])
+def test_scene_builds_updates_and_flies(camera_path: str) -> None:
+    asyncio.run(asyncio.wait_for(_run_scene_session(camera_path), 40))
 
 
 async def _run_handle() -> None:

@@ -1,0 +1,402 @@
+"""Benchmark of the 3D scene (docs/scene.md): cost per telemetry frame, added delay, fly-through delivery.
+
+Setup, all on loopback, in one run:
+- the real :class:`app.scene.scene.SceneServer` (real viser 1.1.1, its own thread and port) fed telemetry at
+  ``--hz`` from this process's asyncio loop, exactly as the operation site calls ``on_telemetry``;
+- in the same loop and at the same instant, the 2D canvas path: the operation site's own
+  :class:`app.operation_site.fanout.Fanout` sending the binary frame over plain WebSockets (websockets 16);
+- a separate client process holding N real viser WebSocket clients (subprotocol ``viser-v1.1.1``, decoding the
+  zstd+msgpack windows, echoing their camera back at most every 20 ms as the browser does) and N canvas
+  clients. Each client stamps arrival with ``time.monotonic_ns`` (system-wide CLOCK_MONOTONIC: comparable
+  across the two processes).
+
+Frame ``k`` puts the tip at x = 10 + 0.5 k mm in a straight 2 m tube (the left camera frame = world), so a
+client
+decodes which frame an update belongs to from the tip position (or the fly-through eye, 6 mm behind it; the
+camera smoothing is off for the benchmark so the eye is exact). "Added delay" is arrival at a client minus the
+moment the frame reached ``on_telemetry`` / the fan-out. "Delivered" counts (client, frame) pairs that arrived.
+
+Runs: N = 1, 10, 50 viewers in overview; the same in fly-through (every viewer flying) on the default ``follow``
+camera path (one shared eye node per frame, each page copies it into its camera); and at 50 the two per-client
+paths: ``direct`` (cheap per-client camera messages) and ``handle`` (viser's public ``client.camera`` setters, the
+stack.md baseline). For ``follow`` a "camera update delivered" is the shared eye pose reaching the page; the page
+applies it on its next animation frame (<= 16.7 ms later at 60 fps, checked by tests/browser/test_scene.py, not
+timed here).
+
+    .venv/bin/python bench/scene.py [--quick] [--hz 30] [--seconds S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app.protocol.telemetry import Relay, Telemetry, encode_telemetry, quantise_shape  # noqa: E402
+
+TIP0_MM, STEP_MM, BACK_MM = 10.0, 0.5, 6.0
+
+
+# ------------------------------------------------------------------------------------------------ client process
+
+
+def _client_main(viser_port: int, canvas_port: int, n: int, out: Any) -> None:
+    asyncio.run(_clients(viser_port, canvas_port, n, out))
+
+
+async def _clients(viser_port: int, canvas_port: int, n: int, out: Any) -> None:
+    import websockets
+
+    from app.scene.wire import SUBPROTOCOL, camera_message, decode_window
+
+    tips: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    cams: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    canvas: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    stop = asyncio.Event()
+    connected = 0
+
+    async def viewer(i: int) -> None:
+        nonlocal connected
+        async with websockets.connect(
+            f"ws://127.0.0.1:{viser_port}",
+            subprotocols=[SUBPROTOCOL],
+            max_size=None,
+            compression=None,
+            open_timeout=60,
+        ) as ws:
+            await ws.send(camera_message())
+            connected += 1
+            last_echo = 0
+            while not stop.is_set():
+                try:
+                    data = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                t = time.monotonic_ns()
+                got_cam = False
+                for m in decode_window(data):
+                    ty = m["type"]
+                    if ty == "SetPositionMessage" and m.get("name") == "/catheter/tip":
+                        tips[i].append((round((m["position"][0] - TIP0_MM) / STEP_MM), t))
+                    elif (ty == "SetCameraPositionMessage" and not m.get("initial")) or (
+                        ty == "SetPositionMessage" and m.get("name") == "/flythrough/wiimote"
+                    ):
+                        # direct/handle: this client's camera; follow: the shared eye its page copies.
+                        cams[i].append((round((m["position"][0] + BACK_MM - TIP0_MM) / STEP_MM), t))
+                        got_cam = True
+                if got_cam and t - last_echo > 20_000_000:  # the browser echoes its camera at most every 20 ms
+                    last_echo = t
+                    await ws.send(camera_message())
+
+    async def canvas_client(i: int) -> None:
+        async with websockets.connect(f"ws://127.0.0.1:{canvas_port}", max_size=None, compression=None) as ws:
+            while not stop.is_set():
+                try:
+                    data = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                t = time.monotonic_ns()
+                if isinstance(data, bytes) and len(data) >= 8:
+                    canvas[i].append((int.from_bytes(data[4:8], "little"), t))
+
+    tasks = [asyncio.create_task(viewer(i)) for i in range(n)]
+    tasks += [asyncio.create_task(canvas_client(i)) for i in range(n)]
+    while connected < n:
+        await asyncio.sleep(0.01)
+    out.send(("connected", n))
+    await asyncio.get_running_loop().run_in_executor(None, out.recv)  # "stop" from the parent
+    stop.set()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    out.send(("done", {"tips": tips, "cams": cams, "canvas": canvas}))
+
+
+# ------------------------------------------------------------------------------------------------ server side
+
+
+def _tube_tree() -> Any:
+    from app.scene.vessels import Branch, VesselTree
+
+    x = np.linspace(0.0, 2000.0, 401)
+    pts = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+    return VesselTree([Branch("tube", pts, np.full(len(x), 15.0))])
+
+
+def _frame(k: int, now_ns: int) -> Telemetry:
+    tip = TIP0_MM + STEP_MM * k
+    n = min(200, max(2, int(tip / 2.0)))
+    xs = np.linspace(0.0, tip, n)
+    shape = np.stack([xs, np.zeros(n), np.zeros(n)], axis=1)
+    return Telemetry(
+        frame_id=k,
+        t_capture_ns=now_ns - 40_000_000,
+        t_processed_ns=now_ns - 30_000_000,
+        t_sent_ns=now_ns - 29_000_000,
+        tip_px=(320.0, 240.0),
+        speed_px_s=15.0,
+        moving=True,
+        velocity_px_s=(15.0, 0.0),
+        speed_mm_s=15.0,
+        force_n=0.3,
+        tip_mm=(tip, 0.0, 0.0),
+        shape=quantise_shape(shape),
+        relay=Relay(now_ns, now_ns, 0, 200_000),
+    )
+
+
+class _Site:
+    def __init__(self, hello: Any) -> None:
+        self.hello = hello
+
+    def subscribe(self, s: Any) -> None: ...
+
+    def unsubscribe(self, s: Any) -> None: ...
+
+    async def send_command(self, msg: Any, *, origin: str) -> None: ...
+
+    def latest_hello(self) -> Any:
+        return self.hello
+
+    def latest_chart(self) -> None:
+        return None
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """utime + stime of a process (Linux /proc), seconds."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def _pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else float("nan")
+
+
+async def run_config(n: int, mode: str, camera_path: str, hz: float, seconds: float) -> dict[str, Any]:
+    import websockets
+
+    from app.operation_site.fanout import Fanout
+    from app.protocol.messages import HelloMsg
+    from app.scene.flythrough import FlyThroughConfig
+    from app.scene.scene import SceneServer, SceneSettings
+    from app.scene.vessels import tube_mesh
+
+    eye = [float(v) for v in np.eye(4).reshape(-1)]
+    hello = HelloMsg(
+        site="surgery",
+        image_size=(640, 480),
+        fps=hz,
+        camera_models={
+            "left": {
+                "K": [800, 0, 320, 0, 800, 240, 0, 0, 1.0],
+                "dist": [0.0] * 5,
+                "size": [640, 480],
+                "T_world_camera": eye,
+            }
+        },
+    )
+    tree = _tube_tree()
+    settings = SceneSettings(camera_path=camera_path, flythrough=FlyThroughConfig(tau_s=0.0, back_mm=BACK_MM))  # type: ignore[arg-type]
+    sc = SceneServer(settings, phantom=tree, mesh=tube_mesh(tree, sides=12))
+    await sc.start(_Site(hello))
+    fan = Fanout()
+
+    async def canvas_handler(ws: Any) -> None:
+        c = fan.add(ws.send, ws.send, name="canvas")
+        try:
+            await ws.wait_closed()
+        finally:
+            await fan.remove(c)
+
+    canvas_server = await websockets.serve(canvas_handler, "127.0.0.1", 0, compression=None)
+    canvas_port = canvas_server.sockets[0].getsockname()[1]
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_client_main, args=(sc.port, canvas_port, n, child), daemon=True)
+    proc.start()
+    loop = asyncio.get_running_loop()
+    msg = await loop.run_in_executor(None, parent.recv)
+    assert msg[0] == "connected"
+    t0 = time.monotonic()
+    while len(sc._clients) < n or len(fan.clients) < n:
+        if time.monotonic() - t0 > 60:
+            raise RuntimeError(f"only {len(sc._clients)} viser / {len(fan.clients)} canvas clients registered")
+        await asyncio.sleep(0.01)
+    if mode == "fly-through":
+        for cid in sc.viewer_ids:
+            sc.set_view_mode(cid, "fly-through")
+    await asyncio.sleep(0.5)  # let the replay of late joiners drain
+    sc.stats.tick_ms.clear()
+    sc.stats.camera_ms.clear()
+    arrivals: dict[int, int] = {}
+    publish_us: list[float] = []
+    period = 1.0 / hz
+    n_frames = int(seconds * hz)
+    cpu0, child0 = time.process_time(), _proc_cpu_s(proc.pid)
+    start = time.monotonic()
+    for k in range(n_frames):
+        target = start + k * period
+        dt = target - time.monotonic()
+        if dt > 0:
+            await asyncio.sleep(dt)
+        now = time.monotonic_ns()
+        fr = _frame(k, now)
+        raw = encode_telemetry(fr)
+        t_a = time.monotonic_ns()
+        arrivals[k] = t_a
+        sc.on_telemetry(fr, raw)
+        fan.publish_frame(raw)
+        publish_us.append((time.monotonic_ns() - t_a) / 1e3)
+    wall = time.monotonic() - start
+    cpu_server = (time.process_time() - cpu0) / wall
+    cpu_clients = (_proc_cpu_s(proc.pid) - child0) / wall
+    await asyncio.sleep(1.0)  # drain
+    parent.send("stop")
+    _tag, data = await loop.run_in_executor(None, parent.recv)
+    proc.join(10)
+    tick_ms = list(sc.stats.tick_ms)
+    cam_ms = list(sc.stats.camera_ms)
+    await sc.stop()
+    canvas_server.close()
+    await canvas_server.wait_closed()
+    await fan.aclose()
+
+    def delays(per_client: list[list[tuple[int, int]]]) -> tuple[list[float], float]:
+        ds: list[float] = []
+        got = 0
+        for recs in per_client:
+            seen: dict[int, int] = {}
+            for fid, t in recs:
+                if fid in arrivals and fid not in seen:
+                    seen[fid] = t
+            got += len(seen)
+            ds.extend((t - arrivals[f]) / 1e6 for f, t in seen.items())
+        return ds, got / (n_frames * n)
+
+    tip_d, tip_share = delays(data["tips"])
+    cam_d, cam_share = delays(data["cams"])
+    can_d, can_share = delays(data["canvas"])
+    total = [a + b for a, b in zip(tick_ms, cam_ms, strict=False)] if mode == "fly-through" else tick_ms
+    return {
+        "clients": n,
+        "mode": mode,
+        "camera_path": camera_path,
+        "hz": hz,
+        "frames": n_frames,
+        "tick_ms_median": statistics.median(tick_ms) if tick_ms else None,
+        "tick_ms_p99": _pct(tick_ms, 99),
+        "camera_ms_median": statistics.median(cam_ms) if cam_ms else None,
+        "camera_ms_p99": _pct(cam_ms, 99) if cam_ms else None,
+        "update_ms_median": statistics.median(total) if total else None,
+        "update_ms_p99": _pct(total, 99),
+        "scene_delay_ms_median": _pct(tip_d, 50),
+        "scene_delay_ms_p99": _pct(tip_d, 99),
+        "scene_delivered": tip_share,
+        "camera_delay_ms_median": _pct(cam_d, 50) if mode == "fly-through" else None,
+        "camera_delay_ms_p99": _pct(cam_d, 99) if mode == "fly-through" else None,
+        "camera_delivered": cam_share if mode == "fly-through" else None,
+        "canvas_delay_ms_median": _pct(can_d, 50),
+        "canvas_delay_ms_p99": _pct(can_d, 99),
+        "canvas_delivered": can_share,
+        "canvas_publish_us_median": statistics.median(publish_us),
+        "cpu_server_cores": cpu_server,
+        "cpu_clients_cores": cpu_clients,
+        "loadavg_1min": os.getloadavg()[0],
+    }
+
+
+def _fmt(v: Any, spec: str = ".2f") -> str:
+    if v is None or (isinstance(v, float) and np.isnan(v)):
+        return "–"
+    return format(v, spec)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="4 s per run instead of 10")
+    ap.add_argument("--seconds", type=float, default=None)
+    ap.add_argument("--hz", type=float, default=30.0)
+    ap.add_argument("--clients", type=str, default="1,10,50")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "scene.json")
+    args = ap.parse_args(argv)
+    seconds = args.seconds or (4.0 if args.quick else 10.0)
+    counts = [int(c) for c in args.clients.split(",")]
+    runs: list[tuple[int, str, str]] = [(n, "overview", "follow") for n in counts]
+    runs += [(n, "fly-through", "follow") for n in counts]
+    runs += [(max(counts), "fly-through", "direct"), (max(counts), "fly-through", "handle")]
+    results = []
+    for n, mode, path in runs:
+        r = asyncio.run(run_config(n, mode, path, args.hz, seconds))
+        results.append(r)
+        print(
+            f"  ran {n:>2} clients {mode:<11} {path:<6}: update {_fmt(r['update_ms_median'])} ms, "
+            f"scene p99 {_fmt(r['scene_delay_ms_p99'], '.1f')} ms, CPU server {r['cpu_server_cores']:.2f} "
+            f"clients {r['cpu_clients_cores']:.2f} cores, load {r['loadavg_1min']:.1f}",
+            file=sys.stderr,
+        )
+    hdr = (
+        f"{'clients':>7} {'mode':<11} {'cam path':<8} {'update ms p50/p99':>18} {'3D delay ms p50/p99':>20} "
+        f"{'3D deliv':>8} {'cam delay p50/p99':>18} {'cam deliv':>9} {'2D delay p50/p99':>17} {'2D deliv':>8}"
+    )
+    print(f"\nscene benchmark at {args.hz:g} Hz, {seconds:g} s per run (loopback, {os.cpu_count()} cores)\n")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in results:
+        print(
+            f"{r['clients']:>7} {r['mode']:<11} {r['camera_path']:<8} "
+            f"{_fmt(r['update_ms_median']):>8}/{_fmt(r['update_ms_p99']):<9} "
+            f"{_fmt(r['scene_delay_ms_median'], '.1f'):>10}/{_fmt(r['scene_delay_ms_p99'], '.1f'):<9} "
+            f"{_fmt(r['scene_delivered'], '.1%'):>8} "
+            f"{_fmt(r['camera_delay_ms_median'], '.1f'):>8}/{_fmt(r['camera_delay_ms_p99'], '.1f'):<9} "
+            f"{_fmt(r['camera_delivered'], '.1%'):>9} "
+            f"{_fmt(r['canvas_delay_ms_median'], '.1f'):>8}/{_fmt(r['canvas_delay_ms_p99'], '.1f'):<8} "
+            f"{_fmt(r['canvas_delivered'], '.1%'):>8}"
+        )
+    fly50 = next(
+        (
+            r
+            for r in results
+            if r["mode"] == "fly-through" and r["camera_path"] == "follow" and r["clients"] == max(counts)
+        ),
+        None,
+    )
+    target = None
+    if fly50 is not None:
+        ok = (fly50["camera_delivered"] or 0) >= 0.95 and (fly50["camera_delay_ms_p99"] or 1e9) <= 20.0
+        target = {
+            "clients": fly50["clients"],
+            "camera_delivered": fly50["camera_delivered"],
+            "camera_delay_ms_p99": fly50["camera_delay_ms_p99"],
+            "met": ok,
+        }
+        print(
+            f"\ntarget (>= 95% delivered, p99 <= 20 ms, {fly50['clients']} flying at {args.hz:g} Hz): "
+            f"{'MET' if ok else 'NOT MET'} ({_fmt(fly50['camera_delivered'], '.1%')}, "
+            f"p99 {_fmt(fly50['camera_delay_ms_p99'], '.1f')} ms)"
+        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(
+        json.dumps(
+            {"hz": args.hz, "seconds": seconds, "cpu_count": os.cpu_count(), "runs": results, "target": target},
+            indent=2,
+        )
+    )
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
