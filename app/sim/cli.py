@@ -32,12 +32,21 @@ def _hard(args: argparse.Namespace) -> object:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from app.sim.record import read_script, record
+    from app.sim.record import read_script, record, tour_script
     from app.sim.render import RenderSettings
 
     if not args.seconds > 0:
         raise ConfigError("--seconds must be > 0")
+    if args.script and args.tour:
+        raise ConfigError("give --script or --tour, not both")
     script = read_script(args.script) if args.script else None
+    if args.tour:
+        from app.sim.phantom import default_phantom
+
+        tree = default_phantom()
+        if args.tour not in tree.branch_names:
+            raise ConfigError(f"--tour: unknown branch {args.tour!r}; choose from {', '.join(tree.branch_names)}")
+        script = tour_script(tree, args.tour, args.initial_depth_mm)
     meta = record(
         args.out,
         args.seconds,
@@ -47,6 +56,7 @@ def _record(args: argparse.Namespace) -> int:
         hard=_hard(args),  # type: ignore[arg-type]
         render=RenderSettings(style=args.style),
         png=not args.no_png,
+        initial_depth_mm=args.initial_depth_mm,
     )
     print(f"wrote {meta['frames']} frames x {len(meta['cameras'])} cameras ({','.join(meta['cameras'])}) to {args.out}")  # type: ignore[arg-type]
     return 0
@@ -98,6 +108,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r.add_argument("--seconds", type=float, default=10.0, help="simulated seconds to record (default 10)")
     r.add_argument("--out", required=True, help="output folder")
     r.add_argument("--script", help="commands JSON lines {t, insert_mm_s, rotate_deg_s} (default: a 10 s tour)")
+    r.add_argument("--tour", metavar="BRANCH", help="drive into BRANCH (e.g. left_common_carotid); ~25 s")
+    r.add_argument("--initial-depth-mm", type=float, default=40.0, help="catheter inserted at the start")
     r.add_argument("--seed", type=int, default=0, help="random seed (noise, bubbles); same seed = same data")
     r.add_argument("--cameras", default="front,left,right", help="comma list of front,left,right")
     r.add_argument("--style", choices=("silicone", "xray"), default="silicone")

@@ -17,6 +17,7 @@ applied at time ``t`` (seconds from the start) in order.
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
@@ -26,10 +27,12 @@ import cv2
 import numpy as np
 
 from app.errors import InputFileError, SafetyError
+from app.interfaces import ManipulatorLimits
 from app.sim.cameras import CameraModel
+from app.sim.catheter import rotation_for_branch
 from app.sim.chessboard import chessboard_views
 from app.sim.mesh import export_mesh, phantom_mesh
-from app.sim.phantom import save_phantom
+from app.sim.phantom import VesselTree, save_phantom
 from app.sim.render import HardCases, RenderSettings
 from app.sim.truth import truth_to_json
 from app.sim.world import SimWorld
@@ -39,6 +42,7 @@ __all__ = [
     "default_script",
     "read_script",
     "record",
+    "tour_script",
     "write_calibration",
     "write_chessboard",
 ]
@@ -92,6 +96,55 @@ def default_script() -> list[Command]:
         Command(7.0, -8.0, 0.0),
         Command(9.0, 0.0, 0.0),
     ]
+
+
+def tour_script(
+    tree: VesselTree,
+    branch: str,
+    start_depth_mm: float = 40.0,
+    insert_mm_s: float = 10.0,
+    limits: ManipulatorLimits | None = None,
+) -> list[Command]:
+    """Commands (insert + rotate only) that drive the catheter from ``start_depth_mm`` into ``branch``, as an
+    operator would: turn the tip away from the side branches, insert to a few mm before the target's ostium,
+    turn towards the target while creeping, insert into it, stop at its end. Starts at rotation 0.
+
+    ``branch`` may be any branch of ``tree``; for the parent vessel's own continuation (e.g. the aortic arch)
+    the tip stays turned away from the side branches.
+    """
+    lim = limits or ManipulatorLimits()
+    target_rot = rotation_for_branch(tree, branch)
+    chain = [tree.branch(branch)]
+    while chain[-1].parent is not None:
+        chain.append(tree.branch(chain[-1].parent))
+    chain.reverse()
+    s_j = 0.0
+    for parent, child in itertools.pairwise(chain):
+        s_j += float(parent.arclength_mm[child.parent_index])
+    last = chain[-1]
+    side_branch = last.parent is not None and last.parent_index < len(tree.branch(last.parent).points_mm) - 1
+    w = min(90.0, lim.max_rotate_deg_s)
+    away = (target_rot + 180.0) % 360.0
+    if not side_branch:  # a continuation (or the root): point away from the side branches on the way
+        on_path = {b.name for b in chain}
+        kids = [c for b in chain for c in tree.children(b.name) if c.name not in on_path]
+        away = (rotation_for_branch(tree, kids[0].name) + 180.0) % 360.0 if kids else 0.0
+    cmds = [Command(0.0, 0.0, w)]
+    t = away / w
+    cmds.append(Command(t, insert_mm_s, 0.0))
+    end = s_j + float(chain[-1].arclength_mm[-1]) + 5.0
+    if side_branch:
+        creep = 0.3 * insert_mm_s
+        turn_s = 180.0 / min(150.0, lim.max_rotate_deg_s)
+        lead = 3.0 + creep * turn_s  # start turning this far before the ostium
+        t += max(0.0, (s_j - lead - start_depth_mm) / insert_mm_s)
+        cmds.append(Command(t, creep, -min(150.0, lim.max_rotate_deg_s)))
+        t += turn_s
+        cmds.append(Command(t, insert_mm_s, 0.0))
+        start_depth_mm = s_j - lead + creep * turn_s
+    t += max(0.0, (end - start_depth_mm) / insert_mm_s)
+    cmds.append(Command(t, 0.0, 0.0))
+    return cmds
 
 
 def write_calibration(cam: CameraModel, path: Path) -> None:

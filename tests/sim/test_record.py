@@ -13,7 +13,7 @@ from app.cli import main
 from app.errors import DeviceError, InputFileError
 from app.interfaces import FrameSource
 from app.sim.phantom import load_phantom
-from app.sim.record import Command, read_script, record
+from app.sim.record import Command, read_script, record, tour_script
 from app.surgery_site.capture import VideoCaptureSource, parse_capture_spec
 
 
@@ -136,3 +136,23 @@ def test_bad_script_and_bad_flags_exit_with_a_clear_message(tmp_path: Path, caps
     assert "bad.jsonl:2" in capsys.readouterr().err
     assert main(["sim", "record", "--seconds", "1", "--out", str(tmp_path / "o"), "--cameras", "top"]) == 2
     assert "unknown camera" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("branch", ["left_subclavian", "left_common_carotid", "brachiocephalic", "aortic_arch"])
+def test_tour_script_drives_into_each_branch(branch: str) -> None:
+    """Insert + rotate commands only, as in the demo, reach every branch."""
+    from app.sim.catheter import Catheter, SimManipulator
+    from app.sim.phantom import default_phantom
+
+    tree = default_phantom()
+    cmds = tour_script(tree, branch)
+    m = SimManipulator(Catheter(tree, depth_mm=40.0))
+    pending, t = list(cmds), 0
+    while t < (cmds[-1].t_s + 1.0) * 1e9:
+        while pending and pending[0].t_s * 1e9 <= t:
+            c = pending.pop(0)
+            m.command(c.insert_mm_s, c.rotate_deg_s, t)
+        t += 20_000_000
+        s = m.update(t)
+    assert s.extra["branch"] == branch and s.extra["dead_end"]
+    assert s.stopped_reason is None  # stopped by the script before the force limit
