@@ -35,6 +35,7 @@ __all__ = [
     "VesselTree",
     "default_phantom",
     "load_phantom",
+    "phantom_by_name",
     "save_phantom",
 ]
 
@@ -351,3 +352,14 @@ def save_phantom(tree: VesselTree, path: str | Path) -> None:
     from app.sim.mesh import export_mesh, phantom_mesh
 
     export_mesh(phantom_mesh(tree), p)
+
+
+DEFAULT_PHANTOM_NAME = "eve_arch"
+
+
+def phantom_by_name(name_or_path: str) -> VesselTree:
+    """The phantom a ``HelloMsg.phantom`` names: ``""`` or ``"eve_arch"`` is :func:`default_phantom`, anything
+    else a file for :func:`load_phantom`. Lets the operation site rebuild the surgery site's phantom."""
+    if name_or_path in ("", DEFAULT_PHANTOM_NAME):
+        return default_phantom()
+    return load_phantom(name_or_path)

@@ -89,12 +89,9 @@ class SimWorld:
         Renders ``front`` only, or ``front, left, right`` when ``settings.use_stereo``; ``settings.phantom``
         may name a phantom file (JSON/STL/OBJ) or be empty for the default EVE-like arch.
         """
-        phantom = None
-        name = str(getattr(settings, "phantom", "") or "")
-        if name and name != "eve_arch":
-            from app.sim.phantom import load_phantom
+        from app.sim.phantom import phantom_by_name
 
-            phantom = load_phantom(name)
+        phantom = phantom_by_name(str(getattr(settings, "phantom", "") or ""))
         cams = CAMERA_NAMES if getattr(settings, "use_stereo", False) else ("front",)
         return cls(cams, phantom, limits=getattr(settings, "limits", None), fps=float(getattr(settings, "fps", 30.0)))
 

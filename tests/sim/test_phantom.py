@@ -11,7 +11,7 @@ import trimesh
 
 from app.errors import PhantomError
 from app.sim.mesh import export_mesh, phantom_mesh
-from app.sim.phantom import VesselTree, load_phantom, save_phantom, tree_to_dict
+from app.sim.phantom import VesselTree, load_phantom, phantom_by_name, save_phantom, tree_to_dict
 
 
 def test_default_phantom_has_realistic_anatomy(tree: VesselTree) -> None:
@@ -131,3 +131,11 @@ def test_mesh_only_phantom_cannot_drive_a_catheter(tmp_path: Path) -> None:
     assert phantom_mesh(mesh_only)[1].shape[0] == 12
     with pytest.raises(PhantomError, match="centerlines"):
         SimWorld(("front",), mesh_only)
+
+
+def test_phantom_by_name(tree: VesselTree, tmp_path: Path) -> None:
+    assert phantom_by_name("").branch_names == phantom_by_name("eve_arch").branch_names == tree.branch_names
+    save_phantom(tree, tmp_path / "mine.json")
+    assert phantom_by_name(str(tmp_path / "mine.json")).name == "eve_arch"
+    with pytest.raises(PhantomError, match="does not exist"):
+        phantom_by_name("no_such_phantom")
