@@ -108,7 +108,12 @@ class OperationSite:
             self._subscribers.remove(subscriber)
 
     async def send_command(self, msg: CommandMsg | StopMsg, *, origin: str) -> None:
-        """Forward to the surgery site. Every master (browsers, OpenIGTLink, Wiimote) numbers its own
+        """A command from a component (Wiimote handle, OpenIGTLink): checked like a browser's — it acts for
+        the current control holder — then forwarded. Raises ``SafetyError`` when refused."""
+        await self.forward(self.sessions.local_master(origin, msg, self.clock_ns()), origin=origin)
+
+    async def forward(self, msg: CommandMsg | StopMsg, *, origin: str) -> None:
+        """Forward a checked command to the surgery site. Every master (browsers, OpenIGTLink, Wiimote) numbers its own
         commands; on the site link they are re-numbered from one counter, so the surgery site can refuse
         anything replayed or out of order. Stops go with seq 0: a stop is always safe to apply."""
         if isinstance(msg, CommandMsg):
@@ -286,13 +291,13 @@ async def _handle(site: OperationSite, p: Participant, client: Client, msg: Base
         client.offer_json(dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns())))
     elif isinstance(msg, CommandMsg | StopMsg):
         checked = site.sessions.command(p, msg, t1)
-        await site.send_command(checked, origin=f"browser:{p.name}")
+        await site.forward(checked, origin=f"browser:{p.name}")
     elif isinstance(msg, ControlMsg):
         outbound, to_surgery = site.sessions.control(p, msg, t1)
         site.deliver(outbound)
         for m in to_surgery:
             if isinstance(m, StopMsg):
-                await site.send_command(m, origin=f"session:{p.name}")
+                await site.forward(m, origin=f"session:{p.name}")
             else:
                 await site.link.send(m)  # arm / emergency stop: the surgery site's supervisor acts on it
     elif isinstance(msg, DrawnMsg):
@@ -344,7 +349,7 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
         site.deliver(outbound)
         if stop is not None:
             with contextlib.suppress(SafetyError):
-                await site.send_command(stop, origin="session")
+                await site.forward(stop, origin="session")
 
 
 def create_app(

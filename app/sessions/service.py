@@ -133,19 +133,36 @@ class SessionService:
             g.rate.take(now_ns)
             g.seq.accept(msg.seq)
             if isinstance(msg, CommandMsg):
-                if abs(msg.insert_mm_s) > self.limits.max_insert_mm_s:
-                    raise SafetyError(
-                        f"insert {msg.insert_mm_s:g} mm/s is beyond the limit ±{self.limits.max_insert_mm_s:g} mm/s"
-                    )
-                if abs(msg.rotate_deg_s) > self.limits.max_rotate_deg_s:
-                    raise SafetyError(
-                        f"rotate {msg.rotate_deg_s:g} deg/s is beyond the limit ±{self.limits.max_rotate_deg_s:g} deg/s"
-                    )
+                self._check_range(msg)
         except SafetyError as exc:
             self._record_command(p, msg, now_ns, accepted=False, reason=str(exc))
             raise
         self._record_command(p, msg, now_ns, accepted=True)
         return msg
+
+    def local_master(self, origin: str, msg: CommandMsg | StopMsg, now_ns: int) -> CommandMsg | StopMsg:
+        """Check a command from a master attached to the operation site itself (Wiimote handle, OpenIGTLink
+        tool). It acts for the current control holder: refused while nobody holds control; the same range and
+        rate limits as a browser. Stops are always allowed."""
+        if isinstance(msg, StopMsg):
+            return msg
+        holder = self._controller()
+        if holder is None:
+            raise PermissionDenied(f"nobody holds control, so the {origin} handle may not move the catheter")
+        self._guards.setdefault(f"local:{origin}", _Guards()).rate.take(now_ns)
+        self._check_range(msg)
+        self._record_command(holder, msg, now_ns, accepted=True, reason=f"via {origin}")
+        return msg
+
+    def _check_range(self, msg: CommandMsg) -> None:
+        if abs(msg.insert_mm_s) > self.limits.max_insert_mm_s:
+            raise SafetyError(
+                f"insert {msg.insert_mm_s:g} mm/s is beyond the limit ±{self.limits.max_insert_mm_s:g} mm/s"
+            )
+        if abs(msg.rotate_deg_s) > self.limits.max_rotate_deg_s:
+            raise SafetyError(
+                f"rotate {msg.rotate_deg_s:g} deg/s is beyond the limit ±{self.limits.max_rotate_deg_s:g} deg/s"
+            )
 
     def _record_command(
         self, p: Participant, msg: CommandMsg | StopMsg, now_ns: int, accepted: bool, reason: str = ""

@@ -7,11 +7,13 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from websockets.sync.client import connect
 
 from app.igtl.bridge import DEVICE_LINK, DEVICE_TIP, DEVICE_TRACKING, IgtlBridge
 from app.igtl.handle import HandleMapping
 from app.igtl.header import HEADER_SIZE, RawMessage, split_body, unpack_header
 from app.igtl.messages import IgtlMessage, Status, StatusCode, Transform, decode, encode_message
+from app.protocol.messages import JoinMsg, dump_message
 
 
 def _recv_exact(sock: socket.socket, n: int) -> bytes:
@@ -48,7 +50,17 @@ def test_bridge_in_the_real_operation_site(
         # the simple world is 2D-only unless stereo runs: either a 3D tip arrives or the status says why not
         tracking = seen.get(DEVICE_TRACKING)
         assert DEVICE_TIP in seen or (isinstance(tracking, Status) and tracking.code == StatusCode.NOT_FOUND)
+        # A tool from PLUS acts for the control holder: refused while nobody holds control (docs/security.md) ...
         before = o.site.commands_forwarded
         sock.sendall(encode_message(Transform(np.eye(4)), "TelecathHandle"))
-        wait(lambda: o.site.commands_forwarded > before, 10, "the handle command to reach the surgery site")
+        _, refused = _recv(sock)
+        while not (isinstance(refused, Status) and "control" in refused.text):
+            _, refused = _recv(sock)
+        assert o.site.commands_forwarded == before
+        # ... and forwarded once an instructor (who takes the free rig) has joined.
+        with connect(o.ws_url + "/ws", open_timeout=5) as browser:
+            browser.send(dump_message(JoinMsg(token=o.tokens["instructor"], name="instructor")))
+            wait(lambda: o.site.sessions.registry.sessions()[0].controller is not None, 10, "the instructor")
+            sock.sendall(encode_message(Transform(np.eye(4)), "TelecathHandle"))
+            wait(lambda: o.site.commands_forwarded > before, 10, "the handle command to reach the surgery site")
         assert isinstance(seen.get(DEVICE_TIP, Transform(np.eye(4))), Transform)
