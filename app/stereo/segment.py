@@ -3,14 +3,14 @@
 The paper first separates the catheter from the other objects (the blood-vessel model), then takes its contour
 with Canny plus a dilation. Here the catheter is a dark tube on a bright phantom, so:
 
-1. :func:`catheter_mask`: the brightest colour channel (``max(B, G, R)``: a red or translucent vessel stays
-   bright in its own colour, the dark tube is dark in all three) below ``dark_max``, a small opening, and the
-   largest connected component (specks and the dark vessel rim are dropped);
+1. :func:`catheter_mask`: at half size, the brightest colour channel (``max(B, G, R)``: a red or translucent
+   vessel stays bright in its own colour, the dark tube is dark in all three) below ``dark_max``, and the
+   largest connected component (specks, bubbles and the faint vessel walls are dropped);
 2. :func:`catheter_contour`: Canny on the mask's neighbourhood plus one dilation — the paper's feature region
    (the block-matching method only keeps disparities inside it);
-3. :func:`trace_centerline`: skeleton of the mask, its longest path, each point moved to the darkness-weighted
-   centre of the tube across it (sub-pixel), ends extended to the mask's sub-pixel end, ordered from the
-   insertion end (nearest the image border) to the tip.
+3. :func:`trace_centerline`: skeleton of the mask, its longest path, each point moved (at full size) to the
+   midpoint of the tube's two half-contrast edges across it (sub-pixel), ends extended to the tube's
+   sub-pixel end, ordered from the insertion end (nearest the image border) to the tip.
 """
 
 from __future__ import annotations
@@ -75,8 +75,9 @@ def brightness(image: U8) -> U8:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Blob:
-    """The catheter's mask cropped to its bounding box (plus a margin): ``mask`` (h, w) 0/255 at ``(x0, y0)``
-    of an image of ``shape`` (H, W). :meth:`full` gives the whole-image mask."""
+    """The catheter's mask at half resolution, cropped to its bounding box: ``mask`` (h, w) 0/255 whose
+    top-left pixel is ``(x0, y0)`` of the half-size image; ``shape`` (H, W) is the full image's size.
+    :meth:`full` gives the mask at full size (nearest-neighbour upsampling)."""
 
     mask: U8
     x0: int
@@ -84,37 +85,34 @@ class Blob:
     shape: tuple[int, int]
 
     def full(self) -> U8:
-        out = np.zeros(self.shape, np.uint8)
+        H, W = self.shape
+        small = np.zeros((H // 2, W // 2), np.uint8)
         h, w = self.mask.shape
-        out[self.y0 : self.y0 + h, self.x0 : self.x0 + w] = self.mask
-        return out
+        small[self.y0 : self.y0 + h, self.x0 : self.x0 + w] = self.mask
+        return np.asarray(cv2.resize(small, (W, H), interpolation=cv2.INTER_NEAREST), np.uint8)
 
 
-def catheter_mask(bright: U8, params: SegmentParams = SegmentParams()) -> Blob | None:
-    """The catheter's mask in a brightness image (largest dark component), or ``None`` when none is visible.
+def catheter_mask(image: U8, params: SegmentParams = SegmentParams()) -> Blob | None:
+    """The catheter's mask (largest dark component) in a BGR or grey image, or ``None`` when none is visible.
 
-    The components are found on a half-size image (4x fewer pixels; the 2 mm tube stays connected), then the
-    winner is labelled again at full size inside its box.
+    Found on a half-size image (``INTER_AREA``: 4x fewer pixels, and less noise; the 2 mm tube stays
+    connected and about 2 px wide). The centerline is refined at full resolution afterwards.
     """
-    H, W = bright.shape
-    small = cv2.resize(bright, (W // 2, H // 2), interpolation=cv2.INTER_AREA)
+    H, W = image.shape[:2]
+    if H < 8 or W < 8:
+        raise TrackingError(f"image of {W}x{H} px is too small to segment")
+    small = brightness(np.asarray(cv2.resize(image, (W // 2, H // 2), interpolation=cv2.INTER_AREA), np.uint8))
     _, dark = cv2.threshold(small, params.dark_max, 255, cv2.THRESH_BINARY_INV)
-    n, _labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
     if n <= 1:
         return None
     areas = stats[1:, cv2.CC_STAT_AREA]
     best = int(np.argmax(areas)) + 1
     if 4 * areas[best - 1] < params.min_area_px:
         return None
-    pad = params.profile_halfwidth_px + 4
-    x, y, w, h = (2 * int(v) for v in stats[best, :4])
-    x0, y0, x1, y1 = max(x - pad, 0), max(y - pad, 0), min(x + w + pad, W), min(y + h + pad, H)
-    _, full = cv2.threshold(bright[y0:y1, x0:x1], params.dark_max, 255, cv2.THRESH_BINARY_INV)
-    n2, labels, stats2, _ = cv2.connectedComponentsWithStats(full, connectivity=8)
-    if n2 <= 1:
-        return None
-    best2 = int(np.argmax(stats2[1:, cv2.CC_STAT_AREA])) + 1
-    crop = np.where(labels == best2, np.uint8(255), np.uint8(0))
+    x, y, w, h = (int(v) for v in stats[best, :4])
+    x0, y0, x1, y1 = max(x - 1, 0), max(y - 1, 0), min(x + w + 1, W // 2), min(y + h + 1, H // 2)
+    crop = np.where(labels[y0:y1, x0:x1] == best, np.uint8(255), np.uint8(0))
     return Blob(mask=crop, x0=x0, y0=y0, shape=(H, W))
 
 
@@ -201,25 +199,26 @@ def _extend_end(bright: F64, p: F64, t: F64, level: float, max_px: float) -> F64
     return np.asarray(p + (s[i - 1] + f * 0.25) * t, np.float64)
 
 
-def trace_centerline(bright: U8, blob: Blob, params: SegmentParams = SegmentParams()) -> Centerline2D | None:
-    """Ordered sub-pixel centerline of the masked catheter (see the module docstring), or ``None``."""
-    if int(np.count_nonzero(blob.mask)) < params.min_area_px:
+def trace_centerline(image: U8, blob: Blob, params: SegmentParams = SegmentParams()) -> Centerline2D | None:
+    """Ordered sub-pixel centerline of the masked catheter in ``image`` (BGR or grey, the image the blob came
+    from; see the module docstring), or ``None``."""
+    if 4 * int(np.count_nonzero(blob.mask)) < params.min_area_px:
         return None
     h, w = blob.shape
-    x0, y0 = blob.x0, blob.y0
     mh, mw = blob.mask.shape
-    # Work in the blob's box (plus room to march past the ends): no whole-image copies per frame.
+    # Work in the blob's box at full size (plus room to march past the ends): no whole-image copies.
     m = 4 * params.profile_halfwidth_px
-    bx0, by0 = max(x0 - m, 0), max(y0 - m, 0)
-    bx1, by1 = min(x0 + mw + m, w), min(y0 + mh + m, h)
-    box = bright[by0:by1, bx0:bx1].astype(np.float64)
+    bx0, by0 = max(2 * blob.x0 - m, 0), max(2 * blob.y0 - m, 0)
+    bx1, by1 = min(2 * (blob.x0 + mw) + m, w), min(2 * (blob.y0 + mh) + m, h)
+    box = brightness(image[by0:by1, bx0:bx1]).astype(np.float64)
     off = np.array([bx0, by0], np.float64)
     skel = skeletonize(blob.mask > 0)
     rc = _longest_path(skel)
     if len(rc) < 3:
         return None
-    pts = np.stack([rc[:, 1] + x0, rc[:, 0] + y0], axis=1).astype(np.float64)
-    pts = _resample(_smooth(pts, 2.0), params.step_px)
+    # Half-size pixel (i, j) covers full-size pixels 2i, 2i+1: its centre is at 2i + 0.5.
+    pts = np.stack([2.0 * (rc[:, 1] + blob.x0) + 0.5, 2.0 * (rc[:, 0] + blob.y0) + 0.5], axis=1)
+    pts = _resample(_smooth(pts, 1.0), params.step_px)
     if len(pts) < 3:
         return None
     tan = _tangents(_smooth(pts, 2.0))

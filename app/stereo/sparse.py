@@ -25,7 +25,7 @@ import numpy.typing as npt
 from app.interfaces import Shape3D
 from app.stereo.centerline import arclength, smooth_centerline
 from app.stereo.model import StereoCalibration
-from app.stereo.segment import Centerline2D, SegmentParams, brightness, catheter_mask, trace_centerline
+from app.stereo.segment import Centerline2D, SegmentParams, catheter_mask, trace_centerline
 from app.stereo.stereo_calibration import rectify_points
 from app.stereo.triangulate import triangulate_rectified
 
@@ -59,11 +59,10 @@ class RowMatches:
 
 def trace_view(image: U8, params: SegmentParams) -> Centerline2D | None:
     """Segment and trace the catheter in one distorted view (``None`` if not visible)."""
-    b = brightness(image)
-    blob = catheter_mask(b, params)
+    blob = catheter_mask(image, params)
     if blob is None:
         return None
-    return trace_centerline(b, blob, params)
+    return trace_centerline(image, blob, params)
 
 
 def _unit_tangents(p: F64) -> F64:
