@@ -18,9 +18,9 @@ Catheter model (a kinematic "follow the lumen" model, the usual choice for train
 Manipulator (:class:`SimManipulator`): two axes (insert mm, rotate deg) that follow target speeds within the
 acceleration limits of :class:`app.interfaces.ManipulatorLimits`; commands faster than the speed limits raise
 :class:`app.errors.SafetyError` and are not applied. The load cell (seed 000, III.B) reads friction that grows
-with the total turning angle of the inserted catheter (capstan-like), plus a contact force that grows with how
-far the axis has pushed beyond a dead end (the catheter buckles). Above ``max_force_n`` the manipulator stops
-itself (``stopped_reason``).
+with the total turning angle of the inserted catheter (capstan-like) and with how much a narrow vessel squeezes
+the pre-curved tip against its wall, plus a contact force that grows with how far the axis has pushed beyond a
+dead end (the catheter buckles). Above ``max_force_n`` the manipulator stops itself (``stopped_reason``).
 """
 
 from __future__ import annotations
@@ -58,6 +58,7 @@ class CatheterSpec:
     friction_n: float = 0.05  # base sliding friction (N) at speed
     friction_per_rad_n: float = 0.05  # added per radian of total turning of the inserted path
     friction_speed_mm_s: float = 2.0  # friction reaches ~76 % at this speed (tanh)
+    tip_wall_n_mm: float = 0.04  # added per mm the pre-curved tip is squeezed straight by a narrow lumen
     wall_stiffness_n_mm: float = 0.15  # contact force per mm pushed beyond a dead end (catheter buckles)
 
 
@@ -177,6 +178,11 @@ class Catheter:
         last = len(b.points_mm) - 1
         at_end = self.depth_mm >= self.path_length_mm - 1e-9
         return at_end and not any(c.parent_index == last for c in self.tree.children(b.name))
+
+    def tip_squeeze_mm(self) -> float:
+        """How much the lumen straightens the pre-curved tip (mm): the tip presses on the wall by that much."""
+        r = float(np.interp(self.depth_mm, self.path_s, self.path_radii))
+        return max(0.0, self.spec.bend_offset_mm - 0.8 * max(r - self.spec.radius_mm, 0.0))
 
     def turning_rad(self, depth_mm: float | None = None) -> float:
         """Total turning angle of the path from the insertion point to ``depth_mm`` (the tip by default)."""
@@ -403,9 +409,9 @@ class SimManipulator:
             self._compression -= relief
             cath.advance(dz + relief)
         self._tip_speed = (cath.depth_mm - tip_before) / dt if dt > 0 else 0.0
-        friction = (sp.friction_n + sp.friction_per_rad_n * cath.turning_rad()) * math.tanh(
-            self._v / sp.friction_speed_mm_s
-        )
+        friction = (
+            sp.friction_n + sp.friction_per_rad_n * cath.turning_rad() + sp.tip_wall_n_mm * cath.tip_squeeze_mm()
+        ) * math.tanh(self._v / sp.friction_speed_mm_s)
         self._force = friction + sp.wall_stiffness_n_mm * self._compression
         if self._force > lim.max_force_n and self._v_cmd > 0:
             self._v_cmd = self._w_cmd = 0.0
