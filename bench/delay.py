@@ -23,7 +23,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -101,10 +103,52 @@ def wait_for(pred: Callable[[], Any], seconds: float, what: str) -> None:
         time.sleep(0.01)
 
 
-def start_sites(link: str | None) -> tuple[Served, Served, DelayMonitor, ImpairmentProxy | None]:
+class SurgeryProcess:
+    """The surgery site in its own process (as in reality: no GIL shared with the operation site)."""
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__, "--role", "surgery"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line.startswith("PORT "):
+            raise RuntimeError(f"surgery site did not start: {line!r}")
+        self.port = int(line.split()[1])
+
+    def stop(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()  # the child exits when its stdin closes
+        try:
+            self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+
+
+def serve_surgery() -> int:
     settings = SurgerySettings(link_token=TOKEN, port=0, fps=30.0)
     world = SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
-    surgery = Served(create_surgery_app(settings, world, make_tracker(settings, world)))
+    served = Served(create_surgery_app(settings, world, make_tracker(settings, world)))
+    print(f"PORT {served.port}", flush=True)
+    sys.stdin.read()  # until the parent closes our stdin
+    served.stop()
+    return 0
+
+
+def standin_process(port: int, seconds: float, token: str | None, report: bool) -> dict[str, Any]:
+    """Run the stand-in browser in its own process (no GIL shared with the operation site)."""
+    argv = [sys.executable, __file__, "--role", "standin", "--port", str(port), "--seconds", str(seconds)]
+    if token is not None:
+        argv += ["--token", token]
+    if not report:
+        argv.append("--no-report")
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=seconds + 60, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
+
+
+def start_sites(link: str | None) -> tuple[SurgeryProcess, Served, DelayMonitor, ImpairmentProxy | None]:
+    surgery = SurgeryProcess()
     proxy = None
     components: list[Any] = []
     url = f"ws://127.0.0.1:{surgery.port}"
@@ -133,6 +177,9 @@ def start_sites(link: str | None) -> tuple[Served, Served, DelayMonitor, Impairm
 async def standin_browser(port: int, seconds: float, report: bool = True, token: str | None = None) -> dict[str, Any]:
     """A WebSocket client in place of the browser: 'draws' on receipt, reports drawn, syncs its clock."""
     feedback: list[float] = []
+    parts: dict[str, list[float]] = {
+        "track": [], "to_socket": [], "net_so": [], "relay": [], "net_ob": [], "after_tracking": [],
+    }  # fmt: skip
     sizes: list[int] = []
     sync = ClockSync()
     pings: dict[int, int] = {}
@@ -164,6 +211,13 @@ async def standin_browser(port: int, seconds: float, report: bool = True, token:
                 t_cap_op = t.t_capture_ns + t.relay.offset_ns
                 off = -sync.offset_ns
                 feedback.append((t_recv + off - t_cap_op) / 1e6)
+                r = t.relay
+                parts["track"].append((t.t_processed_ns - t.t_capture_ns) / 1e6)
+                parts["to_socket"].append((t.t_sent_ns - t.t_processed_ns) / 1e6)
+                parts["net_so"].append((r.t_received_ns - t.t_sent_ns - r.offset_ns) / 1e6)
+                parts["relay"].append((r.t_relayed_ns - r.t_received_ns) / 1e6)
+                parts["net_ob"].append((t_recv + off - r.t_relayed_ns) / 1e6)
+                parts["after_tracking"].append(feedback[-1] - parts["track"][-1])
                 if report:
                     await ws.send(
                         dump_message(
@@ -180,7 +234,7 @@ async def standin_browser(port: int, seconds: float, report: bool = True, token:
                 m = parse_message(msg)
                 if isinstance(m, PongMsg) and m.id in pings:
                     sync.add_sample(pings.pop(m.id), m.t1_ns, m.t2_ns, t_recv)
-    return {"feedback_ms": feedback, "bytes": sizes, "clock_error_ns": sync.error_ns}
+    return {"feedback_ms": feedback, "parts_ms": parts, "bytes": sizes, "clock_error_ns": sync.error_ns}
 
 
 def run_async(coro: Any) -> Any:
@@ -194,7 +248,7 @@ def run_async(coro: Any) -> Any:
 def part_transparent(seconds: float) -> dict[str, Any]:
     surgery, op, monitor, _ = start_sites(None)
     try:
-        standin = run_async(standin_browser(op.port, seconds, report=False, token=op.join_token))
+        standin = standin_process(op.port, seconds, op.join_token, report=False)
         chromium: dict[str, Any] = {}
         try:
             from playwright.sync_api import sync_playwright
@@ -223,6 +277,7 @@ def part_transparent(seconds: float) -> dict[str, Any]:
         return {
             "standin": {
                 "feedback_ms": stats(standin["feedback_ms"]),
+                "parts_ms": {k: stats(v) for k, v in standin["parts_ms"].items()},
                 "clock_error_ms": (standin["clock_error_ns"] or 0) / 1e6,
             },
             "chromium": chromium,
@@ -312,14 +367,18 @@ def part_poor_link(seconds: float, image_bytes: int) -> dict[str, Any]:
     surgery, op, _, _ = start_sites("poor-link")
     try:
 
-        async def both() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+        async def both() -> tuple[dict[str, Any], dict[str, Any]]:
             return await asyncio.gather(
-                standin_browser(op.port, seconds, token=op.join_token),
                 stream_through("poor-link", bytes(16), seconds),  # the link's own delay (baseline)
                 stream_through("poor-link", bytes(image_bytes), seconds),
             )
 
-        coords, probe, images = run_async(both())
+        out: list[Any] = []
+        streams = threading.Thread(target=lambda: out.append(asyncio.run(both())))
+        streams.start()
+        coords = standin_process(op.port, seconds, op.join_token, report=True)
+        streams.join()
+        probe, images = out[0]
         return {
             "link": preset("poor-link").to_dict(),
             "coordinates_feedback_ms": stats(coords["feedback_ms"]),
@@ -335,7 +394,18 @@ def part_poor_link(seconds: float, image_bytes: int) -> dict[str, Any]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="short run (about 25 s)")
+    ap.add_argument("--role", choices=("bench", "surgery", "standin"), default="bench", help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--seconds", type=float, default=4.0, help=argparse.SUPPRESS)
+    ap.add_argument("--token", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.role == "surgery":
+        return serve_surgery()
+    if args.role == "standin":
+        res = asyncio.run(standin_browser(args.port, args.seconds, report=not args.no_report, token=args.token))
+        print(json.dumps(res))
+        return 0
     secs = 4.0 if args.quick else 12.0
     t0 = time.time()
     tr = part_transparent(secs)
@@ -363,6 +433,8 @@ def main() -> int:
         "poor_link": poor,
         "checks": checks,
         "wall_s": round(time.time() - t0, 1),
+        "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
+        "cpus": os.cpu_count(),
     }
     out = ROOT / "bench" / "results" / "delay.json"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -373,6 +445,8 @@ def main() -> int:
 
     print(f"{'delay (ms) — loopback, 30 fps':<58} {'median':>9} {'p99':>9} {'n':>6}")
     print(row("software-added feedback, stand-in browser (capture->recv)", sa))
+    for k, v in tr["standin"]["parts_ms"].items():
+        print(row(f"  of which {k}", v))
     if "feedback_ms" in ch:
         print(row("software-added feedback, Chromium (capture->drawn)", ch["feedback_ms"]))
         print(row("  of which capture->received in Chromium", ch["capture_to_received_ms"]))
@@ -390,6 +464,7 @@ def main() -> int:
           f"stand-in browser {tr['standin']['clock_error_ms']:.3f} ms")  # fmt: skip
     for k, v in checks.items():
         print(f"  {'PASS' if v else 'FAIL'} {k}")
+    print(f"machine load average {result['load_average_1_5_15']} on {os.cpu_count()} CPUs (shared with other work)")
     print(f"wrote {out.relative_to(ROOT)} ({result['wall_s']} s)")
     return 0
 
