@@ -2,8 +2,19 @@
 
 Both sockets require the link token (``Authorization: Bearer <token>``); others are closed with code 1008 and
 a reason. The connection sequence, message sizes and error codes are in docs/protocol.md. Threads: the frame
-source and the tracking pipeline run on the capture thread (:mod:`capture_loop`); everything else runs on the
-server's loop.
+source, the tracking pipeline, stereo reconstruction and (image mode only) JPEG encoding run on the capture
+thread (:mod:`capture_loop`); everything else runs on the server's loop.
+
+``/ws/control`` takes commands, stops, pings, :class:`ControlMsg` (``arm``, ``emergency_stop``) and
+:class:`FeedbackModeMsg`. Each new control connection first receives a :class:`StatusMsg` (with ``armed``,
+``disarm_reason`` and ``last_command_seq``, so the operation site continues its sequence above it); every
+command then passes the site's one :class:`~app.surgery_site.control.CommandGate` (sequence, dead-man, armed,
+force limit, limits). The control socket closing stops and disarms the manipulator. Every stop is logged and
+broadcast to all telemetry subscribers as an :class:`EventMsg` with its reason.
+
+Feedback modes (issue 8): ``coordinates`` (default; telemetry frames, binary kind 1), ``images`` (JPEG image
+frames of the front camera, binary kind 2, the paper's baseline) or ``both``. Image frames go on their own
+newest-wins slot (stream 2) and are encoded only while the mode wants them and someone subscribes.
 """
 
 from __future__ import annotations
@@ -27,12 +38,16 @@ from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError, TelecathError
 from app.interfaces import Frame, ManipulatorState, ShapeReconstructor, Tracker
+from app.net.jpeg_feedback import image_frames_for_capture, wants_images
 from app.operation_site.fanout import Client, Fanout
+from app.protocol.image_frame import KIND_IMAGE
 from app.protocol.messages import (
     ChartMsg,
     CommandMsg,
+    ControlMsg,
     ErrorMsg,
     EventMsg,
+    FeedbackModeMsg,
     HelloMsg,
     PingMsg,
     PongMsg,
@@ -43,9 +58,12 @@ from app.protocol.messages import (
 )
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
 from app.surgery_site.capture_loop import CaptureLoop
+from app.surgery_site.control import CommandGate, GateEvent, error_code
 from app.surgery_site.pipeline import CommandRecord, Pipeline
+from app.surgery_site.safety import SafetySupervisor
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.watchdog import Watchdog
+from app.surgery_site.world import make_reconstructor
 
 __all__ = ["SurgerySite", "authorize", "chart_message", "create_app"]
 
@@ -53,6 +71,8 @@ log = logging.getLogger(__name__)
 
 CLOSE_POLICY = 1008
 WATCHDOG_TICK_S = 0.02
+CONTROL_ACCEPTS = (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg)
+Processed = tuple[Telemetry, bytes, list[bytes]]  # telemetry, its wire bytes, image frames (image mode)
 
 
 async def authorize(ws: WebSocket, token: str) -> bool:
@@ -106,7 +126,8 @@ def _jsonable(value: Any) -> Any:
 
 
 class SurgerySite:
-    """The surgery site's state and loops; one per app. ``world`` is a FrameSource and a Manipulator."""
+    """The surgery site's state and loops; one per app. ``world`` is a FrameSource and a Manipulator.
+    ``reconstructor`` is the stereo shape reconstructor, or ``None`` (2D only)."""
 
     def __init__(
         self,
@@ -124,19 +145,25 @@ class SurgerySite:
             reconstructor if settings.use_stereo else None,
             clock_ns=clock_ns,
             mm_per_px=getattr(world, "mm_per_px", None),
+            stereo_every=settings.stereo_every,
         )
         self.fanout = Fanout(prepare=lambda raw: stamp_sent(raw, self.clock_ns()))
         self.watchdog = Watchdog(settings.watchdog_ms)
+        self.supervisor = SafetySupervisor(self.watchdog, settings.force_limit_n)
+        self.gate = CommandGate(world, self.supervisor)
         self.last_command = CommandRecord()
         self.latest: Telemetry | None = None
+        self.feedback_mode = "coordinates"
         self.frames = 0
+        self.images_sent = 0
         self.bad_messages = 0
-        self.commands = 0
         self.control_clients = 0
+        self.telemetry_clients = 0  # read by the capture thread (an int: no locking needed)
         self.capture_error: str | None = None
+        self.stops: list[GateEvent] = []  # every stop and safety event, for /api/status and the tests
         self.hello = self._make_hello()
         self.chart = chart_message(self._reference())
-        self._capture: CaptureLoop[tuple[Telemetry, bytes]] | None = None
+        self._capture: CaptureLoop[Processed] | None = None
         self._tasks: list[asyncio.Task[None]] = []
 
     # ---- set-up -----------------------------------------------------------------------------------------------
@@ -147,6 +174,8 @@ class SurgerySite:
 
     def _make_hello(self) -> HelloMsg:
         ref = self._reference()
+        # Per camera K, dist, size and T_world_camera: "left" lets the operation site place the stereo shape
+        # (left-camera frame) in the phantom's world frame.
         models: Any = {}
         if hasattr(self.world, "hello_camera_models"):  # the simulator's ready-made HelloMsg form
             models = self.world.hello_camera_models()
@@ -184,16 +213,26 @@ class SurgerySite:
         self.world.close()
 
     # ---- capture thread -------------------------------------------------------------------------------------------
-    def _process(self, frame: Frame) -> tuple[Telemetry, bytes]:
+    def _process(self, frame: Frame) -> Processed:
         state: ManipulatorState = self.world.update(self.clock_ns())
         telemetry = self.pipeline.process(frame, state, self.last_command)
-        return telemetry, encode_telemetry(telemetry)
+        images: list[bytes] = []
+        if wants_images(self.feedback_mode) and self.telemetry_clients > 0:  # JPEG only when someone wants it
+            images = image_frames_for_capture(
+                frame, clock_ns=self.clock_ns, cameras=("front",), quality=self.settings.jpeg_quality
+            )
+        return telemetry, encode_telemetry(telemetry), images
 
     # ---- loop ---------------------------------------------------------------------------------------------------
-    def _deliver(self, item: tuple[Telemetry, bytes]) -> None:
-        self.latest, raw = item
+    def _deliver(self, item: Processed) -> None:
+        self.latest, raw, images = item
         self.frames += 1
-        self.fanout.publish_frame(raw)
+        if self.feedback_mode != "images":
+            self.fanout.publish_frame(raw)
+        if wants_images(self.feedback_mode):
+            for img in images:  # its own slot: a 90 kB image never displaces, nor waits behind, a pose
+                self.fanout.publish_frame(img, KIND_IMAGE)
+                self.images_sent += 1
 
     def _on_capture_error(self, exc: BaseException) -> None:
         self.capture_error = f"{type(exc).__name__}: {exc}"
@@ -202,30 +241,31 @@ class SurgerySite:
     def broadcast(self, msg: EventMsg | StatusMsg) -> None:
         self.fanout.publish_json(dump_message(msg))
 
+    def announce(self, ev: GateEvent) -> None:
+        """Log a safety event with its reason and show it to everyone (telemetry subscribers)."""
+        log.warning("safety %s: %s%s", ev.kind, ev.reason, " (disarmed)" if ev.disarmed else "")
+        if len(self.stops) < 10_000:
+            self.stops.append(ev)
+        self.broadcast(EventMsg(kind=ev.kind, detail=ev.reason[:500], t_ns=ev.t_ns))
+        if ev.disarmed or ev.kind == "arm":  # arming changed: the status says so at once, not at the next tick
+            self.broadcast(StatusMsg(t_ns=ev.t_ns, state=_jsonable(self.status())))
+
     async def _supervise(self) -> None:
-        """Watchdog (every 20 ms) and status (at ``status_hz``)."""
+        """Watchdog and force limit (every 20 ms) and status (at ``status_hz``)."""
         status_every_ns = int(1e9 / self.settings.status_hz)
         next_status = self.clock_ns()
         while True:
             await asyncio.sleep(WATCHDOG_TICK_S)
             now = self.clock_ns()
-            state: ManipulatorState = self.world.update(now)
-            moving = (
-                state.commanded_insert_mm_s != 0
-                or state.commanded_rotate_deg_s != 0
-                or abs(state.insert_mm_s) > 1e-9
-                or abs(state.rotate_deg_s) > 1e-9
-            )
-            reason = self.watchdog.check(now, moving)
-            if reason is not None:
-                log.warning("stopping: %s", reason)
-                self.world.stop(reason, now)
-                self.broadcast(EventMsg(kind="watchdog_stop", detail=reason, t_ns=now))
+            state, ev = self.gate.tick(now)
+            if ev is not None:
+                self.announce(ev)
             if now >= next_status:
                 next_status = now + status_every_ns
-                self.broadcast(StatusMsg(t_ns=now, state=self.status(state)))
+                self.broadcast(StatusMsg(t_ns=now, state=_jsonable(self.status(state))))
 
     def status(self, state: ManipulatorState | None = None) -> dict[str, Any]:
+        """The slow-rate state (also the first message on every control connection)."""
         s = state or self.world.update(self.clock_ns())
         return {
             "depth_mm": s.depth_mm,
@@ -235,28 +275,57 @@ class SurgerySite:
             "commanded_insert_mm_s": s.commanded_insert_mm_s,
             "commanded_rotate_deg_s": s.commanded_rotate_deg_s,
             "stopped_reason": s.stopped_reason,
+            "force_n": s.force_n,
+            "armed": self.supervisor.armed,
+            "disarm_reason": self.supervisor.disarm_reason,
+            "force_limited": self.supervisor.force_limited,
+            "force_limit_n": self.settings.force_limit_n,
+            "feedback_mode": self.feedback_mode,
             "frames": self.frames,
+            "images_sent": self.images_sent,
+            "stereo": self.pipeline.reconstructor is not None,
+            "stereo_every": self.settings.stereo_every,
+            "stereo_failures": self.pipeline.errors,
             "subscribers": len(self.fanout.clients),
             "control_clients": self.control_clients,
-            "commands": self.commands,
+            "commands": self.gate.commands,
+            "refused_commands": self.gate.refused,
             "bad_messages": self.bad_messages,
             "watchdog_fired": self.watchdog.fired_count,
             "watchdog_ms": self.settings.watchdog_ms,
-            "last_command_seq": self.last_command.seq,
+            "last_command_seq": self.gate.last_command_seq,
             "capture_error": self.capture_error,
         }
 
+    @property
+    def commands(self) -> int:
+        return self.gate.commands
+
     # ---- commands -------------------------------------------------------------------------------------------------
-    def apply(self, msg: CommandMsg | StopMsg, now_ns: int) -> None:
-        """Apply a command or stop. Raises :class:`SafetyError` when the manipulator refuses it."""
-        self.watchdog.feed(now_ns)
+    def apply(self, msg: CommandMsg | StopMsg | ControlMsg | FeedbackModeMsg, now_ns: int) -> None:
+        """Apply one control-socket message. Raises :class:`SafetyError` when the command is refused (replayed,
+        disarmed, beyond the limits) or :class:`ProtocolError` for an action this site does not take."""
+        if isinstance(msg, FeedbackModeMsg):
+            if msg.mode != self.feedback_mode:
+                self.feedback_mode = msg.mode
+                log.info("feedback mode: %s", msg.mode)
+                self.broadcast(EventMsg(kind="feedback_mode", detail=msg.mode, t_ns=now_ns))
+            return
+        if isinstance(msg, ControlMsg):
+            self.announce(self.gate.control(msg, now_ns))
+            return
         if isinstance(msg, StopMsg):
-            self.world.stop(msg.reason, now_ns)
-            self.broadcast(EventMsg(kind="stop", detail=msg.reason, t_ns=now_ns))
+            self.announce(self.gate.stop(msg, now_ns))
         else:
-            self.world.command(msg.insert_mm_s, msg.rotate_deg_s, now_ns)
-            self.commands += 1
-        self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns())
+            ev = self.gate.command(msg, now_ns)
+            if ev is not None:
+                self.announce(ev)
+        if msg.seq > 0:  # the operation site's seq-0 safe stops are not commands of the operator
+            self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns())
+
+    def control_lost(self, detail: str) -> None:
+        """A control connection closed: stop and disarm (motion only after an explicit re-arm)."""
+        self.announce(self.gate.link_down(self.clock_ns(), detail))
 
 
 async def _close_when_dropped(client: Client, ws: WebSocket) -> None:
@@ -271,6 +340,7 @@ async def _serve_telemetry(site: SurgerySite, ws: WebSocket) -> None:
     client = site.fanout.add(
         ws.send_bytes, ws.send_text, initial=(dump_message(site.hello), dump_message(site.chart)), name="telemetry"
     )
+    site.telemetry_clients += 1
     watcher = asyncio.create_task(_close_when_dropped(client, ws))
     bad = 0
     try:
@@ -294,6 +364,7 @@ async def _serve_telemetry(site: SurgerySite, ws: WebSocket) -> None:
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
+        site.telemetry_clients -= 1
         watcher.cancel()
         await site.fanout.remove(client)
 
@@ -303,7 +374,12 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
         return
     site.control_clients += 1
     bad = 0
+    detail = "closed by the operation site"
     try:
+        # First the state, so the operation site knows whether it is armed and continues its sequence numbers
+        # above last_command_seq (the guard outlives connections; a restarted operation site would otherwise
+        # have every command refused as a replay).
+        await ws.send_text(dump_message(StatusMsg(t_ns=site.clock_ns(), state=_jsonable(site.status()))))
         while True:
             message = await ws.receive()
             t1 = site.clock_ns()
@@ -313,34 +389,42 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
             try:
                 if text is None:
                     raise ProtocolError("binary messages are not accepted on /ws/control; send JSON text", "binary")
-                msg = parse_message(text, allowed=(CommandMsg, StopMsg, PingMsg))
+                msg = parse_message(text, allowed=CONTROL_ACCEPTS)
                 if isinstance(msg, PingMsg):
                     await ws.send_text(
                         dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns()))
                     )
                     continue
-                assert isinstance(msg, CommandMsg | StopMsg)
+                assert isinstance(msg, CommandMsg | StopMsg | ControlMsg | FeedbackModeMsg)
                 site.apply(msg, t1)
             except (ProtocolError, SafetyError) as exc:
                 bad += 1
                 site.bad_messages += 1
-                code = exc.code if isinstance(exc, ProtocolError) else "refused"
+                code = exc.code if isinstance(exc, ProtocolError) else error_code(exc)
+                log.info("refused on /ws/control (%s): %s", code, exc)
                 await ws.send_text(dump_message(ErrorMsg(code=code, detail=str(exc)[:1000], count=bad)))
-    except (WebSocketDisconnect, RuntimeError):
-        pass
+    except WebSocketDisconnect as exc:
+        detail = f"control connection closed (code {exc.code})"
+    except RuntimeError as exc:
+        detail = f"control connection lost ({exc})"
     finally:
         site.control_clients -= 1
+        site.control_lost(detail)
 
 
 def create_app(
     settings: SurgerySettings,
     world: Any,
     tracker: Tracker,
-    reconstructor: ShapeReconstructor | None = None,
+    reconstructor: ShapeReconstructor | str | None = "auto",
     clock_ns: Callable[[], int] = time.monotonic_ns,
 ) -> FastAPI:
     """The surgery site as an ASGI app. The capture thread starts and stops with the app's lifespan;
-    ``app.state.site`` is the :class:`SurgerySite` (for tests and the demo)."""
+    ``app.state.site`` is the :class:`SurgerySite` (for tests and the demo). ``reconstructor="auto"`` builds
+    the stereo reconstructor when the settings and the world allow it
+    (:func:`app.surgery_site.world.make_reconstructor`); pass ``None`` for 2D only."""
+    if isinstance(reconstructor, str):
+        reconstructor = make_reconstructor(settings, world)
     site = SurgerySite(settings, world, tracker, reconstructor, clock_ns)
 
     @contextlib.asynccontextmanager

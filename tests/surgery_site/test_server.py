@@ -119,6 +119,8 @@ def test_malformed_control_messages_are_answered_and_link_survives(
 ) -> None:
     s = surgery()
     with ws(s.ws_url + "/ws/control") as ctl:
+        first = json.loads(ctl.recv(timeout=5))
+        assert first["type"] == "status" and first["state"]["armed"] is True
         for n in (1, 2):
             ctl.send(text)
             err = json.loads(ctl.recv(timeout=5))

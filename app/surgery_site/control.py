@@ -1,0 +1,121 @@
+"""The command gate: every command, stop and safety action reaching the manipulator passes here.
+
+One :class:`CommandGate` lives as long as the surgery site (across control connections), so its
+:class:`~app.sessions.guards.SequenceGuard` refuses a replayed or reordered command even after the operation site
+reconnects; each new control connection is told ``last_command_seq`` and continues above it. Order of checks
+for a command: sequence (a replay must not even feed the watchdog), then the :class:`SafetySupervisor`
+(dead-man, armed, force limit; it feeds the watchdog), then the manipulator's own limits. Seq 0 is never a
+valid command: it is reserved for the operation site's own safe stops.
+
+Pure given the world (time passed in); the server logs and broadcasts the :class:`GateEvent` s it returns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from app.errors import ProtocolError, SafetyError
+from app.interfaces import Manipulator, ManipulatorState
+from app.protocol.messages import CommandMsg, ControlMsg, StopMsg
+from app.sessions.guards import ReplayRefused, SequenceGuard
+from app.surgery_site.safety import SafetyEvent, SafetySupervisor
+
+__all__ = ["CommandGate", "GateEvent", "ReplayRefused", "error_code"]
+
+
+@dataclass(frozen=True, slots=True)
+class GateEvent:
+    """Something every participant must see: ``kind`` is the :class:`~app.protocol.messages.EventMsg` kind
+    (``stop``, ``watchdog_stop``, ``link_stop``, ``emergency_stop``, ``force_limit``, ``arm``)."""
+
+    kind: str
+    reason: str
+    t_ns: int
+    disarmed: bool = False
+
+
+def error_code(exc: SafetyError) -> str:
+    """The :class:`~app.protocol.messages.ErrorMsg` code for a refused command."""
+    if isinstance(exc, ReplayRefused):
+        return "replayed"
+    return str(getattr(exc, "code", "refused"))
+
+
+def _event(ev: SafetyEvent, kind: str | None = None) -> GateEvent:
+    return GateEvent(kind or ev.kind, ev.reason, ev.t_ns, ev.disarmed)
+
+
+class CommandGate:
+    """Applies commands to ``world`` under the sequence guard and the safety rules (module docstring)."""
+
+    def __init__(self, world: Manipulator, supervisor: SafetySupervisor, guard: SequenceGuard | None = None) -> None:
+        self.world = world
+        self.supervisor = supervisor
+        self.guard = guard or SequenceGuard(last_seq=0)
+        self.commands = 0
+        self.refused = 0
+
+    @property
+    def last_command_seq(self) -> int:
+        """The highest command sequence number accepted so far (0: none yet)."""
+        return max(self.guard.last_seq, 0)
+
+    def command(self, msg: CommandMsg, now_ns: int) -> GateEvent | None:
+        """Apply a command. Raises :class:`SafetyError` (:class:`ReplayRefused`, ``NotArmed``, beyond the
+        limits) when it is refused; a refused command does not use up its sequence number."""
+        before = self.guard.last_seq
+        try:
+            self.guard.accept(msg.seq)
+            force = self.world.update(now_ns).force_n
+            ins, rot, ev = self.supervisor.filter_command(msg.insert_mm_s, msg.rotate_deg_s, msg.deadman, force, now_ns)
+            self.world.command(ins, rot, now_ns)
+        except SafetyError:
+            self.refused += 1
+            if self.guard.last_seq != before:
+                self.guard.last_seq = before
+            raise
+        self.commands += 1
+        return _event(ev) if ev is not None else None
+
+    def stop(self, msg: StopMsg, now_ns: int) -> GateEvent:
+        """Stop both axes. Stops are never sequence-checked and never refused: stopping is always safe, so a
+        stop must take effect even when late, repeated or numbered 0 (the operation site's own safe stops
+        on hand-over and disconnection). They do not move the guard either, so they cannot block commands."""
+        self.supervisor.watchdog.feed(now_ns)
+        self.world.stop(msg.reason, now_ns)
+        return GateEvent("stop", msg.reason, now_ns)
+
+    def control(self, msg: ControlMsg, now_ns: int, by: str = "the operation site") -> GateEvent:
+        """``arm`` or ``emergency_stop``; session actions (grant, revoke, take) belong to the operation site
+        and are refused here with :class:`ProtocolError` ``not_allowed``."""
+        if msg.action == "arm":
+            return _event(self.supervisor.arm(now_ns, by))
+        if msg.action == "emergency_stop":
+            self.world.stop("emergency stop", now_ns)
+            return _event(self.supervisor.emergency_stop(now_ns, by))
+        raise ProtocolError(
+            f"control action {msg.action!r} is handled by the operation site; the surgery site takes arm and "
+            "emergency_stop",
+            "not_allowed",
+        )
+
+    def link_down(self, now_ns: int, detail: str = "") -> GateEvent:
+        """The control link closed: stop and disarm (motion resumes only after an explicit ``arm``)."""
+        self.world.stop("control link lost", now_ns)
+        return _event(self.supervisor.link_down(now_ns, detail), "link_stop")
+
+    def tick(self, now_ns: int) -> tuple[ManipulatorState, GateEvent | None]:
+        """Check the watchdog and the force limit (call every ~20 ms). The watchdog watches *commanded* motion:
+        a catheter decelerating after a zero command is already stopping, and must not disarm."""
+        state = self.world.update(now_ns)
+        commanded = state.commanded_insert_mm_s != 0 or state.commanded_rotate_deg_s != 0
+        inserting = state.commanded_insert_mm_s > 0
+        ev = self.supervisor.tick(now_ns, commanded, inserting, state.force_n)
+        if ev is None:
+            return state, None
+        if ev.disarmed:  # the watchdog
+            self.world.stop(ev.reason, now_ns)
+            return self.world.update(now_ns), _event(ev, "watchdog_stop")
+        # The force limit stops insertion only; rotation and retraction stay so the operator can back off.
+        self.world.command(0.0, state.commanded_rotate_deg_s, now_ns)
+        return self.world.update(now_ns), _event(ev)
