@@ -79,7 +79,7 @@ class BlockMatcher:
         lo, hi = min(d_near, d_far), max(d_near, d_far)
         self.min_disp = math.floor(lo) - 2
         self.num_disp = math.ceil((hi - self.min_disp + 2) / 16.0) * 16
-        bm = cv2.StereoBM_create(numDisparities=self.num_disp, blockSize=p.block_size)
+        bm = cv2.StereoBM_create(numDisparities=self.num_disp, blockSize=p.block_size)  # type: ignore[attr-defined]
         bm.setMinDisparity(self.min_disp)
         bm.setPreFilterType(cv2.STEREO_BM_PREFILTER_XSOBEL)
         bm.setPreFilterCap(p.prefilter_cap)

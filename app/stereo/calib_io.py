@@ -93,10 +93,10 @@ class _Reader:
                 f"calibration file {self.path}: '{key}' is {m.shape[0]}x{m.shape[1] if m.ndim > 1 else 1}, "
                 f"expected {shape[0]}x{shape[1]}"
             )
-        m = m.reshape(shape)
-        if not np.all(np.isfinite(m)):
+        out: F64 = np.asarray(m, np.float64).reshape(shape)
+        if not np.all(np.isfinite(out)):
             raise CalibrationError(f"calibration file {self.path}: '{key}' has non-finite values")
-        return m
+        return out
 
     def dist(self, key: str) -> F64:
         node = self.node(key)

@@ -137,11 +137,26 @@ def _run(
     d0 = np.zeros(5)
     try:
         rms, K, dist, rvecs, tvecs, std_in, _std_ex, per_view = cv2.calibrateCameraExtended(
-            list(obj), list(img), size, K0, d0, flags=flags, criteria=_LM
+            list(obj),
+            list(img),
+            size,
+            K0,
+            d0,
+            flags=flags,
+            criteria=_LM,
         )
     except cv2.error as exc:
         raise CalibrationError(f"OpenCV could not calibrate from these views ({exc}); add more varied views") from exc
-    return float(rms), K, dist.ravel(), list(rvecs), list(tvecs), std_in.ravel(), per_view.ravel()
+    f64 = np.float64
+    return (
+        float(rms),
+        np.asarray(K, f64),
+        np.asarray(dist, f64).ravel(),
+        [np.asarray(r, f64) for r in rvecs],
+        [np.asarray(t, f64) for t in tvecs],
+        np.asarray(std_in, f64).ravel(),
+        np.asarray(per_view, f64).ravel(),
+    )
 
 
 def calibrate_camera(

@@ -47,12 +47,12 @@ def smooth_centerline(
     """Smooth (N, 3) samples at curve parameters ``param`` (N,) with ``weights`` (N,) >= 0; return ``n_out``
     points evenly spaced in 3D from the smallest to the largest parameter. Needs >= 2 weighted samples."""
     s = np.asarray(param, np.float64)
-    p = np.asarray(points, np.float64)
+    p: F64 = np.asarray(points, np.float64)
     w = np.asarray(weights, np.float64)
     ok = np.isfinite(s) & np.all(np.isfinite(p), axis=1) & (w > 0)
     s, p, w = s[ok], p[ok], w[ok]
     if len(s) < 2:
-        return p.copy()
+        return np.array(p, np.float64)
     # Evaluate on a grid finer than the output, then resample evenly in 3D.
     grid = np.linspace(s.min(), s.max(), max(2 * n_out, 32))
     k = w[None, :] * np.exp(-0.5 * ((grid[:, None] - s[None, :]) / bandwidth) ** 2)  # (G, N)

@@ -153,11 +153,11 @@ def _frames(left: str, right: str) -> Iterator[tuple[str, U8, U8]]:
                 raise InputFileError(f"cannot open the videos {pl} and {pr} (corrupt or unsupported codec)")
             i = 0
             while True:
-                ok1, a = cl.read()
-                ok2, b = cr.read()
+                ok1, fa = cl.read()
+                ok2, fb = cr.read()
                 if not (ok1 and ok2):
                     break
-                yield str(i), np.asarray(a, np.uint8), np.asarray(b, np.uint8)
+                yield str(i), np.asarray(fa, np.uint8), np.asarray(fb, np.uint8)
                 i += 1
             if i == 0:
                 raise InputFileError(f"no frames could be read from {pl} and {pr}")

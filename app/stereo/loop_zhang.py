@@ -122,7 +122,7 @@ def loop_zhang(F: npt.ArrayLike, size: tuple[int, int]) -> LoopZhang:
             A[3 * i + j, 3 + i] = -w1[j]
     sol, *_ = np.linalg.lstsq(A, Fn.ravel(), rcond=None)
     residual = float(np.linalg.norm(A @ sol - Fn.ravel()))
-    v1, v2 = sol[:3], sol[3:]
+    v1, v2 = np.asarray(sol[:3], np.float64), np.asarray(sol[3:], np.float64)
 
     def similarity(v: F64, wv: F64) -> F64:
         # Paper's U_r with (b1, b2, b3) = v and (c1, c2) = w: rows u = (b2 - b3 c2, b3 c1 - b1, 0) and v.
@@ -164,11 +164,11 @@ Map = tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]
 
 def loop_zhang_maps(st: StereoCalibration, lz: LoopZhang) -> tuple[Map, Map]:
     """``cv2.remap`` tables (float) for distorted images: undistort, then apply ``H`` (``R = K^-1 H K``)."""
-    out = []
+    out: list[Map] = []
     for cam, H in ((st.left, lz.H1), (st.right, lz.H2)):
         Rm = np.linalg.inv(cam.K) @ H @ cam.K
         mx, my = cv2.initUndistortRectifyMap(cam.K, cam.dist, Rm, cam.K, cam.size, cv2.CV_32FC1)
-        out.append((mx, my))
+        out.append((np.asarray(mx, np.float32), np.asarray(my, np.float32)))
     return out[0], out[1]
 
 

@@ -183,7 +183,7 @@ def _smooth(pts: F64, sigma: float) -> F64:
 
 def _tangents(pts: F64) -> F64:
     t = np.gradient(pts, axis=0) if len(pts) > 1 else np.array([[1.0, 0.0]])
-    return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+    return np.asarray(t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12), np.float64)
 
 
 def _extend_end(bright: F64, p: F64, t: F64, level: float, max_px: float) -> F64:
@@ -212,7 +212,7 @@ def trace_centerline(image: U8, blob: Blob, params: SegmentParams = SegmentParam
     bx1, by1 = min(2 * (blob.x0 + mw) + m, w), min(2 * (blob.y0 + mh) + m, h)
     box = brightness(image[by0:by1, bx0:bx1]).astype(np.float64)
     off = np.array([bx0, by0], np.float64)
-    skel = skeletonize(blob.mask > 0)
+    skel = skeletonize(blob.mask > 0)  # type: ignore[no-untyped-call]
     rc = _longest_path(skel)
     if len(rc) < 3:
         return None

@@ -67,7 +67,7 @@ def trace_view(image: U8, params: SegmentParams) -> Centerline2D | None:
 
 def _unit_tangents(p: F64) -> F64:
     t = np.gradient(p, axis=0)
-    return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+    return np.asarray(t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12), np.float64)
 
 
 def match_rows(left: F64, right: F64) -> RowMatches:

@@ -94,8 +94,20 @@ def rectify(
         flags=cv2.CALIB_ZERO_DISPARITY if zero_disparity else 0,
         alpha=alpha,
     )
+    f64 = np.float64
     return StereoCalibration(
-        left=left, right=right, R=R, T=T, E=np.asarray(E), F=np.asarray(F), R1=R1, R2=R2, P1=P1, P2=P2, Q=Q, rms=rms
+        left=left,
+        right=right,
+        R=R,
+        T=T,
+        E=np.asarray(E, f64),
+        F=np.asarray(F, f64),
+        R1=np.asarray(R1, f64),
+        R2=np.asarray(R2, f64),
+        P1=np.asarray(P1, f64),
+        P2=np.asarray(P2, f64),
+        Q=np.asarray(Q, f64),
+        rms=rms,
     )
 
 
@@ -179,7 +191,17 @@ def calibrate_stereo(
     # upper bound: the joint solution has more constraints).
     cam_l = replace(mono_l.camera, K=np.asarray(K1, np.float64), dist=_dist5(D1))
     cam_r = replace(mono_r.camera, K=np.asarray(K2, np.float64), dist=_dist5(D2))
-    st = rectify(cam_l, cam_r, R, T, E, F, rms=float(rms), alpha=alpha)
+    f64 = np.float64
+    st = rectify(
+        cam_l,
+        cam_r,
+        np.asarray(R, f64),
+        np.asarray(T, f64),
+        np.asarray(E, f64),
+        np.asarray(F, f64),
+        rms=float(rms),
+        alpha=alpha,
+    )
     return StereoResult(
         stereo=st, left=mono_l, right=mono_r, used=tuple(names), per_pair_rms_px=per_pair, rejected=tuple(rejected)
     )
@@ -205,7 +227,11 @@ def rectify_maps(st: StereoCalibration) -> RectifyMaps:
     """Remap tables taking distorted camera images to the rectified pair (OpenCV's rectification)."""
     ml = cv2.initUndistortRectifyMap(st.left.K, st.left.dist, st.R1, st.P1, st.size, cv2.CV_16SC2)
     mr = cv2.initUndistortRectifyMap(st.right.K, st.right.dist, st.R2, st.P2, st.size, cv2.CV_16SC2)
-    return RectifyMaps(left=(ml[0], ml[1]), right=(mr[0], mr[1]), size=st.size)
+    return RectifyMaps(
+        left=(np.asarray(ml[0], np.int16), np.asarray(ml[1], np.uint16)),
+        right=(np.asarray(mr[0], np.int16), np.asarray(mr[1], np.uint16)),
+        size=st.size,
+    )
 
 
 def remap_pair(
@@ -215,7 +241,7 @@ def remap_pair(
     of the rectified view is not mistaken for the dark catheter."""
     rl = cv2.remap(left, maps.left[0], maps.left[1], cv2.INTER_LINEAR, borderValue=255)
     rr = cv2.remap(right, maps.right[0], maps.right[1], cv2.INTER_LINEAR, borderValue=255)
-    return rl, rr
+    return np.asarray(rl, np.uint8), np.asarray(rr, np.uint8)
 
 
 def rectify_points(st: StereoCalibration, side: str, pts_px: npt.ArrayLike) -> F64:
