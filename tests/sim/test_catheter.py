@@ -60,6 +60,8 @@ def test_manipulator_respects_speed_and_acceleration_limits(cmds: list[tuple[flo
             assert abs(s.rotate_deg_s - prev.rotate_deg_s) <= lim.max_rotate_accel_deg_s2 * 0.02 + 1e-9
             assert lim.min_depth_mm - 1e-9 <= s.depth_mm <= lim.max_depth_mm + 1e-9
             prev = s
+        # driven by commands only, the catheter is still inside the lumen
+        assert TREE.clearance_mm(m.catheter.shape()).min() >= m.catheter.spec.radius_mm - 1e-6
 
 
 @pytest.mark.parametrize("branch", BRANCHES)
