@@ -1,0 +1,49 @@
+"""`telecath demo` as a user runs it: both sites start on loopback, the printed URL serves the page, and one
+Ctrl-C (SIGINT) stops both cleanly."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+import httpx
+
+
+def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], float]) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "TELECATH_LINK_TOKEN"}  # the demo makes its own
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "demo", "--surgery-port", "0", "--operation-port", "0", "--source", "simple"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    try:
+        assert proc.stdout is not None
+        lines: list[str] = []
+        deadline = time.monotonic() + tmo(30)
+        while not any(line.startswith("open ") for line in lines):
+            assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
+            lines.append(proc.stdout.readline())
+        text = "".join(lines)
+        page = re.search(r"^open (http://127\.0\.0\.1:\d+/\S*)", text, re.M)
+        surgery = re.search(r"surgery site ws://(127\.0\.0\.1:\d+)", text)
+        assert page and surgery, text
+        base = page.group(1).split("#", 1)[0]
+        r = httpx.get(base, timeout=tmo(5))
+        assert r.status_code == 200 and "<canvas" in r.text
+        assert httpx.get(f"http://{surgery.group(1)}/healthz", timeout=tmo(5)).json()["ok"] is True
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=tmo(15))
+        assert proc.returncode == 0, out
+        assert "telecath demo: stopped" in out
+        assert "Traceback" not in out, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
