@@ -170,7 +170,7 @@ def table(name: str, res: dict) -> str:
         f"\n== {name} beacon, {res['hold_frames']} held frames, noise {res['noise_px']} px "
         f"(σ_eff {res['sigma_eff_px']:.3f} px) ==",
         f"{'method/filter':26s} {'Rx°':>7s} {'Ry°':>7s} {'Rz°':>7s} {'Tx cm':>7s} {'Ty cm':>7s} {'Tz cm':>7s}"
-        f" {'µs med':>7s} {'µs p99':>7s} {'RMS/bound (x,y,z)':>20s}",
+        f" {'µs med':>7s} {'µs p99':>7s} {'cpu med':>7s} {'RMS/bound (x,y,z)':>20s}",
     ]
     pm, ps = PAPER["rot_mean_deg"], PAPER["t_mean_cm"]
     lines.append(
@@ -181,7 +181,10 @@ def table(name: str, res: dict) -> str:
         for stat in ("mean", "std"):
             r, t = v[f"rot_{stat}_deg"], v[f"t_{stat}_cm"]
             extra = (
-                (f" {v['us_median']:7.0f} {v['us_p99']:7.0f} " + " ".join(f"{x:6.2f}" for x in v["rms_over_bound"]))
+                (
+                    f" {v['us_median']:7.0f} {v['us_p99']:7.0f} {v['cpu_us_median']:7.0f} "
+                    + " ".join(f"{x:6.2f}" for x in v["rms_over_bound"])
+                )
                 if stat == "mean"
                 else ""
             )
@@ -205,6 +208,10 @@ def main() -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "pose.json"))
     args = ap.parse_args()
     seconds = 12.0 if args.quick else 24.0
+    from app.wiimote import fastpath
+
+    warm = fastpath.warm_up()
+    print(f"compiled fast path: {f'numba, warmed up in {warm:.1f} s' if fastpath.active() else 'off (numpy)'}")
     results = {
         "default (non-coplanar)": run(
             DEFAULT_BEACON, ["calibrated", "dual-quaternion", "sqpnp"], seconds, args.noise, args.seed
@@ -238,6 +245,8 @@ def main() -> int:
                 "paper": PAPER,
                 "targets": {"t_mean_cm": TARGET_T_CM, "rot_mean_deg": TARGET_ROT_DEG},
                 "verdict": verdict,
+                "fast_path": fastpath.active(),
+                "load_average": list(load),
                 "results": results,
             },
             indent=1,

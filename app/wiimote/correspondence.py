@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from app.wiimote import fastpath
 from app.wiimote.camera import IRCamera
 from app.wiimote.pose import Pose, _planar_candidates, posit_batch
 
@@ -101,7 +102,22 @@ class CorrespondenceTracker:
         k = len(pts)
         if k == 0:
             return None
-        if predicted is not None:
+        if predicted is not None and fastpath.active():
+            cam = self.camera
+            best, worst = fastpath.assign(
+                pts,
+                np.ascontiguousarray(predicted.R),
+                np.ascontiguousarray(predicted.t),
+                self.leds,
+                _PERMS[k],
+                cam.fx,
+                cam.fy,
+                cam.cx,
+                cam.cy,
+            )
+            if best >= 0 and worst <= self.gate_px**2:
+                return Assignment(pts, _PERMS[k][best].copy(), "tracked", predicted)
+        elif predicted is not None:
             proj = self.camera.project(predicted.transform(self.leds))
             if np.isfinite(proj).all():
                 d2 = ((pts[:, None, :] - proj[None, :, :]) ** 2).sum(axis=2)  # (k, 4)

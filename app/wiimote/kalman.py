@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from app.wiimote import fastpath
 from app.wiimote.camera import IRCamera
 from app.wiimote.pose import Pose
 from app.wiimote.rotation import exp_so3, log_so3, matrix_to_quat, quat_mul, quat_to_matrix
@@ -66,6 +67,12 @@ def cov_beacon_cam_from_information(pose_cam_beacon: Pose, info: F64, sigma_px: 
     mapped through that Jacobian A: ``σ² A (JᵀJ)⁻¹ Aᵀ``.
     """
     R, t = pose_cam_beacon.R, pose_cam_beacon.t
+    if fastpath.active():
+        cov, ok = fastpath.cov_from_information(
+            np.ascontiguousarray(R), np.ascontiguousarray(t), np.ascontiguousarray(info), sigma_px
+        )
+        if ok:
+            return cov  # type: ignore[no-any-return]
     Rt = R.T
     A = np.zeros((6, 6))
     tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
@@ -128,6 +135,9 @@ class PoseKalman:
         if self.t_ns is None or (t_ns - self.t_ns) * 1e-9 > self.settings.reset_after_s:
             return None
         dt = max(0.0, (t_ns - self.t_ns) * 1e-9)
+        if fastpath.active():
+            R, p = fastpath.predicted(self.q, self.w, self.p, self.v, float(dt))
+            return Pose(R, p)
         R = quat_to_matrix(self.q) @ exp_so3(self.w * dt)
         return Pose(R, self.p + self.v * dt)
 
@@ -171,6 +181,8 @@ class PoseKalman:
         s = self.settings
         if self.t_ns is None or (t_ns - self.t_ns) * 1e-9 > s.reset_after_s:
             return self._init(t_ns, meas, cov)
+        if fastpath.active():
+            return self._update_fast(t_ns, meas, cov)
         self._predict(t_ns)
         Rn = quat_to_matrix(self.q)
         y = np.concatenate([meas.t - self.p, log_so3(Rn.T @ meas.R)])
@@ -196,6 +208,39 @@ class PoseKalman:
         P = Pm - K @ Pm[idx, :]
         self.P = 0.5 * (P + P.T)  # symmetrised: the short form is as good as Joseph's at this conditioning
         return self.pose()
+
+    def _update_fast(self, t_ns: int, meas: Pose, cov: F64) -> Pose:
+        assert self.t_ns is not None
+        dt = max(0.0, (t_ns - self.t_ns) * 1e-9)
+        self._process_noise(dt)
+        if self._f_cache is None or self._f_cache[0] != dt:
+            F0 = self._I.copy()
+            F0[0:3, 3:6] = np.eye(3) * dt
+            F0[6:9, 9:12] = np.eye(3) * dt
+            self._f_cache = (dt, F0)
+        assert self._q_cache is not None
+        p, v, q, w, P, chi2, status = fastpath.kalman_step(
+            self.p,
+            self.v,
+            self.q,
+            self.w,
+            self.P,
+            dt,
+            self._f_cache[1],
+            self._q_cache[1],
+            np.ascontiguousarray(meas.t),
+            np.ascontiguousarray(meas.R),
+            np.ascontiguousarray(cov),
+            self.settings.gate_chi2,
+        )
+        self.last_chi2 = float(chi2)
+        if status != 0:
+            if status == 1:
+                self.resets += 1
+            return self._init(t_ns, meas, cov)
+        self.t_ns = t_ns
+        self.p, self.v, self.q, self.w, self.P = p, v, q, w, P
+        return Pose(quat_to_matrix(q), p.copy())
 
     def _init(self, t_ns: int, meas: Pose, cov: F64) -> Pose:
         self.t_ns = t_ns

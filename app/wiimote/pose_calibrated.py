@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from app.wiimote import fastpath
 from app.wiimote.camera import IRCamera
 from app.wiimote.pose import Pose, initial_pose
 from app.wiimote.rotation import exp_so3
@@ -121,6 +122,21 @@ def gauss_newton(
     :func:`refine_lm`). The energy is the linearised prediction ``|r + J d|²`` of the last step, exact to second
     order in a step that is already below ``tol`` (1e-7 rad is 1.5e-4 px at 1.5 m).
     """
+    if fastpath.active():
+        Rf, tf, e, Hf, okf = fastpath.gauss_newton(
+            np.ascontiguousarray(pose.R),
+            np.ascontiguousarray(pose.t),
+            np.ascontiguousarray(object_mm),
+            np.ascontiguousarray(image_px, dtype=np.float64),
+            camera.fx,
+            camera.fy,
+            camera.cx,
+            camera.cy,
+            max_iter,
+            tol_rad,
+            tol_mm,
+        )
+        return (Pose(Rf, tf), float(e), Hf) if okf else None
     R, t = pose.R, pose.t
     for _ in range(max_iter):
         r, J, ok = _residual_jacobian(R, t, object_mm, image_px, camera)
