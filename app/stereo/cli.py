@@ -118,6 +118,12 @@ def _calibrate_stereo(args: argparse.Namespace) -> int:
     _print_mono(res.left, "left camera")
     _print_mono(res.right, "right camera")
     st = res.stereo
+    print("after joint stereo refinement (written to the file):")
+    for side, cam in (("left", st.left), ("right", st.right)):
+        vals = "  ".join(
+            f"{n}={v:.5g}" for n, v in zip(_PARAM_NAMES, [cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist], strict=True)
+        )
+        print(f"  {side:<6} {vals}")
     print(f"stereo: {len(res.used)} pairs used, RMS {st.rms:.4f} px, baseline {st.baseline_mm:.2f} mm")
     for name, why in res.rejected:
         print(f"  {name:<40} rejected: {why}")
