@@ -24,6 +24,7 @@ import argparse
 import asyncio
 import json
 import os
+import socket
 import statistics
 import subprocess
 import sys
@@ -308,9 +309,12 @@ def image_bytes_per_frame(n: int = 10) -> float:
         return statistics.fmean(len(encode_jpeg(f.image)) + 48 for f in synthetic_frames(n))
 
 
-async def stream_through(link: str, payload: bytes, seconds: float, fps: float = 30.0) -> dict[str, Any]:
+async def stream_through(
+    link: str, payload: bytes, seconds: float, fps: float = 30.0, sndbuf: int | None = None
+) -> dict[str, Any]:
     """Frames of ``payload`` size at ``fps`` through a fresh proxy with ``link``; newest-wins sending (a frame
-    is skipped while the previous one is still in the sender's buffer). Delay = capture -> last byte in."""
+    is skipped while the previous one is still in the sender's buffer). Delay = capture -> last byte in.
+    ``sndbuf`` shrinks the sender's kernel buffer so that newest-wins acts before frames pile up there."""
     arrivals: asyncio.Queue[int] = asyncio.Queue()
     n = len(payload)
 
@@ -337,6 +341,8 @@ async def stream_through(link: str, payload: bytes, seconds: float, fps: float =
     sent = skipped = 0
     async with ImpairmentProxy("127.0.0.1", port, preset(link), seed=2) as proxy:
         _, writer = await asyncio.open_connection("127.0.0.1", proxy.port)
+        if sndbuf is not None:
+            writer.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf)
         end = time.monotonic() + seconds
         period = 1 / fps
         nxt = time.monotonic()
@@ -367,10 +373,11 @@ def part_poor_link(seconds: float, image_bytes: int) -> dict[str, Any]:
     surgery, op, _, _ = start_sites("poor-link")
     try:
 
-        async def both() -> tuple[dict[str, Any], dict[str, Any]]:
+        async def both() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
             return await asyncio.gather(
                 stream_through("poor-link", bytes(16), seconds),  # the link's own delay (baseline)
                 stream_through("poor-link", bytes(image_bytes), seconds),
+                stream_through("poor-link", bytes(image_bytes), seconds, sndbuf=image_bytes),
             )
 
         out: list[Any] = []
@@ -378,12 +385,13 @@ def part_poor_link(seconds: float, image_bytes: int) -> dict[str, Any]:
         streams.start()
         coords = standin_process(op.port, seconds, op.join_token, report=True)
         streams.join()
-        probe, images = out[0]
+        probe, images, images_small = out[0]
         return {
             "link": preset("poor-link").to_dict(),
             "coordinates_feedback_ms": stats(coords["feedback_ms"]),
             "link_probe_ms": probe,
             "images_stream_ms": images,
+            "images_stream_small_buffer_ms": images_small,
             "coordinates_fps": round(len(coords["feedback_ms"]) / seconds, 2),
         }
     finally:
@@ -457,6 +465,8 @@ def main() -> int:
     print(row("poor link: coordinates feedback (real servers)", pc))
     print(row("poor link: the link itself (16-byte probes, baseline)", pp))
     print(row(f"poor link: image stream ({img_b:,.0f} B/frame, newest wins)", pi))
+    ps = poor["images_stream_small_buffer_ms"]
+    print(row("poor link: image stream, sender buffer = 1 frame", ps))
     print(f"bytes/frame: coordinates {co_b:,.0f} B, images {img_b:,.0f} B, ratio {img_b / co_b:.0f}x")
     print(f"image stream delivered {pi['delivered_fps']} fps of 30 (sent {pi['sent']}, skipped {pi['skipped']}); "
           f"coordinates {poor['coordinates_fps']} fps")  # fmt: skip
