@@ -34,6 +34,8 @@ __all__ = ["CAMERA_NAMES", "SimWorld", "default_cameras"]
 
 CAMERA_NAMES = ("front", "left", "right")
 F64 = npt.NDArray[np.float64]
+# What a camera draws this frame: tubes (shape, weight) for motion blur, their vessel axes, bubble centres.
+_Plan = tuple[list[tuple[F64, float]], list[F64 | None], F64]
 
 
 def default_cameras(fps: float = 30.0, epipolar_aligned: bool = False) -> dict[str, CameraModel]:
@@ -78,6 +80,7 @@ class SimWorld:
         }
         self._rng = np.random.default_rng(seed)
         self._lock = threading.RLock()
+        self._render_lock = threading.Lock()  # renderers and their noise generator: one grab at a time
         self._frame_id = 0
         self._t0_ns: int | None = None
         self._bubbles = self._make_bubbles(np.random.default_rng(seed + 17), self.hard.bubbles)
@@ -133,15 +136,19 @@ class SimWorld:
         return self._models[self._names[0]].size
 
     def grab(self, now_ns: int) -> Frame:
-        """Advance the manipulator to ``now_ns`` and render every camera. Never blocks."""
+        """Advance the manipulator to ``now_ns`` and render every camera. Never blocks on a device.
+
+        The world lock is held only while the state and truth are computed, not while rendering, so
+        ``command``/``stop`` from another thread wait microseconds, not a frame's rendering time.
+        """
         with self._lock:
-            truth = self._truth(now_ns)
-            images = {}
-            for name in self._names:
-                images[name] = self._render(name, truth)
+            truth, plans = self._truth(now_ns)
             self._frame_id += 1
-            truth["frame_id"] = self._frame_id
-            return Frame(self._frame_id, int(now_ns), images, truth)
+            frame_id = self._frame_id
+            truth["frame_id"] = frame_id
+        with self._render_lock:
+            images = {name: self._render(name, plans[name]) for name in self._names}
+        return Frame(frame_id, int(now_ns), images, truth)
 
     def close(self) -> None:
         """Nothing to release (kept for the interface)."""
@@ -158,7 +165,7 @@ class SimWorld:
         with self._lock:
             if now_ns is None:
                 now_ns = self.manipulator.state().t_ns
-            t = self._truth(now_ns)
+            t, _plans = self._truth(now_ns)
             t["frame_id"] = self._frame_id
             return t
 
@@ -219,7 +226,7 @@ class SimWorld:
         d = self.catheter.depth_mm - float(speed) * dt_s  # type: ignore[arg-type]
         return self.catheter.shape_with_axis(d, st.rotation_deg - st.rotate_deg_s * dt_s)
 
-    def _truth(self, now_ns: int) -> dict[str, object]:
+    def _truth(self, now_ns: int) -> tuple[dict[str, object], dict[str, _Plan]]:
         self._start(now_ns)
         st = self.manipulator.update(now_ns)
         shape, axis = self.catheter.shape_with_axis()
@@ -247,7 +254,7 @@ class SimWorld:
         }
         t_s = (int(now_ns) - (self._t0_ns or int(now_ns))) * 1e-9
         cams: dict[str, dict[str, object]] = {}
-        self._frame_shapes: dict[str, tuple[F64, F64, list[tuple[F64, float]], list[F64 | None], F64]] = {}
+        plans: dict[str, _Plan] = {}
         for name in self._names:
             cam = self._models[name]
             offset_s = self.hard.timing_offset_ms * 1e-3 if name == "right" else 0.0
@@ -279,16 +286,16 @@ class SimWorld:
                 early, early_axis = self._shape_at(offset_s + exposure, st)
                 tubes = [(c_shape, 0.5), (early, 0.5)]
                 axes = [c_axis, early_axis]
-            self._frame_shapes[name] = (c_shape, c_axis, tubes, axes, bubbles)
+            plans[name] = (tubes, axes, bubbles)
         truth["cameras"] = cams
         if "left" in self._models:
             left = self._models["left"]
             truth["tip_mm"] = left.world_to_camera(tip[None])[0]
             truth["shape_mm"] = left.world_to_camera(shape)
-        return truth
+        return truth, plans
 
-    def _render(self, name: str, truth: Mapping[str, object]) -> npt.NDArray[np.uint8]:
-        _shape, _axis, tubes, axes, bubbles = self._frame_shapes[name]
+    def _render(self, name: str, plan: _Plan) -> npt.NDArray[np.uint8]:
+        tubes, axes, bubbles = plan
         m = self.hard.refraction_magnification if self.hard.refraction else 1.0
         return self._renderers[name].render(
             tubes,
