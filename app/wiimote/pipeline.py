@@ -33,7 +33,7 @@ def make_solver(method: str) -> PoseSolver:
     if method == "dual-quaternion":
         return DualQuaternionSolver()
     if method in ("sqpnp", "ippe"):
-        return OpenCVSolver(method)  # type: ignore[arg-type]
+        return OpenCVSolver(method)  # type: ignore[arg-type]  # method is one of the two literals here
     raise ValueError(f"unknown pose method {method!r}; choose one of {', '.join(METHODS)}")
 
 

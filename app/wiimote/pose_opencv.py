@@ -36,7 +36,7 @@ class OpenCVSolver:
 
     def __init__(self, method: Literal["sqpnp", "ippe"] = "sqpnp") -> None:
         self.method = method
-        self.name = method
+        self.name: str = method
 
     def solve(self, image_px: F64, object_mm: F64, camera: IRCamera, initial: Pose | None = None) -> Pose | None:
         n = len(image_px)
