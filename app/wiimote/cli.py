@@ -82,6 +82,13 @@ def _cmd_watch(args: argparse.Namespace) -> int:
         sim = SimulatedWiimote(trajectory=robot_sweep)
         reader = WiimoteReader(sim.open)
     else:
+        from app.errors import DeviceError
+        from app.wiimote.device import list_wiimotes
+
+        if not list_wiimotes():  # fail fast instead of retrying forever
+            raise DeviceError(
+                "no Wiimote found (vendor 0x057e, product 0x0306/0x0330): pair it first (docs/wiimote.md) or use --sim"
+            )
         reader = WiimoteReader(hid_opener())
     latest: dict[str, Any] = {}
     lock = threading.Lock()

@@ -118,11 +118,12 @@ def test_round_trip_basic_ir(b, acc, ir, rid):
     assert rep.accel == (_even_yz(acc) if rid == 0x37 else None)
 
 
-@given(buttons, accel10, st.sampled_from([0x30, 0x31]))
+@given(buttons, accel10, st.sampled_from([0x30, 0x31, 0x32, 0x34, 0x35]))
 def test_round_trip_core(b, acc, rid):
+    # 0x32/0x34/0x35 carry extension bytes after the core ones; buttons (and 0x35's accelerometer) decode
     rep = rp.decode_input(rp.encode_data(rid, b, acc))
     assert isinstance(rep, rp.DataReport) and rep.buttons == b and rep.ir is None
-    assert rep.accel == (_even_yz(acc) if rid == 0x31 else None)
+    assert rep.accel == (_even_yz(acc) if rid in (0x31, 0x35) else None)
 
 
 @given(buttons, accel10, st.lists(ir_full, min_size=4, max_size=4))
