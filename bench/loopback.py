@@ -91,6 +91,30 @@ async def _client(
     return {"est_ns": est, "raw_ns": raw, "sizes": sizes, "proc_ns": proc_ns, "clock_error_ns": clock.error_ns}
 
 
+async def _browser(url: str, stop: asyncio.Event, warmup_s: float, ready: asyncio.Event) -> dict:
+    """Debian Chromium on the page itself: the delays the page computes (telecath.delayLog, ms)."""
+    from playwright.async_api import async_playwright
+
+    args = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]  # fmt: skip
+    async with async_playwright() as pw:
+        browser = await pw.chromium.launch(executable_path="/usr/bin/chromium", args=args)
+        try:
+            page = await browser.new_page()
+            await page.goto(url)
+            await page.wait_for_function("() => window.telecath && telecath.delayMs !== null", timeout=30_000)
+            await asyncio.sleep(warmup_s)
+            start = await page.evaluate("() => telecath.delayLog.length")
+            ready.set()
+            await stop.wait()
+            log = await page.evaluate(f"() => telecath.delayLog.slice({start})")
+            counters = await page.evaluate("() => ({frames: telecath.framesReceived, drawn: telecath.framesDrawn})")
+            size = await page.evaluate("() => telecath.lastFrameSize")
+        finally:
+            await browser.close()
+    return {"est_ns": [int(v * 1e6) for v in log], "size": size, "counters": counters}
+
+
 async def _driver(url: str, stop: asyncio.Event, join: str | None, joined: asyncio.Event) -> int:
     sent = 0
     async with connect(url, compression=None) as ws:
@@ -126,7 +150,7 @@ def _stats(values_ns: list[int]) -> dict[str, float]:
     }
 
 
-async def _run(seconds: float, env: dict[str, str], source: str) -> dict[str, Any]:
+async def _run(seconds: float, env: dict[str, str], source: str, with_browser: bool) -> dict[str, Any]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "demo", "--surgery-port", "0", "--operation-port", "0", "--source", source],
         stdout=subprocess.PIPE,
@@ -156,6 +180,7 @@ async def _run(seconds: float, env: dict[str, str], source: str) -> dict[str, An
         assert surgery is not None and operation is not None
         stop = asyncio.Event()
         joined = asyncio.Event()
+        ready = asyncio.Event()
         token = env["TELECATH_LINK_TOKEN"]
         # The driver joins first (as the instructor it holds control); the measuring client observes.
         driver = asyncio.create_task(_driver(operation, stop, invitations.get("instructor"), joined))
@@ -167,28 +192,40 @@ async def _run(seconds: float, env: dict[str, str], source: str) -> dict[str, An
             ),
             driver,
         ]
-        await asyncio.sleep(seconds + 1.0)
+        if with_browser:
+            page_url = operation.replace("ws://", "http://").removesuffix("/ws") + "/"
+            if "observer" in invitations:
+                page_url += "#join=" + invitations["observer"]
+            tasks.append(asyncio.create_task(_browser(page_url, stop, 1.0, ready)))
+        else:
+            ready.set()
+        await asyncio.wait_for(ready.wait(), 60)  # everyone measures over the same window
+        await asyncio.sleep(seconds)
         stop.set()
-        relayed, direct, commands = await asyncio.gather(*tasks)
+        relayed, direct, commands, *page = await asyncio.gather(*tasks)
     finally:
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
-    return {"relayed": relayed, "direct": direct, "commands": commands}
+    return {"relayed": relayed, "direct": direct, "commands": commands, "browser": page[0] if page else None}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="5 s instead of 30 s")
     ap.add_argument("--seconds", type=float, default=None)
+    ap.add_argument("--no-browser", action="store_true", help="skip the Chromium page client")
     ap.add_argument("--source", default="simple", help="surgery-site source (simple = the 2D phantom, sim = simulator)")
     args = ap.parse_args()
     seconds = args.seconds or (5.0 if args.quick else 30.0)
     env = {**os.environ, "TELECATH_LINK_TOKEN": secrets.token_urlsafe(24), "PYTHONUNBUFFERED": "1"}
-    out = asyncio.run(_run(seconds, env, args.source))
-    rows = {
+    out = asyncio.run(_run(seconds, env, args.source, not args.no_browser))
+    rows = {}
+    if out["browser"] is not None and out["browser"]["est_ns"]:
+        rows["Chromium page (its own delay readout maths)"] = _stats(out["browser"]["est_ns"])
+    rows |= {
         "relayed (operation /ws, RELAY + ping offsets)": _stats(out["relayed"]["est_ns"]),
         "relayed, raw same-machine clock": _stats(out["relayed"]["raw_ns"]),
         "direct (surgery /ws/telemetry, baseline)": _stats(out["direct"]["est_ns"]),
@@ -220,6 +257,7 @@ def main() -> int:
         "rows": rows,
         "ratio_relayed_over_direct": {"median": ratio_med, "p99": ratio_p99},
         "frame_bytes": {"direct": sizes_dir, "relayed": sizes_rel},
+        "browser": {k: v for k, v in (out["browser"] or {}).items() if k != "est_ns"},
         "clock_error_ns": {"relayed": out["relayed"]["clock_error_ns"], "direct": out["direct"]["clock_error_ns"]},
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
     }

@@ -18,6 +18,7 @@
     tip: null, path: [], delayMs: null, delayP99Ms: null, framesReceived: 0, framesDrawn: 0, lastFrameId: null,
     lastFrame: null, offsetNs: null, offsetErrorNs: null, command: { insert_mm_s: 0, rotate_deg_s: 0 },
     commandsSent: 0, stopsSent: 0, errors: [], events: [], gamepad: null, fps: 0,
+    delayLog: [], // every capture -> received delay in ms, newest last (capped), for tools and benchmarks
   };
   window.telecath = state;
 
@@ -194,6 +195,8 @@
     if (f.relay && f.relay.offset_error_ns >= 0 && state.offsetNs !== null) {
       const d = tRecv + state.offsetNs - (f.t_capture_ns + f.relay.offset_ns);
       delays.push({ t: tRecv, d });
+      state.delayLog.push(d / 1e6);
+      if (state.delayLog.length > 20000) state.delayLog.splice(0, 10000);
       while (delays.length && delays[0].t < tRecv - DELAY_WINDOW_NS) delays.shift();
       const sorted = delays.map((x) => x.d).sort((a, b) => a - b);
       state.delayMs = sorted[Math.floor(sorted.length / 2)] / 1e6;
