@@ -133,3 +133,32 @@ def test_xray_style_and_background_cache_switch() -> None:
     a = SimWorld(("front",), render=RenderSettings(noise_sigma=0.0, cache_background=False))
     b = SimWorld(("front",), render=RenderSettings(noise_sigma=0.0))
     assert np.array_equal(a.grab(0).images["front"], b.grab(0).images["front"])
+
+
+def test_world_construction_errors_and_site_extras() -> None:
+    from dataclasses import dataclass, field
+
+    from app.errors import ConfigError
+    from app.interfaces import ManipulatorLimits
+
+    with pytest.raises(ConfigError, match="unknown camera"):
+        SimWorld(("top",))
+    world = SimWorld(("front",))
+    with pytest.raises(ConfigError, match="not rendered"):
+        world.reference_image("left")
+    assert world.phantom == world.phantom_name == "eve_arch"
+    assert world.mm_per_px == pytest.approx(520.0 / 800.0)
+    world.update(5_000)
+    assert world.truth()["t_ns"] == 5_000  # no argument: the last time the world was advanced to
+
+    @dataclass
+    class Settings:  # duck-typed SurgerySettings
+        use_stereo: bool = False
+        fps: float = 25.0
+        phantom: str = ""
+        limits: ManipulatorLimits = field(default_factory=lambda: ManipulatorLimits(max_insert_mm_s=5.0))
+
+    site_world = SimWorld.from_settings(Settings())
+    assert site_world.camera_names == ("front",) and site_world.fps == 25.0
+    assert site_world.limits.max_insert_mm_s == 5.0
+    assert SimWorld.from_settings(Settings(use_stereo=True)).camera_names == ("front", "left", "right")
