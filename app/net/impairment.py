@@ -24,6 +24,7 @@ import socket
 import time
 from collections import deque
 from typing import Any
+from urllib.parse import urlsplit, urlunsplit
 
 from app.errors import ConfigError
 from app.net.link_settings import LinkSettings, link_settings_from_dict
@@ -139,6 +140,17 @@ class ImpairmentProxy:
             "down": {"bytes_in": 0, "bytes_out": 0},
         }
         self.connections = 0
+
+    @classmethod
+    def for_url(cls, url: str, settings: LinkSettings | None = None, **kw: Any) -> tuple[ImpairmentProxy, str]:
+        """A proxy in front of the server of ``url`` (``ws://host:port[/path]``) and the same URL through it.
+
+        The operation site uses the returned URL as its surgery URL: ``--impair PRESET`` in two lines."""
+        parts = urlsplit(url)
+        if parts.scheme not in ("ws", "http") or parts.hostname is None or parts.port is None:
+            raise ConfigError(f"cannot put the impairment link in front of {url!r}: need ws://host:port")
+        proxy = cls(parts.hostname, parts.port, settings, **kw)
+        return proxy, urlunsplit(parts._replace(netloc=proxy.url_host_port))
 
     @property
     def settings(self) -> LinkSettings:

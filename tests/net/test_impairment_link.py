@@ -216,3 +216,14 @@ def test_presets_are_valid_and_named() -> None:
     assert poor.down.bandwidth_kbit_s == 2000 and poor.down.loss_pct == 1.0
     with pytest.raises(ConfigError, match="unknown link preset"):
         preset("mars")
+
+
+def test_for_url_puts_the_proxy_in_front_of_a_ws_url() -> None:
+    proxy, url = ImpairmentProxy.for_url("ws://127.0.0.1:8700/ws", preset("poor-link"))
+    try:
+        assert url == f"ws://127.0.0.1:{proxy.port}/ws" and proxy.target == ("127.0.0.1", 8700)
+        assert proxy.settings.name == "poor-link"
+    finally:
+        proxy.close()
+    with pytest.raises(ConfigError, match="need ws://host:port"):
+        ImpairmentProxy.for_url("ws://surgery-without-port")
