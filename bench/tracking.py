@@ -33,12 +33,14 @@ import numpy as np
 
 from app.interfaces import Tracker
 from app.sim.catheter import rotation_for_branch
+from app.sim.render import HardCases
 from app.sim.world import SimWorld
 from app.vision.baseline import DarkBlobTracker, FullFrameGradientTracker
 from app.vision.tracker import PaperTracker
 
 FPS = 30.0
 RESULTS = Path(__file__).resolve().parent / "results" / "tracking.json"
+HARD_BUBBLES = 6
 BRANCHES = ("left_subclavian", "left_common_carotid", "brachiocephalic")
 
 
@@ -85,9 +87,9 @@ def _session(rng: np.random.Generator, quick: bool) -> list[tuple[str, float, fl
     return acts
 
 
-def simulate(seed: int, quick: bool) -> Run:
+def simulate(seed: int, quick: bool, bubbles: int = 0) -> Run:
     rng = np.random.default_rng(seed)
-    world = SimWorld(cameras=("front",), seed=seed)
+    world = SimWorld(cameras=("front",), seed=seed, hard=HardCases(bubbles=bubbles))
     images: list[np.ndarray] = []
     tips, vis, mov, br = [], [], [], []
     i = 0
@@ -207,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
         name: summarize([evaluate(make, r, passes if k == 0 else 1) for r in runs])
         for k, (name, make) in enumerate(trackers.items())
     }
+    # the hard case: drifting bubbles/glints that look like a tip, on one more seed (not part of the targets)
+    hard_run = simulate(200, args.quick, bubbles=HARD_BUBBLES)
+    hard = {name: summarize([evaluate(make, hard_run, 1)]) for name, make in list(trackers.items())[:3]}
     targets = {"median_px": 1.0, "p95_px": 3.0, "flag_accuracy": 0.98, "lost_after_1s": 0, "fps_cpu_median": 1000.0}
     paper = results["paper (ROI time gradient)"]
     head = f"{'tracker':38s} {'med px':>7s} {'p95 px':>7s} {'max px':>7s} {'lost':>5s} {'lost>1s':>7s} "
@@ -220,6 +225,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:38s} {r['median_px']:7.3f} {r['p95_px']:7.3f} {r['max_px']:7.2f} {r['lost_frames']:5d} "
             f"{r['lost_after_1s']:7d} {100 * r['flag_accuracy']:7.2f} {r['fps_median']:9.0f} "
             f"{r['fps_cpu_median']:8.0f} {ratio:8.2f}"
+        )
+    print(f"\nhard case: {HARD_BUBBLES} drifting bubbles/glints, seed {hard_run.seed}, {len(hard_run.images)} frames")
+    for name, r in hard.items():
+        print(
+            f"{name:38s} {r['median_px']:7.3f} {r['p95_px']:7.3f} {r['max_px']:7.2f} {r['lost_frames']:5d} "
+            f"{r['lost_after_1s']:7d} {100 * r['flag_accuracy']:7.2f} {r['fps_median']:9.0f} "
+            f"{r['fps_cpu_median']:8.0f}"
         )
     met = {
         "median_px": paper["median_px"] <= targets["median_px"],
@@ -240,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": 1,
         "machine": {"python": sys.version.split()[0], "platform": platform.platform(), "opencv": cv2.__version__},
         "results": results,
+        "hard_case": {"bubbles": HARD_BUBBLES, "seed": hard_run.seed, "results": hard},
         "targets": targets,
         "targets_met": met,
     }

@@ -62,7 +62,10 @@ class Acquisition:
 _N8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
-def _geodesic(mask: npt.NDArray[np.bool_], seeds: list[tuple[int, int]]) -> tuple[dict[tuple[int, int], int], dict]:
+_Px = tuple[int, int]
+
+
+def _geodesic(mask: npt.NDArray[np.bool_], seeds: list[_Px]) -> tuple[dict[_Px, int], dict[_Px, _Px | None]]:
     """Breadth-first geodesic distance (8-connected steps) inside ``mask`` from ``seeds``; with parents."""
     h, w = mask.shape
     dist: dict[tuple[int, int], int] = {}
@@ -145,7 +148,7 @@ def acquire(
         c = max(dist_a, key=dist_a.__getitem__)
 
         def border_dist(p: tuple[int, int]) -> int:
-            return min(p[0], p[1], sh - 1 - p[0], sw - 1 - p[1])
+            return int(min(p[0], p[1], sh - 1 - p[0], sw - 1 - p[1]))
 
         if entry_hint is not None:
             hx, hy = (entry_hint[0] - roi.x) / k, (entry_hint[1] - roi.y) / k

@@ -53,15 +53,16 @@ class ChartSettings:
             raise TrackingError(f"chart aperture must be 3, 5 or 7, got {self.aperture}")
 
 
-def _to_grey(image: npt.NDArray[np.generic]) -> Image:
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+def _to_grey(raw: npt.NDArray[np.generic]) -> Image:
+    if not isinstance(raw, np.ndarray) or raw.dtype != np.uint8:
         raise TrackingError("navigation_chart needs a uint8 image (H, W) grey or (H, W, 3) BGR")
+    image = np.asarray(raw, dtype=np.uint8)
     if image.ndim == 2:
         return image
     if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
     if image.ndim == 3 and image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY), dtype=np.uint8)
     raise TrackingError(f"navigation_chart got an image of shape {image.shape}; pass (H, W) or (H, W, 3)")
 
 

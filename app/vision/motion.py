@@ -36,7 +36,8 @@ __all__ = ["MotionEstimate", "MotionEstimator", "MotionSettings", "TipFix", "Tip
 class TipSettings:
     """Tip-localisation parameters.
 
-    ``min_area_px``: smallest thresholded component that can be the catheter. ``gate_px``: how far from the
+    ``min_area_px``/``min_length_px``: smallest thresholded component (pixels / bounding-box diagonal) that can
+    be the catheter; compact blobs such as bubbles are shorter. ``gate_px``: how far from the
     predicted tip the nearest catheter pixel may be. ``axis_px``: length of tube behind the tip used for the
     axis (PCA). ``profile_back_px``/``profile_fwd_px``: extent of the sub-pixel profile behind/ahead of the
     coarse end. ``half_width_px``: half-width of the band summed across the tube. ``tip_offset_px``: distance
@@ -47,6 +48,7 @@ class TipSettings:
     """
 
     min_area_px: int = 6
+    min_length_px: float = 8.0
     gate_px: float = 12.0
     axis_px: float = 10.0
     profile_back_px: float = 9.0
@@ -87,24 +89,29 @@ def locate_tip(
     predicted: tuple[float, float],
     axis: tuple[float, float] | None,
     settings: TipSettings,
+    gate_px: float | None = None,
 ) -> TipFix | None:
     """Find the catheter's free end in ``pre`` near ``predicted`` (frame px); ``axis`` is the previous unit
     body-to-tip direction (``None`` = unknown: taken from the component's principal direction, pointing away
-    from its centroid). Returns ``None`` when no catheter is near enough."""
+    from its centroid). ``gate_px`` overrides ``settings.gate_px`` (the tracker widens it while the tip is
+    lost). Returns ``None`` when no catheter is near enough."""
     win = pre.window
     n, labels, stats, _ = cv2.connectedComponentsWithStats(pre.binary, connectivity=8)
     if n <= 1:
         return None
     ys, xs = np.nonzero(pre.binary)
     lab = labels[ys, xs]
-    ok = stats[lab, cv2.CC_STAT_AREA] >= settings.min_area_px
+    # tube-like components only: big enough and long enough (a bubble or glint next to the tip is compact)
+    w, h = stats[lab, cv2.CC_STAT_WIDTH], stats[lab, cv2.CC_STAT_HEIGHT]
+    ok = (stats[lab, cv2.CC_STAT_AREA] >= settings.min_area_px) & (w * w + h * h >= settings.min_length_px**2)
     if not ok.any():
         return None
     ys, xs, lab = ys[ok], xs[ok], lab[ok]
     px, py = predicted[0] - win.x0, predicted[1] - win.y0
     d2 = (xs - px) ** 2 + (ys - py) ** 2
     i = int(np.argmin(d2))
-    if d2[i] > settings.gate_px**2:
+    gate = settings.gate_px if gate_px is None else gate_px
+    if d2[i] > gate**2:
         return None
     sel = lab == lab[i]
     cx, cy = xs[sel].astype(np.float64), ys[sel].astype(np.float64)

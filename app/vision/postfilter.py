@@ -81,8 +81,9 @@ def postfilter(
     elif settings.min_neighbours > 0:
         count = cv2.filter2D(mask, -1, _K3, borderType=cv2.BORDER_CONSTANT)  # self + neighbours (0/1 values)
         mask = cv2.bitwise_and(mask, (count > settings.min_neighbours).view(np.uint8))
-    area = int(cv2.countNonZero(mask))
+    out: Image = np.asarray(mask, dtype=np.uint8)
+    area = int(cv2.countNonZero(out))
     if area == 0:
-        return GradientSummary(mask=mask, area=0, advance=0.0, retreat=0.0)
-    g = gradient[mask > 0].astype(np.float64)
-    return GradientSummary(mask=mask, area=area, advance=float(g[g > 0].sum()), retreat=float(-g[g < 0].sum()))
+        return GradientSummary(mask=out, area=0, advance=0.0, retreat=0.0)
+    g = gradient[out > 0].astype(np.float64)
+    return GradientSummary(mask=out, area=area, advance=float(g[g > 0].sum()), retreat=float(-g[g < 0].sum()))

@@ -203,11 +203,11 @@ def preprocess(
     background = cv2.blur(smooth, (b, b), borderType=cv2.BORDER_REPLICATE)
     dark_full = cv2.subtract(background, smooth)
     sy, sx = window.y0 - ey0, window.x0 - ex0
-    dark = dark_full[sy : sy + window.height, sx : sx + window.width]
+    dark: Image = np.asarray(dark_full, dtype=np.uint8)[sy : sy + window.height, sx : sx + window.width]
     if roi_mask is not None:
         mask = roi_mask[window.y0 : window.y1, window.x0 : window.x1]
         dark = np.where(mask > 0, dark, 0).astype(np.uint8)
     else:
-        dark = np.ascontiguousarray(dark)
+        dark = np.ascontiguousarray(dark, dtype=np.uint8)
     binary = (dark > settings.threshold).view(np.uint8)
     return Preprocessed(dark=dark, binary=binary, window=window)

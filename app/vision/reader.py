@@ -72,7 +72,7 @@ def iter_frames(path: Path, fps: float) -> Iterator[FrameIn]:
                 raise InputFileError(f"frame {i}: cannot read image {f} (corrupt, or not 8-bit); fix or remove it")
             if img.ndim == 3 and img.shape[2] == 4:
                 img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-            fr = FrameIn(i, round(i * 1e9 / fps), img, f.name)
+            fr = FrameIn(i, round(i * 1e9 / fps), np.asarray(img, dtype=np.uint8), f.name)
             first = _check_size(fr, first)
             yield fr
         return

@@ -51,7 +51,11 @@ class TrackerSettings:
 
     ``history_len``: processed frames the queue keeps for the gradients. ``max_age_ns``: a frame older than this
     when processed marks the queue ``behind`` (live use). ``first_tip_half_px``: search half-size around a
-    user-given first tip.
+    user-given first tip. ``max_jump_margin_px``/``coast_frames``: a fix farther from the prediction than
+    ``gradient.max_speed_px_s`` allows in one frame interval plus this margin is not followed; the last tip is
+    held for up to ``coast_frames`` frames (then the new fix is taken: the catheter really is there). Off by
+    default: on the simulator the tip really jumps when it snaps into a branch, and holding it cost up to 10 px,
+    while bubbles are already kept out by the tube-shape test of :func:`app.vision.motion.locate_tip`.
     """
 
     preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
@@ -63,6 +67,8 @@ class TrackerSettings:
     history_len: int = 3
     max_age_ns: int | None = 100_000_000
     first_tip_half_px: int = 40
+    max_jump_margin_px: float = 3.0
+    coast_frames: int = 0
 
 
 class PaperTracker:
@@ -109,6 +115,7 @@ class PaperTracker:
         self.last_gradient: GradientSummary | None = None
         self._pres: dict[int, Preprocessed] = {}
         self._entry: tuple[float, float] | None = None
+        self._coast = 0
 
     @property
     def roi(self) -> Roi | None:
@@ -178,6 +185,16 @@ class PaperTracker:
             return self._lose(t)
 
         grad = self._gradient(qf, pre)
+        if self._tracking_jump(fix, dt):
+            # a jump no catheter can make in one frame (a bubble or glint touching the tip pulls the tube's end
+            # onto itself): hold the last tip for a few frames instead of following it
+            self._coast += 1
+            self._last_t = t
+            self.last_window, self.last_gradient = window, grad
+            assert self._tip is not None
+            moving = grad is not None and grad.area >= s.motion.min_area_px
+            return TipObservation(tip_px=self._tip, speed_px_s=0.0, moving=moving, lost_frames=0)
+        self._coast = 0
         if self._lost:
             self._motion.reset()
         est = self._motion.update(t, fix, grad)
@@ -194,6 +211,17 @@ class PaperTracker:
             speed_mm_s=est.speed_mm_s,
             lost_frames=0,
         )
+
+    def _tracking_jump(self, fix: TipFix, dt: float) -> bool:
+        """True when ``fix`` lies farther from the prediction than the tip can move in ``dt`` (while tracking,
+        for at most ``coast_frames`` frames in a row)."""
+        s = self.settings
+        if self._tip is None or self._lost or not self._have_tip or self._coast >= s.coast_frames:
+            return False
+        px = self._tip[0] + self._velocity[0] * dt
+        py = self._tip[1] + self._velocity[1] * dt
+        step = s.gradient.max_speed_px_s * max(dt, 0.0) + s.max_jump_margin_px
+        return (fix.tip[0] - px) ** 2 + (fix.tip[1] - py) ** 2 > step * step
 
     def _initial_fix(self, image: Image, roi: Roi) -> _Found:
         if self._first_tip is not None and self.frames == 1:
@@ -226,7 +254,8 @@ class PaperTracker:
         s = self.settings
         for _ in range(4):
             pre = preprocess(image, window, s.preprocess, self._roi_mask)
-            fix = locate_tip(pre, predicted, axis, s.tip)
+            gate = s.tip.gate_px * s.gradient.grow ** min(self._lost, 8)  # widens with the search while lost
+            fix = locate_tip(pre, predicted, axis, s.tip, gate_px=gate)
             if fix is None:
                 return None, window, None
             side = _exit_side(fix, window, s.tip.border_px)

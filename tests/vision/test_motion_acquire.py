@@ -39,6 +39,14 @@ def test_tip_without_a_prior_axis_and_nothing_near() -> None:
     assert locate_tip(pre, truth, None, TipSettings()) is None
 
 
+def test_a_bubble_next_to_the_tip_is_not_taken_for_it() -> None:
+    # a compact dark blob (bubble/glint) 5 px ahead of the tip, nearer to the prediction than the tube
+    img, truth = render(BAR, 300.0, bg=BG, rng=np.random.default_rng(2), blobs=[(truth_x := 290.0 + 6.0, 236.0, 1.6)])
+    pre = preprocess(img, Window.around(truth[0], truth[1], 24, ROI), PreprocessSettings())
+    fix = locate_tip(pre, (truth_x, 236.0), (1.0, 0.0), TipSettings(), gate_px=24)
+    assert fix is not None and abs(fix.tip[0] - truth[0] - 1.4) < 0.5 and abs(fix.tip[1] - truth[1]) < 0.5
+
+
 def _fix(x: float) -> TipFix:
     return TipFix(tip=(x, 100.0), axis=(1.0, 0.0), level=100.0, end=(x, 100.0))
 
