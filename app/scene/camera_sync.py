@@ -48,8 +48,24 @@ _FOLLOW_JS = """
   const w = window;
   const st = w.__telecathFly || (w.__telecathFly = {frames: 0});
   Object.assign(st, {active: true, node: %(node)s, yaw: %(yaw)r, pitch: %(pitch)r, ahead: %(ahead)r});
+  if (%(reset)s) { st.dyaw = 0; st.dpitch = 0; }
   if (st.loop) return;
   st.loop = true;
+  st.dyaw = 0; st.dpitch = 0;
+  // Mouse look (the fallback when no Wiimote steers): drag on the 3D canvas, right = look right, up = look up.
+  // The follower rewrites the camera every frame, so viser's own orbit drag has no lasting effect meanwhile.
+  let last = null;
+  const clamp = (v, a) => Math.max(-a, Math.min(a, v));
+  window.addEventListener("pointerdown", (e) => {
+    if (st.active && e.target && e.target.tagName === "CANVAS") last = [e.clientX, e.clientY];
+  }, {capture: true});
+  window.addEventListener("pointermove", (e) => {
+    if (!last || !st.active) return;
+    st.dyaw = clamp(st.dyaw + (e.clientX - last[0]) * 0.25, 75);
+    st.dpitch = clamp(st.dpitch - (e.clientY - last[1]) * 0.25, 60);
+    last = [e.clientX, e.clientY];
+  }, {capture: true});
+  window.addEventListener("pointerup", () => { last = null; }, {capture: true});
   const step = () => {
     requestAnimationFrame(step);
     if (!st.active) return;
@@ -62,7 +78,7 @@ _FOLLOW_JS = """
     const p = new V(), q = new Q();
     obj.getWorldPosition(p);
     obj.getWorldQuaternion(q);
-    const y = st.yaw * Math.PI / 180, t = st.pitch * Math.PI / 180;
+    const y = (st.yaw + st.dyaw) * Math.PI / 180, t = (st.pitch + st.dpitch) * Math.PI / 180;
     // OpenCV camera axes (x right, y down, z forward): yaw to the right, then pitch up.
     const f = new V(Math.cos(t) * Math.sin(y), -Math.sin(t), Math.cos(t) * Math.cos(y)).applyQuaternion(q);
     const a = p.clone().add(f.multiplyScalar(st.ahead));
@@ -75,12 +91,19 @@ _FOLLOW_JS = """
 """
 
 
-def follow_js(steer: str, yaw_deg: float, pitch_deg: float, ahead_mm: float) -> str:
-    """The follower for a client steering with ``steer`` ("wiimote" or "mouse") plus its own look offsets."""
+def follow_js(steer: str, yaw_deg: float, pitch_deg: float, ahead_mm: float, reset_mouse: bool = False) -> str:
+    """The follower for a client steering with ``steer`` ("wiimote" or "mouse") plus its own look offsets
+    (slider ``yaw_deg``/``pitch_deg`` + mouse drag, which ``reset_mouse`` clears)."""
     import json
 
     node = json.dumps(FOLLOW_NODES.get(steer, FOLLOW_NODES["wiimote"]))
-    return _FOLLOW_JS % {"node": node, "yaw": float(yaw_deg), "pitch": float(pitch_deg), "ahead": float(ahead_mm)}
+    return _FOLLOW_JS % {
+        "node": node,
+        "yaw": float(yaw_deg),
+        "pitch": float(pitch_deg),
+        "ahead": float(ahead_mm),
+        "reset": "true" if reset_mouse else "false",
+    }
 
 
 def unfollow_js() -> str:

@@ -61,6 +61,7 @@ class SceneSettings:
     port: int = 0  # 0 = any free port; read SceneServer.port
     mesh_path: str | None = None  # a user's STL/OBJ/PLY in the world frame (mm) instead of the phantom's
     mesh_opacity: float = 0.3
+    mesh_voxel_mm: float = 1.5  # marching-cubes grid of the phantom's display mesh (1.5 mm: ~38k triangles)
     max_update_hz: float = 60.0  # scene ticks at most this often (telemetry is 30-60 Hz)
     camera_path: CameraPath = "follow"  # see app/scene/camera_sync.py and docs/scene.md
     camera_hz: float = 60.0  # fly-through camera pushes per client at most this often
@@ -273,7 +274,7 @@ class SceneServer:
         if mesh is None and not isinstance(ph, VesselTree):
             from app.sim.mesh import phantom_mesh
 
-            mesh = phantom_mesh(ph)  # type: ignore[arg-type]
+            mesh = phantom_mesh(ph, self.settings.mesh_voxel_mm)  # type: ignore[arg-type]
         if mesh is None:
             if tree is None:
                 raise PhantomError("no phantom geometry: pass a phantom with centerlines or a mesh")

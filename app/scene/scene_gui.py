@@ -295,9 +295,10 @@ def on_client(sc: SceneServer, client: viser.ClientHandle) -> None:
 
     follow = sc.settings.camera_path == "follow"
 
-    def refollow() -> None:
+    def refollow(reset_mouse: bool = False) -> None:
         if follow and cv.mode == "fly-through":
-            run_js(client, follow_js(cv.steer, cv.yaw_deg, cv.pitch_deg, sc.settings.flythrough.look_ahead_mm))
+            ahead = sc.settings.flythrough.look_ahead_mm
+            run_js(client, follow_js(cv.steer, cv.yaw_deg, cv.pitch_deg, ahead, reset_mouse))
 
     def apply_mode(value: str) -> None:
         if value == cv.mode:
@@ -346,7 +347,7 @@ def on_client(sc: SceneServer, client: viser.ClientHandle) -> None:
         else:
             yaw.value = 0
             pitch.value = 0
-            refollow()
+            refollow(reset_mouse=True)
         sc._wake.set()
 
     sc.gui[f"client{client.client_id}"] = {"mode": mode, "steer": steer, "yaw": yaw, "pitch": pitch, "reset": reset}

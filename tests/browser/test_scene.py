@@ -59,7 +59,7 @@ def scene() -> Iterator[tuple[SceneServer, Any]]:
     loop = asyncio.new_event_loop()
     th = threading.Thread(target=loop.run_forever, daemon=True)
     th.start()
-    sc = SceneServer(SceneSettings())
+    sc = SceneServer(SceneSettings(mesh_voxel_mm=2.0))  # a lighter mesh: SwiftShader renders it on the CPU
     asyncio.run_coroutine_threadsafe(sc.start(_Site(hello)), loop).result(60)
     try:
         yield sc, left
@@ -116,10 +116,22 @@ def _camera(page: Any) -> dict[str, Any]:
     )
 
 
+@pytest.fixture
+def small_page(browser: Any) -> Iterator[Any]:
+    """A 960x600 page: SwiftShader renders on the CPU, and the follower waits on animation frames."""
+    context = browser.new_context(viewport={"width": 960, "height": 600})
+    try:
+        yield context.new_page()
+    finally:
+        context.close()
+
+
+@pytest.mark.timeout(240)
 def test_scene_view_connects_shows_nodes_and_flies(
-    scene: tuple[SceneServer, Any], page: Any, tmo: Callable[[float], float]
+    scene: tuple[SceneServer, Any], small_page: Any, tmo: Callable[[float], float]
 ) -> None:
     sc, left = scene
+    page = small_page
     t = int(tmo(30) * 1000)
     page.goto(sc.url)
     names = ", ".join(repr(n) for n in NODE_NAMES)
@@ -175,6 +187,18 @@ def test_scene_view_connects_shows_nodes_and_flies(
     after = np.asarray(_camera(page)["dir"])
     ang = math.degrees(math.acos(float(np.clip(after @ before, -1, 1))))
     assert 25 < ang < 35, ang
+    # Mouse fallback: a drag on the canvas turns this page's view (locally, no server round trip).
+    d0 = np.asarray(_camera(page)["dir"])
+    page.mouse.move(400, 400)
+    page.mouse.down()
+    page.mouse.move(480, 400, steps=8)
+    page.mouse.up()
+    page.wait_for_function("""() => { const s = window.__telecathFly; return s.dyaw > 15; }""", timeout=t)
+    f1 = page.evaluate("() => window.__telecathFly.frames")
+    page.wait_for_function(f"() => window.__telecathFly.frames > {f1 + 1}", timeout=t)
+    d1 = np.asarray(_camera(page)["dir"])
+    assert math.degrees(math.acos(float(np.clip(d1 @ d0, -1, 1)))) > 10
+    page.evaluate("() => { window.__telecathFly.dyaw = 0; window.__telecathFly.dpitch = 0; }")
     wm.yaw_deg = 12.0  # a gentler look for the picture
     sc.on_pose(wm.sample(time.monotonic_ns()))
     page.wait_for_timeout(600)
