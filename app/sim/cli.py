@@ -67,7 +67,9 @@ def _chessboard(args: argparse.Namespace) -> int:
 
     if args.views < 1:
         raise ConfigError("--views must be >= 1")
-    write_chessboard(args.out, args.views, args.square_mm, args.seed, _cameras(args.cameras))
+    write_chessboard(
+        args.out, args.views, args.square_mm, args.seed, _cameras(args.cameras), epipolar_aligned=args.epipolar_aligned
+    )
     print(f"wrote {args.views} chessboard views (8x6 inner corners, {args.square_mm:g} mm) to {args.out}")
     return 0
 
@@ -107,7 +109,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r = s.add_parser("record", help="record frames, videos, ground truth, calibration and phantom")
     r.add_argument("--seconds", type=float, default=10.0, help="simulated seconds to record (default 10)")
     r.add_argument("--out", required=True, help="output folder")
-    r.add_argument("--script", help="commands JSON lines {t, insert_mm_s, rotate_deg_s} (default: a 10 s tour)")
+    r.add_argument("--script", help="commands JSON lines {t, insert_mm_s, rotate_deg_s} (default: insert, turn, back)")
     r.add_argument("--tour", metavar="BRANCH", help="drive into BRANCH (e.g. left_common_carotid); ~25 s")
     r.add_argument("--initial-depth-mm", type=float, default=40.0, help="catheter inserted at the start")
     r.add_argument("--seed", type=int, default=0, help="random seed (noise, bubbles); same seed = same data")
@@ -127,6 +129,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     c.add_argument("--square-mm", type=float, default=25.0)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--cameras", default="left,right")
+    c.add_argument("--epipolar-aligned", action="store_true", help="the level stereo rig of that hard case")
     c.set_defaults(func=_chessboard)
 
     n = s.add_parser("snapshot", help="write one picture per camera (docs/img/sim_*.png)")

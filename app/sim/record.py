@@ -254,13 +254,14 @@ def write_chessboard(
     square_mm: float = 25.0,
     seed: int = 0,
     cameras: Sequence[str] = ("left", "right"),
+    epipolar_aligned: bool = False,
 ) -> dict[str, object]:
     """Write ``DIR/<camera>/view_NN.png`` chessboard images, ``DIR/truth.json`` (poses and corners) and the
     true calibration ``DIR/calib/<camera>.yaml``."""
     from app.sim.world import default_cameras
 
     out = Path(out_dir)
-    models = {n: m for n, m in default_cameras().items() if n in cameras}
+    models = {n: m for n, m in default_cameras(epipolar_aligned=epipolar_aligned).items() if n in cameras}
     vs = chessboard_views(models, views, square_mm, seed)
     (out / "calib").mkdir(parents=True, exist_ok=True)
     for name, cam in models.items():
