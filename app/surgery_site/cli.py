@@ -47,7 +47,7 @@ def add_surgery_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
         default=None,
         help="stereo calibration YAML (default calibration/sim_stereo.yaml for the sim)",
     )
-    p.add_argument("--stereo-every", type=int, default=None, help="reconstruct every Nth frame (default 1)")
+    p.add_argument("--stereo-every", type=int, default=None, help="reconstruct every Nth frame (default 2)")
     p.add_argument(
         "--force-limit-n", type=float, default=None, help="stop insertion at this load-cell force (default 1.5 N)"
     )

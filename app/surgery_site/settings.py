@@ -71,7 +71,11 @@ class SurgerySettings:
     ``watchdog_ms``: if no command arrives for this long while a motion is commanded, stop and disarm.
     ``use_stereo``: render the left/right pair (sim) and reconstruct the 3D shape when the source has them.
     ``stereo_calibration``: the stereo calibration file ("" = ``calibration/sim_stereo.yaml`` for the sim).
-    ``stereo_every``: reconstruct every Nth frame (1 = every frame; raise it on a machine too slow for 30 fps).
+    ``stereo_every``: reconstruct every Nth frame. Default 2 (3D at 15 Hz, 2D at 30 Hz). Measured with
+    ``bench/surgery_site.py`` on this shared 2-core machine (load average ~8-9, three runs): every frame gave
+    16-27 frames/s with 28-60 ms median capture -> sent, every 2nd frame 24-29 frames/s with 23-28 ms. The CPU
+    time per frame on one core is ~9.6 ms with stereo on every frame (render 4.6, track 0.6, stereo 4.5;
+    ~100 frames/s of capacity), so on an unloaded machine ``--stereo-every 1`` keeps 30 fps.
     ``force_limit_n``: load-cell force at which the site stops insertion (below the manipulator's own
     ``max_force_n`` hard stop, so the site's softer rule acts first).
     ``jpeg_quality``: image feedback mode's JPEG quality (1..100).
@@ -87,7 +91,7 @@ class SurgerySettings:
     status_hz: float = 2.0
     use_stereo: bool = True
     stereo_calibration: str = ""
-    stereo_every: int = 1
+    stereo_every: int = 2
     force_limit_n: float = 1.5
     jpeg_quality: int = 90
     phantom: str = ""

@@ -132,7 +132,7 @@ def test_stereo_telemetry_carries_shape_and_tip_near_the_truth(
         T = np.asarray(hello["camera_models"]["left"]["T_world_camera"]).reshape(4, 4)
         assert np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
         frames = []
-        for _ in range(5):
+        for _ in range(8):
             raw = None
             while raw is None:
                 m = tel.recv(timeout=tmo(5))
@@ -141,7 +141,13 @@ def test_stereo_telemetry_carries_shape_and_tip_near_the_truth(
     truth = httpx.get(s.base_url + "/api/truth", timeout=tmo(5)).json()  # the catheter has not moved
     tip_true = np.asarray(truth["tip_mm"])
     shape_true = np.asarray(truth["shape_mm"])
-    for f, size in frames:
+    assert s.site.settings.stereo_every == 2
+    shaped = [(f, size) for f, size in frames if f.shape is not None]
+    assert len(shaped) >= 3 and all(f.frame_id % 2 == 0 for f, _ in shaped)  # 3D on every 2nd frame
+    for f, _ in frames:
+        if f.shape is None:  # no stereo step on this frame: no 3D, and no time spent on it
+            assert f.tip_mm is None and f.stages is not None and f.stages.t_3d_done_ns == f.t_processed_ns
+    for f, size in shaped:
         assert f.shape is not None and f.tip_mm is not None and f.stages is not None
         assert f.t_processed_ns <= f.stages.t_3d_done_ns <= f.t_sent_ns
         assert 2 <= len(f.shape.q) <= 80 and 21 + 6 * len(f.shape.q) <= 600  # SHAPE section within budget
@@ -150,7 +156,7 @@ def test_stereo_telemetry_carries_shape_and_tip_near_the_truth(
         d = _truth_polyline_distance(f.shape.points_mm, shape_true)
         assert float(np.sqrt(np.mean(d * d))) < 4.0, f"shape RMS {np.sqrt(np.mean(d * d)):.2f} mm from the truth"
     # In the world frame (what the operation site draws) the tip lands on the truth too.
-    tip_world = T[:3, :3] @ np.asarray(frames[-1][0].tip_mm) + T[:3, 3]
+    tip_world = T[:3, :3] @ np.asarray(shaped[-1][0].tip_mm) + T[:3, 3]
     assert np.linalg.norm(tip_world - np.asarray(truth["tip_world_mm"])) < 5.0
 
 
