@@ -37,7 +37,7 @@ F64 = npt.NDArray[np.float64]
 class Beacon:
     """Four LED positions, ``leds_mm`` of shape (4, 3) in the beacon frame."""
 
-    leds_mm: tuple[tuple[float, float, float], ...]
+    leds_mm: tuple[tuple[float, ...], ...]
 
     def __post_init__(self) -> None:
         a = np.asarray(self.leds_mm, dtype=float)
@@ -77,7 +77,7 @@ def load_beacon(path: str | Path) -> Beacon:
         raise InputFileError(f"cannot read beacon file {path}: {exc}") from exc
     leds = doc.get("leds_mm") if isinstance(doc, dict) else None
     try:
-        return Beacon(tuple(tuple(float(c) for c in p) for p in leds))  # type: ignore[union-attr]
+        return Beacon(tuple(tuple(float(c) for c in p) for p in leds))  # type: ignore[union-attr]  # None -> TypeError
     except (TypeError, ValueError) as exc:
         raise InputFileError(f'beacon file {path}: expected {{"leds_mm": [[x, y, z] x 4]}} in mm ({exc})') from exc
 

@@ -51,12 +51,13 @@ def acquire(
     perms = _PERMS[4]
     planar = np.linalg.svd(leds_mm - leds_mm.mean(axis=0), compute_uv=False)
     if planar[2] < 0.01 * planar[0]:
-        errs, poses = [], []
+        errs: list[float] = []
+        poses: list[Pose | None] = []
         for p in perms:
             inv = np.argsort(p)  # image row j is LED p[j] -> LED i is image row inv[i]
-            best = (np.inf, None)
+            best: tuple[float, Pose | None] = (np.inf, None)
             for c in _planar_candidates(points_px[inv], leds_mm, camera):
-                e = _rms(camera, c.R[None], c.t[None], leds_mm, points_px[inv][None])[0]
+                e = float(_rms(camera, c.R[None], c.t[None], leds_mm, points_px[inv][None])[0])
                 if e < best[0]:
                     best = (e, c)
             errs.append(best[0])
@@ -84,7 +85,7 @@ def _rms(camera: IRCamera, R: F64, t: F64, leds: F64, img: F64) -> F64:
         v = camera.fy * X[..., 1] / z + camera.cy
     e = np.sqrt(np.mean((u - img[..., 0]) ** 2 + (v - img[..., 1]) ** 2, axis=1))
     e[(z <= 0).any(axis=1) | ~np.isfinite(e)] = np.inf
-    return e
+    return np.asarray(e, dtype=np.float64)
 
 
 class CorrespondenceTracker:

@@ -114,6 +114,10 @@ def hid_opener(path: bytes | None = None) -> Callable[[], HidTransport]:
     return open_
 
 
+def _is_ack_of(rid: int) -> Callable[[rp.InputReport], bool]:
+    return lambda r: isinstance(r, rp.Ack) and r.acked_id == rid
+
+
 class WiimoteReader:
     """Reader thread for one Wiimote. See the module docstring.
 
@@ -246,12 +250,7 @@ class WiimoteReader:
         for out in rp.ir_init_sequence(self.ir_mode):
             dev.write(out)
             rid = out[0]
-            rep = self._await(
-                dev,
-                lambda r, rid=rid: isinstance(r, rp.Ack) and r.acked_id == rid,
-                f"IR init step 0x{rid:02x}",
-                on_report,
-            )
+            rep = self._await(dev, _is_ack_of(rid), f"IR init step 0x{rid:02x}", on_report)
             assert isinstance(rep, rp.Ack)
             if rep.error:
                 raise DeviceError(f"IR init step 0x{rid:02x} failed with error {rep.error}")

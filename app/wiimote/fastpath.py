@@ -15,6 +15,7 @@ long-running service may call ``warm_up()`` once at start. ``enabled`` is False 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -27,8 +28,8 @@ try:  # pragma: no cover - exercised when numba is installed (it is a dependency
 except ImportError:  # pragma: no cover
     AVAILABLE = False
 
-    def njit(*args, **kwargs):  # type: ignore[no-redef]
-        def wrap(f):  # type: ignore[no-untyped-def]
+    def njit(*args: Any, **kwargs: Any) -> Any:  # type: ignore[no-redef]
+        def wrap(f: Any) -> Any:
             return f
 
         return wrap
@@ -246,7 +247,7 @@ def gauss_newton(
     max_iter: int,
     tol_rad: float,
     tol_mm: float,
-):  # type: ignore[no-untyped-def]
+) -> Any:
     """Mirror of :func:`app.wiimote.pose_calibrated.gauss_newton`: (R, t, energy, JᵀJ, ok)."""
     n = M.shape[0]
     R = R0.copy()
@@ -320,7 +321,7 @@ def assign(
     fy: float,
     cx: float,
     cy: float,
-):  # type: ignore[no-untyped-def]
+) -> Any:
     """Mirror of the tracking branch of ``CorrespondenceTracker.assign``: (best permutation index, its max
     squared distance), or (-1, inf) when a projected LED is behind the camera."""
     k = pts.shape[0]
@@ -351,7 +352,7 @@ def assign(
 
 
 @njit(cache=True)
-def cov_from_information(R: np.ndarray, t: np.ndarray, info: np.ndarray, sigma: float):  # type: ignore[no-untyped-def]
+def cov_from_information(R: np.ndarray, t: np.ndarray, info: np.ndarray, sigma: float) -> Any:
     """Mirror of :func:`app.wiimote.kalman.cov_beacon_cam_from_information`: (cov, ok)."""
     C, ok = _chol_inv(info)
     if not ok:
@@ -386,7 +387,7 @@ def kalman_step(
     mR: np.ndarray,
     cov: np.ndarray,
     gate: float,
-):  # type: ignore[no-untyped-def]
+) -> Any:
     """Mirror of ``PoseKalman._predict`` + the update of ``PoseKalman.update``:
     (p, v, q, w, P, chi2, status) with status 0 = fused, 1 = beyond the gate, 2 = singular innovation."""
     p = p.copy()
@@ -453,7 +454,7 @@ def kalman_step(
 
 
 @njit(cache=True)
-def predicted(q: np.ndarray, w: np.ndarray, p: np.ndarray, v: np.ndarray, dt: float):  # type: ignore[no-untyped-def]
+def predicted(q: np.ndarray, w: np.ndarray, p: np.ndarray, v: np.ndarray, dt: float) -> Any:
     """Mirror of ``PoseKalman.predicted``: (R, p) of ``T_beacon_cam`` extrapolated by ``dt``."""
     R = _mm(quat_to_mat(q), exp_so3(w[0] * dt, w[1] * dt, w[2] * dt))
     pn = np.empty(3)

@@ -113,7 +113,7 @@ def pose_covariance(pose: Pose, object_mm: F64, camera: IRCamera, sigma_px: floa
     attains it to first order.
     """
     _, J = reprojection_jacobian(pose, object_mm, camera)
-    return sigma_px**2 * np.linalg.pinv(J.T @ J)
+    return np.asarray(sigma_px**2 * np.linalg.pinv(J.T @ J), dtype=np.float64)
 
 
 def posit_batch(norm_xy: F64, object_mm: F64, iterations: int = 12) -> tuple[F64, F64]:

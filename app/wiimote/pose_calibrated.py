@@ -84,7 +84,7 @@ def refine_lm(
         H = J.T @ J
         g = J.T @ r
         try:
-            d = -np.linalg.solve(H + lam * (eye * H.diagonal() + 1e-12 * eye), g)
+            d = np.asarray(-np.linalg.solve(H + lam * (eye * H.diagonal() + 1e-12 * eye), g), dtype=np.float64)
         except np.linalg.LinAlgError:
             break
         Rn = exp_so3(d[:3]) @ R
@@ -144,7 +144,7 @@ def gauss_newton(
             return None
         H = J.T @ J
         try:
-            d = -np.linalg.solve(H, J.T @ r)
+            d = np.asarray(-np.linalg.solve(H, J.T @ r), dtype=np.float64)
         except np.linalg.LinAlgError:
             return None
         R = exp_so3(d[:3]) @ R

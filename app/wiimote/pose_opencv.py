@@ -28,7 +28,7 @@ def _refine(pose: Pose, image_px: F64, object_mm: F64, camera: IRCamera) -> Pose
         object_mm.reshape(-1, 1, 3), image_px.reshape(-1, 1, 2), camera.K, None, rv.copy(), pose.t.reshape(3, 1).copy()
     )
     R, _ = cv2.Rodrigues(rv)
-    return Pose(R, tv.reshape(3))
+    return Pose(np.asarray(R, dtype=np.float64), np.asarray(tv, dtype=np.float64).reshape(3))
 
 
 class OpenCVSolver:
@@ -56,7 +56,7 @@ class OpenCVSolver:
             if not ok:
                 return None
             R, _ = cv2.Rodrigues(rv)
-            pose = Pose(R, tv.reshape(3))
+            pose = Pose(np.asarray(R, dtype=np.float64), np.asarray(tv, dtype=np.float64).reshape(3))
             # SQPnP with only 4 points now and then returns a far-off minimum (hundreds of px, seen with
             # OpenCV 5.1); when a guess exists, keep whichever of it (refined) and SQPnP fits better.
             if initial is not None and reprojection_error(pose, img, obj, camera) > 2.0:

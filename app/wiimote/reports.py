@@ -620,8 +620,8 @@ def decode_output(data: bytes | bytearray | Sequence[int]) -> OutputReport:
     """Decode an output report the host wrote (what the simulated Wiimote answers)."""
     data = bytes(data)
     if not data or data[0] not in _OUT_SIZES:
-        rid = f"0x{data[0]:02x}" if data else "nothing"
-        raise ProtocolError(f"unsupported Wiimote output report {rid}", "unknown_report")
+        shown = f"0x{data[0]:02x}" if data else "nothing"
+        raise ProtocolError(f"unsupported Wiimote output report {shown}", "unknown_report")
     rid = data[0]
     if len(data) < _OUT_SIZES[rid]:
         raise ProtocolError(f"output report 0x{rid:02x} has {len(data)} bytes, needs {_OUT_SIZES[rid]}", "short")
