@@ -52,8 +52,10 @@ def _dense(p: np.ndarray, step: float = 0.1) -> np.ndarray:
     return np.stack([np.interp(t, s, p[:, k]) for k in range(3)], axis=1)
 
 
-def calibrate(distance: float, n_views: int, seed: int) -> tuple[StereoResult, dict[str, object], tuple]:
-    left, right = paper_stereo_pair(distance_mm=distance)
+def calibrate(
+    distance: float, n_views: int, seed: int, aligned: bool = False
+) -> tuple[StereoResult, dict[str, object], tuple]:
+    left, right = paper_stereo_pair(distance_mm=distance, epipolar_aligned=aligned)
     t0 = time.perf_counter()
     views = chessboard_views({"left": left, "right": right}, n_views=n_views, seed=seed)
     dl = [Detection(f"l{i}", detect_corners(v.images["left"], (8, 6))) for i, v in enumerate(views)]
@@ -98,10 +100,14 @@ def calibrate(distance: float, n_views: int, seed: int) -> tuple[StereoResult, d
     return res, out, (left, right)
 
 
-def shape_run(res: StereoResult, cams: tuple, n_frames: int, seed: int) -> dict[str, object]:
+def shape_run(res: StereoResult, cams: tuple, n_frames: int, seed: int, hard: object = None) -> dict[str, object]:
     left, right = cams
     world = SimWorld(
-        cameras=("left", "right"), camera_models={"left": left, "right": right}, initial_depth_mm=90.0, seed=seed
+        cameras=("left", "right"),
+        camera_models={"left": left, "right": right},
+        initial_depth_mm=90.0,
+        seed=seed,
+        hard=hard,  # type: ignore[arg-type]
     )
     frames = []
     t = 0
@@ -171,6 +177,23 @@ def main() -> int:
         shape = shape_run(res, cams, n_frames, seed=7 + i)
         results["runs"].append({"calibration": cal, "shape": shape})  # type: ignore[union-attr]
     runs = results["runs"]  # type: ignore[assignment]
+    # Hard cases of the simulator at 500 mm (the aligned rig needs its own calibration).
+    from app.sim.render import HardCases
+
+    hard_cases = {
+        "bubbles=8": HardCases(bubbles=8),
+        "epipolar_aligned": HardCases(epipolar_aligned=True),
+        "timing_offset=5ms": HardCases(timing_offset_ms=5.0),
+        "refraction": HardCases(refraction=True),
+    }
+    base_res, _, base_cams = calibrate(500.0, args.views, seed=101)
+    hard_out: dict[str, object] = {}
+    for name, hc in hard_cases.items():
+        res_h, _, cams_h = (
+            calibrate(500.0, args.views, seed=101, aligned=True) if hc.epipolar_aligned else (base_res, None, base_cams)
+        )
+        hard_out[name] = shape_run(res_h, cams_h, max(8, n_frames // 2), seed=21, hard=hc)
+    results["hard_cases_500mm"] = hard_out
 
     print("\n== calibration vs the simulator's cameras (targets: focal <= 0.3 %, pp <= 3 px, RMS <= 0.7197 px)")
     print(f"{'dist mm':>8} {'cam':>6} {'focal %':>8} {'pp px':>7} {'3σ ok':>6} {'RMS px':>7} {'rej':>4}")
@@ -223,6 +246,13 @@ def main() -> int:
                 "" if add is None else f"{add:9.3f}",
             ]
             print(" ".join(cells))
+    print("\n== hard cases at 500 mm (same metrics)")
+    for name, r in hard_out.items():
+        for m in ("sparse", "bm"):
+            s = r[m]
+            cl = f"cl RMS {s['centerline_rms_mm_median']:5.2f} (p90 {s['centerline_rms_mm_p90']:5.2f})"
+            tip = f"tip {s['tip_err_mm_median']:5.2f} (p90 {s['tip_err_mm_p90']:5.2f}) mm"
+            print(f"{name:>18} {m:>7} found {s['found']:3d}/{s['frames']:<3d} {cl}  {tip}")
     ratio = np.median([r["shape"]["bm"]["cpu_ms_median"] / r["shape"]["sparse"]["cpu_ms_median"] for r in runs])
     print(f"\nblock matching / sparse CPU time: {ratio:.2f}x (median over distances)")
     results["bm_over_sparse_cpu"] = float(ratio)
