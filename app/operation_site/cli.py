@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 
 import uvicorn
 
@@ -15,9 +16,23 @@ __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
-    settings = OperationSettings.from_env(os.environ, surgery_url=args.surgery, host=args.host, port=args.port)
+    settings = OperationSettings.from_env(
+        os.environ,
+        surgery_url=args.surgery,
+        host=args.host,
+        port=args.port,
+        db_path=Path(args.db) if args.db else None,
+        public_url=args.public_url,
+    )
     app = create_app(settings)
-    print(f"telecath operation site: open http://{settings.host}:{settings.port}/", flush=True)
+    site = app.state.site
+    print(f"telecath operation site: http://{settings.host}:{settings.port}/", flush=True)
+    if not settings.instructor_key:
+        # Shown once on the terminal of whoever started the site; never logged.
+        print(f"  instructor key (TELECATH_INSTRUCTOR_KEY): {site.instructor_key}", flush=True)
+    print("  create a session: telecath sessions create --site URL --name NAME", flush=True)
+    if settings.db_path is not None:
+        print(f"  recording to {settings.db_path}", flush=True)
     uvicorn.Server(make_config(app, settings.host, settings.port, log_level="info")).run()
     return 0
 
@@ -33,4 +48,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--surgery", default=None, help="surgery site URL ws://HOST:PORT (default ws://127.0.0.1:8700)")
     p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1; TELECATH_OPERATION_HOST)")
     p.add_argument("--port", type=int, default=None, help="port (default 8800, 0 = any free)")
+    p.add_argument("--db", default=None, help="record every session into this SQLite file (TELECATH_DB)")
+    p.add_argument("--public-url", default=None, help="base URL in invitation links (default http://HOST:PORT)")
     p.set_defaults(func=_run)
