@@ -91,4 +91,7 @@ def test_live_sim_pair_with_the_shipped_calibration_and_hello_pose(sim_frames) -
     assert shape is not None
     pts_w, tip_w = to_world(shape, T_world_left)
     assert np.linalg.norm(tip_w - np.asarray(f.truth["tip_world_mm"])) < 2.0
+    world_truth = _dense(np.asarray(f.truth["shape_world_mm"]))
+    d = np.min(np.linalg.norm(pts_w[:, None, :] - world_truth[None], axis=2), axis=1)
+    assert np.sqrt(np.mean(d**2)) < 1.5
     assert _errors(shape, f.truth)[0] < 1.5

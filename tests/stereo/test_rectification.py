@@ -115,3 +115,22 @@ def test_rectify_rejects_cameras_of_different_sizes() -> None:
     b = CameraCalibration(np.eye(3), np.zeros(5), (320, 240))
     with pytest.raises(CalibrationError, match="different image sizes"):
         rectify(a, b, np.eye(3), np.array([[-100.0], [0], [0]]))
+
+
+def test_loop_zhang_maps_rectify_distorted_images(sim_cal, sim_cameras) -> None:
+    """The paper's rectification applied to whole (distorted) images: a dot lands on the same row in both."""
+    from app.sim.cameras import project_points
+    from app.stereo.loop_zhang import loop_zhang_maps
+
+    st = sim_cal.result.stereo
+    ml, mr = loop_zhang_maps(st, loop_zhang(st.F, st.size))
+    for X in ([0.0, -10.0, 0.0], [25.0, 20.0, -15.0]):
+        rows = []
+        for cam, (mx, my) in zip(sim_cameras, (ml, mr), strict=True):
+            px, _ = project_points(cam, np.array([X]))
+            img = np.zeros((480, 640), np.uint8)
+            cv2.circle(img, (round(px[0, 0] * 16), round(px[0, 1] * 16)), 3 * 16, 255, -1, cv2.LINE_AA, 4)
+            r = cv2.remap(img, mx, my, cv2.INTER_LINEAR).astype(np.float64)
+            assert r.sum() > 0, "the dot left the rectified view"
+            rows.append(float((r.sum(axis=1) * np.arange(r.shape[0])).sum() / r.sum()))
+        assert abs(rows[0] - rows[1]) < 0.5
