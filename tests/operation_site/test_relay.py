@@ -188,7 +188,8 @@ def test_stalled_browser_does_not_delay_another(
     from app.surgery_site.world import make_tracker
 
     # 90 fps x 24 kB fills the stalled socket's kernel buffers (up to 4 MB here) within a few seconds.
-    settings = SurgerySettings(link_token="test-link-token-0123456789", port=0, fps=90)
+    # Every frame carries the big shape (the stereo step runs on every 2nd frame by default).
+    settings = SurgerySettings(link_token="test-link-token-0123456789", port=0, fps=90, stereo_every=1)
     world = BigShapeWorld(fps=90, now_ns=time.monotonic_ns())
     s = serve(create_app(settings, world, make_tracker(settings, world), BigShape()))
     o = operation(s)
