@@ -17,9 +17,10 @@ import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from app.errors import ConfigError
-from app.operation_site.server import create_app as create_operation_app
+from app.operation_site.assemble import add_operation_arguments, build_operation_app
 from app.operation_site.serving import QuietServer, bound_port, make_config
 from app.operation_site.settings import DEFAULT_OPERATION_PORT, OperationSettings
 from app.surgery_site.cli import add_surgery_arguments, settings_from_args
@@ -74,15 +75,24 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
     try:
         surgery_url = f"ws://{args.host}:{bound_port(s_server)}"
         o_settings = OperationSettings(
-            link_token=token, surgery_url=surgery_url, host=args.host, port=args.operation_port
+            link_token=token,
+            surgery_url=surgery_url,
+            host=args.host,
+            port=args.operation_port,
+            db_path=Path(args.db) if args.db else None,
         )
-        o_app = create_operation_app(o_settings)
+        o_app = build_operation_app(o_settings, args)
         o_server = QuietServer(make_config(o_app, args.host, args.operation_port))
         o_task = await _start(o_server, "operation")
         try:
             port = bound_port(o_server)
             base = f"http://{args.host}:{port}/"
             invitations = _invitations(o_app.state.site, base)
+            views = o_app.state.site.views()
+            if "instructor" in invitations:
+                invitations["dashboard"] = base + "dashboard#join=" + invitations["instructor"].split("#join=")[1]
+            if "scene" in views:
+                invitations["3D view"] = views["scene"]
             on_ready(
                 DemoUrls(
                     page=invitations.get("instructor", base),
@@ -105,7 +115,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"telecath demo: surgery site {urls.surgery}, operation site {urls.operation}")
         for role, url in urls.invitations.items():
             if role != "instructor":
-                print(f"  {role} invitation: {url}")
+                label = f"{role} invitation" if role in ("trainee", "observer") else role
+                print(f"  {label}: {url}")
         print(f"open {urls.page}  (arrow keys drive the catheter, Space stops; Ctrl-C quits)", flush=True)
 
     async def main() -> None:
@@ -131,5 +142,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address both sites bind (default 127.0.0.1)")
     p.add_argument("--surgery-port", type=int, default=DEFAULT_SURGERY_PORT, help="default 8700; 0 = any free")
     p.add_argument("--operation-port", type=int, default=DEFAULT_OPERATION_PORT, help="default 8800; 0 = any free")
+    p.add_argument(
+        "--db", default="recordings/demo.sqlite", help="record the session here (default recordings/demo.sqlite)"
+    )
     add_surgery_arguments(p, prefix="surgery-")
+    add_operation_arguments(p)
     p.set_defaults(func=_run)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import uvicorn
 
-from app.operation_site.server import create_app
+from app.operation_site.assemble import add_operation_arguments, build_operation_app
 from app.operation_site.serving import make_config
 from app.operation_site.settings import OperationSettings
 
@@ -24,7 +24,7 @@ def _run(args: argparse.Namespace) -> int:
         db_path=Path(args.db) if args.db else None,
         public_url=args.public_url,
     )
-    app = create_app(settings)
+    app = build_operation_app(settings, args)
     site = app.state.site
     print(f"telecath operation site: http://{settings.host}:{settings.port}/", flush=True)
     if not settings.instructor_key:
@@ -50,4 +50,5 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--port", type=int, default=None, help="port (default 8800, 0 = any free)")
     p.add_argument("--db", default=None, help="record every session into this SQLite file (TELECATH_DB)")
     p.add_argument("--public-url", default=None, help="base URL in invitation links (default http://HOST:PORT)")
+    add_operation_arguments(p)
     p.set_defaults(func=_run)

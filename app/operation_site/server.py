@@ -185,6 +185,27 @@ class OperationSite:
             except Exception:
                 log.exception("subscriber %r failed on a frame", sub)
 
+    def notify_browser(self, msg: BaseModel, name: str) -> None:
+        """A browser's message for the components; those that track trainees get the participant's name."""
+        for sub in tuple(self._subscribers):
+            try:
+                per_trainee = getattr(sub, "on_browser_message", None)
+                if per_trainee is not None:
+                    per_trainee(msg, name)
+                else:
+                    sub.on_message(msg)
+            except Exception:
+                log.exception("subscriber %r failed on a browser message", sub)
+
+    def views(self) -> dict[str, str]:
+        """Where the other views are: the 3D scene's own port (when running) and the dashboard."""
+        out = {"dashboard": "/dashboard"}
+        for c in self.components:
+            if getattr(c, "name", "") == "scene":
+                with contextlib.suppress(RuntimeError):  # not started yet
+                    out["scene"] = str(c.url)  # type: ignore[attr-defined]
+        return out
+
     def _notify(self, msg: BaseModel) -> None:
         for sub in tuple(self._subscribers):
             try:
@@ -292,6 +313,7 @@ async def _handle(site: OperationSite, p: Participant, client: Client, msg: Base
     elif isinstance(msg, CommandMsg | StopMsg):
         checked = site.sessions.command(p, msg, t1)
         await site.forward(checked, origin=f"browser:{p.name}")
+        site.notify_browser(checked, p.name)
     elif isinstance(msg, ControlMsg):
         outbound, to_surgery = site.sessions.control(p, msg, t1)
         site.deliver(outbound)
@@ -302,9 +324,9 @@ async def _handle(site: OperationSite, p: Participant, client: Client, msg: Base
                 await site.link.send(m)  # arm / emergency stop: the surgery site's supervisor acts on it
     elif isinstance(msg, DrawnMsg):
         site.drawn.append(msg)
-        site._notify(msg)
+        site.notify_browser(msg, p.name)
     else:
-        site._notify(msg)
+        site.notify_browser(msg, p.name)
 
 
 async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
@@ -379,6 +401,10 @@ def create_app(
     @app.get("/api/status")
     async def status() -> JSONResponse:
         return JSONResponse(site.status())
+
+    @app.get("/api/views")
+    async def views() -> JSONResponse:
+        return JSONResponse(site.views())
 
     @app.get("/healthz")
     async def healthz() -> JSONResponse:

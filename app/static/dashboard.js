@@ -2,6 +2,22 @@
 // Data layout: app/net/delay_stats.py (DelayTracker.snapshot and .series); docs/delay.md explains each delay.
 "use strict";
 (function () {
+  // Instructors open /dashboard#join=<instructor invitation> (or #key=<instructor key>); the secret stays in
+  // the fragment (never sent in a URL) and goes to the API as a bearer token.
+  const FRAG = new URLSearchParams(location.hash.replace(/^#/, ""));
+  const SECRET = FRAG.get("join") || FRAG.get("key") || "";
+  const AUTH = SECRET ? { Authorization: `Bearer ${SECRET}` } : {};
+  document.addEventListener("DOMContentLoaded", () => {
+    const a = document.getElementById("csv");
+    if (!a) return;
+    a.addEventListener("click", async (e) => {
+      e.preventDefault();
+      const r = await fetch("/api/delays.csv", { headers: AUTH });
+      const url = URL.createObjectURL(new Blob([await r.text()], { type: r.ok ? "text/csv" : "text/plain" }));
+      const link = document.createElement("a");
+      link.href = url; link.download = "telecath-delays.csv"; link.click();
+    });
+  });
   const POLL_MS = 250;
   const STAGES = ["track", "reconstruct", "encode", "send", "net_so", "relay", "net_ob", "draw"];
   const LABELS = {
@@ -158,7 +174,7 @@
 
   async function poll() {
     try {
-      const r = await fetch("/api/delays", { cache: "no-store" });
+      const r = await fetch("/api/delays", { cache: "no-store", headers: AUTH });
       const d = await r.json();
       state.data = d;
       state.polls++;
@@ -176,14 +192,14 @@
   }
 
   async function post(url, body) {
-    const r = await fetch(url, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+    const r = await fetch(url, { method: "POST", headers: { "Content-Type": "application/json", ...AUTH }, body: JSON.stringify(body) });
     const d = await r.json();
     $("error").textContent = r.ok ? "" : d.error;
     return d;
   }
 
   async function init() {
-    const r = await fetch("/api/link");
+    const r = await fetch("/api/link", { headers: AUTH });
     const link = await r.json();
     const sel = $("preset");
     for (const name of Object.keys(link.presets)) sel.add(new Option(name, name));
