@@ -194,9 +194,11 @@ def make_world(settings: SurgerySettings) -> Any:
         from app.surgery_site.capture import VideoCaptureSource
 
         kind, _, where = src.partition(":")
-        spec: int | str = int(where) if kind == "camera" else where
-        fps = settings.fps if kind == "camera" else None
-        return CameraWorld(VideoCaptureSource({"front": spec}, fps=fps), settings.limits)
+        if kind == "camera":
+            cam = VideoCaptureSource({"front": int(where)}, fps=settings.fps)
+        else:  # a recorded phantom video replays at its own rate, over and over, so the site keeps serving
+            cam = VideoCaptureSource({"front": where}, loop=True, realtime=True)
+        return CameraWorld(cam, settings.limits)
     raise ConfigError(f"--source {src!r} is unknown; choose sim, simple, camera:INDEX or video:PATH")
 
 

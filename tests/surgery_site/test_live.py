@@ -331,3 +331,83 @@ def test_feedback_mode_images_then_back_to_coordinates(
             assert s.site.images_sent <= sent + 2  # encoding stopped with the mode (a frame in hand at most)
             ctl.send('{"type": "feedback_mode", "v": 1, "mode": "video"}')
             assert recv_json(ctl, lambda d: d["type"] == "error", tmo(5))["code"] == "invalid"
+
+
+def test_video_source_serves_recorded_frames_with_the_stand_in_manipulator(
+    surgery: Callable[..., Any], tmp_path: Any, tmo: Callable[[float], float]
+) -> None:
+    from app.surgery_site.settings import SurgerySettings
+    from app.surgery_site.world import CameraWorld, make_world
+
+    sim = SimWorld(cameras=("front",))
+    path = tmp_path / "phantom.avi"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 30.0, (640, 480))
+    t = 1_000_000_000
+    sim.command(10.0, 0.0, t)
+    for _ in range(20):
+        t += 33_333_333
+        out.write(sim.grab(t).images["front"])
+    out.release()
+    world = make_world(SurgerySettings(link_token=TOKEN, source=f"video:{path}"))
+    assert isinstance(world, CameraWorld) and world.camera_names == ("front",)
+    s = surgery(world=world, watchdog_ms=500)
+    with ws(s.ws_url + "/ws/telemetry") as tel:
+        hello = json.loads(tel.recv(timeout=tmo(5)))
+        assert hello["cameras"] == ["front"] and hello["image_size"] == [640, 480]
+        frames = [recv_frame(tel, tmo(5)) for _ in range(45)]  # more than the video: it loops
+        assert any(f.tip_px is not None for f in frames), "the paper's tracker found no tip in the video"
+        ctl, _ = control(s.ws_url, tmo(5))
+        with ctl:
+            ctl.send(cmd(1, 10.0))
+            assert not sync(ctl, tmo(5))  # the stand-in manipulator takes the command (it moves no robot)
+            assert s.site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 10.0
+    assert httpx.get(s.base_url + "/api/truth", timeout=tmo(5)).status_code == 404  # real frames: no truth
+
+
+def test_bad_sources_get_a_clear_error() -> None:
+    import pytest
+
+    from app.errors import ConfigError, DeviceError
+    from app.surgery_site.settings import SurgerySettings
+    from app.surgery_site.world import make_reconstructor, make_world
+
+    with pytest.raises(DeviceError, match="does not exist"):
+        make_world(SurgerySettings(link_token=TOKEN, source="video:/nonexistent/phantom.avi"))
+    with pytest.raises(DeviceError, match="device index 57"):
+        make_world(SurgerySettings(link_token=TOKEN, source="camera:57"))
+    for bad in ("webcam", "camera:front", "video:"):
+        with pytest.raises(ConfigError, match="camera:INDEX"):
+            SurgerySettings(link_token=TOKEN, source=bad)
+    with pytest.raises(ConfigError, match="force-limit"):
+        SurgerySettings(link_token=TOKEN, force_limit_n=5.0)  # above the manipulator's own 2 N hard stop
+
+    class Pair:  # a real stereo rig without a calibration file
+        camera_names = ("left", "right")
+
+    with pytest.raises(ConfigError, match="--stereo-calibration"):
+        make_reconstructor(SurgerySettings(link_token=TOKEN), Pair())
+    assert make_reconstructor(SurgerySettings(link_token=TOKEN, use_stereo=False), Pair()) is None
+
+
+def test_cli_flags_reach_the_settings_and_sim_is_the_default() -> None:
+    import argparse
+
+    from app.surgery_site.cli import add_surgery_arguments, settings_from_args
+    from app.surgery_site.world import SIM_STEREO_CALIBRATION
+
+    p = argparse.ArgumentParser()
+    add_surgery_arguments(p)
+    env_default = settings_from_args(p.parse_args([]), link_token=TOKEN)
+    assert (env_default.source, env_default.tracker, env_default.use_stereo) == ("sim", "auto", True)
+    assert env_default.watchdog_ms == 100 and env_default.stereo_every == 2 and SIM_STEREO_CALIBRATION.is_file()
+    flags = "--source camera:0 --tracker simple --no-stereo --stereo-every 3 --force-limit-n 1.0 --jpeg-quality 70"
+    args = p.parse_args(flags.split(" "))
+    s = settings_from_args(args, link_token=TOKEN)
+    assert (s.source, s.tracker, s.use_stereo, s.stereo_every, s.force_limit_n, s.jpeg_quality) == (
+        "camera:0",
+        "simple",
+        False,
+        3,
+        1.0,
+        70,
+    )
