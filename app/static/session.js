@@ -67,4 +67,24 @@
     requestAnimationFrame(render);
   }
   requestAnimationFrame(render);
+
+  // Links to the other views: the 3D scene (its own port) and, for instructors, the delay dashboard.
+  (async function views() {
+    try {
+      const v = await (await fetch("/api/views", { cache: "no-store" })).json();
+      if (v.scene) {
+        const a = $("view-3d");
+        a.href = v.scene.replace("127.0.0.1", location.hostname);
+        a.hidden = false;
+      }
+      const waitRole = () => (T.role ? Promise.resolve() : new Promise((r) => setTimeout(() => r(waitRole()), 200)));
+      await waitRole();
+      if (T.role === "instructor") {
+        const token = new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
+        const a = $("view-dashboard");
+        a.href = `${v.dashboard}#join=${encodeURIComponent(token)}`;
+        a.hidden = false;
+      }
+    } catch (e) { /* the chart page works without the other views */ }
+  })();
 })();
