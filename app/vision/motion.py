@@ -8,8 +8,8 @@ detected."
   still, so the position comes from *appearance* (the catheter is a dark tube): the thresholded component nearest
   the previous tip, its free end along the catheter axis, then a sub-pixel fit — the darkness summed across the
   tube along the axis falls to half of the tube's level at the end of the tube, interpolated linearly; the lateral
-  position is the darkness centroid across the axis just behind the end. ``tip_offset_px`` moves that end back
-  to where the tube's centreline ends (a round-capped tube is dark a little beyond it), measured on the simulator.
+  position is the darkness centroid across the axis just behind the end. ``tip_offset_px`` moves that end to
+  where the tip apex is (half-darkness falls a little behind the apex of a round cap), measured on the simulator.
 - :class:`MotionEstimator` turns the fixes into the velocity (least squares over the last frames, with their
   capture times), its signed component along the axis (positive = advancing), and the motion flag from the
   post-filtered gradient area near the tip and the speed.
@@ -41,7 +41,9 @@ class TipSettings:
     predicted tip the nearest catheter pixel may be. ``axis_px``: length of tube behind the tip used for the
     axis (PCA). ``profile_back_px``/``profile_fwd_px``: extent of the sub-pixel profile behind/ahead of the
     coarse end. ``half_width_px``: half-width of the band summed across the tube. ``tip_offset_px``: distance
-    from the half-darkness end of the tube back to the centreline tip (see module docstring).
+    from the half-darkness end of the tube back to the reported tip; negative = forward. The simulator's round
+    cap ends at the true apex and its half-darkness point lies 0.4 px behind it (measured: a constant bias,
+    std 0.02 px, on straight insertions and pull-backs), hence -0.4.
     ``profile_floor``: darkness subtracted before the sub-pixel fit, so faint vessel walls beside the tube do
     not add to its profile. ``border_px``: a coarse end this close to the window edge (axis pointing out)
     may continue outside it: the tracker widens the window, or, at the ROI edge, reports the tip lost.
@@ -54,7 +56,7 @@ class TipSettings:
     profile_back_px: float = 9.0
     profile_fwd_px: float = 5.0
     half_width_px: int = 4
-    tip_offset_px: float = 0.0
+    tip_offset_px: float = -0.4
     border_px: float = 1.5
     profile_floor: float = 0.0
 

@@ -103,3 +103,25 @@ def test_malformed_input_gives_clear_errors(tmp_path: Path, capsys: pytest.Captu
     assert "ROI must be" in _err(capsys, ["track", str(mixed), "--out", out, "--roi", "1,2,3"])
     assert "--first-tip" in _err(capsys, ["track", str(mixed), "--out", out, "--first-tip", "abc"])
     assert "--fps" in _err(capsys, ["track", str(mixed), "--out", out, "--fps", "0"])
+
+
+def test_track_a_simulator_recording_against_its_truth(tmp_path: Path) -> None:
+    """``telecath sim record`` -> ``telecath track`` on its video: the whole offline path, scored by the truth."""
+    import json
+
+    pytest.importorskip("app.sim.record")
+    rec = tmp_path / "rec"
+    assert main(["sim", "record", "--seconds", "1.5", "--out", str(rec), "--cameras", "front", "--no-png"]) == 0
+    out = tmp_path / "tips.csv"
+    assert main(["track", str(rec / "front.avi"), "--out", str(out)]) == 0
+    rows = _read(out)
+    truth = [json.loads(line) for line in (rec / "truth.jsonl").read_text().splitlines()]
+    assert len(rows) == len(truth) == 45
+    err = [
+        np.hypot(
+            float(r["tip_x"]) - t["cameras"]["front"]["tip_px"][0],
+            float(r["tip_y"]) - t["cameras"]["front"]["tip_px"][1],
+        )
+        for r, t in zip(rows, truth, strict=True)
+    ]
+    assert np.median(err) < 1.0 and max(err) < 3.0  # MJPG-compressed, so looser than the benchmark

@@ -43,7 +43,7 @@ def test_a_bubble_next_to_the_tip_is_not_taken_for_it() -> None:
     # a compact dark blob (bubble/glint) 5 px ahead of the tip, nearer to the prediction than the tube
     img, truth = render(BAR, 300.0, bg=BG, rng=np.random.default_rng(2), blobs=[(truth_x := 290.0 + 6.0, 236.0, 1.6)])
     pre = preprocess(img, Window.around(truth[0], truth[1], 24, ROI), PreprocessSettings())
-    fix = locate_tip(pre, (truth_x, 236.0), (1.0, 0.0), TipSettings(), gate_px=24)
+    fix = locate_tip(pre, (truth_x, 236.0), (1.0, 0.0), TipSettings(tip_offset_px=0.0), gate_px=24)
     assert fix is not None and abs(fix.tip[0] - truth[0] - 1.4) < 0.5 and abs(fix.tip[1] - truth[1]) < 0.5
 
 
