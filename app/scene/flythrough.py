@@ -48,6 +48,9 @@ class FlyThroughConfig:
     lumen_margin_mm: float = 1.0
     world_up: tuple[float, float, float] = (0.0, -1.0, 0.0)  # the simulator's world: y down
     fov_deg: float = 70.0
+    # View degrees per degree of Wiimote rotation: its IR camera loses the beacon beyond about ±20 degrees
+    # (42 degree field of view, docs/reference/wiimote.md), so a small turn of the hand must look far.
+    wiimote_gain: float = 3.0
 
 
 @dataclass(frozen=True, slots=True)

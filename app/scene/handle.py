@@ -3,8 +3,9 @@
 Mapping (all relative to the *neutral* pose captured at the moment the dead-man button is pressed):
 
 =================  ==========================================================================================
-dead-man (B)       must be held for any motion. Press: the current pose becomes neutral, command (0, 0).
-                   Release, or tracking lost while held: one (0, 0) command, then nothing.
+dead-man (B)       must be held for any motion (``CommandMsg.deadman`` True while held). Press: the current
+                   pose becomes neutral, command (0, 0). Release, or tracking lost while held: one (0, 0)
+                   command with ``deadman=False``, then nothing.
 push / pull        displacement of the Wiimote along its pointing axis (towards the screen/beacon = +):
                    ``insert_mm_s = insert_gain · (d - deadband)``, sign kept, 0 inside the deadband.
 twist              roll about the pointing axis (clockwise seen from behind = +):
@@ -132,12 +133,17 @@ class WiimoteHandle:
             return R.T, -R.T @ t
         return R, t
 
-    def _msg(self, insert: float, rotate: float, t_ns: int) -> CommandMsg:
+    def _msg(self, insert: float, rotate: float, t_ns: int, deadman: bool = True) -> CommandMsg:
         self._seq = (self._seq + 1) % (2**32)
         self.insert_mm_s, self.rotate_deg_s = insert, rotate
         self._last_sent_ns = t_ns
         return CommandMsg(
-            seq=self._seq, insert_mm_s=insert, rotate_deg_s=rotate, t_client_ns=int(t_ns), source="wiimote"
+            seq=self._seq,
+            insert_mm_s=insert,
+            rotate_deg_s=rotate,
+            t_client_ns=int(t_ns),
+            source="wiimote",
+            deadman=deadman,
         )
 
     def update(self, sample: PoseLike) -> CommandMsg | None:
@@ -149,7 +155,7 @@ class WiimoteHandle:
             if self._held:
                 self._held = False
                 self._c0 = self._R0 = None
-                return self._msg(0.0, 0.0, sample.t_ns)
+                return self._msg(0.0, 0.0, sample.t_ns, deadman=False)
             return None
         R, pos = self._device_in_fixed(sample)
         if not self._held:

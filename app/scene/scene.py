@@ -335,7 +335,14 @@ class SceneServer:
             self._handle_enabled = on
         if not on:
             self._submit_command(
-                CommandMsg(seq=0, insert_mm_s=0.0, rotate_deg_s=0.0, t_client_ns=self._clock(), source="wiimote")
+                CommandMsg(
+                    seq=0,
+                    insert_mm_s=0.0,
+                    rotate_deg_s=0.0,
+                    t_client_ns=self._clock(),
+                    source="wiimote",
+                    deadman=False,
+                )
             )
 
     def _submit_command(self, cmd: CommandMsg) -> None:
@@ -477,7 +484,8 @@ class SceneServer:
             return False
         t0 = time.perf_counter_ns()
         with self._lock:
-            wy, wp = self.steering.yaw_deg, self.steering.pitch_deg
+            g = self.settings.flythrough.wiimote_gain
+            wy, wp = g * self.steering.yaw_deg, g * self.steering.pitch_deg
         moved = False
         views = [("/flythrough/wiimote", ("wiimote", wy, wp))]
         if any(c.mode == "fly-through" and c.steer == "mouse" for c in list(self._clients.values())):
@@ -503,7 +511,8 @@ class SceneServer:
         if not flying or v is None or v.tip is None:
             return False
         with self._lock:
-            wy, wp = self.steering.yaw_deg, self.steering.pitch_deg
+            g = self.settings.flythrough.wiimote_gain
+            wy, wp = g * self.steering.yaw_deg, g * self.steering.pitch_deg
         min_gap = 1e9 / max(1.0, self.settings.camera_hz) * 0.8
         poses: dict[tuple[str, float, float], Any] = {}
         used: set[tuple[str, float, float]] = set()

@@ -205,8 +205,8 @@ def build_gui(sc: SceneServer) -> None:
             "hold B and push/twist to drive the catheter (when the handle is on)."
         )
         sliders = {
-            "yaw_deg": gui.add_slider("Yaw °", min=-90, max=90, step=1, initial_value=0),
-            "pitch_deg": gui.add_slider("Pitch °", min=-90, max=90, step=1, initial_value=0),
+            "yaw_deg": gui.add_slider("Yaw °", min=-20, max=20, step=0.5, initial_value=0),
+            "pitch_deg": gui.add_slider("Pitch °", min=-20, max=20, step=0.5, initial_value=0),
             "roll_deg": gui.add_slider("Twist °", min=-90, max=90, step=1, initial_value=0),
             "push_mm": gui.add_slider("Push mm", min=-40, max=40, step=1, initial_value=0),
         }

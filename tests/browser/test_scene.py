@@ -169,13 +169,13 @@ def test_scene_view_connects_shows_nodes_and_flies(
     page.wait_for_function(f"() => window.__telecathFly.frames > {f0 + 2}", timeout=t)
     c = _camera(page)
     assert np.linalg.norm(np.subtract(c["cam"], c["eye"])) < 0.05, c
-    # Turn the (simulated) Wiimote 30 degrees to the right: the page's view direction turns with it.
+    # Turn the (simulated) Wiimote 10 degrees to the right: the page's view turns 30 (gain 3).
     before = np.asarray(c["dir"])
     wm = ManualWiimote()
     wm.buttons.add("a")
     sc.on_pose(wm.sample(time.monotonic_ns()))
     wm.buttons.clear()
-    wm.yaw_deg = 30.0
+    wm.yaw_deg = 10.0
     sc.on_pose(wm.sample(time.monotonic_ns()))
     page.wait_for_function(
         f"""() => {{ const c = window.__viserMutable.camera; const d = new c.position.constructor();
@@ -199,7 +199,7 @@ def test_scene_view_connects_shows_nodes_and_flies(
     d1 = np.asarray(_camera(page)["dir"])
     assert math.degrees(math.acos(float(np.clip(d1 @ d0, -1, 1)))) > 10
     page.evaluate("() => { window.__telecathFly.dyaw = 0; window.__telecathFly.dpitch = 0; }")
-    wm.yaw_deg = 12.0  # a gentler look for the picture
+    wm.yaw_deg = 4.0  # a gentler look for the picture
     sc.on_pose(wm.sample(time.monotonic_ns()))
     page.wait_for_timeout(600)
     shot = DOCS_IMG / "scene_flythrough.png"

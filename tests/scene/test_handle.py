@@ -32,6 +32,7 @@ def test_push_and_twist_map_to_insert_and_rotate_speeds():
     wm.push_mm = 8.0  # 8 mm towards the screen, 3 mm deadband, 2 mm/s per mm -> 10 mm/s
     c = h.update(_step(wm, 40))
     assert c is not None and c.insert_mm_s == pytest.approx(10.0, abs=1e-6) and c.rotate_deg_s == pytest.approx(0)
+    assert c.deadman
     wm.push_mm = -8.0  # pulling retracts
     c = h.update(_step(wm, 80))
     assert c.insert_mm_s == pytest.approx(-10.0, abs=1e-6)
@@ -59,7 +60,7 @@ def test_release_or_lost_tracking_sends_one_stop_then_nothing():
     assert h.update(_step(wm, 40)).insert_mm_s > 0
     wm.buttons.clear()
     stop = h.update(_step(wm, 80))
-    assert (stop.insert_mm_s, stop.rotate_deg_s) == (0.0, 0.0)
+    assert (stop.insert_mm_s, stop.rotate_deg_s, stop.deadman) == (0.0, 0.0, False)
     assert h.update(_step(wm, 120)) is None
     # Tracking lost while held: stop too.
     wm.buttons.add("b")

@@ -87,12 +87,12 @@ async def _run_scene_session(camera_path: str) -> None:
             eye, before = await await_for(eye_and_forward, 5, "a fly-through camera")
             assert np.linalg.norm(eye - sh[-1]) < 10.0 and tree.inside(eye)
             assert float(before @ tree.tangent(51)) > 0.95
-            # The simulated Wiimote turns the view: neutral, then 30 degrees to the right.
+            # The simulated Wiimote turns the view: neutral, then 10 degrees to the right = 30 degrees of view.
             wm = ManualWiimote()
             wm.buttons.add("a")
             sc.on_pose(wm.sample(time.monotonic_ns()))
             wm.buttons.clear()
-            wm.yaw_deg = 30.0
+            wm.yaw_deg = 10.0
             sc.on_pose(wm.sample(time.monotonic_ns()))
 
             def turned():
