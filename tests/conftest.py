@@ -108,9 +108,10 @@ class Served:
             assert not self.thread.is_alive(), "server did not stop within 10 s"
 
 
-def start_server(app: Any, port: int = 0) -> Served:
-    """Start ``app`` under uvicorn on 127.0.0.1:``port`` in a thread; returns once it listens."""
-    server = QuietServer(make_config(app, "127.0.0.1", port))
+def start_server(app: Any, port: int = 0, **config: Any) -> Served:
+    """Start ``app`` under uvicorn on 127.0.0.1:``port`` in a thread; returns once it listens. ``config`` goes
+    to :func:`make_config` (e.g. ``tls_cert``/``tls_key``)."""
+    server = QuietServer(make_config(app, "127.0.0.1", port, **config))
     failure: list[BaseException] = []
 
     def run() -> None:
@@ -135,8 +136,8 @@ def start_server(app: Any, port: int = 0) -> Served:
 def serve() -> Iterator[Callable[..., Served]]:
     started: list[Served] = []
 
-    def _serve(app: Any, port: int = 0) -> Served:
-        s = start_server(app, port)
+    def _serve(app: Any, port: int = 0, **config: Any) -> Served:
+        s = start_server(app, port, **config)
         started.append(s)
         return s
 

@@ -22,18 +22,24 @@ def _run(args: argparse.Namespace) -> int:
         host=args.host,
         port=args.port,
         db_path=Path(args.db) if args.db else None,
-        public_url=args.public_url,
+        public_url=args.public_url
+        or (f"https://{args.host or '127.0.0.1'}:{args.port or 8800}" if args.tls_cert else None),
+        surgery_ca=Path(args.surgery_ca) if args.surgery_ca else None,
     )
     app = build_operation_app(settings, args)
     site = app.state.site
-    print(f"telecath operation site: http://{settings.host}:{settings.port}/", flush=True)
+    scheme = "https" if args.tls_cert else "http"
+    print(f"telecath operation site: {scheme}://{settings.host}:{settings.port}/", flush=True)
     if not settings.instructor_key:
         # Shown once on the terminal of whoever started the site; never logged.
         print(f"  instructor key (TELECATH_INSTRUCTOR_KEY): {site.instructor_key}", flush=True)
     print("  create a session: telecath sessions create --site URL --name NAME", flush=True)
     if settings.db_path is not None:
         print(f"  recording to {settings.db_path}", flush=True)
-    uvicorn.Server(make_config(app, settings.host, settings.port, log_level="info")).run()
+    config = make_config(
+        app, settings.host, settings.port, log_level="info", tls_cert=args.tls_cert, tls_key=args.tls_key
+    )
+    uvicorn.Server(config).run()
     return 0
 
 
@@ -50,5 +56,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--port", type=int, default=None, help="port (default 8800, 0 = any free)")
     p.add_argument("--db", default=None, help="record every session into this SQLite file (TELECATH_DB)")
     p.add_argument("--public-url", default=None, help="base URL in invitation links (default http://HOST:PORT)")
+    p.add_argument("--tls-cert", default=None, help="serve https/wss with this PEM certificate (with --tls-key)")
+    p.add_argument("--tls-key", default=None, help="PEM private key for --tls-cert")
+    p.add_argument("--surgery-ca", default=None, help="CA file to verify a wss:// surgery site (default: system)")
     add_operation_arguments(p)
     p.set_defaults(func=_run)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import ssl
 import time
 from collections.abc import Callable
 
@@ -100,8 +101,13 @@ class SurgeryLink:
         self.on_state(self.state)
 
     def _connect(self, url: str) -> connect:
+        tls: ssl.SSLContext | None = None
+        if url.startswith("wss://"):
+            ca = self.settings.surgery_ca
+            tls = ssl.create_default_context(cafile=str(ca) if ca is not None else None)
         return connect(
             url,
+            ssl=tls,
             additional_headers={"Authorization": f"Bearer {self.settings.link_token}"},
             compression=None,  # binary telemetry does not compress; deflate only costs CPU and delay
             max_size=MAX_MESSAGE_BYTES + 1024,

@@ -8,15 +8,31 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Generator
+from pathlib import Path
 from typing import Any
 
 import uvicorn
 
+from app.errors import ConfigError
+
 __all__ = ["QuietServer", "bound_port", "make_config"]
 
 
-def make_config(app: Any, host: str, port: int, log_level: str = "warning") -> uvicorn.Config:
-    """uvicorn settings for a telecath site (one worker; no deflate on telemetry)."""
+def make_config(
+    app: Any,
+    host: str,
+    port: int,
+    log_level: str = "warning",
+    tls_cert: str | None = None,
+    tls_key: str | None = None,
+) -> uvicorn.Config:
+    """uvicorn settings for a telecath site (one worker; no deflate on telemetry). With ``tls_cert`` and
+    ``tls_key`` (PEM files) it serves https:// and wss:// (docs/security.md, "TLS")."""
+    if bool(tls_cert) != bool(tls_key):
+        raise ConfigError("TLS needs both --tls-cert and --tls-key (PEM files)")
+    for f in (tls_cert, tls_key):
+        if f and not Path(f).is_file():
+            raise ConfigError(f"TLS file {f} does not exist")
     return uvicorn.Config(
         app,
         host=host,
@@ -27,6 +43,8 @@ def make_config(app: Any, host: str, port: int, log_level: str = "warning") -> u
         ws_max_size=2**21,
         access_log=False,
         timeout_graceful_shutdown=2,
+        ssl_certfile=tls_cert,
+        ssl_keyfile=tls_key,
     )
 
 

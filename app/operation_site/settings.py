@@ -42,6 +42,7 @@ class OperationSettings:
     public_url: str = ""  # base of invitation links; default http://HOST:PORT
     allowed_origins: tuple[str, ...] = ()  # browser origins besides the site's own (e.g. a reverse proxy)
     join_timeout_s: float = 10.0
+    surgery_ca: Path | None = None  # CA bundle to check a wss:// surgery site's certificate (default: system)
 
     def __post_init__(self) -> None:
         check_token(self.link_token)
@@ -79,6 +80,8 @@ class OperationSettings:
             values["db_path"] = Path(env["TELECATH_DB"])
         if env.get("TELECATH_PUBLIC_URL"):
             values["public_url"] = env["TELECATH_PUBLIC_URL"]
+        if env.get("TELECATH_SURGERY_CA"):
+            values["surgery_ca"] = Path(env["TELECATH_SURGERY_CA"])
         if env.get("TELECATH_ALLOWED_ORIGINS"):
             values["allowed_origins"] = tuple(
                 o.strip() for o in env["TELECATH_ALLOWED_ORIGINS"].split(",") if o.strip()
