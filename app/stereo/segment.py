@@ -260,10 +260,12 @@ def trace_centerline(image: U8, blob: Blob, params: SegmentParams = SegmentParam
     if len(pts) < 3:
         return None
 
-    # Order: the insertion end is the end nearer the image border.
+    # Order: the insertion end is the end nearer the image border; when both ends touch it (the tip has left
+    # the view), the lower one (the catheter comes up from the femoral side, paper Fig. 1).
     def border(p: F64) -> float:
         return float(min(p[0], p[1], w - 1 - p[0], h - 1 - p[1]))
 
-    if border(pts[-1]) < border(pts[0]):
+    b0, b1 = border(pts[0]), border(pts[-1])
+    if (b0 < 3.0 and b1 < 3.0 and pts[-1, 1] > pts[0, 1]) or (not (b0 < 3.0 and b1 < 3.0) and b1 < b0):
         pts = pts[::-1]
     return Centerline2D(points_px=pts, tangent=_tangents(_smooth(pts, 2.0)), halfwidth_px=halfwidth)

@@ -37,11 +37,15 @@ U8 = npt.NDArray[np.uint8]
 
 @dataclass(frozen=True, slots=True)
 class SparseParams:
-    """``min_weight``: matches crossing the rows at less than asin(min_weight) are dropped; ``bandwidth_px``:
-    smoothing kernel along the left centerline; ``n_points``: output polyline size."""
+    """``min_weight``: matches crossing the rows at less than asin(min_weight) are dropped; ``apex_row_px``: the
+    two apexes must be this close in rows to be triangulated as the tip; ``border_px``: an apex this close to the
+    image border is where the catheter leaves the view; ``bandwidth_px``: smoothing kernel along the left
+    centerline; ``n_points``: output polyline size."""
 
     segment: SegmentParams = field(default_factory=SegmentParams)
     min_weight: float = 0.2
+    apex_row_px: float = 4.0
+    border_px: float = 2.0
     bandwidth_px: float = 6.0
     n_points: int = 80
 
@@ -117,12 +121,25 @@ def sparse_reconstruct(
     if cr is None:
         return None
     pl = rectify_points(st, "left", cl.points_px)
-    pr = _orient(pl, rectify_points(st, "right", cr.points_px))
-    return shape_from_rectified(st, pl, pr, params)
+    pr_raw = rectify_points(st, "right", cr.points_px)
+    pr = _orient(pl, pr_raw)
+    right_tip = cr.points_px[0] if pr is not pr_raw else cr.points_px[-1]
+    # An apex on the image border is where the catheter leaves the view, not its tip.
+    tip_visible = _inside(cl.points_px[-1], st.size, params.border_px) and _inside(right_tip, st.size, params.border_px)
+    return shape_from_rectified(st, pl, pr, params, tip_visible=tip_visible)
 
 
-def shape_from_rectified(st: StereoCalibration, pl: F64, pr: F64, params: SparseParams) -> Shape3D | None:
-    """Match, triangulate and smooth two ordered rectified centerlines (insertion end first)."""
+def _inside(p: F64, size: tuple[int, int], margin: float) -> bool:
+    return bool(margin <= p[0] <= size[0] - 1 - margin and margin <= p[1] <= size[1] - 1 - margin)
+
+
+def shape_from_rectified(
+    st: StereoCalibration, pl: F64, pr: F64, params: SparseParams, *, tip_visible: bool = True
+) -> Shape3D | None:
+    """Match, triangulate and smooth two ordered rectified centerlines (insertion end first).
+
+    The tip is triangulated from the two apexes when both are visible and lie on the same row (within
+    ``params.apex_row_px``); otherwise it is the end of the smoothed centerline."""
     m = match_rows(pl, pr)
     keep = m.weight >= params.min_weight
     if keep.sum() < 3:
@@ -130,7 +147,9 @@ def shape_from_rectified(st: StereoCalibration, pl: F64, pr: F64, params: Sparse
     pts = triangulate_rectified(st, m.x[keep], m.y[keep], m.d[keep])
     s, w = m.s[keep], m.weight[keep]
     # Tip: the two traced apexes, on the mean row (their row difference is the end-detection noise).
-    tip = triangulate_rectified(st, [pl[-1, 0]], [0.5 * (pl[-1, 1] + pr[-1, 1])], [pl[-1, 0] - pr[-1, 0]])[0]
+    tip = np.full(3, np.nan)
+    if tip_visible and abs(pl[-1, 1] - pr[-1, 1]) <= params.apex_row_px:
+        tip = triangulate_rectified(st, [pl[-1, 0]], [0.5 * (pl[-1, 1] + pr[-1, 1])], [pl[-1, 0] - pr[-1, 0]])[0]
     if np.all(np.isfinite(tip)):
         pts = np.vstack([pts, tip])
         s = np.append(s, m.s[-1])

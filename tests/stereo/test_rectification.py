@@ -81,7 +81,7 @@ def test_loop_zhang_rectifies_any_verged_pair(yaw: float, pitch: float, roll: fl
     b = cv2.projectPoints(X, cv2.Rodrigues(R)[0], T, K, None)[0].reshape(-1, 1, 2)
     ya = cv2.perspectiveTransform(a, lz.H1)[:, 0, 1]
     yb = cv2.perspectiveTransform(b, lz.H2)[:, 0, 1]
-    assert np.abs(ya - yb).max() < 1e-4
+    assert np.abs(ya - yb).max() < 1e-3  # px; ~1e-9 unless the epipole is almost at infinity
     assert lz.residual < 1e-9
     # Factors: H ∝ S · Us · Ur · Up (fit scale/offset S applied last).
     assert np.allclose(lz.Hp1[:2], np.eye(3)[:2]) and np.allclose(lz.Hs1[1:], np.eye(3)[1:])

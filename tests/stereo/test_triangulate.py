@@ -61,3 +61,31 @@ def test_zero_disparity_mode_is_also_exact(extrinsics) -> None:
     rl, rr = rectify_points(st, "left", pl), rectify_points(st, "right", pr)
     P = triangulate_rectified(st, rl[:, 0], rl[:, 1], rl[:, 0] - rr[:, 0])
     assert np.abs(P - X).max() < 1e-6
+
+
+def test_sparse_matching_of_synthetic_rectified_centerlines(extrinsics) -> None:
+    """Pure matching + triangulation on exact rectified polylines: the shape comes back to within the
+    smoother's bias (< 0.1 mm RMS on this curve, 0.25 mm at most, at the ends); when the
+    right view loses the tip (its apex is on another row) the tip falls back to the centerline's end."""
+    from app.stereo.sparse import SparseParams, shape_from_rectified
+
+    st = _pair(extrinsics)
+    s = np.linspace(0, 1, 400)
+    X = np.c_[10 * np.sin(3 * s), 60 - 140 * s, 500 + 15 * s]  # a curve going up the image, 500-515 mm deep
+    Xr = X @ st.R1.T  # into the rectified left frame
+
+    def proj(P: np.ndarray, Xc: np.ndarray) -> np.ndarray:
+        h = np.c_[Xc, np.ones(len(Xc))] @ P.T
+        return h[:, :2] / h[:, 2:]
+
+    pl, pr = proj(st.P1, Xr), proj(st.P2, Xr)
+    il, ir = np.r_[0:399:2, 399], np.r_[0:399:3, 399]  # different samplings, both ending at the apex
+    shape = shape_from_rectified(st, pl[il], pr[ir], SparseParams())
+    assert shape is not None
+    d = np.min(np.linalg.norm(shape.points_mm[:, None] - X[None], axis=2), axis=1)
+    assert np.sqrt(np.mean(d**2)) < 0.1 and d.max() < 0.25
+    assert np.linalg.norm(np.asarray(shape.tip_mm) - X[-1]) < 0.05
+    cut = shape_from_rectified(st, pl[il], pr[:-40:3], SparseParams())  # right view misses the last 10 %
+    assert cut is not None
+    assert np.allclose(cut.tip_mm, cut.points_mm[-1])
+    assert np.min(np.linalg.norm(X - np.asarray(cut.tip_mm), axis=1)) < 0.1  # still on the catheter
