@@ -87,18 +87,29 @@ async def authorize(ws: WebSocket, token: str) -> bool:
     return False
 
 
+def _stretch(grey: np.ndarray) -> np.ndarray:
+    """Stretch the 0.5..99.5 percentile range to 0..255: Canny's fixed thresholds then see the phantom's walls
+    whatever the exposure (a low-contrast, X-ray-like reference has a gradient too weak for them otherwise)."""
+    lo, hi = np.percentile(grey, [0.5, 99.5])
+    if hi - lo < 1:
+        return grey
+    return np.clip((grey.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+
+
 def _edges_png(image: np.ndarray) -> bytes:
-    """The navigation chart: Canny edges of the reference image (paper II.A, master side)."""
+    """The navigation chart: Canny edges of the (contrast-stretched) reference image (paper II.A, master side);
+    :func:`app.vision.chart.navigation_chart` when the vision package provides it."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    grey = _stretch(np.asarray(grey, dtype=np.uint8))
     chart: Any = None
     try:
         chart_mod = importlib.import_module("app.vision.chart")
-        chart = chart_mod.navigation_chart(image)
+        chart = chart_mod.navigation_chart(grey)
     except ImportError:
         pass
     if isinstance(chart, bytes | bytearray):
         return bytes(chart)
     if chart is None:
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         chart = cv2.Canny(cv2.GaussianBlur(grey, (5, 5), 1.4), 40, 120)
     ok, png = cv2.imencode(".png", np.asarray(chart, dtype=np.uint8))
     if not ok:

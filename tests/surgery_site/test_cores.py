@@ -187,3 +187,17 @@ def test_capture_loop_hands_each_frame_over_once_on_the_loop() -> None:
     asyncio.run(main())
     assert [g[0] for g in got[:10]] == list(range(1, 11))
     assert all(on_loop for _, on_loop in got)
+
+
+def test_chart_finds_the_walls_of_a_low_contrast_reference() -> None:
+    """An X-ray-like reference (grey levels 166..224) still gives a chart with the vessel's walls."""
+    import cv2
+
+    from app.surgery_site.server import _edges_png
+
+    ref = SimpleWorld(now_ns=0).reference_image("front")
+    low = (166 + (ref.astype(np.float32) - ref.min()) * (58 / max(1, int(ref.max()) - int(ref.min())))).astype(np.uint8)
+    low = cv2.GaussianBlur(low, (7, 7), 2.0)
+    edges = cv2.imdecode(np.frombuffer(_edges_png(low), np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert edges.shape == (480, 640)
+    assert (edges > 0).mean() > 0.005, "the chart has (almost) no edges"
