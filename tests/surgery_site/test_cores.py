@@ -201,3 +201,21 @@ def test_chart_finds_the_walls_of_a_low_contrast_reference() -> None:
     edges = cv2.imdecode(np.frombuffer(_edges_png(low), np.uint8), cv2.IMREAD_GRAYSCALE)
     assert edges.shape == (480, 640)
     assert (edges > 0).mean() > 0.005, "the chart has (almost) no edges"
+
+
+def test_default_world_gives_a_chart_with_edges() -> None:
+    """Whatever the default source (the simulator), the chart the browsers draw is not empty."""
+    import cv2
+
+    from app.surgery_site.server import chart_message
+
+    settings = SurgerySettings(link_token=TOKEN)
+    world = make_world(settings)
+    try:
+        chart = chart_message(np.asarray(world.reference_image("front")))
+    finally:
+        world.close()
+    import base64
+
+    edges = cv2.imdecode(np.frombuffer(base64.b64decode(chart.png_b64), np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert (edges > 0).mean() > 0.003, f"the {settings.source} world's chart is (almost) empty"
