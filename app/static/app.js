@@ -52,7 +52,7 @@
     ws.onopen = () => {
       state.socket = "open";
       retryMs = 200;
-      if (joinToken) send(P.makeJoin(joinToken, "browser"));
+      if (joinToken) send(P.makeJoin(joinToken, new URLSearchParams(location.hash.replace(/^#/, "")).get("name") || ""));
       ping();
     };
     ws.onclose = () => {
