@@ -156,6 +156,9 @@ def surgery(serve: Callable[..., Served], link_token: str) -> Callable[..., Serv
     """``surgery(port=0, **settings) -> Served``: a surgery site with the simple world."""
 
     def _make(port: int = 0, world: Any = None, **kw: Any) -> Served:
+        # Tests drive the catheter with commands paced by frames; on a loaded CI machine a pause longer than the
+        # 100 ms production watchdog would disarm it mid-test. Watchdog tests pass watchdog_ms explicitly.
+        kw.setdefault("watchdog_ms", 500)
         settings = SurgerySettings(link_token=kw.pop("link_token", link_token), port=port, **kw)
         world = world or SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
         return serve(create_surgery_app(settings, world, make_tracker(settings, world)), port)

@@ -270,7 +270,9 @@ def test_force_limit_stops_insertion_but_allows_retraction(
 def test_watchdog_stops_within_150_ms_of_the_last_command_when_the_link_is_cut(
     surgery: Callable[..., Any], tmo: Callable[[float], float]
 ) -> None:
-    s = surgery()  # the default watchdog (100 ms)
+    from app.surgery_site.settings import DEFAULT_WATCHDOG_MS
+
+    s = surgery(watchdog_ms=DEFAULT_WATCHDOG_MS)  # the production default
     assert s.site.settings.watchdog_ms == 100
     with ws(s.ws_url + "/ws/telemetry") as tel:
         ctl, _ = control(s.ws_url, tmo(5))
