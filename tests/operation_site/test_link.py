@@ -30,3 +30,14 @@ def test_unreachable_surgery_site_backs_off_and_reports(
     o = operation(f"ws://127.0.0.1:{port}")
     state = wait(lambda: o.site.link.state if "cannot reach" in o.site.link.state.detail else None, 10, "down")
     assert state.state == "down" and "retrying in" in state.detail
+
+
+def test_per_message_deflate_is_off_on_both_sites(sites: Any) -> None:
+    """Even when a client offers permessage-deflate, neither site negotiates it (stack.md: it costs CPU and
+    delay for binary telemetry that does not compress)."""
+    from websockets.sync.client import connect
+
+    for url in (sites.surgery.ws_url + "/ws/telemetry", sites.operation.ws_url + "/ws"):
+        with connect(url, compression="deflate", additional_headers={"Authorization": "Bearer x"}) as c:
+            assert c.response is not None
+            assert "permessage-deflate" not in c.response.headers.get("Sec-WebSocket-Extensions", ""), url
