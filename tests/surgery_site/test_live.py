@@ -413,3 +413,24 @@ def test_cli_flags_reach_the_settings_and_sim_is_the_default() -> None:
         1.0,
         70,
     )
+
+
+def test_image_frames_reach_a_browser_through_the_operation_site(sites: Any, tmo: Callable[[float], float]) -> None:
+    from app.protocol.messages import JoinMsg
+
+    with connect(sites.operation.ws_url + "/ws", compression=None, open_timeout=5) as b:
+        b.send(dump_message(JoinMsg(token=sites.operation.tokens["observer"], name="observer")))
+        recv_json(b, lambda d: d["type"] == "welcome", tmo(5))
+        ctl, _ = control(sites.surgery.ws_url, tmo(5))  # the switch as the operation site will forward it
+        with ctl:
+            ctl.send(dump_message(FeedbackModeMsg(mode="images")))
+            assert not sync(ctl, tmo(5))
+        deadline = time.monotonic() + tmo(5)
+        while True:
+            m = b.recv(timeout=tmo(5))
+            if isinstance(m, bytes) and m[1] == KIND_IMAGE:
+                break
+            assert time.monotonic() < deadline, "no image frame reached the browser"
+        img = decode_image_frame(m)
+        assert img.relay is not None and img.relay.t_received_ns <= img.relay.t_relayed_ns
+        assert img.camera == "front" and len(img.jpeg) > 10_000
