@@ -312,6 +312,8 @@ async def run_config(n: int, mode: str, camera_path: str, hz: float, seconds: fl
         "canvas_delay_ms_p99": _pct(can_d, 99),
         "canvas_delivered": can_share,
         "canvas_publish_us_median": statistics.median(publish_us),
+        "added_vs_2d_ms_median": _pct(tip_d, 50) - _pct(can_d, 50),
+        "added_vs_2d_ms_p99": _pct(tip_d, 99) - _pct(can_d, 99),
         "cpu_server_cores": cpu_server,
         "cpu_clients_cores": cpu_clients,
         "loadavg_1min": os.getloadavg()[0],
@@ -326,32 +328,54 @@ def _fmt(v: Any, spec: str = ".2f") -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="4 s per run instead of 10")
+    ap.add_argument("--quick", action="store_true", help="3 s per run, one pass (default: 5 s, two passes)")
     ap.add_argument("--seconds", type=float, default=None)
+    ap.add_argument("--repeats", type=int, default=None, help="passes over all configurations, interleaved")
     ap.add_argument("--hz", type=float, default=30.0)
     ap.add_argument("--clients", type=str, default="1,10,50")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "scene.json")
     args = ap.parse_args(argv)
-    seconds = args.seconds or (4.0 if args.quick else 10.0)
+    seconds = args.seconds or (3.0 if args.quick else 5.0)
+    repeats = args.repeats or (1 if args.quick else 2)
     counts = [int(c) for c in args.clients.split(",")]
     runs: list[tuple[int, str, str]] = [(n, "overview", "follow") for n in counts]
     runs += [(n, "fly-through", "follow") for n in counts]
     runs += [(max(counts), "fly-through", "direct"), (max(counts), "fly-through", "handle")]
+    passes: list[list[dict[str, Any]]] = []
+    for rep in range(repeats):
+        one = []
+        for n, mode, path in runs:
+            r = asyncio.run(run_config(n, mode, path, args.hz, seconds))
+            one.append(r)
+            print(
+                f"  pass {rep + 1}: {n:>2} clients {mode:<11} {path:<6}: update {_fmt(r['update_ms_median'])} ms, "
+                f"3D p99 {_fmt(r['scene_delay_ms_p99'], '.1f')} ms, 2D p99 {_fmt(r['canvas_delay_ms_p99'], '.1f')}"
+                f" ms, CPU server {r['cpu_server_cores']:.2f} clients {r['cpu_clients_cores']:.2f} cores, "
+                f"load {r['loadavg_1min']:.1f}",
+                file=sys.stderr,
+            )
+        passes.append(one)
+    # Per configuration, the median over passes of every figure (the machine is shared: passes differ).
     results = []
-    for n, mode, path in runs:
-        r = asyncio.run(run_config(n, mode, path, args.hz, seconds))
-        results.append(r)
-        print(
-            f"  ran {n:>2} clients {mode:<11} {path:<6}: update {_fmt(r['update_ms_median'])} ms, "
-            f"scene p99 {_fmt(r['scene_delay_ms_p99'], '.1f')} ms, CPU server {r['cpu_server_cores']:.2f} "
-            f"clients {r['cpu_clients_cores']:.2f} cores, load {r['loadavg_1min']:.1f}",
-            file=sys.stderr,
-        )
+    for i in range(len(runs)):
+        rows = [p[i] for p in passes]
+        agg: dict[str, Any] = dict(rows[0])
+        for k, v in rows[0].items():
+            if isinstance(v, float) or (v is None and any(isinstance(r[k], float) for r in rows)):
+                vals = [r[k] for r in rows if isinstance(r[k], float) and not np.isnan(r[k])]
+                agg[k] = float(np.median(vals)) if vals else None
+        agg["passes"] = len(rows)
+        results.append(agg)
     hdr = (
         f"{'clients':>7} {'mode':<11} {'cam path':<8} {'update ms p50/p99':>18} {'3D delay ms p50/p99':>20} "
-        f"{'3D deliv':>8} {'cam delay p50/p99':>18} {'cam deliv':>9} {'2D delay p50/p99':>17} {'2D deliv':>8}"
+        f"{'3D deliv':>8} {'cam delay p50/p99':>18} {'cam deliv':>9} {'2D delay p50/p99':>17} {'2D deliv':>8} "
+        f"{'load':>5}"
     )
-    print(f"\nscene benchmark at {args.hz:g} Hz, {seconds:g} s per run (loopback, {os.cpu_count()} cores)\n")
+    print(
+        f"\nscene benchmark at {args.hz:g} Hz, {seconds:g} s per run, median of {repeats} interleaved pass(es) "
+        f"(loopback, {os.cpu_count()} cores, 1-min load {min(r['loadavg_1min'] for r in results):.1f}-"
+        f"{max(r['loadavg_1min'] for r in results):.1f})\n"
+    )
     print(hdr)
     print("-" * len(hdr))
     for r in results:
@@ -363,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{_fmt(r['camera_delay_ms_median'], '.1f'):>8}/{_fmt(r['camera_delay_ms_p99'], '.1f'):<9} "
             f"{_fmt(r['camera_delivered'], '.1%'):>9} "
             f"{_fmt(r['canvas_delay_ms_median'], '.1f'):>8}/{_fmt(r['canvas_delay_ms_p99'], '.1f'):<8} "
-            f"{_fmt(r['canvas_delivered'], '.1%'):>8}"
+            f"{_fmt(r['canvas_delivered'], '.1%'):>8} {r['loadavg_1min']:>5.1f}"
         )
     fly50 = next(
         (
