@@ -43,8 +43,12 @@ def run_track(
     tracker = PaperTracker(roi=roi, first_tip=first_tip)
     n = lost = moving = 0
     busy = 0.0
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", newline="") as fh:
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fh = out.open("w", newline="")
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot write the CSV there ({exc.strerror}); choose a writable path") from exc
+    with fh:
         w = csv.writer(fh)
         w.writerow(["frame", "t", "tip_x", "tip_y", "speed", "moving"])
         for fr in iter_frames(input_path, rate):

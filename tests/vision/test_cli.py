@@ -103,6 +103,9 @@ def test_malformed_input_gives_clear_errors(tmp_path: Path, capsys: pytest.Captu
     assert "ROI must be" in _err(capsys, ["track", str(mixed), "--out", out, "--roi", "1,2,3"])
     assert "--first-tip" in _err(capsys, ["track", str(mixed), "--out", out, "--first-tip", "abc"])
     assert "--fps" in _err(capsys, ["track", str(mixed), "--out", out, "--fps", "0"])
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    assert "cannot write the CSV" in _err(capsys, ["track", str(mixed), "--out", str(blocker / "tips.csv")])
 
 
 def test_track_a_simulator_recording_against_its_truth(tmp_path: Path) -> None:
