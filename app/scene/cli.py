@@ -16,6 +16,8 @@ Flags (environment variables in brackets):
                                            ``simulated`` (the whole simulated chain: HID reports, decoder, pose,
                                            Kalman, steered from the same panel), ``hid`` (a real Wiimote)
 ``--scene-camera P`` fly-through camera path: ``follow`` (default), ``direct``, ``handle`` (docs/scene.md)
+``--wiimote-handle``  let the 3D page switch the Wiimote to master handle (the viser port has no login: trusted
+                      networks only)
 """
 
 from __future__ import annotations
@@ -76,5 +78,11 @@ def scene_from_args(
         wiimote = WiimotePoseStream(WiimoteReader(hid_opener()))
     else:
         wiimote = None
-    settings = SceneSettings(host=host, port=port, mesh_path=mesh, camera_path=camera)  # type: ignore[arg-type]
+    settings = SceneSettings(
+        host=host,
+        port=port,
+        mesh_path=mesh,
+        camera_path=camera,  # type: ignore[arg-type]
+        wiimote_handle=bool(getattr(args, "wiimote_handle", False)),
+    )
     return SceneServer(settings, wiimote=wiimote)

@@ -72,6 +72,9 @@ class SceneSettings:
     flythrough: FlyThroughConfig = field(default_factory=FlyThroughConfig)
     handle: HandleConfig = field(default_factory=HandleConfig)
     label: str = "telecath 3D"
+    # Show "Wiimote drives the catheter" (and the hand-steered B) in the 3D page. The viser port has no login,
+    # so anyone who can open it could then drive: off unless the host asks (trusted network, --wiimote-handle).
+    wiimote_handle: bool = False
     gui_hz: float = 4.0
 
 

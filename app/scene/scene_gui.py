@@ -199,19 +199,23 @@ def build_gui(sc: SceneServer) -> None:
 
     manual = ManualWiimote()
     sc.manual = manual
-    with gui.add_folder("Wiimote (hand-steered)", expand_by_default=False):
+    hand = sc._wiimote_stream is None or sc.simulator is not None  # no sliders when a real Wiimote steers
+    allow = sc.settings.wiimote_handle  # the viser page has no login: driving from it is opt-in
+    with gui.add_folder("Wiimote (hand-steered)" if hand else "Wiimote", expand_by_default=False):
         gui.add_markdown(
-            "Turn the simulated Wiimote: yaw/pitch steer the fly-through; "
-            "hold B and push/twist to drive the catheter (when the handle is on)."
+            ("Turn the simulated Wiimote: yaw/pitch steer the fly-through (A sets neutral). " if hand else "")
+            + ("Hold B and push/twist to drive the catheter when the handle is on." if allow else "")
         )
-        sliders = {
-            "yaw_deg": gui.add_slider("Yaw °", min=-20, max=20, step=0.5, initial_value=0),
-            "pitch_deg": gui.add_slider("Pitch °", min=-20, max=20, step=0.5, initial_value=0),
-            "roll_deg": gui.add_slider("Twist °", min=-90, max=90, step=1, initial_value=0),
-            "push_mm": gui.add_slider("Push mm", min=-40, max=40, step=1, initial_value=0),
-        }
-        b = gui.add_checkbox("B held (dead-man)", initial_value=False)
-        handle_on = gui.add_checkbox("Wiimote drives the catheter", initial_value=False)
+        sliders = {}
+        if hand:
+            sliders = {
+                "yaw_deg": gui.add_slider("Yaw °", min=-20, max=20, step=0.5, initial_value=0),
+                "pitch_deg": gui.add_slider("Pitch °", min=-20, max=20, step=0.5, initial_value=0),
+                "roll_deg": gui.add_slider("Twist °", min=-90, max=90, step=1, initial_value=0),
+                "push_mm": gui.add_slider("Push mm", min=-40, max=40, step=1, initial_value=0),
+            }
+        b = gui.add_checkbox("B held (dead-man)", initial_value=False, visible=allow and hand)
+        handle_on = gui.add_checkbox("Wiimote drives the catheter", initial_value=False, visible=allow)
         neutral = gui.add_button("A: set neutral")
 
     sim = sc.simulator  # the simulated device when the real pose chain runs, else None
@@ -241,6 +245,8 @@ def build_gui(sc: SceneServer) -> None:
 
     @b.on_update
     def _(_: Any) -> None:
+        if not allow:
+            return
         if b.value:
             manual.buttons.add("b")
         else:
@@ -249,11 +255,12 @@ def build_gui(sc: SceneServer) -> None:
 
     @handle_on.on_update
     def _(_: Any) -> None:
-        sc.enable_handle(bool(handle_on.value))
+        if allow:
+            sc.enable_handle(bool(handle_on.value))
 
     @neutral.on_click
     def _(_: Any) -> None:
-        if sim is None:
+        if sim is None and hand:
             manual.buttons.add("a")
             emit()
             manual.buttons.discard("a")

@@ -126,6 +126,8 @@ async def _run_handle() -> None:
     site = FakeSite(identity_hello())
     await sc.start(site)
     try:
+        # The 3D page has no login: it offers driving only when the host allows it (wiimote_handle).
+        assert not sc.gui["handle_on"].visible and not sc.gui["b"].visible
         wm = ManualWiimote()
         sc.on_pose(wm.sample(0))
         wm.buttons.add("b")
