@@ -67,7 +67,8 @@ def apply_T(T: npt.ArrayLike, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Map points (3,) or (N, 3) through ``T`` (4x4); returns the same shape."""
     T = np.asarray(T, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
-    return p @ T[:3, :3].T + T[:3, 3]
+    out: npt.NDArray[np.float64] = p @ T[:3, :3].T + T[:3, 3]
+    return out
 
 
 def T_from_row_major(values: Sequence[float]) -> Mat4:
@@ -191,7 +192,8 @@ def quat_from_matrix(R: npt.ArrayLike) -> npt.NDArray[np.float64]:
         s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
         q = np.array([(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s])
     q = q / np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+    out: npt.NDArray[np.float64] = q if q[0] >= 0 else -q
+    return out
 
 
 def rotate_vec(q: npt.ArrayLike, v: npt.ArrayLike) -> Vec3:

@@ -93,7 +93,7 @@ class VesselTree:
 
     @property
     def insertion_point(self) -> F64:
-        return self.points[0]
+        return np.asarray(self.points[0], dtype=np.float64)
 
     def bounds(self) -> tuple[F64, F64]:
         """Axis-aligned bounds ``(lo, hi)`` of the lumen (centerline ± radius)."""
@@ -116,7 +116,7 @@ class VesselTree:
 
     def path_to(self, i: int) -> npt.NDArray[np.int64]:
         """Point indices from the insertion point to ``i`` (inclusive)."""
-        out = []
+        out: list[int] = []
         j = int(i)
         while j >= 0 and len(out) <= len(self.points):
             out.append(j)
@@ -140,7 +140,8 @@ class VesselTree:
             return q
         c = self.points[j]
         lim = max(0.0, float(self.radii[j]) - margin_mm)
-        return c + (q - c) * (lim / float(d[j])) if d[j] > 0 else c.copy()
+        out: F64 = c + (q - c) * (lim / float(d[j])) if d[j] > 0 else c.copy()
+        return out
 
     def nearest_to_ray(
         self, origin: npt.ArrayLike, direction: npt.ArrayLike, prior: int | None = None, prior_weight: float = 0.05
