@@ -103,6 +103,13 @@ class TelemetryMapper:
         self._prior = None
 
     def map(self, frame: Telemetry) -> CatheterView:
+        """The catheter this frame shows, or ``CatheterView("none")`` (no usable model, or non-finite data)."""
+        view = self._map(frame)
+        if view.tip is not None and not np.all(np.isfinite(view.tip)):
+            return CatheterView("none")  # a NaN/inf coordinate from the wire must not reach the browsers
+        return view
+
+    def _map(self, frame: Telemetry) -> CatheterView:
         left = self.cameras.get("left")
         if left is not None and (frame.shape is not None or frame.tip_mm is not None):
             T = left.T_world_camera

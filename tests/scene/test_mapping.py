@@ -65,3 +65,11 @@ def test_bad_camera_models_are_refused_with_the_camera_named():
         camera_infos({"left": {"K": [1, 2, 3], "size": [640, 480], "T_world_camera": [0] * 16}})
     with pytest.raises(CalibrationError, match=r"'front'.*T_world_camera"):
         camera_infos({"front": {"K": [800, 0, 320, 0, 800, 240, 0, 0, 1], "size": [640, 480]}})
+
+
+def test_non_finite_coordinates_map_to_nothing():
+    from tests.scene.scene_fakes import identity_hello
+
+    mapper = TelemetryMapper(camera_infos(identity_hello().camera_models), None)
+    assert mapper.map(telemetry(1, tip=(float("nan"), 0.0, 0.0))).source == "none"
+    assert mapper.map(telemetry(2, tip=(1.0, 2.0, 3.0))).source == "stereo_tip"
