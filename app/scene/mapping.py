@@ -125,6 +125,11 @@ class TelemetryMapper:
                 i, _ = self.tree.nearest(tip)
                 d = self.tree.tangent(i)
             return CatheterView("stereo_tip", tip, None, d, None)
+        return self.map_2d(frame)
+
+    def map_2d(self, frame: Telemetry) -> CatheterView:
+        """The 2D path alone: the chart's tip pixel lifted onto the centerline through the ``front`` camera
+        (also used to show the 2D chart's tip beside a stereo catheter)."""
         front = self.cameras.get("front")
         if front is not None and frame.tip_px is not None and self.tree is not None:
             origin, ray = self.ray(front, frame.tip_px)

@@ -71,6 +71,9 @@ def build_scene(sc: SceneServer, mesh: tuple[npt.NDArray[np.float32], npt.NDArra
     sc.nodes["/catheter/tip"] = scene.add_icosphere(
         "/catheter/tip", radius=TIP_RADIUS_MM, color=(60, 200, 60), position=tuple(start[-1]), visible=False
     )
+    sc.nodes["/catheter/tip2d"] = scene.add_icosphere(
+        "/catheter/tip2d", radius=1.2, color=(250, 250, 250), opacity=0.8, visible=False
+    )
     sc.nodes["/catheter/ghost"] = scene.add_icosphere(
         "/catheter/ghost", radius=TIP_RADIUS_MM, color=(40, 180, 255), opacity=0.45, visible=False
     )
@@ -133,6 +136,16 @@ def update_catheter(sc: SceneServer, frame: Telemetry, now_ns: int) -> None:
     if bucket != sc._force_bucket:  # type: ignore[attr-defined]
         sc._force_bucket = bucket  # type: ignore[attr-defined]
         tip.color = color
+    # The 2D chart's tip in the same frame, beside a stereo catheter (where the front camera is calibrated).
+    t2 = n["/catheter/tip2d"]
+    if v.source.startswith("stereo") and frame.tip_px is not None:
+        v2 = sc._mapper.map_2d(frame)
+        if v2.tip is not None and np.all(np.isfinite(v2.tip)):
+            t2.position = tuple(float(x) for x in v2.tip)
+            if not t2.visible:
+                t2.visible = True
+    elif t2.visible:
+        t2.visible = False
     ghost = n["/catheter/ghost"]
     if sc.predict_enabled:
         g = sc.predicted_tip(now_ns)

@@ -37,6 +37,11 @@ def test_stereo_shape_in_the_left_camera_frame_lands_on_the_world_truth(world):
     assert np.abs(view.shape - truth).max() < 0.05  # int16 quantum 0.05 mm
     assert np.linalg.norm(view.tip - truth[-1]) < 1e-3
     assert np.dot(view.tip_dir, tree.tangent(300)) > 0.9
+    # The 2D chart's tip beside it (same frame): the front-camera pixel of the same tip, lifted onto the tree.
+    _l, front, *_ = world
+    px, _z = sim_cameras.project_points(front, truth[-1:])
+    v2 = mapper.map_2d(telemetry(2, tip_px=(float(px[0, 0]), float(px[0, 1]))))
+    assert v2.source == "centerline_2d" and np.linalg.norm(v2.tip - truth[-1]) < 3.0
 
 
 def test_2d_tip_is_lifted_onto_the_centerline_through_the_front_camera(world):
