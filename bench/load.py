@@ -1,18 +1,27 @@
-"""Load, soak and fault benchmark of training sessions (issue 9).
+"""Load, soak and fault benchmark of training sessions (issue 9, "Targets").
 
-Starts the surgery site and the operation site as two subprocesses on 127.0.0.1 (real uvicorn, the operation
-site recording to SQLite), then from this process:
+Starts the surgery site and the operation site as subprocesses on 127.0.0.1 (real uvicorn; the operation site
+records to SQLite), then:
 
-1. fan-out: 1 observer (the baseline) and then N observers (default 100) + 1 controller sending commands at
-   30 Hz; per frame and observer, fan-out delay = received here - ``t_relayed_ns`` of the RELAY section.
-   Linux's CLOCK_MONOTONIC is shared by all processes of one machine, so no clock sync is involved.
+1. fan-out: 1 observer (the baseline, same run) and then N observers (default 100) + 1 controller commanding
+   at 30 Hz. Per frame and observer, fan-out delay = received by the observer - ``t_relayed_ns`` of the
+   frame's RELAY section (stamped when the operation site has the frame, before it is recorded and fanned
+   out); "through" = received - ``t_received_ns`` (arrival at the operation site). Linux's CLOCK_MONOTONIC is
+   shared by every process of one machine, so no clock sync is involved. The observers run in ``--procs``
+   worker processes (default 3): 100 Python clients in one process saturate its core and then measure their
+   own backlog, not the server's.
 2. soak: the same load for ``--soak-s`` seconds (120 by default), sampling the operation site's resident
    memory every second; "flat" = the last quarter's median within 10 % (and 20 MB) of the second quarter's.
-3. recording: every frame id any observer received is in the SQLite recording.
-4. watchdog: the controller inserts at 30 Hz, then the operation site is killed (SIGKILL, the link is cut);
-   the surgery site's stop event time minus the last command's send time must be <= 150 ms.
+3. recording: every frame id any observer received is in that session's SQLite recording.
+4. link cut: the controller inserts at 30 Hz, then the operation site is frozen (SIGSTOP: its sockets stay
+   open, so only the surgery site's watchdog can stop the catheter), resumed and re-armed, then killed
+   (SIGKILL: the control socket closes). For each, the surgery site's stop event time minus the last command's
+   send time must be <= 150 ms; "after applied" is measured from the last command the surgery site applied
+   (the frames' MANIP section).
+5. the load phase again against an operation site with its default components (3D view + simulated Wiimote);
+   phases 1-4 run it with ``--no-3d`` (relay, dashboard, recorder), what a class server runs.
 
-    .venv/bin/python bench/load.py [--quick] [--observers N] [--soak-s S]
+    .venv/bin/python bench/load.py [--quick] [--observers N] [--procs P] [--measure-s S] [--soak-s S]
 
 Prints a table and writes bench/results/load.json. Loopback only; every loop is bounded in count and time.
 """
@@ -23,11 +32,13 @@ import argparse
 import asyncio
 import contextlib
 import json
+import multiprocessing as mp
 import os
 import secrets
 import signal
 import socket
 import sqlite3
+import struct
 import subprocess
 import sys
 import tempfile
@@ -39,12 +50,17 @@ from typing import Any
 import numpy as np
 from websockets.asyncio.client import connect
 
-from app.protocol.messages import CommandMsg, JoinMsg, dump_message
-from app.protocol.telemetry import decode_telemetry
+from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, dump_message
+from app.protocol.telemetry import TAG_RELAY, decode_telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "load.json"
 TELECATH = [sys.executable, "-m", "app.cli"]
+TARGET_P99_MS = 20.0
+TARGET_STOP_MS = 150.0
+NEVER = 2**62
+_RELAY_TAIL = struct.Struct("<BHqqqq")  # the RELAY section the operation site appends last: tag, len, 4 x i64
+_FRAME_ID = struct.Struct("<I")
 
 
 def free_port() -> int:
@@ -54,196 +70,433 @@ def free_port() -> int:
 
 
 def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
+    with contextlib.suppress(OSError):
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (NaN once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def wait_http(url: str, seconds: float) -> None:
     deadline = time.monotonic() + seconds
     while True:
-        try:
-            with urllib.request.urlopen(url, timeout=1) as r:
-                if json.loads(r.read()).get("link", "up") == "up":
-                    return
-        except OSError:
-            pass
+        with contextlib.suppress(OSError, ValueError), urllib.request.urlopen(url, timeout=1) as r:
+            if json.loads(r.read()).get("link", "up") == "up":
+                return
         if time.monotonic() > deadline:
             raise RuntimeError(f"{url} did not come up in {seconds} s")
         time.sleep(0.05)
 
 
 class Sites:
+    """The surgery site and one operation site (restartable) as subprocesses, with one session per start."""
+
     def __init__(self, tmp: Path) -> None:
         self.token = secrets.token_urlsafe(24)
         self.key = secrets.token_urlsafe(24)
-        self.sp, self.op = free_port(), free_port()
         self.db = tmp / "load.sqlite"
-        env = {**os.environ, "TELECATH_LINK_TOKEN": self.token, "TELECATH_INSTRUCTOR_KEY": self.key}
-        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env, "cwd": ROOT}
-        self.surgery = subprocess.Popen(
-            [*TELECATH, "surgery-site", "--source", "simple", "--port", str(self.sp)], **quiet
-        )
+        self.env = {**os.environ, "TELECATH_LINK_TOKEN": self.token, "TELECATH_INSTRUCTOR_KEY": self.key}
+        self.sp = free_port()
+        self.surgery = self._spawn("surgery-site", "--source", "simple", "--port", str(self.sp))
         wait_http(f"http://127.0.0.1:{self.sp}/healthz", 30)
-        self.operation = subprocess.Popen(
-            [
-                *TELECATH,
-                "operation-site",
-                "--surgery",
-                f"ws://127.0.0.1:{self.sp}",
-                "--port",
-                str(self.op),
-                "--db",
-                str(self.db),
-            ],
-            **quiet,
-        )
-        wait_http(f"http://127.0.0.1:{self.op}/healthz", 30)
+        self.operation: subprocess.Popen[bytes] | None = None
+        self.op = 0
+        self.session_id = ""
+        self.tokens: dict[str, str] = {}
+
+    def _spawn(self, *argv: str) -> subprocess.Popen[bytes]:
+        out = subprocess.DEVNULL
+        return subprocess.Popen([*TELECATH, *argv], stdout=out, stderr=out, env=self.env, cwd=ROOT)
+
+    def start_operation(self, components: bool) -> None:
+        """A fresh operation site (relay only, or with its default 3D view + simulated Wiimote) and a session."""
+        self.op = free_port()
+        extra = () if components else ("--no-3d", "--wiimote", "none")
+        self.operation = self._spawn(
+            "operation-site", "--surgery", f"ws://127.0.0.1:{self.sp}", "--port", str(self.op), "--db", str(self.db),
+            *extra,
+        )  # fmt: skip
+        wait_http(f"http://127.0.0.1:{self.op}/healthz", 60)
         req = urllib.request.Request(
             f"http://127.0.0.1:{self.op}/api/sessions",
             data=json.dumps({"name": "load"}).encode(),
             headers={"Content-Type": "application/json", "Authorization": f"Bearer {self.key}"},
             method="POST",
         )
-        with urllib.request.urlopen(req, timeout=5) as r:
+        with urllib.request.urlopen(req, timeout=10) as r:
             body = json.loads(r.read())
         self.session_id = body["session_id"]
         self.tokens = {k: v.split("#join=")[1] for k, v in body["links"].items()}
 
+    @property
+    def url(self) -> str:
+        return f"ws://127.0.0.1:{self.op}/ws"
+
+    def stop_operation(self) -> None:
+        p = self.operation
+        if p is None:
+            return
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGCONT)  # in case it was left frozen
+            p.send_signal(signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            p.wait(15)
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+
     def stop(self) -> None:
-        for p in (self.operation, self.surgery):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in (self.operation, self.surgery):
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(10)
-            if p.poll() is None:
-                p.kill()
+        self.stop_operation()
+        if self.surgery.poll() is None:
+            self.surgery.send_signal(signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.surgery.wait(15)
+        if self.surgery.poll() is None:
+            self.surgery.kill()
 
 
-async def observer(url: str, token: str, stop: asyncio.Event, out: dict[str, Any]) -> None:
-    async with connect(url, compression=None, max_size=None, open_timeout=30) as ws:
+# ---- observers (worker processes) -----------------------------------------------------------------------------
+async def _observe(url: str, token: str, window: Any, ready: asyncio.Event, out: dict[str, Any]) -> None:
+    """One browser stand-in: joins as observer and keeps every frame's delays inside the window
+    (``window[0]``..``window[1]``, monotonic ns, set by the main process once everybody streams)."""
+    async with connect(url, compression=None, max_size=None, open_timeout=60, ping_interval=None) as ws:
         await ws.send(dump_message(JoinMsg(token=token, name="observer")))
-        while not stop.is_set():
+        while True:
             try:
-                data = await asyncio.wait_for(ws.recv(), 1.0)
+                async with asyncio.timeout(1.0):
+                    data = await ws.recv()
             except TimeoutError:
+                if time.monotonic_ns() >= window[1]:
+                    return
                 continue
             t = time.monotonic_ns()
-            if isinstance(data, bytes) and data[1] == 1:
-                f = decode_telemetry(data)
-                if f.relay is not None and out["measure"]:
-                    out["delays"].append((t - f.relay.t_relayed_ns) / 1e6)
-                out["ids"].add(f.frame_id)
+            if t >= window[1]:
+                return
+            if not isinstance(data, bytes) or len(data) < 44 + _RELAY_TAIL.size or data[1] != 1:
+                continue
+            tag, _, t_received, t_relayed, _, _ = _RELAY_TAIL.unpack_from(data, len(data) - _RELAY_TAIL.size)
+            if tag != TAG_RELAY:
+                continue
+            out["ids"].add(_FRAME_ID.unpack_from(data, 4)[0])
+            ready.set()
+            if t >= window[0]:
+                out["fanout"].append((t - t_relayed) / 1e6)
+                out["through"].append((t - t_received) / 1e6)
 
 
-async def controller(url: str, token: str, stop: asyncio.Event, log: list[int], speed: float = 5.0) -> None:
-    async with connect(url, compression=None, max_size=None) as ws:
-        await ws.send(dump_message(JoinMsg(token=token, name="controller")))
-        seq, sign = 0, 1.0
-        t_flip = time.monotonic() + 2
-        while not stop.is_set():
-            seq += 1
-            if time.monotonic() > t_flip:
-                sign, t_flip = -sign, time.monotonic() + 2
-            await ws.send(
-                dump_message(
-                    CommandMsg(seq=seq, insert_mm_s=sign * speed, rotate_deg_s=10.0, t_client_ns=time.monotonic_ns())
-                )
-            )
-            log.append(time.monotonic_ns())
-            await asyncio.sleep(1 / 30)
-
-
-async def fanout(sites: Sites, n: int, seconds: float, memory: list[float] | None = None) -> dict[str, Any]:
-    url = f"ws://127.0.0.1:{sites.op}/ws"
-    stop = asyncio.Event()
-    outs = [{"delays": [], "ids": set(), "measure": False} for _ in range(n)]
-    tasks = [asyncio.create_task(observer(url, sites.tokens["observer"], stop, o)) for o in outs]
-    sent: list[int] = []
-    tasks.append(asyncio.create_task(controller(url, sites.tokens["instructor"], stop, sent)))
-    await asyncio.sleep(2.0)  # everyone joined and streaming
-    for o in outs:
-        o["measure"] = True
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
-        if memory is not None:
-            memory.append(rss_mb(sites.operation.pid))
-        await asyncio.sleep(1.0)
-    stop.set()
-    await asyncio.gather(*tasks, return_exceptions=True)
-    d = np.concatenate([np.asarray(o["delays"]) for o in outs]) if outs else np.zeros(0)
-    ids = set().union(*(o["ids"] for o in outs))
+async def _observe_many(url: str, token: str, n: int, window: Any, q: Any) -> dict[str, Any]:
+    outs = [{"ids": set(), "fanout": [], "through": []} for _ in range(n)]
+    readies = [asyncio.Event() for _ in range(n)]
+    tasks = [asyncio.create_task(_observe(url, token, window, r, o)) for r, o in zip(readies, outs, strict=True)]
+    waiting = asyncio.gather(*(r.wait() for r in readies))
+    with contextlib.suppress(TimeoutError):
+        await asyncio.wait_for(asyncio.shield(waiting), 90)
+    q.put(("ready", sum(r.is_set() for r in readies)))
+    results = await asyncio.gather(*tasks, return_exceptions=True)
+    waiting.cancel()
+    errors = [repr(r) for r in results if isinstance(r, BaseException)]
     return {
+        "fanout": np.concatenate([np.asarray(o["fanout"], np.float32) for o in outs]),
+        "through": np.concatenate([np.asarray(o["through"], np.float32) for o in outs]),
+        "frames": [len(o["fanout"]) for o in outs],
+        "ids": set().union(*(o["ids"] for o in outs)),
+        "errors": errors[:5],
+        "n_errors": len(errors),
+    }
+
+
+def _observer_proc(url: str, token: str, n: int, window: Any, q: Any) -> None:
+    try:
+        q.put(("done", asyncio.run(_observe_many(url, token, n, window, q))))
+    except BaseException as exc:  # report, never hang the main process
+        q.put(("failed", repr(exc)))
+
+
+# ---- the controller and the surgery-site watcher (main process) ------------------------------------------------
+class Controller:
+    """The instructor's browser stand-in: arms, then commands at 30 Hz (insert back and forth, rotate) while
+    ``driving``; counts the errors it gets back; ``sent`` holds every command's send time (monotonic ns)."""
+
+    def __init__(self, url: str, token: str, speed_mm_s: float = 5.0) -> None:
+        self.url, self.token, self.speed = url, token, speed_mm_s
+        self.sent: list[int] = []
+        self.errors: dict[str, int] = {}
+        self.joined = asyncio.Event()
+        self.stop = asyncio.Event()
+        self.arm_now = asyncio.Event()
+        self.arm_now.set()
+        self.task = asyncio.create_task(self._run())
+
+    async def _read(self, ws: Any) -> None:
+        async for m in ws:
+            if isinstance(m, str):
+                d = json.loads(m)
+                if d["type"] == "welcome":
+                    self.joined.set()
+                elif d["type"] == "error":
+                    self.errors[d["code"]] = self.errors.get(d["code"], 0) + 1
+
+    async def _run(self) -> None:
+        async with connect(self.url, compression=None, max_size=None, open_timeout=30) as ws:
+            reader = asyncio.create_task(self._read(ws))
+            await ws.send(dump_message(JoinMsg(token=self.token, name="controller")))
+            await asyncio.wait_for(self.joined.wait(), 30)
+            seq, sign, t_flip = 0, 1.0, time.monotonic() + 2
+            t_next = time.monotonic()
+            try:
+                while not self.stop.is_set():
+                    if self.arm_now.is_set():
+                        self.arm_now.clear()
+                        await ws.send(dump_message(ControlMsg(action="arm")))
+                    seq += 1
+                    if time.monotonic() > t_flip:
+                        sign, t_flip = -sign, time.monotonic() + 2
+                    t = time.monotonic_ns()
+                    cmd = CommandMsg(seq=seq, insert_mm_s=sign * self.speed, rotate_deg_s=10.0, t_client_ns=t)
+                    await ws.send(dump_message(cmd))
+                    self.sent.append(t)
+                    t_next += 1 / 30
+                    await asyncio.sleep(max(0.0, t_next - time.monotonic()))
+            finally:
+                reader.cancel()
+
+    async def close(self) -> None:
+        self.stop.set()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self.task, 10)
+
+
+class SurgeryWatcher:
+    """A second subscriber of the surgery site's telemetry: its safety events and the last applied command."""
+
+    def __init__(self, sites: Sites) -> None:
+        self.sites = sites
+        self.events: list[dict[str, Any]] = []
+        self.applied: list[tuple[int, int]] = []  # (frame t_capture_ns, t_last_command_applied_ns)
+        self.task: asyncio.Task[None] | None = None
+        self.ws: Any = None
+
+    async def start(self) -> None:
+        self.ws = await connect(
+            f"ws://127.0.0.1:{self.sites.sp}/ws/telemetry",
+            additional_headers={"Authorization": f"Bearer {self.sites.token}"},
+            compression=None,
+            max_size=None,
+        )
+        self.task = asyncio.create_task(self._read())
+
+    async def _read(self) -> None:
+        async for m in self.ws:
+            if isinstance(m, bytes) and m[1] == 1:
+                f = decode_telemetry(m)
+                if f.manip is not None and f.manip.t_last_command_applied_ns > 0:
+                    self.applied.append((f.t_capture_ns, f.manip.t_last_command_applied_ns))
+            elif isinstance(m, str):
+                d = json.loads(m)
+                if d.get("type") == "event":
+                    self.events.append(d)
+
+    async def wait_event(self, kinds: tuple[str, ...], after_ns: int, seconds: float) -> dict[str, Any] | None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            for e in self.events:
+                if e["kind"] in kinds and e["t_ns"] >= after_ns:
+                    return e
+            await asyncio.sleep(0.01)
+        return None
+
+    async def wait_applied_after(self, t_ns: int, seconds: float) -> bool:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            if self.applied and self.applied[-1][1] > t_ns:
+                return True
+            await asyncio.sleep(0.01)
+        return False
+
+    async def close(self) -> None:
+        if self.task is not None:
+            self.task.cancel()
+        if self.ws is not None:
+            await self.ws.close()
+
+
+# ---- phases -----------------------------------------------------------------------------------------------------
+def _split(n: int, procs: int) -> list[int]:
+    procs = max(1, min(procs, n))
+    return [n // procs + (i < n % procs) for i in range(procs)]
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    if x.size == 0:
+        return {"median_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan")}
+    return {
+        "median_ms": float(np.median(x)),
+        "p99_ms": float(np.percentile(x, 99)),
+        "max_ms": float(x.max()),
+    }
+
+
+async def load_phase(sites: Sites, n: int, seconds: float, procs: int, memory: bool = False) -> dict[str, Any]:
+    """n observers (in worker processes) + 1 controller for ``seconds`` after everyone streams."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    window = ctx.RawArray("q", [NEVER, NEVER])
+    workers = [
+        ctx.Process(target=_observer_proc, args=(sites.url, sites.tokens["observer"], k, window, q), daemon=True)
+        for k in _split(n, procs)
+    ]
+    for w in workers:
+        w.start()
+    ctl = Controller(sites.url, sites.tokens["instructor"])
+    ready = 0
+    for _ in workers:
+        kind, value = await asyncio.to_thread(q.get, True, 120)
+        if kind != "ready":
+            raise RuntimeError(f"an observer process failed: {value}")
+        ready += value
+    await asyncio.wait_for(ctl.joined.wait(), 30)
+    await asyncio.sleep(1.0)  # the join announcements have settled
+    assert sites.operation is not None
+    pids = {"operation": sites.operation.pid, "surgery": sites.surgery.pid} | {
+        f"observers{i}": w.pid for i, w in enumerate(workers) if w.pid
+    }
+    cpu0 = {k: cpu_s(p) for k, p in pids.items()}
+    t0 = time.monotonic_ns()
+    window[0], window[1] = t0, t0 + int(seconds * 1e9)
+    rss: list[float] = []
+    while time.monotonic_ns() < window[1]:
+        rss.append(rss_mb(sites.operation.pid))
+        await asyncio.sleep(min(1.0, max(0.0, (window[1] - time.monotonic_ns()) / 1e9)))
+    cpu = {k: (cpu_s(p) - cpu0[k]) / seconds * 100 for k, p in pids.items()}
+    await ctl.close()
+    results = []
+    for _ in workers:
+        kind, value = await asyncio.to_thread(q.get, True, 120)
+        if kind != "done":
+            raise RuntimeError(f"an observer process failed: {value}")
+        results.append(value)
+    for w in workers:
+        w.join(10)
+    fan = np.concatenate([r["fanout"] for r in results])
+    through = np.concatenate([r["through"] for r in results])
+    frames = [f for r in results for f in r["frames"]]
+    out: dict[str, Any] = {
         "observers": n,
-        "frames_per_observer": float(np.mean([len(o["delays"]) for o in outs])),
-        "median_ms": float(np.median(d)),
-        "p99_ms": float(np.percentile(d, 99)),
-        "max_ms": float(d.max()),
-        "ids": ids,
+        "processes": len(workers),
+        "streaming_at_start": ready,
+        **_stats(fan),
+        "through": _stats(through),
+        "frames_per_observer_median": float(np.median(frames)),
+        "frames_per_observer_min": int(min(frames)),
+        "fps_per_observer": float(np.median(frames)) / seconds,
+        "commands_sent": len(ctl.sent),
+        "controller_errors": ctl.errors,
+        "observer_errors": sum(r["n_errors"] for r in results),
+        "cpu_percent": {"operation": cpu["operation"], "surgery": cpu["surgery"]}
+        | {"observers": sum(v for k, v in cpu.items() if k.startswith("observers"))},
+        "ids": set().union(*(r["ids"] for r in results)),
+        "session_id": sites.session_id,
     }
+    if memory:
+        out["rss_mb_samples"] = rss
+    return out
 
 
-async def watchdog(sites: Sites) -> dict[str, Any]:
-    """Drive at 30 Hz, kill the operation site, time the surgery site's stop event from the last command."""
-    surgery = await connect(
-        f"ws://127.0.0.1:{sites.sp}/ws/telemetry",
-        additional_headers={"Authorization": f"Bearer {sites.token}"},
-        compression=None,
-        max_size=None,
-    )
-    stop = asyncio.Event()
-    sent: list[int] = []
-    ctl = asyncio.create_task(controller(f"ws://127.0.0.1:{sites.op}/ws", sites.tokens["instructor"], stop, sent, 8))
-    await asyncio.sleep(1.5)
-    sites.operation.send_signal(signal.SIGKILL)
-    t_kill = time.monotonic_ns()
-    event: dict[str, Any] | None = None
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and event is None:
-        data = await asyncio.wait_for(surgery.recv(), 5)
-        if isinstance(data, str):
-            m = json.loads(data)
-            if m.get("type") == "event" and "stop" in m.get("kind", "") and m["t_ns"] >= t_kill - 200_000_000:
-                event = m
-    stop.set()
-    ctl.cancel()
-    with contextlib.suppress(BaseException):
-        await ctl
-    await surgery.close()
-    if event is None:
-        return {"stopped": False}
-    last = max(t for t in sent if t <= event["t_ns"])
-    return {
-        "stopped": True,
-        "stop_after_last_command_ms": (event["t_ns"] - last) / 1e6,
-        "kind": event["kind"],
-        "detail": event["detail"],
-    }
+async def link_cut(sites: Sites) -> dict[str, Any]:
+    """Freeze (SIGSTOP) then kill (SIGKILL) the operation site while the controller inserts at 30 Hz."""
+    assert sites.operation is not None
+    pid = sites.operation.pid
+    watcher = SurgeryWatcher(sites)
+    await watcher.start()
+    ctl = Controller(sites.url, sites.tokens["instructor"], speed_mm_s=8.0)
+    out: dict[str, Any] = {}
+    try:
+        await asyncio.wait_for(ctl.joined.wait(), 30)
+        for name, sig, kinds in (
+            ("freeze (SIGSTOP): watchdog", signal.SIGSTOP, ("watchdog_stop",)),
+            ("kill (SIGKILL): link drop", signal.SIGKILL, ("link_stop", "watchdog_stop")),
+        ):
+            t_drive = time.monotonic_ns()
+            if not await watcher.wait_applied_after(t_drive, 10):
+                out[name] = {"stopped": False, "detail": "the controller's commands were not applied"}
+                break
+            await asyncio.sleep(1.0)  # inserting at 30 Hz
+            os.kill(pid, sig)
+            t_sig = time.monotonic_ns()
+            ev = await watcher.wait_event(kinds, t_sig - 300_000_000, 5)
+            last_sent = max((t for t in ctl.sent if t <= t_sig), default=0)
+            applied = [a for c, a in watcher.applied if ev is None or c <= ev["t_ns"]]
+            r: dict[str, Any] = {"stopped": ev is not None}
+            if ev is not None:
+                r |= {
+                    "kind": ev["kind"],
+                    "detail": ev["detail"],
+                    "stop_after_last_sent_ms": (ev["t_ns"] - last_sent) / 1e6,
+                    "stop_after_last_applied_ms": (ev["t_ns"] - max(applied, default=0)) / 1e6,
+                }
+            out[name] = r
+            if sig == signal.SIGSTOP:
+                os.kill(pid, signal.SIGCONT)
+                ctl.arm_now.set()  # motion resumes only after an explicit arm
+        out["controller_errors"] = ctl.errors
+    finally:
+        ctl.stop.set()
+        ctl.task.cancel()
+        with contextlib.suppress(BaseException):
+            await ctl.task
+        await watcher.close()
+    return out
+
+
+def recorded_ids(db: Path, session_id: str) -> set[int]:
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        return {r[0] for r in con.execute("SELECT frame_id FROM telemetry WHERE session_id = ?", (session_id,))}
+    finally:
+        con.close()
 
 
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         sites = Sites(Path(tmp))
         try:
-            base = await fanout(sites, 1, args.measure_s)
-            load = await fanout(sites, args.observers, args.measure_s)
-            memory: list[float] = []
-            soak = await fanout(sites, args.observers, args.soak_s, memory)
-            db = sqlite3.connect(sites.db)
-            recorded = {
-                r[0] for r in db.execute("SELECT frame_id FROM telemetry WHERE session_id = ?", (sites.session_id,))
-            }
-            db.close()
-            seen = base["ids"] | load["ids"] | soak["ids"]
-            wd = await watchdog(sites)
+            sites.start_operation(components=False)
+            base = await load_phase(sites, 1, args.measure_s, 1)
+            load = await load_phase(sites, args.observers, args.measure_s, args.procs)
+            soak = await load_phase(sites, args.observers, args.soak_s, args.procs, memory=True)
+            cut = await link_cut(sites)
+            sites.stop_operation()
+            comp: dict[str, Any] | None = None
+            if not args.skip_components:
+                sites.start_operation(components=True)
+                comp = await load_phase(sites, args.observers, args.measure_s, args.procs)
+                sites.stop_operation()
+            phases = [p for p in (base, load, soak, comp) if p is not None]
+            recording = {"frames_seen_by_observers": 0, "missing_from_recording": 0}
+            for p in phases:
+                ids = p.pop("ids")
+                recording["frames_seen_by_observers"] += len(ids)
+                recording["missing_from_recording"] += len(ids - recorded_ids(sites.db, p.pop("session_id")))
         finally:
             sites.stop()
+    memory = soak.pop("rss_mb_samples")
     q = max(1, len(memory) // 4)
     mem_early, mem_late = float(np.median(memory[q : 2 * q])), float(np.median(memory[-q:]))
-    for r in (base, load, soak):
-        r.pop("ids")
+    cut_ok = all(
+        isinstance(v, dict) and v.get("stopped") and v["stop_after_last_sent_ms"] <= TARGET_STOP_MS
+        for k, v in cut.items()
+        if k != "controller_errors"
+    )
     return {
         "baseline_1_observer": base,
         "load": load,
@@ -255,9 +508,17 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
             "rss_mb_last_quarter": mem_late,
             "flat": mem_late <= max(mem_early * 1.1, mem_early + 20),
         },
-        "recording": {"frames_seen_by_observers": len(seen), "missing_from_recording": len(seen - recorded)},
-        "watchdog": wd,
+        "load_with_3d_and_simulated_wiimote": comp,
+        "recording": recording,
+        "link_cut": cut,
         "ratio_p99_load_vs_baseline": load["p99_ms"] / max(base["p99_ms"], 1e-9),
+        "targets_met": {
+            "fanout_p99_load": load["p99_ms"] <= TARGET_P99_MS,
+            "fanout_p99_soak": soak["p99_ms"] <= TARGET_P99_MS,
+            "no_frame_lost": recording["missing_from_recording"] == 0,
+            "memory_flat": mem_late <= max(mem_early * 1.1, mem_early + 20),
+            "stop_within_150ms": cut_ok,
+        },
     }
 
 
@@ -265,36 +526,52 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="30 observers, 5 s measure, 20 s soak")
     ap.add_argument("--observers", type=int, default=None)
+    ap.add_argument("--procs", type=int, default=3, help="observer worker processes (default 3)")
     ap.add_argument("--measure-s", type=float, default=None)
     ap.add_argument("--soak-s", type=float, default=None)
+    ap.add_argument("--skip-components", action="store_true", help="skip the 3D view + simulated Wiimote phase")
     args = ap.parse_args()
     args.observers = args.observers or (30 if args.quick else 100)
     args.measure_s = args.measure_s or (5.0 if args.quick else 15.0)
     args.soak_s = args.soak_s or (20.0 if args.quick else 120.0)
+    t0 = time.monotonic()
     r = asyncio.run(run(args))
-    r["args"] = {"observers": args.observers, "measure_s": args.measure_s, "soak_s": args.soak_s, "quick": args.quick}
+    r["args"] = vars(args) | {"wall_s": time.monotonic() - t0, "load_average": os.getloadavg()}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(r, indent=1))
-    b, lo, s, w = r["baseline_1_observer"], r["load"], r["soak"], r["watchdog"]
-    print(f"{'case':<28} {'observers':>9} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'frames/obs':>10}")
-    for name, x in (("baseline", b), ("load (+1 controller)", lo), ("soak", s)):
+    print(
+        f"{'case':<34} {'obs':>4} {'median ms':>9} {'p99 ms':>7} {'max ms':>7} {'thru p99':>8} {'fps/obs':>7} "
+        f"{'op CPU%':>7} {'cli CPU%':>8}"
+    )
+    rows = [("baseline (1 observer)", r["baseline_1_observer"]), ("load (+1 controller)", r["load"])]
+    rows.append((f"soak {args.soak_s:.0f} s", r["soak"]))
+    if r["load_with_3d_and_simulated_wiimote"] is not None:
+        rows.append(("load, 3D view + sim. Wiimote on", r["load_with_3d_and_simulated_wiimote"]))
+    for name, x in rows:
         print(
-            f"{name:<28} {x['observers']:>9} {x['median_ms']:>10.2f} {x['p99_ms']:>8.2f} {x['max_ms']:>8.1f} "
-            f"{x['frames_per_observer']:>10.0f}"
+            f"{name:<34} {x['observers']:>4} {x['median_ms']:>9.2f} {x['p99_ms']:>7.2f} {x['max_ms']:>7.1f} "
+            f"{x['through']['p99_ms']:>8.2f} {x['fps_per_observer']:>7.1f} {x['cpu_percent']['operation']:>7.0f} "
+            f"{x['cpu_percent']['observers']:>8.0f}"
         )
-    print(f"p99 ratio load/baseline: {r['ratio_p99_load_vs_baseline']:.2f}")
+    s = r["soak"]
+    print(f"p99 ratio load/baseline: {r['ratio_p99_load_vs_baseline']:.2f}  (target p99 <= {TARGET_P99_MS:.0f} ms)")
     print(
         f"memory (RSS, operation site): {s['rss_mb_second_quarter']:.1f} MB -> {s['rss_mb_last_quarter']:.1f} MB "
         f"over {s['seconds']:.0f} s: {'flat' if s['flat'] else 'GROWING'}"
     )
-    print(
-        f"recording: {r['recording']['frames_seen_by_observers']} frames seen, "
-        f"{r['recording']['missing_from_recording']} missing"
-    )
-    if w.get("stopped"):
-        print(f"watchdog: stopped {w['stop_after_last_command_ms']:.0f} ms after the last command ({w['kind']})")
-    else:
-        print("watchdog: NO STOP seen after the link was cut")
+    rec = r["recording"]
+    print(f"recording: {rec['frames_seen_by_observers']} frames seen, {rec['missing_from_recording']} missing")
+    for name, w in r["link_cut"].items():
+        if name == "controller_errors":
+            continue
+        if w.get("stopped"):
+            print(
+                f"{name}: {w['kind']} {w['stop_after_last_sent_ms']:.0f} ms after the last command sent "
+                f"({w['stop_after_last_applied_ms']:.0f} ms after the last applied)"
+            )
+        else:
+            print(f"{name}: NO STOP seen ({w.get('detail', '')})")
+    print("targets met: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in r["targets_met"].items()))
     print(f"wrote {RESULTS.relative_to(ROOT)}")
     return 0
 
