@@ -62,16 +62,19 @@ def calibrate(
     dr = [Detection(f"r{i}", detect_corners(v.images["right"], (8, 6))) for i, v in enumerate(views)]
     res = calibrate_stereo(dl, dr, (8, 6), 25.0, (640, 480))
     out: dict[str, object] = {"distance_mm": distance, "views": n_views, "seconds": time.perf_counter() - t0}
-    for side, cam, mono in (("left", left, res.left), ("right", right, res.right)):
-        K, std = mono.camera.K, mono.camera.std
-        err = np.array([K[0, 0] - cam.K[0, 0], K[1, 1] - cam.K[1, 1], K[0, 2] - cam.K[0, 2], K[1, 2] - cam.K[1, 2]])
-        out[side] = {
-            "focal_err_pct": float(100 * max(abs(err[0]) / cam.K[0, 0], abs(err[1]) / cam.K[1, 1])),
-            "pp_err_px": float(np.hypot(err[2], err[3])),
-            "within_3sigma": bool(np.all(np.abs(err) <= 3 * std[:4])),
-            "rms_px": float(mono.rms_px),
-            "rejected": len(mono.rejected),
-        }
+    for side, cam, mono, final in (
+        ("left", left, res.left, res.stereo.left),
+        ("right", right, res.right, res.stereo.right),
+    ):
+        std = mono.camera.std
+        entry: dict[str, object] = {"rms_px": float(mono.rms_px), "rejected": len(mono.rejected)}
+        # "final": after the joint stereo refinement (what the file holds); "mono": the camera alone.
+        for tag, K in (("", final.K), ("mono_", mono.camera.K)):
+            err = np.array([K[0, 0] - cam.K[0, 0], K[1, 1] - cam.K[1, 1], K[0, 2] - cam.K[0, 2], K[1, 2] - cam.K[1, 2]])
+            entry[f"{tag}focal_err_pct"] = float(100 * max(abs(err[0]) / cam.K[0, 0], abs(err[1]) / cam.K[1, 1]))
+            entry[f"{tag}pp_err_px"] = float(np.hypot(err[2], err[3]))
+            entry[f"{tag}within_3sigma"] = bool(np.all(np.abs(err) <= 3 * std[:4]))
+        out[side] = entry
     T_rl = right.T_camera_world @ left.T_world_camera
     out["stereo_rms_px"] = float(res.stereo.rms)
     out["baseline_err_mm"] = float(abs(res.stereo.baseline_mm - np.linalg.norm(T_rl[:3, 3])))
@@ -196,14 +199,19 @@ def main() -> int:
     results["hard_cases_500mm"] = hard_out
 
     print("\n== calibration vs the simulator's cameras (targets: focal <= 0.3 %, pp <= 3 px, RMS <= 0.7197 px)")
-    print(f"{'dist mm':>8} {'cam':>6} {'focal %':>8} {'pp px':>7} {'3σ ok':>6} {'RMS px':>7} {'rej':>4}")
+    print("   (final = after the joint stereo refinement, written to the file; mono = the camera calibrated alone)")
+    print(
+        f"{'dist mm':>8} {'cam':>6} {'focal %':>8} {'pp px':>7} {'3σ ok':>6} {'mono f %':>9} {'mono pp':>8} "
+        f"{'RMS px':>7} {'rej':>4}"
+    )
     for r in runs:
         c = r["calibration"]
         for side in ("left", "right"):
             s = c[side]
             print(
                 f"{c['distance_mm']:8.0f} {side:>6} {s['focal_err_pct']:8.3f} {s['pp_err_px']:7.2f} "
-                f"{s['within_3sigma']!s:>6} {s['rms_px']:7.3f} {s['rejected']:4d}"
+                f"{s['within_3sigma']!s:>6} {s['mono_focal_err_pct']:9.3f} {s['mono_pp_err_px']:8.2f} "
+                f"{s['rms_px']:7.3f} {s['rejected']:4d}"
             )
         print(f"{'':8} {'stereo':>6} RMS {c['stereo_rms_px']:.3f} px, baseline error {c['baseline_err_mm']:.3f} mm")
 
