@@ -1,9 +1,12 @@
-"""``telecath demo``: both sites in one process on loopback, linked, with the chart page ready to open.
+"""``telecath demo``: both sites on loopback, linked, with the chart page ready to open.
 
 The surgery site starts first (its port may be 0 = any free one), then the operation site linked to it.
-Ctrl-C (or SIGTERM) stops the operation site, then the surgery site, each cleanly through its lifespan.
-Defaults: surgery 8700, operation 8800 on 127.0.0.1; the link token is ``TELECATH_LINK_TOKEN`` or, if unset,
-a fresh random one (both sites are in this process, so nobody has to type it).
+By default the surgery site runs as a child process (``telecath surgery-site``), as it would on its own machine:
+its capture thread (rendering, tracking, stereo) then never competes for this process's interpreter lock or
+event loop with the operation site's relay, 3D view and recorder. ``--one-process`` runs both uvicorn servers
+in this process's loop instead. Ctrl-C (or SIGTERM) stops the operation site, then the surgery site, each
+cleanly through its lifespan. Defaults: surgery 8700, operation 8800 on 127.0.0.1; the link token is
+``TELECATH_LINK_TOKEN`` or, if unset, a fresh random one (handed to the child, so nobody has to type it).
 """
 
 from __future__ import annotations
@@ -14,6 +17,9 @@ import contextlib
 import os
 import secrets
 import signal
+import socket
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,7 +32,7 @@ from app.operation_site.settings import DEFAULT_OPERATION_PORT, OperationSetting
 from app.surgery_site.cli import add_surgery_arguments, settings_from_args
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import DEFAULT_SURGERY_PORT
-from app.surgery_site.world import make_tracker, make_world
+from app.surgery_site.world import make_reconstructor, make_tracker, make_world
 
 __all__ = ["DemoUrls", "register", "run_demo"]
 
@@ -64,16 +70,79 @@ async def _start(server: QuietServer, what: str) -> asyncio.Task[None]:
     return task
 
 
+def _surgery_argv(args: argparse.Namespace, port: int) -> list[str]:
+    """``telecath surgery-site`` flags equal to the demo's surgery flags (only those the user gave)."""
+    probe = argparse.ArgumentParser(add_help=False)
+    add_surgery_arguments(probe, prefix="surgery-")
+    argv = [sys.executable, "-m", "app.cli", "surgery-site", "--host", args.host, "--port", str(port)]
+    for action in probe._actions:
+        value = getattr(args, action.dest, None)
+        if value is None or not action.option_strings:
+            continue
+        flag = action.option_strings[0]
+        if isinstance(action, argparse.BooleanOptionalAction):
+            argv.append(flag if value else "--no-" + flag.removeprefix("--"))
+        else:
+            argv += [flag, str(value)]
+    return argv
+
+
+def _free_port(host: str) -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+async def _start_surgery_process(args: argparse.Namespace, token: str) -> tuple[subprocess.Popen[bytes], int]:
+    """Start the surgery site as a child and return once it accepts connections (or raise ConfigError)."""
+    port = args.surgery_port or _free_port(args.host)
+    env = {**os.environ, "TELECATH_LINK_TOKEN": token}
+    # Its own session: a terminal Ctrl-C reaches only this process, which then stops the child once, cleanly.
+    proc = subprocess.Popen(_surgery_argv(args, port), env=env, start_new_session=True)
+    deadline = time.monotonic() + 60
+    while True:
+        if proc.poll() is not None:
+            raise ConfigError(f"the surgery site exited with status {proc.returncode} (see its messages above)")
+        try:
+            _, writer = await asyncio.open_connection(args.host, port)
+            writer.close()
+            return proc, port
+        except OSError:
+            if time.monotonic() > deadline:
+                proc.kill()
+                raise ConfigError(f"the surgery site did not listen on {args.host}:{port} within 60 s") from None
+            await asyncio.sleep(0.05)
+
+
+async def _stop_process(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)  # uvicorn's clean shutdown: the lifespan stops the capture thread
+        try:
+            await asyncio.to_thread(proc.wait, 15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            await asyncio.to_thread(proc.wait)
+
+
 async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Callable[[DemoUrls], None]) -> None:
     """Run both sites until ``stop`` is set. ``on_ready`` gets the URLs once both listen."""
     token = os.environ.get("TELECATH_LINK_TOKEN") or secrets.token_urlsafe(24)
-    s_settings = settings_from_args(args, host=args.host, port=args.surgery_port, link_token=token)
-    world = make_world(s_settings)
-    s_app = create_surgery_app(s_settings, world, make_tracker(s_settings, world))
-    s_server = QuietServer(make_config(s_app, args.host, args.surgery_port))
-    s_task = await _start(s_server, "surgery")
+    child: subprocess.Popen[bytes] | None = None
+    s_server: QuietServer | None = None
+    s_task: asyncio.Task[None] | None = None
+    if getattr(args, "one_process", False):
+        s_settings = settings_from_args(args, host=args.host, port=args.surgery_port, link_token=token)
+        world = make_world(s_settings)
+        s_app = create_surgery_app(
+            s_settings, world, make_tracker(s_settings, world), make_reconstructor(s_settings, world)
+        )
+        s_server = QuietServer(make_config(s_app, args.host, args.surgery_port))
+        s_task = await _start(s_server, "surgery")
+        s_port = bound_port(s_server)
+    else:
+        child, s_port = await _start_surgery_process(args, token)
     try:
-        surgery_url = f"ws://{args.host}:{bound_port(s_server)}"
+        surgery_url = f"ws://{args.host}:{s_port}"
         o_settings = OperationSettings(
             link_token=token,
             surgery_url=surgery_url,
@@ -106,8 +175,11 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
             o_server.should_exit = True
             await o_task
     finally:
-        s_server.should_exit = True
-        await s_task
+        if child is not None:
+            await _stop_process(child)
+        if s_server is not None and s_task is not None:
+            s_server.should_exit = True
+            await s_task
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -142,6 +214,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address both sites bind (default 127.0.0.1)")
     p.add_argument("--surgery-port", type=int, default=DEFAULT_SURGERY_PORT, help="default 8700; 0 = any free")
     p.add_argument("--operation-port", type=int, default=DEFAULT_OPERATION_PORT, help="default 8800; 0 = any free")
+    p.add_argument(
+        "--one-process",
+        action="store_true",
+        help="run the surgery site in this process too (default: a child process, as on its own machine)",
+    )
     p.add_argument(
         "--db", default="recordings/demo.sqlite", help="record the session here (default recordings/demo.sqlite)"
     )

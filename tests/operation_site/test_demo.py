@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -43,6 +44,9 @@ def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], 
         assert proc.returncode == 0, out
         assert "telecath demo: stopped" in out
         assert "Traceback" not in out, out
+        host, port = surgery.group(1).split(":")
+        with socket.socket() as probe:  # the surgery site (a child process by default) is gone too
+            assert probe.connect_ex((host, int(port))) != 0, "the surgery site still listens after Ctrl-C"
     finally:
         if proc.poll() is None:
             proc.kill()
