@@ -3,7 +3,8 @@
 "The post-gradient filters suppress the noise in the gradient image and make it useful for the
 motion-detection algorithm." Three filters on the signed time gradient of a window:
 
-1. a magnitude threshold above the sensor noise of a frame difference (``noise_level``);
+1. a magnitude threshold above the sensor noise of a frame difference (``noise_level``, raised to
+   ``noise_sigmas`` times the noise measured in this very gradient when that is higher);
 2. support masking: only changes on or next to the catheter (the union of both frames' adaptive-threshold
    images, dilated by ``support_dilate`` px) count, so lighting flicker, glints and bubbles elsewhere in the
    window do not;
@@ -36,9 +37,13 @@ class PostfilterSettings:
     """``noise_level``: grey levels of darkness change below which a pixel is noise (about 4.5 sigma of the
     difference of two pre-processed frames with the simulator's sensor noise, sigma 2 before the blur; raise
     it for noisier cameras). ``support_dilate``: px of catheter
-    neighbourhood kept. ``min_neighbours``: despeckling (0 = off). ``open``: 3x3 opening instead."""
+    neighbourhood kept. ``min_neighbours``: despeckling (0 = off). ``open``: 3x3 opening instead.
+    ``noise_sigmas``: the threshold is also at least this many sigmas of the gradient's own noise, measured on
+    the tube in the window (robust median), so noisier images (the simulator's X-ray style, a real camera)
+    raise it by themselves: X-ray-style flag 91.4 % -> 95.3 %, silicone style unchanged (0 = off)."""
 
     noise_level: int = 5
+    noise_sigmas: float = 3.0
     support_dilate: int = 2
     min_neighbours: int = 1
     open: bool = False
@@ -70,8 +75,17 @@ def postfilter(
     """Suppress noise in a signed gradient window; ``support_*`` are the 0/1 catheter masks of both frames."""
     if gradient.shape != support_now.shape or gradient.shape != support_before.shape:
         raise TrackingError("postfilter needs the gradient and both support masks of one window shape")
-    strong = (np.abs(gradient) > settings.noise_level).view(np.uint8)
+    mag = np.abs(gradient)
     support = cv2.bitwise_or(support_now, support_before)
+    level = float(settings.noise_level)
+    if settings.noise_sigmas > 0:
+        # the noise of this very gradient, measured on the tube (the background's darkness is clipped at 0):
+        # 1.4826 x the median absolute value is sigma for Gaussian noise, and the moving tube end is a small
+        # part of the tube in the window, so it does not move the median
+        on_tube = mag[support > 0]
+        if on_tube.size >= 20:
+            level = max(level, settings.noise_sigmas * 1.4826 * float(np.median(on_tube)))
+    strong = (mag > level).view(np.uint8)
     if settings.support_dilate > 0:
         k = 2 * settings.support_dilate + 1
         support = cv2.dilate(support, np.ones((k, k), np.uint8))

@@ -49,6 +49,20 @@ def test_still_bar_and_noise_only_give_no_motion() -> None:
         assert postfilter(g, pb.binary, pa.binary, FS).area == 0  # ...and filtered out
 
 
+def test_noise_threshold_adapts_to_noisier_images() -> None:
+    rng = np.random.default_rng(9)
+    a, _ = render(BAR, 300.0, bg=BG, rng=rng, noise=8.0)  # 4x the simulator's sensor noise, still bar
+    b, _ = render(BAR, 300.0, bg=BG, rng=rng, noise=8.0)
+    pa, pb = preprocess(a, WIN, PS), preprocess(b, WIN, PS)
+    g = time_gradient(pb.dark, pa.dark)
+    fixed = PostfilterSettings(noise_sigmas=0.0)
+    assert postfilter(g, pb.binary, pa.binary, fixed).area > 10  # the fixed level calls the noise motion
+    assert postfilter(g, pb.binary, pa.binary, FS).area == 0  # the level measured on the tube does not
+    c, _ = render(BAR, 303.0, bg=BG, rng=rng, noise=8.0)  # and a real 3 px advance is still seen
+    pc = preprocess(c, WIN, PS)
+    assert postfilter(time_gradient(pc.dark, pb.dark), pc.binary, pb.binary, FS).area > 5
+
+
 def test_changes_away_from_the_catheter_are_suppressed() -> None:
     a, _ = render(BAR, 300.0, bg=BG, rng=np.random.default_rng(1))
     b = a.copy()
