@@ -25,13 +25,11 @@ from app.net.clock import ClockSync
 from app.operation_site.settings import OperationSettings
 from app.protocol.messages import (
     MAX_MESSAGE_BYTES,
-    CommandMsg,
     ErrorMsg,
     HelloMsg,
     LinkMsg,
     PingMsg,
     PongMsg,
-    StopMsg,
     dump_message,
     parse_message,
 )
@@ -82,7 +80,7 @@ class SurgeryLink:
     def up(self) -> bool:
         return self.state.state == "up"
 
-    async def send(self, msg: CommandMsg | StopMsg) -> None:
+    async def send(self, msg: BaseModel) -> None:
         """Send a command on the control socket. Raises :class:`SafetyError` when the link is not up."""
         ws = self._control
         if ws is None or not self.up:

@@ -52,7 +52,7 @@ from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_teleme
 from app.sessions.api import make_router
 from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry
-from app.sessions.roles import PermissionDenied
+from app.sessions.roles import Action, PermissionDenied
 from app.sessions.service import Outbound, SessionService
 
 __all__ = ["OperationSite", "create_app"]
@@ -322,6 +322,10 @@ async def _handle(site: OperationSite, p: Participant, client: Client, msg: Base
                 await site.forward(m, origin=f"session:{p.name}")
             else:
                 await site.link.send(m)  # arm / emergency stop: the surgery site's supervisor acts on it
+    elif isinstance(msg, FeedbackModeMsg):
+        site.sessions.registry.check(p, Action.SET_FEEDBACK)  # instructors switch coordinates / images
+        await site.link.send(msg)
+        site.notify_browser(msg, p.name)
     elif isinstance(msg, DrawnMsg):
         site.drawn.append(msg)
         site.notify_browser(msg, p.name)

@@ -79,11 +79,15 @@ def _run(args: argparse.Namespace) -> int:
     reconstructor = make_reconstructor(settings, world)
     app = create_app(settings, world, make_tracker(settings, world), reconstructor)
     stereo = "stereo on" if reconstructor is not None else "stereo off"
+    scheme = "wss" if args.tls_cert else "ws"
     print(
-        f"telecath surgery site on ws://{settings.host}:{settings.port} (source {settings.source}, {stereo})",
+        f"telecath surgery site on {scheme}://{settings.host}:{settings.port} (source {settings.source}, {stereo})",
         flush=True,
     )
-    uvicorn.Server(make_config(app, settings.host, settings.port, log_level="info")).run()
+    config = make_config(
+        app, settings.host, settings.port, log_level="info", tls_cert=args.tls_cert, tls_key=args.tls_key
+    )
+    uvicorn.Server(config).run()
     return 0
 
 
@@ -96,4 +100,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "Both require the link token from TELECATH_LINK_TOKEN (docs/configuration.md).",
     )
     add_surgery_arguments(p)
+    p.add_argument("--tls-cert", default=None, help="serve wss:// with this PEM certificate (with --tls-key)")
+    p.add_argument("--tls-key", default=None, help="PEM private key for --tls-cert")
     p.set_defaults(func=_run)
