@@ -52,11 +52,11 @@ TIP0_MM, STEP_MM, BACK_MM = 10.0, 0.5, 6.0
 # ------------------------------------------------------------------------------------------------ client process
 
 
-def _client_main(viser_port: int, canvas_port: int, n: int, out: Any) -> None:
-    asyncio.run(_clients(viser_port, canvas_port, n, out))
+def _client_main(viser_port: int, canvas_port: int, n: int, out: Any, echo_ms: float = 20.0) -> None:
+    asyncio.run(_clients(viser_port, canvas_port, n, out, echo_ms))
 
 
-async def _clients(viser_port: int, canvas_port: int, n: int, out: Any) -> None:
+async def _clients(viser_port: int, canvas_port: int, n: int, out: Any, echo_ms: float = 20.0) -> None:
     import websockets
 
     from app.scene.wire import SUBPROTOCOL, camera_message, decode_window
@@ -96,7 +96,8 @@ async def _clients(viser_port: int, canvas_port: int, n: int, out: Any) -> None:
                         # direct/handle: this client's camera; follow: the shared eye its page copies.
                         cams[i].append((round((m["position"][0] + BACK_MM - TIP0_MM) / STEP_MM), t))
                         got_cam = True
-                if got_cam and t - last_echo > 20_000_000:  # the browser echoes its camera at most every 20 ms
+                # The browser echoes its moved camera at most every 20 ms (viser's CameraControls throttle).
+                if echo_ms > 0 and got_cam and t - last_echo > echo_ms * 1e6:
                     last_echo = t
                     await ws.send(camera_message())
 
@@ -185,7 +186,9 @@ def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-async def run_config(n: int, mode: str, camera_path: str, hz: float, seconds: float) -> dict[str, Any]:
+async def run_config(
+    n: int, mode: str, camera_path: str, hz: float, seconds: float, echo_ms: float = 20.0
+) -> dict[str, Any]:
     import websockets
 
     from app.operation_site.fanout import Fanout
@@ -225,7 +228,7 @@ async def run_config(n: int, mode: str, camera_path: str, hz: float, seconds: fl
     canvas_port = canvas_server.sockets[0].getsockname()[1]
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
-    proc = ctx.Process(target=_client_main, args=(sc.port, canvas_port, n, child), daemon=True)
+    proc = ctx.Process(target=_client_main, args=(sc.port, canvas_port, n, child, echo_ms), daemon=True)
     proc.start()
     loop = asyncio.get_running_loop()
     msg = await loop.run_in_executor(None, parent.recv)
@@ -295,6 +298,7 @@ async def run_config(n: int, mode: str, camera_path: str, hz: float, seconds: fl
         "mode": mode,
         "camera_path": camera_path,
         "hz": hz,
+        "echo_ms": echo_ms,
         "frames": n_frames,
         "tick_ms_median": statistics.median(tick_ms) if tick_ms else None,
         "tick_ms_p99": _pct(tick_ms, 99),
@@ -333,6 +337,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=None, help="passes over all configurations, interleaved")
     ap.add_argument("--hz", type=float, default=30.0)
     ap.add_argument("--clients", type=str, default="1,10,50")
+    ap.add_argument(
+        "--echo-ms",
+        type=float,
+        default=20.0,
+        help="fake browsers echo their camera at most this often after a camera update (0 = never)",
+    )
+    ap.add_argument("--only", type=str, default=None, help="run one configuration, e.g. 50:fly-through:follow")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "scene.json")
     args = ap.parse_args(argv)
     seconds = args.seconds or (3.0 if args.quick else 5.0)
@@ -341,11 +352,14 @@ def main(argv: list[str] | None = None) -> int:
     runs: list[tuple[int, str, str]] = [(n, "overview", "follow") for n in counts]
     runs += [(n, "fly-through", "follow") for n in counts]
     runs += [(max(counts), "fly-through", "direct"), (max(counts), "fly-through", "handle")]
+    if args.only:
+        n_s, mode_s, path_s = args.only.split(":")
+        runs = [(int(n_s), mode_s, path_s)]
     passes: list[list[dict[str, Any]]] = []
     for rep in range(repeats):
         one = []
         for n, mode, path in runs:
-            r = asyncio.run(run_config(n, mode, path, args.hz, seconds))
+            r = asyncio.run(run_config(n, mode, path, args.hz, seconds, args.echo_ms))
             one.append(r)
             print(
                 f"  pass {rep + 1}: {n:>2} clients {mode:<11} {path:<6}: update {_fmt(r['update_ms_median'])} ms, "
