@@ -163,6 +163,45 @@ def shape_run(res: StereoResult, cams: tuple, n_frames: int, seed: int, hard: ob
     return out
 
 
+def arch_run(res: StereoResult, cams: tuple, seed: int = 2) -> dict[str, object]:
+    """The catheter pushed over the arch (tip turned away from the branches), 150-290 mm deep: the curve
+    crosses rows twice and its top runs along the epipolar lines."""
+    from app.sim.catheter import rotation_for_branch
+
+    left, right = cams
+    world = SimWorld(
+        cameras=("left", "right"), camera_models={"left": left, "right": right}, initial_depth_mm=0.0, seed=seed
+    )
+    rot = (rotation_for_branch(world.tree, "left_subclavian") + 180.0) % 360.0
+    world.catheter.rotation_deg = rot
+    out: dict[str, object] = {}
+    for method in ("sparse", "bm"):
+        rec = StereoReconstructor(res.stereo, method=method)  # type: ignore[arg-type]
+        rms, tip, found, n = [], [], 0, 0
+        for depth in range(150, 291, 10):
+            world.catheter.advance(depth - world.catheter.depth_mm)
+            f = world.grab(0)
+            n += 1
+            shape = rec.reconstruct(f.images["left"], f.images["right"])
+            if shape is None:
+                continue
+            found += 1
+            td = _dense(np.asarray(f.truth["shape_mm"]))
+            d = np.min(np.linalg.norm(shape.points_mm[:, None, :] - td[None], axis=2), axis=1)
+            rms.append(float(np.sqrt(np.mean(d**2))))
+            tip.append(float(np.linalg.norm(np.asarray(shape.tip_mm) - np.asarray(f.truth["tip_mm"]))))
+        world.catheter.advance(150 - world.catheter.depth_mm)
+        out[method] = {
+            "frames": n,
+            "found": found,
+            "centerline_rms_mm_median": float(np.median(rms)),
+            "centerline_rms_mm_p90": float(np.percentile(rms, 90)),
+            "tip_err_mm_median": float(np.median(tip)),
+            "tip_err_mm_p90": float(np.percentile(tip, 90)),
+        }
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames (~40 s)")
@@ -190,12 +229,13 @@ def main() -> int:
         "refraction": HardCases(refraction=True),
     }
     base_res, _, base_cams = calibrate(500.0, args.views, seed=101)
+    res_al, _, cams_al = calibrate(500.0, args.views, seed=101, aligned=True)
     hard_out: dict[str, object] = {}
     for name, hc in hard_cases.items():
-        res_h, _, cams_h = (
-            calibrate(500.0, args.views, seed=101, aligned=True) if hc.epipolar_aligned else (base_res, None, base_cams)
-        )
+        res_h, cams_h = (res_al, cams_al) if hc.epipolar_aligned else (base_res, base_cams)
         hard_out[name] = shape_run(res_h, cams_h, max(8, n_frames // 2), seed=21, hard=hc)
+    hard_out["arch_crossing"] = arch_run(base_res, base_cams)
+    hard_out["arch_crossing+aligned"] = arch_run(res_al, cams_al)
     results["hard_cases_500mm"] = hard_out
 
     print("\n== calibration vs the simulator's cameras (targets: focal <= 0.3 %, pp <= 3 px, RMS <= 0.7197 px)")

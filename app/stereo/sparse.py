@@ -8,7 +8,9 @@ The paper reduces correspondence to a 1D search along epipolar lines, which rect
 2. map the centerline points to rectified pixels (``cv2.undistortPoints`` with ``R1, P1`` / ``R2, P2``) — a few
    hundred points instead of remapping two whole images;
 3. for each left point, intersect the right centerline with the same row (sub-pixel, linear between samples);
-   of several crossings take the one at the most similar relative arc length;
+   of several crossings take the one at the most similar relative arc length; a disparity far from its
+   neighbours' running median is a mismatch (e.g. where the tip curls back over rows already crossed) and
+   is dropped;
 4. weight each match by how steeply both curves cross the row (``|sin|`` of the tangent's angle to the
    epipolar line): where the catheter runs along the epipolar lines the crossing is ill-conditioned;
 5. triangulate (``Z = f·b/d`` via ``Q``) and smooth (:mod:`app.stereo.centerline`). The tip is triangulated
@@ -37,7 +39,8 @@ U8 = npt.NDArray[np.uint8]
 
 @dataclass(frozen=True, slots=True)
 class SparseParams:
-    """``min_weight``: matches crossing the rows at less than asin(min_weight) are dropped; ``apex_row_px``: the
+    """``min_weight``: matches crossing the rows at less than asin(min_weight) are dropped; ``max_jump_px``: a
+    disparity this far from its neighbours' running median is a mismatch; ``apex_row_px``: the
     two apexes must be this close in rows to be triangulated as the tip; ``border_px``: an apex this close to the
     image border is where the catheter leaves the view; ``bandwidth_px``: smoothing kernel along the left
     centerline; ``n_points``: output polyline size."""
@@ -45,6 +48,7 @@ class SparseParams:
     segment: SegmentParams = field(default_factory=SegmentParams)
     min_weight: float = 0.2
     apex_row_px: float = 4.0
+    max_jump_px: float = 2.5
     border_px: float = 2.0
     bandwidth_px: float = 6.0
     n_points: int = 80
@@ -102,6 +106,16 @@ def match_rows(left: F64, right: F64) -> RowMatches:
     return RowMatches(x=left[:, 0].copy(), y=left[:, 1].copy(), d=d, weight=weight, s=sl)
 
 
+def _consistent(d: F64, max_jump_px: float, half: int = 7) -> npt.NDArray[np.bool_]:
+    """Disparities (ordered along the catheter) within ``max_jump_px`` of their neighbours' running median."""
+    if len(d) < 3:
+        return np.ones(len(d), bool)
+    # NaN padding: at the ends the window shrinks instead of repeating the (possibly wrong) last value.
+    pad = np.concatenate([np.full(half, np.nan), d, np.full(half, np.nan)])
+    med = np.nanmedian(np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1), axis=1)
+    return np.asarray(np.abs(d - med) <= max_jump_px, bool)
+
+
 def _orient(left: F64, right: F64) -> F64:
     """Reverse the right polyline when its ends match the left's ends the other way round (by row)."""
     same = abs(left[0, 1] - right[0, 1]) + abs(left[-1, 1] - right[-1, 1])
@@ -142,6 +156,9 @@ def shape_from_rectified(
     ``params.apex_row_px``); otherwise it is the end of the smoothed centerline."""
     m = match_rows(pl, pr)
     keep = m.weight >= params.min_weight
+    if keep.sum() < 3:
+        return None
+    keep[keep] = _consistent(m.d[keep], params.max_jump_px)
     if keep.sum() < 3:
         return None
     pts = triangulate_rectified(st, m.x[keep], m.y[keep], m.d[keep])
