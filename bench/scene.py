@@ -344,8 +344,16 @@ def main(argv: list[str] | None = None) -> int:
         help="fake browsers echo their camera at most this often after a camera update (0 = never)",
     )
     ap.add_argument("--only", type=str, default=None, help="run one configuration, e.g. 50:fly-through:follow")
+    ap.add_argument(
+        "--switch-interval-ms",
+        type=float,
+        default=None,
+        help="sys.setswitchinterval for the server process (Python's default is 5 ms)",
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "scene.json")
     args = ap.parse_args(argv)
+    if args.switch_interval_ms is not None:
+        sys.setswitchinterval(args.switch_interval_ms / 1000.0)
     seconds = args.seconds or (3.0 if args.quick else 5.0)
     repeats = args.repeats or (1 if args.quick else 2)
     counts = [int(c) for c in args.clients.split(",")]
@@ -428,7 +436,16 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
         json.dumps(
-            {"hz": args.hz, "seconds": seconds, "cpu_count": os.cpu_count(), "runs": results, "target": target},
+            {
+                "hz": args.hz,
+                "seconds": seconds,
+                "repeats": repeats,
+                "echo_ms": args.echo_ms,
+                "cpu_count": os.cpu_count(),
+                "runs": results,
+                "passes": passes,
+                "target": target,
+            },
             indent=2,
         )
     )
