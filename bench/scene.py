@@ -292,7 +292,11 @@ async def run_config(
     tip_d, tip_share = delays(data["tips"])
     cam_d, cam_share = delays(data["cams"])
     can_d, can_share = delays(data["canvas"])
-    total = [a + b for a, b in zip(tick_ms, cam_ms, strict=False)] if mode == "fly-through" else tick_ms
+    # follow: the eye-node update is part of the tick; direct/handle: the per-client pushes come after it.
+    if mode == "fly-through" and camera_path != "follow":
+        total = [a + b for a, b in zip(tick_ms, cam_ms, strict=False)]
+    else:
+        total = tick_ms
     return {
         "clients": n,
         "mode": mode,
