@@ -159,6 +159,9 @@ def surgery(serve: Callable[..., Served], link_token: str) -> Callable[..., Serv
         # Tests drive the catheter with commands paced by frames; on a loaded CI machine a pause longer than the
         # 100 ms production watchdog would disarm it mid-test. Watchdog tests pass watchdog_ms explicitly.
         kw.setdefault("watchdog_ms", 500)
+        # Production sites start disarmed (an explicit arm is needed); tests that drive the catheter start armed.
+        # tests/surgery_site/test_safety.py and tests/sessions/test_faults.py check the production default.
+        kw.setdefault("start_armed", True)
         settings = SurgerySettings(link_token=kw.pop("link_token", link_token), port=port, **kw)
         world = world or SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
         return serve(create_surgery_app(settings, world, make_tracker(settings, world)), port)

@@ -38,11 +38,11 @@ class SafetyEvent:
 
 
 class SafetySupervisor:
-    def __init__(self, watchdog: Watchdog, force_limit_n: float, start_armed: bool = True) -> None:
+    def __init__(self, watchdog: Watchdog, force_limit_n: float, start_armed: bool = False) -> None:
         self.watchdog = watchdog
         self.force_limit_n = force_limit_n
         self.armed = start_armed
-        self.disarm_reason = "" if start_armed else "not armed yet"
+        self.disarm_reason = "" if start_armed else "not armed since the surgery site started; press Arm"
         self.force_limited = False
 
     def arm(self, now_ns: int, by: str) -> SafetyEvent:

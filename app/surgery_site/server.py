@@ -160,7 +160,7 @@ class SurgerySite:
         )
         self.fanout = Fanout(prepare=lambda raw: stamp_sent(raw, self.clock_ns()))
         self.watchdog = Watchdog(settings.watchdog_ms)
-        self.supervisor = SafetySupervisor(self.watchdog, settings.force_limit_n)
+        self.supervisor = SafetySupervisor(self.watchdog, settings.force_limit_n, start_armed=settings.start_armed)
         self.gate = CommandGate(world, self.supervisor)
         self.last_command = CommandRecord()
         self.latest: Telemetry | None = None

@@ -93,6 +93,9 @@ class SurgerySettings:
     stereo_calibration: str = ""
     stereo_every: int = 2
     force_limit_n: float = 1.5
+    # A fresh surgery site is disarmed: a restart is a link drop, and a master still sending a held key must
+    # not move the catheter the moment the link is back (docs/security.md). Tests may start armed.
+    start_armed: bool = False
     jpeg_quality: int = 90
     phantom: str = ""
     seed: int = 0

@@ -17,7 +17,7 @@ MS = 1_000_000
 
 
 def gate(force_limit_n: float = 1.5) -> CommandGate:
-    return CommandGate(SimpleWorld(now_ns=0), SafetySupervisor(Watchdog(100), force_limit_n))
+    return CommandGate(SimpleWorld(now_ns=0), SafetySupervisor(Watchdog(100), force_limit_n, start_armed=True))
 
 
 def cmd(seq: int, insert: float, rotate: float = 0.0, deadman: bool = True) -> CommandMsg:

@@ -11,7 +11,15 @@ MS = 1_000_000
 
 
 def sup() -> SafetySupervisor:
-    return SafetySupervisor(Watchdog(100), force_limit_n=1.0)
+    return SafetySupervisor(Watchdog(100), force_limit_n=1.0, start_armed=True)
+
+
+def test_a_fresh_supervisor_is_disarmed() -> None:
+    s = SafetySupervisor(Watchdog(100), force_limit_n=1.0)
+    with pytest.raises(NotArmed, match="press Arm"):
+        s.filter_command(5.0, 0.0, True, None, 0)
+    s.arm(1, "instructor")
+    assert s.filter_command(5.0, 0.0, True, None, 2)[:2] == (5.0, 0.0)
 
 
 def test_deadman_released_means_zero() -> None:
