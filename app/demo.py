@@ -189,7 +189,12 @@ def _run(args: argparse.Namespace) -> int:
             if role != "instructor":
                 label = f"{role} invitation" if role in ("trainee", "observer") else role
                 print(f"  {label}: {url}")
-        print(f"open {urls.page}  (arrow keys drive the catheter, Space stops; Ctrl-C quits)", flush=True)
+        print(f"open {urls.page}", flush=True)
+        print(
+            "  then press Arm (the manipulator starts disarmed); arrow keys drive, Space stops, Esc = emergency "
+            "stop; Ctrl-C quits",
+            flush=True,
+        )
 
     async def main() -> None:
         stop = asyncio.Event()
