@@ -150,9 +150,12 @@ def _stats(values_ns: list[int]) -> dict[str, float]:
     }
 
 
-async def _run(seconds: float, env: dict[str, str], source: str, with_browser: bool) -> dict[str, Any]:
+async def _run(
+    seconds: float, env: dict[str, str], source: str, with_browser: bool, demo_args: list[str]
+) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "app.cli", "demo", "--surgery-port", "0", "--operation-port", "0", "--source", source]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "demo", "--surgery-port", "0", "--operation-port", "0", "--source", source],
+        cmd + demo_args,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -216,12 +219,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="5 s instead of 30 s")
     ap.add_argument("--seconds", type=float, default=None)
+    ap.add_argument("--demo-args", default="", help="extra 'telecath demo' flags, e.g. \"--no-3d --wiimote none\"")
     ap.add_argument("--no-browser", action="store_true", help="skip the Chromium page client")
     ap.add_argument("--source", default="simple", help="surgery-site source (simple = the 2D phantom, sim = simulator)")
     args = ap.parse_args()
     seconds = args.seconds or (5.0 if args.quick else 30.0)
     env = {**os.environ, "TELECATH_LINK_TOKEN": secrets.token_urlsafe(24), "PYTHONUNBUFFERED": "1"}
-    out = asyncio.run(_run(seconds, env, args.source, not args.no_browser))
+    out = asyncio.run(_run(seconds, env, args.source, not args.no_browser, args.demo_args.split()))
     rows = {}
     if out["browser"] is not None and out["browser"]["est_ns"]:
         rows["Chromium page (its own delay readout maths)"] = _stats(out["browser"]["est_ns"])
@@ -251,6 +255,7 @@ def main() -> int:
         "benchmark": "loopback",
         "seconds": seconds,
         "source": args.source,
+        "demo_args": args.demo_args,
         "load_average_1min": os.getloadavg()[0],
         "fps": 30,
         "commands_sent": out["commands"],

@@ -26,6 +26,7 @@
   const canvas = $("chart");
   const ctx = canvas.getContext("2d");
   let chartLayer = null; // offscreen canvas with the tinted edges
+  let dirty = true; // redraw only when something new arrived (saves the CPU the sites may need)
   let ws = null;
   let retryMs = 200;
   let seq = 0;
@@ -130,6 +131,7 @@
         state.hello = m;
         canvas.width = m.image_size[0];
         canvas.height = m.image_size[1];
+        dirty = true;
         break;
       case "chart": loadChart(m); break;
       case "event": logEvent(`${m.kind}: ${m.detail}`, m.kind.includes("stop") ? "error" : ""); break;
@@ -167,6 +169,7 @@
       c.putImageData(data, 0, 0);
       chartLayer = off;
       state.chartLoaded = true;
+      dirty = true;
     };
     img.src = "data:image/png;base64," + m.png_b64;
   }
@@ -203,6 +206,7 @@
       state.delayP99Ms = sorted[Math.min(sorted.length - 1, Math.floor(sorted.length * 0.99))] / 1e6;
     }
     drawnQueue.push({ id: f.frame_id, t: tRecv });
+    dirty = true;
   }
 
   // ---- drawing ------------------------------------------------------------------------------------------------
@@ -248,6 +252,8 @@
 
   function animate() {
     pollGamepad();
+    if (!dirty) { requestAnimationFrame(animate); return; }
+    dirty = false;
     draw();
     const drawnAt = nowNs();
     while (drawnQueue.length) { // one DrawnMsg for the newest frame drawn; the skipped ones were never shown
