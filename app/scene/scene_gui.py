@@ -232,14 +232,16 @@ def build_gui(sc: SceneServer) -> None:
         neutral = gui.add_button("A: set neutral")
 
     sim = sc.simulator  # the simulated device when the real pose chain runs, else None
+    rest = sim.hand_pose() if sim is not None else None
 
     def emit() -> None:
         if sim is None:
             sc.on_pose(manual.sample(sc._clock()))
             return
         # Steer the simulated device; the pose arrives through HID reports, the solver and the Kalman filter.
+        # Push = towards the beacon from the device's rest position (whichever side of the beacon that is).
         sim.set_hand_pose(
-            z_mm=1500.0 - manual.push_mm,
+            z_mm=rest.z_mm - float(np.sign(rest.z_mm) or 1.0) * manual.push_mm,
             roll_deg=manual.roll_deg,
             pitch_deg=manual.pitch_deg,
             yaw_deg=manual.yaw_deg,

@@ -149,3 +149,34 @@ async def _run_handle() -> None:
 
 def test_wiimote_handle_goes_through_the_site_context() -> None:
     asyncio.run(asyncio.wait_for(_run_handle(), 30))
+
+
+async def _run_simulated_chain() -> None:
+    tree = demo_tree()
+    sc = SceneServer(SceneSettings(wiimote_handle=True), phantom=tree, mesh=tube_mesh(tree), wiimote="simulated")
+    site = FakeSite(identity_hello())
+    await sc.start(site)
+    try:
+        # The GUI panel steers the simulated device; poses come back through HID reports, the decoder, the 4-LED
+        # pose solver, the Kalman filter and WiimotePoseStream, on this loop.
+        await await_for(lambda: sc._pose is not None and sc._pose.valid, 10, "valid poses from the simulated Wiimote")
+        sc.set_neutral()
+        sc.gui["yaw_deg"].value = 8.0  # as the slider would
+        await await_for(lambda: abs(sc.steering.yaw_deg - 8.0) < 1.0, 10, "the steering to read ~8 degrees of yaw")
+        assert abs(sc.steering.pitch_deg) < 1.0
+        # The same chain as master handle: hold B, push 10 mm towards the beacon -> (10 - 3) * 2 = 14 mm/s.
+        sc.gui["handle_on"].value = True
+        sc.gui["b"].value = True
+        await await_for(lambda: site.commands, 10, "a first wiimote command")
+        sc.gui["push_mm"].value = 10.0
+        await await_for(
+            lambda: any(abs(c.insert_mm_s - 14.0) < 2.5 for c, _ in site.commands), 10, "~14 mm/s insert commands"
+        )
+        sc.gui["b"].value = False
+        await await_for(lambda: not site.commands[-1][0].deadman, 10, "the release stop")
+    finally:
+        await sc.stop()
+
+
+def test_the_simulated_wiimote_chain_steers_the_view_and_drives() -> None:
+    asyncio.run(asyncio.wait_for(_run_simulated_chain(), 60))
