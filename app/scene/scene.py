@@ -67,6 +67,7 @@ class SceneSettings:
     camera_hz: float = 60.0  # fly-through camera pushes per client at most this often
     predict: bool = True
     max_horizon_s: float = DEFAULT_MAX_HORIZON_S
+    stereo_hold_s: float = 0.5  # keep the last stereo catheter this long when frames in between are 2D-only
     catheter_max_points: int = 200
     path_max_points: int = 3000
     flythrough: FlyThroughConfig = field(default_factory=FlyThroughConfig)
@@ -157,6 +158,7 @@ class SceneServer:
         self._clients: dict[int, _ClientView] = {}
         self._fly: dict[tuple[str, float, float], FlyThroughCamera] = {}
         self._follow_sent: dict[str, Any] = {}
+        self._stereo_at = 0
         self.steering = WiimoteSteering(self.settings.handle.pose_is_beacon_in_device)
         self.handle = WiimoteHandle(self.settings.handle)
         self._handle_enabled = False
@@ -291,6 +293,8 @@ class SceneServer:
         with self._lock:
             self._slot = (frame, t)
             self.stats.frames_in += 1
+            if self._link != "up":
+                self._link = "up"  # frames flow: the link is up even if its LinkMsg came before we subscribed
         self._wake.set()
 
     def on_message(self, msg: BaseModel) -> None:
@@ -421,8 +425,20 @@ class SceneServer:
             frame, t_arr = slot
             self._last_frame = frame
             view = self._mapper.map(frame)
+            held = False
             self.stats.last_source = view.source
-            if view.tip is not None:
+            # The surgery site reconstructs the stereo shape every few frames only: between them, keep the last
+            # stereo catheter (up to stereo_hold_s) rather than flip to the 2D centerline guess each frame.
+            if view.source.startswith("stereo"):
+                self._stereo_at = now
+            elif (
+                view.source == "centerline_2d"
+                and self._view is not None
+                and self._view.source.startswith("stereo")
+                and now - self._stereo_at < self.settings.stereo_hold_s * 1e9
+            ):
+                view, held = self._view, True
+            if view.tip is not None and not held:
                 self._view = view
                 self._vel.update(view.tip, frame.t_capture_ns, frame.speed_mm_s, view.tip_dir)
                 if not self._path or float(np.linalg.norm(self._path[-1] - view.tip)) >= 0.5:

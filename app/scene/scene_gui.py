@@ -177,7 +177,8 @@ def update_panels(sc: SceneServer, now_ns: int) -> None:
     d = frame_delay(f, now_ns) if f is not None else None
     flying = sum(1 for c in sc._clients.values() if c.mode == "fly-through")
     lines = [
-        f"**Link** {sc._link} · source `{sc.stats.last_source}` · {len(sc._clients)} viewers ({flying} flying)",
+        f"**Link** {sc._link} · catheter from `{sc._view.source if sc._view else 'none'}` · {len(sc._clients)} "
+        f"viewers ({flying} flying)",
         f"**Delay** capture→here {_fmt_ms(d.link_ns if d else None)} · age {_fmt_ms(d.age_ns if d else None)}"
         + (f" ± {d.offset_error_ns / 1e6:.1f}" if d and d.offset_error_ns is not None else ""),
     ]

@@ -180,3 +180,30 @@ async def _run_simulated_chain() -> None:
 
 def test_the_simulated_wiimote_chain_steers_the_view_and_drives() -> None:
     asyncio.run(asyncio.wait_for(_run_simulated_chain(), 60))
+
+
+def test_between_stereo_frames_the_stereo_catheter_is_held_not_replaced_by_the_2d_guess() -> None:
+    async def run() -> None:
+        from tests.scene.scene_fakes import identity_hello as hello
+
+        tree = demo_tree()
+        front = {
+            "K": [800, 0, 320, 0, 800, 240, 0, 0, 1.0],
+            "dist": [0.0] * 5,
+            "size": [640, 480],
+            "T_world_camera": [1.0, 0, 0, 60, 0, 1, 0, -30, 0, 0, 1, -400, 0, 0, 0, 1],
+        }
+        sc = SceneServer(SceneSettings(stereo_hold_s=0.5), phantom=tree, mesh=tube_mesh(tree))
+        await sc.start(FakeSite(hello(front=front)))
+        try:
+            shape = _catheter(tree, 45)
+            sc.on_telemetry(telemetry(1, tip=tuple(shape[-1]), shape=shape), b"")
+            await await_for(lambda: sc.stats.last_source == "stereo_shape", 5, "the stereo frame")
+            sc.on_telemetry(telemetry(2, tip=None, tip_px=(320.0, 240.0)), b"")  # a 2D-only frame in between
+            await await_for(lambda: sc.stats.ticks >= 2, 5, "the 2D frame's tick")
+            assert sc.stats.last_source == "centerline_2d"  # what the frame itself gave
+            assert sc._view.source == "stereo_shape" and np.allclose(sc._view.tip, shape[-1])  # what is drawn
+        finally:
+            await sc.stop()
+
+    asyncio.run(asyncio.wait_for(run(), 30))
