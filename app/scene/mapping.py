@@ -4,7 +4,8 @@ Two paths, chosen per frame:
 
 1. **Stereo** (paper 000, II.B): the SHAPE section (a polyline, insertion point first, tip last) and/or TIP3D
    are in the *left camera* frame; ``T_world_camera`` of camera ``"left"`` in the :class:`HelloMsg` maps them
-   into the world. The tip direction is the direction of the last ~5 mm of the shape.
+   into the world. The tip direction is the direction of the last ~5 mm of the shape. The pair sees only part
+   of the catheter: the unseen part from the insertion point is drawn along the centerline.
 2. **2D only** (paper 000, II.A: one camera, image coordinates): the tip pixel is undistorted and
    back-projected through the ``"front"`` camera model into a viewing ray in the world; the centerline point of
    the vessel tree closest to that ray (ties broken towards the previous answer, so a crossing in the image does
@@ -117,7 +118,7 @@ class TelemetryMapper:
                 shape = apply_T(T, frame.shape.points_mm)
                 tip = apply_T(T, np.asarray(frame.tip_mm)) if frame.tip_mm is not None else shape[-1]
                 d = _tip_direction(shape)
-                return CatheterView("stereo_shape", tip, shape, d, None)
+                return CatheterView("stereo_shape", tip, self._complete(shape), d, None)
             assert frame.tip_mm is not None
             tip = apply_T(T, np.asarray(frame.tip_mm, dtype=np.float64))
             d = None
@@ -139,6 +140,18 @@ class TelemetryMapper:
             shape = self.tree.points[path]
             return CatheterView("centerline_2d", self.tree.points[i].copy(), shape, self.tree.tangent(i), i)
         return CatheterView("none")
+
+    def _complete(self, shape: F64) -> F64:
+        """The stereo pair sees only part of the catheter (where both cameras look): draw the rest, from the
+        insertion point to the first seen point, along the centerline (the catheter must have come that way)."""
+        t = self.tree
+        if t is None or not np.all(np.isfinite(shape[0])):
+            return shape
+        i0, dist = t.nearest(shape[0])
+        if dist > float(t.radii[i0]) * 1.5 or float(np.linalg.norm(shape[0] - t.insertion_point)) < 5.0:
+            return shape  # the seen part does not start in the lumen, or starts at the insertion point
+        prefix = t.points[t.path_to(i0)[:-1]]
+        return np.concatenate([prefix, shape]) if len(prefix) else shape
 
     @staticmethod
     def ray(cam: CameraInfo, tip_px: tuple[float, float]) -> tuple[F64, F64]:

@@ -37,6 +37,11 @@ def test_stereo_shape_in_the_left_camera_frame_lands_on_the_world_truth(world):
     assert np.abs(view.shape - truth).max() < 0.05  # int16 quantum 0.05 mm
     assert np.linalg.norm(view.tip - truth[-1]) < 1e-3
     assert np.dot(view.tip_dir, tree.tangent(300)) > 0.9
+    # Only the distal part seen by the pair: the rest is drawn from the insertion point along the centerline.
+    seen = in_left[len(in_left) // 2 :]
+    part = mapper.map(telemetry(3, tip=tuple(seen[-1]), shape=seen))
+    assert np.allclose(part.shape[0], tree.points[0]) and np.allclose(part.shape[-1], truth[-1], atol=0.05)
+    assert abs(len(part.shape) - len(truth)) <= 1
     # The 2D chart's tip beside it (same frame): the front-camera pixel of the same tip, lifted onto the tree.
     _l, front, *_ = world
     px, _z = sim_cameras.project_points(front, truth[-1:])
