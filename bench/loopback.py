@@ -54,7 +54,7 @@ async def _client(
 ) -> dict:
     clock = ClockSync()
     pings: dict[int, int] = {}
-    est, raw, sizes, proc_ns = [], [], [], []
+    est, raw, sizes, proc_ns, ids = [], [], [], [], []
     t_start = time.monotonic() + warmup_s
     async with connect(url, additional_headers=headers, compression=None) as ws:
         if join:
@@ -86,9 +86,18 @@ async def _client(
                 raw.append(t - f.t_capture_ns)
                 sizes.append(len(data))
                 proc_ns.append(f.t_sent_ns - f.t_capture_ns)  # surgery site: capture -> tracked -> on the socket
+                ids.append(f.frame_id)
         finally:
             ping_task.cancel()
-    return {"est_ns": est, "raw_ns": raw, "sizes": sizes, "proc_ns": proc_ns, "clock_error_ns": clock.error_ns}
+    return {
+        "est_ns": est,
+        "raw_ns": raw,
+        "sizes": sizes,
+        "proc_ns": proc_ns,
+        "clock_error_ns": clock.error_ns,
+        "frames_received": len(ids),
+        "frames_produced": (max(ids) - min(ids) + 1) if ids else 0,  # frame ids the surgery site made meanwhile
+    }
 
 
 async def _browser(url: str, stop: asyncio.Event, warmup_s: float, ready: asyncio.Event) -> dict:
@@ -251,6 +260,9 @@ def main() -> int:
     ratio_p99 = rel["p99_ms"] / base["p99_ms"] if base["p99_ms"] > 0 else float("nan")
     print(f"relay hop: median x{ratio_med:.2f}, p99 x{ratio_p99:.2f} of the direct baseline")
     print(f"frame bytes: direct {sizes_dir}, relayed {sizes_rel} (RELAY section adds 35)")
+    for name in ("direct", "relayed"):
+        got, made = out[name]["frames_received"], out[name]["frames_produced"]
+        print(f"{name}: received {got} of the {made} frames produced meanwhile (newest-wins skips the rest)")
     result = {
         "benchmark": "loopback",
         "seconds": seconds,
@@ -262,6 +274,10 @@ def main() -> int:
         "rows": rows,
         "ratio_relayed_over_direct": {"median": ratio_med, "p99": ratio_p99},
         "frame_bytes": {"direct": sizes_dir, "relayed": sizes_rel},
+        "frames": {
+            k: {"received": out[k]["frames_received"], "produced": out[k]["frames_produced"]}
+            for k in ("direct", "relayed")
+        },
         "browser": {k: v for k, v in (out["browser"] or {}).items() if k != "est_ns"},
         "clock_error_ns": {"relayed": out["relayed"]["clock_error_ns"], "direct": out["direct"]["clock_error_ns"]},
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
