@@ -25,6 +25,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ import numpy as np
 from websockets.asyncio.client import ClientConnection, connect
 
 from app.net.clock import ClockSync
-from app.protocol.messages import CommandMsg, JoinMsg, PingMsg, PongMsg, dump_message, parse_message
+from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, PingMsg, PongMsg, dump_message, parse_message
 from app.protocol.telemetry import decode_telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,6 +130,7 @@ async def _driver(url: str, stop: asyncio.Event, join: str | None, joined: async
     async with connect(url, compression=None) as ws:
         if join:
             await ws.send(dump_message(JoinMsg(token=join, name="bench-driver")))
+            await ws.send(dump_message(ControlMsg(action="arm")))  # the manipulator starts disarmed
         joined.set()
         while not stop.is_set():
             direction = 1.0 if (sent // 60) % 2 == 0 else -1.0  # 2 s in, 2 s out
@@ -190,6 +192,8 @@ async def _run(
                     invitations["instructor"] = tok.group(1)
                 break
         assert surgery is not None and operation is not None
+        # Keep reading the demo's output: a full pipe would block its logging, and with it the sites.
+        threading.Thread(target=proc.stdout.read, name="demo-output", daemon=True).start()
         stop = asyncio.Event()
         joined = asyncio.Event()
         ready = asyncio.Event()

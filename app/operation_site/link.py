@@ -61,6 +61,7 @@ class SurgeryLink:
         self.state = LinkMsg(state="connecting", surgery=settings.surgery_url)
         self.connects = 0
         self.bad_messages = 0
+        self.refusals: dict[str, int] = {}  # ErrorMsg codes from the surgery site on the current connection
         self._control: ClientConnection | None = None
         self._task: asyncio.Task[None] | None = None
         self._ping_id = 0
@@ -124,6 +125,7 @@ class SurgeryLink:
             try:
                 async with self._connect(s.telemetry_url) as tws, self._connect(s.control_url) as cws:
                     self._control = cws
+                    self.refusals = {}
                     self._pings.clear()
                     tasks = [
                         asyncio.create_task(self._read_telemetry(tws)),
@@ -190,7 +192,12 @@ class SurgeryLink:
                 if self._pings.pop(msg.id, None) == msg.t0_ns:
                     self.clock.add_sample(msg.t0_ns, msg.t1_ns, msg.t2_ns, t3)
             elif isinstance(msg, ErrorMsg):
-                log.warning("surgery site refused a message: %s %s", msg.code, msg.detail)
+                # One warning per error code per connection, then DEBUG: a held key against a disarmed
+                # manipulator is refused 30 times a second, and logging each would flood the console.
+                self.refusals[msg.code] = self.refusals.get(msg.code, 0) + 1
+                level = logging.WARNING if self.refusals[msg.code] == 1 else logging.DEBUG
+                log.log(level, "surgery site refused a message (%s, %d so far on this link): %s",
+                        msg.code, self.refusals[msg.code], msg.detail)  # fmt: skip
                 self.on_message(msg)
             elif msg is not None:
                 self.on_message(msg)
