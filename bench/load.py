@@ -21,9 +21,15 @@ records to SQLite), then:
 5. the load phase again against an operation site with its default components (3D view + simulated Wiimote);
    phases 1-4 run it with ``--no-3d`` (relay, dashboard, recorder), what a class server runs.
 
-    .venv/bin/python bench/load.py [--quick] [--observers N] [--procs P] [--measure-s S] [--soak-s S]
+The controller re-arms (at most twice a second) when its commands are refused as not armed, as an operator
+would; "wd stops" counts the watchdog stops it was shown while driving normally (a command gap over the 100 ms
+limit under load). This machine is shared: ``--nice -10`` runs every process of the benchmark ahead of the other
+jobs, to measure the software rather than its neighbours; the load average and the nice value are reported.
 
-Prints a table and writes bench/results/load.json. Loopback only; every loop is bounded in count and time.
+    .venv/bin/python bench/load.py [--quick] [--observers N] [--procs P] [--measure-s S] [--soak-s S] [--nice N]
+
+Prints a table and writes bench/results/load.json (load_nice-10.json with ``--nice -10``). Loopback only;
+every loop is bounded in count and time.
 """
 
 from __future__ import annotations
@@ -100,7 +106,9 @@ def wait_http(url: str, seconds: float) -> None:
 class Sites:
     """The surgery site and one operation site (restartable) as subprocesses, with one session per start."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, nice: int = 0, log_dir: Path | None = None) -> None:
+        self.nice = nice
+        self.log_dir = log_dir
         self.token = secrets.token_urlsafe(24)
         self.key = secrets.token_urlsafe(24)
         self.db = tmp / "load.sqlite"
@@ -114,8 +122,14 @@ class Sites:
         self.tokens: dict[str, str] = {}
 
     def _spawn(self, *argv: str) -> subprocess.Popen[bytes]:
-        out = subprocess.DEVNULL
-        return subprocess.Popen([*TELECATH, *argv], stdout=out, stderr=out, env=self.env, cwd=ROOT)
+        out: Any = subprocess.DEVNULL
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            out = (self.log_dir / f"{argv[0]}-{time.monotonic_ns()}.log").open("wb")
+        pre = (lambda: os.nice(self.nice)) if self.nice else None  # before exec: every thread inherits it
+        return subprocess.Popen(
+            [*TELECATH, *argv], stdout=out, stderr=subprocess.STDOUT, env=self.env, cwd=ROOT, preexec_fn=pre
+        )
 
     def start_operation(self, components: bool) -> None:
         """A fresh operation site (relay only, or with its default 3D view + simulated Wiimote) and a session."""
@@ -187,15 +201,17 @@ async def _observe(url: str, token: str, window: Any, ready: asyncio.Event, out:
             tag, _, t_received, t_relayed, _, _ = _RELAY_TAIL.unpack_from(data, len(data) - _RELAY_TAIL.size)
             if tag != TAG_RELAY:
                 continue
-            out["ids"].add(_FRAME_ID.unpack_from(data, 4)[0])
+            fid = _FRAME_ID.unpack_from(data, 4)[0]
+            out["ids"].add(fid)
             ready.set()
             if t >= window[0]:
+                out["fid"].append(fid)
                 out["fanout"].append((t - t_relayed) / 1e6)
                 out["through"].append((t - t_received) / 1e6)
 
 
 async def _observe_many(url: str, token: str, n: int, window: Any, q: Any) -> dict[str, Any]:
-    outs = [{"ids": set(), "fanout": [], "through": []} for _ in range(n)]
+    outs = [{"ids": set(), "fid": [], "fanout": [], "through": []} for _ in range(n)]
     readies = [asyncio.Event() for _ in range(n)]
     tasks = [asyncio.create_task(_observe(url, token, window, r, o)) for r, o in zip(readies, outs, strict=True)]
     waiting = asyncio.gather(*(r.wait() for r in readies))
@@ -208,6 +224,7 @@ async def _observe_many(url: str, token: str, n: int, window: Any, q: Any) -> di
     return {
         "fanout": np.concatenate([np.asarray(o["fanout"], np.float32) for o in outs]),
         "through": np.concatenate([np.asarray(o["through"], np.float32) for o in outs]),
+        "fid": np.concatenate([np.asarray(o["fid"], np.int64) for o in outs]),
         "frames": [len(o["fanout"]) for o in outs],
         "ids": set().union(*(o["ids"] for o in outs)),
         "errors": errors[:5],
@@ -215,7 +232,9 @@ async def _observe_many(url: str, token: str, n: int, window: Any, q: Any) -> di
     }
 
 
-def _observer_proc(url: str, token: str, n: int, window: Any, q: Any) -> None:
+def _observer_proc(url: str, token: str, n: int, window: Any, q: Any, nice: int) -> None:
+    if nice:
+        os.nice(nice)
     try:
         q.put(("done", asyncio.run(_observe_many(url, token, n, window, q))))
     except BaseException as exc:  # report, never hang the main process
@@ -224,13 +243,17 @@ def _observer_proc(url: str, token: str, n: int, window: Any, q: Any) -> None:
 
 # ---- the controller and the surgery-site watcher (main process) ------------------------------------------------
 class Controller:
-    """The instructor's browser stand-in: arms, then commands at 30 Hz (insert back and forth, rotate) while
-    ``driving``; counts the errors it gets back; ``sent`` holds every command's send time (monotonic ns)."""
+    """The instructor's browser stand-in: arms, then commands at 30 Hz (insert back and forth, rotate); re-arms
+    (at most twice a second) when its commands are refused as not armed, as an operator would after a stop;
+    counts the errors and safety stops it is shown; ``sent`` holds every command's send time (monotonic ns)."""
 
     def __init__(self, url: str, token: str, speed_mm_s: float = 5.0) -> None:
         self.url, self.token, self.speed = url, token, speed_mm_s
         self.sent: list[int] = []
         self.errors: dict[str, int] = {}
+        self.stops: dict[str, int] = {}  # safety events shown to the browser, by kind
+        self.rearm = True
+        self._last_arm = 0.0
         self.joined = asyncio.Event()
         self.stop = asyncio.Event()
         self.arm_now = asyncio.Event()
@@ -245,6 +268,10 @@ class Controller:
                     self.joined.set()
                 elif d["type"] == "error":
                     self.errors[d["code"]] = self.errors.get(d["code"], 0) + 1
+                    if d["code"] == "not_armed" and self.rearm and time.monotonic() > self._last_arm + 0.5:
+                        self.arm_now.set()
+                elif d["type"] == "event" and d["kind"].endswith("stop"):
+                    self.stops[d["kind"]] = self.stops.get(d["kind"], 0) + 1
 
     async def _run(self) -> None:
         async with connect(self.url, compression=None, max_size=None, open_timeout=30) as ws:
@@ -257,6 +284,7 @@ class Controller:
                 while not self.stop.is_set():
                     if self.arm_now.is_set():
                         self.arm_now.clear()
+                        self._last_arm = time.monotonic()
                         await ws.send(dump_message(ControlMsg(action="arm")))
                     seq += 1
                     if time.monotonic() > t_flip:
@@ -352,7 +380,9 @@ async def load_phase(sites: Sites, n: int, seconds: float, procs: int, memory: b
     q = ctx.Queue()
     window = ctx.RawArray("q", [NEVER, NEVER])
     workers = [
-        ctx.Process(target=_observer_proc, args=(sites.url, sites.tokens["observer"], k, window, q), daemon=True)
+        ctx.Process(
+            target=_observer_proc, args=(sites.url, sites.tokens["observer"], k, window, q, sites.nice), daemon=True
+        )
         for k in _split(n, procs)
     ]
     for w in workers:
@@ -389,6 +419,12 @@ async def load_phase(sites: Sites, n: int, seconds: float, procs: int, memory: b
         w.join(10)
     fan = np.concatenate([r["fanout"] for r in results])
     through = np.concatenate([r["through"] for r in results])
+    # Per frame, the fastest observer's delay: when even that is late, the sites were late for everyone (a
+    # server-side stall); a tail seen only by some observers is theirs (their process was not scheduled).
+    fid = np.concatenate([r["fid"] for r in results])
+    order = np.argsort(fid, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(fid[order]) != 0]) if fid.size else np.zeros(0, np.int64)
+    floor = np.minimum.reduceat(fan[order], starts) if fid.size else np.zeros(0)
     frames = [f for r in results for f in r["frames"]]
     out: dict[str, Any] = {
         "observers": n,
@@ -396,11 +432,13 @@ async def load_phase(sites: Sites, n: int, seconds: float, procs: int, memory: b
         "streaming_at_start": ready,
         **_stats(fan),
         "through": _stats(through),
+        "fastest_observer_per_frame": _stats(floor),
         "frames_per_observer_median": float(np.median(frames)),
         "frames_per_observer_min": int(min(frames)),
         "fps_per_observer": float(np.median(frames)) / seconds,
         "commands_sent": len(ctl.sent),
         "controller_errors": ctl.errors,
+        "safety_stops_while_driving": ctl.stops,
         "observer_errors": sum(r["n_errors"] for r in results),
         "cpu_percent": {"operation": cpu["operation"], "surgery": cpu["surgery"]}
         | {"observers": sum(v for k, v in cpu.items() if k.startswith("observers"))},
@@ -419,6 +457,7 @@ async def link_cut(sites: Sites) -> dict[str, Any]:
     watcher = SurgeryWatcher(sites)
     await watcher.start()
     ctl = Controller(sites.url, sites.tokens["instructor"], speed_mm_s=8.0)
+    ctl.rearm = False  # re-arming is done here, explicitly
     out: dict[str, Any] = {}
     try:
         await asyncio.wait_for(ctl.joined.wait(), 30)
@@ -431,6 +470,11 @@ async def link_cut(sites: Sites) -> dict[str, Any]:
                 out[name] = {"stopped": False, "detail": "the controller's commands were not applied"}
                 break
             await asyncio.sleep(1.0)  # inserting at 30 Hz
+            for _ in range(20):  # a load hiccup may have let the watchdog stop it already: re-arm, drive on
+                if watcher.applied and watcher.applied[-1][1] > time.monotonic_ns() - 80_000_000:
+                    break
+                ctl.arm_now.set()
+                await watcher.wait_applied_after(time.monotonic_ns(), 5)
             os.kill(pid, sig)
             t_sig = time.monotonic_ns()
             ev = await watcher.wait_event(kinds, t_sig - 300_000_000, 5)
@@ -468,7 +512,7 @@ def recorded_ids(db: Path, session_id: str) -> set[int]:
 
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
-        sites = Sites(Path(tmp))
+        sites = Sites(Path(tmp), args.nice, Path(args.log_dir) if args.log_dir else None)
         try:
             sites.start_operation(components=False)
             base = await load_phase(sites, 1, args.measure_s, 1)
@@ -529,19 +573,34 @@ def main() -> int:
     ap.add_argument("--procs", type=int, default=3, help="observer worker processes (default 3)")
     ap.add_argument("--measure-s", type=float, default=None)
     ap.add_argument("--soak-s", type=float, default=None)
+    ap.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="run the sites, observers and controller at this nice value (e.g. -10, needs root) to measure the "
+        "software rather than the other jobs sharing the machine; reported in the results",
+    )
+    ap.add_argument("--log-dir", default=None, help="keep the sites' output in this folder (default: discarded)")
     ap.add_argument("--skip-components", action="store_true", help="skip the 3D view + simulated Wiimote phase")
     args = ap.parse_args()
     args.observers = args.observers or (30 if args.quick else 100)
     args.measure_s = args.measure_s or (5.0 if args.quick else 15.0)
     args.soak_s = args.soak_s or (20.0 if args.quick else 120.0)
-    t0 = time.monotonic()
+    t0, load_start = time.monotonic(), os.getloadavg()
+    if args.nice:
+        os.nice(args.nice)
     r = asyncio.run(run(args))
-    r["args"] = vars(args) | {"wall_s": time.monotonic() - t0, "load_average": os.getloadavg()}
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(r, indent=1))
+    r["args"] = vars(args) | {
+        "wall_s": time.monotonic() - t0,
+        "load_average_start": load_start,
+        "load_average_end": os.getloadavg(),
+    }
+    out = RESULTS if not args.nice else RESULTS.with_name(f"load_nice{args.nice}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(r, indent=1))
     print(
-        f"{'case':<34} {'obs':>4} {'median ms':>9} {'p99 ms':>7} {'max ms':>7} {'thru p99':>8} {'fps/obs':>7} "
-        f"{'op CPU%':>7} {'cli CPU%':>8}"
+        f"{'case':<34} {'obs':>4} {'median ms':>9} {'p99 ms':>7} {'max ms':>7} {'floor p99':>9} {'fps/obs':>7} "
+        f"{'op CPU%':>7} {'cli CPU%':>8} {'wd stops':>8}"
     )
     rows = [("baseline (1 observer)", r["baseline_1_observer"]), ("load (+1 controller)", r["load"])]
     rows.append((f"soak {args.soak_s:.0f} s", r["soak"]))
@@ -550,10 +609,14 @@ def main() -> int:
     for name, x in rows:
         print(
             f"{name:<34} {x['observers']:>4} {x['median_ms']:>9.2f} {x['p99_ms']:>7.2f} {x['max_ms']:>7.1f} "
-            f"{x['through']['p99_ms']:>8.2f} {x['fps_per_observer']:>7.1f} {x['cpu_percent']['operation']:>7.0f} "
-            f"{x['cpu_percent']['observers']:>8.0f}"
+            f"{x['fastest_observer_per_frame']['p99_ms']:>9.2f} {x['fps_per_observer']:>7.1f} "
+            f"{x['cpu_percent']['operation']:>7.0f} "
+            f"{x['cpu_percent']['observers']:>8.0f} {x['safety_stops_while_driving'].get('watchdog_stop', 0):>8}"
         )
+    print("floor p99: p99 over frames of the fastest observer's delay (high = the server was late for everyone)")
     s = r["soak"]
+    la = r["args"]["load_average_start"]
+    print(f"machine load average at start {la[0]:.1f} (1 min) {la[1]:.1f} (5 min); nice {args.nice}")
     print(f"p99 ratio load/baseline: {r['ratio_p99_load_vs_baseline']:.2f}  (target p99 <= {TARGET_P99_MS:.0f} ms)")
     print(
         f"memory (RSS, operation site): {s['rss_mb_second_quarter']:.1f} MB -> {s['rss_mb_last_quarter']:.1f} MB "
@@ -572,7 +635,7 @@ def main() -> int:
         else:
             print(f"{name}: NO STOP seen ({w.get('detail', '')})")
     print("targets met: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in r["targets_met"].items()))
-    print(f"wrote {RESULTS.relative_to(ROOT)}")
+    print(f"wrote {out.relative_to(ROOT)}")
     return 0
 
 
