@@ -42,6 +42,12 @@ def add_operation_arguments(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
     g.add_argument("--scene-port", type=int, default=0, help="port of the 3D view (default: any free port)")
+    g.add_argument("--scene-mesh", default=None, help="STL/OBJ/PLY (world frame, mm) to show instead of the phantom")
+    g.add_argument(
+        "--wiimote-handle",
+        action="store_true",
+        help="let the Wiimote act as the master handle (B = dead-man); off by default: the 3D port has no login",
+    )
     g.add_argument(
         "--wiimote",
         choices=WIIMOTES,
@@ -114,7 +120,13 @@ def build_operation_app(settings: OperationSettings, args: argparse.Namespace) -
             raise ConfigError(f"--scene-port {port} is not a TCP port")
         components.append(
             SceneServer(
-                SceneSettings(host=settings.host, port=port), wiimote=_wiimote(getattr(args, "wiimote", "none"))
+                SceneSettings(
+                    host=settings.host,
+                    port=port,
+                    mesh_path=getattr(args, "scene_mesh", None),
+                    wiimote_handle=getattr(args, "wiimote_handle", False),
+                ),
+                wiimote=_wiimote(getattr(args, "wiimote", "none")),
             )
         )
     components += igtl_components(args)
