@@ -216,6 +216,7 @@ class OperationSite:
     def _on_message(self, msg: BaseModel) -> None:
         if isinstance(msg, HelloMsg):
             self._hello = msg
+            self.sessions.on_hello(msg, self.clock_ns())
         elif isinstance(msg, ChartMsg):
             self._chart = msg
             self.sessions.on_chart(msg, self.clock_ns())

@@ -12,7 +12,7 @@ from app.errors import InputFileError
 from app.sessions.recorder import iter_telemetry, list_sessions
 from app.sessions.trainee_metrics import TraineeMetrics, compute_metrics
 
-__all__ = ["TELEMETRY_COLUMNS", "export_csv", "export_json", "session_metrics"]
+__all__ = ["TELEMETRY_COLUMNS", "export_csv", "export_json", "session_metrics", "session_targets"]
 
 TELEMETRY_COLUMNS = (
     "frame_id",
@@ -34,9 +34,19 @@ def _check(db: sqlite3.Connection, session_id: str) -> None:
         raise InputFileError(f"no session {session_id!r} in this recording (sessions: {known})")
 
 
-def session_metrics(
-    db: sqlite3.Connection, session_id: str, target_px: list[tuple[float, float]] | None = None
-) -> TraineeMetrics:
+def session_targets(db: sqlite3.Connection, session_id: str) -> dict[str, list[tuple[float, float]]]:
+    """The target branches recorded for the session (the last ``targets`` event), in chart pixels."""
+    row = db.execute(
+        "SELECT detail FROM events WHERE session_id = ? AND kind = 'targets' ORDER BY t_ns DESC, id DESC LIMIT 1",
+        (session_id,),
+    ).fetchone()
+    if row is None:
+        return {}
+    raw = _maybe_json(row[0])
+    return {k: [tuple(p) for p in v] for k, v in raw.items()} if isinstance(raw, dict) else {}
+
+
+def session_metrics(db: sqlite3.Connection, session_id: str) -> TraineeMetrics:
     _check(db, session_id)
     rows = list(iter_telemetry(db, session_id))
     return compute_metrics(
@@ -46,7 +56,7 @@ def session_metrics(
         [r["force_n"] for r in rows],
         [r["depth_mm"] for r in rows],
         [r["delay_ms"] for r in rows],
-        target_px=target_px,
+        targets_px=session_targets(db, session_id),
     )
 
 
@@ -76,7 +86,8 @@ def export_json(db: sqlite3.Connection, session_id: str) -> dict[str, Any]:
     events = [
         {**dict(r), "detail": _maybe_json(r["detail"])}
         for r in db.execute(
-            "SELECT t_ns, kind, detail FROM events WHERE session_id = ? ORDER BY t_ns, id", (session_id,)
+            "SELECT t_ns, kind, detail FROM events WHERE session_id = ? AND kind != 'targets' ORDER BY t_ns, id",
+            (session_id,),
         )
     ]
     return {

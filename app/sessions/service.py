@@ -20,6 +20,7 @@ from app.protocol.messages import (
     CommandMsg,
     ControlMsg,
     EventMsg,
+    HelloMsg,
     JoinMsg,
     SessionStateMsg,
     StatusMsg,
@@ -31,6 +32,7 @@ from app.sessions.guards import CommandRateLimit, SequenceGuard
 from app.sessions.recorder import Recorder
 from app.sessions.registry import ControlChange, Participant, Session, SessionRegistry
 from app.sessions.roles import Action, PermissionDenied, Role
+from app.sessions.targets import branch_targets_px
 
 __all__ = ["Outbound", "SessionService"]
 
@@ -66,6 +68,7 @@ class SessionService:
         self.armed = True
         self.disarm_reason = ""
         self.chart: ChartMsg | None = None  # recorded into each session so its replay has the same chart
+        self.targets: dict[str, list[tuple[float, float]]] = {}  # branch -> chart px, for the metrics
 
     # -- sessions -------------------------------------------------------------------------------------------
     def create(self, name: str, now_ns: int, session_id: str | None = None) -> tuple[Session, dict[str, str]]:
@@ -75,6 +78,8 @@ class SessionService:
             self.recorder.start_session(session.session_id, name, now_ns)
             if self.chart is not None:
                 self._record_chart(session.session_id, now_ns, self.chart)
+            if self.targets:
+                self._event(session.session_id, now_ns, "targets", self.targets)  # type: ignore[arg-type]
         return session, {role.value: f"{self.base_url}/#join={tok}" for role, tok in tokens.items()}
 
     def state(self, session: Session) -> SessionStateMsg:
@@ -230,6 +235,16 @@ class SessionService:
         self.chart = msg
         for sess in self.registry.sessions():
             self._record_chart(sess.session_id, now_ns, msg)
+
+    def on_hello(self, msg: HelloMsg, now_ns: int) -> None:
+        """The surgery site said which phantom and cameras it has: project the target branches into the chart
+        and record them in every session (for "time to reach a branch")."""
+        targets = branch_targets_px(msg.phantom, msg.camera_models.get("front", {}))
+        if targets == self.targets:
+            return
+        self.targets = targets
+        for sess in self.registry.sessions():
+            self._event(sess.session_id, now_ns, "targets", targets)  # type: ignore[arg-type]
 
     def _record_chart(self, session_id: str, now_ns: int, msg: ChartMsg) -> None:
         self._event(session_id, now_ns, "chart", msg.model_dump(include={"width", "height", "png_b64", "camera"}))

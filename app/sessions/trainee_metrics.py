@@ -1,7 +1,7 @@
 """Trainee metrics of a recorded session (pure; inputs are the recorded rows).
 
-- time to target: first time the tip comes within ``radius_px`` of the target polyline (the target branch's
-  centerline as seen in the chart camera), counted from the first frame;
+- time to each target branch: first time the tip comes within ``radius_px`` of the branch's polyline (its
+  distal half as the chart camera sees it, :mod:`app.sessions.targets`), counted from the first frame;
 - path length: sum of tip steps in px (steps over ``max_step_px`` are tracking jumps and are not counted),
   and in mm of insertion travel when the manipulator depth is recorded;
 - force events: maximal runs of frames with force above ``force_threshold_n``; their number and the peak;
@@ -12,7 +12,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -35,7 +35,7 @@ class MetricSettings:
 class TraineeMetrics:
     frames: int
     duration_s: float
-    time_to_target_s: float | None
+    time_to_branch_s: dict[str, float | None]
     path_length_px: float
     insertion_travel_mm: float | None
     force_events: int
@@ -74,7 +74,7 @@ def compute_metrics(
     force_n: Sequence[float | None],
     depth_mm: Sequence[float | None],
     delay_ms: Sequence[float | None],
-    target_px: Sequence[tuple[float, float]] | None = None,
+    targets_px: Mapping[str, Sequence[tuple[float, float]]] | None = None,
     settings: MetricSettings | None = None,
 ) -> TraineeMetrics:
     """Metrics over one session's frames (all sequences of the same length, in time order)."""
@@ -83,7 +83,7 @@ def compute_metrics(
     if not all(len(x) == n for x in (tip_px, speed_px_s, force_n, depth_mm, delay_ms)):
         raise ValueError("all metric inputs must have one value per frame")
     if n == 0:
-        return TraineeMetrics(0, 0.0, None, 0.0, None, 0, None, 0, 0.0)
+        return TraineeMetrics(0, 0.0, dict.fromkeys(targets_px or {}), 0.0, None, 0, None, 0, 0.0)
     t = (np.asarray(t_ns, dtype=np.int64) - int(t_ns[0])) * 1e-9
     dt = np.diff(t, append=t[-1])
     valid = np.array([p is not None for p in tip_px])
@@ -95,12 +95,14 @@ def compute_metrics(
         steps = np.linalg.norm(np.diff(xy[vi], axis=0), axis=1)
         path = float(steps[steps <= s.max_step_px].sum())
 
-    time_to_target = None
-    if target_px is not None and len(target_px) and len(vi):
-        d = _distance_to_polyline(xy[vi], np.asarray(target_px, dtype=np.float64))
-        hit = np.flatnonzero(d <= s.radius_px)
-        if len(hit):
-            time_to_target = float(t[vi[hit[0]]])
+    time_to_branch: dict[str, float | None] = {}
+    for name, line in (targets_px or {}).items():
+        time_to_branch[name] = None
+        if len(line) and len(vi):
+            d = _distance_to_polyline(xy[vi], np.asarray(line, dtype=np.float64))
+            hit = np.flatnonzero(d <= s.radius_px)
+            if len(hit):
+                time_to_branch[name] = float(t[vi[hit[0]]])
 
     f = np.array([np.nan if v is None else v for v in force_n], dtype=np.float64)
     force_runs = _runs(np.nan_to_num(f, nan=-np.inf) > s.force_threshold_n)
@@ -134,7 +136,7 @@ def compute_metrics(
     return TraineeMetrics(
         frames=n,
         duration_s=float(t[-1]),
-        time_to_target_s=time_to_target,
+        time_to_branch_s=time_to_branch,
         path_length_px=path,
         insertion_travel_mm=travel,
         force_events=len(force_runs),

@@ -27,10 +27,16 @@
     R.metrics = doc.metrics;
     $("replay-title").textContent = `${doc.session.name} (${doc.session.session_id}) · ${R.frames.length} frames`;
     const dl = $("metrics");
+    const fmt = (v) => (v === null ? "—" : typeof v === "number" ? String(+v.toFixed(3)) : String(v));
     for (const [k, v] of Object.entries(doc.metrics)) {
-      const dt = document.createElement("dt"); dt.textContent = k.replaceAll("_", " ");
-      const dd = document.createElement("dd"); dd.textContent = v === null ? "—" : (typeof v === "number" ? +v.toFixed(3) : v);
-      dl.append(dt, dd);
+      const rows = v !== null && typeof v === "object"
+        ? Object.entries(v).map(([b, x]) => [`${k.replace("_s", "").replaceAll("_", " ")} ${b.replaceAll("_", " ")} (s)`, x])
+        : [[k.replaceAll("_", " "), v]];
+      for (const [label, x] of rows) {
+        const dt = document.createElement("dt"); dt.textContent = label;
+        const dd = document.createElement("dd"); dd.textContent = fmt(x);
+        dl.append(dt, dd);
+      }
     }
     const chartEv = doc.events.find((e) => e.kind === "chart");
     if (chartEv) {

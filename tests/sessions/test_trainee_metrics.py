@@ -20,10 +20,13 @@ def test_known_session() -> None:
     depth = [float(i) for i in range(50)] + [49.0 - 0.5 * i for i in range(1, 11)] + [44.0 + i for i in range(40)]
     delay = [20.0] * n
     delay[10:20] = [150.0] * 10
-    m = compute_metrics(t, tip, speed, force, depth, delay, target_px=[(60.0, 30.0), (60.0, 5.0)])
+    m = compute_metrics(
+        t, tip, speed, force, depth, delay, targets_px={"left": [(60.0, 30.0), (60.0, 5.0)], "never": [(0.0, 400.0)]}
+    )
     assert m.frames == n
     assert m.path_length_px == pytest.approx(99.0)
-    assert m.time_to_target_s == pytest.approx(50 * 0.033)  # first within 12 px of (60, 5): x = 50
+    assert m.time_to_branch_s["left"] == pytest.approx(50 * 0.033)  # first within 12 px of (60, 5): x = 50
+    assert m.time_to_branch_s["never"] is None
     assert m.force_events == 2 and m.peak_force_n == pytest.approx(1.4)
     assert m.retractions == 1
     assert m.time_under_delay_s == pytest.approx(10 * 0.033)
@@ -34,7 +37,7 @@ def test_jumps_and_lost_frames_are_not_path() -> None:
     t = [0, 1, 2, 3]
     m = compute_metrics(t, [(0.0, 0.0), None, (3.0, 4.0), (300.0, 4.0)], [0] * 4, [None] * 4, [None] * 4, [None] * 4)
     assert m.path_length_px == pytest.approx(5.0)
-    assert m.peak_force_n is None and m.insertion_travel_mm is None and m.time_to_target_s is None
+    assert m.peak_force_n is None and m.insertion_travel_mm is None and m.time_to_branch_s == {}
 
 
 def test_retractions_from_speed_when_no_depth() -> None:
