@@ -86,7 +86,8 @@ def export_json(db: sqlite3.Connection, session_id: str) -> dict[str, Any]:
     events = [
         {**dict(r), "detail": _maybe_json(r["detail"])}
         for r in db.execute(
-            "SELECT t_ns, kind, detail FROM events WHERE session_id = ? AND kind != 'targets' ORDER BY t_ns, id",
+            "SELECT t_ns, kind, detail FROM events WHERE session_id = ? AND kind NOT IN ('targets', 'hello')"
+            " ORDER BY t_ns, id",
             (session_id,),
         )
     ]

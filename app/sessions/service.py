@@ -69,6 +69,7 @@ class SessionService:
         self.disarm_reason = ""
         self.chart: ChartMsg | None = None  # recorded into each session so its replay has the same chart
         self.targets: dict[str, list[tuple[float, float]]] = {}  # branch -> chart px, for the metrics
+        self.hello: HelloMsg | None = None
 
     # -- sessions -------------------------------------------------------------------------------------------
     def create(self, name: str, now_ns: int, session_id: str | None = None) -> tuple[Session, dict[str, str]]:
@@ -78,8 +79,7 @@ class SessionService:
             self.recorder.start_session(session.session_id, name, now_ns)
             if self.chart is not None:
                 self._record_chart(session.session_id, now_ns, self.chart)
-            if self.targets:
-                self._event(session.session_id, now_ns, "targets", self.targets)  # type: ignore[arg-type]
+            self._record_hello(session.session_id, now_ns)
         return session, {role.value: f"{self.base_url}/#join={tok}" for role, tok in tokens.items()}
 
     def state(self, session: Session) -> SessionStateMsg:
@@ -239,12 +239,19 @@ class SessionService:
     def on_hello(self, msg: HelloMsg, now_ns: int) -> None:
         """The surgery site said which phantom and cameras it has: project the target branches into the chart
         and record them in every session (for "time to reach a branch")."""
-        targets = branch_targets_px(msg.phantom, msg.camera_models.get("front", {}))
-        if targets == self.targets:
+        if self.hello == msg:
             return
-        self.targets = targets
+        self.hello = msg
+        self.targets = branch_targets_px(msg.phantom, msg.camera_models.get("front", {}))
         for sess in self.registry.sessions():
-            self._event(sess.session_id, now_ns, "targets", targets)  # type: ignore[arg-type]
+            self._record_hello(sess.session_id, now_ns)
+
+    def _record_hello(self, session_id: str, now_ns: int) -> None:
+        """The hello (phantom, camera models: what a 3D replay needs) and the targets, into a session."""
+        if self.hello is not None:
+            self._event(session_id, now_ns, "hello", self.hello.model_dump(mode="json"))
+        if self.targets:
+            self._event(session_id, now_ns, "targets", self.targets)  # type: ignore[arg-type]
 
     def _record_chart(self, session_id: str, now_ns: int, msg: ChartMsg) -> None:
         self._event(session_id, now_ns, "chart", msg.model_dump(include={"width", "height", "png_b64", "camera"}))
