@@ -5,6 +5,11 @@
 - ``GET /api/recordings/{session_id}`` (an invitation token of that session, or the instructor key) — the
   recording for the replay page: telemetry rows, events, the chart and the trainee metrics.
 - ``GET /api/recordings/{session_id}/export.csv`` (instructor token of that session, or the key).
+- ``POST /api/recordings/{session_id}/replay3d`` (any invitation token of that session, or the key) — starts a
+  3D replay of the recording on its own viser port (:mod:`app.scene.replay`) and returns ``{"url": ...}``.
+  At most ``replays.max_alive`` replays live at once (newest wins); they stop when idle and all stop with the
+  router's lifespan, i.e. when the operation site stops (FastAPI merges an included router's lifespan into
+  the app's).
 
 Every call carries ``Authorization: Bearer <secret>``; secrets are never accepted in the query string, so they
 never land in an access log.
@@ -12,8 +17,10 @@ never land in an access log.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hmac
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, HTTPException
@@ -21,6 +28,7 @@ from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, Field
 
 from app.errors import InputFileError
+from app.scene.replay import NoSceneData, ReplayRegistry
 from app.sessions.export import export_csv, export_json
 from app.sessions.recorder import open_recording
 from app.sessions.registry import Unauthorized
@@ -40,8 +48,23 @@ def _bearer(authorization: str | None) -> str:
     return authorization[7:].strip()
 
 
-def make_router(service: SessionService, instructor_key: str, clock_ns: Callable[[], int]) -> APIRouter:
-    router = APIRouter()
+def make_router(
+    service: SessionService,
+    instructor_key: str,
+    clock_ns: Callable[[], int],
+    replays: ReplayRegistry | None = None,
+) -> APIRouter:
+    """The routes. ``replays`` keeps the 3D replays (default: a new registry, stopped with the app)."""
+    registry = replays if replays is not None else ReplayRegistry()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: Any) -> AsyncIterator[None]:
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(registry.stop_all)
+
+    router = APIRouter(lifespan=lifespan)
 
     def is_key(secret: str) -> bool:
         return hmac.compare_digest(secret.encode(), instructor_key.encode())
@@ -101,5 +124,24 @@ def make_router(service: SessionService, instructor_key: str, clock_ns: Callable
             raise HTTPException(404, str(exc)) from exc
         finally:
             db.close()
+
+    @router.post("/api/recordings/{session_id}/replay3d")
+    def replay3d(session_id: str, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
+        require_session(authorization, session_id, set(Role))
+        if service.recorder is None:
+            raise HTTPException(404, "this operation site is not recording (start it with --db PATH)")
+        try:
+            replay = registry.open(service.recorder.path, session_id)  # blocking ~1 s: FastAPI's thread pool
+        except NoSceneData as exc:
+            raise HTTPException(409, str(exc)) from exc
+        except InputFileError as exc:
+            raise HTTPException(404, str(exc)) from exc
+        rec = replay.recording
+        return {
+            "url": replay.url,
+            "session_id": session_id,
+            "frames": len(rec.frames),
+            "duration_s": rec.duration_ns / 1e9,
+        }
 
     return router
