@@ -228,5 +228,5 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--db", default="recordings/demo.sqlite", help="record the session here (default recordings/demo.sqlite)"
     )
     add_surgery_arguments(p, prefix="surgery-")
-    add_operation_arguments(p)
+    add_operation_arguments(p, wiimote_default="simulated")
     p.set_defaults(func=_run)

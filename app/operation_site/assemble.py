@@ -31,8 +31,9 @@ __all__ = ["add_operation_arguments", "build_operation_app"]
 WIIMOTES = ("simulated", "hid", "none")
 
 
-def add_operation_arguments(p: argparse.ArgumentParser) -> None:
-    """Flags for the operation site's components (shared by ``operation-site`` and ``demo``)."""
+def add_operation_arguments(p: argparse.ArgumentParser, wiimote_default: str = "none") -> None:
+    """Flags for the operation site's components (shared by ``operation-site`` and ``demo``). The demo
+    defaults to the simulated Wiimote; a real operation site to none (the simulated chain costs CPU)."""
     g = p.add_argument_group("operation-site components")
     g.add_argument(
         "--impair",
@@ -51,7 +52,7 @@ def add_operation_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--wiimote",
         choices=WIIMOTES,
-        default="simulated",
+        default=wiimote_default,
         help="Wiimote for the fly-through: simulated (steered from the 3D view's panel), hid (a real one), none",
     )
     add_igtl_arguments(p)

@@ -213,11 +213,6 @@ def test_surgery_site_restart_mid_session(
     assert {"join", "control_change", "control.arm"} <= kinds
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a fresh surgery site starts armed (SafetySupervisor(start_armed=True) in app/surgery_site/server.py, "
-    "SurgerySite.__init__), so after a restart motion resumes on the first command without an explicit arm",
-)
 def test_restarted_surgery_site_refuses_motion_until_armed(surgery: Any, operation: Any, wait: Any, tmo: Any) -> None:
     s1 = surgery()
     port = s1.port
@@ -227,7 +222,7 @@ def test_restarted_surgery_site_refuses_motion_until_armed(surgery: Any, operati
     try:
         s1.stop()
         _recv_json(inst, lambda m: m["type"] == "link" and m["state"] == "down", tmo(5))
-        s2 = surgery(port=port)
+        s2 = surgery(port=port, start_armed=False)  # the production default (the fixture starts armed)
         _recv_json(inst, lambda m: m["type"] == "link" and m["state"] == "up", tmo(10))
         inst.send(_command(1, 10.0))
         gate = s2.site.gate
