@@ -119,6 +119,37 @@
   $("speed").onchange = (e) => { R.speed = Number(e.target.value); };
   R.play = (speed) => { R.speed = speed; seek(0); R.playing = true; };
 
+  // "open in 3D": the operation site starts a 3D replay on its own viser port (POST .../replay3d) and answers
+  // its URL. The window is opened on the click itself (a popup opened after an await is blocked) and pointed
+  // at the URL once known. State for tests: replay.scene3d = {url} or {error}.
+  async function open3d() {
+    const status = $("open-3d-status");
+    status.textContent = "starting…";
+    status.style.color = "";
+    const win = window.open("about:blank", "_blank");
+    try {
+      const resp = await fetch(`/api/recordings/${encodeURIComponent(sessionId)}/replay3d`, {
+        method: "POST", headers: { Authorization: `Bearer ${token}` },
+      });
+      const body = await resp.json().catch(() => ({}));
+      if (!resp.ok) throw new Error(`${resp.status}: ${body.detail || resp.statusText}`);
+      R.scene3d = { url: body.url };
+      if (win) win.location.href = body.url;
+      status.textContent = win ? "opened in a new window" : "";
+      if (!win) {  // popups blocked: offer the link instead
+        const a = document.createElement("a");
+        a.href = body.url; a.target = "_blank"; a.textContent = body.url;
+        status.replaceChildren("open ", a);
+      }
+    } catch (err) {
+      if (win) win.close();
+      R.scene3d = { error: String(err.message || err) };
+      status.textContent = `cannot open in 3D: ${R.scene3d.error}`;
+      status.style.color = "var(--bad)";
+    }
+  }
+  $("open-3d").onclick = open3d;
+
   if (!token || !sessionId) $("replay-title").textContent = "open this page from the session's replay link";
   else load();
   requestAnimationFrame(draw);

@@ -52,3 +52,48 @@ def test_replay_reproduces_the_recorded_path(
     replay.screenshot(path=str(shot))
     assert shot.stat().st_size > 5000
     ctx.close()
+
+
+def test_replay_page_opens_the_session_in_3d(
+    surgery: Any, operation: Any, browser: Any, tmp_path: Path, tmo: Callable[[float], float], wait: Any
+) -> None:
+    """The replay page's "open in 3D" starts a 3D replay and opens its viser page, which draws the recorded tip;
+    a session without 3D data says why instead."""
+    import time
+
+    from tests.scene.recordings import record_3d_session
+
+    t = int(tmo(20) * 1000)
+    db = tmp_path / "rec.sqlite"
+    o = operation(surgery(), db_path=db)
+    wait(lambda: o.site.sessions.hello is not None, 10, "the surgery site's hello")
+    sess, links = o.site.sessions.create("3d session", time.monotonic_ns())
+    token = links["trainee"].split("#join=", 1)[1]
+    tips = record_3d_session(db, n=10, sid=sess.session_id, hello_t_ns=2**62)
+    ctx = browser.new_context()
+    page = ctx.new_page()
+    page.goto(f"{o.base_url}/replay.html#join={token}&session={sess.session_id}")
+    page.wait_for_function("() => replay.loaded", timeout=t)
+    with ctx.expect_page(timeout=t) as popup_info:
+        page.click("#open-3d")
+    popup = popup_info.value
+    page.wait_for_function("() => replay.scene3d && replay.scene3d.url", timeout=t)
+    url = page.evaluate("() => replay.scene3d.url")
+    assert url.startswith("http://127.0.0.1:")
+    popup.wait_for_url(url, timeout=t)
+    x, y = tips[0][:2]  # paused at the start: the first recorded tip
+    popup.wait_for_function(
+        f"""() => {{ const m = window.__viserMutable; const o = m && m.nodeRefFromName['/catheter/tip'];
+                return o && o.visible && Math.abs(o.position.x - {x}) < 0.01
+                       && Math.abs(o.position.y - {y}) < 0.01; }}""",
+        timeout=t,
+    )
+    # The live session of the simple 2D world has no 3D model: the page shows the server's reason.
+    live = o.site.sessions.registry.sessions()[0].session_id
+    page.goto(f"{o.base_url}/replay.html#join={o.tokens['observer']}&session={live}")
+    page.reload()
+    page.wait_for_function("() => replay.loaded", timeout=t)
+    page.click("#open-3d")
+    page.wait_for_function("() => replay.scene3d && replay.scene3d.error", timeout=t)
+    assert "recording has no 3D data" in page.text_content("#open-3d-status")
+    ctx.close()

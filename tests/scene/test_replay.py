@@ -14,12 +14,10 @@ import numpy as np
 import pytest
 
 from app.errors import ConfigError, InputFileError
-from app.protocol.messages import HelloMsg
-from app.protocol.telemetry import Telemetry, encode_telemetry, quantise_shape
-from app.scene.frames import T_from_row_major
 from app.scene.replay import NoSceneData, ReplayRegistry, ReplaySettings, SceneReplay, load_recording
 from app.scene.replay_clock import SPEEDS, ReplayClock, frames_due
 from app.sessions.recorder import Recorder
+from tests.scene.recordings import record_3d_session
 from tests.scene.scene_fakes import FACTOR, Viewer, wait_for
 
 S = 1_000_000_000
@@ -81,54 +79,10 @@ def test_frames_due() -> None:
 # ---------------------------------------------------------------------------------------------- a recording
 
 
-def _hello() -> HelloMsg:
-    from app.sim.world import SimWorld
-
-    world = SimWorld()  # front + the stereo pair: TIP3D/SHAPE are in the "left" camera frame
-    return HelloMsg(
-        site="surgery",
-        image_size=world.image_size,
-        fps=world.fps,
-        cameras=world.camera_names,
-        camera_models=world.hello_camera_models(),
-        phantom=world.phantom_name,
-    )
-
-
-def _record(path: Path, n: int = 30, dt_ms: int = 33, sid: str = "s1", hello_t_ns: int = 0) -> np.ndarray:
-    """A session of ``n`` stereo frames whose tip walks 1 mm per frame; returns the world tips (n, 3)."""
-    h = _hello()
-    T_world_left = T_from_row_major(h.camera_models["left"]["T_world_camera"])
-    T_left_world = np.linalg.inv(T_world_left)
-    start, step = np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.2, 0.0])
-    world = np.array([start + k * step for k in range(n + 5)])
-    left = world @ T_left_world[:3, :3].T + T_left_world[:3, 3]
-    rec = Recorder(path)
-    rec.start_session(sid, "replay test", 0)
-    rec.event(sid, hello_t_ns, "hello", h.model_dump(mode="json"))
-    t0 = 5 * S
-    for k in range(n):
-        shape = left[k : k + 6]  # tip last
-        f = Telemetry(
-            frame_id=100 + k,
-            t_capture_ns=t0 + k * dt_ms * 1_000_000,
-            t_processed_ns=t0,
-            t_sent_ns=t0,
-            tip_px=(100.0, 100.0),
-            speed_px_s=0.0,
-            moving=True,
-            tip_mm=tuple(float(x) for x in shape[-1]),
-            shape=quantise_shape(shape),
-        )
-        rec.telemetry(sid, t0 + k * dt_ms * 1_000_000, f.frame_id, f.tip_px, 0.0, True, encode_telemetry(f))
-    rec.close()
-    return world[5 : n + 5]
-
-
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.ndarray]:
     path = tmp_path_factory.mktemp("rec") / "rec.sqlite"
-    tips = _record(path)
+    tips = record_3d_session(path)
     # A corrupt frame at the end of the session: skipped with a count, the rest replays.
     rec = Recorder(path)
     rec.telemetry("s1", 5 * S + 40 * 33_000_000, 999, None, 0.0, False, b"\x01garbage")
@@ -278,7 +232,7 @@ def test_replay3d_endpoint_auth_errors_and_shutdown(
     # A second session whose recording has the simulator's hello (recorded after the live one: the newest wins).
     sess, links = o.site.sessions.create("3d session", time.monotonic_ns())
     tokens = {role: link.split("#join=", 1)[1] for role, link in links.items()}
-    _record(db, n=10, sid=sess.session_id, hello_t_ns=2**62)
+    record_3d_session(db, n=10, sid=sess.session_id, hello_t_ns=2**62)
     api = f"{o.base_url}/api/recordings"
 
     def post(session: str, secret: str | None) -> httpx.Response:
