@@ -27,8 +27,8 @@ from pathlib import Path
 
 from app.errors import ConfigError
 from app.operation_site.assemble import add_operation_arguments, build_operation_app
-from app.operation_site.serving import QuietServer, bound_port, make_config
 from app.operation_site.settings import DEFAULT_OPERATION_PORT, OperationSettings
+from app.serving import QuietServer, bound_port, make_config
 from app.surgery_site.cli import add_surgery_arguments, settings_from_args
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import DEFAULT_SURGERY_PORT

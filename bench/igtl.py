@@ -6,7 +6,7 @@ Sizes: bytes on the wire (58-byte header included) of each message of one frame 
 of the telemetry frame itself for comparison.
 
 Delay: this process plays the operation site's relay step. Per frame it takes ``t0 = monotonic_ns()``, offers
-the raw telemetry to the real browser fan-out (:class:`app.operation_site.fanout.Fanout`, newest-wins, over a
+the raw telemetry to the real browser fan-out (:class:`app.fanout.Fanout`, newest-wins, over a
 WebSocket - the browser-path stand-in) and hands the decoded frame to :class:`app.igtl.bridge.IgtlBridge`
 (``on_telemetry``), exactly the order of ``OperationSite._on_frame``. A child process holds one WebSocket
 client and one raw OpenIGTLink TCP client on 127.0.0.1 and stamps ``monotonic_ns()`` (CLOCK_MONOTONIC, the
@@ -168,7 +168,7 @@ def _stats(xs: list[float]) -> dict[str, float]:
 async def delay_run(n_frames: int, fps: float, stalled: bool = False) -> dict[str, Any]:
     from websockets.asyncio.server import serve
 
-    from app.operation_site.fanout import Fanout
+    from app.fanout import Fanout
 
     fanout = Fanout()
     ws_connected = asyncio.Event()

@@ -4,7 +4,7 @@ Setup, all on loopback, in one run:
 - the real :class:`app.scene.scene.SceneServer` (real viser 1.1.1, its own thread and port) fed telemetry at
   ``--hz`` from this process's asyncio loop, exactly as the operation site calls ``on_telemetry``;
 - in the same loop and at the same instant, the 2D canvas path: the operation site's own
-  :class:`app.operation_site.fanout.Fanout` sending the binary frame over plain WebSockets (websockets 16);
+  :class:`app.fanout.Fanout` sending the binary frame over plain WebSockets (websockets 16);
 - a separate client process holding N real viser WebSocket clients (subprotocol ``viser-v1.1.1``, decoding the
   zstd+msgpack windows, echoing their camera back at most every 20 ms as the browser does) and N canvas
   clients. Each client stamps arrival with ``time.monotonic_ns`` (system-wide CLOCK_MONOTONIC: comparable
@@ -191,7 +191,7 @@ async def run_config(
 ) -> dict[str, Any]:
     import websockets
 
-    from app.operation_site.fanout import Fanout
+    from app.fanout import Fanout
     from app.protocol.messages import HelloMsg
     from app.scene.flythrough import FlyThroughConfig
     from app.scene.scene import SceneServer, SceneSettings

@@ -24,7 +24,7 @@ from typing import Any
 import pytest
 
 from app.operation_site.server import create_app as create_operation_app
-from app.operation_site.serving import QuietServer, bound_port, make_config
+from app.serving import QuietServer, bound_port, make_config
 from app.operation_site.settings import OperationSettings
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings

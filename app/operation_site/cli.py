@@ -6,11 +6,9 @@ import argparse
 import os
 from pathlib import Path
 
-import uvicorn
-
 from app.operation_site.assemble import add_operation_arguments, build_operation_app
-from app.operation_site.serving import make_config
 from app.operation_site.settings import OperationSettings
+from app.serving import add_tls_arguments, serve_forever
 
 __all__ = ["register"]
 
@@ -36,11 +34,7 @@ def _run(args: argparse.Namespace) -> int:
     print("  create a session: telecath sessions create --site URL --name NAME", flush=True)
     if settings.db_path is not None:
         print(f"  recording to {settings.db_path}", flush=True)
-    config = make_config(
-        app, settings.host, settings.port, log_level="info", tls_cert=args.tls_cert, tls_key=args.tls_key
-    )
-    uvicorn.Server(config).run()
-    return 0
+    return serve_forever(app, settings.host, settings.port, args)
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -56,8 +50,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--port", type=int, default=None, help="port (default 8800, 0 = any free)")
     p.add_argument("--db", default=None, help="record every session into this SQLite file (TELECATH_DB)")
     p.add_argument("--public-url", default=None, help="base URL in invitation links (default http://HOST:PORT)")
-    p.add_argument("--tls-cert", default=None, help="serve https/wss with this PEM certificate (with --tls-key)")
-    p.add_argument("--tls-key", default=None, help="PEM private key for --tls-cert")
+    add_tls_arguments(p, "https/wss")
     p.add_argument("--surgery-ca", default=None, help="CA file to verify a wss:// surgery site (default: system)")
     add_operation_arguments(p)
     p.set_defaults(func=_run)

@@ -2,7 +2,7 @@
 back, serves the chart page (``app/static/``), and hosts components (3D scene, OpenIGTLink, recorder).
 
 Every browser gets the link state, the latest hello and the chart on connect, then each telemetry frame with
-a RELAY section appended (docs/protocol.md). One slow browser never delays the others (:mod:`fanout`).
+a RELAY section appended (docs/protocol.md). One slow browser never delays the others (:mod:`app.fanout`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import logging
 import secrets
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Callable, Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from fastapi import FastAPI, WebSocket
@@ -24,9 +24,9 @@ from pydantic import BaseModel
 from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError
+from app.fanout import Client, Fanout, close_when_dropped
 from app.interfaces import ManipulatorLimits
 from app.operation_site.components import Component, TelemetrySubscriber
-from app.operation_site.fanout import Client, Fanout
 from app.operation_site.link import SurgeryLink
 from app.operation_site.settings import OperationSettings
 from app.protocol.image_frame import KIND_IMAGE, add_relay, peek_kind
@@ -49,6 +49,7 @@ from app.protocol.messages import (
     parse_message,
 )
 from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
+from app.serving import site_lifespan
 from app.sessions.api import make_router
 from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry
@@ -269,12 +270,6 @@ class OperationSite:
         }
 
 
-async def _close_when_dropped(client: Client, ws: WebSocket) -> None:
-    await client.closed.wait()
-    with contextlib.suppress(Exception):
-        await ws.close(code=1013, reason=client.close_reason[:120])
-
-
 def origin_allowed(ws: WebSocket, allowed: tuple[str, ...]) -> bool:
     """Browsers send ``Origin``: accept the site's own origin and configured ones (cross-site WebSocket
     hijacking defence). Non-browser clients send none; they still need an invitation token."""
@@ -348,7 +343,7 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     client = site.fanout.add(ws.send_bytes, ws.send_text, initial=site.initial_messages(), name=p.name)
     site.participants[p.participant_id] = (p, client)
     site.deliver(outbound)
-    watcher = asyncio.create_task(_close_when_dropped(client, ws))
+    watcher = asyncio.create_task(close_when_dropped(client, ws))
     bad = 0
     try:
         while True:
@@ -388,15 +383,7 @@ def create_app(
     ``app.state.site`` is the :class:`OperationSite` (the :class:`SiteContext` components receive)."""
     site = OperationSite(settings, components, clock_ns)
 
-    @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        await site.start()
-        try:
-            yield
-        finally:
-            await site.stop()
-
-    app = FastAPI(title="telecath operation site", lifespan=lifespan)
+    app = FastAPI(title="telecath operation site", lifespan=site_lifespan(site))
     app.state.site = site
 
     @app.websocket("/ws")

@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-import uvicorn
-
-from app.operation_site.serving import make_config
+from app.serving import add_tls_arguments, serve_forever
 from app.surgery_site.server import create_app
 from app.surgery_site.settings import DEFAULT_WATCHDOG_MS, TRACKERS, SurgerySettings
 from app.surgery_site.world import make_reconstructor, make_tracker, make_world
@@ -84,11 +82,7 @@ def _run(args: argparse.Namespace) -> int:
         f"telecath surgery site on {scheme}://{settings.host}:{settings.port} (source {settings.source}, {stereo})",
         flush=True,
     )
-    config = make_config(
-        app, settings.host, settings.port, log_level="info", tls_cert=args.tls_cert, tls_key=args.tls_key
-    )
-    uvicorn.Server(config).run()
-    return 0
+    return serve_forever(app, settings.host, settings.port, args)
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -100,6 +94,5 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "Both require the link token from TELECATH_LINK_TOKEN (docs/configuration.md).",
     )
     add_surgery_arguments(p)
-    p.add_argument("--tls-cert", default=None, help="serve wss:// with this PEM certificate (with --tls-key)")
-    p.add_argument("--tls-key", default=None, help="PEM private key for --tls-cert")
+    add_tls_arguments(p, "wss://")
     p.set_defaults(func=_run)

@@ -27,7 +27,7 @@ import hmac
 import importlib
 import logging
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 from typing import Any
 
 import cv2
@@ -37,9 +37,9 @@ from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError, TelecathError
+from app.fanout import Fanout, close_when_dropped
 from app.interfaces import Frame, ManipulatorState, ShapeReconstructor, Tracker
 from app.net.jpeg_feedback import image_frames_for_capture, wants_images
-from app.operation_site.fanout import Client, Fanout
 from app.protocol.image_frame import KIND_IMAGE
 from app.protocol.messages import (
     ChartMsg,
@@ -57,6 +57,7 @@ from app.protocol.messages import (
     parse_message,
 )
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
+from app.serving import site_lifespan
 from app.surgery_site.capture_loop import CaptureLoop
 from app.surgery_site.control import CommandGate, GateEvent, error_code
 from app.surgery_site.pipeline import CommandRecord, Pipeline
@@ -339,12 +340,6 @@ class SurgerySite:
         self.announce(self.gate.link_down(self.clock_ns(), detail))
 
 
-async def _close_when_dropped(client: Client, ws: WebSocket) -> None:
-    await client.closed.wait()
-    with contextlib.suppress(Exception):
-        await ws.close(code=1013, reason=client.close_reason[:120])
-
-
 async def _serve_telemetry(site: SurgerySite, ws: WebSocket) -> None:
     if not await authorize(ws, site.settings.link_token):
         return
@@ -352,7 +347,7 @@ async def _serve_telemetry(site: SurgerySite, ws: WebSocket) -> None:
         ws.send_bytes, ws.send_text, initial=(dump_message(site.hello), dump_message(site.chart)), name="telemetry"
     )
     site.telemetry_clients += 1
-    watcher = asyncio.create_task(_close_when_dropped(client, ws))
+    watcher = asyncio.create_task(close_when_dropped(client, ws))
     bad = 0
     try:
         while True:
@@ -438,15 +433,7 @@ def create_app(
         reconstructor = make_reconstructor(settings, world)
     site = SurgerySite(settings, world, tracker, reconstructor, clock_ns)
 
-    @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        await site.start()
-        try:
-            yield
-        finally:
-            await site.stop()
-
-    app = FastAPI(title="telecath surgery site", lifespan=lifespan)
+    app = FastAPI(title="telecath surgery site", lifespan=site_lifespan(site))
     app.state.site = site
 
     @app.websocket("/ws/telemetry")

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from app.errors import ConfigError
 from app.net.clock import ClockSync
-from app.operation_site.fanout import Fanout
+from app.fanout import Fanout
 from app.operation_site.settings import OperationSettings
 
 TOKEN = "test-link-token-0123456789"

@@ -6,8 +6,9 @@ both on one Ctrl-C, and tests can run servers in threads.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
-from collections.abc import Generator
+from collections.abc import AsyncIterator, Callable, Generator
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ import uvicorn
 
 from app.errors import ConfigError
 
-__all__ = ["QuietServer", "bound_port", "make_config"]
+__all__ = ["QuietServer", "add_tls_arguments", "bound_port", "make_config", "serve_forever", "site_lifespan"]
 
 
 def make_config(
@@ -62,3 +63,29 @@ def bound_port(server: uvicorn.Server) -> int:
         for sock in s.sockets:
             return int(sock.getsockname()[1])
     raise RuntimeError("the server is not listening yet")
+
+
+def site_lifespan(site: Any) -> Callable[[Any], contextlib.AbstractAsyncContextManager[None]]:
+    """A FastAPI lifespan that starts ``site`` (``await site.start()``) and always stops it."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: Any) -> AsyncIterator[None]:
+        await site.start()
+        try:
+            yield
+        finally:
+            await site.stop()
+
+    return lifespan
+
+
+def add_tls_arguments(p: argparse.ArgumentParser, scheme: str) -> None:
+    """``--tls-cert`` / ``--tls-key`` for a site's command (docs/security.md, "TLS")."""
+    p.add_argument("--tls-cert", default=None, help=f"serve {scheme} with this PEM certificate (with --tls-key)")
+    p.add_argument("--tls-key", default=None, help="PEM private key for --tls-cert")
+
+
+def serve_forever(app: Any, host: str, port: int, args: argparse.Namespace) -> int:
+    """Run one site with uvicorn until Ctrl-C, with TLS when the flags ask for it."""
+    uvicorn.Server(make_config(app, host, port, log_level="info", tls_cert=args.tls_cert, tls_key=args.tls_key)).run()
+    return 0

@@ -14,8 +14,9 @@ import contextlib
 import logging
 from collections import deque
 from collections.abc import Awaitable, Callable, Iterable
+from typing import Any
 
-__all__ = ["Client", "Fanout"]
+__all__ = ["Client", "Fanout", "close_when_dropped"]
 
 log = logging.getLogger(__name__)
 
@@ -144,3 +145,11 @@ class Fanout:
     async def aclose(self) -> None:
         for c in tuple(self._clients):
             await self.remove(c)
+
+
+async def close_when_dropped(client: Client, ws: Any) -> None:
+    """Close ``ws`` (a Starlette WebSocket) once the fan-out has dropped ``client`` (too far behind); run it as a
+    task beside the connection's receive loop and cancel it when the connection ends."""
+    await client.closed.wait()
+    with contextlib.suppress(Exception):
+        await ws.close(code=1013, reason=client.close_reason[:120])
