@@ -197,6 +197,7 @@ class SceneReplay:
         self._seek_to: int | None = None  # a pending seek (position ns), handled by the worker
         self._last_active_ns = 0
         self._last_gui_ns = 0
+        self._shown_playing = False
         self.seeks_done = 0  # seeks the worker has applied (tests wait on it)
 
     # ------------------------------------------------------------------ lifecycle
@@ -287,22 +288,23 @@ class SceneReplay:
             readout = server.gui.add_text("Position", initial_value=self._readout(0), disabled=True)
         self.gui = {"play": play, "speed": speed, "slider": slider, "readout": readout}
 
-        @play.on_click
-        def _(_event: Any) -> None:
+        def toggle(_event: Any) -> None:
             if self.clock.playing:
                 self.pause()
             else:
                 self.play()
 
-        @speed.on_update
-        def _(event: Any) -> None:
-            if event.client is not None:  # assignments from the server carry no client
+        def pick_speed(event: Any) -> None:
+            if event.client is not None:  # assignments from the server (our readback) carry no client
                 self.set_speed(float(str(speed.value).rstrip("x")))
 
-        @slider.on_update
-        def _(event: Any) -> None:
+        def move(event: Any) -> None:
             if event.client is not None:
                 self.seek(float(slider.value))
+
+        play.on_click(toggle)
+        speed.on_update(pick_speed)
+        slider.on_update(move)
 
     def _readout(self, pos_ns: int) -> str:
         return f"{pos_ns / 1e9:.1f} / {self.recording.duration_ns / 1e9:.1f} s"
@@ -312,6 +314,7 @@ class SceneReplay:
         g["readout"].value = self._readout(pos_ns)
         g["slider"].value = round(pos_ns / 1e9, 2)
         g["play"].label = "Pause" if playing else "Play"
+        g["speed"].value = f"{self.clock.speed:g}x"  # speeds set through the API show too
 
     # ------------------------------------------------------------------ worker thread
 
@@ -353,8 +356,9 @@ class SceneReplay:
         self._next = max(self._next, due)
         if seek is not None:
             self.seeks_done += 1
-        if sc.server is not None and (seek is not None or now - self._last_gui_ns >= 1e9 / self.settings.gui_hz):
-            self._last_gui_ns = now
+        changed = seek is not None or playing != self._shown_playing
+        if sc.server is not None and (changed or now - self._last_gui_ns >= 1e9 / self.settings.gui_hz):
+            self._last_gui_ns, self._shown_playing = now, playing
             self._update_gui(pos, playing)
         wait = 0.25 if until is None else min(0.25, until / 1e9)
         return min(wait, 1.0 / self.settings.gui_hz) if playing else wait
@@ -379,6 +383,8 @@ class SceneReplay:
         sc._path_dirty = True
         sc._view = None
         sc._last_path_ns = 0  # type: ignore[attr-defined]
+        if len(path) < 2:  # the scene draws a path from 2 points on: hide the pre-seek one meanwhile
+            sc.nodes["/catheter/path"].visible = False
 
 
 class ReplayRegistry:

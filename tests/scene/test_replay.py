@@ -18,7 +18,7 @@ from app.scene.replay import NoSceneData, ReplayRegistry, ReplaySettings, SceneR
 from app.scene.replay_clock import SPEEDS, ReplayClock, frames_due
 from app.sessions.recorder import Recorder
 from tests.scene.recordings import record_3d_session
-from tests.scene.scene_fakes import FACTOR, Viewer, wait_for
+from tests.scene.scene_fakes import FACTOR, Viewer, await_for, wait_for
 
 S = 1_000_000_000
 
@@ -166,6 +166,9 @@ def test_replay_seek_shows_that_moment_and_rebuilds_the_path(replay: SceneReplay
     replay.seek(2 * 0.033)  # backwards: the future path is gone
     wait_for(lambda: np.allclose(_tip(replay), tips[2], atol=0.1), 5, "the tip of frame 2")
     assert len(replay.scene._path) <= 3
+    replay.seek(0)  # back to the start: no path at all
+    wait_for(lambda: np.allclose(_tip(replay), tips[0], atol=0.1), 5, "the tip of frame 0")
+    assert len(replay.scene._path) <= 1 and not replay.scene.nodes["/catheter/path"].visible
 
 
 def test_replay_controls_from_a_viewer_gui(replay: SceneReplay, recording: Any) -> None:
@@ -189,6 +192,19 @@ def test_replay_controls_from_a_viewer_gui(replay: SceneReplay, recording: Any) 
             await asyncio.to_thread(
                 wait_for, lambda: np.allclose(_tip(replay), tips[25], atol=0.1), 5, "the slider's seek"
             )
+            await send("play", True)  # a button press
+            await asyncio.to_thread(wait_for, lambda: replay.clock.playing, 5, "play")
+            await asyncio.to_thread(wait_for, lambda: replay.gui["play"].label == "Pause", 5, "the Pause label")
+            await asyncio.to_thread(wait_for, lambda: replay.fed[-1][0] == 129, 5, "the end at 0.5x")
+            await asyncio.to_thread(wait_for, lambda: replay.gui["play"].label == "Play", 5, "the Play label")
+
+            def shown(name: str) -> Any:  # the newest value this viewer received for a widget
+                uuid = replay.gui[name]._impl.uuid
+                ups = [m["updates"] for m in v.of("GuiUpdateMessage") if m["uuid"] == uuid]
+                return next((u[k] for u in reversed(ups) for k in ("value", "label") if k in u), None)
+
+            # The viewer's readout reaches the end.
+            await await_for(lambda: shown("readout") == "1.0 / 1.0 s", 5, "the end in the viewer's readout")
 
     asyncio.run(drive())
 
