@@ -159,6 +159,7 @@ class DrawnMsg(_Msg):
     t_drawn_ns: Int64
     offset_ns: Int64 = 0
     offset_error_ns: Int64 = 0
+    mode: Literal["coordinates", "images"] = "coordinates"  # which stream the drawn frame came from
 
 
 class FeedbackModeMsg(_Msg):

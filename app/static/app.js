@@ -140,7 +140,10 @@
         if (state.errors.length > 50) state.errors.shift();
         logEvent(`error ${m.code}: ${m.detail}`, "error");
         break;
-      case "status": state.status = m.state; break;
+      case "status":
+        state.status = m.state;
+        if (m.state.feedback_mode) state.feedbackMode = m.state.feedback_mode;
+        break;
       case "welcome":
         state.joined = true;
         state.role = m.role;
@@ -177,7 +180,7 @@
   function onFrame(buf, tRecv) {
     let f;
     try { f = P.decodeBinary(buf); } catch (e) { logEvent("bad frame: " + e.message, "error"); return; }
-    if (f.kind === P.KIND_IMAGE) { state.imagesReceived = (state.imagesReceived || 0) + 1; state.lastImage = f; return; }
+    if (f.kind === P.KIND_IMAGE) { onImage(f, tRecv); return; }
     state.framesReceived++;
     state.lastFrameId = f.frame_id;
     state.lastFrame = f;
@@ -209,12 +212,31 @@
     dirty = true;
   }
 
+  // Image feedback mode (the paper's baseline): the camera's JPEG is the background instead of the chart.
+  let cameraImage = null; // ImageBitmap of the newest JPEG
+  let imageDecoding = false;
+  const imageQueue = [];
+  function onImage(f, tRecv) {
+    state.imagesReceived = (state.imagesReceived || 0) + 1;
+    state.lastImageId = f.frame_id;
+    if (imageDecoding) return; // newest wins: a JPEG still decoding makes this one stale anyway
+    imageDecoding = true;
+    createImageBitmap(new Blob([f.jpeg], { type: "image/jpeg" })).then((bmp) => {
+      if (cameraImage) cameraImage.close();
+      cameraImage = bmp;
+      imageQueue.push({ id: f.frame_id, t: tRecv });
+      dirty = true;
+    }).catch((e) => logEvent("bad JPEG: " + e.message, "error")).finally(() => { imageDecoding = false; });
+  }
+
   // ---- drawing ------------------------------------------------------------------------------------------------
   function draw() {
     const w = canvas.width, h = canvas.height;
     ctx.fillStyle = "#05090d";
     ctx.fillRect(0, 0, w, h);
-    if (chartLayer) ctx.drawImage(chartLayer, 0, 0);
+    const showImage = cameraImage && state.feedbackMode !== "coordinates";
+    if (showImage) ctx.drawImage(cameraImage, 0, 0, w, h);
+    if (chartLayer && !showImage) ctx.drawImage(chartLayer, 0, 0);
     const path = state.path;
     if (path.length > 1) {
       ctx.strokeStyle = "rgba(255, 179, 71, 0.9)";
@@ -260,6 +282,12 @@
       const d = drawnQueue.pop();
       drawnQueue.length = 0;
       send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs || 0, state.offsetErrorNs || 0));
+    }
+    while (imageQueue.length) {
+      const d = imageQueue.pop();
+      imageQueue.length = 0;
+      state.imagesDrawn = (state.imagesDrawn || 0) + 1;
+      send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs || 0, state.offsetErrorNs || 0, "images"));
     }
     updateReadouts();
     requestAnimationFrame(animate);

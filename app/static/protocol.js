@@ -300,8 +300,8 @@
     });
   const makeStop = (seq, reason, tClientNs) => msg("stop", { seq: seq, reason: reason || "operator stop", t_client_ns: int(tClientNs || 0) });
   const makePing = (id, t0Ns) => msg("ping", { id: id, t0_ns: int(t0Ns) });
-  const makeDrawn = (frameId, tReceivedNs, tDrawnNs, offsetNs, offsetErrorNs) =>
-    msg("drawn", { frame_id: frameId, t_received_ns: int(tReceivedNs), t_drawn_ns: int(tDrawnNs), offset_ns: int(offsetNs || 0), offset_error_ns: int(offsetErrorNs || 0) });
+  const makeDrawn = (frameId, tReceivedNs, tDrawnNs, offsetNs, offsetErrorNs, mode) =>
+    msg("drawn", { frame_id: frameId, t_received_ns: int(tReceivedNs), t_drawn_ns: int(tDrawnNs), offset_ns: int(offsetNs || 0), offset_error_ns: int(offsetErrorNs || 0), mode: mode || "coordinates" });
   const makeFeedbackMode = (mode) => msg("feedback_mode", { mode: mode });
   const makeJoin = (token, name) => msg("join", { token: token, name: name || "" });
   const makeControl = (action, target) => msg("control", target == null ? { action: action } : { action: action, target: target });

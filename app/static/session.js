@@ -15,6 +15,10 @@
   $("revoke-control").onclick = () => control("revoke");
   $("arm").onclick = () => control("arm");
   $("estop").onclick = () => control("emergency_stop");
+  // Feedback mode (paper 000 §III.D): coordinates, the camera's JPEG images (the paper's baseline), or both.
+  for (const b of document.querySelectorAll("button[data-mode]")) {
+    b.onclick = () => { if (T.send) T.send(P.makeFeedbackMode(b.dataset.mode)); };
+  }
   document.addEventListener("keydown", (e) => { // Escape = emergency stop for the instructor
     if (e.code === "Escape" && T.role === "instructor") control("emergency_stop");
   });
@@ -58,7 +62,7 @@
         }
         ul.append(li);
       }
-      for (const b of document.querySelectorAll("#session-actions button")) {
+      for (const b of document.querySelectorAll("#session-actions [data-role]")) {
         const roles = b.dataset.role.split(" ");
         b.hidden = !(roles.includes(T.role) || (roles.includes("controller") && iHold));
       }
