@@ -211,8 +211,12 @@ class SceneReplay:
         return self.scene.url
 
     def start(self) -> None:
-        asyncio.run(self.scene.start(_ReplayContext(self.recording.hello)))
-        self._build_gui()
+        try:
+            asyncio.run(self.scene.start(_ReplayContext(self.recording.hello)))
+            self._build_gui()
+        except BaseException:
+            self._shutdown("failed to start")  # never leave a half-started viser server behind
+            raise
         self._last_active_ns = self._now()
         self._worker = threading.Thread(target=self._run, name="telecath-replay3d", daemon=True)
         self._worker.start()

@@ -21,19 +21,21 @@ import asyncio
 import contextlib
 import hmac
 from collections.abc import AsyncIterator, Callable
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import APIRouter, Header, HTTPException
 from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, Field
 
-from app.errors import InputFileError
-from app.scene.replay import NoSceneData, ReplayRegistry
+from app.errors import InputFileError, PhantomError
 from app.sessions.export import export_csv, export_json
 from app.sessions.recorder import open_recording
 from app.sessions.registry import Unauthorized
 from app.sessions.roles import Role
 from app.sessions.service import SessionService
+
+if TYPE_CHECKING:
+    from app.scene.replay import ReplayRegistry
 
 __all__ = ["make_router"]
 
@@ -55,6 +57,8 @@ def make_router(
     replays: ReplayRegistry | None = None,
 ) -> APIRouter:
     """The routes. ``replays`` keeps the 3D replays (default: a new registry, stopped with the app)."""
+    from app.scene.replay import NoSceneData, ReplayRegistry  # viser: only for the sites that serve this
+
     registry = replays if replays is not None else ReplayRegistry()
 
     @contextlib.asynccontextmanager
@@ -132,7 +136,7 @@ def make_router(
             raise HTTPException(404, "this operation site is not recording (start it with --db PATH)")
         try:
             replay = registry.open(service.recorder.path, session_id)  # blocking ~1 s: FastAPI's thread pool
-        except NoSceneData as exc:
+        except (NoSceneData, PhantomError) as exc:
             raise HTTPException(409, str(exc)) from exc
         except InputFileError as exc:
             raise HTTPException(404, str(exc)) from exc

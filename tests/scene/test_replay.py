@@ -71,6 +71,15 @@ def test_clock_refuses_speeds_outside_the_range() -> None:
         ReplayClock(-1)
 
 
+def test_the_timeline_is_a_pure_core() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, app.scene.replay_clock; print([m for m in ('viser', 'fastapi', 'asyncio') if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
 def test_frames_due() -> None:
     times = [0, 10, 20, 20, 30]
     assert [frames_due(times, p) for p in (-1, 0, 9, 10, 20, 29, 30, 99)] == [0, 1, 1, 2, 4, 4, 5, 5]
@@ -152,6 +161,12 @@ def test_replay_feeds_the_frames_in_order_at_the_chosen_speed(replay: SceneRepla
         # The scene drew them in order (it coalesces to <= 60 Hz: newest frame wins).
         sent = [fid for fid, _t_in, t_sent in replay.scene.stats.sent if t_sent >= t_play]
         assert sent == sorted(set(sent)) and sent[-1] == 129 and len(sent) >= 10, sent
+        # The drawn tip path is the recorded one: every point a recorded tip, in recorded order, to the end.
+        path = np.asarray(replay.scene._path)
+        dist = np.linalg.norm(path[:, None, :] - tips[None, :, :], axis=2)
+        assert float(dist.min(axis=1).max()) < 0.1
+        order = dist.argmin(axis=1)
+        assert list(order) == sorted(set(order)) and order[-1] == len(tips) - 1 and len(order) >= 10
 
 
 def test_replay_seek_shows_that_moment_and_rebuilds_the_path(replay: SceneReplay, recording: Any) -> None:
