@@ -12,52 +12,18 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from websockets.sync.client import ClientConnection, connect
+from websockets.sync.client import ClientConnection
 
 from app.interfaces import Frame, Shape3D
-from app.protocol.messages import CommandMsg, JoinMsg, PingMsg, dump_message
+from app.protocol.messages import JoinMsg, PingMsg, dump_message
 from app.protocol.telemetry import decode_telemetry
 from app.surgery_site.simple_world import SimpleWorld
+from tests.wsutil import drive_until_tip_moves, open_joined, recv_frame, recv_json
 
 
-class _Joined:
-    """A browser stand-in that has joined the site's test session (context manager)."""
-
-    def __init__(self, served: Any, role: str) -> None:
-        self.conn = connect(served.ws_url + "/ws", compression=None, open_timeout=5)
-        self.conn.send(dump_message(JoinMsg(token=served.tokens[role], name=f"test-{role}")))
-
-    def __enter__(self) -> ClientConnection:
-        return self.conn
-
-    def __exit__(self, *exc: object) -> None:
-        self.conn.close()
-
-
-def browser_ws(served: Any, role: str = "instructor") -> _Joined:
-    return _Joined(served, role)
-
-
-def recv_json(c: ClientConnection, pred: Callable[[dict[str, Any]], bool], timeout: float) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, str) and pred(d := json.loads(m)):
-            return d
-    raise AssertionError("expected message did not arrive")
-
-
-def recv_frame(c: ClientConnection, timeout: float) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, bytes):
-            return decode_telemetry(m)
-    raise AssertionError("no telemetry frame")
-
-
-def command(seq: int, insert: float) -> str:
-    return dump_message(CommandMsg(seq=seq, insert_mm_s=insert, rotate_deg_s=0.0, t_client_ns=time.monotonic_ns()))
+def browser_ws(served: Any, role: str = "instructor") -> ClientConnection:
+    """A browser stand-in that has joined the site's test session (a context manager; reads nothing yet)."""
+    return open_joined(served.ws_url, served.tokens[role], f"test-{role}")
 
 
 def test_browser_gets_state_and_relayed_frames(sites: Any, tmo: Callable[[float], float]) -> None:
@@ -78,13 +44,7 @@ def test_command_from_browser_moves_catheter(sites: Any, tmo: Callable[[float], 
     world = sites.surgery.site.world
     with browser_ws(sites.operation) as b:
         start = recv_frame(b, tmo(5))
-        frame, seq = start, 0
-        deadline = time.monotonic() + tmo(5)
-        while frame.tip_px[0] < start.tip_px[0] + 20:
-            assert time.monotonic() < deadline, "the tip did not advance"
-            seq += 1
-            b.send(command(seq, 15.0))
-            frame = recv_frame(b, tmo(5))
+        frame, _ = drive_until_tip_moves(b, b, start, 20, tmo(5))
         assert frame.manip.depth_mm > start.manip.depth_mm + 3
         assert world.truth()["depth_mm"] > start.manip.depth_mm + 3
     assert sites.operation.site.commands_forwarded >= 1

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -13,8 +12,10 @@ import pytest
 
 from app.protocol.messages import CommandMsg, HelloMsg, StopMsg
 from app.protocol.telemetry import Relay, Telemetry, quantise_shape
+from tests.conftest import TIMEOUT_FACTOR, scaled, wait_until
 
-FACTOR = float(os.environ.get("TELECATH_TEST_TIMEOUT_FACTOR", "1"))
+FACTOR = TIMEOUT_FACTOR  # kept under its old name (tests import it from here)
+wait_for = wait_until  # the one shared poller; ``wait_for(pred, seconds, what)`` as before
 
 
 class FakeSite:
@@ -83,25 +84,15 @@ def telemetry(
     )
 
 
-def wait_for(pred: Callable[[], Any], seconds: float, what: str) -> Any:
-    deadline = time.monotonic() + seconds * FACTOR
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {seconds * FACTOR:.1f} s waiting for {what}")
-        time.sleep(0.005)
-
-
 async def await_for(pred: Callable[[], Any], seconds: float, what: str) -> Any:
-    deadline = time.monotonic() + seconds * FACTOR
+    """:func:`wait_for` (``tests.conftest.wait_until``) for a coroutine: polls without blocking the loop."""
+    deadline = time.monotonic() + scaled(seconds)
     while True:
         v = pred()
         if v:
             return v
         if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {seconds * FACTOR:.1f} s waiting for {what}")
+            pytest.fail(f"timed out after {scaled(seconds):.1f} s waiting for {what}")
         await asyncio.sleep(0.005)
 
 

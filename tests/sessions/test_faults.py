@@ -11,7 +11,6 @@ they would anyway: CLOCK_MONOTONIC is shared by every process of a Linux machine
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 import socket
@@ -27,44 +26,17 @@ from typing import Any
 import httpx
 import pytest
 from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import ClientConnection, connect
+from websockets.sync.client import ClientConnection
 
-from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, dump_message
+from app.protocol.messages import ControlMsg, dump_message
 from app.protocol.telemetry import decode_telemetry
 from app.surgery_site.settings import DEFAULT_WATCHDOG_MS
+from tests.wsutil import command, join, recv_frame, recv_json
 
 STOP_LIMIT_MS = 150.0  # issue 9 target: the manipulator stops within 150 ms of the last command
 KEY = "instructor-key-for-fault-tests"
 STOPS = ("link_stop", "watchdog_stop")
-
-
-def _recv_json(c: ClientConnection, pred: Callable[[dict[str, Any]], bool], timeout: float) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, str) and pred(d := json.loads(m)):
-            return d
-    raise AssertionError("expected message did not arrive")
-
-
-def _recv_frame(c: ClientConnection, timeout: float) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, bytes) and m[1] == 1:
-            return decode_telemetry(m)
-    raise AssertionError("no telemetry frame")
-
-
-def _join(ws_url: str, token: str, name: str, timeout: float) -> tuple[ClientConnection, dict[str, Any]]:
-    # max_queue=None: a stand-in that stops reading must still read the closing handshake at the end.
-    c = connect(ws_url + "/ws", compression=None, open_timeout=timeout, max_queue=None)
-    c.send(dump_message(JoinMsg(token=token, name=name)))
-    return c, _recv_json(c, lambda m: m["type"] == "welcome", timeout)
-
-
-def _command(seq: int, insert: float) -> str:
-    return dump_message(CommandMsg(seq=seq, insert_mm_s=insert, rotate_deg_s=0.0, t_client_ns=time.monotonic_ns()))
+# join(..., max_queue=None): a stand-in that stops reading must still read the closing handshake at the end.
 
 
 class Driver(threading.Thread):
@@ -82,7 +54,7 @@ class Driver(threading.Thread):
         with contextlib.suppress(ConnectionClosed, OSError):
             while not self.halt.is_set():
                 self.seq += 1
-                self.conn.send(_command(self.seq, self.insert))
+                self.conn.send(command(self.seq, self.insert))
                 self.sent.append(time.monotonic_ns())
                 self.halt.wait(1 / 30)
 
@@ -156,9 +128,9 @@ def _drive_until_moved(c: ClientConnection, world: Any, seq: int, timeout: float
     deadline = time.monotonic() + timeout
     while world.update(time.monotonic_ns()).depth_mm < start + 1.0:
         assert time.monotonic() < deadline, "the catheter did not move"
-        c.send(_command(seq, 10.0))
+        c.send(command(seq, 10.0))
         seq += 1
-        _recv_frame(c, timeout)
+        recv_frame(c, timeout, skip_images=True)
     return seq
 
 
@@ -176,8 +148,8 @@ def test_surgery_site_restart_mid_session(
     port = s1.port
     o = operation(s1, db_path=tmp_path / "rec.sqlite")
     wait(lambda: o.site.link.up, 10, "the link")
-    inst, welcome = _join(o.ws_url, o.tokens["instructor"], "instructor", tmo(5))
-    obs, _ = _join(o.ws_url, o.tokens["observer"], "observer", tmo(5))
+    inst, welcome = join(o.ws_url, o.tokens["instructor"], "instructor", tmo(5), max_queue=None)
+    obs, _ = join(o.ws_url, o.tokens["observer"], "observer", tmo(5), max_queue=None)
     session = o.site.sessions.registry.get(welcome["session"]["session_id"])
     recorder = o.site.recorder
     try:
@@ -185,13 +157,13 @@ def test_surgery_site_restart_mid_session(
         seq = _drive_until_moved(inst, s1.site.world, 1, tmo(5))
         s1.stop()
         for c in (inst, obs):
-            _recv_json(c, lambda m: m["type"] == "link" and m["state"] == "down", tmo(5))
+            recv_json(c, lambda m: m["type"] == "link" and m["state"] == "down", tmo(5))
         frames_down = recorder.frames_written
 
         s2 = surgery(port=port)
         for c in (inst, obs):
-            _recv_json(c, lambda m: m["type"] == "link" and m["state"] == "up", tmo(10))
-        assert _recv_frame(obs, tmo(5)).manip is not None
+            recv_json(c, lambda m: m["type"] == "link" and m["state"] == "up", tmo(10))
+        assert recv_frame(obs, tmo(5), skip_images=True).manip is not None
         state = s2.site.world.update(time.monotonic_ns())
         assert state.insert_mm_s == 0 and state.commanded_insert_mm_s == 0, "the catheter is at rest"
 
@@ -218,13 +190,13 @@ def test_restarted_surgery_site_refuses_motion_until_armed(surgery: Any, operati
     port = s1.port
     o = operation(s1)
     wait(lambda: o.site.link.up, 10, "the link")
-    inst, _ = _join(o.ws_url, o.tokens["instructor"], "instructor", tmo(5))
+    inst, _ = join(o.ws_url, o.tokens["instructor"], "instructor", tmo(5), max_queue=None)
     try:
         s1.stop()
-        _recv_json(inst, lambda m: m["type"] == "link" and m["state"] == "down", tmo(5))
+        recv_json(inst, lambda m: m["type"] == "link" and m["state"] == "down", tmo(5))
         s2 = surgery(port=port, start_armed=False)  # the production default (the fixture starts armed)
-        _recv_json(inst, lambda m: m["type"] == "link" and m["state"] == "up", tmo(10))
-        inst.send(_command(1, 10.0))
+        recv_json(inst, lambda m: m["type"] == "link" and m["state"] == "up", tmo(10))
+        inst.send(command(1, 10.0))
         gate = s2.site.gate
         wait(lambda: gate.commands + gate.refused >= 1, 5, "the command to reach the new surgery site")
         assert gate.refused == 1 and gate.commands == 0, "moved after the link came back, without an arm"
@@ -249,7 +221,7 @@ def test_operation_site_lost_while_inserting(
     Either way the surgery site stops within the limit of the last command and stays stopped."""
     s = surgery(watchdog_ms=DEFAULT_WATCHDOG_MS)  # the production watchdog (the fixture's default is lax)
     op = operation_process(s.ws_url)
-    ctl, _ = _join(op.ws_url, op.tokens["instructor"], "controller", tmo(5))
+    ctl, _ = join(op.ws_url, op.tokens["instructor"], "controller", tmo(5), max_queue=None)
     driver = Driver(ctl)
     try:
         driver.start()
@@ -287,11 +259,11 @@ def test_recording_survives_operation_site_kill(
     db = tmp_path / "kill.sqlite"
     s = surgery()
     op = operation_process(s.ws_url, db=db)
-    obs, _ = _join(op.ws_url, op.tokens["observer"], "observer", tmo(5))
+    obs, _ = join(op.ws_url, op.tokens["observer"], "observer", tmo(5), max_queue=None)
     received: list[int] = []
     try:
         while len(received) < 45:  # ~1.5 s of stream
-            received.append(_recv_frame(obs, tmo(5)).frame_id)
+            received.append(recv_frame(obs, tmo(5), skip_images=True).frame_id)
         os.kill(op.proc.pid, signal.SIGKILL)
         with contextlib.suppress(ConnectionClosed, TimeoutError):
             while True:  # whatever was already on its way still counts: it was sent, so it must be on disk

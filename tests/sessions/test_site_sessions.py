@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -15,24 +14,13 @@ from websockets.sync.client import ClientConnection, connect
 
 from app.cli import main
 from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, PingMsg, dump_message
+from tests.wsutil import join, recv_json
 
 KEY = "instructor-key-for-tests-0123"
 
 
-def _recv_json(c: ClientConnection, pred: Callable[[dict[str, Any]], bool], timeout: float) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, str) and pred(d := json.loads(m)):
-            return d
-    raise AssertionError("expected message did not arrive")
-
-
 def _join(o: Any, role: str) -> ClientConnection:
-    c = connect(o.ws_url + "/ws", compression=None, open_timeout=5)
-    c.send(dump_message(JoinMsg(token=o.tokens[role], name=role)))
-    _recv_json(c, lambda m: m["type"] == "welcome", 5)
-    return c
+    return join(o.ws_url, o.tokens[role], role, 5)[0]
 
 
 @pytest.fixture
@@ -74,7 +62,7 @@ def test_foreign_origin_refused(site: Any, tmo: Callable[[float], float]) -> Non
     # The site's own origin is fine.
     with connect(site.ws_url + "/ws", origin=site.base_url, open_timeout=5) as c:  # type: ignore[arg-type]
         c.send(dump_message(JoinMsg(token=site.tokens["observer"])))
-        _recv_json(c, lambda m: m["type"] == "welcome", tmo(5))
+        recv_json(c, lambda m: m["type"] == "welcome", tmo(5))
 
 
 def test_live_role_checks(site: Any, tmo: Callable[[float], float], wait: Any) -> None:
@@ -84,16 +72,16 @@ def test_live_role_checks(site: Any, tmo: Callable[[float], float], wait: Any) -
     try:
         for c, code in ((obs, "forbidden"), (tr, "forbidden")):
             c.send(dump_message(CommandMsg(seq=1, insert_mm_s=5.0, rotate_deg_s=0.0, t_client_ns=0)))
-            err = _recv_json(c, lambda m: m["type"] == "error", tmo(5))
+            err = recv_json(c, lambda m: m["type"] == "error", tmo(5))
             assert err["code"] == code
         obs.send(dump_message(ControlMsg(action="take")))
-        assert _recv_json(obs, lambda m: m["type"] == "error", tmo(5))["code"] == "forbidden"
+        assert recv_json(obs, lambda m: m["type"] == "error", tmo(5))["code"] == "forbidden"
         # The instructor (holding control) drives; a replayed seq is refused; the link survives.
         inst.send(dump_message(CommandMsg(seq=5, insert_mm_s=5.0, rotate_deg_s=0.0, t_client_ns=0)))
         inst.send(dump_message(CommandMsg(seq=5, insert_mm_s=5.0, rotate_deg_s=0.0, t_client_ns=0)))
-        assert _recv_json(inst, lambda m: m["type"] == "error", tmo(5))["code"] == "replayed"
+        assert recv_json(inst, lambda m: m["type"] == "error", tmo(5))["code"] == "replayed"
         inst.send(dump_message(CommandMsg(seq=6, insert_mm_s=500.0, rotate_deg_s=0.0, t_client_ns=0)))
-        assert "beyond the limit" in _recv_json(inst, lambda m: m["type"] == "error", tmo(5))["detail"]
+        assert "beyond the limit" in recv_json(inst, lambda m: m["type"] == "error", tmo(5))["detail"]
         inst.send(dump_message(CommandMsg(seq=7, insert_mm_s=0.0, rotate_deg_s=0.0, t_client_ns=0)))
         # Hand-off is announced to everyone.
         tr_id = next(
@@ -102,7 +90,7 @@ def test_live_role_checks(site: Any, tmo: Callable[[float], float], wait: Any) -
             if p["name"] == "trainee"
         )
         inst.send(dump_message(ControlMsg(action="grant", target=tr_id)))
-        state = _recv_json(obs, lambda m: m["type"] == "session" and m["state"]["controller"] == tr_id, tmo(5))
+        state = recv_json(obs, lambda m: m["type"] == "session" and m["state"]["controller"] == tr_id, tmo(5))
         assert state["state"]["controller"] == tr_id
     finally:
         for c in (inst, obs, tr):

@@ -13,20 +13,21 @@ from typing import Any
 import cv2
 import httpx
 import numpy as np
-from websockets.sync.client import ClientConnection, connect
+from websockets.sync.client import ClientConnection
 
 from app.protocol.image_frame import KIND_IMAGE, decode_image_frame
-from app.protocol.messages import CommandMsg, ControlMsg, FeedbackModeMsg, StopMsg, dump_message
-from app.protocol.telemetry import Telemetry, decode_telemetry
+from app.protocol.messages import ControlMsg, FeedbackModeMsg, StopMsg, dump_message
+from app.protocol.telemetry import decode_telemetry
 from app.sim.catheter import rotation_for_branch
 from app.sim.world import SimWorld
 from app.surgery_site.world import SiteSimWorld
+from tests.wsutil import bearer_ws, command, join, recv_frame, recv_json
 
 TOKEN = "test-link-token-0123456789"
 
 
 def ws(url: str) -> ClientConnection:
-    return connect(url, additional_headers={"Authorization": f"Bearer {TOKEN}"}, compression=None, open_timeout=5)
+    return bearer_ws(url, TOKEN)
 
 
 def control(site_url: str, timeout: float) -> tuple[ClientConnection, dict[str, Any]]:
@@ -37,24 +38,6 @@ def control(site_url: str, timeout: float) -> tuple[ClientConnection, dict[str, 
     return c, first["state"]
 
 
-def recv_json(c: ClientConnection, pred: Callable[[dict[str, Any]], bool], timeout: float) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, str) and pred(d := json.loads(m)):
-            return d
-    raise AssertionError("expected message did not arrive")
-
-
-def recv_frame(c: ClientConnection, timeout: float) -> Telemetry:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, bytes) and m[1] != KIND_IMAGE:
-            return decode_telemetry(m)
-    raise AssertionError("no telemetry frame")
-
-
 def sync(ctl: ClientConnection, timeout: float) -> list[dict[str, Any]]:
     """Ping and wait for the pong: everything sent before has been applied (one socket, in order). Returns
     the messages that came before the pong."""
@@ -63,12 +46,6 @@ def sync(ctl: ClientConnection, timeout: float) -> list[dict[str, Any]]:
     while (d := json.loads(ctl.recv(timeout=timeout)))["type"] != "pong":
         before.append(d)
     return before
-
-
-def cmd(seq: int, insert: float, rotate: float = 0.0, deadman: bool = True) -> str:
-    return dump_message(
-        CommandMsg(seq=seq, insert_mm_s=insert, rotate_deg_s=rotate, t_client_ns=time.monotonic_ns(), deadman=deadman)
-    )
 
 
 def sim_world(**kw: Any) -> SiteSimWorld:
@@ -104,8 +81,8 @@ def test_sim_world_is_driven_into_a_branch_by_commands_only(
                 else:
                     break
                 seq += 1
-                ctl.send(cmd(seq, insert, rotate))
-                recv_frame(tel, tmo(5))  # paced by the frames, ~30 Hz
+                ctl.send(command(seq, insert, rotate))
+                recv_frame(tel, tmo(5), skip_images=True)  # paced by the frames, ~30 Hz
                 assert time.monotonic() < deadline, f"did not reach {target}: {truth['path']}"
             ctl.send(dump_message(StopMsg(seq=seq + 1)))
             assert not sync(ctl, tmo(5))  # no command was refused
@@ -167,15 +144,15 @@ def test_replayed_and_reordered_commands_are_refused_and_the_link_survives(
     ctl, state = control(s.ws_url, tmo(5))
     with ctl:
         assert state["last_command_seq"] == 0 and state["armed"] is True
-        ctl.send(cmd(5, 2.0))
-        ctl.send(cmd(5, 2.0))  # replayed
+        ctl.send(command(5, 2.0))
+        ctl.send(command(5, 2.0))  # replayed
         err = recv_json(ctl, lambda d: d["type"] == "error", tmo(5))
         assert err["code"] == "replayed" and "seq 5" in err["detail"] and err["count"] == 1
-        ctl.send(cmd(3, 9.0))  # reordered (older than the last accepted)
+        ctl.send(command(3, 9.0))  # reordered (older than the last accepted)
         err = recv_json(ctl, lambda d: d["type"] == "error", tmo(5))
         assert err["code"] == "replayed" and "seq 3" in err["detail"] and err["count"] == 2
         ctl.send(dump_message(StopMsg(seq=0, reason="operation site safe stop")))  # stops are never refused
-        ctl.send(cmd(6, 0.0))  # ... and do not block the sequence
+        ctl.send(command(6, 0.0))  # ... and do not block the sequence
         before_pong = [d["type"] for d in sync(ctl, tmo(5))]
         assert "error" not in before_pong, before_pong  # answers come in order: the stop and seq 6 passed
     assert s.site.gate.commands == 2 and s.site.gate.refused == 2
@@ -184,7 +161,7 @@ def test_replayed_and_reordered_commands_are_refused_and_the_link_survives(
     ctl, state = control(s.ws_url, tmo(5))
     with ctl:
         assert state["last_command_seq"] == 6
-        ctl.send(cmd(6, 0.0))
+        ctl.send(command(6, 0.0))
         assert recv_json(ctl, lambda d: d["type"] == "error", tmo(5))["code"] == "replayed"
 
 
@@ -193,7 +170,7 @@ def test_link_drop_disarms_until_an_explicit_arm(surgery: Callable[..., Any], tm
     with ws(s.ws_url + "/ws/telemetry") as tel:
         ctl, _ = control(s.ws_url, tmo(5))
         with ctl:
-            ctl.send(cmd(1, 10.0))
+            ctl.send(command(1, 10.0))
             sync(ctl, tmo(5))
         ev = recv_json(tel, lambda d: d["type"] == "event", tmo(5))
         assert ev["kind"] == "link_stop" and "re-arm" in ev["detail"]
@@ -203,22 +180,22 @@ def test_link_drop_disarms_until_an_explicit_arm(surgery: Callable[..., Any], tm
         with ctl:
             assert state["armed"] is False and "control link lost" in state["disarm_reason"]
             assert state["last_command_seq"] == 1
-            ctl.send(cmd(2, 10.0))
+            ctl.send(command(2, 10.0))
             err = recv_json(ctl, lambda d: d["type"] == "error", tmo(5))
             assert err["code"] == "not_armed" and "re-arm" in err["detail"]
-            ctl.send(cmd(2, 0.0, deadman=False))  # heartbeats still pass while disarmed
+            ctl.send(command(2, 0.0, deadman=False))  # heartbeats still pass while disarmed
             ctl.send(dump_message(ControlMsg(action="arm")))
             ev = recv_json(tel, lambda d: d["type"] == "event" and d["kind"] == "arm", tmo(5))
             assert "armed by" in ev["detail"]
             start = s.site.world.update(time.monotonic_ns()).depth_mm
             for seq in range(3, 200):
-                ctl.send(cmd(seq, 10.0))
-                f = recv_frame(tel, tmo(5))
+                ctl.send(command(seq, 10.0))
+                f = recv_frame(tel, tmo(5), skip_images=True)
                 if f.manip is not None and f.manip.depth_mm > start + 1.0:
                     break
             else:
                 raise AssertionError("no motion after re-arm")
-            ctl.send(cmd(seq + 1, 10.0, deadman=False))  # the dead-man released: zero speed
+            ctl.send(command(seq + 1, 10.0, deadman=False))  # the dead-man released: zero speed
             assert not sync(ctl, tmo(5))
             assert s.site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 0
 
@@ -230,7 +207,7 @@ def test_emergency_stop_disarms_and_is_shown_to_everyone(
     with ws(s.ws_url + "/ws/telemetry") as tel, ws(s.ws_url + "/ws/telemetry") as watcher:
         ctl, _ = control(s.ws_url, tmo(5))
         with ctl:
-            ctl.send(cmd(1, 15.0))
+            ctl.send(command(1, 15.0))
             ctl.send(dump_message(ControlMsg(action="emergency_stop")))
             for c in (tel, watcher):
                 ev = recv_json(c, lambda d: d["type"] == "event", tmo(5))
@@ -238,7 +215,7 @@ def test_emergency_stop_disarms_and_is_shown_to_everyone(
                 st = recv_json(c, lambda d: d["type"] == "status" and d["state"]["armed"] is False, tmo(5))
                 assert "emergency" in st["state"]["disarm_reason"]
             assert s.site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 0
-            ctl.send(cmd(2, 5.0))
+            ctl.send(command(2, 5.0))
             assert recv_json(ctl, lambda d: d["type"] == "error", tmo(5))["code"] == "not_armed"
             ctl.send(dump_message(ControlMsg(action="grant", target="someone")))  # the operation site's business
             assert recv_json(ctl, lambda d: d["type"] == "error", tmo(5))["code"] == "not_allowed"
@@ -254,13 +231,13 @@ def test_force_limit_stops_insertion_but_allows_retraction(
         ctl, _ = control(s.ws_url, tmo(5))
         with ctl:
             seq = 1
-            ctl.send(cmd(seq, 15.0))
+            ctl.send(command(seq, 15.0))
             ev = recv_json(tel, lambda d: d["type"] == "event", tmo(5))
             assert ev["kind"] == "force_limit" and "insertion stopped" in ev["detail"]
             st = s.site.world.update(time.monotonic_ns())
             assert st.commanded_insert_mm_s == 0
             seq += 1
-            ctl.send(cmd(seq, -5.0, 30.0))  # backing off is allowed
+            ctl.send(command(seq, -5.0, 30.0))  # backing off is allowed
             assert not sync(ctl, tmo(5))
             st = s.site.world.update(time.monotonic_ns())
             assert st.commanded_insert_mm_s == -5.0 and st.commanded_rotate_deg_s == 30.0
@@ -278,8 +255,8 @@ def test_watchdog_stops_within_150_ms_of_the_last_command_when_the_link_is_cut(
         ctl, _ = control(s.ws_url, tmo(5))
         with ctl:
             for seq in range(1, 16):  # half a second of commands at ~30 Hz (paced by the frames)
-                ctl.send(cmd(seq, 10.0))
-                recv_frame(tel, tmo(5))
+                ctl.send(command(seq, 10.0))
+                recv_frame(tel, tmo(5), skip_images=True)
             # The link is cut: nothing more arrives (the socket stays open, so only the watchdog can notice).
             ev = recv_json(tel, lambda d: d["type"] == "event", tmo(5))
             assert ev["kind"] == "watchdog_stop"
@@ -287,7 +264,7 @@ def test_watchdog_stops_within_150_ms_of_the_last_command_when_the_link_is_cut(
             assert 95 <= quiet_ms <= 150 * tmo(1), f"watchdog stop {quiet_ms:.0f} ms after the last command"
             st = recv_json(tel, lambda d: d["type"] == "status" and d["state"]["armed"] is False, tmo(5))
             assert "watchdog" in st["state"]["disarm_reason"]
-            ctl.send(cmd(16, 10.0))
+            ctl.send(command(16, 10.0))
             assert recv_json(ctl, lambda d: d["type"] == "error", tmo(5))["code"] == "not_armed"
 
 
@@ -296,7 +273,7 @@ def test_feedback_mode_images_then_back_to_coordinates(
 ) -> None:
     s = surgery(watchdog_ms=500)
     with ws(s.ws_url + "/ws/telemetry") as tel:
-        recv_frame(tel, tmo(5))
+        recv_frame(tel, tmo(5), skip_images=True)
         assert s.site.images_sent == 0  # coordinates: no JPEG is encoded at all
         ctl, _ = control(s.ws_url, tmo(5))
         with ctl:
@@ -356,11 +333,11 @@ def test_video_source_serves_recorded_frames_with_the_stand_in_manipulator(
     with ws(s.ws_url + "/ws/telemetry") as tel:
         hello = json.loads(tel.recv(timeout=tmo(5)))
         assert hello["cameras"] == ["front"] and hello["image_size"] == [640, 480]
-        frames = [recv_frame(tel, tmo(5)) for _ in range(45)]  # more than the video: it loops
+        frames = [recv_frame(tel, tmo(5), skip_images=True) for _ in range(45)]  # more than the video: it loops
         assert any(f.tip_px is not None for f in frames), "the paper's tracker found no tip in the video"
         ctl, _ = control(s.ws_url, tmo(5))
         with ctl:
-            ctl.send(cmd(1, 10.0))
+            ctl.send(command(1, 10.0))
             assert not sync(ctl, tmo(5))  # the stand-in manipulator takes the command (it moves no robot)
             assert s.site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 10.0
     assert httpx.get(s.base_url + "/api/truth", timeout=tmo(5)).status_code == 404  # real frames: no truth
@@ -416,11 +393,9 @@ def test_cli_flags_reach_the_settings_and_sim_is_the_default() -> None:
 
 
 def test_image_frames_reach_a_browser_through_the_operation_site(sites: Any, tmo: Callable[[float], float]) -> None:
-    from app.protocol.messages import JoinMsg
 
-    with connect(sites.operation.ws_url + "/ws", compression=None, open_timeout=5) as b:
-        b.send(dump_message(JoinMsg(token=sites.operation.tokens["observer"], name="observer")))
-        recv_json(b, lambda d: d["type"] == "welcome", tmo(5))
+    b, _ = join(sites.operation.ws_url, sites.operation.tokens["observer"], "observer", tmo(5), open_timeout=5)
+    with b:
         ctl, _ = control(sites.surgery.ws_url, tmo(5))  # the switch as the operation site will forward it
         with ctl:
             ctl.send(dump_message(FeedbackModeMsg(mode="images")))

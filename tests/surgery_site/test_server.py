@@ -11,41 +11,16 @@ from typing import Any
 import httpx
 import pytest
 from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import ClientConnection, connect
+from websockets.sync.client import ClientConnection
 
-from app.protocol.messages import CommandMsg, PingMsg, StopMsg, dump_message
-from app.protocol.telemetry import decode_telemetry
+from app.protocol.messages import PingMsg, StopMsg, dump_message
+from tests.wsutil import bearer_ws, command, drive_until_tip_moves, recv_frame, recv_type
 
 TOKEN = "test-link-token-0123456789"
 
 
 def ws(url: str, token: str | None = TOKEN) -> ClientConnection:
-    headers = {"Authorization": f"Bearer {token}"} if token is not None else {}
-    return connect(url, additional_headers=headers, compression=None, open_timeout=5)
-
-
-def recv_json(c: ClientConnection, kind: str, timeout: float = 5.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, str):
-            d = json.loads(m)
-            if d["type"] == kind:
-                return d
-    raise AssertionError(f"no {kind!r} message within {timeout} s")
-
-
-def recv_frame(c: ClientConnection, timeout: float = 5.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        m = c.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(m, bytes):
-            return decode_telemetry(m)
-    raise AssertionError("no telemetry frame")
-
-
-def command(seq: int, insert: float, rotate: float = 0.0) -> str:
-    return dump_message(CommandMsg(seq=seq, insert_mm_s=insert, rotate_deg_s=rotate, t_client_ns=time.monotonic_ns()))
+    return bearer_ws(url, token)
 
 
 @pytest.mark.parametrize("token", [None, "wrong-token-0123456789"])
@@ -83,20 +58,13 @@ def test_command_moves_catheter_and_telemetry_shows_it(
     s = surgery()
     with ws(s.ws_url + "/ws/telemetry") as tel, ws(s.ws_url + "/ws/control") as ctl:
         start = recv_frame(tel, tmo(5))
-        seq = 0
-        deadline = time.monotonic() + tmo(5)
-        frame = start
-        while frame.tip_px[0] < start.tip_px[0] + 20:
-            assert time.monotonic() < deadline, "the tip did not advance"
-            seq += 1
-            ctl.send(command(seq, 15.0))
-            frame = recv_frame(tel, tmo(5))
+        frame, seq = drive_until_tip_moves(ctl, tel, start, 20, tmo(5))
         assert frame.manip.depth_mm > start.manip.depth_mm + 3
         assert frame.manip.last_command_seq >= 1 and frame.moving
         truth = s.site.world.truth()
         assert abs(truth["tip_px"][0] - frame.tip_px[0]) < 15  # within a frame of motion
         ctl.send(dump_message(StopMsg(seq=seq + 1)))
-        ev = recv_json(tel, "event", tmo(5))
+        ev = recv_type(tel, "event", tmo(5))
         assert ev["kind"] == "stop"
 
 
@@ -137,7 +105,7 @@ def test_watchdog_stops_a_moving_catheter(surgery: Callable[..., Any], tmo: Call
     with ws(s.ws_url + "/ws/telemetry") as tel, ws(s.ws_url + "/ws/control") as ctl:
         ctl.send(command(1, 10.0))
         t_sent = time.monotonic()
-        ev = recv_json(tel, "event", tmo(5))
+        ev = recv_type(tel, "event", tmo(5))
         quiet = time.monotonic() - t_sent
         assert ev["kind"] == "watchdog_stop" and "no command" in ev["detail"]
         assert quiet >= 0.14
