@@ -57,6 +57,7 @@ class RecordedSession:
     hello: HelloMsg
     times_ns: tuple[int, ...]
     frames: tuple[Telemetry, ...]
+    delays_ms: tuple[float | None, ...]  # the capture-to-browser delay recorded with each frame
     skipped: int  # recorded frames that did not decode (logged and left out)
 
     @property
@@ -93,10 +94,11 @@ def load_recording(path: str | Path, session_id: str) -> RecordedSession:
             ) from exc
         times: list[int] = []
         frames: list[Telemetry] = []
+        delays: list[float | None] = []
         skipped = 0
         t0: int | None = None
-        for t_ns, raw in db.execute(
-            "SELECT t_ns, raw FROM telemetry WHERE session_id = ? ORDER BY t_ns, id", (session_id,)
+        for t_ns, raw, delay_ms in db.execute(
+            "SELECT t_ns, raw, delay_ms FROM telemetry WHERE session_id = ? ORDER BY t_ns, id", (session_id,)
         ):
             try:
                 frame = decode_telemetry(raw)
@@ -107,9 +109,10 @@ def load_recording(path: str | Path, session_id: str) -> RecordedSession:
             t0 = int(t_ns) if t0 is None else t0
             times.append(int(t_ns) - t0)
             frames.append(frame)
+            delays.append(None if delay_ms is None else float(delay_ms))
     finally:
         db.close()
-    return RecordedSession(session_id, name, hello, tuple(times), tuple(frames), skipped)
+    return RecordedSession(session_id, name, hello, tuple(times), tuple(frames), tuple(delays), skipped)
 
 
 class _ReplayContext:
@@ -178,6 +181,9 @@ class SceneReplay:
                 port=s.port,
                 mesh_voxel_mm=s.mesh_voxel_mm,
                 predict=False,
+                # The live "Link and delays" panel would compute ages of old frames against today's clock:
+                # it is never refreshed here; the replay writes that panel from the recording instead.
+                gui_hz=1e-9,
                 label=f"telecath 3D replay: {recording.name}",
             ),
             phantom=phantom,
@@ -291,6 +297,7 @@ class SceneReplay:
             slider = server.gui.add_slider("Time (s)", min=0.0, max=max(duration_s, 0.01), step=0.05, initial_value=0.0)
             readout = server.gui.add_text("Position", initial_value=self._readout(0), disabled=True)
         self.gui = {"play": play, "speed": speed, "slider": slider, "readout": readout}
+        self.scene.gui["status"].content = "**Replay** of a recorded session: delay and force as recorded"
 
         def toggle(_event: Any) -> None:
             if self.clock.playing:
@@ -319,6 +326,19 @@ class SceneReplay:
         g["slider"].value = round(pos_ns / 1e9, 2)
         g["play"].label = "Pause" if playing else "Play"
         g["speed"].value = f"{self.clock.speed:g}x"  # speeds set through the API show too
+        i = frames_due(self.recording.times_ns, pos_ns) - 1
+        if i >= 0:
+            frame, delay = self.recording.frames[i], self.recording.delays_ms[i]
+            sg = self.scene.gui
+            text = (
+                f"**Replay** frame {frame.frame_id} · delay as recorded "
+                f"{'–' if delay is None else f'{delay:.1f} ms'} · force "
+                f"{'–' if frame.force_n is None else f'{frame.force_n:.2f} N'}"
+            )
+            if sg["status"].content != text:
+                sg["status"].content = text
+            force = frame.force_n or 0.0
+            sg["force"].value = float(np.clip(force / max(self.scene.limits.max_force_n, 1e-6) * 100, 0, 100))
 
     # ------------------------------------------------------------------ worker thread
 

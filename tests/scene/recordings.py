@@ -54,7 +54,10 @@ def record_3d_session(path: Path, n: int = 30, dt_ms: int = 33, sid: str = "s1",
             moving=True,
             tip_mm=tuple(float(x) for x in shape[-1]),
             shape=quantise_shape(shape),
+            force_n=0.01 * k,
         )
-        rec.telemetry(sid, t0 + k * dt_ms * 1_000_000, f.frame_id, f.tip_px, 0.0, True, encode_telemetry(f))
+        t_ns = t0 + k * dt_ms * 1_000_000
+        raw = encode_telemetry(f)
+        rec.telemetry(sid, t_ns, f.frame_id, f.tip_px, 0.0, True, raw, force_n=f.force_n, delay_ms=50.0 + k)
     rec.close()
     return world[5 : n + 5]

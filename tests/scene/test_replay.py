@@ -176,6 +176,11 @@ def test_replay_seek_shows_that_moment_and_rebuilds_the_path(replay: SceneReplay
     assert replay.fed[-1][0] == 120 and not replay.clock.playing
     wait_for(lambda: replay.gui["readout"].value.startswith("0.7 /"), 5, "the time readout")
     assert abs(replay.gui["slider"].value - 0.66) < 0.01
+    # The link panel tells the recorded delay and force of that frame (not ages against today's clock).
+    wait_for(lambda: "frame 120" in replay.scene.gui["status"].content, 5, "the replay's status line")
+    status = replay.scene.gui["status"].content
+    assert "delay as recorded 70.0 ms" in status and "0.20 N" in status, status
+    assert abs(replay.scene.gui["force"].value - 0.20 / replay.scene.limits.max_force_n * 100) < 0.01
     path = replay.scene._path
     assert 15 <= len(path) <= 21 and np.allclose(path[-1], tips[20], atol=0.1)  # the path up to frame 20
     replay.seek(2 * 0.033)  # backwards: the future path is gone
