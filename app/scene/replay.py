@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from app.errors import CalibrationError, InputFileError, PhantomError, ProtocolError, SafetyError
+from app.errors import CalibrationError, ConfigError, InputFileError, PhantomError, ProtocolError, SafetyError
 from app.protocol.messages import CommandMsg, HelloMsg, StopMsg
 from app.protocol.telemetry import Telemetry, decode_telemetry
 from app.scene.mapping import TelemetryMapper, camera_infos
@@ -262,6 +263,9 @@ class SceneReplay:
         self._control(lambda now: self.clock.set_speed(speed, now))
 
     def seek(self, position_s: float) -> None:
+        """Jump to ``position_s`` seconds from the first frame (clamped). Raises ConfigError if not finite."""
+        if not math.isfinite(position_s):
+            raise ConfigError(f"seek position must be a finite number of seconds, got {position_s!r}")
         pos = round(position_s * 1e9)
 
         def do(now: int) -> None:
@@ -306,12 +310,21 @@ class SceneReplay:
                 self.play()
 
         def pick_speed(event: Any) -> None:
-            if event.client is not None:  # assignments from the server (our readback) carry no client
+            if event.client is None:  # assignments from the server (our readback) carry no client
+                return
+            try:
                 self.set_speed(float(str(speed.value).rstrip("x")))
+            except (ValueError, ConfigError) as exc:  # a client can send any string: refuse, keep playing
+                log.warning("replay %s: speed %r refused: %s", rec.session_id, speed.value, exc)
+                speed.value = f"{self.clock.speed:g}x"
 
         def move(event: Any) -> None:
-            if event.client is not None:
+            if event.client is None:
+                return
+            try:
                 self.seek(float(slider.value))
+            except (ValueError, ConfigError) as exc:
+                log.warning("replay %s: seek to %r refused: %s", rec.session_id, slider.value, exc)
 
         play.on_click(toggle)
         speed.on_update(pick_speed)

@@ -191,11 +191,15 @@ def test_replay_seek_shows_that_moment_and_rebuilds_the_path(replay: SceneReplay
     assert len(replay.scene._path) <= 1 and not replay.scene.nodes["/catheter/path"].visible
 
 
-def test_replay_controls_from_a_viewer_gui(replay: SceneReplay, recording: Any) -> None:
+def test_replay_controls_from_a_viewer_gui(
+    replay: SceneReplay, recording: Any, caplog: pytest.LogCaptureFixture
+) -> None:
     """A real viser client moves the slider and picks a speed: the replay follows."""
     import msgspec
 
     tips = recording[1]
+
+    seeks = replay.seeks_done
 
     async def drive() -> None:
         async with Viewer(replay.port) as v:
@@ -206,8 +210,12 @@ def test_replay_controls_from_a_viewer_gui(replay: SceneReplay, recording: Any) 
                 msg = {"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}}
                 await v._ws.send(msgspec.msgpack.encode(msg))
 
+            # Bad values from a client are refused; the replay keeps serving.
+            await send("speed", "9x")
+            await send("slider", float("nan"))
             await send("speed", "0.5x")
             await asyncio.to_thread(wait_for, lambda: replay.clock.speed == 0.5, 5, "speed 0.5x")
+            assert not replay.stopped.is_set() and replay.seeks_done == seeks
             await send("slider", 25 * 0.033)
             await asyncio.to_thread(
                 wait_for, lambda: np.allclose(_tip(replay), tips[25], atol=0.1), 5, "the slider's seek"
@@ -227,6 +235,7 @@ def test_replay_controls_from_a_viewer_gui(replay: SceneReplay, recording: Any) 
             await await_for(lambda: shown("readout") == "1.0 / 1.0 s", 5, "the end in the viewer's readout")
 
     asyncio.run(drive())
+    assert "speed '9x' refused" in caplog.text and "seek to nan refused" in caplog.text
 
 
 def test_replay_stops_when_idle(recording: Any) -> None:
