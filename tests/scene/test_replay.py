@@ -19,6 +19,7 @@ from app.scene.replay_clock import SPEEDS, ReplayClock, frames_due
 from app.sessions.recorder import Recorder
 from tests.scene.recordings import record_3d_session
 from tests.scene.scene_fakes import FACTOR, Viewer, await_for, wait_for
+from tests.wsutil import join
 
 S = 1_000_000_000
 
@@ -314,3 +315,53 @@ def test_replay3d_endpoint_without_a_recording(surgery: Callable[..., Any], oper
         timeout=10,
     )
     assert r.status_code == 404 and "not recording" in r.json()["detail"]
+
+
+def test_replay3d_of_a_live_simulated_session(
+    surgery: Callable[..., Any], operation: Callable[..., Any], tmp_path: Path
+) -> None:
+    """End to end: a session recorded from the simulator (its real hello and relayed frames) replays in 3D,
+    and its tip (the recorded 2D tip lifted onto the centerline through the recorded front camera) lies near the
+    simulator's ground truth."""
+    from app.sim.world import SimWorld
+    from app.surgery_site.world import SiteSimWorld
+
+    world = SiteSimWorld(SimWorld(cameras=("front",), seed=3))
+    o = operation(surgery(world=world, use_stereo=False), db_path=tmp_path / "live.sqlite")
+    sid = o.site.sessions.registry.sessions()[0].session_id
+    watcher, _ = join(o.ws_url, o.tokens["observer"], "watcher", 10 * FACTOR)  # sessions record while joined
+    wait_for(lambda: o.site.sessions.hello is not None and o.site.recorder.frames_written > 12, 30, "a recording")
+    watcher.close()
+    r = httpx.post(
+        f"{o.base_url}/api/recordings/{sid}/replay3d",
+        headers={"Authorization": f"Bearer {o.tokens['observer']}"},
+        timeout=30 * FACTOR,
+    )
+    assert r.status_code == 200, r.text
+    assert r.json()["frames"] > 12
+    port = int(r.json()["url"].rsplit(":", 1)[1].strip("/"))
+
+    async def last_tip() -> np.ndarray:
+        import msgspec
+
+        async with Viewer(port) as v:  # a viser client of the replay drags its time slider to the end
+            (slider,) = await await_for(
+                lambda: [m for m in v.of("GuiSliderMessage") if m["props"]["label"] == "Time (s)"], 20, "the slider"
+            )
+            end = slider["props"]["max"]
+            msg = {"type": "GuiUpdateMessage", "uuid": slider["uuid"], "updates": {"value": end}}
+            await v._ws.send(msgspec.msgpack.encode(msg))
+
+            def readout_at_end() -> bool:
+                ups = [m["updates"].get("value") for m in v.of("GuiUpdateMessage")]
+                return any(isinstance(u, str) and u.startswith(f"{end:.1f} /") for u in ups)
+
+            await await_for(readout_at_end, 20, "the readout at the end")
+            m = await await_for(lambda: v.of("SetPositionMessage", "/catheter/tip"), 20, "the replayed tip")
+            return np.asarray(m[-1]["position"], dtype=np.float64)
+
+    tip = asyncio.run(last_tip())
+    truth = np.asarray(world.truth()["tip_world_mm"])  # nobody drove: the tip has not moved since
+    err = float(np.linalg.norm(tip - truth))
+    print(f"replayed last 2D tip lifted onto the centerline vs the simulator's truth: {err:.1f} mm")
+    assert err < 20.0, (tip, truth)
