@@ -45,10 +45,10 @@ from app.net.impairment import ImpairmentProxy  # noqa: E402
 from app.net.jpeg_feedback import image_frames_for_capture  # noqa: E402
 from app.net.presets import preset  # noqa: E402
 from app.operation_site.server import create_app as create_operation_app  # noqa: E402
-from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.operation_site.settings import OperationSettings  # noqa: E402
 from app.protocol.messages import DrawnMsg, PingMsg, PongMsg, dump_message, parse_message  # noqa: E402
 from app.protocol.telemetry import decode_telemetry  # noqa: E402
+from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.surgery_site.server import create_app as create_surgery_app  # noqa: E402
 from app.surgery_site.settings import SurgerySettings  # noqa: E402
 from app.surgery_site.simple_world import SimpleWorld  # noqa: E402

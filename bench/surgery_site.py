@@ -30,9 +30,9 @@ sys.path.insert(0, str(ROOT))
 
 from websockets.sync.client import connect  # noqa: E402
 
-from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.protocol.messages import CommandMsg, dump_message  # noqa: E402
 from app.protocol.telemetry import decode_telemetry  # noqa: E402
+from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.surgery_site.server import create_app  # noqa: E402
 from app.surgery_site.settings import SurgerySettings  # noqa: E402
 from app.surgery_site.world import make_reconstructor, make_tracker, make_world  # noqa: E402

@@ -24,8 +24,8 @@ from typing import Any
 import pytest
 
 from app.operation_site.server import create_app as create_operation_app
-from app.serving import QuietServer, bound_port, make_config
 from app.operation_site.settings import OperationSettings
+from app.serving import QuietServer, bound_port, make_config
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld

@@ -9,8 +9,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from app.errors import ConfigError
-from app.net.clock import ClockSync
 from app.fanout import Fanout
+from app.net.clock import ClockSync
 from app.operation_site.settings import OperationSettings
 
 TOKEN = "test-link-token-0123456789"

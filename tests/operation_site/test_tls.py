@@ -15,10 +15,10 @@ from websockets.sync.client import connect
 
 from app.errors import ConfigError
 from app.operation_site.server import create_app as create_operation_app
-from app.serving import make_config
 from app.operation_site.settings import OperationSettings
 from app.protocol.messages import JoinMsg, dump_message
 from app.protocol.telemetry import decode_telemetry
+from app.serving import make_config
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
