@@ -3,7 +3,7 @@
     .venv/bin/python bench/delay.py [--quick]
 
 1. Software-added feedback delay at 30 fps, transparent link (configured link delay 0): capture -> drawn,
-   (a) in headless Chromium on the real chart page (drawn = the next animation frame, reported by the page),
+   (a) in headless Chromium on the real chart page (drawn = the canvas holds the frame, reported by the page),
    (b) with a WebSocket client standing in for the browser (drawn = received; no display wait).
    Target: median <= 3 ms, p99 <= 10 ms.
 2. Bytes per frame: coordinates (telemetry frames as the operation site relays them) vs images (JPEG q90 of
@@ -128,7 +128,9 @@ class SurgeryProcess:
 
 
 def serve_surgery() -> int:
-    settings = SurgerySettings(link_token=TOKEN, port=0, fps=30.0)
+    # The paper's tracker (the production tracker of the simulator and camera sources) on the cheap 2D world:
+    # the delay measured is the software's, not the renderer's.
+    settings = SurgerySettings(link_token=TOKEN, port=0, fps=30.0, tracker="paper")
     world = SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
     served = Served(create_surgery_app(settings, world, make_tracker(settings, world)))
     print(f"PORT {served.port}", flush=True)
@@ -458,7 +460,7 @@ def main() -> int:
     if "feedback_ms" in ch:
         print(row("software-added feedback, Chromium (capture->drawn)", ch["feedback_ms"]))
         print(row("  of which capture->received in Chromium", ch["capture_to_received_ms"]))
-        print(row("  of which received->drawn (next animation frame)", ch["draw_wait_ms"]))
+        print(row("  of which received->drawn (canvas updated)", ch["draw_wait_ms"]))
         print(row("  of which capture->tracked (surgery site)", ch["track_ms"]))
     else:
         print(f"Chromium part failed: {ch.get('error')}")

@@ -210,6 +210,7 @@
     }
     drawnQueue.push({ id: f.frame_id, t: tRecv });
     dirty = true;
+    renderSoon();
   }
 
   // Image feedback mode (the paper's baseline): the camera's JPEG is the background instead of the chart.
@@ -226,6 +227,7 @@
       cameraImage = bmp;
       imageQueue.push({ id: f.frame_id, t: tRecv });
       dirty = true;
+      renderSoon();
     }).catch((e) => logEvent("bad JPEG: " + e.message, "error")).finally(() => { imageDecoding = false; });
   }
 
@@ -272,9 +274,24 @@
     }
   }
 
+  // Draw as soon as a frame arrives, not on the next animation frame: the canvas is then up to date for the
+  // compositor's next frame, which a requestAnimationFrame callback scheduled after it would miss by one frame
+  // (~11 ms median in headless Chromium, bench/delay.py). "drawn" is when the canvas holds the new frame.
+  let renderQueued = false;
+  function renderSoon() {
+    if (renderQueued) return;
+    renderQueued = true;
+    queueMicrotask(() => { renderQueued = false; render(); });
+  }
+
   function animate() {
     pollGamepad();
-    if (!dirty) { requestAnimationFrame(animate); return; }
+    render();
+    requestAnimationFrame(animate);
+  }
+
+  function render() {
+    if (!dirty) return;
     dirty = false;
     draw();
     const drawnAt = nowNs();
@@ -290,7 +307,6 @@
       send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs || 0, state.offsetErrorNs || 0, "images"));
     }
     updateReadouts();
-    requestAnimationFrame(animate);
   }
 
   // ---- master handle ------------------------------------------------------------------------------------------
