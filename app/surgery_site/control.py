@@ -20,7 +20,7 @@ from app.protocol.messages import CommandMsg, ControlMsg, StopMsg
 from app.sessions.guards import ReplayRefused, SequenceGuard
 from app.surgery_site.safety import SafetyEvent, SafetySupervisor
 
-__all__ = ["CommandGate", "GateEvent", "ReplayRefused", "error_code"]
+__all__ = ["CommandGate", "GateEvent", "ReplayRefused"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,13 +32,6 @@ class GateEvent:
     reason: str
     t_ns: int
     disarmed: bool = False
-
-
-def error_code(exc: SafetyError) -> str:
-    """The :class:`~app.protocol.messages.ErrorMsg` code for a refused command."""
-    if isinstance(exc, ReplayRefused):
-        return "replayed"
-    return str(getattr(exc, "code", "refused"))
 
 
 def _event(ev: SafetyEvent, kind: str | None = None) -> GateEvent:

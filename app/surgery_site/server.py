@@ -59,7 +59,7 @@ from app.protocol.messages import (
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
 from app.serving import site_lifespan
 from app.surgery_site.capture_loop import CaptureLoop
-from app.surgery_site.control import CommandGate, GateEvent, error_code
+from app.surgery_site.control import CommandGate, GateEvent
 from app.surgery_site.pipeline import CommandRecord, Pipeline
 from app.surgery_site.safety import SafetySupervisor
 from app.surgery_site.settings import SurgerySettings
@@ -406,7 +406,7 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
             except (ProtocolError, SafetyError) as exc:
                 bad += 1
                 site.bad_messages += 1
-                code = exc.code if isinstance(exc, ProtocolError) else error_code(exc)
+                code = exc.code  # every SafetyError subclass names its own ErrorMsg code
                 log.info("refused on /ws/control (%s): %s", code, exc)
                 await ws.send_text(dump_message(ErrorMsg(code=code, detail=str(exc)[:1000], count=bad)))
     except WebSocketDisconnect as exc:

@@ -8,7 +8,7 @@ import pytest
 from app.errors import ProtocolError, SafetyError
 from app.protocol.messages import CommandMsg, ControlMsg, StopMsg
 from app.sessions.guards import ReplayRefused
-from app.surgery_site.control import CommandGate, error_code
+from app.surgery_site.control import CommandGate
 from app.surgery_site.safety import NotArmed, SafetySupervisor
 from app.surgery_site.simple_world import SimpleWorld
 from app.surgery_site.watchdog import Watchdog
@@ -28,13 +28,13 @@ def test_sequence_is_checked_first_and_a_refused_command_keeps_its_number() -> N
     g = gate()
     with pytest.raises(ReplayRefused) as info:
         g.command(cmd(0, 1.0), 0)  # seq 0 is reserved for the operation site's safe stops
-    assert error_code(info.value) == "replayed"
+    assert info.value.code == "replayed"
     g.command(cmd(3, 1.0), 1 * MS)
     with pytest.raises(ReplayRefused):
         g.command(cmd(3, 1.0), 2 * MS)
     with pytest.raises(SafetyError) as limit:
         g.command(cmd(4, 99.0), 3 * MS)  # beyond the manipulator's limit: refused ...
-    assert error_code(limit.value) == "refused"
+    assert limit.value.code == "refused"
     g.command(cmd(4, 2.0), 4 * MS)  # ... without using up seq 4
     assert g.last_command_seq == 4 and g.commands == 2 and g.refused == 3
 
