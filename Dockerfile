@@ -9,7 +9,7 @@ COPY pyproject.toml README.md ./
 COPY app ./app
 COPY calibration ./calibration
 RUN pip install .
-RUN useradd --system --uid 10001 telecath
+RUN useradd --system --uid 10001 telecath && mkdir -p /data && chown telecath /data
 USER telecath
 EXPOSE 8700 8800
 ENTRYPOINT ["telecath"]

@@ -21,12 +21,20 @@ services:
     restart: unless-stopped
   operation:
     image: telecath:latest
-    command: ["operation-site", "--surgery", "ws://surgery:8700", "--host", "0.0.0.0", "--port", "8800"]
+    command: ["operation-site", "--surgery", "ws://surgery:8700", "--host", "0.0.0.0", "--port", "8800",
+              "--db", "/data/telecath.sqlite", "--public-url", "http://127.0.0.1:8800"]
     environment:
       TELECATH_LINK_TOKEN: ${TELECATH_LINK_TOKEN:?set TELECATH_LINK_TOKEN to the same secret for both sites}
+      # Creates sessions (telecath sessions create --site http://127.0.0.1:8800 --name ...); if unset, a random
+      # key is printed once in this service's log.
+      TELECATH_INSTRUCTOR_KEY: ${TELECATH_INSTRUCTOR_KEY:-}
+    volumes:
+      - recordings:/data
     ports:
       - "127.0.0.1:8800:8800"
     depends_on:
       surgery:
         condition: service_healthy
     restart: unless-stopped
+volumes:
+  recordings: {}
