@@ -58,6 +58,9 @@ TOKEN = "bench-link-token-0123456789"
 CHROMIUM_ARGS = [
     "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
     "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
+    # An operation-site page is the foreground task of its machine: do not let Chromium deprioritise it.
+    "--disable-renderer-backgrounding", "--disable-background-timer-throttling",
+    "--disable-backgrounding-occluded-windows",
 ]  # fmt: skip
 
 
