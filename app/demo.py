@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import ctypes
 import os
 import secrets
 import signal
@@ -93,12 +94,22 @@ def _free_port(host: str) -> int:
         return int(s.getsockname()[1])
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux to send SIGTERM when the demo dies, even by SIGKILL, so no orphan
+    surgery site keeps driving the manipulator or holding the port (prctl PR_SET_PDEATHSIG; a no-op elsewhere)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
 async def _start_surgery_process(args: argparse.Namespace, token: str) -> tuple[subprocess.Popen[bytes], int]:
     """Start the surgery site as a child and return once it accepts connections (or raise ConfigError)."""
     port = args.surgery_port or _free_port(args.host)
     env = {**os.environ, "TELECATH_LINK_TOKEN": token}
     # Its own session: a terminal Ctrl-C reaches only this process, which then stops the child once, cleanly.
-    proc = subprocess.Popen(_surgery_argv(args, port), env=env, start_new_session=True)
+    proc = subprocess.Popen(_surgery_argv(args, port), env=env, start_new_session=True, preexec_fn=_die_with_parent)
     deadline = time.monotonic() + 60
     while True:
         if proc.poll() is not None:

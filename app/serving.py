@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import sys
 from collections.abc import AsyncIterator, Callable, Generator
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,29 @@ import uvicorn
 
 from app.errors import ConfigError
 
-__all__ = ["QuietServer", "add_tls_arguments", "bound_port", "make_config", "serve_forever", "site_lifespan"]
+__all__ = [
+    "GIL_SWITCH_INTERVAL_S",
+    "QuietServer",
+    "add_tls_arguments",
+    "bound_port",
+    "make_config",
+    "serve_forever",
+    "site_lifespan",
+    "tune_for_latency",
+]
+
+# Each site runs several threads in one process (the surgery site's capture thread and loop; the operation
+# site's loop, viser's loop and the scene worker). With CPython's default 5 ms GIL switch interval a thread
+# waiting for the GIL waits up to 5 ms per hand-over. Measured with 1 ms instead: the 3D update's p99 at 50
+# fly-through viewers fell from 28.6 to 16.8-19.1 ms (bench/scene.py).
+GIL_SWITCH_INTERVAL_S = 0.001
+
+
+def tune_for_latency() -> None:
+    """Set the process's GIL switch interval for latency (see :data:`GIL_SWITCH_INTERVAL_S`). Each site calls
+    it when it starts; it only ever lowers the interval."""
+    if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
 def make_config(

@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.protocol.telemetry import Relay, Telemetry, encode_telemetry, quantise_shape  # noqa: E402
-from app.scene.scene import GIL_SWITCH_INTERVAL_S  # noqa: E402
+from app.serving import GIL_SWITCH_INTERVAL_S  # noqa: E402
 
 TIP0_MM, STEP_MM, BACK_MM = 10.0, 0.5, 6.0
 
@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=GIL_SWITCH_INTERVAL_S * 1000,
         help="sys.setswitchinterval for the server process (default: what the operation site sets with the 3D "
-        "view, app.scene.scene.GIL_SWITCH_INTERVAL_S; Python's own default is 5 ms)",
+        "view, app.serving.GIL_SWITCH_INTERVAL_S; Python's own default is 5 ms)",
     )
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "scene.json")
     args = ap.parse_args(argv)

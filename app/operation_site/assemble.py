@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hmac
-import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -115,9 +114,7 @@ def build_operation_app(settings: OperationSettings, args: argparse.Namespace) -
     monitor = DelayMonitor(proxy=proxy, send_feedback_mode=send_mode)
     components.append(monitor)
     if not getattr(args, "no_3d", False):
-        from app.scene.scene import GIL_SWITCH_INTERVAL_S, SceneServer, SceneSettings
-
-        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # see GIL_SWITCH_INTERVAL_S: latency of the threads
+        from app.scene.scene import SceneServer, SceneSettings
 
         port = getattr(args, "scene_port", 0) or 0
         if not 0 <= port <= 65535:

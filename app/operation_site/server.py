@@ -49,7 +49,7 @@ from app.protocol.messages import (
     parse_message,
 )
 from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
-from app.serving import site_lifespan
+from app.serving import site_lifespan, tune_for_latency
 from app.sessions.api import make_router
 from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry
@@ -134,6 +134,7 @@ class OperationSite:
 
     # ---- lifetime -------------------------------------------------------------------------------------------------
     async def start(self) -> None:
+        tune_for_latency()
         self.link.start()
         for c in self.components:
             await c.start(self)

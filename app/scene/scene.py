@@ -45,13 +45,9 @@ from app.scene.mapping import CatheterView, TelemetryMapper, camera_infos
 from app.scene.prediction import DEFAULT_MAX_HORIZON_S, VelocityEstimator, frame_delay, predict_tip
 from app.scene.vessels import VesselTree, tree_from_phantom, tube_mesh
 
-__all__ = ["GIL_SWITCH_INTERVAL_S", "SceneServer", "SceneSettings", "SceneStats"]
+__all__ = ["SceneServer", "SceneSettings", "SceneStats"]
 
-# The operation site's loop, viser's loop and the scene worker are threads of one process. With CPython's
-# default 5 ms GIL switch interval a thread waiting for the GIL waits up to 5 ms per hand-over; at 50 flying
-# viewers that made the p99 of the 3D update 28.6 ms, with 1 ms it was 16.8 ms (bench/scene.py, same
-# machine, same run conditions). The hosting process sets it when it starts the 3D view.
-GIL_SWITCH_INTERVAL_S = 0.001
+# The hosting process lowers the GIL switch interval for these threads: app.serving.GIL_SWITCH_INTERVAL_S.
 
 log = logging.getLogger("telecath.scene")
 F64 = npt.NDArray[np.float64]

@@ -57,7 +57,7 @@ from app.protocol.messages import (
     parse_message,
 )
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
-from app.serving import site_lifespan
+from app.serving import site_lifespan, tune_for_latency
 from app.surgery_site.capture_loop import CaptureLoop
 from app.surgery_site.control import CommandGate, GateEvent
 from app.surgery_site.pipeline import CommandRecord, Pipeline
@@ -206,6 +206,7 @@ class SurgerySite:
         )
 
     async def start(self) -> None:
+        tune_for_latency()
         loop = asyncio.get_running_loop()
         self._capture = CaptureLoop(self.world, loop, self._process, self._deliver, self._on_capture_error)
         self._capture.start()
