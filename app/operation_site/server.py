@@ -25,6 +25,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError
 from app.fanout import Client, Fanout, close_when_dropped
+from app.inbound import pong, serve_inbound
 from app.interfaces import ManipulatorLimits
 from app.operation_site.components import Component, TelemetrySubscriber
 from app.operation_site.link import SurgeryLink
@@ -42,7 +43,6 @@ from app.protocol.messages import (
     JoinMsg,
     LinkMsg,
     PingMsg,
-    PongMsg,
     StatusMsg,
     StopMsg,
     dump_message,
@@ -306,7 +306,7 @@ async def _join(site: OperationSite, ws: WebSocket) -> tuple[Participant, list[O
 
 async def _handle(site: OperationSite, p: Participant, client: Client, msg: BaseModel, t1: int) -> None:
     if isinstance(msg, PingMsg):
-        client.offer_json(dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns())))
+        client.offer_json(pong(msg, t1, site.clock_ns()))
     elif isinstance(msg, CommandMsg | StopMsg):
         checked = site.sessions.command(p, msg, t1)
         await site.forward(checked, origin=f"browser:{p.name}")
@@ -345,23 +345,23 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     site.participants[p.participant_id] = (p, client)
     site.deliver(outbound)
     watcher = asyncio.create_task(close_when_dropped(client, ws))
-    bad = 0
+
+    async def handle(msg: BaseModel, t1: int) -> None:
+        await _handle(site, p, client, msg, t1)
+
+    def refused(exc: ProtocolError | SafetyError) -> None:
+        site.bad_messages += 1
+
     try:
-        while True:
-            message = await ws.receive()
-            t1 = site.clock_ns()
-            if message["type"] == "websocket.disconnect":
-                break
-            text = message.get("text")
-            try:
-                if text is None:
-                    raise ProtocolError("binary messages are not accepted from browsers; send JSON text", "binary")
-                await _handle(site, p, client, parse_message(text, allowed=BROWSER_ACCEPTS), t1)
-            except (ProtocolError, SafetyError) as exc:
-                bad += 1
-                site.bad_messages += 1
-                code = exc.code
-                client.offer_json(dump_message(ErrorMsg(code=code, detail=str(exc)[:1000], count=bad)))
+        await serve_inbound(
+            ws,
+            where="/ws",
+            allowed=BROWSER_ACCEPTS,
+            handle=handle,
+            reply=client.offer_json,
+            clock_ns=site.clock_ns,
+            on_refused=refused,
+        )
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:

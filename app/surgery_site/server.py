@@ -34,10 +34,12 @@ import cv2
 import numpy as np
 from fastapi import FastAPI, WebSocket
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError, TelecathError
 from app.fanout import Fanout, close_when_dropped
+from app.inbound import pong, serve_inbound
 from app.interfaces import Frame, ManipulatorState, ShapeReconstructor, Tracker
 from app.net.jpeg_feedback import image_frames_for_capture, wants_images
 from app.protocol.image_frame import KIND_IMAGE
@@ -45,16 +47,13 @@ from app.protocol.messages import (
     ChartMsg,
     CommandMsg,
     ControlMsg,
-    ErrorMsg,
     EventMsg,
     FeedbackModeMsg,
     HelloMsg,
     PingMsg,
-    PongMsg,
     StatusMsg,
     StopMsg,
     dump_message,
-    parse_message,
 )
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
 from app.serving import site_lifespan, tune_for_latency
@@ -349,25 +348,23 @@ async def _serve_telemetry(site: SurgerySite, ws: WebSocket) -> None:
     )
     site.telemetry_clients += 1
     watcher = asyncio.create_task(close_when_dropped(client, ws))
-    bad = 0
+
+    async def handle(msg: PingMsg, t1: int) -> None:
+        client.offer_json(pong(msg, t1, site.clock_ns()))
+
+    def refused(exc: ProtocolError | SafetyError) -> None:
+        site.bad_messages += 1
+
     try:
-        while True:
-            message = await ws.receive()
-            t1 = site.clock_ns()
-            if message["type"] == "websocket.disconnect":
-                break
-            try:
-                text = message.get("text")
-                if text is None:
-                    raise ProtocolError("binary messages are not accepted on /ws/telemetry; send JSON text", "binary")
-                msg = parse_message(text, allowed=(PingMsg,))
-            except ProtocolError as exc:
-                bad += 1
-                site.bad_messages += 1
-                client.offer_json(dump_message(ErrorMsg(code=exc.code, detail=str(exc), count=bad)))
-                continue
-            assert isinstance(msg, PingMsg)
-            client.offer_json(dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns())))
+        await serve_inbound(
+            ws,
+            where="/ws/telemetry",
+            allowed=(PingMsg,),
+            handle=handle,
+            reply=client.offer_json,
+            clock_ns=site.clock_ns,
+            on_refused=refused,
+        )
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
@@ -380,36 +377,33 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
     if not await authorize(ws, site.settings.link_token):
         return
     site.control_clients += 1
-    bad = 0
     detail = "closed by the operation site"
+
+    async def handle(msg: BaseModel, t1: int) -> None:
+        if isinstance(msg, PingMsg):
+            await ws.send_text(pong(msg, t1, site.clock_ns()))
+            return
+        assert isinstance(msg, CommandMsg | StopMsg | ControlMsg | FeedbackModeMsg)
+        site.apply(msg, t1)
+
+    def refused(exc: ProtocolError | SafetyError) -> None:
+        site.bad_messages += 1
+        log.info("refused on /ws/control (%s): %s", exc.code, exc)
+
     try:
         # First the state, so the operation site knows whether it is armed and continues its sequence numbers
         # above last_command_seq (the guard outlives connections; a restarted operation site would otherwise
         # have every command refused as a replay).
         await ws.send_text(dump_message(StatusMsg(t_ns=site.clock_ns(), state=_jsonable(site.status()))))
-        while True:
-            message = await ws.receive()
-            t1 = site.clock_ns()
-            if message["type"] == "websocket.disconnect":
-                break
-            text = message.get("text")
-            try:
-                if text is None:
-                    raise ProtocolError("binary messages are not accepted on /ws/control; send JSON text", "binary")
-                msg = parse_message(text, allowed=CONTROL_ACCEPTS)
-                if isinstance(msg, PingMsg):
-                    await ws.send_text(
-                        dump_message(PongMsg(id=msg.id, t0_ns=msg.t0_ns, t1_ns=t1, t2_ns=site.clock_ns()))
-                    )
-                    continue
-                assert isinstance(msg, CommandMsg | StopMsg | ControlMsg | FeedbackModeMsg)
-                site.apply(msg, t1)
-            except (ProtocolError, SafetyError) as exc:
-                bad += 1
-                site.bad_messages += 1
-                code = exc.code  # every SafetyError subclass names its own ErrorMsg code
-                log.info("refused on /ws/control (%s): %s", code, exc)
-                await ws.send_text(dump_message(ErrorMsg(code=code, detail=str(exc)[:1000], count=bad)))
+        await serve_inbound(
+            ws,
+            where="/ws/control",
+            allowed=CONTROL_ACCEPTS,
+            handle=handle,
+            reply=ws.send_text,
+            clock_ns=site.clock_ns,
+            on_refused=refused,
+        )
     except WebSocketDisconnect as exc:
         detail = f"control connection closed (code {exc.code})"
     except RuntimeError as exc:
