@@ -19,13 +19,15 @@ def test_switch_to_images_and_back(sites: Any, page: Any, tmo: Callable[[float],
     page.wait_for_function("() => telecath.feedbackMode === 'images' && (telecath.imagesDrawn || 0) > 3", timeout=t)
     # The drawn reports say which stream they were for.
     wait(lambda: any(d.mode == "images" for d in sites.operation.site.drawn), 10, "a drawn report for an image")
-    # The canvas shows the camera image, not the dark chart background.
-    lit = page.evaluate(
+    # The canvas shows the camera image (bright over nearly all of it), not the dark chart background (only
+    # its edges lit). Waited for, not sampled once: a redraw between two images must not decide the test.
+    page.wait_for_function(
         """() => { const c = document.getElementById('chart'); const d = c.getContext('2d')
               .getImageData(0, 0, c.width, c.height).data; let n = 0;
-              for (let i = 0; i < d.length; i += 4) if (d[i] + d[i+1] + d[i+2] > 300) n++; return n; }"""
+              for (let i = 0; i < d.length; i += 4) if (d[i] + d[i+1] + d[i+2] > 300) n++;
+              return n > c.width * c.height / 2; }""",
+        timeout=t,
     )
-    assert lit > 10000, "the camera image is not drawn"
     page.click("button[data-mode='coordinates']")
     page.wait_for_function("() => telecath.feedbackMode === 'coordinates'", timeout=t)
     n = page.evaluate("() => telecath.imagesReceived")
