@@ -27,10 +27,11 @@ from app.errors import ProtocolError, SafetyError
 from app.fanout import Client, Fanout, close_when_dropped
 from app.inbound import pong, serve_inbound
 from app.interfaces import ManipulatorLimits
+from app.net.jpeg_feedback import relay_image_frame
 from app.operation_site.components import Component, TelemetrySubscriber
 from app.operation_site.link import SurgeryLink
 from app.operation_site.settings import OperationSettings
-from app.protocol.image_frame import KIND_IMAGE, add_relay, peek_kind
+from app.protocol.image_frame import KIND_IMAGE, peek_kind
 from app.protocol.messages import (
     ChartMsg,
     CommandMsg,
@@ -83,6 +84,7 @@ class OperationSite:
         self._chart: ChartMsg | None = None
         self.latest: Telemetry | None = None
         self.frames_relayed = 0
+        self.images_relayed = 0
         self.bad_frames = 0
         self.bad_messages = 0
         self.commands_forwarded = 0
@@ -163,7 +165,7 @@ class OperationSite:
     def _on_frame(self, raw: bytes, t_received_ns: int) -> None:
         try:
             if peek_kind(raw) == KIND_IMAGE:  # JPEG feedback (the paper's baseline): relayed on its own slot
-                self.fanout.publish_frame(add_relay(raw, self._relay(t_received_ns)), KIND_IMAGE)
+                self._on_image(raw, t_received_ns)
                 return
             frame = decode_telemetry(raw)
         except ProtocolError as exc:
@@ -186,6 +188,21 @@ class OperationSite:
                 sub.on_telemetry(frame, out)
             except Exception:
                 log.exception("subscriber %r failed on a frame", sub)
+
+    def _on_image(self, raw: bytes, t_received_ns: int) -> None:
+        """An image frame: fanned out on the image slot; subscribers with ``on_image`` (the delay monitor)
+        see it too, so image mode's delays are measured like the coordinates'. Raises ProtocolError."""
+        image, out = relay_image_frame(raw, self._relay(t_received_ns))
+        self.fanout.publish_frame(out, KIND_IMAGE)
+        self.images_relayed += 1
+        for sub in tuple(self._subscribers):
+            on_image = getattr(sub, "on_image", None)
+            if on_image is None:
+                continue
+            try:
+                on_image(image, out)
+            except Exception:
+                log.exception("subscriber %r failed on an image frame", sub)
 
     def notify_browser(self, msg: BaseModel, name: str) -> None:
         """A browser's message for the components; those that track trainees get the participant's name."""
@@ -257,6 +274,7 @@ class OperationSite:
             "offset_error_ns": self.link.clock.error_ns,
             "clock_samples": self.link.clock.samples,
             "frames_relayed": self.frames_relayed,
+            "images_relayed": self.images_relayed,
             "bad_frames": self.bad_frames,
             "bad_messages": self.bad_messages,
             "commands_forwarded": self.commands_forwarded,

@@ -11,6 +11,7 @@ import pytest
 
 from app.net.dashboard import DelayMonitor, ImpairmentComponent, install_dashboard
 from app.net.impairment import ImpairmentProxy
+from app.protocol.messages import FeedbackModeMsg
 
 pytestmark = pytest.mark.browser
 
@@ -35,8 +36,14 @@ def test_dashboard_plots_update_with_real_delays(
 ) -> None:
     s = surgery()
     proxy = ImpairmentProxy("127.0.0.1", s.port)  # transparent to start with, on the real link
-    monitor = DelayMonitor(proxy=proxy)
+    holder: list[Any] = []
+
+    async def send_mode(msg: FeedbackModeMsg) -> None:  # as the assembled site does: on to the surgery site
+        await holder[0].site.link.send(msg)
+
+    monitor = DelayMonitor(proxy=proxy, send_feedback_mode=send_mode)
     o = operation(f"ws://{proxy.url_host_port}", components=(ImpairmentComponent(proxy), monitor))
+    holder.append(o)
     install_dashboard(o.app, monitor)
     wait(lambda: o.site.link.up, 10, "the link through the impairment proxy")
 
@@ -77,5 +84,15 @@ def test_dashboard_plots_update_with_real_delays(
         assert proxy.settings.name == "china-japan"  # refused, old settings kept
         dash.click("button[data-mode=images]")
         wait(lambda: monitor.mode == "images", 5, "the mode switch")
+        # Image mode is measured like coordinates: the trainee's page draws the JPEG frames, and their
+        # delays, with the surgery site's encode stage, reach the dashboard's log and its rates plot.
+        wait(lambda: s.site.feedback_mode == "images", 10, "the surgery site to switch to images")
+        wait(lambda: any(r.mode == "images" and r.kind == "frame" for r in monitor.tracker.log), 15, "an image row")
+        row = next(r for r in reversed(monitor.tracker.log) if r.mode == "images" and r.kind == "frame")
+        assert {"encode", "feedback", "draw"} <= set(row.values), row.values
+        assert row.nbytes > 5_000, row.nbytes  # a JPEG, not telemetry
+        dash.wait_for_function(
+            "() => window.__dashboard.plots.rates.data[2].some(v => v !== null && v > 10000)", timeout=t
+        )
     finally:
         ctx.close()
