@@ -239,5 +239,5 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--db", default="recordings/demo.sqlite", help="record the session here (default recordings/demo.sqlite)"
     )
     add_surgery_arguments(p, prefix="surgery-")
-    add_operation_arguments(p, wiimote_default="simulated")
+    add_operation_arguments(p, wiimote_default="simulated", impair_default="transparent")
     p.set_defaults(func=_run)

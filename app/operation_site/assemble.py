@@ -31,15 +31,20 @@ __all__ = ["add_operation_arguments", "build_operation_app"]
 WIIMOTES = ("simulated", "hid", "none")
 
 
-def add_operation_arguments(p: argparse.ArgumentParser, wiimote_default: str = "none") -> None:
+def add_operation_arguments(
+    p: argparse.ArgumentParser, wiimote_default: str = "none", impair_default: str | None = None
+) -> None:
     """Flags for the operation site's components (shared by ``operation-site`` and ``demo``). The demo
-    defaults to the simulated Wiimote; a real operation site to none (the simulated chain costs CPU)."""
+    defaults to the simulated Wiimote and a transparent impairment link (so the instructor can switch link
+    presets on the dashboard); a real operation site to neither (the simulated chain costs CPU, and a real
+    link needs no simulated one)."""
     g = p.add_argument_group("operation-site components")
     g.add_argument(
         "--impair",
-        default=None,
+        default=impair_default,
         metavar="PRESET",
-        help=f"put the impairment link between the sites ({', '.join(PRESETS)}); presets switch live on /dashboard",
+        help=f"put the impairment link between the sites ({', '.join(PRESETS)}; 'off' for none); presets "
+        f"switch live on /dashboard (default: {impair_default or 'off'})",
     )
     g.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
     g.add_argument("--scene-port", type=int, default=0, help="port of the 3D view (default: any free port)")
@@ -98,7 +103,7 @@ def build_operation_app(settings: OperationSettings, args: argparse.Namespace) -
     """The operation site with the components the flags ask for. Raises :class:`ConfigError` for bad flags."""
     components: list[Component] = []
     proxy: ImpairmentProxy | None = None
-    if getattr(args, "impair", None):
+    if getattr(args, "impair", None) not in (None, "", "off"):
         proxy, url = ImpairmentProxy.for_url(settings.surgery_url, preset(args.impair))
         settings = dataclasses.replace(settings, surgery_url=url)
         components.append(ImpairmentComponent(proxy))

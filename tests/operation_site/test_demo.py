@@ -1,5 +1,6 @@
-"""`telecath demo` as a user runs it: both sites start on loopback, the printed URL serves the page, and one
-Ctrl-C (SIGINT) stops both cleanly."""
+"""`telecath demo` as a user runs it: both sites start on loopback, the printed URL serves the page, the
+instructor's dashboard can switch link presets (the demo puts a transparent impairment link between the
+sites), and one Ctrl-C (SIGINT) stops both cleanly."""
 
 from __future__ import annotations
 
@@ -39,6 +40,14 @@ def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], 
         r = httpx.get(base, timeout=tmo(5))
         assert r.status_code == 200 and "<canvas" in r.text
         assert httpx.get(f"http://{surgery.group(1)}/healthz", timeout=tmo(5)).json()["ok"] is True
+        dash = re.search(r"dashboard: (http://\S+)#join=(\S+)", text)
+        assert dash, text
+        auth = {"Authorization": f"Bearer {dash.group(2)}"}
+        link = httpx.get(base + "api/link", headers=auth, timeout=tmo(5)).json()
+        assert link["available"] is True and link["settings"]["name"] == "transparent", link
+        r = httpx.post(base + "api/link", json={"preset": "china-japan"}, headers=auth, timeout=tmo(5))
+        assert r.status_code == 200, r.text
+        assert httpx.get(base + "api/link", headers=auth, timeout=tmo(5)).json()["settings"]["name"] == "china-japan"
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=tmo(15))
         assert proc.returncode == 0, out
