@@ -34,7 +34,7 @@ from app.net.metrics import CONTENT_TYPE, render_metrics
 from app.net.presets import PRESETS, preset
 from app.operation_site.components import SiteContext
 from app.protocol.image_frame import ImageFrame
-from app.protocol.messages import CommandMsg, DrawnMsg, FeedbackModeMsg
+from app.protocol.messages import CommandMsg, DrawnMsg, EventMsg, FeedbackModeMsg
 from app.protocol.telemetry import Telemetry
 
 __all__ = ["DEFAULT_TRAINEE", "DelayMonitor", "ImpairmentComponent", "dashboard_router", "install_dashboard"]
@@ -92,7 +92,13 @@ class DelayMonitor:
         self.tracker.on_frame(**image_inputs(frame), nbytes=len(raw), now_ns=self.clock_ns())
 
     def on_message(self, msg: BaseModel) -> None:
-        """Messages from the site; a DrawnMsg or CommandMsg without a client name counts for ``"browser"``."""
+        """Messages from the site; a DrawnMsg or CommandMsg without a client name counts for ``"browser"``.
+        The surgery site's ``feedback_mode`` event (it switched streams) starts a new loss-counting run."""
+        if isinstance(msg, EventMsg):
+            if msg.kind == "feedback_mode" and msg.detail in ("coordinates", "images", "both"):
+                self.mode = msg.detail  # type: ignore[assignment]
+                self.tracker.new_run()
+            return
         self.on_browser_message(msg, DEFAULT_TRAINEE)
 
     def on_browser_message(self, msg: BaseModel, client: str) -> None:

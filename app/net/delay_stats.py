@@ -132,7 +132,8 @@ class DelayTracker:
         self.site = self._new_stats()
         self.trainees: dict[str, _Stats] = {}
         self.log: deque[DelayRow] = deque(maxlen=max_log_rows)
-        self._ids: dict[str, tuple[int, int, int]] = {}  # mode -> (first id, last id, received)
+        self._ids: dict[str, tuple[int, int, int]] = {}  # mode -> (first id, last id, received) of this run
+        self._lost_before: dict[str, int] = {}  # mode -> frames lost in the runs before this one
 
     def _new_stats(self) -> _Stats:
         return _Stats(
@@ -302,10 +303,18 @@ class DelayTracker:
 
     # -- outputs ------------------------------------------------------------------------------------------
 
+    def new_run(self) -> None:
+        """The surgery site switched feedback modes: a stream that pauses (coordinates while images only) skips
+        frame ids by design, so loss counting starts afresh per mode; the losses counted so far are kept."""
+        for mode in self._ids:
+            self._lost_before[mode] = self.frames_lost(mode)
+        self._ids.clear()
+
     def frames_lost(self, mode: str) -> int:
-        """Frame ids never seen at the operation site between the first and the last seen (per mode)."""
+        """Frame ids never seen at the operation site between the first and the last seen (per mode, per run
+        of a feedback mode: see :meth:`new_run`)."""
         first, last, n = self._ids.get(mode, (0, -1, 0))
-        return max(0, last - first + 1 - n)
+        return self._lost_before.get(mode, 0) + max(0, last - first + 1 - n)
 
     def _stats_dict(self, st: _Stats, now_ns: int, names: Iterable[str]) -> dict[str, Any]:
         out: dict[str, Any] = {"metrics": {m: st.windows[m].summary(now_ns).to_dict() for m in names}}
@@ -328,7 +337,7 @@ class DelayTracker:
     def snapshot(self, now_ns: int) -> dict[str, Any]:
         """JSON-ready summaries (median, p99 ... over the window) for the site and each trainee."""
         site = self._stats_dict(self.site, now_ns, SITE_METRICS)
-        site["frames_lost"] = {m: self.frames_lost(m) for m in self._ids}
+        site["frames_lost"] = {m: self.frames_lost(m) for m in {*self._lost_before, *self._ids}}
         return {
             "t_s": round((now_ns - self.t0_ns) / 1e9, 3),
             "window_s": self.window_ns / 1e9,

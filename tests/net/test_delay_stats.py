@@ -6,13 +6,16 @@ from __future__ import annotations
 import csv
 import io
 import math
+from collections.abc import Iterable
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from app.net.dashboard import DelayMonitor
 from app.net.delay_stats import FRAME_METRICS, DelayTracker, rows_to_csv, telemetry_inputs
 from app.net.rolling import RateMeter, RfcJitter, RollingWindow, percentile
+from app.protocol.messages import EventMsg
 from app.protocol.telemetry import Manip, Relay, Stages, Telemetry, decode_telemetry, encode_telemetry
 
 MS = 1_000_000
@@ -109,6 +112,36 @@ def test_frame_loss_jitter_and_unknown_drawn() -> None:
     assert tr.snapshot(200 * MS)["site"]["jitter_ms"]["coordinates"] > 0
     assert tr.on_drawn("bob", frame_id=99, t_received_ns=0, t_drawn_ns=0, offset_ns=0, now_ns=0) is None
     assert tr.snapshot(200 * MS)["trainees"]["bob"]["counts"]["unknown_drawn"] == 1
+
+
+def _frames(tr: DelayTracker, mode: str, ids: Iterable[int]) -> None:
+    for i in ids:
+        t = i * 33 * MS
+        tr.on_frame(mode=mode, frame_id=i, nbytes=44, t_capture_ns=t, t_sent_ns=t, t_received_ns=t + 10 * MS,
+                    t_relayed_ns=None, offset_ns=0, now_ns=t)  # fmt: skip
+
+
+def test_a_mode_switch_is_not_frame_loss_but_real_losses_are_kept() -> None:
+    tr = DelayTracker(t0_ns=0)
+    _frames(tr, "coordinates", [0, 1, 2, 4])  # 3 lost
+    tr.new_run()  # the surgery site switched to images: no telemetry is sent meanwhile
+    _frames(tr, "images", range(5, 100))
+    tr.new_run()  # and back
+    _frames(tr, "coordinates", [100, 101, 103])  # 102 lost
+    assert tr.frames_lost("coordinates") == 2  # not the 95 frames sent as images only
+    assert tr.frames_lost("images") == 0
+    assert tr.snapshot(4_000 * MS)["site"]["frames_lost"] == {"coordinates": 2, "images": 0}
+
+
+def test_monitor_starts_a_new_loss_run_on_the_surgery_sites_mode_event() -> None:
+    monitor = DelayMonitor(clock_ns=lambda: 0)
+    _frames(monitor.tracker, "coordinates", [0, 1, 2])
+    monitor.on_message(EventMsg(kind="feedback_mode", detail="images", t_ns=0))
+    assert monitor.mode == "images"
+    _frames(monitor.tracker, "coordinates", [50, 51])
+    assert monitor.tracker.frames_lost("coordinates") == 0
+    monitor.on_message(EventMsg(kind="feedback_mode", detail="not-a-mode", t_ns=0))  # ignored, kept
+    assert monitor.mode == "images"
 
 
 def test_series_and_csv() -> None:
