@@ -1,8 +1,10 @@
 """The capture thread: the frame source runs in its own thread, paced at its fps, and each result is handed to
 the asyncio loop with exactly one ``loop.call_soon_threadsafe`` (STYLE.md, "Threads meet asyncio in one place").
 
-``process`` (frame -> anything, e.g. the tracking pipeline) also runs on this thread, so slow vision work never
-blocks the server's loop. When processing falls behind, the pacer skips ahead instead of bursting.
+``process`` (frame -> results, e.g. the tracking pipeline's) also runs on this thread, so slow vision work never
+blocks the server's loop. It yields its results (a generator, or any iterable): each is handed over as soon as
+it is produced, so a result that is ready early (image mode's JPEG) need not wait for the slower ones (the
+tracking). When processing falls behind, the pacer skips ahead instead of bursting.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import asyncio
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Generic, TypeVar
 
 from app.errors import TelecathError
@@ -24,7 +26,8 @@ T = TypeVar("T")
 
 
 class CaptureLoop(Generic[T]):
-    """Runs ``source.grab`` at ``source.fps`` on a daemon thread; ``deliver(result)`` runs on ``loop``.
+    """Runs ``source.grab`` at ``source.fps`` on a daemon thread; ``deliver(result)`` runs on ``loop`` for each
+    result ``process(frame)`` yields, in order.
 
     ``on_error(exc)`` (on the loop) is told when the source fails; the thread then ends.
     """
@@ -33,7 +36,7 @@ class CaptureLoop(Generic[T]):
         self,
         source: FrameSource,
         loop: asyncio.AbstractEventLoop,
-        process: Callable[[Frame], T],
+        process: Callable[[Frame], Iterable[T]],
         deliver: Callable[[T], None],
         on_error: Callable[[BaseException], None] | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
@@ -68,7 +71,9 @@ class CaptureLoop(Generic[T]):
         while not self._stop.is_set():
             try:
                 frame = self.source.grab(self.clock_ns())
-                result = self.process(frame)
+                for result in self.process(frame):
+                    if not self._hand_over(self.deliver, result):
+                        return
             except TelecathError as exc:
                 log.error("capture stopped: %s", exc)
                 if self.on_error is not None:
@@ -80,8 +85,6 @@ class CaptureLoop(Generic[T]):
                     self._hand_over(self.on_error, exc)
                 return
             self.frames += 1
-            if not self._hand_over(self.deliver, result):
-                return
             next_t += period
             now = self.clock_ns()
             if now > next_t + period:  # fell behind by more than a frame: skip, do not burst

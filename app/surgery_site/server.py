@@ -27,7 +27,7 @@ import hmac
 import importlib
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import cv2
@@ -72,7 +72,15 @@ log = logging.getLogger(__name__)
 CLOSE_POLICY = 1008
 WATCHDOG_TICK_S = 0.02
 CONTROL_ACCEPTS = (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg)
-Processed = tuple[Telemetry, bytes, list[bytes]]  # telemetry, its wire bytes, image frames (image mode)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Processed:
+    """What the capture thread hands the loop: a telemetry frame and its wire bytes, and/or image frames."""
+
+    telemetry: Telemetry | None = None
+    raw: bytes = b""
+    images: tuple[bytes, ...] = ()
 
 
 async def authorize(ws: WebSocket, token: str) -> bool:
@@ -225,24 +233,36 @@ class SurgerySite:
         self.world.close()
 
     # ---- capture thread -------------------------------------------------------------------------------------------
-    def _process(self, frame: Frame) -> Processed:
+    def _process(self, frame: Frame) -> Iterator[Processed]:
+        """Track the frame; in image mode also JPEG-encode it. With images only (the paper's baseline: the
+        camera's picture as it is) the image is encoded and handed over first, so it does not wait behind the
+        tracking; with both, the coordinates go first."""
+        wanted = wants_images(self.feedback_mode) and self.telemetry_clients > 0  # JPEG only when wanted
+        images_first = wanted and self.feedback_mode == "images"
+        if images_first:
+            yield Processed(images=self._encode(frame))
         state: ManipulatorState = self.world.update(self.clock_ns())
         telemetry = self.pipeline.process(frame, state, self.last_command)
-        images: list[bytes] = []
-        if wants_images(self.feedback_mode) and self.telemetry_clients > 0:  # JPEG only when someone wants it
-            images = image_frames_for_capture(
+        yield Processed(telemetry, encode_telemetry(telemetry))
+        if wanted and not images_first:
+            yield Processed(images=self._encode(frame))
+
+    def _encode(self, frame: Frame) -> tuple[bytes, ...]:
+        return tuple(
+            image_frames_for_capture(
                 frame, clock_ns=self.clock_ns, cameras=("front",), quality=self.settings.jpeg_quality
             )
-        return telemetry, encode_telemetry(telemetry), images
+        )
 
     # ---- loop ---------------------------------------------------------------------------------------------------
     def _deliver(self, item: Processed) -> None:
-        self.latest, raw, images = item
-        self.frames += 1
-        if self.feedback_mode != "images":
-            self.fanout.publish_frame(raw)
+        if item.telemetry is not None:
+            self.latest = item.telemetry
+            self.frames += 1
+            if self.feedback_mode != "images":
+                self.fanout.publish_frame(item.raw)
         if wants_images(self.feedback_mode):
-            for img in images:  # its own slot: a 90 kB image never displaces, nor waits behind, a pose
+            for img in item.images:  # its own slot: a 90 kB image never displaces, nor waits behind, a pose
                 self.fanout.publish_frame(img, KIND_IMAGE)
                 self.images_sent += 1
 

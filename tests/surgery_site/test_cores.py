@@ -178,7 +178,7 @@ def test_capture_loop_hands_each_frame_over_once_on_the_loop() -> None:
             if len(got) == 10:
                 done.set()
 
-        cap = CaptureLoop(world, loop, lambda f: f.frame_id, deliver)
+        cap = CaptureLoop(world, loop, lambda f: (f.frame_id,), deliver)
         cap.start()
         await asyncio.wait_for(done.wait(), 5)
         await asyncio.to_thread(cap.stop)
@@ -219,3 +219,33 @@ def test_default_world_gives_a_chart_with_edges() -> None:
 
     edges = cv2.imdecode(np.frombuffer(base64.b64decode(chart.png_b64), np.uint8), cv2.IMREAD_GRAYSCALE)
     assert (edges > 0).mean() > 0.003, f"the {settings.source} world's chart is (almost) empty"
+
+
+@pytest.mark.parametrize(
+    ("mode", "order"),
+    [("coordinates", ["telemetry"]), ("images", ["images", "telemetry"]), ("both", ["telemetry", "images"])],
+)
+def test_capture_results_in_each_feedback_mode(mode: str, order: list[str]) -> None:
+    """Images only (the paper's baseline) are encoded and handed over before the tracking, so they never wait
+    for it; with both, the coordinates go first; with coordinates, no JPEG is encoded at all."""
+    from app.protocol.image_frame import decode_image_frame
+    from app.surgery_site.server import SurgerySite
+    from app.surgery_site.world import make_tracker
+
+    clock = iter(range(10**9, 10**10, MS))  # every reading 1 ms after the last one
+    settings = SurgerySettings(link_token=TOKEN, source="simple", tracker="paper")
+    world = SimpleWorld(limits=settings.limits, fps=30.0, now_ns=0)
+    site = SurgerySite(settings, world, make_tracker(settings, world), None, lambda: next(clock))
+    site.feedback_mode = mode  # type: ignore[assignment]
+    site.telemetry_clients = 1
+    items = list(site._process(world.grab(10**9)))
+    assert ["telemetry" if i.telemetry is not None else "images" for i in items] == order
+    tel = next(i.telemetry for i in items if i.telemetry is not None)
+    images = [decode_image_frame(b) for i in items for b in i.images]
+    assert len(images) == (0 if mode == "coordinates" else 1)
+    for img in images:
+        assert img.frame_id == tel.frame_id
+        if mode == "images":
+            assert img.t_encoded_ns < tel.t_processed_ns  # encoded before the tracker ran
+        else:
+            assert img.t_encoded_ns > tel.t_processed_ns
