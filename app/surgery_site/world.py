@@ -203,16 +203,19 @@ def make_world(settings: SurgerySettings) -> Any:
 
 
 def make_tracker(settings: SurgerySettings, world: Any) -> Tracker:
-    """The 2D tracker for ``world``: the paper's :class:`~app.vision.tracker.PaperTracker` (II.A), or the
-    dark-tip detector for ``--tracker simple`` (and, with ``auto``, for the simple world it was made for)."""
+    """The 2D tracker for ``world``: the paper's :class:`~app.vision.tracker.PaperTracker` (II.A), its
+    compiled kernel warmed up, or the dark-tip detector for ``--tracker simple`` (and, with ``auto``, for the
+    simple world it was made for)."""
     mm_per_px = getattr(world, "mm_per_px", None)
     kind = settings.tracker
     if kind == "auto":
         kind = "simple" if isinstance(world, SimpleWorld) else "paper"
     if kind == "simple":
         return DarkTipDetector(mm_per_px=mm_per_px)
+    from app.vision import fastpath
     from app.vision.tracker import PaperTracker
 
+    fastpath.warm_up()  # the compiled tube-end kernel (app/vision/fastpath.py): compiled or loaded once, here
     return PaperTracker(mm_per_px=mm_per_px)
 
 

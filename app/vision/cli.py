@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from app.errors import ConfigError, InputFileError, TrackingError
+from app.vision import fastpath
 from app.vision.preprocess import Roi
 from app.vision.reader import iter_frames, video_fps
 from app.vision.tracker import PaperTracker
@@ -40,6 +41,7 @@ def run_track(
 ) -> dict[str, float]:
     """Track every frame of ``input_path`` into CSV ``out``; returns a summary (frames, lost, fps...)."""
     rate = fps or video_fps(input_path) or 30.0
+    fastpath.warm_up()  # a long video: the compiled kernels pay for their load at once
     tracker = PaperTracker(roi=roi, first_tip=first_tip)
     n = lost = moving = 0
     busy = 0.0

@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import TrackingError
+from app.vision import fastpath
 from app.vision.postfilter import GradientSummary
 from app.vision.preprocess import Preprocessed
 
@@ -101,7 +102,43 @@ def locate_tip(
     n, labels, stats, _ = cv2.connectedComponentsWithStats(pre.binary, connectivity=8)
     if n <= 1:
         return None
-    ys, xs = np.nonzero(pre.binary)
+    px, py = predicted[0] - win.x0, predicted[1] - win.y0
+    gate = settings.gate_px if gate_px is None else gate_px
+    if fastpath.active():
+        a0, a1 = axis or (0.0, 0.0)
+        status, ex, ey, a0, a1 = fastpath.tube_end(
+            np.ascontiguousarray(pre.binary), labels, stats, settings.min_area_px,
+            float(settings.min_length_px**2), float(px), float(py), float(gate**2),
+            float(a0), float(a1), axis is not None, float(settings.axis_px**2),
+        )  # fmt: skip
+        if status <= 0:
+            return None
+        ax: tuple[float, float] = (a0, a1)
+    else:
+        found = _tube_end_numpy(pre.binary, labels, stats, settings, px, py, gate, axis)
+        if found is None:
+            return None
+        ex, ey, ax = found
+    fix = _subpixel_end(pre.dark, ex, ey, ax, settings)
+    if fix is None:
+        return None
+    tx, ty, level = fix
+    return TipFix(tip=(tx + win.x0, ty + win.y0), axis=ax, level=level, end=(ex + win.x0, ey + win.y0))
+
+
+def _tube_end_numpy(
+    binary: npt.NDArray[np.uint8],
+    labels: npt.NDArray[np.int32],
+    stats: npt.NDArray[np.int32],
+    settings: TipSettings,
+    px: float,
+    py: float,
+    gate: float,
+    axis: tuple[float, float] | None,
+) -> tuple[float, float, tuple[float, float]] | None:
+    """The catheter's coarse end ``(ex, ey, axis)`` in window coordinates, or None (the reference code of
+    :func:`app.vision.fastpath.tube_end`)."""
+    ys, xs = np.nonzero(binary)
     lab = labels[ys, xs]
     # tube-like components only: big enough and long enough (a bubble or glint next to the tip is compact)
     w, h = stats[lab, cv2.CC_STAT_WIDTH], stats[lab, cv2.CC_STAT_HEIGHT]
@@ -109,10 +146,8 @@ def locate_tip(
     if not ok.any():
         return None
     ys, xs, lab = ys[ok], xs[ok], lab[ok]
-    px, py = predicted[0] - win.x0, predicted[1] - win.y0
     d2 = (xs - px) ** 2 + (ys - py) ** 2
     i = int(np.argmin(d2))
-    gate = settings.gate_px if gate_px is None else gate_px
     if d2[i] > gate**2:
         return None
     sel = lab == lab[i]
@@ -138,13 +173,7 @@ def locate_tip(
         ax = new_ax
     s = (cx - px) * ax[0] + (cy - py) * ax[1]
     j = int(np.argmax(s))
-    ex, ey = float(cx[j]), float(cy[j])
-
-    fix = _subpixel_end(pre.dark, ex, ey, ax, settings)
-    if fix is None:
-        return None
-    tx, ty, level = fix
-    return TipFix(tip=(tx + win.x0, ty + win.y0), axis=ax, level=level, end=(ex + win.x0, ey + win.y0))
+    return float(cx[j]), float(cy[j]), ax
 
 
 def _principal_axis(

@@ -24,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import TrackingError
+from app.vision import fastpath
 
 __all__ = ["GradientSummary", "PostfilterSettings", "postfilter"]
 
@@ -75,6 +76,23 @@ def postfilter(
     """Suppress noise in a signed gradient window; ``support_*`` are the 0/1 catheter masks of both frames."""
     if gradient.shape != support_now.shape or gradient.shape != support_before.shape:
         raise TrackingError("postfilter needs the gradient and both support masks of one window shape")
+    if fastpath.active() and not settings.open:
+        mask, area, advance, retreat = fastpath.postfilter_mask(
+            np.ascontiguousarray(gradient), np.ascontiguousarray(support_now), np.ascontiguousarray(support_before),
+            float(settings.noise_level), float(settings.noise_sigmas), settings.support_dilate,
+            settings.min_neighbours,
+        )  # fmt: skip
+        return GradientSummary(mask=mask, area=area, advance=advance, retreat=retreat)
+    return _postfilter_numpy(gradient, support_now, support_before, settings)
+
+
+def _postfilter_numpy(
+    gradient: npt.NDArray[np.int16],
+    support_now: Image,
+    support_before: Image,
+    settings: PostfilterSettings,
+) -> GradientSummary:
+    """The reference code of :func:`postfilter` (and of :func:`app.vision.fastpath.postfilter_mask`)."""
     mag = np.abs(gradient)
     support = cv2.bitwise_or(support_now, support_before)
     level = float(settings.noise_level)

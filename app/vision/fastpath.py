@@ -1,0 +1,277 @@
+"""Compiled (numba) kernels for the 2D tracker's hot path: the catheter's end, and the post-gradient filters.
+
+:func:`app.vision.motion.locate_tip` selects the tube-like component nearest the predicted tip, then walks to
+its free end along the catheter axis (PCA of the tube behind the end, refined twice). In numpy that is some 40
+small array operations a frame over a few thousand pixels; measured at the 30 fps pace of the surgery site
+(caches cold after each 33 ms idle) they cost ~0.2 ms, the largest part of the tracker's time. :func:`tube_end`
+does the same arithmetic in one compiled pass. :func:`app.vision.postfilter.postfilter` (threshold, support
+mask, despeckling; about a dozen array operations and ~0.25 ms at that pace) is :func:`postfilter_mask`.
+``motion._tube_end_numpy`` and ``postfilter._postfilter_numpy`` stay the specification and the fallback;
+``tests/vision/test_fastpath.py`` checks that the kernels give the same results (the tube end equal up to
+floating-point summation order, the post-filter exactly).
+
+As in :mod:`app.wiimote.fastpath`, the kernels are used only after :func:`warm_up` compiled them (or loaded them from
+numba's on-disk cache), so nothing compiles behind a caller's back: the surgery site warms up when it builds
+its tracker. ``enabled`` is False when numba is not installed (or set it False to force the reference code).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+__all__ = ["AVAILABLE", "active", "enabled", "postfilter_mask", "tube_end", "warm_up"]
+
+try:  # pragma: no cover - exercised when numba is installed (it is a dependency)
+    from numba import njit
+
+    AVAILABLE = True
+except ImportError:  # pragma: no cover
+    AVAILABLE = False
+
+    def njit(*args: Any, **kwargs: Any) -> Any:  # type: ignore[no-redef]
+        def wrap(f: Any) -> Any:
+            return f
+
+        return wrap
+
+
+enabled = AVAILABLE
+_ready = False
+
+# cv2.CC_STAT_* columns of connectedComponentsWithStats' stats
+_W, _H, _AREA = 2, 3, 4
+
+
+def active() -> bool:
+    """True when the compiled kernels are to be used (numba present, enabled, warmed up)."""
+    return enabled and _ready
+
+
+def warm_up() -> float:
+    """Compile (or load from cache) the kernels with the argument types the tracker uses; returns seconds."""
+    global _ready
+    if not AVAILABLE:
+        return 0.0
+    import time
+
+    import cv2
+
+    t0 = time.perf_counter()
+    binary = np.zeros((20, 30), np.uint8)
+    binary[9:12, 2:25] = 1
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    tube_end(binary, labels, stats, 6, 64.0, 24.0, 10.0, 144.0, 1.0, 0.0, True, 100.0)
+    tube_end(binary, labels, stats, 6, 64.0, 24.0, 10.0, 144.0, 0.0, 0.0, False, 100.0)
+    grad = np.zeros((20, 30), np.int16)
+    grad[10, 5:9] = (20, -30, 40, 3)
+    postfilter_mask(grad, binary, binary, 5.0, 3.0, 2, 1)
+    _ready = True
+    return time.perf_counter() - t0
+
+
+@njit(cache=True)
+def _principal_axis(
+    x: np.ndarray, y: np.ndarray, n: int, like0: float, like1: float, has_like: bool
+) -> tuple[bool, float, float]:
+    """Mirror of ``motion._principal_axis`` on the first ``n`` entries: (found, ax0, ax1); not found = the
+    component has no direction of its own and ``like`` is not given."""
+    if n < 3:
+        return has_like, like0, like1
+    mx = 0.0
+    my = 0.0
+    for k in range(n):
+        mx += x[k]
+        my += y[k]
+    mx /= n
+    my /= n
+    sxx = 0.0
+    syy = 0.0
+    sxy = 0.0
+    for k in range(n):
+        dx = x[k] - mx
+        dy = y[k] - my
+        sxx += dx * dx
+        syy += dy * dy
+        sxy += dx * dy
+    sxx /= n
+    syy /= n
+    sxy /= n
+    if math.hypot(sxx - syy, 2 * sxy) < 0.5:  # a round blob: no direction of its own
+        return has_like, like0, like1
+    theta = 0.5 * math.atan2(2 * sxy, sxx - syy)
+    a0, a1 = math.cos(theta), math.sin(theta)
+    if has_like and a0 * like0 + a1 * like1 < 0:
+        a0, a1 = -a0, -a1
+    return True, a0, a1
+
+
+@njit(cache=True)
+def tube_end(
+    binary: np.ndarray,
+    labels: np.ndarray,
+    stats: np.ndarray,
+    min_area: int,
+    min_length2: float,
+    px: float,
+    py: float,
+    gate2: float,
+    ax0: float,
+    ax1: float,
+    has_axis: bool,
+    axis_px2: float,
+) -> tuple[int, float, float, float, float]:
+    """The catheter's coarse end in window coordinates: ``(status, ex, ey, ax0, ax1)``; status 1 = found,
+    0 = no tube-like component within ``sqrt(gate2)`` of ``(px, py)``, -1 = the component has no axis.
+    Mirrors ``motion._tube_end_numpy`` (pixels in row-major order, first index on ties, as numpy's)."""
+    h, w = binary.shape
+    n_comp = stats.shape[0]
+    ok = np.zeros(n_comp, np.bool_)
+    for c in range(1, n_comp):
+        cw, ch = stats[c, _W], stats[c, _H]
+        ok[c] = stats[c, _AREA] >= min_area and cw * cw + ch * ch >= min_length2
+    best = np.inf
+    best_label = -1
+    for yy in range(h):
+        for xx in range(w):
+            if binary[yy, xx] != 0:
+                lab = labels[yy, xx]
+                if ok[lab]:
+                    d = (xx - px) ** 2 + (yy - py) ** 2
+                    if d < best:
+                        best = d
+                        best_label = lab
+    if best_label < 0 or best > gate2:
+        return 0, 0.0, 0.0, 0.0, 0.0
+    m = stats[best_label, _AREA]
+    cx = np.empty(m, np.float64)
+    cy = np.empty(m, np.float64)
+    n = 0
+    for yy in range(h):
+        for xx in range(w):
+            if binary[yy, xx] != 0 and labels[yy, xx] == best_label:
+                cx[n] = xx
+                cy[n] = yy
+                n += 1
+    if not has_axis:
+        found, ax0, ax1 = _principal_axis(cx, cy, n, 0.0, 0.0, False)
+        if not found:
+            return -1, 0.0, 0.0, 0.0, 0.0
+        # point away from the component's centroid, towards the end nearest the prediction
+        sx = 0.0
+        sy = 0.0
+        for k in range(n):
+            sx += cx[k]
+            sy += cy[k]
+        if (px - sx / n) * ax0 + (py - sy / n) * ax1 < 0:
+            ax0, ax1 = -ax0, -ax1
+    nx = np.empty(n, np.float64)
+    ny = np.empty(n, np.float64)
+    for _ in range(2):  # coarse end, the local axis from the tube behind it, then the end again along it
+        j = 0
+        smax = -np.inf
+        for k in range(n):
+            s = (cx[k] - px) * ax0 + (cy[k] - py) * ax1
+            if s > smax:
+                smax = s
+                j = k
+        ex, ey = cx[j], cy[j]
+        q = 0
+        for k in range(n):
+            if (cx[k] - ex) ** 2 + (cy[k] - ey) ** 2 <= axis_px2:
+                nx[q] = cx[k]
+                ny[q] = cy[k]
+                q += 1
+        found, b0, b1 = _principal_axis(nx, ny, q, ax0, ax1, True)
+        if not found:
+            break
+        ax0, ax1 = b0, b1
+    j = 0
+    smax = -np.inf
+    for k in range(n):
+        s = (cx[k] - px) * ax0 + (cy[k] - py) * ax1
+        if s > smax:
+            smax = s
+            j = k
+    return 1, cx[j], cy[j], ax0, ax1
+
+
+@njit(cache=True)
+def postfilter_mask(
+    gradient: np.ndarray,
+    support_now: np.ndarray,
+    support_before: np.ndarray,
+    noise_level: float,
+    noise_sigmas: float,
+    support_dilate: int,
+    min_neighbours: int,
+) -> tuple[np.ndarray, int, float, float]:
+    """Mirror of ``postfilter._postfilter_numpy`` (``open=False``): ``(mask, area, advance, retreat)``.
+    Exact: the median is an order statistic, the sums add integers, the box filters count."""
+    h, w = gradient.shape
+    mag = np.empty((h, w), np.int32)
+    support = np.empty((h, w), np.bool_)
+    n_on = 0
+    for y in range(h):
+        for x in range(w):
+            g = gradient[y, x]
+            mag[y, x] = -g if g < 0 else g
+            s = support_now[y, x] != 0 or support_before[y, x] != 0
+            support[y, x] = s
+            if s:
+                n_on += 1
+    level = noise_level
+    if noise_sigmas > 0 and n_on >= 20:
+        on = np.empty(n_on, np.float64)
+        k = 0
+        for y in range(h):
+            for x in range(w):
+                if support[y, x]:
+                    on[k] = mag[y, x]
+                    k += 1
+        on.sort()
+        med = on[n_on // 2] if n_on % 2 == 1 else (on[n_on // 2 - 1] + on[n_on // 2]) / 2
+        level = max(level, noise_sigmas * 1.4826 * med)
+    r = support_dilate
+    mask = np.zeros((h, w), np.uint8)
+    for y in range(h):
+        for x in range(w):
+            if mag[y, x] > level:
+                near = r == 0 and support[y, x]
+                if r > 0:
+                    for yy in range(max(0, y - r), min(h, y + r + 1)):
+                        for xx in range(max(0, x - r), min(w, x + r + 1)):
+                            if support[yy, xx]:
+                                near = True
+                                break
+                        if near:
+                            break
+                if near:
+                    mask[y, x] = 1
+    if min_neighbours > 0:
+        kept = np.zeros((h, w), np.uint8)
+        for y in range(h):
+            for x in range(w):
+                if mask[y, x]:
+                    c = 0
+                    for yy in range(max(0, y - 1), min(h, y + 2)):
+                        for xx in range(max(0, x - 1), min(w, x + 2)):
+                            c += mask[yy, xx]
+                    if c > min_neighbours:  # self + neighbours, as the numpy code's 3x3 count
+                        kept[y, x] = 1
+        mask = kept
+    area = 0
+    adv = 0.0
+    ret = 0.0
+    for y in range(h):
+        for x in range(w):
+            if mask[y, x]:
+                area += 1
+                g = gradient[y, x]
+                if g > 0:
+                    adv += g
+                elif g < 0:
+                    ret -= g
+    return mask, area, adv, ret
