@@ -31,7 +31,7 @@ from app.net.jpeg_feedback import relay_image_frame
 from app.operation_site.components import Component, TelemetrySubscriber
 from app.operation_site.link import SurgeryLink
 from app.operation_site.settings import OperationSettings
-from app.protocol.image_frame import KIND_IMAGE, peek_kind
+from app.protocol.image_frame import KIND_IMAGE, ImageFrame, peek_kind
 from app.protocol.messages import (
     ChartMsg,
     CommandMsg,
@@ -183,6 +183,11 @@ class OperationSite:
         self.fanout.publish_frame(out)
         self.frames_relayed += 1
         self.latest = frame
+        # The components (delay monitor, 3D scene, OpenIGTLink...) run after the browsers' senders, which
+        # publish_frame has just woken: their bookkeeping never delays the feedback itself.
+        asyncio.get_running_loop().call_soon(self._tell_subscribers, frame, out)
+
+    def _tell_subscribers(self, frame: Telemetry, out: bytes) -> None:
         for sub in tuple(self._subscribers):
             try:
                 sub.on_telemetry(frame, out)
@@ -195,6 +200,9 @@ class OperationSite:
         image, out = relay_image_frame(raw, self._relay(t_received_ns))
         self.fanout.publish_frame(out, KIND_IMAGE)
         self.images_relayed += 1
+        asyncio.get_running_loop().call_soon(self._tell_image_subscribers, image, out)
+
+    def _tell_image_subscribers(self, image: ImageFrame, out: bytes) -> None:
         for sub in tuple(self._subscribers):
             on_image = getattr(sub, "on_image", None)
             if on_image is None:
