@@ -8,10 +8,11 @@
    Target: median <= 3 ms, p99 <= 10 ms.
 2. Bytes per frame: coordinates (telemetry frames as the operation site relays them) vs images (JPEG q90 of
    the simulator's front camera, binary kind 2). Target: >= 100x smaller.
-3. Poor link (preset ``poor-link``): coordinates through the real servers vs the link's own delay for tiny
-   probes measured in the same run (the baseline); image frames streamed at 30 fps through the same link with
-   newest-wins sending (the servers' image mode is not wired yet: a stand-in sender). Target: coordinates p99
-   <= link p99 + 10 ms while the image stream's delay grows.
+3. Poor link (preset ``poor-link``), the real servers in both feedback modes: coordinates (the default) and
+   image mode (the surgery site streams JPEG frames of the simulator's front camera, the paper's baseline,
+   switched on by an instructor's ``feedback_mode`` message), against the link's own delay for tiny probes
+   measured in the same run (the baseline). Target: coordinates p99 <= link p99 + 10 ms while image mode's
+   delay grows.
 4. Clock offset error bound on loopback (operation site <- surgery site; stand-in browser <- operation site).
    Target: <= 1 ms.
 
@@ -46,13 +47,13 @@ from app.net.jpeg_feedback import image_frames_for_capture  # noqa: E402
 from app.net.presets import preset  # noqa: E402
 from app.operation_site.server import create_app as create_operation_app  # noqa: E402
 from app.operation_site.settings import OperationSettings  # noqa: E402
-from app.protocol.messages import DrawnMsg, PingMsg, PongMsg, dump_message, parse_message  # noqa: E402
+from app.protocol.image_frame import KIND_IMAGE, decode_image_frame  # noqa: E402
+from app.protocol.messages import DrawnMsg, FeedbackModeMsg, PingMsg, PongMsg, dump_message, parse_message  # noqa: E402
 from app.protocol.telemetry import decode_telemetry  # noqa: E402
 from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.surgery_site.server import create_app as create_surgery_app  # noqa: E402
 from app.surgery_site.settings import SurgerySettings  # noqa: E402
-from app.surgery_site.simple_world import SimpleWorld  # noqa: E402
-from app.surgery_site.world import make_tracker  # noqa: E402
+from app.surgery_site.world import make_tracker, make_world  # noqa: E402
 
 TOKEN = "bench-link-token-0123456789"
 CHROMIUM_ARGS = [
@@ -92,6 +93,7 @@ class Served:
             time.sleep(0.01)
         self.port = bound_port(self.server)
         self.join_token: str | None = None
+        self.instructor_token: str | None = None
         self.join_url = ""
 
     def stop(self) -> None:
@@ -110,9 +112,12 @@ def wait_for(pred: Callable[[], Any], seconds: float, what: str) -> None:
 class SurgeryProcess:
     """The surgery site in its own process (as in reality: no GIL shared with the operation site)."""
 
-    def __init__(self) -> None:
+    def __init__(self, source: str = "simple") -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, __file__, "--role", "surgery"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+            [sys.executable, __file__, "--role", "surgery", "--source", source],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
         )
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
@@ -130,21 +135,26 @@ class SurgeryProcess:
             self.proc.wait(5)
 
 
-def serve_surgery() -> int:
-    # The paper's tracker (the production tracker of the simulator and camera sources) on the cheap 2D world:
-    # the delay measured is the software's, not the renderer's.
-    settings = SurgerySettings(link_token=TOKEN, port=0, fps=30.0, tracker="paper")
-    world = SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
-    served = Served(create_surgery_app(settings, world, make_tracker(settings, world)))
+def serve_surgery(source: str) -> int:
+    # "simple": the paper's tracker (the production tracker of the simulator and camera sources) on the cheap
+    # 2D world, so that the delay measured is the software's, not the renderer's. "sim": the simulator's front
+    # camera (2D only), whose JPEG frames are the image mode's payload.
+    settings = SurgerySettings(link_token=TOKEN, port=0, fps=30.0, tracker="paper", source=source, use_stereo=False)
+    world = make_world(settings)
+    served = Served(create_surgery_app(settings, world, make_tracker(settings, world), reconstructor=None))
     print(f"PORT {served.port}", flush=True)
     sys.stdin.read()  # until the parent closes our stdin
     served.stop()
     return 0
 
 
-def standin_process(port: int, seconds: float, token: str | None, report: bool) -> dict[str, Any]:
-    """Run the stand-in browser in its own process (no GIL shared with the operation site)."""
+def standin_process(
+    port: int, seconds: float, token: str | None, report: bool, mode: str = "coordinates"
+) -> dict[str, Any]:
+    """Run the stand-in browser in its own process (no GIL shared with the operation site). ``mode="images"``
+    switches the session to image feedback first (``token`` must then be an instructor's)."""
     argv = [sys.executable, __file__, "--role", "standin", "--port", str(port), "--seconds", str(seconds)]
+    argv += ["--mode", mode]
     if token is not None:
         argv += ["--token", token]
     if not report:
@@ -153,8 +163,12 @@ def standin_process(port: int, seconds: float, token: str | None, report: bool) 
     return json.loads(done.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
 
 
-def start_sites(link: str | None) -> tuple[SurgeryProcess, Served, DelayMonitor, ImpairmentProxy | None]:
-    surgery = SurgeryProcess()
+def start_sites(
+    link: str | None, source: str = "simple"
+) -> tuple[SurgeryProcess, Served, DelayMonitor, ImpairmentProxy | None]:
+    """Both sites (the surgery site in its own process), with ``op.join_token`` (a trainee's) and
+    ``op.instructor_token`` for the stand-in browser."""
+    surgery = SurgeryProcess(source)
     proxy = None
     components: list[Any] = []
     url = f"ws://127.0.0.1:{surgery.port}"
@@ -171,17 +185,19 @@ def start_sites(link: str | None) -> tuple[SurgeryProcess, Served, DelayMonitor,
     )
     wait_for(lambda: op.app.state.site.link.up, 20, "the link")
     site = op.app.state.site
-    op.join_token = None
-    op.join_url = f"http://127.0.0.1:{op.port}/"
-    if hasattr(site, "sessions"):  # every browser joins a session with an invitation token
-        _, links = site.sessions.create("delay bench", time.monotonic_ns())
-        op.join_url = links["trainee"].replace(links["trainee"].split("/#", 1)[0], f"http://127.0.0.1:{op.port}")
-        op.join_token = links["trainee"].split("#join=", 1)[1]
+    # every browser joins a session with an invitation token
+    _, links = site.sessions.create("delay bench", time.monotonic_ns())
+    op.join_url = links["trainee"].replace(links["trainee"].split("/#", 1)[0], f"http://127.0.0.1:{op.port}")
+    op.join_token = links["trainee"].split("#join=", 1)[1]
+    op.instructor_token = links["instructor"].split("#join=", 1)[1]
     return surgery, op, monitor, proxy
 
 
-async def standin_browser(port: int, seconds: float, report: bool = True, token: str | None = None) -> dict[str, Any]:
-    """A WebSocket client in place of the browser: 'draws' on receipt, reports drawn, syncs its clock."""
+async def standin_browser(
+    port: int, seconds: float, report: bool = True, token: str | None = None, mode: str = "coordinates"
+) -> dict[str, Any]:
+    """A WebSocket client in place of the browser: 'draws' on receipt, reports drawn, syncs its clock. In
+    ``mode="images"`` it switches the session to image feedback and measures the JPEG frames instead."""
     feedback: list[float] = []
     parts: dict[str, list[float]] = {
         "track": [], "to_socket": [], "net_so": [], "relay": [], "net_ob": [], "after_tracking": [],
@@ -192,6 +208,8 @@ async def standin_browser(port: int, seconds: float, report: bool = True, token:
     async with connect(f"ws://127.0.0.1:{port}/ws", compression=None, max_size=None) as ws:
         if token is not None:
             await ws.send(json.dumps({"type": "join", "token": token, "name": "stand-in"}))
+        if mode != "coordinates":
+            await ws.send(dump_message(FeedbackModeMsg(mode=mode)))  # type: ignore[arg-type]
         end = time.monotonic() + seconds
         next_ping = 0.0
         pid = 0
@@ -206,8 +224,17 @@ async def standin_browser(port: int, seconds: float, report: bool = True, token:
             except TimeoutError:
                 continue
             t_recv = time.monotonic_ns()
+            if isinstance(msg, bytes) and msg[1] == KIND_IMAGE:
+                if mode == "coordinates":
+                    continue
+                img = decode_image_frame(msg)
+                if img.relay is not None:
+                    sizes.append(len(msg))
+                    off = -sync.offset_ns
+                    feedback.append((t_recv + off - img.t_capture_ns - img.relay.offset_ns) / 1e6)
+                continue
             if isinstance(msg, bytes):
-                if msg[1] != 1:
+                if msg[1] != 1 or mode == "images":
                     continue
                 t = decode_telemetry(msg)
                 if t.relay is None:
@@ -374,34 +401,39 @@ async def stream_through(
     }
 
 
-def part_poor_link(seconds: float, image_bytes: int) -> dict[str, Any]:
-    surgery, op, _, _ = start_sites("poor-link")
-    try:
+def part_poor_link(seconds: float) -> dict[str, Any]:
+    """Coordinates, then image mode, each through fresh sites on the simulator behind a ``poor-link`` proxy;
+    the link's own delay is probed through a proxy of its own during the coordinates run."""
 
-        async def both() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
-            return await asyncio.gather(
-                stream_through("poor-link", bytes(16), seconds),  # the link's own delay (baseline)
-                stream_through("poor-link", bytes(image_bytes), seconds),
-                stream_through("poor-link", bytes(image_bytes), seconds, sndbuf=image_bytes),
-            )
+    def quarters(values: list[float]) -> dict[str, float]:
+        k = len(values) // 4 or 1
+        first, last = q(values[:k], 50), q(values[-k:], 50)
+        return {"first_quarter_median": round(first, 3), "last_quarter_median": round(last, 3)}
 
-        out: list[Any] = []
-        streams = threading.Thread(target=lambda: out.append(asyncio.run(both())))
-        streams.start()
-        coords = standin_process(op.port, seconds, op.join_token, report=True)
-        streams.join()
-        probe, images, images_small = out[0]
-        return {
-            "link": preset("poor-link").to_dict(),
-            "coordinates_feedback_ms": stats(coords["feedback_ms"]),
-            "link_probe_ms": probe,
-            "images_stream_ms": images,
-            "images_stream_small_buffer_ms": images_small,
-            "coordinates_fps": round(len(coords["feedback_ms"]) / seconds, 2),
-        }
-    finally:
-        op.stop()
-        surgery.stop()
+    out: dict[str, Any] = {"link": preset("poor-link").to_dict()}
+    probe: list[Any] = []
+    for mode in ("coordinates", "images"):
+        surgery, op, _, _ = start_sites("poor-link", source="sim")
+        try:
+            streams = None
+            if mode == "coordinates":
+                streams = threading.Thread(
+                    target=lambda: probe.append(asyncio.run(stream_through("poor-link", bytes(16), seconds)))
+                )
+                streams.start()
+            token = op.join_token if mode == "coordinates" else op.instructor_token
+            res = standin_process(op.port, seconds, token, report=mode == "coordinates", mode=mode)
+            if streams is not None:
+                streams.join()
+                out["link_probe_ms"] = probe[0]
+            fb = res["feedback_ms"]
+            out[f"{mode}_feedback_ms"] = {**stats(fb), **quarters(fb)}
+            out[f"{mode}_fps"] = round(len(fb) / seconds, 2)
+            out[f"{mode}_bytes_per_frame"] = round(statistics.fmean(res["bytes"]), 1) if res["bytes"] else None
+        finally:
+            op.stop()
+            surgery.stop()
+    return out
 
 
 def main() -> int:
@@ -412,11 +444,13 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=4.0, help=argparse.SUPPRESS)
     ap.add_argument("--token", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--source", default="simple", help=argparse.SUPPRESS)
+    ap.add_argument("--mode", default="coordinates", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.role == "surgery":
-        return serve_surgery()
+        return serve_surgery(args.source)
     if args.role == "standin":
-        res = asyncio.run(standin_browser(args.port, args.seconds, report=not args.no_report, token=args.token))
+        res = asyncio.run(standin_browser(args.port, args.seconds, not args.no_report, args.token, args.mode))
         print(json.dumps(res))
         return 0
     secs = 4.0 if args.quick else 12.0
@@ -424,9 +458,9 @@ def main() -> int:
     tr = part_transparent(secs)
     img_b = image_bytes_per_frame()
     co_b = tr["coordinates_bytes_per_frame"] or float("nan")
-    poor = part_poor_link(secs * 1.5, int(img_b))
+    poor = part_poor_link(secs * 1.5)
     sa, ch = tr["standin"]["feedback_ms"], tr["chromium"]
-    pc, pp, pi = poor["coordinates_feedback_ms"], poor["link_probe_ms"], poor["images_stream_ms"]
+    pc, pp, pi = poor["coordinates_feedback_ms"], poor["link_probe_ms"], poor["images_feedback_ms"]
     checks = {
         "software_feedback_standin_median_le_3ms": sa["median"] <= 3.0,
         "software_feedback_standin_p99_le_10ms": sa["p99"] <= 10.0,
@@ -435,7 +469,9 @@ def main() -> int:
         "bytes_ratio_ge_100": img_b / co_b >= 100,
         "poor_link_coordinates_p99_le_link_p99_plus_10ms": pc["p99"] <= pp["p99"] + 10.0,
         "poor_link_coordinates_median_le_link_median_plus_10ms": pc["median"] <= pp["median"] + 10.0,
-        "poor_link_images_grow": pi["median"] > pp["median"] + 50,
+        # image mode's delay grows: far above the link's own, and still rising at the end of the run
+        "poor_link_images_grow": pi["median"] > pp["median"] + 50
+        and pi["last_quarter_median"] > pi["first_quarter_median"],
         "clock_error_le_1ms": tr["site_clock_error_ms"] <= 1.0 and tr["standin"]["clock_error_ms"] <= 1.0,
     }
     result = {
@@ -454,7 +490,9 @@ def main() -> int:
     out.write_text(json.dumps(result, indent=1))
 
     def row(name: str, s: dict[str, Any]) -> str:
-        return f"{name:<58} {s.get('median', float('nan')):>9.2f} {s.get('p99', float('nan')):>9.2f} {s.get('n', 0):>6}"
+        p99 = f"{s['p99']:>9.2f}" if "p99" in s else " " * 9
+        n = f"{s['n']:>6}" if "n" in s else ""
+        return f"{name:<58} {s.get('median', float('nan')):>9.2f} {p99} {n}"
 
     print(f"{'delay (ms) — loopback, 30 fps':<58} {'median':>9} {'p99':>9} {'n':>6}")
     print(row("software-added feedback, stand-in browser (capture->recv)", sa))
@@ -467,14 +505,15 @@ def main() -> int:
         print(row("  of which capture->tracked (surgery site)", ch["track_ms"]))
     else:
         print(f"Chromium part failed: {ch.get('error')}")
-    print(row("poor link: coordinates feedback (real servers)", pc))
+    print(row("poor link: coordinates feedback (real servers, simulator)", pc))
+    print(row("poor link: image-mode feedback (real servers, simulator)", pi))
+    print(row("  image mode, first quarter of the run (median)", {"median": pi["first_quarter_median"]}))
+    print(row("  image mode, last quarter of the run (median)", {"median": pi["last_quarter_median"]}))
     print(row("poor link: the link itself (16-byte probes, baseline)", pp))
-    print(row(f"poor link: image stream ({img_b:,.0f} B/frame, newest wins)", pi))
-    ps = poor["images_stream_small_buffer_ms"]
-    print(row("poor link: image stream, sender buffer = 1 frame", ps))
-    print(f"bytes/frame: coordinates {co_b:,.0f} B, images {img_b:,.0f} B, ratio {img_b / co_b:.0f}x")
-    print(f"image stream delivered {pi['delivered_fps']} fps of 30 (sent {pi['sent']}, skipped {pi['skipped']}); "
-          f"coordinates {poor['coordinates_fps']} fps")  # fmt: skip
+    print(f"bytes/frame: coordinates {co_b:,.0f} B, images {img_b:,.0f} B, ratio {img_b / co_b:.0f}x "
+          f"(image mode through the servers: {poor['images_bytes_per_frame'] or 0:,.0f} B)")  # fmt: skip
+    print(f"delivered on the poor link: image mode {poor['images_fps']} fps, coordinates {poor['coordinates_fps']} "
+          "fps (30 captured)")  # fmt: skip
     print(f"clock offset error bound: sites {tr['site_clock_error_ms']:.3f} ms, "
           f"stand-in browser {tr['standin']['clock_error_ms']:.3f} ms")  # fmt: skip
     for k, v in checks.items():
