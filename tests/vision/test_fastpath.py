@@ -118,7 +118,7 @@ def test_postfilter_kernel_is_exactly_the_numpy_reference(
 
 def test_postfilter_noise_level_uses_the_median_of_an_even_count() -> None:
     fastpath.warm_up()
-    grad = np.array(list(range(19)) + [43], np.int16).reshape(4, 5)  # median 9.5: level 3 x 1.4826 x 9.5 = 42.3
+    grad = np.array([*range(19), 43], np.int16).reshape(4, 5)  # median 9.5: level 3 x 1.4826 x 9.5 = 42.3
     support = np.ones((4, 5), np.uint8)
     cfg = PostfilterSettings(noise_level=5, noise_sigmas=3.0, support_dilate=0, min_neighbours=0)
     ref = _postfilter_numpy(grad, support, support, cfg)
