@@ -226,7 +226,12 @@ class DelayTracker:
         """The browser of ``trainee`` drew ``frame_id`` (browser clock, ``t_op = t_browser + offset``).
 
         ``mode`` tells telemetry from image frames; when None, a pending coordinates frame is preferred.
+        ``offset_error_ns`` < 0 means the browser has no offset yet: counted (``unsynced_drawn``), not measured.
         Returns the full row, or None when the frame is unknown (too old, or never relayed here)."""
+        if offset_error_ns < 0:  # the browser has no clock offset yet: its times are on its own clock only
+            st = self._trainee(trainee)
+            st.counts["unsynced_drawn"] = st.counts.get("unsynced_drawn", 0) + 1
+            return None
         modes = (mode,) if mode is not None else MODES
         p = None
         for m in modes:

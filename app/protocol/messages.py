@@ -147,10 +147,11 @@ class ErrorMsg(_Msg):
 
 
 class DrawnMsg(_Msg):
-    """Browser -> operation site: when a telemetry frame was received and drawn (next animation frame).
+    """Browser -> operation site: when a frame (telemetry or image, ``mode``) was received and drawn.
 
     Times are the browser's clock (``performance.timeOrigin + performance.now()`` in ns); ``offset_ns`` is the
-    browser's current estimate of operation-site clock minus browser clock, within ``offset_error_ns``.
+    browser's current estimate of operation-site clock minus browser clock, within ``offset_error_ns``
+    (-1: no estimate yet; such a report is counted, not measured).
     """
 
     type: Literal["drawn"] = "drawn"

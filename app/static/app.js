@@ -295,16 +295,19 @@
     dirty = false;
     draw();
     const drawnAt = nowNs();
+    // A drawn report is on the operation site's timeline only once the clock offset is known (the first pong):
+    // frames drawn before it are shown but not reported, so no delay is computed across two clocks.
+    const synced = state.offsetNs !== null;
     while (drawnQueue.length) { // one DrawnMsg for the newest frame drawn; the skipped ones were never shown
       const d = drawnQueue.pop();
       drawnQueue.length = 0;
-      send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs || 0, state.offsetErrorNs || 0));
+      if (synced) send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs, state.offsetErrorNs));
     }
     while (imageQueue.length) {
       const d = imageQueue.pop();
       imageQueue.length = 0;
       state.imagesDrawn = (state.imagesDrawn || 0) + 1;
-      send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs || 0, state.offsetErrorNs || 0, "images"));
+      if (synced) send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs, state.offsetErrorNs, "images"));
     }
     updateReadouts();
   }

@@ -19,6 +19,7 @@ from app.protocol.messages import EventMsg
 from app.protocol.telemetry import Manip, Relay, Stages, Telemetry, decode_telemetry, encode_telemetry
 
 MS = 1_000_000
+S_NS = 1_000_000_000
 SURGERY = 5_000 * MS  # surgery clock = operation clock - 5 s
 BROWSER = -3_000 * MS  # browser clock = operation clock + 3 s
 
@@ -131,6 +132,20 @@ def test_a_mode_switch_is_not_frame_loss_but_real_losses_are_kept() -> None:
     assert tr.frames_lost("coordinates") == 2  # not the 95 frames sent as images only
     assert tr.frames_lost("images") == 0
     assert tr.snapshot(4_000 * MS)["site"]["frames_lost"] == {"coordinates": 2, "images": 0}
+
+
+def test_a_drawn_report_without_a_clock_offset_is_counted_not_measured() -> None:
+    tr = DelayTracker(t0_ns=0)
+    _frames(tr, "coordinates", [0, 1])
+    # offset_error_ns -1: the browser has no offset, its times are on its own clock (epoch ns, not ours)
+    assert tr.on_drawn("ann", frame_id=0, t_received_ns=1_700_000_000 * S_NS, t_drawn_ns=1_700_000_000 * S_NS,
+                       offset_ns=0, offset_error_ns=-1, now_ns=0) is None  # fmt: skip
+    snap = tr.snapshot(100 * MS)["trainees"]["ann"]
+    assert snap["counts"]["unsynced_drawn"] == 1
+    assert snap["metrics"]["feedback"]["count"] == 0 and not [r for r in tr.log if r.kind == "frame"]
+    row = tr.on_drawn("ann", frame_id=1, t_received_ns=43 * MS, t_drawn_ns=44 * MS, offset_ns=0,
+                      offset_error_ns=100_000, now_ns=50 * MS)  # fmt: skip
+    assert row is not None and row.values["feedback"] == pytest.approx(44 - 33)  # frame 1 captured at 33 ms
 
 
 def test_monitor_starts_a_new_loss_run_on_the_surgery_sites_mode_event() -> None:
