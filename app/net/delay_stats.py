@@ -170,7 +170,12 @@ class DelayTracker:
     ) -> dict[str, float]:
         """A frame relayed by the operation site. Surgery times (capture, processed, 3D, encoded, sent,
         command applied) are on the surgery clock, ``t_received_ns``/``t_relayed_ns`` on the operation clock,
-        ``offset_ns`` maps the first onto the second. Returns the site-side delays (ms)."""
+        ``offset_ns`` maps the first onto the second. Returns the site-side delays (ms). A frame relayed before
+        the operation site had an offset (``offset_error_ns`` -1) is counted (``unsynced_frames``), not measured.
+        """
+        if offset_error_ns < 0:
+            self.site.counts["unsynced_frames"] = self.site.counts.get("unsynced_frames", 0) + 1
+            return {}
         v: dict[str, float] = {}
         last = t_capture_ns
         if t_processed_ns is not None:

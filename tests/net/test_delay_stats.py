@@ -143,6 +143,10 @@ def test_a_drawn_report_without_a_clock_offset_is_counted_not_measured() -> None
     snap = tr.snapshot(100 * MS)["trainees"]["ann"]
     assert snap["counts"]["unsynced_drawn"] == 1
     assert snap["metrics"]["feedback"]["count"] == 0 and not [r for r in tr.log if r.kind == "frame"]
+    # a frame the operation site relayed before its own clock sync (RELAY offset_error_ns -1): not measured either
+    assert tr.on_frame(mode="coordinates", frame_id=2, nbytes=44, t_capture_ns=0, t_sent_ns=0, t_received_ns=10 * MS,
+                       t_relayed_ns=None, offset_ns=0, offset_error_ns=-1, now_ns=0) == {}  # fmt: skip
+    assert tr.snapshot(100 * MS)["site"]["counts"]["unsynced_frames"] == 1
     row = tr.on_drawn("ann", frame_id=1, t_received_ns=43 * MS, t_drawn_ns=44 * MS, offset_ns=0,
                       offset_error_ns=100_000, now_ns=50 * MS)  # fmt: skip
     assert row is not None and row.values["feedback"] == pytest.approx(44 - 33)  # frame 1 captured at 33 ms
