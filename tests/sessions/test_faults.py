@@ -232,8 +232,15 @@ def test_operation_site_lost_while_inserting(
         os.kill(op.proc.pid, sig)
         ev = wait(lambda: _stop_after(site, t_fault), 5, f"a stop after {sig.name}")
         assert ev.kind in expected and ev.disarmed, ev
-        after_ms = (ev.t_ns - driver.last_sent_before(t_fault)) / 1e6
+        # Measured from the last command the manipulator got: a command the frozen operation site never
+        # forwarded is not one (from the controller's last send it can be one command period, 33 ms, more).
+        last_applied = site.last_command.t_applied_ns
+        # commands flowed up to the fault (at most two periods short of the last one sent), none after it
+        assert driver.last_sent_before(t_fault) - 2 * 33_333_333 <= last_applied <= t_fault + 50_000_000
+        after_ms = (ev.t_ns - last_applied) / 1e6
         assert after_ms <= tmo(STOP_LIMIT_MS), f"{ev.kind} {after_ms:.0f} ms after the last command: {ev.reason}"
+        sent_ms = (ev.t_ns - driver.last_sent_before(t_fault)) / 1e6
+        assert sent_ms <= tmo(STOP_LIMIT_MS + 1000 / 30), f"{sent_ms:.0f} ms after the controller's last command"
 
         # Stays stopped: over the next 15 frames the depth does not change and nothing is commanded.
         wait(lambda: site.world.update(time.monotonic_ns()).insert_mm_s == 0, 2, "the catheter to come to rest")
