@@ -18,25 +18,12 @@ its tracker. ``enabled`` is False when numba is not installed (or set it False t
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
+from app.jit import AVAILABLE, njit
+
 __all__ = ["AVAILABLE", "active", "enabled", "postfilter_mask", "tube_end", "warm_up"]
-
-try:  # pragma: no cover - exercised when numba is installed (it is a dependency)
-    from numba import njit
-
-    AVAILABLE = True
-except ImportError:  # pragma: no cover
-    AVAILABLE = False
-
-    def njit(*args: Any, **kwargs: Any) -> Any:  # type: ignore[no-redef]
-        def wrap(f: Any) -> Any:
-            return f
-
-        return wrap
-
 
 enabled = AVAILABLE
 _ready = False

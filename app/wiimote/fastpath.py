@@ -19,21 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from app.jit import AVAILABLE, njit
+
 __all__ = ["AVAILABLE", "active", "enabled", "warm_up"]
-
-try:  # pragma: no cover - exercised when numba is installed (it is a dependency)
-    from numba import njit
-
-    AVAILABLE = True
-except ImportError:  # pragma: no cover
-    AVAILABLE = False
-
-    def njit(*args: Any, **kwargs: Any) -> Any:  # type: ignore[no-redef]
-        def wrap(f: Any) -> Any:
-            return f
-
-        return wrap
-
 
 enabled = AVAILABLE
 _ready = False
