@@ -96,6 +96,19 @@ def _principal_axis(
 
 
 @njit(cache=True)
+def _farthest(cx: np.ndarray, cy: np.ndarray, n: int, px: float, py: float, ax0: float, ax1: float) -> int:
+    """Index of the pixel farthest along the axis from (px, py); the first of equals, as ``np.argmax``."""
+    j = 0
+    smax = -np.inf
+    for k in range(n):
+        s = (cx[k] - px) * ax0 + (cy[k] - py) * ax1
+        if s > smax:
+            smax = s
+            j = k
+    return j
+
+
+@njit(cache=True)
 def tube_end(
     binary: np.ndarray,
     labels: np.ndarray,
@@ -157,13 +170,7 @@ def tube_end(
     nx = np.empty(n, np.float64)
     ny = np.empty(n, np.float64)
     for _ in range(2):  # coarse end, the local axis from the tube behind it, then the end again along it
-        j = 0
-        smax = -np.inf
-        for k in range(n):
-            s = (cx[k] - px) * ax0 + (cy[k] - py) * ax1
-            if s > smax:
-                smax = s
-                j = k
+        j = _farthest(cx, cy, n, px, py, ax0, ax1)
         ex, ey = cx[j], cy[j]
         q = 0
         for k in range(n):
@@ -175,13 +182,7 @@ def tube_end(
         if not found:
             break
         ax0, ax1 = b0, b1
-    j = 0
-    smax = -np.inf
-    for k in range(n):
-        s = (cx[k] - px) * ax0 + (cy[k] - py) * ax1
-        if s > smax:
-            smax = s
-            j = k
+    j = _farthest(cx, cy, n, px, py, ax0, ax1)
     return 1, cx[j], cy[j], ax0, ax1
 
 
