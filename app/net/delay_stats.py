@@ -38,7 +38,7 @@ from typing import Any
 
 from app.net.rolling import RateMeter, RfcJitter, RollingWindow
 from app.protocol.image_frame import ImageFrame
-from app.protocol.telemetry import Telemetry
+from app.protocol.telemetry import Relay, Telemetry
 
 __all__ = [
     "FRAME_METRICS",
@@ -397,20 +397,26 @@ def rows_to_csv(rows: Iterable[DelayRow]) -> str:
     return buf.getvalue()
 
 
+def _relay_inputs(r: Relay | None, t_sent_ns: int) -> dict[str, Any]:
+    """The sent / received / relayed times and the clock offset of a frame (as sent, when not relayed)."""
+    return {
+        "t_sent_ns": t_sent_ns,
+        "t_received_ns": r.t_received_ns if r is not None else t_sent_ns,
+        "t_relayed_ns": r.t_relayed_ns if r is not None else None,
+        "offset_ns": r.offset_ns if r is not None else 0,
+        "offset_error_ns": r.offset_error_ns if r is not None else 0,
+    }
+
+
 def telemetry_inputs(t: Telemetry) -> dict[str, Any]:
     """Keyword arguments of :meth:`DelayTracker.on_frame` for a relayed telemetry frame (needs its RELAY)."""
-    r = t.relay
     return {
         "mode": "coordinates",
         "frame_id": t.frame_id,
         "t_capture_ns": t.t_capture_ns,
         "t_processed_ns": t.t_processed_ns,
         "t_3d_ns": t.stages.t_3d_done_ns if t.stages is not None else None,
-        "t_sent_ns": t.t_sent_ns,
-        "t_received_ns": r.t_received_ns if r is not None else t.t_sent_ns,
-        "t_relayed_ns": r.t_relayed_ns if r is not None else None,
-        "offset_ns": r.offset_ns if r is not None else 0,
-        "offset_error_ns": r.offset_error_ns if r is not None else 0,
+        **_relay_inputs(t.relay, t.t_sent_ns),
         "last_command_seq": t.manip.last_command_seq if t.manip is not None else None,
         "t_command_applied_ns": t.manip.t_last_command_applied_ns if t.manip is not None else None,
     }
@@ -418,15 +424,10 @@ def telemetry_inputs(t: Telemetry) -> dict[str, Any]:
 
 def image_inputs(f: ImageFrame) -> dict[str, Any]:
     """Keyword arguments of :meth:`DelayTracker.on_frame` for a relayed image frame."""
-    r = f.relay
     return {
         "mode": "images",
         "frame_id": f.frame_id,
         "t_capture_ns": f.t_capture_ns,
         "t_encoded_ns": f.t_encoded_ns,
-        "t_sent_ns": f.t_sent_ns,
-        "t_received_ns": r.t_received_ns if r is not None else f.t_sent_ns,
-        "t_relayed_ns": r.t_relayed_ns if r is not None else None,
-        "offset_ns": r.offset_ns if r is not None else 0,
-        "offset_error_ns": r.offset_error_ns if r is not None else 0,
+        **_relay_inputs(f.relay, f.t_sent_ns),
     }
