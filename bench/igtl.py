@@ -14,17 +14,23 @@ same clock across processes) when each frame is complete: the telemetry message 
 frame's last OpenIGTLink message (``CatheterShape``) for the bridge. Reported: median and p99 of
 ``t_received - t0`` per path and the difference (the extra delay of the bridge path). Encoding cost per frame
 (all four messages + CRC-64) is measured alone in-process.
+
+Before/after the compiled CRC: the encoding cost and the baseline delay run are measured twice in the same
+run, once with the compiled CRC the bridge uses (``fastcrc``, :func:`app.igtl.crc64.crc64`) and once with the
+pure-Python CRC it used before (:func:`app.igtl.crc64.crc64_pure`, patched into :mod:`app.igtl.header`).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +39,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import app.igtl.header as igtl_header  # noqa: E402
 from app.igtl.bridge import DEVICE_SHAPE, DEVICE_TIP, IgtlBridge, frame_messages  # noqa: E402
+from app.igtl.crc64 import crc64, crc64_pure  # noqa: E402
 from app.igtl.frames import RAS_FROM_LPS  # noqa: E402
 from app.igtl.header import RawMessage, StreamReader, timestamp_from_unix_ns  # noqa: E402
 from app.igtl.messages import Status, StatusCode, Transform, decode, encode_message  # noqa: E402
@@ -74,6 +82,17 @@ def sizes() -> dict[str, int]:
     out["frame total (4 messages)"] = sum(v for k, v in out.items() if not k.startswith("STATUS"))
     out["telemetry frame (browser path, same frame)"] = len(encode_telemetry(frame))
     return out
+
+
+@contextlib.contextmanager
+def crc_impl(fn: Callable[..., int]) -> Iterator[None]:
+    """Run the bridge's encoder with ``fn`` as its CRC-64 (pure = the code before issue 20)."""
+    saved = igtl_header.crc64
+    igtl_header.crc64 = fn
+    try:
+        yield
+    finally:
+        igtl_header.crc64 = saved
 
 
 def encode_cost_us(n: int = 300) -> float:
@@ -250,13 +269,22 @@ def main() -> int:
     n = args.frames or (300 if args.quick else 1800)
     sz = sizes()
     enc = encode_cost_us()
+    with crc_impl(crc64_pure):
+        enc_pure = encode_cost_us()
+        delay_pure = asyncio.run(delay_run(n, args.fps))
+    assert igtl_header.crc64 is crc64
     delay = asyncio.run(delay_run(n, args.fps))
     stalled = asyncio.run(delay_run(n, args.fps, stalled=True))
     print("OpenIGTLink message sizes (bytes on the wire, header included; 90-point shape)")
     for k, v in sz.items():
         print(f"  {k:<44} {v:>6}")
-    print(f"\nencoding one frame (4 messages + CRC-64): median {enc:.0f} µs")
-    for run, title in ((delay, "baseline"), (stalled, "with a second OpenIGTLink client that never reads")):
+    print(f"\nencoding one frame (4 messages + CRC-64): median {enc:.0f} µs compiled CRC (fastcrc),")
+    print(f"  {enc_pure:.0f} µs with the pure-Python CRC used before")
+    for run, title in (
+        (delay_pure, "before: pure-Python CRC"),
+        (delay, "baseline (compiled CRC)"),
+        (stalled, "with a second OpenIGTLink client that never reads"),
+    ):
         print(f"\ndelay, arrival at the subscriber -> complete receipt, {n} frames at {args.fps:g} fps: {title}")
         print(f"  {'path':<34} {'median µs':>10} {'p99 µs':>10} {'n':>6}")
         for key, label in (
@@ -277,7 +305,9 @@ def main() -> int:
             {
                 "sizes_bytes": sz,
                 "encode_frame_median_us": enc,
+                "encode_frame_median_us_pure_crc_before": enc_pure,
                 "delay": delay,
+                "delay_pure_crc_before": delay_pure,
                 "delay_with_stalled_igtl_client": stalled,
                 "browser_median_ratio_stalled_over_baseline": ratio,
                 "quick": args.quick,

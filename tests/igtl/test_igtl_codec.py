@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from pyigtl.messages import _igtl_frac_to_nanosec, _igtl_nanosec_to_frac
 
 from app.errors import ProtocolError
-from app.igtl.crc64 import CRC64_CHECK, crc64
+from app.igtl.crc64 import CRC64_CHECK, crc64, crc64_pure
 from app.igtl.header import (
     HEADER_SIZE,
     Header,
@@ -59,20 +59,23 @@ IDENTITY_T_BODY = bytes.fromhex(
 )
 
 
-def test_crc64_check_value() -> None:
-    assert crc64(b"123456789") == CRC64_CHECK == 0x6C40DF5F0B497347
-    assert crc64(b"") == 0
+@pytest.mark.parametrize("crc", [crc64, crc64_pure], ids=["compiled", "pure"])
+def test_crc64_check_value(crc) -> None:  # type: ignore[no-untyped-def]
+    assert crc(b"123456789") == CRC64_CHECK == 0x6C40DF5F0B497347
+    assert crc(b"") == 0
 
 
-def test_crc64_golden_transform_body() -> None:
-    assert crc64(IDENTITY_T_BODY) == 0xDCD28E1F46E9E6F7
+@pytest.mark.parametrize("crc", [crc64, crc64_pure], ids=["compiled", "pure"])
+def test_crc64_golden_transform_body(crc) -> None:  # type: ignore[no-untyped-def]
+    assert crc(IDENTITY_T_BODY) == 0xDCD28E1F46E9E6F7
 
 
 @given(st.binary(max_size=2000))
 def test_crc64_matches_crcmod(data: bytes) -> None:
-    assert crc64(data) == _CRCMOD(data)
+    assert crc64(data) == crc64_pure(data) == _CRCMOD(data)
     half = len(data) // 2
-    assert crc64(data[half:], crc64(data[:half])) == crc64(data)
+    assert crc64(data[half:], crc64(data[:half])) == crc64(data) == crc64_pure(data[half:], crc64_pure(data[:half]))
+    assert crc64(bytearray(data)) == crc64(memoryview(data)) == crc64(data)
 
 
 def test_header_golden_bytes() -> None:
