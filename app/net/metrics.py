@@ -1,97 +1,121 @@
-"""Prometheus text exposition (format 0.0.4) of the delay tracker's snapshot and the link. Pure.
+"""Prometheus exposition of the delay tracker's snapshot and the link, through ``prometheus-client``.
 
 Exposed at ``/metrics`` by :mod:`app.net.dashboard`. Delays are summaries in milliseconds with the window's
 0.5 and 0.99 quantiles (``telecath_delay_ms{scope, trainee, stage, quantile}``), rates and counters per
 feedback mode, jitter, clock-offset error bounds and the impairment link's counters.
+
+The library writes the text format (escaping, NaN/Inf, HELP/TYPE lines); what is telecath's own is the
+mapping of a snapshot to metric families, :class:`TelecathCollector` - a custom collector because the values
+already live in the delay tracker's rolling windows (a snapshot per scrape), not in client-side metric objects.
+Pure: no I/O; register the collector in your own ``CollectorRegistry`` to combine it with other metrics.
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable, Iterator
 from typing import Any
 
-__all__ = ["CONTENT_TYPE", "render_metrics"]
+from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4, generate_latest
+from prometheus_client.metrics_core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
 
-CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+__all__ = ["CONTENT_TYPE", "TelecathCollector", "render_metrics"]
 
+CONTENT_TYPE = CONTENT_TYPE_PLAIN_0_0_4  # "text/plain; version=0.0.4; charset=utf-8"
 
-def _escape(value: str) -> str:
-    return value.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
-
-
-def _labels(labels: dict[str, str]) -> str:
-    if not labels:
-        return ""
-    return "{" + ",".join(f'{k}="{_escape(str(v))}"' for k, v in labels.items()) + "}"
+Snapshot = tuple[dict[str, Any], dict[str, Any] | None]
 
 
-def _num(v: float | int | None) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "NaN"
-    if isinstance(v, float) and math.isinf(v):
-        return "+Inf" if v > 0 else "-Inf"
-    return repr(float(v)) if isinstance(v, float) else str(v)
+class _Families:
+    """Metric families by name, created on first use so that empty groups are not declared."""
 
-
-class _Out:
     def __init__(self) -> None:
-        self.lines: list[str] = []
-        self._declared: set[str] = set()
+        self.by_name: dict[str, Metric] = {}
 
-    def declare(self, name: str, kind: str, help_text: str) -> None:
-        if name not in self._declared:
-            self._declared.add(name)
-            self.lines.append(f"# HELP {name} {help_text}")
-            self.lines.append(f"# TYPE {name} {kind}")
-
-    def sample(self, name: str, labels: dict[str, str], value: float | int | None) -> None:
-        self.lines.append(f"{name}{_labels(labels)} {_num(value)}")
+    def get(self, cls: type[Metric], name: str, help_text: str, labels: list[str]) -> Any:
+        fam = self.by_name.get(name)
+        if fam is None:
+            fam = self.by_name[name] = cls(name, help_text, labels=labels)
+        return fam
 
 
-def _scope(out: _Out, scope: str, trainee: str, data: dict[str, Any]) -> None:
-    base = {"scope": scope, "trainee": trainee}
-    out.declare("telecath_delay_ms", "summary", "Delay of each stage over the rolling window, milliseconds.")
+def _v(x: float | int | None) -> float:
+    return float("nan") if x is None else float(x)
+
+
+def _scope(fams: _Families, scope: str, trainee: str, data: dict[str, Any]) -> None:
+    base = [scope, trainee]
+    delay = fams.by_name.get("telecath_delay_ms")
+    if delay is None:
+        delay = fams.by_name["telecath_delay_ms"] = Metric(
+            "telecath_delay_ms", "Delay of each stage over the rolling window, milliseconds.", "summary"
+        )
     for stage, s in data.get("metrics", {}).items():
         if not s.get("count"):
             continue
-        lab = {**base, "stage": stage}
-        out.sample("telecath_delay_ms", {**lab, "quantile": "0.5"}, s["median"])
-        out.sample("telecath_delay_ms", {**lab, "quantile": "0.99"}, s["p99"])
-        out.sample("telecath_delay_ms_sum", lab, (s["mean"] or 0.0) * s["count"])
-        out.sample("telecath_delay_ms_count", lab, s["count"])
+        lab = {"scope": scope, "trainee": trainee, "stage": stage}
+        delay.add_sample("telecath_delay_ms", {**lab, "quantile": "0.5"}, _v(s["median"]))
+        delay.add_sample("telecath_delay_ms", {**lab, "quantile": "0.99"}, _v(s["p99"]))
+        delay.add_sample("telecath_delay_ms_sum", lab, (s["mean"] or 0.0) * s["count"])
+        delay.add_sample("telecath_delay_ms_count", lab, float(s["count"]))
+    labels = ["scope", "trainee", "mode"]
     for mode, r in data.get("rates", {}).items():
-        lab = {**base, "mode": mode}
-        out.declare("telecath_frames_per_second", "gauge", "Frames per second over the last 2 s.")
-        out.sample("telecath_frames_per_second", lab, r["frames_s"])
-        out.declare("telecath_bytes_per_second", "gauge", "Feedback bytes per second over the last 2 s.")
-        out.sample("telecath_bytes_per_second", lab, r["bytes_s"])
-        out.declare("telecath_frames_total", "counter", "Frames seen since start.")
-        out.sample("telecath_frames_total", lab, r["frames_total"])
+        fams.get(GaugeMetricFamily, "telecath_frames_per_second", "Frames per second over the last 2 s.", labels)
+        fams.by_name["telecath_frames_per_second"].add_metric([*base, mode], _v(r["frames_s"]))
+        fams.get(GaugeMetricFamily, "telecath_bytes_per_second", "Feedback bytes per second over the last 2 s.", labels)
+        fams.by_name["telecath_bytes_per_second"].add_metric([*base, mode], _v(r["bytes_s"]))
+        fams.get(CounterMetricFamily, "telecath_frames", "Frames seen since start.", labels)
+        fams.by_name["telecath_frames"].add_metric([*base, mode], _v(r["frames_total"]))
     for mode, j in data.get("jitter_ms", {}).items():
-        out.declare("telecath_jitter_ms", "gauge", "RFC 3550 interarrival jitter, milliseconds.")
-        out.sample("telecath_jitter_ms", {**base, "mode": mode}, j)
-    out.declare("telecath_clock_offset_error_ms", "gauge", "Error bound of the clock offset in use, ms.")
-    out.sample("telecath_clock_offset_error_ms", base, data.get("offset_error_ms"))
+        fams.get(GaugeMetricFamily, "telecath_jitter_ms", "RFC 3550 interarrival jitter, milliseconds.", labels)
+        fams.by_name["telecath_jitter_ms"].add_metric([*base, mode], _v(j))
+    fams.get(
+        GaugeMetricFamily,
+        "telecath_clock_offset_error_ms",
+        "Error bound of the clock offset in use, ms.",
+        ["scope", "trainee"],
+    ).add_metric(base, _v(data.get("offset_error_ms")))
 
 
-def render_metrics(snapshot: dict[str, Any], link: dict[str, Any] | None = None) -> str:
-    """The text exposition of a :meth:`DelayTracker.snapshot` and an :meth:`ImpairmentProxy.stats`."""
-    out = _Out()
-    _scope(out, "site", "", snapshot.get("site", {}))
+def _families(snapshot: dict[str, Any], link: dict[str, Any] | None) -> list[Metric]:
+    fams = _Families()
+    _scope(fams, "site", "", snapshot.get("site", {}))
     for mode, n in snapshot.get("site", {}).get("frames_lost", {}).items():
-        out.declare("telecath_frames_lost_total", "counter", "Frame ids never seen at the operation site.")
-        out.sample("telecath_frames_lost_total", {"mode": mode}, n)
+        fams.get(
+            CounterMetricFamily, "telecath_frames_lost", "Frame ids never seen at the operation site.", ["mode"]
+        ).add_metric([mode], _v(n))
     for name, data in snapshot.get("trainees", {}).items():
-        _scope(out, "trainee", name, data)
+        _scope(fams, "trainee", name, data)
     if link is not None:
         for direction in ("up", "down"):
             d = link.get(direction, {})
-            lab = {"direction": direction}
-            out.declare("telecath_link_bytes_total", "counter", "Bytes forwarded by the impairment link.")
-            out.sample("telecath_link_bytes_total", lab, d.get("bytes_out", 0))
-            out.declare("telecath_link_stalls_total", "counter", "Stalls (modelled losses) injected.")
-            out.sample("telecath_link_stalls_total", lab, d.get("stalls", 0))
             s = link.get("settings", {}).get(direction, {})
-            out.declare("telecath_link_delay_ms", "gauge", "Configured one-way delay of the link, ms.")
-            out.sample("telecath_link_delay_ms", lab, s.get("delay_ms"))
-    return "\n".join(out.lines) + "\n"
+            lab = ["direction"]
+            fams.get(
+                CounterMetricFamily, "telecath_link_bytes", "Bytes forwarded by the impairment link.", lab
+            ).add_metric([direction], _v(d.get("bytes_out", 0)))
+            fams.get(CounterMetricFamily, "telecath_link_stalls", "Stalls (modelled losses) injected.", lab).add_metric(
+                [direction], _v(d.get("stalls", 0))
+            )
+            fams.get(
+                GaugeMetricFamily, "telecath_link_delay_ms", "Configured one-way delay of the link, ms.", lab
+            ).add_metric([direction], _v(s.get("delay_ms")))
+    return list(fams.by_name.values())
+
+
+class TelecathCollector(Collector):
+    """A ``prometheus_client`` collector: each scrape maps one ``source()`` result - a
+    :meth:`DelayTracker.snapshot` and an :meth:`ImpairmentProxy.stats` (or ``None``) - to metric families."""
+
+    def __init__(self, source: Callable[[], Snapshot]) -> None:
+        self._source = source
+
+    def collect(self) -> Iterator[Metric]:
+        snapshot, link = self._source()
+        yield from _families(snapshot, link)
+
+
+def render_metrics(snapshot: dict[str, Any], link: dict[str, Any] | None = None) -> str:
+    """The text exposition (format 0.0.4) of a :meth:`DelayTracker.snapshot` and an
+    :meth:`ImpairmentProxy.stats`."""
+    return generate_latest(TelecathCollector(lambda: (snapshot, link))).decode("utf-8")

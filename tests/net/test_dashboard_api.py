@@ -12,6 +12,7 @@ from typing import Any
 import httpx
 import pytest
 from fastapi import FastAPI
+from prometheus_client.parser import text_string_to_metric_families
 
 from app.net.dashboard import DelayMonitor, ImpairmentComponent, dashboard_router
 from app.net.fake_site import FakeSite
@@ -109,13 +110,24 @@ def test_metrics_prometheus_text(client: tuple[httpx.Client, DelayMonitor]) -> N
     assert r.headers["content-type"].startswith("text/plain; version=0.0.4")
     text = r.text
     assert "# TYPE telecath_delay_ms summary" in text
-    assert 'telecath_delay_ms{scope="trainee",trainee="ann",stage="feedback",quantile="0.99"}' in text
+    assert 'telecath_delay_ms{quantile="0.99",scope="trainee",stage="feedback",trainee="ann"}' in text
     assert 'telecath_link_delay_ms{direction="down"} 5.0' in text
     for line in text.splitlines():  # every sample line is "name{labels} value"
         if line and not line.startswith("#"):
             name, value = line.rsplit(" ", 1)
             float(value)
             assert name.startswith("telecath_")
+    # Prometheus's own parser reads it back: the families and their types
+    families = {f.name: f for f in text_string_to_metric_families(text)}
+    assert families["telecath_delay_ms"].type == "summary"
+    assert families["telecath_frames"].type == "counter"
+    assert families["telecath_link_delay_ms"].type == "gauge"
+    p99 = [
+        s.value
+        for s in families["telecath_delay_ms"].samples
+        if s.labels.get("trainee") == "ann" and s.labels.get("quantile") == "0.99"
+    ]
+    assert len(p99) >= 1 and all(v >= 0 for v in p99)
 
 
 def test_dashboard_page_and_vendor_served(client: tuple[httpx.Client, DelayMonitor]) -> None:
