@@ -16,7 +16,7 @@ import urllib.request
 from pathlib import Path
 
 from app.errors import ConfigError, DeviceError
-from app.sessions.export import export_csv, export_json
+from app.sessions.export import export_csv, export_json, export_mcap, export_parquet
 from app.sessions.recorder import list_sessions, open_recording
 
 __all__ = ["register"]
@@ -38,11 +38,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ls.add_argument("--db", default=DEFAULT_DB, help=f"recording file (default {DEFAULT_DB})")
     ls.set_defaults(func=_list)
 
-    e = ss.add_parser("export", help="export one recorded session as CSV (telemetry) or JSON (everything)")
+    e = ss.add_parser(
+        "export",
+        help="export one recorded session: CSV or Parquet (telemetry), JSON (everything), MCAP (Foxglove)",
+        description="csv: one row per frame. json: session, telemetry, commands, events, trainee metrics. "
+        "parquet: the CSV's rows as typed columns, trainee metrics in the file metadata (needs --out). "
+        "mcap: every channel for Foxglove, docs/foxglove.md (needs --out).",
+    )
     e.add_argument("session_id")
     e.add_argument("--db", default=DEFAULT_DB)
-    e.add_argument("--format", choices=("csv", "json"), default="json")
-    e.add_argument("--out", default="-", help="output file (default standard output)")
+    e.add_argument("--format", choices=("csv", "json", "parquet", "mcap"), default="json")
+    e.add_argument("--out", default="-", help="output file (default standard output; parquet and mcap need a file)")
+    e.add_argument("--no-mesh", action="store_true", help="mcap: leave the phantom mesh out (smaller file)")
     e.set_defaults(func=_export)
 
 
@@ -80,6 +87,20 @@ def _list(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    if args.format in ("parquet", "mcap"):
+        if args.out == "-":
+            raise ConfigError(f"--format {args.format} writes a binary file: pass --out FILE")
+        db = open_recording(args.db)
+        try:
+            if args.format == "parquet":
+                export_parquet(db, args.session_id, args.out)
+                print(f"wrote {args.out}")
+            else:
+                exp = export_mcap(db, args.session_id, args.out, mesh=not args.no_mesh)
+                print(f"wrote {args.out}: " + ", ".join(f"{t} {n}" for t, n in sorted(exp.counts.items())))
+        finally:
+            db.close()
+        return 0
     db = open_recording(args.db)
     try:
         text = (

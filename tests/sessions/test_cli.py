@@ -46,3 +46,28 @@ def test_errors(db: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert "no session 'nope'" in capsys.readouterr().err
     assert main(["sessions", "list", "--db", str(tmp_path / "missing.sqlite")]) == 2
     assert "no recording" in capsys.readouterr().err
+
+
+def test_export_parquet_typed_columns_and_metrics(db: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "s.parquet"
+    assert main(["sessions", "export", "abc", "--db", str(db), "--format", "parquet", "--out", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    table = pq.read_table(out)
+    assert table.num_rows == 10
+    assert table.schema.field("frame_id").type == pa.int64() and table.schema.field("moving").type == pa.bool_()
+    assert table.schema.field("tip_x").type == pa.float64()
+    assert table.column("session_id").to_pylist() == ["abc"] * 10
+    assert table.column("tip_x").to_pylist()[3] == 13.0
+    assert table.column("delay_ms").null_count == 10  # nothing recorded: nulls, not zeros
+    meta = table.schema.metadata
+    metrics = json.loads(meta[b"telecath.metrics"])
+    assert metrics["frames"] == 10 and metrics["insertion_travel_mm"] == 9.0
+    assert json.loads(meta[b"telecath.session"])["name"] == "Class A"
+    # the same metrics as the JSON export
+    assert main(["sessions", "export", "abc", "--db", str(db)]) == 0
+    assert json.loads(capsys.readouterr().out)["metrics"] == metrics
+    assert main(["sessions", "export", "abc", "--db", str(db), "--format", "parquet"]) == 2
+    assert "--out FILE" in capsys.readouterr().err
