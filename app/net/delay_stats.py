@@ -48,7 +48,9 @@ __all__ = [
     "DelayTracker",
     "image_inputs",
     "rows_to_csv",
+    "stage_delays_ms",
     "telemetry_inputs",
+    "telemetry_stage_delays_ms",
 ]
 
 MODES = ("coordinates", "images")
@@ -176,21 +178,9 @@ class DelayTracker:
         if offset_error_ns < 0:
             self.site.counts["unsynced_frames"] = self.site.counts.get("unsynced_frames", 0) + 1
             return {}
-        v: dict[str, float] = {}
-        last = t_capture_ns
-        if t_processed_ns is not None:
-            v["track"] = _ms(t_processed_ns - t_capture_ns)
-            last = t_processed_ns
-        if t_3d_ns is not None and t_processed_ns is not None:
-            v["reconstruct"] = _ms(t_3d_ns - t_processed_ns)
-            last = t_3d_ns
-        if t_encoded_ns is not None:
-            v["encode"] = _ms(t_encoded_ns - t_capture_ns)
-            last = max(last, t_encoded_ns)
-        v["send"] = _ms(t_sent_ns - last)
-        v["net_so"] = _ms(t_received_ns - (t_sent_ns + offset_ns))
-        if t_relayed_ns is not None:
-            v["relay"] = _ms(t_relayed_ns - t_received_ns)
+        v = stage_delays_ms(
+            t_capture_ns, t_sent_ns, t_processed_ns, t_3d_ns, t_encoded_ns, t_received_ns, t_relayed_ns, offset_ns
+        )
         st = self.site
         for k, x in v.items():
             st.windows[k].add(now_ns, x)
@@ -395,6 +385,58 @@ def rows_to_csv(rows: Iterable[DelayRow]) -> str:
             + [f"{r.clock_error_ms:.4f}"]
         )
     return buf.getvalue()
+
+
+def stage_delays_ms(
+    t_capture_ns: int,
+    t_sent_ns: int,
+    t_processed_ns: int | None = None,
+    t_3d_ns: int | None = None,
+    t_encoded_ns: int | None = None,
+    t_received_ns: int | None = None,
+    t_relayed_ns: int | None = None,
+    offset_ns: int = 0,
+) -> dict[str, float]:
+    """The site-side stages of one frame (ms), named as in the module docstring: ``track``, ``reconstruct``,
+    ``encode``, ``send`` from the surgery-site times; ``net_so`` (needs ``t_received_ns`` and a synchronised
+    ``offset_ns``) and ``relay`` from the operation site's. A stage whose times are absent is left out."""
+    v: dict[str, float] = {}
+    last = t_capture_ns
+    if t_processed_ns is not None:
+        v["track"] = _ms(t_processed_ns - t_capture_ns)
+        last = t_processed_ns
+    if t_3d_ns is not None and t_processed_ns is not None:
+        v["reconstruct"] = _ms(t_3d_ns - t_processed_ns)
+        last = t_3d_ns
+    if t_encoded_ns is not None:
+        v["encode"] = _ms(t_encoded_ns - t_capture_ns)
+        last = max(last, t_encoded_ns)
+    v["send"] = _ms(t_sent_ns - last)
+    if t_received_ns is not None:
+        v["net_so"] = _ms(t_received_ns - (t_sent_ns + offset_ns))
+        if t_relayed_ns is not None:
+            v["relay"] = _ms(t_relayed_ns - t_received_ns)
+    return v
+
+
+def telemetry_stage_delays_ms(t: Telemetry) -> dict[str, float]:
+    """:func:`stage_delays_ms` of a relayed telemetry frame; without a synchronised RELAY (offset error -1 or no
+    RELAY section) only the surgery-site stages, plus ``relay`` when relayed."""
+    r = t.relay
+    synced = r is not None and r.offset_error_ns >= 0
+    v = stage_delays_ms(
+        t.t_capture_ns,
+        t.t_sent_ns,
+        t.t_processed_ns,
+        t.stages.t_3d_done_ns if t.stages is not None else None,
+        None,
+        r.t_received_ns if r is not None and synced else None,
+        r.t_relayed_ns if r is not None and synced else None,
+        r.offset_ns if r is not None else 0,
+    )
+    if r is not None and not synced:
+        v["relay"] = _ms(r.t_relayed_ns - r.t_received_ns)
+    return v
 
 
 def _relay_inputs(r: Relay | None, t_sent_ns: int) -> dict[str, Any]:

@@ -17,7 +17,9 @@ Channels (topic: schema; one message per ...):
 ``/events``          foxglove.Log                recorded event (stops, control changes, ...), except the
                                                  ``hello``/``targets``/``chart`` records, which become
                                                  metadata and ``/chart``
-``/delays``          telecath.Delays             telemetry frame: recorded delay and per-stage delays
+``/delays``          telecath.Delays             telemetry frame: recorded delay and the site-side stages
+                                                 (``track``, ``reconstruct``, ``send``, ``net_so``, ``relay``:
+                                                 :func:`app.net.delay_stats.stage_delays_ms`)
 ===================  ==========================  ==========================================================
 
 **Clock.** Every ``log_time`` (and every message's ``timestamp``) is on the *capture clock*: the surgery site's
@@ -65,6 +67,7 @@ from foxglove_schemas_protobuf.TriangleListPrimitive_pb2 import TriangleListPrim
 
 from app.errors import ProtocolError
 from app.igtl.frames import quaternion_xyzw_from_matrix, rotation_z_to, t_world_camera_from_hello, tip_direction
+from app.net.delay_stats import telemetry_stage_delays_ms
 from app.protocol.telemetry import Telemetry, decode_telemetry
 from app.sessions.mcap_schemas import Command, Delays, Force, ManipulatorState
 
@@ -201,10 +204,6 @@ def _color(r: float, g: float, b: float, a: float = 1.0) -> Color:
 def _stamp(msg: Any, t_ns: int) -> Any:
     msg.timestamp.FromNanoseconds(t_ns)
     return msg
-
-
-def _ms(a: int | None, b: int | None) -> float:
-    return _NAN if a is None or b is None else (a - b) / 1e6
 
 
 def _opt(v: float | None) -> float:
@@ -374,19 +373,16 @@ def map_session(
                 t_pub,
             )
         rel = f.relay if f is not None else None
-        st = f.stages if f is not None else None
-        synced = rel is not None and rel.offset_error_ns >= 0
+        stages = telemetry_stage_delays_ms(f) if f is not None else {}
         dl = Delays(
             frame_id=r.frame_id,
             capture_to_operation_ms=_opt(r.delay_ms),
-            tracking_ms=_ms(f.t_processed_ns, f.t_capture_ns) if f is not None else _NAN,
-            stereo_ms=_ms(st.t_3d_done_ns, f.t_capture_ns) if f is not None and st is not None else _NAN,
-            surgery_site_ms=_ms(f.t_sent_ns, f.t_capture_ns) if f is not None else _NAN,
-            network_ms=_ms(rel.t_received_ns, f.t_sent_ns + rel.offset_ns)
-            if f is not None and rel and synced
-            else _NAN,
-            relay_ms=_ms(rel.t_relayed_ns, rel.t_received_ns) if rel is not None else _NAN,
-            clock_offset_error_ms=rel.offset_error_ns / 1e6 if rel is not None and synced else _NAN,
+            track_ms=stages.get("track", _NAN),
+            reconstruct_ms=stages.get("reconstruct", _NAN),
+            send_ms=stages.get("send", _NAN),
+            net_so_ms=stages.get("net_so", _NAN),
+            relay_ms=stages.get("relay", _NAN),
+            clock_offset_error_ms=rel.offset_error_ns / 1e6 if rel is not None and rel.offset_error_ns >= 0 else _NAN,
         )
         add("/delays", t, _stamp(dl, t), t_pub)
 

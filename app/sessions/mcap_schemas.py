@@ -50,16 +50,16 @@ _MESSAGES: dict[str, list[tuple[str, str]]] = {
         ("accepted", "bool"),
         ("reason", "string"),
     ],
-    "Delays": [  # NaN where the recording has no value
+    "Delays": [  # NaN where the recording has no value; stage names as docs/delay.md (app.net.delay_stats)
         ("timestamp", "timestamp"),
         ("frame_id", "uint32"),
         ("capture_to_operation_ms", "double"),  # the recorded feedback delay (capture -> operation site)
-        ("tracking_ms", "double"),  # capture -> 2D tracking done (surgery site)
-        ("stereo_ms", "double"),  # capture -> 3D shape done (surgery site)
-        ("surgery_site_ms", "double"),  # capture -> handed to the socket (surgery site)
-        ("network_ms", "double"),  # sent -> received at the operation site (clock-synced)
+        ("track_ms", "double"),  # capture -> 2D tracking done (surgery site)
+        ("reconstruct_ms", "double"),  # tracking done -> 3D done (surgery site)
+        ("send_ms", "double"),  # last processing stage -> handed to the socket (surgery site)
+        ("net_so_ms", "double"),  # sent -> received at the operation site (clock-offset corrected)
         ("relay_ms", "double"),  # received -> relayed at the operation site
-        ("clock_offset_error_ms", "double"),  # bound of the clock sync behind network_ms
+        ("clock_offset_error_ms", "double"),  # bound of the clock sync behind net_so_ms
     ],
 }
 

@@ -216,11 +216,14 @@ def test_values_match_the_recording(exported: Any) -> None:
         for c in m.circles:
             assert c.position.y == 50.0
     d = {m.frame_id: m for _, _, m in msgs["/delays"]}
-    assert d[5].tracking_ms == pytest.approx(4.0) and d[5].stereo_ms == pytest.approx(7.0)
-    assert d[5].surgery_site_ms == pytest.approx(9.0) and d[5].relay_ms == pytest.approx(1.0)
-    assert d[5].network_ms == pytest.approx(11.0) and d[5].capture_to_operation_ms == pytest.approx(29.0)
-    assert math.isnan(d[0].network_ms) and math.isnan(d[0].capture_to_operation_ms)  # before the clock sync
-    assert math.isnan(d[17].tracking_ms)  # the corrupt frame: only the recorder's columns
+    assert (d[5].track_ms, d[5].reconstruct_ms, d[5].send_ms) == pytest.approx((4.0, 3.0, 2.0))
+    assert (d[5].net_so_ms, d[5].relay_ms) == pytest.approx((11.0, 1.0))
+    assert d[5].capture_to_operation_ms == pytest.approx(29.0) and d[5].clock_offset_error_ms == 0.5
+    assert math.isnan(d[0].net_so_ms) and math.isnan(d[0].capture_to_operation_ms)  # before the clock sync
+    assert d[0].track_ms == pytest.approx(4.0) and d[0].relay_ms == pytest.approx(
+        1.0
+    )  # surgery/relay stages: no sync needed
+    assert math.isnan(d[17].track_ms)  # the corrupt frame: only the recorder's columns
     # 3D: metres, world frame, the pose's x axis along the catheter's last segment
     raw = {int(r["frame_id"]): bytes(r["raw"]) for r in rows.values() if r["frame_id"] != 17}
     for _, _, pose in msgs["/tip/3d"]:
