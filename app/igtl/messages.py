@@ -1,4 +1,4 @@
-"""OpenIGTLink message bodies: pure encode/decode of TRANSFORM, POSITION, POINT, POLYDATA and STATUS.
+"""OpenIGTLink message bodies: pure encode/decode of TRANSFORM, POSITION, POINT, POLYDATA, TDATA and STATUS.
 
 Layouts follow OpenIGTLink ``Documents/Protocol/{transform,position,point,polydata,status}.md`` and the
 reference C library (``Source/igtlutil/igtl_*.c``), all big endian:
@@ -15,6 +15,9 @@ reference C library (``Source/igtlutil/igtl_*.c``), all big endian:
   SIZE_POLYGONS, NTRIANGLE_STRIPS, SIZE_TRIANGLE_STRIPS, NATTRIBUTES``; ``SIZE_*`` in bytes), the points as
   float32 xyz, then each cell array as uint32 ``(n, i0, .., i(n-1))`` records. telecath sends one LINES cell
   (the centerline) and no attributes.
+- TDATA (70 bytes per element; ``Source/igtlutil/igtl_tdata.h``): ``name char[20], type uint8 (1 tracker, 2 6D,
+  3 3D = tip position only, 4 5D), reserved uint8, 12 float32`` laid out as TRANSFORM's. Byte-for-byte the
+  reference library's ``Testing/igtlutil/igtl_test_data_tdata.h`` (tests/igtl/test_igtl_codec.py).
 - STATUS (30 + text + 1 bytes): ``code uint16, subcode int64, error name char[20]``, then the status text,
   NUL-terminated as the C++ library writes it.
 """
@@ -41,6 +44,9 @@ __all__ = [
     "Position",
     "Status",
     "StatusCode",
+    "TrackingData",
+    "TrackingElement",
+    "TrackingType",
     "Transform",
     "decode",
     "encode",
@@ -127,6 +133,40 @@ class PolyData:
     __hash__ = None  # type: ignore[assignment]
 
 
+class TrackingType(IntEnum):
+    """TDATA instrument types (``IGTL_TDATA_TYPE_*``)."""
+
+    TRACKER = 1
+    SIX_D = 2  # a regular instrument: position and orientation
+    THREE_D = 3  # only the tip position is defined
+    FIVE_D = 4
+
+
+@dataclass(frozen=True, slots=True)
+class TrackingElement:
+    """One tracked instrument of a TDATA message: name (<= 20 ASCII), type, 4x4 transform (mm)."""
+
+    name: str
+    matrix: npt.NDArray[np.float64]
+    type: int = TrackingType.SIX_D
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, TrackingElement)
+            and (self.name, self.type) == (other.name, other.type)
+            and np.array_equal(self.matrix, other.matrix)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True, slots=True)
+class TrackingData:
+    """A TDATA message: any number of tracked instruments in one message."""
+
+    elements: tuple[TrackingElement, ...]
+
+
 @dataclass(frozen=True, slots=True)
 class Status:
     """Device status: code (:class:`StatusCode`), device-specific subcode, short error name, free text."""
@@ -137,14 +177,15 @@ class Status:
     text: str = ""
 
 
-IgtlMessage = Transform | Position | Points | PolyData | Status
-KNOWN_TYPES = ("TRANSFORM", "POSITION", "POINT", "POLYDATA", "STATUS")
+IgtlMessage = Transform | Position | Points | PolyData | TrackingData | Status
+KNOWN_TYPES = ("TRANSFORM", "POSITION", "POINT", "POLYDATA", "TDATA", "STATUS")
 
 _TRANSFORM = struct.Struct(">12f")
 _POSITION = struct.Struct(">7f")
 _POINT = struct.Struct(">64s32s4B3ff20s")
 _POLY_HEAD = struct.Struct(">10I")
 _STATUS = struct.Struct(">Hq20s")
+_TDATA = struct.Struct(">20sBx12f")
 
 
 def _ascii(text: str, size: int, what: str) -> bytes:
@@ -169,13 +210,31 @@ def _cells(cells: tuple[tuple[int, ...], ...]) -> npt.NDArray[np.uint32]:
     return np.asarray(flat, dtype=">u4")
 
 
+def _columns(matrix: npt.ArrayLike) -> list[float]:
+    """The 12 floats of TRANSFORM/TDATA: the rotation columns, then the translation."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ProtocolError(f"transform must be a finite 4x4 matrix, got shape {m.shape}", "bad_value")
+    return [*m[:3, 0], *m[:3, 1], *m[:3, 2], *m[:3, 3]]
+
+
+def _matrix(v: tuple[float, ...]) -> npt.NDArray[np.float64]:
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = v[0:3], v[3:6], v[6:9], v[9:12]
+    return m
+
+
 def encode(msg: IgtlMessage) -> tuple[str, bytes]:
     """Return ``(type name, content bytes)`` of a message. Raises :class:`ProtocolError` on bad values."""
     if isinstance(msg, Transform):
-        m = np.asarray(msg.matrix, dtype=np.float64)
-        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-            raise ProtocolError(f"transform must be a finite 4x4 matrix, got shape {m.shape}", "bad_value")
-        return "TRANSFORM", _TRANSFORM.pack(*m[:3, 0], *m[:3, 1], *m[:3, 2], *m[:3, 3])
+        return "TRANSFORM", _TRANSFORM.pack(*_columns(msg.matrix))
+    if isinstance(msg, TrackingData):
+        out_t = []
+        for e in msg.elements:
+            if not 0 <= int(e.type) <= 0xFF:
+                raise ProtocolError(f"TDATA element type {e.type} does not fit uint8", "bad_value")
+            out_t.append(_TDATA.pack(_ascii(e.name, 20, "TDATA element name"), int(e.type), *_columns(e.matrix)))
+        return "TDATA", b"".join(out_t)
     if isinstance(msg, Position):
         return "POSITION", _POSITION.pack(*msg.position_mm, *msg.quaternion_xyzw)
     if isinstance(msg, Points):
@@ -229,10 +288,14 @@ def decode(raw: RawMessage) -> IgtlMessage:
     t, c = raw.header.type, raw.content
     if t == "TRANSFORM":
         _size(t, c, len(c) == 48, "48")
-        v = _TRANSFORM.unpack(c)
-        m = np.eye(4)
-        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = v[0:3], v[3:6], v[6:9], v[9:12]
-        return Transform(m)
+        return Transform(_matrix(_TRANSFORM.unpack(c)))
+    if t == "TDATA":
+        _size(t, c, len(c) % _TDATA.size == 0, f"a multiple of {_TDATA.size}")
+        elements = []
+        for off in range(0, len(c), _TDATA.size):
+            name, typ, *v = _TDATA.unpack_from(c, off)
+            elements.append(TrackingElement(_text(name), _matrix(tuple(v)), typ))
+        return TrackingData(tuple(elements))
     if t == "POSITION":
         _size(t, c, len(c) in (12, 24, 28), "12, 24 or 28")
         v = struct.unpack(f">{len(c) // 4}f", c)

@@ -17,6 +17,7 @@ from app.igtl.crc64 import CRC64_CHECK, crc64, crc64_pure
 from app.igtl.header import (
     HEADER_SIZE,
     Header,
+    RawMessage,
     StreamError,
     StreamReader,
     frac_to_nanosec,
@@ -34,6 +35,9 @@ from app.igtl.messages import (
     PolyData,
     Position,
     Status,
+    TrackingData,
+    TrackingElement,
+    TrackingType,
     Transform,
     decode,
     encode,
@@ -243,3 +247,51 @@ def test_stream_reader_resyncs_after_bad_messages() -> None:
     assert list(r.events()) == []
     r.feed(good)
     assert [type(e).__name__ for e in r.events()] == ["RawMessage"]
+
+
+# The reference library's own TDATA test message (OpenIGTLink Testing/igtlutil/igtl_test_data_tdata.h): header
+# (version 1, "TDATA", "DeviceName", timestamp 1234567890, 210-byte body, CRC) and three 6D elements.
+_TDATA_ELEMENT = (
+    "bf7473cd3e4959e6"  # R11 R21
+    "be63dd98be4959e6"  # R31 R12
+    "3e12491b3f7852d6"  # R22 R32
+    "3e63dd983f7852d6"  # R13 R23
+    "bdc830ae42383660"  # R33 TX
+    "419bc46742383660"  # TY TZ
+)
+GOLDEN_TDATA = bytes.fromhex(
+    "0001" + "54444154410000000000000000" [:24] + "4465766963654e616d65" + "00" * 10
+    + "00000000499602d2" + "00000000000000d2" + "5c7cebfd27676877"
+    + "".join(f"547261636b65723{i}" + "00" * 12 + "0200" + _TDATA_ELEMENT for i in "012")
+)  # fmt: skip
+_TDATA_VALUES = (
+    -0.954892, 0.196632, -0.222525, -0.196632, 0.142857, 0.970014,
+    0.222525, 0.970014, -0.0977491, 46.0531, 19.4709, 46.0531,
+)  # fmt: skip
+
+
+def test_tdata_golden_message_of_the_reference_library() -> None:
+    m = np.eye(4)
+    v = _TDATA_VALUES
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = v[0:3], v[3:6], v[6:9], v[9:12]
+    msg = TrackingData(tuple(TrackingElement(f"Tracker{i}", m, TrackingType.SIX_D) for i in range(3)))
+    data = encode_message(msg, "DeviceName", timestamp=1234567890)
+    assert len(GOLDEN_TDATA) == HEADER_SIZE + 3 * 70
+    assert data == GOLDEN_TDATA
+    reader = StreamReader()
+    reader.feed(GOLDEN_TDATA)
+    (raw,) = list(reader.events())
+    assert isinstance(raw, RawMessage) and raw.header.type == "TDATA"
+    back = decode(raw)
+    assert isinstance(back, TrackingData) and [e.name for e in back.elements] == ["Tracker0", "Tracker1", "Tracker2"]
+    assert back.elements[0].type == TrackingType.SIX_D
+    np.testing.assert_allclose(back.elements[2].matrix, m, atol=1e-5)
+
+
+def test_tdata_bad_sizes_and_names_are_refused() -> None:
+    with pytest.raises(ProtocolError, match="multiple of 70"):
+        decode(RawMessage(Header(1, "TDATA", "x", 0, 69, 0), b"\0" * 69))
+    with pytest.raises(ProtocolError, match="longer than 20"):
+        encode(TrackingData((TrackingElement("x" * 21, np.eye(4)),)))
+    with pytest.raises(ProtocolError, match="finite 4x4"):
+        encode(TrackingData((TrackingElement("tip", np.full((4, 4), np.nan)),)))
