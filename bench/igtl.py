@@ -40,7 +40,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import app.igtl.header as igtl_header  # noqa: E402
-from app.igtl.bridge import DEVICE_SHAPE, DEVICE_TIP, IgtlBridge, frame_messages  # noqa: E402
+from app.igtl.bridge import (  # noqa: E402
+    DEVICE_SHAPE,
+    DEVICE_TDATA,
+    DEVICE_TIP,
+    IgtlBridge,
+    frame_messages,
+    timing_metadata,
+)
 from app.igtl.crc64 import crc64, crc64_pure  # noqa: E402
 from app.igtl.frames import RAS_FROM_LPS  # noqa: E402
 from app.igtl.header import RawMessage, StreamReader, timestamp_from_unix_ns  # noqa: E402
@@ -81,6 +88,15 @@ def sizes() -> dict[str, int]:
     )
     out["frame total (4 messages)"] = sum(v for k, v in out.items() if not k.startswith("STATUS"))
     out["telemetry frame (browser path, same frame)"] = len(encode_telemetry(frame))
+    # v3 (header version 2) with the timing metadata on every message, and the optional TDATA
+    meta = timing_metadata(frame, time.time_ns(), time.time_ns())
+    v3 = {
+        dev: len(encode_message(m, dev, timestamp=ts, version=2, metadata=meta))
+        for dev, m in frame_messages(frame, RAS_FROM_LPS, tdata=True)
+    }
+    out["v3 with timing metadata: CatheterTip"] = v3[DEVICE_TIP]
+    out["v3 frame total (4 messages)"] = sum(v for k, v in v3.items() if k != DEVICE_TDATA)
+    out["TDATA CatheterTracking (tip + 90 points), v3"] = v3[DEVICE_TDATA]
     return out
 
 

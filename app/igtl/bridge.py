@@ -10,7 +10,12 @@ device                    type         content (RAS, mm; see :mod:`app.igtl.fram
 ``CatheterTipPoint``      POINT        one point ``tip`` at the tip position
 ``CatheterTipPosition``   POSITION     tip position + the same rotation as a quaternion (x, y, z, w)
 ``CatheterShape``         POLYDATA     the centerline: N points, one LINES cell 0..N-1 (insertion -> tip)
+``CatheterTracking``      TDATA        with ``tdata=True``: element ``Tip`` (6D, the CatheterTip pose) and
+                                       ``Shape000`` .. (3D, one per shape point), all in one message
 ========================  ===========  ==================================================================
+
+With ``header_version=2`` (OpenIGTLink v3) every message carries timing metadata: frame messages the capture
+time and the measured delays of their frame (:func:`timing_metadata`), STATUS messages when they were sent.
 
 2D-only frames (no ``tip_mm``, no shape) send none of these: pixel coordinates have no place in a RAS scene.
 Instead the STATUS ``TelecathTracking`` turns to NOT_FOUND ("no 3D tip") and back to OK when 3D returns.
@@ -36,6 +41,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import datetime
 import logging
 import math
 import time
@@ -57,10 +63,14 @@ from app.igtl.messages import (
     Position,
     Status,
     StatusCode,
+    TrackingData,
+    TrackingElement,
+    TrackingType,
     Transform,
     encode_message,
 )
 from app.igtl.server import ClientInfo, IgtlServer
+from app.net.delay_stats import telemetry_stage_delays_ms
 from app.operation_site.components import SiteContext
 from app.protocol.messages import CommandMsg, EventMsg, HelloMsg, LinkMsg
 from app.protocol.telemetry import Telemetry
@@ -71,6 +81,7 @@ __all__ = [
     "DEVICE_POINT",
     "DEVICE_POSITION",
     "DEVICE_SHAPE",
+    "DEVICE_TDATA",
     "DEVICE_TIP",
     "DEVICE_TRACKING",
     "IgtlBridge",
@@ -78,6 +89,8 @@ __all__ = [
     "capture_unix_ns",
     "event_code",
     "frame_messages",
+    "status_metadata",
+    "timing_metadata",
 ]
 
 log = logging.getLogger("telecath.igtl")
@@ -87,6 +100,8 @@ DEVICE_TIP = "CatheterTip"
 DEVICE_POINT = "CatheterTipPoint"
 DEVICE_POSITION = "CatheterTipPosition"
 DEVICE_SHAPE = "CatheterShape"
+DEVICE_TDATA = "CatheterTracking"
+MAX_TDATA_POINTS = 999  # element names Shape000 .. Shape998 (longer shapes are subsampled evenly)
 DEVICE_LINK = "TelecathLink"
 DEVICE_EVENT = "TelecathEvent"
 DEVICE_TRACKING = "TelecathTracking"
@@ -114,8 +129,11 @@ def capture_unix_ns(frame: Telemetry, arrival_mono_ns: int, wall_minus_mono_ns: 
     return arrival_mono_ns + wall_minus_mono_ns
 
 
-def frame_messages(frame: Telemetry, t_ras_camera: npt.NDArray[np.float64]) -> list[tuple[str, IgtlMessage]]:
-    """The 3D messages of one frame as ``(device name, message)``; empty for 2D-only frames. Pure."""
+def frame_messages(
+    frame: Telemetry, t_ras_camera: npt.NDArray[np.float64], *, tdata: bool = False
+) -> list[tuple[str, IgtlMessage]]:
+    """The 3D messages of one frame as ``(device name, message)``; empty for 2D-only frames. ``tdata`` adds
+    the TDATA ``CatheterTracking`` (tip pose + shape points) last. Pure."""
     shape = frame.shape.points_mm if frame.shape is not None and len(frame.shape.q) else None
     if frame.tip_mm is not None and all(math.isfinite(v) for v in frame.tip_mm):
         tip_cam: npt.NDArray[np.float64] | None = np.asarray(frame.tip_mm, dtype=np.float64)
@@ -136,7 +154,64 @@ def frame_messages(frame: Telemetry, t_ras_camera: npt.NDArray[np.float64]) -> l
     ]
     if shape_ras is not None and len(shape_ras) >= 2:
         out.append((DEVICE_SHAPE, PolyData(shape_ras, (tuple(range(len(shape_ras))),))))
+    if tdata:
+        elements = [TrackingElement("Tip", pose, TrackingType.SIX_D)]
+        if shape_ras is not None:
+            pts = shape_ras
+            if len(pts) > MAX_TDATA_POINTS:
+                pts = pts[np.linspace(0, len(pts) - 1, MAX_TDATA_POINTS).round().astype(int)]
+            for i, q in enumerate(pts):
+                m = np.eye(4)
+                m[:3, 3] = q
+                elements.append(TrackingElement(f"Shape{i:03d}", m, TrackingType.THREE_D))
+        out.append((DEVICE_TDATA, TrackingData(tuple(elements))))
     return out
+
+
+def _utc(unix_ns: int) -> str:
+    sec, ns = divmod(unix_ns, 1_000_000_000)
+    t = datetime.datetime.fromtimestamp(sec, datetime.UTC)
+    return t.strftime("%Y-%m-%dT%H:%M:%S") + f".{ns // 1000:06d}Z"
+
+
+def timing_metadata(frame: Telemetry, capture_ns: int, sent_ns: int) -> dict[str, str]:
+    """OpenIGTLink v3 metadata of a frame's messages: when it was captured and where its delay went. Pure.
+
+    ``capture_ns`` is :func:`capture_unix_ns`, ``sent_ns`` the bridge's wall clock as it encodes (UNIX ns).
+    Keys (values are decimal text; delays in ms with 3 decimals, absent when not measurable):
+
+    - ``frame_id``; ``capture_unix_ns`` (exact, where the header's timestamp is fixed point) and
+      ``capture_time_utc`` (ISO 8601, µs); ``capture_time_source``: ``capture`` (relayed and clock-synced),
+      ``capture_unsynced`` (relayed before the clock sync: offset unknown) or ``arrival`` (no RELAY);
+    - ``delay_capture_to_operation_ms``: capture -> received by the operation site (what the browsers'
+      delay readout starts from); ``delay_capture_to_igtl_ms``: capture -> this message encoded;
+    - ``delay_track_ms``, ``delay_reconstruct_ms``, ``delay_send_ms``, ``delay_net_so_ms``,
+      ``delay_relay_ms``: the site-side stages of docs/delay.md (:func:`app.net.delay_stats.stage_delays_ms`);
+    - ``clock_offset_error_ms``: the clock sync's error bound behind the cross-site figures.
+    """
+    r = frame.relay
+    synced = r is not None and r.offset_error_ns >= 0
+    source = "capture" if synced else ("capture_unsynced" if r is not None else "arrival")
+    meta = {
+        "frame_id": str(frame.frame_id),
+        "capture_unix_ns": str(capture_ns),
+        "capture_time_utc": _utc(capture_ns),
+        "capture_time_source": source,
+    }
+    if synced and r is not None:
+        meta["delay_capture_to_operation_ms"] = f"{(r.t_received_ns - frame.t_capture_ns - r.offset_ns) / 1e6:.3f}"
+    if source != "capture_unsynced":
+        meta["delay_capture_to_igtl_ms"] = f"{(sent_ns - capture_ns) / 1e6:.3f}"
+    for stage, v in telemetry_stage_delays_ms(frame).items():
+        meta[f"delay_{stage}_ms"] = f"{v:.3f}"
+    if synced and r is not None:
+        meta["clock_offset_error_ms"] = f"{r.offset_error_ns / 1e6:.3f}"
+    return meta
+
+
+def status_metadata(sent_ns: int) -> dict[str, str]:
+    """OpenIGTLink v3 metadata of a STATUS message: when it was sent (UNIX ns and ISO 8601 UTC)."""
+    return {"sent_unix_ns": str(sent_ns), "sent_time_utc": _utc(sent_ns)}
 
 
 class IgtlBridge:
@@ -152,6 +227,7 @@ class IgtlBridge:
         *,
         t_ras_world: npt.ArrayLike = frames.RAS_FROM_LPS,
         header_version: int = 1,
+        tdata: bool = False,
         handle: HandleMapping | None = None,
         on_pose: PoseHook | None = None,
         mono_ns: Callable[[], int] = time.monotonic_ns,
@@ -160,6 +236,7 @@ class IgtlBridge:
         self.t_ras_world = np.asarray(t_ras_world, dtype=np.float64).reshape(4, 4)
         self.t_world_camera = np.eye(4)
         self.header_version = header_version
+        self.tdata = tdata
         self.handle = handle or HandleMapping()
         self.on_pose = on_pose
         self._mono_ns, self._wall_ns = mono_ns, wall_ns
@@ -233,8 +310,11 @@ class IgtlBridge:
             self._status(DEVICE_EVENT, Status(int(event_code(msg.kind)), 0, msg.kind[:20], msg.detail))
 
     def _status(self, device: str, status: Status, *, sticky: bool = False) -> None:
-        ts = timestamp_from_unix_ns(self._wall_ns())
-        data = encode_message(status, device, timestamp=ts, version=self.header_version)
+        now = self._wall_ns()
+        meta = status_metadata(now) if self.header_version == 2 else None
+        data = encode_message(
+            status, device, timestamp=timestamp_from_unix_ns(now), version=self.header_version, metadata=meta
+        )
         self._server.publish(("STATUS", device), data, sticky=sticky)
 
     # ---- sending ------------------------------------------------------------------------------------
@@ -251,7 +331,7 @@ class IgtlBridge:
                 log.warning("frame %d not sent over OpenIGTLink: %s", pending[0].frame_id, exc)
 
     def _send_frame(self, frame: Telemetry, arrival_mono_ns: int) -> None:
-        msgs = frame_messages(frame, self.t_ras_camera)
+        msgs = frame_messages(frame, self.t_ras_camera, tdata=self.tdata)
         has_3d = bool(msgs)
         if has_3d != self._has_3d:
             self._has_3d = has_3d
@@ -263,9 +343,10 @@ class IgtlBridge:
             self._status(DEVICE_TRACKING, st, sticky=True)
         if not msgs:
             return
-        unix_ns = capture_unix_ns(frame, arrival_mono_ns, self._wall_ns() - self._mono_ns())
+        wall = self._wall_ns()
+        unix_ns = capture_unix_ns(frame, arrival_mono_ns, wall - self._mono_ns())
         ts = timestamp_from_unix_ns(unix_ns)
-        meta = {"frame_id": str(frame.frame_id)} if self.header_version == 2 else None
+        meta = timing_metadata(frame, unix_ns, wall) if self.header_version == 2 else None
         bundle = b"".join(
             encode_message(m, dev, timestamp=ts, version=self.header_version, metadata=meta) for dev, m in msgs
         )

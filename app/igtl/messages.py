@@ -293,8 +293,8 @@ def decode(raw: RawMessage) -> IgtlMessage:
         _size(t, c, len(c) % _TDATA.size == 0, f"a multiple of {_TDATA.size}")
         elements = []
         for off in range(0, len(c), _TDATA.size):
-            name, typ, *v = _TDATA.unpack_from(c, off)
-            elements.append(TrackingElement(_text(name), _matrix(tuple(v)), typ))
+            name, typ, *vals = _TDATA.unpack_from(c, off)
+            elements.append(TrackingElement(_text(name), _matrix(tuple(vals)), typ))
         return TrackingData(tuple(elements))
     if t == "POSITION":
         _size(t, c, len(c) in (12, 24, 28), "12, 24 or 28")

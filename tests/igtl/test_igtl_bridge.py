@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import socket
 import struct
 import time
@@ -11,12 +12,29 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 import pytest
 
-from app.igtl.bridge import DEVICE_LINK, DEVICE_SHAPE, DEVICE_TIP, DEVICE_TRACKING, IgtlBridge
+from app.igtl.bridge import (
+    DEVICE_LINK,
+    DEVICE_SHAPE,
+    DEVICE_TDATA,
+    DEVICE_TIP,
+    DEVICE_TRACKING,
+    IgtlBridge,
+    timing_metadata,
+)
 from app.igtl.handle import HandleMapping
 from app.igtl.header import Header, pack_header, pack_message, unix_ns_from_timestamp
-from app.igtl.messages import PolyData, Status, StatusCode, Transform, encode_message
+from app.igtl.messages import (
+    PolyData,
+    Status,
+    StatusCode,
+    TrackingData,
+    TrackingType,
+    Transform,
+    encode_message,
+)
 from app.igtl.server import REPLY_DEVICE
 from app.protocol.messages import CommandMsg, EventMsg, LinkMsg
+from app.protocol.telemetry import Relay, Stages
 
 from .fakes import FakeSite, RawClient, shape_points, telemetry, timeout
 
@@ -78,18 +96,85 @@ def test_frame_messages_reach_a_client_with_capture_timestamps() -> None:
     run(main)
 
 
-def test_v3_headers_carry_frame_id_metadata() -> None:
+def test_v3_every_message_carries_timing_metadata() -> None:
+    """Header version 2: each message of a frame carries the frame's capture time and its measured delays
+    (the same on all of them), STATUS messages when they were sent; the header timestamp is the capture time."""
+    mono = 50 * 10**9
+    offset = 3 * 10**9  # operation = surgery + 3 s
+
     async def main() -> None:
         site = FakeSite()
-        bridge = await started(site, header_version=2)
+        bridge = await started(
+            site, header_version=2, tdata=True, mono_ns=lambda: mono, wall_ns=lambda: mono + WALL_MINUS_MONO
+        )
         c = await connected(bridge)
-        site.push(telemetry(41, tip_mm=(1.0, 2.0, 3.0)))
-        raw, _ = await c.recv_until(DEVICE_TIP)
-        assert raw.header.version == 2 and raw.metadata == {"frame_id": "41"}
+        t_cap = mono - offset - 40_000_000  # captured 40 ms before "now" on the operation clock
+        f = dataclasses.replace(
+            telemetry(41, tip_mm=(1.0, 2.0, 3.0), shape=shape_points(20), t_capture_ns=t_cap),
+            t_processed_ns=t_cap + 4_000_000,
+            t_sent_ns=t_cap + 6_000_000,
+            stages=Stages(t_cap + 5_000_000),
+            relay=Relay(t_cap + offset + 30_000_000, t_cap + offset + 31_000_000, offset, 250_000),
+        )
+        site.push(f)
+        tracking, _ = await c.recv_until(DEVICE_TRACKING)  # 3D is available: a STATUS first
+        assert set(tracking.metadata) == {"sent_unix_ns", "sent_time_utc"}
+        got = {}
+        while DEVICE_TDATA not in got:
+            raw, msg = await c.recv()
+            got[raw.header.device_name] = (raw, msg)
+        assert list(got) == [DEVICE_TIP, "CatheterTipPoint", "CatheterTipPosition", DEVICE_SHAPE, DEVICE_TDATA]
+        capture_unix = t_cap + offset + WALL_MINUS_MONO
+        want = {
+            "frame_id": "41",
+            "capture_unix_ns": str(capture_unix),
+            "capture_time_utc": "2023-11-14T22:14:09.960000Z",
+            "capture_time_source": "capture",
+            "delay_capture_to_operation_ms": "30.000",
+            "delay_capture_to_igtl_ms": "40.000",
+            "delay_track_ms": "4.000",
+            "delay_reconstruct_ms": "1.000",
+            "delay_send_ms": "1.000",
+            "delay_net_so_ms": "24.000",
+            "delay_relay_ms": "1.000",
+            "clock_offset_error_ms": "0.250",
+        }
+        for raw, _ in got.values():
+            assert raw.header.version == 2 and raw.metadata == want
+            assert abs(unix_ns_from_timestamp(raw.header.timestamp) - capture_unix) <= 1
+        # TDATA: the tip pose (6D) and every shape point (3D), in RAS like the other messages
+        _, td = got[DEVICE_TDATA]
+        _, tip = got[DEVICE_TIP]
+        assert isinstance(td, TrackingData) and isinstance(tip, Transform)
+        assert [e.name for e in td.elements] == ["Tip"] + [f"Shape{i:03d}" for i in range(20)]
+        assert td.elements[0].type == TrackingType.SIX_D and td.elements[1].type == TrackingType.THREE_D
+        np.testing.assert_allclose(td.elements[0].matrix, tip.matrix, atol=1e-4)
+        _, shape = got[DEVICE_SHAPE]
+        assert isinstance(shape, PolyData)
+        np.testing.assert_allclose([e.matrix[:3, 3] for e in td.elements[1:]], shape.points_mm, atol=1e-4)
+        # STATUS: when it was sent
+        site.message(EventMsg(kind="stop", detail="operator stop"))
+        raw, _ = await c.recv_until("TelecathEvent")
+        assert raw.metadata == {
+            "sent_unix_ns": str(mono + WALL_MINUS_MONO),
+            "sent_time_utc": "2023-11-14T22:14:10.000000Z",
+        }
         await c.close()
         await bridge.stop()
 
     run(main)
+
+
+def test_timing_metadata_before_the_clock_sync_and_without_relay() -> None:
+    f = telemetry(7, tip_mm=(1.0, 2.0, 3.0))  # no RELAY: stamped with its arrival
+    meta = timing_metadata(f, 10**18, 10**18 + 2_000_000)
+    assert meta["capture_time_source"] == "arrival" and meta["delay_capture_to_igtl_ms"] == "2.000"
+    assert "delay_net_so_ms" not in meta and "clock_offset_error_ms" not in meta
+    unsynced = dataclasses.replace(f, relay=Relay(5, 6, 0, -1))
+    meta = timing_metadata(unsynced, 10**18, 10**18 + 2_000_000)
+    assert meta["capture_time_source"] == "capture_unsynced"
+    assert "delay_capture_to_igtl_ms" not in meta and "delay_capture_to_operation_ms" not in meta
+    assert meta["delay_relay_ms"] == "0.000" and meta["delay_track_ms"] == "0.000"
 
 
 def encode_nan(m: np.ndarray) -> bytes:

@@ -21,6 +21,9 @@ def test_off_by_default_and_on_with_a_port() -> None:
     assert igtl_components(_parse()) == []
     (bridge,) = igtl_components(_parse("--igtl-port", "18944", "--igtl-v3"))
     assert isinstance(bridge, IgtlBridge) and bridge.port == 18944 and bridge.header_version == 2
+    assert not bridge.tdata
+    (bridge,) = igtl_components(_parse("--igtl-port", "0", "--igtl-tdata"))
+    assert bridge.tdata and bridge.header_version == 1
 
 
 def test_bad_port_is_a_config_error() -> None:

@@ -8,6 +8,7 @@ the bytes telecath sends are the bytes pyigtl packs for the same polyline.
 from __future__ import annotations
 
 import asyncio
+import time
 
 import numpy as np
 import pyigtl
@@ -70,6 +71,37 @@ def test_pyigtl_client_receives_frames_and_drives_the_handle() -> None:
         finally:
             await asyncio.to_thread(client.stop)
             await raw.close()
+            await bridge.stop()
+
+    asyncio.run(asyncio.wait_for(main(), timeout(40)))
+
+
+def test_pyigtl_reads_the_v3_timing_metadata() -> None:
+    """pyigtl decodes the v3 messages (with TDATA in the stream, which it skips) and their timing metadata; its
+    timestamp is the frame's capture time."""
+
+    async def main() -> None:
+        site = FakeSite()
+        bridge = IgtlBridge(0, header_version=2, tdata=True)
+        await bridge.start(site)
+        client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=bridge.port)
+        try:
+            await asyncio.wait_for(bridge.server.wait_clients(1), timeout(10))
+            pts = shape_points(30)
+            t_cap = time.monotonic_ns() - 25_000_000  # a frame captured 25 ms ago (offset 0: same clock)
+            site.push(telemetry(9, tip_mm=tuple(float(v) for v in pts[-1]), shape=pts, t_capture_ns=t_cap, offset_ns=0))
+            want_unix = t_cap + time.time_ns() - time.monotonic_ns()
+            for device in (DEVICE_TIP, DEVICE_POINT):
+                msg = await asyncio.to_thread(client.wait_for_message, device, timeout(10))
+                assert msg is not None and msg.header_version == 2
+                meta = msg.metadata
+                assert meta["frame_id"] == "9" and meta["capture_time_source"] == "capture"
+                assert abs(int(meta["capture_unix_ns"]) - want_unix) < 5_000_000  # the two clocks read apart
+                assert float(meta["delay_capture_to_igtl_ms"]) >= 25.0
+                assert {"delay_track_ms", "delay_send_ms", "delay_net_so_ms", "clock_offset_error_ms"} <= set(meta)
+                assert abs(msg.timestamp - int(meta["capture_unix_ns"]) / 1e9) < 1e-6
+        finally:
+            await asyncio.to_thread(client.stop)
             await bridge.stop()
 
     asyncio.run(asyncio.wait_for(main(), timeout(40)))
