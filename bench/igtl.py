@@ -285,6 +285,7 @@ def main() -> int:
     n = args.frames or (300 if args.quick else 1800)
     sz = sizes()
     enc = encode_cost_us()
+    asyncio.run(delay_run(min(n, 60), args.fps))  # warm-up (imports, first connections), not reported
     with crc_impl(crc64_pure):
         enc_pure = encode_cost_us()
         delay_pure = asyncio.run(delay_run(n, args.fps))

@@ -101,7 +101,7 @@ def tip_direction(points: npt.ArrayLike, min_length_mm: float = 1e-6) -> npt.NDA
 def _shortest_arc(u: npt.NDArray[np.float64], d: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Rodrigues rotation taking unit ``u`` onto unit ``d``; well conditioned while ``u . d`` is not near -1."""
     c = float(d @ u)
-    v = np.cross(u, d)
+    v = np.array([u[1] * d[2] - u[2] * d[1], u[2] * d[0] - u[0] * d[2], u[0] * d[1] - u[1] * d[0]])  # u x d
     k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
     return np.asarray(np.eye(3) + k + k @ k / (1.0 + c), dtype=np.float64)
 

@@ -256,7 +256,8 @@ def encode(msg: IgtlMessage) -> tuple[str, bytes]:
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ProtocolError(f"polydata points must be (N, 3), got {pts.shape}", "bad_value")
         n = len(pts)
-        if any(i < 0 or i >= n for c in msg.lines for i in c):
+        idx = [i for c in msg.lines for i in c]
+        if idx and (min(idx) < 0 or max(idx) >= n):
             raise ProtocolError(f"polydata line index out of range 0..{n - 1}", "bad_value")
         lines = _cells(msg.lines)
         head = _POLY_HEAD.pack(n, 0, 0, len(msg.lines), 4 * len(lines), 0, 0, 0, 0, 0)
