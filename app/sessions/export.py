@@ -12,7 +12,7 @@ import sqlite3
 from pathlib import Path
 from typing import Any
 
-from app.errors import InputFileError
+from app.errors import ConfigError, InputFileError
 from app.sessions.mcap_export import CommandRow, EventRow, McapExport, SessionRows, TelemetryRow, map_session
 from app.sessions.recorder import iter_telemetry, list_sessions
 from app.sessions.trainee_metrics import TraineeMetrics, compute_metrics
@@ -222,7 +222,10 @@ def export_parquet(db: sqlite3.Connection, session_id: str, path: str | Path) ->
         ),
     }
     table = pa.table(cols).replace_schema_metadata(meta)
-    pq.write_table(table, str(path))
+    try:
+        pq.write_table(table, str(path))
+    except OSError as exc:
+        raise ConfigError(f"cannot write {path} ({exc}); choose another --out") from exc
 
 
 def _maybe_json(text: str) -> Any:

@@ -15,6 +15,7 @@ from pathlib import Path
 from mcap.writer import CompressionType
 from mcap_protobuf.writer import Writer
 
+from app.errors import ConfigError
 from app.sessions.mcap_export import McapExport
 
 __all__ = ["PROFILE", "write_mcap"]
@@ -23,11 +24,16 @@ PROFILE = ""  # protobuf channels with no ROS profile, as Foxglove's own protobu
 
 
 def write_mcap(export: McapExport, path: str | Path) -> Path:
-    """Write ``export`` to ``path`` atomically; returns the path."""
+    """Write ``export`` to ``path`` atomically; returns the path. Raises :class:`ConfigError` when the file
+    cannot be written (no such directory, no permission, disk full)."""
     p = Path(path)
     tmp = p.with_name(p.name + ".partial")
     try:
-        with open(tmp, "wb") as f:
+        f = open(tmp, "wb")  # noqa: SIM115 - closed by the with below; opening is what can fail on a bad --out
+    except OSError as exc:
+        raise ConfigError(f"cannot write {p} ({exc.strerror}); choose another --out") from exc
+    try:
+        with f:
             w = Writer(f, compression=CompressionType.LZ4, profile=PROFILE)
             seq: dict[str, int] = {}
             for m in export.messages:
@@ -39,6 +45,10 @@ def write_mcap(export: McapExport, path: str | Path) -> Path:
                 w.add_metadata(name, data)
             w.finish()  # type: ignore[no-untyped-call]
         os.replace(tmp, p)
+    except OSError as exc:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise ConfigError(f"cannot write {p} ({exc}); choose another --out") from exc
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()

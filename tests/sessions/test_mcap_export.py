@@ -287,3 +287,36 @@ def test_cli_errors_and_no_mesh(exported: Any, tmp_path: Path, capsys: pytest.Ca
     conn.close()
     assert "/phantom" not in exp.counts
     assert set(read_mcap(out)[1]) == set(TOPICS) - {"/phantom"}
+
+
+def test_bad_hello_and_unknown_phantom_still_export(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A recorded hello whose camera pose is not rigid and whose phantom file is not on this machine: the
+    export keeps the frames (3D in the left camera's frame), leaves the mesh out and says why."""
+    db = tmp_path / "odd.sqlite"
+    rec = Recorder(db)
+    rec.start_session("o", "odd", 0)
+    hello = _hello().model_dump(mode="json")
+    hello["camera_models"] = {"left": {"T_world_camera": [2.0] * 16}}
+    hello["phantom"] = str(tmp_path / "missing_phantom.json")
+    rec.event("o", 0, "hello", hello)
+    f = Telemetry(1, S, S, S, (1.0, 2.0), 0.0, False, tip_mm=(1.0, 2.0, 3.0))
+    rec.telemetry("o", 2 * S, 1, f.tip_px, 0.0, False, encode_telemetry(f))
+    rec.close()
+    out = tmp_path / "odd.mcap"
+    with caplog.at_level("WARNING", logger="telecath.sessions.export"):
+        assert main(["sessions", "export", "o", "--db", str(db), "--format", "mcap", "--out", str(out)]) == 0
+    assert "missing_phantom" in caplog.text
+    _, msgs, meta = read_mcap(out)
+    assert set(msgs) == {"/tip/2d", "/tip/3d", "/delays"}
+    assert msgs["/tip/3d"][0][2].frame_id == "left_camera" and meta["telecath.session"]["frame_3d"] == "left_camera"
+
+
+def test_unwritable_out_is_a_clear_error(exported: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    db_path, _, _ = exported
+    for fmt in ("mcap", "parquet"):
+        bad = tmp_path / "no" / "such" / f"dir.{fmt}"
+        args = ["sessions", "export", SID, "--db", str(db_path), "--format", fmt, "--out", str(bad), "--no-mesh"]
+        assert main(args if fmt == "mcap" else args[:-1]) == 2
+        err = capsys.readouterr().err
+        assert f"cannot write {bad}" in err and "choose another --out" in err
+        assert not bad.parent.exists()
