@@ -4,7 +4,9 @@
 - ``GET /api/sessions`` (instructor key) — sessions with who is connected and who has control.
 - ``GET /api/recordings/{session_id}`` (an invitation token of that session, or the instructor key) — the
   recording for the replay page: telemetry rows, events, the chart and the trainee metrics.
-- ``GET /api/recordings/{session_id}/export.csv`` (instructor token of that session, or the key).
+- ``GET /api/recordings/{session_id}/export.csv`` (instructor token of that session, or the key); likewise
+  ``export.parquet`` and ``export.mcap`` (for Foxglove, docs/foxglove.md; ``?mesh=false`` leaves the phantom
+  mesh out), built in a temporary file and sent as a download.
 - ``POST /api/recordings/{session_id}/replay3d`` (any invitation token of that session, or the key) — starts a
   3D replay of the recording on its own viser port (:mod:`app.scene.replay`) and returns ``{"url": ...}``.
   At most ``replays.max_alive`` replays live at once (newest wins); they stop when idle and all stop with the
@@ -20,15 +22,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import tempfile
 from collections.abc import AsyncIterator, Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import APIRouter, Header, HTTPException
-from fastapi.responses import PlainTextResponse
+from fastapi.responses import PlainTextResponse, Response
 from pydantic import BaseModel, Field
 
 from app.errors import InputFileError, PhantomError
-from app.sessions.export import export_csv, export_json
+from app.sessions.export import export_csv, export_json, export_mcap, export_parquet
 from app.sessions.recorder import open_recording
 from app.sessions.registry import Unauthorized
 from app.sessions.roles import Role
@@ -38,6 +42,8 @@ if TYPE_CHECKING:
     from app.scene.replay import ReplayRegistry
 
 __all__ = ["make_router"]
+
+_BINARY_EXPORTS = {"mcap": "application/octet-stream", "parquet": "application/vnd.apache.parquet"}
 
 
 class CreateSession(BaseModel):
@@ -128,6 +134,32 @@ def make_router(
             raise HTTPException(404, str(exc)) from exc
         finally:
             db.close()
+
+    @router.get("/api/recordings/{session_id}/export.{fmt}")
+    def export_file(
+        session_id: str, fmt: str, mesh: bool = True, authorization: Annotated[str | None, Header()] = None
+    ) -> Response:
+        if fmt not in _BINARY_EXPORTS:
+            raise HTTPException(404, f"no export format {fmt!r}; use csv, parquet or mcap")
+        require_session(authorization, session_id, {Role.INSTRUCTOR})
+        db = _db()
+        try:
+            with tempfile.TemporaryDirectory(prefix="telecath-export-") as d:
+                out = Path(d) / f"{session_id}.{fmt}"
+                if fmt == "mcap":
+                    export_mcap(db, session_id, out, mesh=mesh)
+                else:
+                    export_parquet(db, session_id, out)
+                data = out.read_bytes()
+        except InputFileError as exc:
+            raise HTTPException(404, str(exc)) from exc
+        finally:
+            db.close()
+        return Response(
+            data,
+            media_type=_BINARY_EXPORTS[fmt],
+            headers={"Content-Disposition": f'attachment; filename="telecath-{session_id}.{fmt}"'},
+        )
 
     @router.post("/api/recordings/{session_id}/replay3d")
     def replay3d(session_id: str, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import io
 import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import httpx
+import pyarrow.parquet as pq
 import pytest
+from mcap.reader import make_reader
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
@@ -115,6 +118,24 @@ def test_api_and_cli(site: Any, capsys: pytest.CaptureFixture[str], monkeypatch:
     assert api.get(f"/api/recordings/{sid}/export.csv", headers=obs).status_code == 403
     inst = {"Authorization": f"Bearer {site.tokens['instructor']}"}
     assert api.get(f"/api/recordings/{sid}/export.csv", headers=inst).text.startswith("frame_id,")
+    # binary exports of the live recording: instructors only, readable by the mcap and Parquet readers
+    viewer = _join(site, "observer")  # someone connected: frames are recorded, before the browser gets them
+    while not isinstance(viewer.recv(timeout=5), bytes):
+        pass
+    viewer.close()
+    assert api.get(f"/api/recordings/{sid}/export.mcap", headers=obs).status_code == 403
+    assert api.get(f"/api/recordings/{sid}/export.xlsx", headers=inst).status_code == 404
+    r = api.get(f"/api/recordings/{sid}/export.mcap", params={"mesh": "false"}, headers=inst, timeout=60)
+    assert r.status_code == 200 and f"telecath-{sid}.mcap" in r.headers["content-disposition"]
+    reader = make_reader(io.BytesIO(r.content))
+    summary = reader.get_summary()
+    assert summary is not None and summary.statistics is not None
+    topics = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+    assert topics.get("/tip/2d", 0) >= 1 and topics["/tip/2d"] == topics["/delays"]
+    r = api.get(f"/api/recordings/{sid}/export.parquet", headers=inst)
+    assert (
+        r.status_code == 200 and pq.read_table(io.BytesIO(r.content)).num_rows >= topics["/tip/2d"]
+    )  # still recording
     api.close()
 
     monkeypatch.setenv("TELECATH_INSTRUCTOR_KEY", KEY)
