@@ -24,7 +24,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".pp
 
 @dataclass(frozen=True, slots=True)
 class FrameIn:
-    index: int
+    index: int  # 0-based position in the input; messages and ``telecath track``'s CSV say ``index + 1``
     t_ns: int
     image: npt.NDArray[np.uint8]
     name: str
@@ -46,7 +46,7 @@ def _check_size(fr: FrameIn, first: tuple[int, ...] | None) -> tuple[int, ...]:
     shape = fr.image.shape
     if first is not None and shape[:2] != first[:2]:
         raise InputFileError(
-            f"frame {fr.index} ({fr.name}) is {shape[1]}x{shape[0]} but the stream started at "
+            f"frame {fr.index + 1} ({fr.name}) is {shape[1]}x{shape[0]} but the stream started at "
             f"{first[1]}x{first[0]}; all frames must have one size (split the input where the size changes)"
         )
     return first or shape
@@ -69,7 +69,7 @@ def iter_frames(path: Path, fps: float) -> Iterator[FrameIn]:
         for i, f in enumerate(files):
             img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
             if img is None or img.dtype != np.uint8:
-                raise InputFileError(f"frame {i}: cannot read image {f} (corrupt, or not 8-bit); fix or remove it")
+                raise InputFileError(f"frame {i + 1}: cannot read image {f} (corrupt, or not 8-bit); fix or remove it")
             if img.ndim == 3 and img.shape[2] == 4:
                 img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
             fr = FrameIn(i, round(i * 1e9 / fps), np.asarray(img, dtype=np.uint8), f.name)

@@ -40,7 +40,7 @@ def test_track_video(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert "tracked 24 frames" in capsys.readouterr().out
     rows = _read(out)
     assert list(rows[0]) == ["frame", "t", "tip_x", "tip_y", "speed", "moving"]
-    assert len(rows) == 24 and rows[3]["frame"] == "3" and float(rows[3]["t"]) == pytest.approx(0.1)
+    assert len(rows) == 24 and rows[3]["frame"] == "4" and float(rows[3]["t"]) == pytest.approx(0.1)
     for row, (_, truth) in zip(rows, frames, strict=True):
         assert row["tip_x"] != ""
         # MJPG compression and the round cap: a loose bound; the benchmark measures the real error
@@ -94,15 +94,16 @@ def test_malformed_input_gives_clear_errors(tmp_path: Path, capsys: pytest.Captu
     cv2.imwrite(str(mixed / "001.png"), img)
     cv2.imwrite(str(mixed / "002.png"), img[:240, :320])
     err = _err(capsys, ["track", str(mixed), "--out", out])
-    assert "frame 2 (002.png) is 320x240" in err and "640x480" in err
+    assert "frame 3 (002.png) is 320x240" in err and "640x480" in err
     corrupt = tmp_path / "corrupt"
     corrupt.mkdir()
     cv2.imwrite(str(corrupt / "000.png"), img)
     (corrupt / "001.png").write_bytes(b"\x89PNG broken")
-    assert "frame 1: cannot read image" in _err(capsys, ["track", str(corrupt), "--out", out])
+    assert "frame 2: cannot read image" in _err(capsys, ["track", str(corrupt), "--out", out])
     assert "ROI must be" in _err(capsys, ["track", str(mixed), "--out", out, "--roi", "1,2,3"])
     assert "--first-tip" in _err(capsys, ["track", str(mixed), "--out", out, "--first-tip", "abc"])
     assert "--fps" in _err(capsys, ["track", str(mixed), "--out", out, "--fps", "0"])
+    assert not Path(out).exists() and not list(tmp_path.glob("*.part"))  # failures leave no CSV behind
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
     assert "cannot write the CSV" in _err(capsys, ["track", str(mixed), "--out", str(blocker / "tips.csv")])
@@ -120,6 +121,14 @@ def test_track_a_simulator_recording_against_its_truth(tmp_path: Path) -> None:
     rows = _read(out)
     truth = [json.loads(line) for line in (rec / "truth.jsonl").read_text().splitlines()]
     assert len(rows) == len(truth) == 45
+    assert [int(r["frame"]) for r in rows] == [t["frame_id"] for t in truth]  # frame N of the CSV is truth N
+    assert b"\r\n" not in out.read_bytes() and out.read_bytes().count(b"\n") == 46  # LF line ends
+    pngs = sorted(p.stem for p in (rec / "front").glob("*.png")) if (rec / "front").is_dir() else []
+    assert pngs in ([], [f"{i:06d}" for i in range(1, 46)])
+    # the recording folder itself: its front video, the same rows
+    out2 = tmp_path / "tips2.csv"
+    assert main(["track", str(rec), "--out", str(out2)]) == 0
+    assert out2.read_bytes() == out.read_bytes()
     err = [
         np.hypot(
             float(r["tip_x"]) - t["cameras"]["front"]["tip_px"][0],
@@ -128,3 +137,14 @@ def test_track_a_simulator_recording_against_its_truth(tmp_path: Path) -> None:
         for r, t in zip(rows, truth, strict=True)
     ]
     assert np.median(err) < 1.0 and max(err) < 3.0  # MJPG-compressed, so looser than the benchmark
+
+
+def test_folder_of_videos_says_which_file_to_pass(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for name in ("left.avi", "right.avi"):
+        vw = cv2.VideoWriter(str(tmp_path / name), cv2.VideoWriter.fourcc(*"MJPG"), 30.0, (64, 48), isColor=True)
+        vw.write(np.zeros((48, 64, 3), np.uint8))
+        vw.release()
+    out = tmp_path / "tips.csv"
+    err = _err(capsys, ["track", str(tmp_path), "--out", str(out)])
+    assert f"telecath track {tmp_path / 'left.avi'}" in err and "right.avi" in err
+    assert not out.exists()
