@@ -6,7 +6,9 @@ its capture thread (rendering, tracking, stereo) then never competes for this pr
 event loop with the operation site's relay, 3D view and recorder. ``--one-process`` runs both uvicorn servers
 in this process's loop instead. Ctrl-C (or SIGTERM) stops the operation site, then the surgery site, each
 cleanly through its lifespan. Defaults: surgery 8700, operation 8800 on 127.0.0.1; the link token is
-``TELECATH_LINK_TOKEN`` or, if unset, a fresh random one (handed to the child, so nobody has to type it).
+``TELECATH_LINK_TOKEN`` or, if unset, a fresh random one (handed to the child, so nobody has to type it); the
+instructor key (``/api/sessions``, the dashboard) is ``TELECATH_INSTRUCTOR_KEY`` or, if unset, a fresh random one
+that the demo prints, as ``telecath operation-site`` does (docs/configuration.md).
 """
 
 from __future__ import annotations
@@ -35,18 +37,44 @@ from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import DEFAULT_SURGERY_PORT
 from app.surgery_site.world import make_reconstructor, make_tracker, make_world
 
-__all__ = ["DemoUrls", "register", "run_demo"]
+__all__ = ["DemoUrls", "ready_lines", "register", "run_demo"]
 
 
 @dataclass(frozen=True, slots=True)
 class DemoUrls:
     """``page`` opens the chart (with an instructor invitation when the site has sessions);
-    ``invitations`` maps a role to its page URL (empty without sessions)."""
+    ``invitations`` maps a role to its page URL (empty without sessions); ``instructor_key`` is the key that
+    creates sessions (``/api/sessions``) and ``key_from_env`` whether it came from ``TELECATH_INSTRUCTOR_KEY``."""
 
     page: str
     surgery: str
     operation: str
     invitations: dict[str, str] = field(default_factory=dict)
+    instructor_key: str = ""
+    key_from_env: bool = False
+
+
+def ready_lines(urls: DemoUrls) -> list[str]:
+    """What the demo prints once both sites listen; the instructor's link comes last, labelled ``instructor:``."""
+    lines = [f"telecath demo: surgery site {urls.surgery}, operation site {urls.operation}"]
+    for role, url in urls.invitations.items():
+        if role != "instructor":
+            label = f"{role} invitation" if role in ("trainee", "observer") else role
+            lines.append(f"  {label}: {url}")
+    if urls.key_from_env:
+        lines.append("  instructor key: the one in TELECATH_INSTRUCTOR_KEY (for /api/sessions and telecath sessions)")
+    elif urls.instructor_key:
+        # Shown once on the terminal of whoever started the demo; never logged.
+        lines.append(
+            f"  instructor key (TELECATH_INSTRUCTOR_KEY): {urls.instructor_key} "
+            "(for /api/sessions and telecath sessions)"
+        )
+    lines.append(f"instructor: {urls.page}")
+    lines.append(
+        "  open the instructor link, press Arm (the manipulator starts disarmed); arrow keys drive, Space stops, "
+        "Esc = emergency stop; Ctrl-C quits"
+    )
+    return lines
 
 
 def _invitations(site: object, base: str) -> dict[str, str]:
@@ -154,12 +182,14 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
         child, s_port = await _start_surgery_process(args, token)
     try:
         surgery_url = f"ws://{args.host}:{s_port}"
+        key = os.environ.get("TELECATH_INSTRUCTOR_KEY", "")
         o_settings = OperationSettings(
             link_token=token,
             surgery_url=surgery_url,
             host=args.host,
             port=args.operation_port,
             db_path=Path(args.db) if args.db else None,
+            instructor_key=key,
         )
         o_app = build_operation_app(o_settings, args)
         o_server = QuietServer(make_config(o_app, args.host, args.operation_port))
@@ -179,6 +209,8 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
                     surgery=surgery_url,
                     operation=f"ws://{args.host}:{port}/ws",
                     invitations=invitations,
+                    instructor_key=o_app.state.site.instructor_key,
+                    key_from_env=bool(key),
                 )
             )
             await stop.wait()
@@ -195,17 +227,7 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
 
 def _run(args: argparse.Namespace) -> int:
     def ready(urls: DemoUrls) -> None:
-        print(f"telecath demo: surgery site {urls.surgery}, operation site {urls.operation}")
-        for role, url in urls.invitations.items():
-            if role != "instructor":
-                label = f"{role} invitation" if role in ("trainee", "observer") else role
-                print(f"  {label}: {url}")
-        print(f"open {urls.page}", flush=True)
-        print(
-            "  then press Arm (the manipulator starts disarmed); arrow keys drive, Space stops, Esc = emergency "
-            "stop; Ctrl-C quits",
-            flush=True,
-        )
+        print("\n".join(ready_lines(urls)), flush=True)
 
     async def main() -> None:
         stop = asyncio.Event()

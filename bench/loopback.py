@@ -178,7 +178,7 @@ async def _run(
         invitations: dict[str, str] = {}
         deadline = time.monotonic() + 30
         assert proc.stdout is not None
-        while True:  # the "open URL" line comes last
+        while True:  # the "instructor: URL" line comes last
             line = await asyncio.to_thread(proc.stdout.readline)
             if not line or time.monotonic() > deadline:
                 raise RuntimeError("telecath demo did not start")
@@ -187,7 +187,7 @@ async def _run(
                 surgery, operation = m.group(1), m.group(2)
             if inv := re.search(r"(\w+) invitation: \S+#join=(\S+)", line):
                 invitations[inv.group(1)] = inv.group(2)
-            if line.startswith("open "):
+            if line.startswith("instructor: "):
                 if tok := re.search(r"#join=(\S+)", line):
                     invitations["instructor"] = tok.group(1)
                 break
