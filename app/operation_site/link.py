@@ -3,7 +3,9 @@
 Opens ``/ws/telemetry`` (binary frames + hello/chart/status/event) and ``/ws/control`` (commands out, pongs
 and errors back) with the link token as a bearer header. The link is ``up`` once both sockets are open and
 the hello has arrived; on any failure it goes ``down``, closes both, and retries with exponential back-off
-(from ``backoff_initial_s`` doubling to ``backoff_max_s``). Clock sync pings the surgery site on the control
+(from ``backoff_initial_s`` doubling to ``backoff_max_s``), counting its attempts since the link was last up
+(``attempt N`` in the state and the log); when nothing answers at the address, the reason hints at the fix
+(is ``telecath surgery-site`` running there? check ``--surgery``). Clock sync pings the surgery site on the control
 socket every ``ping_interval_s`` (every 100 ms for the first 5), see :class:`app.net.clock.ClockSync`.
 """
 
@@ -60,6 +62,8 @@ class SurgeryLink:
         self.clock = ClockSync()
         self.state = LinkMsg(state="connecting", surgery=settings.surgery_url)
         self.connects = 0
+        self.attempts = 0  # connection attempts since the link was last up (1 = the first)
+        self.retry_delay_s = 0.0  # the back-off before the next attempt (capped at backoff_max_s)
         self.bad_messages = 0
         self.refusals: dict[str, int] = {}  # ErrorMsg codes from the surgery site on the current connection
         self._control: ClientConnection | None = None
@@ -119,7 +123,8 @@ class SurgeryLink:
         s = self.settings
         delay = s.backoff_initial_s
         while True:
-            self._set_state("connecting", f"attempt {self.connects + 1}")
+            self.attempts += 1
+            self._set_state("connecting", f"attempt {self.attempts}")
             detail = ""
             was_up = False
             try:
@@ -151,11 +156,18 @@ class SurgeryLink:
                 )
             except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
                 detail = f"cannot reach {s.surgery_url}: {type(exc).__name__}: {exc}"
+                if isinstance(exc, OSError | TimeoutError):  # nothing (or no WebSocket server) answers there
+                    detail += f"; is `telecath surgery-site` running at {s.surgery_url}? check --surgery"
             finally:
                 self._control = None
             if was_up:
                 delay = s.backoff_initial_s
-            self._set_state("down", f"{detail}; retrying in {delay:.1f} s")
+                self.attempts = 0
+            self.retry_delay_s = delay
+            after = f"retrying in {delay:.3g} s" + (
+                f" (attempt {self.attempts + 1}; back-off capped at {s.backoff_max_s:.3g} s)" if self.attempts else ""
+            )
+            self._set_state("down", f"{detail}; {after}")
             await asyncio.sleep(delay)
             delay = min(delay * 2, s.backoff_max_s)
 
