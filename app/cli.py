@@ -2,6 +2,9 @@
 
 Each registered sub-command sets ``func`` (``args -> int`` exit status) with ``parser.set_defaults``.
 Errors of the :class:`app.errors.TelecathError` family are printed as one line and exit with status 2.
+
+The sub-command modules (and with them numpy, OpenCV, FastAPI, numba ...) are imported only when a command line
+needs the full parser: ``telecath --version`` answers from this module alone.
 """
 
 from __future__ import annotations
@@ -44,9 +47,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _asks_version(argv: Sequence[str]) -> bool:
+    """``--version`` among the options before the sub-command (where argparse would take it)."""
+    for arg in argv:
+        if arg == "--version":
+            return True
+        if arg == "--" or not arg.startswith("-"):
+            return False
+    return False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if _asks_version(args_in):
+        print(f"telecath {__version__}")
+        return 0
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(args_in)
     level = logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO
     logging.basicConfig(level=level, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
     func = getattr(args, "func", None)

@@ -104,8 +104,10 @@ def site_lifespan(site: Any) -> Callable[[Any], contextlib.AbstractAsyncContextM
 
 def add_tls_arguments(p: argparse.ArgumentParser, scheme: str) -> None:
     """``--tls-cert`` / ``--tls-key`` for a site's command (docs/security.md, "TLS")."""
-    p.add_argument("--tls-cert", default=None, help=f"serve {scheme} with this PEM certificate (with --tls-key)")
-    p.add_argument("--tls-key", default=None, help="PEM private key for --tls-cert")
+    p.add_argument(
+        "--tls-cert", default=None, help=f"serve {scheme} with this PEM certificate (with --tls-key; default: no TLS)"
+    )
+    p.add_argument("--tls-key", default=None, help="PEM private key for --tls-cert (default: none)")
 
 
 def serve_forever(app: Any, host: str, port: int, args: argparse.Namespace) -> int:

@@ -25,7 +25,7 @@ def add_igtl_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="PORT",
-        help="serve OpenIGTLink on PORT (18944); off if absent",
+        help="serve OpenIGTLink on PORT (Slicer uses 18944; 0 = any free; default: off)",
     )
     g.add_argument("--igtl-host", default="127.0.0.1", metavar="ADDR", help="address to bind (default 127.0.0.1)")
     g.add_argument("--igtl-v3", action="store_true", help="send v3 messages (header version 2 + metadata)")

@@ -51,7 +51,11 @@ def _link(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``experiment transmission`` and ``link`` to ``telecath``."""
-    exp = sub.add_parser("experiment", help="reproduce the paper's experiments")
+    exp = sub.add_parser(
+        "experiment",
+        help="reproduce the paper's experiments",
+        description="Reproduce the seed paper's experiments (today: transmission, paper 000 III.D).",
+    )
     exp_sub = exp.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
     tx = exp_sub.add_parser(
         "transmission",
@@ -63,16 +67,25 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tx.add_argument("--runs", type=int, default=5, help="runs (default 5, as the paper)")
     tx.add_argument("--preset", default="china-japan", help=f"link preset: {', '.join(PRESETS)} (default china-japan)")
     tx.add_argument("--quality", type=int, default=90, help="JPEG quality 1..100 (default 90)")
-    tx.add_argument("--source", choices=("sim", "synthetic"), default="sim", help="frames: simulator or synthetic")
-    tx.add_argument("--seed", type=int, default=0)
-    tx.add_argument("--out", metavar="DIR", help="write transmission.json and transmission.png here")
+    tx.add_argument(
+        "--source", choices=("sim", "synthetic"), default="sim", help="frames: simulator or synthetic (default sim)"
+    )
+    tx.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    tx.add_argument(
+        "--out", metavar="DIR", help="write transmission.json and transmission.png here (default: print only)"
+    )
     tx.add_argument("--progress", action="store_true", help="show the progress bar even when not a terminal")
     tx.add_argument("--no-progress", action="store_true", help="never show the progress bar")
     tx.set_defaults(func=_experiment)
 
-    link = sub.add_parser("link", help="run the impairment proxy: point the operation site at it")
+    link = sub.add_parser(
+        "link",
+        help="run the impairment proxy: point the operation site at it",
+        description="Run the impairment link (a TCP proxy with delay, jitter, bandwidth and stalls, docs/delay.md) "
+        "in front of a surgery site; point the operation site's --surgery at the port it prints.",
+    )
     link.add_argument("target_host", help="surgery site host")
     link.add_argument("target_port", type=int, help="surgery site port")
     link.add_argument("--port", type=int, default=0, help="listen port on 127.0.0.1 (default: any free port)")
-    link.add_argument("--preset", default="china-japan", help=f"one of {', '.join(PRESETS)}")
+    link.add_argument("--preset", default="china-japan", help=f"one of {', '.join(PRESETS)} (default china-japan)")
     link.set_defaults(func=_link)

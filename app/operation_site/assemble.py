@@ -48,7 +48,9 @@ def add_operation_arguments(
     )
     g.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
     g.add_argument("--scene-port", type=int, default=0, help="port of the 3D view (default: any free port)")
-    g.add_argument("--scene-mesh", default=None, help="STL/OBJ/PLY (world frame, mm) to show instead of the phantom")
+    g.add_argument(
+        "--scene-mesh", default=None, help="STL/OBJ/PLY (world frame, mm) to show (default: the phantom's own mesh)"
+    )
     g.add_argument(
         "--wiimote-handle",
         action="store_true",
@@ -58,7 +60,8 @@ def add_operation_arguments(
         "--wiimote",
         choices=WIIMOTES,
         default=wiimote_default,
-        help="Wiimote for the fly-through: simulated (steered from the 3D view's panel), hid (a real one), none",
+        help="Wiimote for the fly-through: simulated (steered from the 3D view's panel), hid (a real one), none "
+        f"(default {wiimote_default})",
     )
     add_igtl_arguments(p)
 

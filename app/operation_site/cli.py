@@ -48,7 +48,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--surgery", default=None, help="surgery site URL ws://HOST:PORT (default ws://127.0.0.1:8700)")
     p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1; TELECATH_OPERATION_HOST)")
     p.add_argument("--port", type=int, default=None, help="port (default 8800, 0 = any free)")
-    p.add_argument("--db", default=None, help="record every session into this SQLite file (TELECATH_DB)")
+    p.add_argument(
+        "--db", default=None, help="record every session into this SQLite file (TELECATH_DB; default: no recording)"
+    )
     p.add_argument("--public-url", default=None, help="base URL in invitation links (default http://HOST:PORT)")
     add_tls_arguments(p, "https/wss")
     p.add_argument("--surgery-ca", default=None, help="CA file to verify a wss:// surgery site (default: system)")

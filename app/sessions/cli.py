@@ -25,23 +25,42 @@ DEFAULT_DB = "recordings/telecath.sqlite"
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("sessions", help="create training sessions; list and export recordings")
+    p = sub.add_parser(
+        "sessions",
+        help="create training sessions; list and export recordings",
+        description="Create training sessions on a running operation site; list and export the sessions of a "
+        "recording (docs/sessions.md).",
+    )
     ss = p.add_subparsers(dest="sessions_command", metavar="ACTION", required=True)
 
-    c = ss.add_parser("create", help="create a session on a running operation site and print invitation links")
-    c.add_argument("--site", default="http://127.0.0.1:8800", help="operation site base URL")
+    c = ss.add_parser(
+        "create",
+        help="create a session on a running operation site and print invitation links",
+        description="Create a training session on a running operation site (POST /api/sessions with the instructor "
+        "key) and print its instructor, trainee and observer invitation links.",
+    )
+    c.add_argument(
+        "--site", default="http://127.0.0.1:8800", help="operation site base URL (default http://127.0.0.1:8800)"
+    )
     c.add_argument("--name", required=True, help="session name shown to participants")
     c.add_argument("--key", default=None, help="instructor key (default: $TELECATH_INSTRUCTOR_KEY)")
     c.set_defaults(func=_create)
 
-    ls = ss.add_parser("list", help="list the sessions in a recording")
+    ls = ss.add_parser(
+        "list", help="list the sessions in a recording", description="List the sessions recorded in a SQLite file."
+    )
     ls.add_argument("--db", default=DEFAULT_DB, help=f"recording file (default {DEFAULT_DB})")
     ls.set_defaults(func=_list)
 
-    e = ss.add_parser("export", help="export one recorded session as CSV (telemetry) or JSON (everything)")
-    e.add_argument("session_id")
-    e.add_argument("--db", default=DEFAULT_DB)
-    e.add_argument("--format", choices=("csv", "json"), default="json")
+    e = ss.add_parser(
+        "export",
+        help="export one recorded session as CSV (telemetry) or JSON (everything)",
+        description="Export one recorded session as CSV (one telemetry row per frame) or JSON (frames, commands, "
+        "events, participants, metrics).",
+    )
+    e.add_argument("session_id", help="the session id (telecath sessions list)")
+    e.add_argument("--db", default=DEFAULT_DB, help=f"recording file (default {DEFAULT_DB})")
+    e.add_argument("--format", choices=("csv", "json"), default="json", help="output format (default json)")
     e.add_argument("--out", default="-", help="output file (default standard output)")
     e.set_defaults(func=_export)
 

@@ -102,39 +102,78 @@ def _snapshot(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``telecath sim ...``."""
-    p = sub.add_parser("sim", help="simulator data sets: record, chessboard, snapshot")
+    p = sub.add_parser(
+        "sim",
+        help="simulator data sets: record, chessboard, snapshot",
+        description="Data sets from the simulator (the aortic-arch phantom seen by the papers' cameras): a "
+        "recording with ground truth, chessboard views for calibration, or one snapshot (docs/simulator.md).",
+    )
     s = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     s.required = True
 
-    r = s.add_parser("record", help="record frames, videos, ground truth, calibration and phantom")
+    r = s.add_parser(
+        "record",
+        help="record frames, videos, ground truth, calibration and phantom",
+        description="Run the simulator for --seconds of simulated time under a command script and write, for "
+        "each camera, an MJPG video (and PNG frames unless --no-png), the ground truth per frame (truth.jsonl, "
+        "frame_id from 1), the calibration and the phantom (layout in docs/simulator.md). Shows progress.",
+    )
     r.add_argument("--seconds", type=float, default=10.0, help="simulated seconds to record (default 10)")
-    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--out", required=True, help="output folder (created if missing)")
     r.add_argument("--script", help="commands JSON lines {t, insert_mm_s, rotate_deg_s} (default: insert, turn, back)")
-    r.add_argument("--tour", metavar="BRANCH", help="drive into BRANCH (e.g. left_common_carotid); ~25 s")
-    r.add_argument("--initial-depth-mm", type=float, default=40.0, help="catheter inserted at the start")
-    r.add_argument("--seed", type=int, default=0, help="random seed (noise, bubbles); same seed = same data")
-    r.add_argument("--cameras", default="front,left,right", help="comma list of front,left,right")
-    r.add_argument("--style", choices=("silicone", "xray"), default="silicone")
-    r.add_argument("--no-png", action="store_true", help="videos and truth only")
+    r.add_argument(
+        "--tour", metavar="BRANCH", help="drive into BRANCH (e.g. left_common_carotid); ~25 s (default: the --script)"
+    )
+    r.add_argument(
+        "--initial-depth-mm", type=float, default=40.0, help="catheter inserted at the start in mm (default 40)"
+    )
+    r.add_argument(
+        "--seed", type=int, default=0, help="random seed (noise, bubbles); same seed = same data (default 0)"
+    )
+    r.add_argument(
+        "--cameras", default="front,left,right", help="comma list of front,left,right (default front,left,right)"
+    )
+    r.add_argument(
+        "--style",
+        choices=("silicone", "xray"),
+        default="silicone",
+        help="look: silicone phantom in colour, or an X-ray-like grey (default silicone)",
+    )
+    r.add_argument("--no-png", action="store_true", help="videos and truth only (default: PNG frames too)")
     for q in (r,):
-        q.add_argument("--bubbles", type=int, default=0, help="hard case: N drifting bubbles/glints")
-        q.add_argument("--epipolar-aligned", action="store_true", help="hard case: level stereo baseline")
-        q.add_argument("--timing-offset-ms", type=float, default=0.0, help="hard case: right camera earlier")
-        q.add_argument("--refraction", action="store_true", help="hard case: refraction through the wall")
+        q.add_argument("--bubbles", type=int, default=0, help="hard case: N drifting bubbles/glints (default 0)")
+        q.add_argument("--epipolar-aligned", action="store_true", help="hard case: level stereo baseline (default off)")
+        q.add_argument(
+            "--timing-offset-ms",
+            type=float,
+            default=0.0,
+            help="hard case: right camera earlier by this many ms (default 0)",
+        )
+        q.add_argument("--refraction", action="store_true", help="hard case: refraction through the wall (default off)")
     r.set_defaults(func=_record)
 
-    c = s.add_parser("chessboard", help="render 8x6-corner chessboard views for calibration")
-    c.add_argument("--views", type=int, default=20)
-    c.add_argument("--out", required=True)
-    c.add_argument("--square-mm", type=float, default=25.0)
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--cameras", default="left,right")
+    c = s.add_parser(
+        "chessboard",
+        help="render 8x6-corner chessboard views for calibration",
+        description="Render chessboard views (8x6 inner corners) seen by the simulated cameras, with the true "
+        "poses, corners and calibration, as input for telecath calibrate / calibrate-stereo.",
+    )
+    c.add_argument("--views", type=int, default=20, help="number of board poses (default 20)")
+    c.add_argument("--out", required=True, help="output folder (created if missing)")
+    c.add_argument("--square-mm", type=float, default=25.0, help="square size in mm (default 25)")
+    c.add_argument("--seed", type=int, default=0, help="random seed of the poses (default 0)")
+    c.add_argument("--cameras", default="left,right", help="comma list of front,left,right (default left,right)")
     c.add_argument("--epipolar-aligned", action="store_true", help="the level stereo rig of that hard case")
     c.set_defaults(func=_chessboard)
 
-    n = s.add_parser("snapshot", help="write one picture per camera (docs/img/sim_*.png)")
-    n.add_argument("--out", default="docs/img")
-    n.add_argument("--seed", type=int, default=0)
-    n.add_argument("--depth-mm", type=float, default=215.0)
-    n.add_argument("--style", choices=("silicone", "xray"), default="silicone")
+    n = s.add_parser(
+        "snapshot",
+        help="write one picture per camera (docs/img/sim_*.png)",
+        description="Write one picture per camera (sim_front.png, sim_left.png, sim_right.png) with the catheter "
+        "steered into the left common carotid.",
+    )
+    n.add_argument("--out", default="docs/img", help="output folder (default docs/img)")
+    n.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    n.add_argument("--depth-mm", type=float, default=215.0, help="insertion depth in mm (default 215)")
+    n.add_argument("--style", choices=("silicone", "xray"), default="silicone", help="look (default silicone)")
     n.set_defaults(func=_snapshot)

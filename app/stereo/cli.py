@@ -213,7 +213,12 @@ def _reconstruct(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``calibrate``, ``calibrate-stereo`` and ``reconstruct`` to ``telecath``."""
-    c = sub.add_parser("calibrate", help="calibrate one camera from chessboard views (Zhang's method)")
+    c = sub.add_parser(
+        "calibrate",
+        help="calibrate one camera from chessboard views (Zhang's method)",
+        description="Calibrate one camera from a folder of chessboard views (Zhang's method): prints the "
+        "per-view errors, RMS, parameter σ and rejected views, and writes OpenCV FileStorage YAML (docs/stereo.md).",
+    )
     c.add_argument("--images", required=True, help="folder of chessboard images")
     c.add_argument("--inner", default="8x6", help="inner corners per row x per column (default 8x6)")
     c.add_argument("--square-mm", type=float, required=True, help="chessboard square size in mm")
@@ -221,16 +226,26 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     c.add_argument("--out", required=True, help="output OpenCV FileStorage YAML")
     c.set_defaults(func=_calibrate)
 
-    s = sub.add_parser("calibrate-stereo", help="calibrate a stereo pair from paired chessboard views")
+    s = sub.add_parser(
+        "calibrate-stereo",
+        help="calibrate a stereo pair from paired chessboard views",
+        description="Calibrate a stereo pair from paired chessboard views (each camera, then the pair) and "
+        "compare OpenCV's and Loop-Zhang rectification; writes OpenCV FileStorage YAML (docs/stereo.md).",
+    )
     s.add_argument("--left", required=True, help="folder of left-camera chessboard images")
     s.add_argument("--right", required=True, help="folder of right-camera images, same poses in the same order")
     s.add_argument("--inner", default="8x6", help="inner corners per row x per column (default 8x6)")
     s.add_argument("--square-mm", type=float, required=True, help="chessboard square size in mm")
-    s.add_argument("--k3", action="store_true", help="also estimate k3")
+    s.add_argument("--k3", action="store_true", help="also estimate k3 (default: k1, k2, p1, p2)")
     s.add_argument("--out", required=True, help="output OpenCV FileStorage YAML")
     s.set_defaults(func=_calibrate_stereo)
 
-    r = sub.add_parser("reconstruct", help="3D catheter shape from a stereo image pair, two folders or two videos")
+    r = sub.add_parser(
+        "reconstruct",
+        help="3D catheter shape from a stereo image pair, two folders or two videos",
+        description="Reconstruct the 3D catheter (left camera frame, mm) from a stereo image pair, two folders or "
+        "two videos with a stereo calibration; one JSON object per frame (docs/stereo.md).",
+    )
     r.add_argument("--stereo", required=True, help="stereo calibration YAML (telecath calibrate-stereo)")
     r.add_argument("--left", required=True, help="left image, folder of images or video")
     r.add_argument("--right", required=True, help="right image, folder of images or video")

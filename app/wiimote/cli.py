@@ -23,37 +23,72 @@ __all__ = ["decode_to_json", "iter_ir_frames", "register"]
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``wiimote`` and ``pose`` to ``telecath``."""
-    w = sub.add_parser("wiimote", help="Wiimote over HID: list, watch live, decode a report, simulate IR frames")
+    w = sub.add_parser(
+        "wiimote",
+        help="Wiimote over HID: list, watch live, decode a report, simulate IR frames",
+        description="A Nintendo Wiimote over HID (hidapi) or simulated: list the ones paired, watch one live, "
+        "decode an input report, or write simulated IR frames for telecath pose (docs/wiimote.md).",
+    )
     wsub = w.add_subparsers(dest="wiimote_command", metavar="ACTION", required=True)
-    p = wsub.add_parser("list", help="list the Wiimotes hidapi can see")
+    p = wsub.add_parser(
+        "list",
+        help="list the Wiimotes hidapi can see",
+        description="List the Wiimotes hidapi can see (vendor 0x057e): path, product and serial.",
+    )
     p.set_defaults(func=_cmd_list)
-    p = wsub.add_parser("watch", help="live buttons, accelerometer and IR points in the terminal")
+    p = wsub.add_parser(
+        "watch",
+        help="live buttons, accelerometer and IR points in the terminal",
+        description="Show a Wiimote's buttons, accelerometer and IR points live in the terminal (a real one, or "
+        "the simulator with --sim).",
+    )
     p.add_argument("--sim", action="store_true", help="use the simulated Wiimote instead of a real one")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--rate", type=float, default=10.0, help="terminal refresh rate in Hz (default 10)")
     p.set_defaults(func=_cmd_watch)
-    p = wsub.add_parser("decode", help="decode one input report given as hex bytes, report id first; prints JSON")
+    p = wsub.add_parser(
+        "decode",
+        help="decode one input report given as hex bytes, report id first; prints JSON",
+        description="Decode one Wiimote input report given as hex bytes (report id first) and print it as JSON.",
+    )
     p.add_argument("hex", nargs="+", help='e.g. "33 00 00 80 80 9a ff ff ff ..." or 3300008080...')
     p.add_argument(
         "--calibration",
         help="the 10-byte accelerometer calibration block as hex (default: a real Wiimote's, xwiimote doc/eeprom.dump)",
     )
     p.set_defaults(func=_cmd_decode)
-    p = wsub.add_parser("simulate", help="write simulated IR frames (robot sweep) as JSON lines for telecath pose")
-    p.add_argument("--seconds", type=float, default=5.0)
-    p.add_argument("--noise-px", type=float, default=0.5)
-    p.add_argument("--seed", type=int, default=0)
+    p = wsub.add_parser(
+        "simulate",
+        help="write simulated IR frames (robot sweep) as JSON lines for telecath pose",
+        description="Write the simulated Wiimote's IR frames of a robot sweep past the 4-LED beacon as JSON lines "
+        "(input of telecath pose), optionally with the true poses.",
+    )
+    p.add_argument("--seconds", type=float, default=5.0, help="length of the sweep in seconds (default 5)")
+    p.add_argument("--noise-px", type=float, default=0.5, help="IR point noise, σ in pixels (default 0.5)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
     p.add_argument("--beacon", help="beacon JSON (default: the recommended non-coplanar beacon)")
     p.add_argument("--out", required=True, help="frames .jsonl to write")
-    p.add_argument("--truth", help="also write the true poses as CSV (same columns as telecath pose)")
+    p.add_argument(
+        "--truth", help="also write the true poses as CSV (same columns as telecath pose; default: not written)"
+    )
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("pose", help="6-DoF pose of recorded Wiimote IR frames (JSON lines) against a 4-LED beacon")
+    p = sub.add_parser(
+        "pose",
+        help="6-DoF pose of recorded Wiimote IR frames (JSON lines) against a 4-LED beacon",
+        description="Estimate the 6-DoF pose of recorded Wiimote IR frames (JSON lines) against a 4-LED beacon "
+        "(paper 001) and write one CSV row per frame.",
+    )
     p.add_argument("--ir", required=True, help='frames, one JSON object a line: {"t": s, "points": [[u, v], ...]}')
     p.add_argument("--beacon", required=True, help='beacon JSON: {"leds_mm": [[x, y, z] x 4]}')
-    p.add_argument("--method", choices=["calibrated", "dual-quaternion", "sqpnp", "ippe"], default="calibrated")
-    p.add_argument("--filter", choices=["kalman", "none"], default="kalman")
-    p.add_argument("--sigma-px", type=float, default=0.58, help="pixel noise the Kalman filter assumes")
+    p.add_argument(
+        "--method",
+        choices=["calibrated", "dual-quaternion", "sqpnp", "ippe"],
+        default="calibrated",
+        help="pose solver (default calibrated)",
+    )
+    p.add_argument("--filter", choices=["kalman", "none"], default="kalman", help="smoothing (default kalman)")
+    p.add_argument("--sigma-px", type=float, default=0.58, help="pixel noise the Kalman filter assumes (default 0.58)")
     p.add_argument("--out", required=True, help="poses CSV: t,tx_mm,ty_mm,tz_mm,rx_deg,ry_deg,rz_deg")
     p.set_defaults(func=_cmd_pose)
 
