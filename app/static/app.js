@@ -42,23 +42,52 @@
   // An invitation (docs/sessions.md) rides in the URL fragment, which browsers never send to a server:
   // /#join=TOKEN. When present it is the first message on every (re)connection.
   const joinToken = new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
-  state.joined = !joinToken;
+  state.joined = false; // true only once the site's welcome arrived
+  // A refused invitation (the site answers with error "unauthorized" and closes 1008) is final: the page says
+  // so and stops reconnecting; so does a page opened without one (it never connects).
+  const INVALID_INVITATION = "this invitation is not valid: ask the instructor for a new link";
+  const NO_INVITATION = "this page needs an invitation link (it ends in #join=…): ask the instructor for one; " +
+    "instructors get theirs from `telecath demo` or `telecath sessions create`";
+  state.refused = null; // the message shown when the site refused this page (no retry after it)
+  state.connectAttempts = 0;
+  state.retryScheduled = false;
+  let joinRefused = null; // the "unauthorized" error that came before the close
+
+  function refuse(text, detail) {
+    state.refused = text;
+    setLink("refused", detail || text);
+    const el = $("notice");
+    if (el) { el.textContent = text; el.hidden = false; }
+    logEvent(text, "error");
+  }
 
   // ---- socket -------------------------------------------------------------------------------------------------
   function connect() {
+    state.retryScheduled = false;
+    if (!joinToken) { refuse(NO_INVITATION); return; }
     const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws";
     ws = new WebSocket(url);
     ws.binaryType = "arraybuffer";
     state.socket = "connecting";
+    state.connectAttempts++;
+    let opened = false;
     ws.onopen = () => {
+      opened = true;
       state.socket = "open";
       retryMs = 200;
       if (joinToken) send(P.makeJoin(joinToken, new URLSearchParams(location.hash.replace(/^#/, "")).get("name") || ""));
       ping();
     };
-    ws.onclose = () => {
+    ws.onclose = (ev) => {
       state.socket = "closed";
-      setLink("down", "operation site unreachable");
+      state.joined = false;
+      if (ev.code === 1008 || joinRefused) { // policy: the site answered and refused this page; retrying cannot help
+        if (joinRefused) refuse(INVALID_INVITATION, joinRefused.detail);
+        else refuse("the operation site refused this page: " + (ev.reason || "policy violation"), ev.reason);
+        return;
+      }
+      setLink("down", opened ? "connection to the operation site lost; reconnecting" : "operation site unreachable");
+      state.retryScheduled = true;
       setTimeout(connect, retryMs);
       retryMs = Math.min(retryMs * 2, 2000);
     };
@@ -136,6 +165,7 @@
       case "chart": loadChart(m); break;
       case "event": logEvent(`${m.kind}: ${m.detail}`, m.kind.includes("stop") ? "error" : ""); break;
       case "error":
+        if (m.code === "unauthorized" && !state.joined) joinRefused = m;
         state.errors.push(m);
         if (state.errors.length > 50) state.errors.shift();
         logEvent(`error ${m.code}: ${m.detail}`, "error");
