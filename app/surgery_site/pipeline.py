@@ -5,6 +5,8 @@
 MANIP and STAGES sections (TIP3D and SHAPE when the stereo step found the catheter; STAGES' ``t_3d_done_ns``
 equals ``t_processed_ns`` on frames without a stereo step). With ``stereo_every=N`` the stereo step runs on
 every Nth frame only (frame ids divisible by N), for machines that cannot reconstruct at the full frame rate.
+A tip the tracker places outside the tracked image (``[0, w) x [0, h)``, the hello's ``image_size``) is sent as
+lost, as docs/protocol.md promises clients, and counted in ``out_of_frame``.
 Pure given its parts and a clock: the caller passes ``clock_ns`` (the adapter
 passes ``time.monotonic_ns``; tests pass a fake), so stage timestamps are testable.
 """
@@ -54,6 +56,7 @@ class Pipeline:
         self.shape_quantum_mm = shape_quantum_mm
         self.stereo_every = max(1, int(stereo_every))
         self.errors = 0
+        self.out_of_frame = 0  # tips the tracker placed outside the image, sent as lost
 
     def process(self, frame: Frame, manip: ManipulatorState | None, last: CommandRecord) -> Telemetry:
         """Track (and reconstruct) one frame. ``t_sent_ns`` is left 0: the sender stamps it per socket."""
@@ -62,6 +65,10 @@ class Pipeline:
             raise TrackingError(f"frame {frame.frame_id} has no {self.camera!r} image (has {sorted(frame.images)})")
         obs = self.tracker.track(image, frame.t_capture_ns)
         t_processed = self.clock_ns()
+        tip_px = obs.tip_px
+        if tip_px is not None and not (0 <= tip_px[0] < image.shape[1] and 0 <= tip_px[1] < image.shape[0]):
+            self.out_of_frame += 1
+            tip_px = None
         tip_mm = shape = None
         t_3d = t_processed
         stereo_due = frame.frame_id % self.stereo_every == 0
@@ -85,9 +92,9 @@ class Pipeline:
             t_capture_ns=frame.t_capture_ns,
             t_processed_ns=t_processed,
             t_sent_ns=0,
-            tip_px=obs.tip_px,
+            tip_px=tip_px,
             speed_px_s=obs.speed_px_s,
-            moving=obs.moving,
+            moving=obs.moving and tip_px is not None,
             velocity_px_s=obs.velocity_px_s,
             speed_mm_s=speed_mm_s,
             force_n=manip.force_n if manip is not None else None,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from app.errors import ConfigError, DeviceError, SafetyError, TrackingError
-from app.interfaces import Frame, FrameSource, Manipulator, ManipulatorLimits, Shape3D, Tracker
+from app.interfaces import Frame, FrameSource, Manipulator, ManipulatorLimits, Shape3D, TipObservation, Tracker
 from app.surgery_site.capture_loop import CaptureLoop
 from app.surgery_site.detector import DarkTipDetector
 from app.surgery_site.pipeline import CommandRecord, Pipeline
@@ -145,6 +145,28 @@ def test_pipeline_builds_every_section_with_stage_times() -> None:
     assert t3.tip_mm == (9.0, 0.0, 300.0) and t3.shape is not None and len(t3.shape.q) == 10
     assert t3.manip.last_command_seq == 5 and t3.manip.t_last_command_applied_ns == 400
     assert t3.force_n == st.force_n and t3.velocity_px_s is not None and t3.speed_mm_s is not None
+
+
+class FixedTip:
+    """A tracker that reports the tips it is given, in turn (to put one outside the image)."""
+
+    def __init__(self, tips: list[tuple[float, float]]) -> None:
+        self.tips = tips
+
+    def track(self, image: np.ndarray, t_capture_ns: int) -> TipObservation:
+        return TipObservation(self.tips.pop(0), 1.0, True, (1.0, 0.0))
+
+
+def test_pipeline_sends_a_tip_outside_the_image_as_lost() -> None:
+    """docs/protocol.md: a valid tip lies in [0, w) x [0, h) of the hello's image_size."""
+    world = SimpleWorld(now_ns=0)
+    f = world.grab(500)
+    h, w = f.images["front"].shape[:2]
+    tips = [(0.0, 0.0), (w - 0.5, h - 0.5), (float(w), 10.0), (10.0, -0.25), (-1.0, 5.0)]
+    p = Pipeline(FixedTip(list(tips)), clock_ns=FakeClock())
+    got = [p.process(f, None, CommandRecord()) for _ in tips]
+    assert [t.tip_px for t in got] == [tips[0], tips[1], None, None, None]
+    assert [t.moving for t in got] == [True, True, False, False, False] and p.out_of_frame == 3
 
 
 def test_settings_validate_and_read_the_environment() -> None:
