@@ -52,6 +52,7 @@ class DemoUrls:
     invitations: dict[str, str] = field(default_factory=dict)
     instructor_key: str = ""
     key_from_env: bool = False
+    token_from_env: bool = False
 
 
 def ready_lines(urls: DemoUrls) -> list[str]:
@@ -61,6 +62,13 @@ def ready_lines(urls: DemoUrls) -> list[str]:
         if role != "instructor":
             label = f"{role} invitation" if role in ("trainee", "observer") else role
             lines.append(f"  {label}: {url}")
+    if urls.token_from_env:
+        lines.append("  link token (surgery site): the one in TELECATH_LINK_TOKEN")
+    else:
+        lines.append(
+            "  link token (surgery site): random, not shown; export TELECATH_LINK_TOKEN before the demo to connect "
+            "your own client to it (docs/protocol.md)"
+        )
     if urls.key_from_env:
         lines.append("  instructor key: the one in TELECATH_INSTRUCTOR_KEY (for /api/sessions and telecath sessions)")
     elif urls.instructor_key:
@@ -211,6 +219,7 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
                     invitations=invitations,
                     instructor_key=o_app.state.site.instructor_key,
                     key_from_env=bool(key),
+                    token_from_env=bool(os.environ.get("TELECATH_LINK_TOKEN")),
                 )
             )
             await stop.wait()

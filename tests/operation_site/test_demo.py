@@ -34,6 +34,7 @@ def test_ready_lines_label_the_instructor_link_and_print_a_random_key() -> None:
     from_env = ready_lines(DemoUrls("p", "s", "o", instructor_key="k" * 32, key_from_env=True))
     assert not any("k" * 32 in line for line in from_env)  # a key the user set is not echoed
     assert any("TELECATH_INSTRUCTOR_KEY" in line for line in from_env)
+    assert any("link token (surgery site): random, not shown; export TELECATH_LINK_TOKEN" in ln for ln in lines)
 
 
 def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], float]) -> None:
