@@ -34,7 +34,38 @@ COMMAND_MODULES = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+# The module that registers each top-level command: a command line naming one of these imports only that module
+# (``telecath sim record`` does not load FastAPI). Commands missing here still work: all modules load for them.
+COMMAND_OWNERS = {
+    "demo": "app.demo",
+    "surgery-site": "app.surgery_site.cli",
+    "operation-site": "app.operation_site.cli",
+    "sim": "app.sim.cli",
+    "track": "app.vision.cli",
+    "calibrate": "app.stereo.cli",
+    "calibrate-stereo": "app.stereo.cli",
+    "reconstruct": "app.stereo.cli",
+    "wiimote": "app.wiimote.cli",
+    "pose": "app.wiimote.cli",
+    "experiment": "app.net.cli",
+    "link": "app.net.cli",
+    "sessions": "app.sessions.cli",
+}
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The sub-command a command line names (its first positional argument), if any."""
+    for arg in argv:
+        if arg == "--":
+            return None
+        if not arg.startswith("-"):
+            return arg
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``telecath`` parser. Given the command line, only the module owning its command is imported (when
+    ``COMMAND_OWNERS`` knows it); otherwise, and for ``telecath --help``, every command module."""
     parser = argparse.ArgumentParser(
         prog="telecath",
         description="Tele-operated catheter training: coordinates instead of images.",
@@ -42,7 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"telecath {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for DEBUG)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    command = _command_of(argv) if argv is not None else None
+    owner = COMMAND_OWNERS.get(command or "")
+    for name in (owner,) if owner in COMMAND_MODULES else COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
 
@@ -62,7 +95,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if _asks_version(args_in):
         print(f"telecath {__version__}")
         return 0
-    parser = build_parser()
+    parser = build_parser(args_in)
     args = parser.parse_args(args_in)
     level = logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO
     logging.basicConfig(level=level, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")

@@ -80,3 +80,16 @@ def test_version_after_a_subcommand_is_not_taken_for_the_top_level_flag(capsys: 
     with pytest.raises(SystemExit) as exit_info:
         main(["sessions", "list", "--version"])
     assert exit_info.value.code == 2 and "unrecognized arguments: --version" in capsys.readouterr().err
+
+
+def test_a_command_line_imports_only_its_command_s_module() -> None:
+    """``telecath sim ...`` builds its parser without the web servers' modules (FastAPI, uvicorn, viser)."""
+    code = (
+        "import json, sys\n"
+        "from app.cli import build_parser\n"
+        "args = build_parser(['-v', 'sim', 'record', '--out', 'x']).parse_args(['-v', 'sim', 'record', '--out', 'x'])\n"
+        "loaded = [m for m in ('fastapi', 'uvicorn', 'viser', 'app.demo', 'app.stereo.cli') if m in sys.modules]\n"
+        "print(json.dumps({'command': args.command, 'out': args.out, 'loaded': loaded}))\n"
+    )
+    result = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert result == {"command": "sim", "out": "x", "loaded": []}

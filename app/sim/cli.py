@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 from app.errors import ConfigError
@@ -47,6 +48,7 @@ def _record(args: argparse.Namespace) -> int:
         if args.tour not in tree.branch_names:
             raise ConfigError(f"--tour: unknown branch {args.tour!r}; choose from {', '.join(tree.branch_names)}")
         script = tour_script(tree, args.tour, args.initial_depth_mm)
+    t0 = time.perf_counter()
     meta = record(
         args.out,
         args.seconds,
@@ -55,10 +57,16 @@ def _record(args: argparse.Namespace) -> int:
         cameras=_cameras(args.cameras),
         hard=_hard(args),  # type: ignore[arg-type]
         render=RenderSettings(style=args.style),
-        png=not args.no_png,
+        png=args.png,
         initial_depth_mm=args.initial_depth_mm,
+        progress=True if args.progress else None,
     )
-    print(f"wrote {meta['frames']} frames x {len(meta['cameras'])} cameras ({','.join(meta['cameras'])}) to {args.out}")  # type: ignore[arg-type]
+    took = time.perf_counter() - t0
+    frames, cams = int(meta["frames"]), list(meta["cameras"])  # type: ignore[call-overload]
+    print(
+        f"wrote {frames} frames x {len(cams)} cameras ({','.join(cams)}) to {args.out} in {took:.1f} s "
+        f"({float(meta['seconds']) / took:.2f}x real time{', with PNGs' if args.png else ''})"  # type: ignore[arg-type]
+    )
     return 0
 
 
@@ -115,7 +123,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "record",
         help="record frames, videos, ground truth, calibration and phantom",
         description="Run the simulator for --seconds of simulated time under a command script and write, for "
-        "each camera, an MJPG video (and PNG frames unless --no-png), the ground truth per frame (truth.jsonl, "
+        "each camera, an MJPG video (and PNG frames with --png), the ground truth per frame (truth.jsonl, "
         "frame_id from 1), the calibration and the phantom (layout in docs/simulator.md). Shows progress.",
     )
     r.add_argument("--seconds", type=float, default=10.0, help="simulated seconds to record (default 10)")
@@ -139,7 +147,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default="silicone",
         help="look: silicone phantom in colour, or an X-ray-like grey (default silicone)",
     )
-    r.add_argument("--no-png", action="store_true", help="videos and truth only (default: PNG frames too)")
+    r.add_argument(
+        "--png",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="also write every frame as DIR/<camera>/000001.png ... (default: off, videos and truth only; "
+        "PNGs cost ~3x the rest)",
+    )
+    r.add_argument(
+        "--progress",
+        action="store_true",
+        help="show the progress bar even when not a terminal (default: terminal only)",
+    )
     for q in (r,):
         q.add_argument("--bubbles", type=int, default=0, help="hard case: N drifting bubbles/glints (default 0)")
         q.add_argument("--epipolar-aligned", action="store_true", help="hard case: level stereo baseline (default off)")

@@ -5,7 +5,7 @@ Layout of ``telecath sim record --out DIR``::
     DIR/meta.json                 seed, fps, cameras, frame count, hard cases, render settings
     DIR/commands.jsonl            the command script that was played (reproducible with the same seed)
     DIR/truth.jsonl               one ground-truth object per frame (keys: app/sim/truth.py), frame order
-    DIR/<camera>/000001.png ...   every frame of every camera (BGR PNG)
+    DIR/<camera>/000001.png ...   every frame of every camera (BGR PNG; only with ``png=True`` / ``--png``)
     DIR/<camera>.avi              the same frames as an MJPG video at the camera's fps
     DIR/calib/<camera>.yaml       OpenCV FileStorage: camera_matrix, distortion_coefficients, image_width,
                                   image_height, T_camera_world (4x4 mm, world -> camera), fps
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -171,11 +172,18 @@ def record(
     cameras: Iterable[str] = ("front", "left", "right"),
     hard: HardCases | None = None,
     render: RenderSettings | None = None,
-    png: bool = True,
+    png: bool = False,
     video: bool = True,
     initial_depth_mm: float = 40.0,
+    progress: bool | None = False,
 ) -> dict[str, object]:
-    """Run the simulator for ``seconds`` of simulated time and write the data set; returns the meta dict."""
+    """Run the simulator for ``seconds`` of simulated time and write the data set; returns the meta dict.
+
+    ``progress``: a tqdm bar on stderr (True), none (False), or only when stderr is a terminal (None).
+    PNGs are off by default: at ~5 ms of CPU each they cost more than rendering and the MJPG videos together
+    (three cameras: ~18 ms per frame with them, ~6 without; ``bench/sim_record.py``)."""
+    from tqdm import tqdm
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     world = SimWorld(cameras, seed=seed, hard=hard, render=render, initial_depth_mm=initial_depth_mm)
@@ -207,7 +215,15 @@ def record(
     refused = 0
     pending = list(cmds)
     try:
-        with (out / "truth.jsonl").open("w", encoding="utf-8") as tf:
+        bar = tqdm(
+            total=n_frames,
+            desc="sim record",
+            unit="frame",
+            file=sys.stderr,
+            disable=None if progress is None else not progress,
+            leave=False,
+        )
+        with bar, (out / "truth.jsonl").open("w", encoding="utf-8") as tf:
             for k in range(n_frames):
                 t_ns = round(k * 1e9 / fps)
                 while pending and pending[0].t_s * 1e9 <= t_ns:
@@ -229,6 +245,7 @@ def record(
                         cv2.imwrite(str(out / name / f"{k + 1:06d}.png"), bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
                     if name in writers:
                         writers[name].write(bgr)
+                bar.update(1)
     finally:
         for vw in writers.values():
             vw.release()

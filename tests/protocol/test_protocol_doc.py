@@ -90,7 +90,7 @@ EXAMPLES = [ln.strip() for ln in _section("5. JSON messages").splitlines() if ln
 
 
 def test_every_message_type_has_an_example_that_parses() -> None:
-    seen = {m.parse_message(text).type for text in EXAMPLES}  # type: ignore[union-attr]
+    seen = {m.parse_message(text).type for text in EXAMPLES}
     assert seen >= set(m._TYPES) - {"feedback_mode"}, f"no example for {set(m._TYPES) - seen}"
 
 

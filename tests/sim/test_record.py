@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -43,6 +44,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
             "3",
             "--bubbles",
             "1",
+            "--png",
         ]
     )
     assert code == 0
@@ -83,14 +85,26 @@ def test_record_writes_frames_videos_truth_calibration_and_phantom(dataset: Path
 
 def test_same_seed_same_data(tmp_path: Path) -> None:
     script = [Command(0.0, 10.0, 45.0)]
-    a = record(tmp_path / "a", 0.2, script, seed=5, cameras=("front",), video=False)
-    b = record(tmp_path / "b", 0.2, script, seed=5, cameras=("front",), video=False)
+    a = record(tmp_path / "a", 0.2, script, seed=5, cameras=("front",), video=False, png=True)
+    b = record(tmp_path / "b", 0.2, script, seed=5, cameras=("front",), video=False, png=True)
     assert a["frames"] == b["frames"] == 6
     assert (tmp_path / "a" / "truth.jsonl").read_bytes() == (tmp_path / "b" / "truth.jsonl").read_bytes()
     for k in range(1, 7):
         assert (tmp_path / "a/front" / f"{k:06d}.png").read_bytes() == (
             tmp_path / "b/front" / f"{k:06d}.png"
         ).read_bytes()
+
+
+def test_default_record_shows_progress_and_writes_no_pngs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """By default: videos and truth, no PNG folders (they cost ~3x the rest); a progress bar (forced here, as
+    stderr is not a terminal) counts every frame; the summary says how fast it went against real time."""
+    out = tmp_path / "d"
+    assert main(["sim", "record", "--seconds", "0.5", "--out", str(out), "--cameras", "front", "--progress"]) == 0
+    captured = capsys.readouterr()
+    assert (out / "front.avi").is_file() and not (out / "front").exists()
+    assert len((out / "truth.jsonl").read_text().splitlines()) == 15
+    assert "sim record" in captured.err and "15/15" in captured.err
+    assert re.search(r"wrote 15 frames x 1 cameras \(front\) to \S+ in [\d.]+ s \([\d.]+x real time\)", captured.out)
 
 
 def test_video_source_replays_the_recording(dataset: Path) -> None:
