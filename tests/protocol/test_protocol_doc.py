@@ -172,9 +172,11 @@ def test_order_after_join_and_renumbered_manip_seq(sites: Any, tmo: Callable[[fl
         while len(order) < 5:
             data = c.recv(timeout=tmo(5))
             assert isinstance(data, str), f"a binary frame before the session state (got {order})"
-            kind = json.loads(data)["type"]
-            if kind not in ("pong", "status", "event"):
-                order.append(kind)
+            msg = json.loads(data)
+            if msg["type"] == "hello":
+                assert msg["site"] == "surgery"  # relayed unchanged, as section 5 says
+            if msg["type"] not in ("pong", "status", "event"):
+                order.append(msg["type"])
         assert order == ["link", "hello", "chart", "welcome", "session"]
         c.send(m.dump_message(m.ControlMsg(action="arm")))
         recv_json(c, lambda msg: msg["type"] == "session" and msg["state"]["armed"], tmo(5))
