@@ -28,9 +28,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import numpy.typing as npt
-from scipy.ndimage import gaussian_filter1d
 
 from app.errors import PhantomError, SafetyError
 from app.interfaces import ManipulatorLimits, ManipulatorState
@@ -67,6 +67,21 @@ class _Leg:
     branch: Branch
     start_index: int
     s0: float  # path arc length of this leg's first point
+
+
+def _gaussian_rows(points: npt.NDArray[np.float64], sigma: float) -> npt.NDArray[np.float64]:
+    """Gaussian smoothing along axis 0, edges repeated: scipy's ``gaussian_filter1d(points, sigma, axis=0,
+    mode="nearest")`` (radius ``int(4 sigma + 0.5)``) through OpenCV, which ``sim record`` imports anyway, so the
+    command does not pay scipy.ndimage's import (about a second of CPU). A test checks the two agree."""
+    radius = int(4.0 * sigma + 0.5)
+    out = cv2.GaussianBlur(
+        np.ascontiguousarray(points, dtype=np.float64),
+        (1, 2 * radius + 1),
+        sigmaX=0,
+        sigmaY=sigma,
+        borderType=cv2.BORDER_REPLICATE,
+    )
+    return np.asarray(out, dtype=np.float64).reshape(points.shape)
 
 
 def _transport(tangents: F64, n0: F64) -> F64:
@@ -148,7 +163,7 @@ class Catheter:
             p = self.path_points
             # point-reflect the ends so straight ends stay straight and keep their length
             padded = np.concatenate([2 * p[0] - p[n:0:-1], p, 2 * p[-1] - p[-2 : -n - 2 : -1]])
-            smooth = gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[n : n + len(p)]
+            smooth = _gaussian_rows(padded, sigma)[n : n + len(p)]
             smooth[0] = p[0]
             self.path_points = smooth
             seg = np.diff(self.path_points, axis=0)

@@ -171,3 +171,20 @@ def test_custom_tree_dead_end_without_children() -> None:
     tree = VesselTree("tube", (TREE.root,))
     cath = Catheter(tree, depth_mm=1000.0)
     assert cath.at_dead_end and math.isclose(cath.depth_mm, TREE.root.arclength_mm[-1])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.integers(min_value=1, max_value=120),
+    sigma=st.floats(min_value=0.3, max_value=60.0),
+    seed=st.integers(min_value=0, max_value=2**16),
+)
+def test_path_smoothing_equals_scipys_gaussian_filter1d(rows: int, sigma: float, seed: int) -> None:
+    """The catheter path's smoothing (OpenCV, so ``sim record`` skips scipy's import) is scipy's filter."""
+    from scipy.ndimage import gaussian_filter1d
+
+    from app.sim.catheter import _gaussian_rows
+
+    points = np.random.default_rng(seed).normal(scale=50.0, size=(rows, 3)).cumsum(axis=0)
+    expected = gaussian_filter1d(points, sigma, axis=0, mode="nearest")
+    np.testing.assert_allclose(_gaussian_rows(points, sigma), expected, rtol=0, atol=1e-9)
