@@ -246,6 +246,7 @@ def record(
                     if name in writers:
                         writers[name].write(bgr)
                 bar.update(1)
+            bar.refresh()  # the last count is shown even when tqdm's rate limit skipped drawing it
     finally:
         for vw in writers.values():
             vw.release()
