@@ -38,6 +38,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from results_io import write_results  # noqa: E402  (bench/results_io.py; this folder is on sys.path)
 from websockets.asyncio.client import connect  # noqa: E402
 
 from app.net.clock import ClockSync  # noqa: E402
@@ -487,7 +488,7 @@ def main() -> int:
     }
     out = ROOT / "bench" / "results" / "delay.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    write_results(out, result, quick=args.quick)
 
     def row(name: str, s: dict[str, Any]) -> str:
         p99 = f"{s['p99']:>9.2f}" if "p99" in s else " " * 9

@@ -33,6 +33,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from results_io import write_results  # noqa: E402  (bench/results_io.py; this folder is on sys.path)
+
 from app.igtl.bridge import DEVICE_SHAPE, DEVICE_TIP, IgtlBridge, frame_messages  # noqa: E402
 from app.igtl.frames import RAS_FROM_LPS  # noqa: E402
 from app.igtl.header import RawMessage, StreamReader, timestamp_from_unix_ns  # noqa: E402
@@ -272,18 +274,17 @@ def main() -> int:
     ratio = stalled["browser_ws"]["median_us"] / delay["browser_ws"]["median_us"]
     print(f"\nbrowser path median with / without a stalled OpenIGTLink client: {ratio:.2f}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(
-        json.dumps(
-            {
-                "sizes_bytes": sz,
-                "encode_frame_median_us": enc,
-                "delay": delay,
-                "delay_with_stalled_igtl_client": stalled,
-                "browser_median_ratio_stalled_over_baseline": ratio,
-                "quick": args.quick,
-            },
-            indent=2,
-        )
+    write_results(
+        RESULTS,
+        {
+            "sizes_bytes": sz,
+            "encode_frame_median_us": enc,
+            "delay": delay,
+            "delay_with_stalled_igtl_client": stalled,
+            "browser_median_ratio_stalled_over_baseline": ratio,
+            "quick": args.quick,
+        },
+        quick=args.quick,
     )
     print(f"\nwrote {RESULTS.relative_to(ROOT)}")
     return 0

@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from results_io import write_results
 from websockets.asyncio.client import connect
 
 from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, dump_message
@@ -597,7 +598,7 @@ def main() -> int:
     }
     out = RESULTS if not args.nice else RESULTS.with_name(f"load_nice{args.nice}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(r, indent=1))
+    write_results(out, r, quick=args.quick)
     print(
         f"{'case':<34} {'obs':>4} {'median ms':>9} {'p99 ms':>7} {'max ms':>7} {'floor p99':>9} {'fps/obs':>7} "
         f"{'op CPU%':>7} {'cli CPU%':>8} {'wd stops':>8}"

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import re
 import secrets
@@ -31,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from results_io import write_results
 from websockets.asyncio.client import ClientConnection, connect
 
 from app.net.clock import ClockSync
@@ -287,7 +287,7 @@ def main() -> int:
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    write_results(RESULTS, result, quick=args.quick)
     print(f"wrote {RESULTS.relative_to(ROOT)}")
     return 0
 

@@ -19,7 +19,6 @@ Usage: ``.venv/bin/python bench/pose.py [--quick]``; writes ``bench/results/pose
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -28,6 +27,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from results_io import write_results
 
 from app.wiimote import reports as rp
 from app.wiimote.beacon import DEFAULT_BEACON, PLANAR_BEACON, Beacon
@@ -237,20 +238,19 @@ def main() -> int:
     except OSError:
         load = (float("nan"),) * 3
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(
-        json.dumps(
-            {
-                "quick": args.quick,
-                "seconds": seconds,
-                "paper": PAPER,
-                "targets": {"t_mean_cm": TARGET_T_CM, "rot_mean_deg": TARGET_ROT_DEG},
-                "verdict": verdict,
-                "fast_path": fastpath.active(),
-                "load_average": list(load),
-                "results": results,
-            },
-            indent=1,
-        )
+    write_results(
+        Path(args.out),
+        {
+            "quick": args.quick,
+            "seconds": seconds,
+            "paper": PAPER,
+            "targets": {"t_mean_cm": TARGET_T_CM, "rot_mean_deg": TARGET_ROT_DEG},
+            "verdict": verdict,
+            "fast_path": fastpath.active(),
+            "load_average": list(load),
+            "results": results,
+        },
+        quick=args.quick,
     )
     print(f"wrote {args.out}")
     return 0

@@ -17,13 +17,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+from results_io import write_results
 
 from app.sim.render import RenderSettings
 from app.sim.world import SimWorld
@@ -114,7 +114,7 @@ def main() -> int:
     }
     path = Path(__file__).parent / "results" / "render.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2), encoding="utf-8")
+    write_results(path, out, quick=args.quick)
     print(f"wrote {path}")
     return 0
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import multiprocessing as mp
 import os
 import statistics
@@ -43,6 +42,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from results_io import write_results  # noqa: E402  (bench/results_io.py; this folder is on sys.path)
 
 from app.protocol.telemetry import Relay, Telemetry, encode_telemetry, quantise_shape  # noqa: E402
 from app.serving import GIL_SWITCH_INTERVAL_S  # noqa: E402
@@ -440,20 +441,19 @@ def main(argv: list[str] | None = None) -> int:
             f"p99 {_fmt(fly50['camera_delay_ms_p99'], '.1f')} ms)"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-        json.dumps(
-            {
-                "hz": args.hz,
-                "seconds": seconds,
-                "repeats": repeats,
-                "echo_ms": args.echo_ms,
-                "cpu_count": os.cpu_count(),
-                "runs": results,
-                "passes": passes,
-                "target": target,
-            },
-            indent=2,
-        )
+    write_results(
+        args.out,
+        {
+            "hz": args.hz,
+            "seconds": seconds,
+            "repeats": repeats,
+            "echo_ms": args.echo_ms,
+            "cpu_count": os.cpu_count(),
+            "runs": results,
+            "passes": passes,
+            "target": target,
+        },
+        quick=args.quick,
     )
     print(f"wrote {args.out}")
     return 0

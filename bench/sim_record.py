@@ -19,7 +19,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import platform
 import resource
 import shutil
@@ -28,6 +27,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from results_io import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -104,7 +105,7 @@ def main() -> int:
         "results": results,
     }
     path = ROOT / "bench" / "results" / "sim_record.json"
-    path.write_text(json.dumps(out, indent=2), encoding="utf-8")
+    write_results(path, out, quick=False)
     print(f"wrote {path.relative_to(ROOT)}")
     return 0
 

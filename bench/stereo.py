@@ -19,7 +19,6 @@ Writes ``bench/results/stereo.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import replace
@@ -30,6 +29,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from results_io import write_results  # noqa: E402  (bench/results_io.py; this folder is on sys.path)
 
 from app.sim.cameras import paper_stereo_pair  # noqa: E402
 from app.sim.chessboard import chessboard_views  # noqa: E402
@@ -306,7 +307,7 @@ def main() -> int:
     results["bm_over_sparse_cpu"] = float(ratio)
     out = ROOT / "bench" / "results" / "stereo.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
+    write_results(out, results, quick=args.quick)
     print(f"wrote {out.relative_to(ROOT)}")
     return 0
 

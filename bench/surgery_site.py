@@ -15,7 +15,6 @@ figures are only comparable within one run. Writes ``bench/results/surgery_site.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import statistics
@@ -28,6 +27,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from results_io import write_results  # noqa: E402  (bench/results_io.py; this folder is on sys.path)
 from websockets.sync.client import connect  # noqa: E402
 
 from app.protocol.messages import CommandMsg, dump_message  # noqa: E402
@@ -163,7 +163,7 @@ def main() -> int:
         results[name]["cpu_per_frame"] = cpu[name]
     out = ROOT / "bench" / "results" / "surgery_site.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"frames": n, "load_average": load_before, "results": results}, indent=2))
+    write_results(out, {"frames": n, "load_average": load_before, "results": results}, quick=args.quick)
     print(f"wrote {out.relative_to(ROOT)}")
     return 0
 

@@ -12,7 +12,6 @@ between the two (they must agree). Writes bench/results/tracker_kernels.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -24,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
+from results_io import write_results  # noqa: E402  (bench/results_io.py; this folder is on sys.path)
 
 from app.interfaces import ManipulatorLimits  # noqa: E402
 from app.sim.world import SimWorld  # noqa: E402
@@ -107,7 +107,7 @@ def main() -> int:
     result["load_average_1_5_15"] = [round(x, 2) for x in os.getloadavg()]
     out = ROOT / "bench" / "results" / "tracker_kernels.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    write_results(out, result, quick=args.quick)
     print(f"machine load average {result['load_average_1_5_15']}; wrote {out.relative_to(ROOT)}")
     return 0
 

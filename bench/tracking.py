@@ -20,7 +20,6 @@ Writes ``bench/results/tracking.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import sys
@@ -30,6 +29,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from results_io import write_results
 
 from app.interfaces import Tracker
 from app.sim.catheter import rotation_for_branch
@@ -256,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         "targets": targets,
         "targets_met": met,
     }
-    args.out.write_text(json.dumps(doc, indent=2) + "\n")
+    write_results(args.out, doc, quick=args.quick)
     print(f"wrote {args.out}")
     return 0
 
