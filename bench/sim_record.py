@@ -6,7 +6,7 @@ and the whole command line (``telecath sim record --seconds S`` in a child pinne
 all, CPU from ``getrusage``). Real time is reached when the CPU per simulated second is below 1; wall time is
 reported too but depends on what else runs on the machine.
 
-    .venv/bin/python bench/sim_record.py [--seconds 3]
+    .venv/bin/python bench/sim_record.py [--quick] [--seconds 3]
 
 Writes bench/results/sim_record.json.
 """
@@ -74,8 +74,10 @@ def _command_line(seconds: float, core: int, out: Path) -> dict[str, float]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per run (default 3)")
+    ap.add_argument("--seconds", type=float, default=None, help="simulated seconds per run (default 3; 1 with --quick)")
+    ap.add_argument("--quick", action="store_true", help="1 simulated second per run")
     args = ap.parse_args()
+    args.seconds = args.seconds or (1.0 if args.quick else 3.0)
     core = _one_core()
     tmp = Path(tempfile.mkdtemp(prefix="bench-sim-record-"))
     try:
@@ -105,7 +107,7 @@ def main() -> int:
         "results": results,
     }
     path = ROOT / "bench" / "results" / "sim_record.json"
-    write_results(path, out, quick=False)
+    write_results(path, out, quick=args.quick)
     print(f"wrote {path.relative_to(ROOT)}")
     return 0
 
