@@ -85,3 +85,5 @@ def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], 
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        if proc.stdout is not None:
+            proc.stdout.close()  # also when the test failed before communicate(): no ResourceWarning later
