@@ -39,6 +39,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from results_io import write_results  # noqa: E402  (bench/results_io.py; this folder is on sys.path)
+
 import app.igtl.header as igtl_header  # noqa: E402
 from app.igtl.bridge import (  # noqa: E402
     DEVICE_SHAPE,
@@ -317,20 +319,19 @@ def main() -> int:
     ratio = stalled["browser_ws"]["median_us"] / delay["browser_ws"]["median_us"]
     print(f"\nbrowser path median with / without a stalled OpenIGTLink client: {ratio:.2f}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(
-        json.dumps(
-            {
-                "sizes_bytes": sz,
-                "encode_frame_median_us": enc,
-                "encode_frame_median_us_pure_crc_before": enc_pure,
-                "delay": delay,
-                "delay_pure_crc_before": delay_pure,
-                "delay_with_stalled_igtl_client": stalled,
-                "browser_median_ratio_stalled_over_baseline": ratio,
-                "quick": args.quick,
-            },
-            indent=2,
-        )
+    write_results(
+        RESULTS,
+        {
+            "sizes_bytes": sz,
+            "encode_frame_median_us": enc,
+            "encode_frame_median_us_pure_crc_before": enc_pure,
+            "delay": delay,
+            "delay_pure_crc_before": delay_pure,
+            "delay_with_stalled_igtl_client": stalled,
+            "browser_median_ratio_stalled_over_baseline": ratio,
+            "quick": args.quick,
+        },
+        quick=args.quick,
     )
     print(f"\nwrote {RESULTS.relative_to(ROOT)}")
     return 0

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import re
 import secrets
@@ -31,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from results_io import write_results
 from websockets.asyncio.client import ClientConnection, connect
 
 from app.net.clock import ClockSync
@@ -178,7 +178,7 @@ async def _run(
         invitations: dict[str, str] = {}
         deadline = time.monotonic() + 30
         assert proc.stdout is not None
-        while True:  # the "open URL" line comes last
+        while True:  # the "instructor: URL" line comes last
             line = await asyncio.to_thread(proc.stdout.readline)
             if not line or time.monotonic() > deadline:
                 raise RuntimeError("telecath demo did not start")
@@ -187,7 +187,7 @@ async def _run(
                 surgery, operation = m.group(1), m.group(2)
             if inv := re.search(r"(\w+) invitation: \S+#join=(\S+)", line):
                 invitations[inv.group(1)] = inv.group(2)
-            if line.startswith("open "):
+            if line.startswith("instructor: "):
                 if tok := re.search(r"#join=(\S+)", line):
                     invitations["instructor"] = tok.group(1)
                 break
@@ -287,7 +287,7 @@ def main() -> int:
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    write_results(RESULTS, result, quick=args.quick)
     print(f"wrote {RESULTS.relative_to(ROOT)}")
     return 0
 
