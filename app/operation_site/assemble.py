@@ -47,12 +47,18 @@ def add_operation_arguments(
         f"switch live on /dashboard (default: {impair_default or 'off'})",
     )
     g.add_argument("--no-3d", action="store_true", help="do not start the 3D view (viser)")
-    g.add_argument("--scene-port", type=int, default=0, help="port of the 3D view (default: any free port)")
+    g.add_argument(
+        "--scene-port",
+        type=int,
+        default=0,
+        help="loopback port of viser behind /3d/ (default: any free port); browsers use /3d/ on the site's port",
+    )
     g.add_argument("--scene-mesh", default=None, help="STL/OBJ/PLY (world frame, mm) to show instead of the phantom")
     g.add_argument(
         "--wiimote-handle",
         action="store_true",
-        help="let the Wiimote act as the master handle (B = dead-man); off by default: the 3D port has no login",
+        help="let the Wiimote act as the master handle (B = dead-man); off by default: every invited 3D viewer, "
+        "observers too, would see its controls",
     )
     g.add_argument(
         "--wiimote",
@@ -127,7 +133,9 @@ def build_operation_app(settings: OperationSettings, args: argparse.Namespace) -
         components.append(
             SceneServer(
                 SceneSettings(
-                    host=settings.host,
+                    # Loopback only, whatever --host says: browsers reach it through /3d/ on this site's own
+                    # port, admitted with a session's invitation (app/operation_site/scene_proxy.py).
+                    host="127.0.0.1",
                     port=port,
                     mesh_path=getattr(args, "scene_mesh", None),
                     wiimote_handle=getattr(args, "wiimote_handle", False),

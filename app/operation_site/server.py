@@ -30,6 +30,8 @@ from app.interfaces import ManipulatorLimits
 from app.net.jpeg_feedback import relay_image_frame
 from app.operation_site.components import Component, TelemetrySubscriber
 from app.operation_site.link import SurgeryLink
+from app.operation_site.scene_gate import LIVE, SceneGate
+from app.operation_site.scene_proxy import scene_router
 from app.operation_site.settings import OperationSettings
 from app.protocol.image_frame import KIND_IMAGE, ImageFrame, peek_kind
 from app.protocol.messages import (
@@ -99,6 +101,7 @@ class OperationSite:
             recorder=self.recorder,
         )
         self.participants: dict[str, tuple[Participant, Client]] = {}
+        self.scene_gate = SceneGate()  # who may open the 3D views under /3d/ (app/operation_site/scene_proxy.py)
         self._next_seq = 1  # commands are re-sequenced on the site link (continuing above the surgery site's)
 
     # ---- SiteContext ----------------------------------------------------------------------------------------------
@@ -225,13 +228,19 @@ class OperationSite:
                 log.exception("subscriber %r failed on a browser message", sub)
 
     def views(self) -> dict[str, str]:
-        """Where the other views are: the 3D scene's own port (when running) and the dashboard."""
+        """Where the other views are: the 3D scene (through this origin, when running) and the dashboard."""
         out = {"dashboard": "/dashboard"}
+        if self.scene_port() is not None:
+            out["scene"] = "/3d/"  # a ticket from POST /api/3d/ticket admits a browser
+        return out
+
+    def scene_port(self) -> int | None:
+        """The live 3D view's viser port on 127.0.0.1 (None: no scene, or not started)."""
         for c in self.components:
             if getattr(c, "name", "") == "scene":
                 with contextlib.suppress(RuntimeError):  # not started yet
-                    out["scene"] = str(c.url)  # type: ignore[attr-defined]
-        return out
+                    return int(c.port)  # type: ignore[attr-defined]
+        return None
 
     def _notify(self, msg: BaseModel) -> None:
         for sub in tuple(self._subscribers):
@@ -429,7 +438,29 @@ def create_app(
     async def healthz() -> JSONResponse:
         return JSONResponse({"ok": True, "site": "operation", "link": site.link.state.state})
 
-    app.include_router(make_router(site.sessions, site.instructor_key, site.clock_ns))
+    from app.scene.replay import ReplayRegistry  # viser: the sessions' routes import it anyway
+
+    replays = ReplayRegistry()
+    app.state.replays = replays
+
+    def scene_port(scope: str) -> int | None:
+        if scope == LIVE:
+            return site.scene_port()
+        replay = replays.get(scope.split(":", 1)[1])
+        return replay.port if replay is not None else None
+
+    app.include_router(
+        make_router(site.sessions, site.instructor_key, site.clock_ns, replays=replays, scene_gate=site.scene_gate)
+    )
+    app.include_router(
+        scene_router(
+            site.scene_gate,
+            scene_port,
+            site.sessions.registry,
+            site.instructor_key,
+            lambda ws: origin_allowed(ws, site.settings.allowed_origins),
+        )
+    )
 
     app.mount("/", StaticFiles(directory=settings.static_dir, html=True), name="static")
     return app

@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import secrets
 import threading
 import time
 from collections import deque
@@ -162,6 +163,7 @@ class SceneReplay:
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.recording = recording
+        self.replay_id = secrets.token_urlsafe(9)  # its path on the operation site: /3d/replay/<id>/
         self.settings = settings or ReplaySettings()
         self._now = clock_ns
         self.clock = ReplayClock(recording.duration_ns)
@@ -439,6 +441,10 @@ class ReplayRegistry:
         with self._lock:
             self._alive = [r for r in self._alive if not r.stopped.is_set()]
             return tuple(self._alive)
+
+    def get(self, replay_id: str) -> SceneReplay | None:
+        """The live replay with this id, or None (unknown or stopped)."""
+        return next((r for r in self.alive if r.replay_id == replay_id), None)
 
     def open(self, path: str | Path, session_id: str) -> SceneReplay:
         """Load and start a replay (blocking, ~1 s for the phantom mesh). Raises like :func:`load_recording`."""

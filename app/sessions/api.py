@@ -6,7 +6,9 @@
   recording for the replay page: telemetry rows, events, the chart and the trainee metrics.
 - ``GET /api/recordings/{session_id}/export.csv`` (instructor token of that session, or the key).
 - ``POST /api/recordings/{session_id}/replay3d`` (any invitation token of that session, or the key) — starts a
-  3D replay of the recording on its own viser port (:mod:`app.scene.replay`) and returns ``{"url": ...}``.
+  3D replay of the recording on its own loopback viser port (:mod:`app.scene.replay`) and returns ``{"url": ...}``:
+  with a ``scene_gate``, ``/3d/replay/<id>/?ticket=...`` on the operation site's own origin
+  (:mod:`app.operation_site.scene_proxy`), else viser's own URL.
   At most ``replays.max_alive`` replays live at once (newest wins); they stop when idle and all stop with the
   router's lifespan, i.e. when the operation site stops (FastAPI merges an included router's lifespan into
   the app's).
@@ -35,6 +37,7 @@ from app.sessions.roles import Role
 from app.sessions.service import SessionService
 
 if TYPE_CHECKING:
+    from app.operation_site.scene_gate import SceneGate
     from app.scene.replay import ReplayRegistry
 
 __all__ = ["make_router"]
@@ -55,6 +58,7 @@ def make_router(
     instructor_key: str,
     clock_ns: Callable[[], int],
     replays: ReplayRegistry | None = None,
+    scene_gate: SceneGate | None = None,
 ) -> APIRouter:
     """The routes. ``replays`` keeps the 3D replays (default: a new registry, stopped with the app)."""
     from app.scene.replay import NoSceneData, ReplayRegistry  # viser: only for the sites that serve this
@@ -141,8 +145,14 @@ def make_router(
         except InputFileError as exc:
             raise HTTPException(404, str(exc)) from exc
         rec = replay.recording
+        url = replay.url
+        if scene_gate is not None:
+            from app.operation_site.scene_gate import replay_scope
+
+            ticket = scene_gate.issue_ticket(replay_scope(replay.replay_id), session_id)
+            url = f"/3d/replay/{replay.replay_id}/?ticket={ticket}"
         return {
-            "url": replay.url,
+            "url": url,
             "session_id": session_id,
             "frames": len(rec.frames),
             "duration_s": rec.duration_ns / 1e9,

@@ -119,8 +119,8 @@
   $("speed").onchange = (e) => { R.speed = Number(e.target.value); };
   R.play = (speed) => { R.speed = speed; seek(0); R.playing = true; };
 
-  // "open in 3D": the operation site starts a 3D replay on its own viser port (POST .../replay3d) and answers
-  // its URL. The window is opened on the click itself (a popup opened after an await is blocked) and pointed
+  // "open in 3D": the operation site starts a 3D replay (POST .../replay3d) and answers its URL on this origin
+  // (/3d/replay/<id>/?ticket=..., a one-time ticket that becomes a cookie for that path). The window is opened on the click itself (a popup opened after an await is blocked) and pointed
   // at the URL once known. State for tests: replay.scene3d = {url} or {error}.
   async function open3d() {
     const status = $("open-3d-status");

@@ -72,21 +72,40 @@
   }
   requestAnimationFrame(render);
 
-  // Links to the other views: the 3D scene (its own port) and, for instructors, the delay dashboard.
+  // The other views: the 3D scene beside the chart (an iframe of /3d/ on this origin, admitted with a one-time
+  // ticket of this session: app/operation_site/scene_proxy.py) and, for instructors, the delay dashboard.
+  // State for tests: telecath.scene3d = {shown, url} or {error}.
+  const joinToken = () => new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
+  async function show3d(on) {
+    const section = $("scene3d"), frame = $("scene3d-frame"), btn = $("toggle-3d");
+    section.hidden = !on;
+    btn.classList.toggle("on", on);
+    try { localStorage.setItem("telecath.3d", on ? "on" : "off"); } catch (e) { /* private mode */ }
+    T.scene3d = Object.assign(T.scene3d || {}, { shown: on });
+    if (!on || frame.src) return;
+    const r = await fetch("/api/3d/ticket", { method: "POST", headers: { Authorization: `Bearer ${joinToken()}` } });
+    if (!r.ok) { T.scene3d.error = `${r.status}`; return; }
+    const body = await r.json();
+    T.scene3d.url = body.url;
+    frame.src = body.url; // redeemed at once: the page lands on /3d/ with a cookie for that path only
+  }
   (async function views() {
     try {
       const v = await (await fetch("/api/views", { cache: "no-store" })).json();
-      if (v.scene) {
-        const a = $("view-3d");
-        a.href = v.scene.replace("127.0.0.1", location.hostname);
-        a.hidden = false;
-      }
       const waitRole = () => (T.role ? Promise.resolve() : new Promise((r) => setTimeout(() => r(waitRole()), 200)));
       await waitRole();
+      if (v.scene) {
+        const btn = $("toggle-3d");
+        btn.hidden = false;
+        btn.onclick = () => show3d($("scene3d").hidden);
+        let pref = null;
+        try { pref = localStorage.getItem("telecath.3d"); } catch (e) { /* private mode */ }
+        await show3d(pref !== "off");
+        $("view-3d").hidden = false; // works once the frame's ticket has set the cookie
+      }
       if (T.role === "instructor") {
-        const token = new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
         const a = $("view-dashboard");
-        a.href = `${v.dashboard}#join=${encodeURIComponent(token)}`;
+        a.href = `${v.dashboard}#join=${encodeURIComponent(joinToken())}`;
         a.hidden = false;
       }
     } catch (e) { /* the chart page works without the other views */ }

@@ -79,8 +79,9 @@ def test_replay_page_opens_the_session_in_3d(
     popup = popup_info.value
     page.wait_for_function("() => replay.scene3d && replay.scene3d.url", timeout=t)
     url = page.evaluate("() => replay.scene3d.url")
-    assert url.startswith("http://127.0.0.1:")
-    popup.wait_for_url(url, timeout=t)
+    # Through the operation site's own origin: the ticket is redeemed and leaves the address bar.
+    assert url.startswith("/3d/replay/") and "?ticket=" in url
+    popup.wait_for_url(o.base_url + url.split("?", 1)[0], timeout=t)
     x, y = tips[0][:2]  # paused at the start: the first recorded tip
     popup.wait_for_function(
         f"""() => {{ const m = window.__viserMutable; const o = m && m.nodeRefFromName['/catheter/tip'];
@@ -88,6 +89,9 @@ def test_replay_page_opens_the_session_in_3d(
                        && Math.abs(o.position.y - {y}) < 0.01; }}""",
         timeout=t,
     )
+    # The popup is same-origin now (its opener's event loop): SwiftShader rendering it on the CPU would
+    # starve the reload below on a loaded machine. Done with it.
+    popup.close()
     # The live session of the simple 2D world has no 3D model: the page shows the server's reason.
     live = o.site.sessions.registry.sessions()[0].session_id
     page.goto(f"{o.base_url}/replay.html#join={o.tokens['observer']}&session={live}")

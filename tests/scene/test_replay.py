@@ -299,11 +299,22 @@ def test_replay3d_endpoint_auth_errors_and_shutdown(
         r = post(sess.session_id, secret)
         assert r.status_code == 200, r.text
         urls.append(r.json()["url"])
-        assert urls[-1].startswith("http://127.0.0.1:") and httpx.get(urls[-1], timeout=10).status_code == 200
+        # Served through the operation site's own origin (app/operation_site/scene_proxy.py): the ticket
+        # becomes a cookie on the replay's path, which then admits its page.
+        path = urls[-1].split("?ticket=")[0]
+        assert path.startswith("/3d/replay/") and path.endswith("/")
+        with httpx.Client(base_url=o.base_url, timeout=10) as site:
+            assert site.get(path).status_code == 401  # not without the ticket
+            redeemed = site.get(urls[-1])
+            assert redeemed.status_code == 303 and redeemed.headers["location"] == path
+            assert site.get(path).status_code == 200  # the client kept the cookie
+            assert site.get(urls[-1]).status_code == 403  # a ticket works once
+    ports = [rp.port for rp in o.app.state.replays.alive]
+    assert len(ports) == 3
     o.stop()  # the operation site stops: its replays stop with it
-    for url in urls:
+    for port in ports:
         with pytest.raises(httpx.TransportError):
-            httpx.get(url, timeout=2)
+            httpx.get(f"http://127.0.0.1:{port}/", timeout=2)
 
 
 def test_replay3d_endpoint_without_a_recording(surgery: Callable[..., Any], operation: Callable[..., Any]) -> None:
@@ -339,7 +350,8 @@ def test_replay3d_of_a_live_simulated_session(
     )
     assert r.status_code == 200, r.text
     assert r.json()["frames"] > 12
-    port = int(r.json()["url"].rsplit(":", 1)[1].strip("/"))
+    replay_id = r.json()["url"].split("/3d/replay/", 1)[1].split("/", 1)[0]
+    port = o.app.state.replays.get(replay_id).port  # viser's own loopback port, under /3d/replay/<id>/
 
     async def last_tip() -> np.ndarray:
         import msgspec
