@@ -172,3 +172,45 @@ def test_viser_binds_loopback_even_when_the_site_listens_everywhere(link_token: 
     app = build_operation_app(settings, args)
     (scene,) = [c for c in app.state.site.components if c.name == "scene"]
     assert scene.settings.host == "127.0.0.1"
+
+
+def test_one_certificate_covers_the_3d_view(
+    surgery: Callable[..., Any], serve: Callable[..., Any], link_token: str, tmp_path: Any, wait: Any
+) -> None:
+    """With --tls-cert the chart and the 3D view share the site's one https/wss origin (viser stays plain
+    on loopback behind it)."""
+    import ssl
+
+    import trustme
+
+    from app.operation_site.server import create_app as create_operation_app
+
+    ca = trustme.CA()
+    cert = ca.issue_cert("127.0.0.1")
+    cert_path, key_path = tmp_path / "cert.pem", tmp_path / "key.pem"
+    cert.cert_chain_pems[0].write_to_path(cert_path)
+    cert.private_key_pem.write_to_path(key_path)
+    sc = SceneServer(SceneSettings(mesh_voxel_mm=2.0))
+    settings = OperationSettings(link_token=link_token, surgery_url=surgery().ws_url, port=0)
+    o = serve(create_operation_app(settings, (sc,)), tls_cert=str(cert_path), tls_key=str(key_path))
+    wait(lambda: sc.server is not None, 30, "the 3D view to start")
+    _, links = o.site.sessions.create("tls", time.monotonic_ns())
+    token = links["trainee"].split("#join=", 1)[1]
+    ctx = ssl.create_default_context()
+    ca.configure_trust(ctx)
+    base = f"https://127.0.0.1:{o.port}"
+    with httpx.Client(base_url=base, verify=ctx, timeout=10) as api:
+        url = api.post("/api/3d/ticket", headers={"Authorization": f"Bearer {token}"}).json()["url"]
+        redeemed = api.get(url)
+        assert redeemed.status_code == 303 and "secure" in redeemed.headers["set-cookie"].lower()
+        grant = redeemed.cookies["telecath_3d"]
+        assert api.get("/3d/", headers={"Cookie": f"telecath_3d={grant}"}).status_code == 200
+    with connect(
+        f"wss://127.0.0.1:{o.port}/3d",
+        ssl=ctx,
+        subprotocols=[SUBPROTOCOL],
+        additional_headers={"Cookie": f"telecath_3d={grant}"},
+        compression=None,
+        open_timeout=10,
+    ) as c:
+        assert c.subprotocol == SUBPROTOCOL and _viser_messages(c.recv(timeout=10))
