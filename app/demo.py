@@ -171,8 +171,8 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
             views = o_app.state.site.views()
             if "instructor" in invitations:
                 invitations["dashboard"] = base + "dashboard#join=" + invitations["instructor"].split("#join=")[1]
-            if "scene" in views:
-                invitations["3D view"] = views["scene"]
+            if "scene" in views:  # through this origin, admitted with the page's invitation (a ticket)
+                invitations["3D view"] = f"beside the chart on each invitation's page ({base}3d/ in a tab once joined)"
             on_ready(
                 DemoUrls(
                     page=invitations.get("instructor", base),

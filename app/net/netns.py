@@ -29,17 +29,22 @@ Use from a test or a bench::
         pytest.skip(why)
     with kernel_link(loss_pct=3.0) as link:          # A and B, 3 % loss into each, removed on exit
         # a server inside A, as a process ...
-        proc = link.popen("a", [sys.executable, "-m", "app.surgery_site", "--host", link.a_addr, "--port", "8700"])
+        proc = link.popen("a", [sys.executable, "-m", "app.cli", "surgery-site", "--host", link.a_addr,
+                                "--port", "8700"], env={**os.environ, "TELECATH_LINK_TOKEN": token})
         # ... or in-process (uvicorn: server.run(sockets=[sock])):
         sock = link.listen("a")                      # bound to link.a_addr:<ephemeral>, listening, inside A
         # reach it from this (root) namespace through B and the lossy veth:
-        port = link.forward(link.a_addr, sock.getsockname()[1])   # 127.0.0.1:port here -> B -> veth -> A
+        port = link.forward(link.a_addr, 8700)      # 127.0.0.1:port here -> B -> veth -> A
+        # operation site: --surgery ws://127.0.0.1:<port> [--impair china-japan: delay/jitter on top]
         link.set_loss(to_a_pct=1.0, to_b_pct=1.0)    # change the loss live
         link.dropped()                               # {"a": packets dropped into A, "b": ... into B}
         link.tcp_stats("b")["RetransSegs"]           # the kernel's TCP counters of a namespace
 
 Put the surgery site in A and dial it from the operation site through :meth:`KernelLink.forward` (which
-leaves from B), so A's input loss hits the commands (up) and B's the telemetry (down).
+leaves from B), so A's input loss hits the commands (up) and B's the telemetry (down). The forwarder adds one
+loopback hop (bytes unchanged, in order, back-pressured); the lossy TCP connection is the one across the veth.
+A process started with :meth:`KernelLink.popen` needs a moment to listen: poll it through the forwarded port
+(connections refused until then are logged and closed).
 :func:`unavailable_reason` says why the link cannot be made here (not root, no ``nft``/``ip``/``tc``).
 """
 
@@ -295,7 +300,7 @@ class _Forwarder:
         try:
             await asyncio.get_running_loop().sock_connect(sock, self.target)
         except OSError as exc:
-            log.warning("netns forward: cannot reach %s:%d from %s: %s", *self.target, self.ns, exc)
+            log.info("netns forward: cannot reach %s:%d from %s: %s", *self.target, self.ns, exc)
             sock.close()
             c_writer.close()
             return
