@@ -181,8 +181,9 @@ def scene_router(
             await _relay(ws, upstream)
 
     @router.get("/3d")
-    async def live_bare() -> RedirectResponse:
-        return RedirectResponse("/3d/", status_code=307)
+    async def live_bare(request: Request) -> RedirectResponse:
+        query = f"?{request.url.query}" if request.url.query else ""
+        return RedirectResponse(f"/3d/{query}", status_code=307)
 
     @router.get("/3d/replay/{replay_id}/{path:path}")
     async def replay_page(request: Request, replay_id: str, path: str) -> Response:

@@ -92,12 +92,11 @@ def test_impossible_plans_are_refused_by_name(kw: dict[str, Any], match: str) ->
 # ------------------------------------------------------------------------------------------------ kernel
 @pytest.fixture
 def link3() -> Iterator[KernelLink]:
-    before = _namespaces()
     with kernel_link(loss_pct=3.0) as link:
         assert {link.ns("a"), link.ns("b")} <= _namespaces()
         yield link
-    assert _namespaces() <= before  # removed again (others' namespaces may come and go meanwhile)
-    assert link.ns("a") not in _namespaces() and link.ns("b") not in _namespaces()
+    # removed again (only ours: other engineers' and benches' namespaces may come and go meanwhile)
+    assert not {link.ns("a"), link.ns("b")} & _namespaces()
 
 
 @needs_kernel

@@ -98,6 +98,8 @@ def test_3d_view_refused_without_an_invitation(scene_site: Any) -> None:
         assert api.post("/api/3d/ticket", headers={"Authorization": "Bearer nope"}).status_code == 403
         r = api.get("/3d/?ticket=made-up")
         assert r.status_code == 403 and "ticket" in r.text and "telecath_3d" not in r.cookies
+        r = api.get("/3d?ticket=made-up")  # the bare path keeps its query on the way to /3d/
+        assert r.status_code == 307 and r.headers["location"] == "/3d/?ticket=made-up"
     for grant in (None, "forged"):
         with pytest.raises(InvalidStatus) as err:
             _ws(o, grant)
@@ -154,6 +156,27 @@ def test_3d_view_served_with_a_ticket_and_websocket_relayed_both_ways(scene_site
 
         wait(camera_arrived, 10, "the camera message at viser")
     wait(lambda: not sc.server.get_clients(), 10, "viser to see the relayed socket close")
+
+
+def test_viser_refusal_is_relayed_with_its_close_code(scene_site: Any) -> None:
+    """A client of another viser version: viser closes with 1002 and its reason, and the relay passes both on
+    (the browser's socket then closes too, instead of hanging)."""
+    from websockets.exceptions import ConnectionClosedError
+
+    o, _ = scene_site
+    grant, _ = _grant(o.base_url, o.tokens["trainee"])
+    with connect(
+        f"{o.ws_url}/3d",
+        subprotocols=["viser-v0.0.1"],
+        additional_headers={"Cookie": f"telecath_3d={grant}"},
+        open_timeout=10,
+    ) as c:
+        assert c.subprotocol == "viser-v0.0.1"
+        with pytest.raises(ConnectionClosedError) as closed:
+            while True:
+                c.recv(timeout=10)
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1002
+    assert "mismatch" in closed.value.rcvd.reason.lower()
 
 
 def test_3d_socket_refuses_a_foreign_origin(scene_site: Any) -> None:
