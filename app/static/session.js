@@ -74,7 +74,7 @@
 
   // The other views: the 3D scene beside the chart (an iframe of /3d/ on this origin, admitted with a one-time
   // ticket of this session: app/operation_site/scene_proxy.py) and, for instructors, the delay dashboard.
-  // State for tests: telecath.scene3d = {shown, url} or {error}.
+  // State for tests: telecath.scene3d = {shown, url, tabUrl} or {error}.
   const joinToken = () => new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
   async function show3d(on) {
     const section = $("scene3d"), frame = $("scene3d-frame"), btn = $("toggle-3d");
@@ -83,11 +83,29 @@
     try { localStorage.setItem("telecath.3d", on ? "on" : "off"); } catch (e) { /* private mode */ }
     T.scene3d = Object.assign(T.scene3d || {}, { shown: on });
     if (!on || frame.src) return;
+    const url = await ticketUrl();
+    if (!url) return;
+    T.scene3d.url = url;
+    frame.src = url; // redeemed at once: the page lands on /3d/ with a cookie for that path only
+  }
+  // A fresh one-time ticket of this session's invitation: "/3d/?ticket=..." (null on a refusal: scene3d.error).
+  async function ticketUrl() {
     const r = await fetch("/api/3d/ticket", { method: "POST", headers: { Authorization: `Bearer ${joinToken()}` } });
-    if (!r.ok) { T.scene3d.error = `${r.status}`; return; }
-    const body = await r.json();
-    T.scene3d.url = body.url;
-    frame.src = body.url; // redeemed at once: the page lands on /3d/ with a cookie for that path only
+    if (!r.ok) {
+      T.scene3d = Object.assign(T.scene3d || {}, { error: `${r.status}` });
+      return null;
+    }
+    return (await r.json()).url;
+  }
+  // "3D in its own tab": a ticket of its own, so the tab works whether or not the frame beside the chart was
+  // ever shown. The tab is opened on the click itself (a popup opened after an await is blocked), then pointed.
+  async function open3dTab(ev) {
+    ev.preventDefault();
+    const win = window.open("about:blank", "_blank");
+    const url = await ticketUrl().catch(() => null);
+    T.scene3d = Object.assign(T.scene3d || {}, { tabUrl: url });
+    if (win && url) win.location.href = url;
+    else if (win) win.close();
   }
   (async function views() {
     try {
@@ -101,7 +119,9 @@
         let pref = null;
         try { pref = localStorage.getItem("telecath.3d"); } catch (e) { /* private mode */ }
         await show3d(pref !== "off");
-        $("view-3d").hidden = false; // works once the frame's ticket has set the cookie
+        const tab = $("view-3d");
+        tab.onclick = open3dTab;
+        tab.hidden = false;
       }
       if (T.role === "instructor") {
         const a = $("view-dashboard");

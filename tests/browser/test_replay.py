@@ -54,6 +54,7 @@ def test_replay_reproduces_the_recorded_path(
     ctx.close()
 
 
+@pytest.mark.timeout(240)  # two viser pages rendered on the CPU
 def test_replay_page_opens_the_session_in_3d(
     surgery: Any, operation: Any, browser: Any, tmp_path: Path, tmo: Callable[[float], float], wait: Any
 ) -> None:
@@ -87,7 +88,7 @@ def test_replay_page_opens_the_session_in_3d(
         f"""() => {{ const m = window.__viserMutable; const o = m && m.nodeRefFromName['/catheter/tip'];
                 return o && o.visible && Math.abs(o.position.x - {x}) < 0.01
                        && Math.abs(o.position.y - {y}) < 0.01; }}""",
-        timeout=t,
+        timeout=int(tmo(60) * 1000),  # viser's client loads and renders on the CPU (SwiftShader): slow when busy
     )
     # The popup is same-origin now (its opener's event loop): SwiftShader rendering it on the CPU would
     # starve the reload below on a loaded machine. Done with it.
