@@ -15,7 +15,7 @@ from app.scene.scene_gui import NODE_NAMES
 pytestmark = pytest.mark.browser
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(300)
 def test_page_shows_the_3d_view_through_the_sites_own_port(
     surgery: Callable[..., Any],
     operation: Callable[..., Any],
@@ -61,5 +61,21 @@ def test_page_shows_the_3d_view_through_the_sites_own_port(
         page.wait_for_function("() => telecath.scene3d.shown === false", timeout=t)
         assert page.evaluate("() => telecath.scene3d.shown") is False and not page.is_visible("#scene3d-frame")
         assert page.evaluate("() => localStorage.getItem('telecath.3d')") == "off"
+        # Opened again with the view hidden and no grant cookie left, no frame is loaded; "3D in its own tab"
+        # still opens it (a ticket of its own), on the same origin. (A new page of the same browser profile:
+        # the old one, with viser in its frame, is closed first so that SwiftShader does not starve the new one.)
+        page.close()
+        ctx.clear_cookies()
+        page = ctx.new_page()
+        page.goto(o.join_url("trainee"), wait_until="domcontentloaded", timeout=t)
+        page.wait_for_function("() => telecath.scene3d && telecath.scene3d.shown === false", timeout=t)
+        page.wait_for_selector("#view-3d", state="visible", timeout=t)
+        assert page.evaluate("() => document.getElementById('scene3d-frame').getAttribute('src')") is None
+        with ctx.expect_page(timeout=t) as popup_info:
+            page.click("#view-3d", timeout=t)
+        tab = popup_info.value
+        tab.wait_for_url(f"{o.base_url}/3d/", timeout=t)  # the ticket was redeemed and left the address bar
+        tab.wait_for_function("() => !!window.__viserMutable", timeout=t)  # viser's client, not the 401 page
+        tab.close()
     finally:
         ctx.close()
