@@ -39,6 +39,7 @@ Use from a test or a bench::
         link.set_loss(to_a_pct=1.0, to_b_pct=1.0)    # change the loss live
         link.dropped()                               # {"a": packets dropped into A, "b": ... into B}
         link.tcp_stats("b")["RetransSegs"]           # the kernel's TCP counters of a namespace
+        link.qdisc_stats("b")["overlimits"]          # with rate_kbit: packets tbf held back
 
 Put the surgery site in A and dial it from the operation site through :meth:`KernelLink.forward` (which
 leaves from B), so A's input loss hits the commands (up) and B's the telemetry (down). The forwarder adds one
@@ -408,6 +409,17 @@ class KernelLink:
         """The kernel's TCP counters in ``side``'s namespace (``/proc/net/snmp``: RetransSegs, OutSegs, ...)."""
         text = _run((self.exec_argv(side, ["cat", "/proc/net/snmp"]), None))
         return _snmp_section(text, "Tcp")
+
+    def qdisc_stats(self, side: Side) -> dict[str, Any]:
+        """The root queueing discipline on ``side``'s veth end as ``tc -s -j`` reports it: ``kind`` ("tbf"
+        with a rate, else the kernel's default), ``options`` (tbf: ``rate`` in bytes/s, ``burst``), and the
+        counters ``bytes``, ``packets``, ``drops``, ``overlimits`` (packets tbf held back for want of tokens)."""
+        argv = ["tc", "-s", "-j", "qdisc", "show", "dev", self.plan.veth(side)]
+        qdiscs = json.loads(_run((self.exec_argv(side, argv), None)) or "[]")
+        root = [q for q in qdiscs if q.get("root")]
+        if not root:
+            raise ConfigError(f"kernel link: no root qdisc on {self.plan.veth(side)} in {self.plan.ns(side)}")
+        return dict(root[0])
 
     def close(self) -> None:
         for fwd in self._forwarders:

@@ -234,3 +234,38 @@ def test_namespaces_removed_after_an_error_and_loss_changes_live() -> None:
         tx.close()
         raise RuntimeError("boom")
     assert names and not set(names) & _namespaces()
+
+
+@needs_kernel
+def test_tbf_shapes_each_direction_and_every_byte_arrives(tmo: Callable[[float], float]) -> None:
+    """With ``rate_kbit`` each veth end has a tbf root qdisc at that rate; 300 kB sent at once (far above its
+    16 kB burst) are held back by it (overlimits counted) and still all arrive. Without a rate: no tbf."""
+    with kernel_link(rate_kbit=800) as link:
+        for side in ("a", "b"):
+            q = link.qdisc_stats(side)
+            assert q["kind"] == "tbf" and q["options"]["rate"] == 100_000, q  # 800 kbit/s = 100,000 B/s
+        srv = link.listen("a")
+        got: list[int] = []
+
+        def server() -> None:
+            conn, _ = srv.accept()
+            with conn:
+                conn.settimeout(tmo(30))
+                n = 0
+                while chunk := conn.recv(65536):
+                    n += len(chunk)
+                got.append(n)
+
+        t = threading.Thread(target=server)
+        t.start()
+        with link.socket_in("b") as c:
+            c.settimeout(tmo(30))
+            c.connect((link.a_addr, srv.getsockname()[1]))
+            c.sendall(bytes(300_000))
+        t.join(tmo(30))
+        srv.close()
+        sent = link.qdisc_stats("b")
+    assert got == [300_000]
+    assert sent["overlimits"] > 0 and sent["bytes"] >= 300_000, sent
+    with kernel_link() as plain:
+        assert plain.qdisc_stats("b")["kind"] != "tbf"
