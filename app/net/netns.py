@@ -46,7 +46,9 @@ leaves from B), so A's input loss hits the commands (up) and B's the telemetry (
 loopback hop (bytes unchanged, in order, back-pressured); the lossy TCP connection is the one across the veth.
 A process started with :meth:`KernelLink.popen` needs a moment to listen: poll it through the forwarded port
 (connections refused until then are logged and closed).
-:func:`unavailable_reason` says why the link cannot be made here (not root, no ``nft``/``ip``/``tc``).
+:func:`unavailable_reason` says why the link cannot be made here (not root, no ``nft``/``ip``/``tc``, or a
+throwaway namespace with a veth pair and an nftables table cannot be made: a container without the
+capabilities or modules).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ctypes
+import functools
 import json
 import logging
 import os
@@ -190,6 +193,30 @@ def unavailable_reason() -> str | None:
         return f"the kernel link needs {', '.join(missing)}: apt-get install -y iproute2 nftables"
     if not os.path.exists("/proc/self/ns/net"):
         return "this kernel has no network namespaces"
+    return _probe()
+
+
+# A throwaway namespace (gone when ``unshare``'s child exits) in which a veth pair and an nftables table are
+# made: root alone is not enough in a container without CAP_SYS_ADMIN/CAP_NET_ADMIN or without the modules.
+_PROBE = "ip link add tcprobe0 type veth peer name tcprobe1 && nft add table inet tcprobe"
+
+
+@functools.cache
+def _probe() -> str | None:
+    if shutil.which("unshare") is None:
+        return None  # util-linux is part of every Debian; without it, the setup itself will say what failed
+    try:
+        res = subprocess.run(
+            ["unshare", "--net", "sh", "-c", _PROBE], capture_output=True, text=True, timeout=20, check=False
+        )
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"cannot probe for network namespaces here: {exc}"
+    if res.returncode != 0:
+        detail = (res.stderr.strip().splitlines() or ["no message"])[-1]
+        return (
+            f"cannot make a network namespace with a veth pair and nftables here ({detail}): "
+            "the kernel link needs CAP_SYS_ADMIN and CAP_NET_ADMIN (e.g. a privileged container), veth and nf_tables"
+        )
     return None
 
 

@@ -6,9 +6,11 @@ elsewhere. Every kernel test makes its own namespaces (random names) and removes
 
 from __future__ import annotations
 
+import shutil
 import socket
 import struct
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -269,3 +271,21 @@ def test_tbf_shapes_each_direction_and_every_byte_arrives(tmo: Callable[[float],
     assert sent["overlimits"] > 0 and sent["bytes"] >= 300_000, sent
     with kernel_link() as plain:
         assert plain.qdisc_stats("b")["kind"] != "tbf"
+
+
+@needs_kernel
+@pytest.mark.skipif(shutil.which("setpriv") is None, reason="needs util-linux's setpriv to drop a capability")
+def test_root_without_the_capability_gets_a_reason_not_a_failure() -> None:
+    """Root in a container without CAP_SYS_ADMIN cannot make namespaces: the kernel tests then skip with the
+    reason (a throwaway namespace is probed) instead of failing in the middle of the setup."""
+    code = "from app.net.netns import unavailable_reason; print(unavailable_reason())"
+    res = subprocess.run(
+        ["setpriv", "--bounding-set", "-sys_admin", sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    why = res.stdout.strip()
+    assert "Operation not permitted" in why and "CAP_SYS_ADMIN" in why, why
+    assert unavailable_reason() is None  # with the capability, here, the link can be made
