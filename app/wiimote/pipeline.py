@@ -53,7 +53,14 @@ class FrameResult:
 
 class PosePipeline:
     """``process(t_ns, points_px)`` for each frame, in time order. ``sigma_px`` is the pixel noise the filter
-    assumes (simulator noise combined with the 1-px quantisation: sqrt(σ² + 1/12))."""
+    assumes (simulator noise combined with the 1-px quantisation: sqrt(σ² + 1/12)).
+
+    With a Kalman filter, a frame with three LEDs is a partial measurement: its blobs are assigned from the
+    predicted pose and fused through their reprojection (:meth:`PoseKalman.update_points`); no 3-point pose is
+    solved, so ``raw`` is ``None`` and ``mode`` is ``"partial"``. A frame whose 4-LED fix does not fit
+    (reprojection above ``max_reproj_px``) is skipped; only ``lost_after`` such frames in a row reset the
+    tracking. Without a filter, three LEDs are solved from the previous pose as before.
+    """
 
     def __init__(
         self,
@@ -64,6 +71,7 @@ class PosePipeline:
         sigma_px: float = 0.58,
         max_reproj_px: float = 5.0,
         hold_s: float = 0.5,
+        lost_after: int = 3,
     ) -> None:
         self.beacon = beacon
         self.leds = beacon.points
@@ -75,6 +83,8 @@ class PosePipeline:
         self.hold_ns = int(hold_s * 1e9)
         self.tracker = CorrespondenceTracker(self.leds, camera)
         self._last: tuple[int, Pose] | None = None
+        self.lost_after = lost_after
+        self._bad_run = 0
 
     def reset(self) -> None:
         self._last = None
@@ -97,6 +107,16 @@ class PosePipeline:
         if a is None or len(a.led_index) < 3:
             return FrameResult(t_ns, None, None, n)
         obj = self.leds[a.led_index]
+        leds_seen = tuple(int(i) for i in a.led_index)
+        if len(obj) == 3 and self.kalman is not None:
+            if predicted is None:  # no state to take the partial frame from: never start on 3 points
+                return FrameResult(t_ns, None, None, n, a.mode)
+            out = self.kalman.update_points(t_ns, a.image_px, obj, self.camera, self.sigma_px)
+            if out is None:
+                return FrameResult(t_ns, None, None, n, "partial")
+            filtered = out.inverse()
+            err = reprojection_error(filtered, a.image_px, obj, self.camera)
+            return FrameResult(t_ns, None, filtered, n, "partial", err, leds_seen)
         pose = self.solver.solve(a.image_px, obj, self.camera, initial=a.guess)
         if pose is None:
             return FrameResult(t_ns, None, None, n, a.mode)
@@ -106,10 +126,13 @@ class PosePipeline:
         else:
             err = reprojection_error(pose, a.image_px, obj, self.camera)
         if not err <= self.max_reproj_px:
-            self._last = None  # lost: the next frame with 4 blobs re-acquires
-            if self.kalman is not None:
-                self.kalman.reset()
+            self._bad_run += 1
+            if self.kalman is None or self._bad_run >= self.lost_after or not self.kalman.initialised:
+                self._last = None  # lost: the next frame with 4 blobs re-acquires
+                if self.kalman is not None:
+                    self.kalman.reset()
             return FrameResult(t_ns, None, None, n, a.mode, err)
+        self._bad_run = 0
         self._last = (t_ns, pose)
         filtered = pose
         if self.kalman is not None:
@@ -119,4 +142,4 @@ class PosePipeline:
             else:
                 cov = measurement_cov(meas, obj, self.camera, self.sigma_px)
             filtered = self.kalman.update(t_ns, meas, cov).inverse()
-        return FrameResult(t_ns, pose, filtered, n, a.mode, err, tuple(int(i) for i in a.led_index))
+        return FrameResult(t_ns, pose, filtered, n, a.mode, err, leds_seen)

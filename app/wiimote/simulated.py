@@ -5,9 +5,11 @@ projected with the paper's intrinsics (:data:`app.wiimote.camera.PAPER_CAMERA`),
 added, coordinates are quantised to the sensor's integers with x mirrored (x = 1023 - u), blobs off the
 1024x768 sensor drop out (an LED at the edge of the view disappears), and the visible blobs are put in
 slots in no particular order (the order is reshuffled whenever the set of visible LEDs changes, or every frame
-with ``shuffle="per_frame"``). The accelerometer reports gravity through the EEPROM calibration block it
-also serves to memory reads. Output reports from the host are answered like the device does: acks (0x22),
-status (0x20, after which continuous reporting pauses until the host re-sends 0x12), memory reads (0x21).
+with ``shuffle="per_frame"``). With ``dropout`` = p, in a share p of the frames that see all four LEDs one LED
+(chosen at random) is not reported, as an occluding hand or a flickering LED does. The accelerometer reports
+gravity through the EEPROM calibration block it also serves to memory reads. Output reports from the host are
+answered like the device does: acks (0x22), status (0x20, after which continuous reporting pauses until the host
+re-sends 0x12), memory reads (0x21).
 
 Hand pose: the Wiimote's IR camera position in the beacon frame (x right, y down, z into the beacon; the user
 is at negative z, e.g. ``z_mm = -1500``) and ``roll/pitch/yaw`` in degrees relative to the neutral pose (camera
@@ -119,11 +121,15 @@ class SimulatedWiimote:
         seed: int = 0,
         trajectory: Callable[[float], HandPose] | None = None,
         shuffle: Literal["on_change", "per_frame"] = "on_change",
+        dropout: float = 0.0,
     ) -> None:
+        if not 0.0 <= dropout <= 1.0:
+            raise ValueError(f"dropout is a probability per frame, 0..1, got {dropout}")
         self.beacon = beacon
         self.camera = camera
         self.noise_px = noise_px
         self.shuffle = shuffle
+        self.dropout = dropout
         self._rng = np.random.default_rng(seed)
         self._lock = threading.RLock()
         self._trajectory = trajectory
@@ -287,6 +293,8 @@ class SimulatedWiimote:
         with self._lock:
             uv = uv + self._rng.normal(0.0, self.noise_px, uv.shape) if self.noise_px > 0 else uv
             vis = self.camera.in_view(uv)
+            if self.dropout > 0 and self._rng.random() < self.dropout and vis.sum() == 4:
+                vis[int(self._rng.integers(4))] = False  # one LED not seen this frame (occluded, flicker)
             visible = frozenset(int(i) for i in np.flatnonzero(vis))
             if visible != self._visible or self.shuffle == "per_frame":
                 slots = self._rng.permutation(4)
