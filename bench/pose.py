@@ -23,6 +23,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +32,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.wiimote import reports as rp
 from app.wiimote.beacon import DEFAULT_BEACON, PLANAR_BEACON, Beacon
-from app.wiimote.camera import PAPER_CAMERA
+from app.wiimote.camera import PAPER_CAMERA, IRCamera
 from app.wiimote.kalman import KalmanSettings, PoseKalman, measurement_cov
 from app.wiimote.pipeline import PosePipeline, make_solver
 from app.wiimote.pose import Pose, pose_covariance
 from app.wiimote.rotation import exp_so3, log_so3
-from app.wiimote.simulated import SimulatedWiimote, robot_sweep
+from app.wiimote.simulated import HandPose, SimulatedWiimote, robot_sweep
 
 PAPER = {
     "rot_mean_deg": (0.16212, 0.28624),
@@ -48,9 +49,28 @@ TARGET_T_CM = (0.04, 0.04, 0.5)
 TARGET_ROT_DEG = 0.05
 
 
-def render(beacon: Beacon, seconds: float, noise_px: float, seed: int) -> list[tuple[int, np.ndarray, Pose, bool]]:
-    """Frames (t_ns, points_px, true T_cam_beacon, in_hold) through the real encoder + decoder."""
-    sim = SimulatedWiimote(beacon, noise_px=noise_px, seed=seed, trajectory=robot_sweep)
+def render(
+    beacon: Beacon,
+    seconds: float,
+    noise_px: float,
+    seed: int,
+    *,
+    camera: IRCamera = PAPER_CAMERA,
+    dropout: float = 0.0,
+    speed: float = 1.0,
+    depth_mm: float | None = None,
+) -> list[tuple[int, np.ndarray, Pose, bool]]:
+    """Frames (t_ns, points_px, true T_cam_beacon, in_hold) through the real encoder + decoder.
+
+    ``camera`` is the simulated sensor's true intrinsics (the estimator may assume others), ``dropout`` the
+    share of frames with one LED missing, ``speed`` runs the sweep that many times faster, ``depth_mm`` puts
+    every station at that distance."""
+
+    def traj(t: float) -> HandPose:
+        h = robot_sweep(t * speed)
+        return h if depth_mm is None else replace(h, z_mm=-depth_mm)
+
+    sim = SimulatedWiimote(beacon, camera, noise_px=noise_px, seed=seed, trajectory=traj, dropout=dropout)
     for out in [*rp.ir_init_sequence(rp.IR_MODE_EXTENDED), rp.encode_report_mode(0x33)]:
         sim.handle_output(out)
     frames = []
@@ -60,7 +80,7 @@ def render(beacon: Beacon, seconds: float, noise_px: float, seed: int) -> list[t
         rep = rp.decode_input(data)
         assert isinstance(rep, rp.DataReport)
         pts = np.array([(p.u, p.v) for p in rep.ir_points], dtype=float).reshape(-1, 2)
-        tau = (t_ns * 1e-9) % 2.0
+        tau = (t_ns * 1e-9 * speed) % 2.0
         frames.append((t_ns, pts, sim.last_truth.inverse(), 0.6 <= tau <= 1.2))  # type: ignore[union-attr]
     return frames
 
@@ -200,18 +220,229 @@ def table(name: str, res: dict) -> str:
     return "\n".join(lines)
 
 
+# --- the variation matrix (issue 17 item 5, issue 21 items 3-4) ------------------------------------------------
+# A real rig's estimator does not know its camera exactly: the simulated sensor's intrinsics differ from the
+# paper's (which the estimator assumes) by an offset we chose as the residual of an offline calibration (0.3-0.4 %
+# focal length, 1-1.5 px principal point; not a measured Wiimote), and the estimator assumes σ = 0.5 px noise
+# while the sensor has 0.6 px. Every row but "exact model" runs this mis-specified rig.
+RIG_CAMERA = IRCamera(fx=1320.0 * 1.003, fy=1320.0 * 1.004, cx=512.0 + 1.5, cy=384.0 - 1.0)
+ASSUMED_SIGMA_PX = math.sqrt(0.5**2 + 1.0 / 12.0)
+TUNING_SEEDS = (101, 102)
+EVAL_SEEDS = (1, 2, 3)
+SMALL_BEACON = Beacon(tuple(tuple(0.5 * c for c in p) for p in DEFAULT_BEACON.leds_mm))
+SHORT_STALK = Beacon((*DEFAULT_BEACON.leds_mm[:3], (40.0, -10.0, -60.0)))
+
+
+@dataclass(frozen=True)
+class Variation:
+    beacon: Beacon = DEFAULT_BEACON
+    noise_px: float = 0.6
+    dropout: float = 0.0
+    speed: float = 1.0
+    depth_mm: float | None = None
+    camera: IRCamera = RIG_CAMERA
+    sigma_px: float = ASSUMED_SIGMA_PX
+    note: str = field(default="")
+
+
+VARIATIONS: dict[str, Variation] = {
+    "baseline": Variation(note="default beacon, 1-2 m sweep, 0.6 px noise, integer blobs, mis-specified rig"),
+    "dropout 3 %": Variation(dropout=0.03, note="one LED missing in 3 % of frames (the issue-17 case)"),
+    "dropout 10 %": Variation(dropout=0.10),
+    "faster motion 2.5x": Variation(speed=2.5, note="0.32 s moves, peak ~1.5 m/s"),
+    "fast 2.5x + dropout 3 %": Variation(speed=2.5, dropout=0.03),
+    "noise 1.2 px": Variation(noise_px=1.2),
+    "far (every station at 2 m)": Variation(depth_mm=2000.0),
+    "near (every station at 1 m)": Variation(depth_mm=1000.0),
+    "small beacon (155 mm, 125 mm stalk)": Variation(beacon=SMALL_BEACON),
+    "short stalk (60 mm)": Variation(beacon=SHORT_STALK),
+    "planar beacon": Variation(beacon=PLANAR_BEACON),
+    "exact model (σ, intrinsics known)": Variation(
+        camera=PAPER_CAMERA, sigma_px=math.sqrt(0.6**2 + 1.0 / 12.0), note="reference: what mis-specification costs"
+    ),
+}
+ESTIMATORS = ("calibrated + Kalman", "per-frame PnP (SQPnP)")
+
+
+def _estimator(name: str, v: Variation, settings: KalmanSettings | None) -> PosePipeline:
+    if name == "calibrated + Kalman":
+        return PosePipeline(v.beacon, make_solver("calibrated"), PoseKalman(settings), sigma_px=v.sigma_px)
+    return PosePipeline(v.beacon, make_solver("sqpnp"), None, sigma_px=v.sigma_px)
+
+
+def score(frames: list, pipe: PosePipeline) -> dict:
+    """Every frame counts: a frame without a pose shows the user the last one (counted as such)."""
+    et, er, held, shown = [], [], [], None
+    no_pose = 0
+    for t_ns, pts, truth, in_hold in frames:
+        res = pipe.process(t_ns, pts)
+        if res.filtered is not None:
+            shown = res.filtered
+        else:
+            no_pose += 1
+        if shown is None:
+            continue  # before the first fix: nothing on screen yet (start-up; counted in no_pose)
+        et.append(np.abs(shown.t - truth.t))
+        er.append(np.abs(np.degrees(log_so3(shown.R @ truth.R.T))))
+        held.append(in_hold)
+    et_a, er_a, h = np.array(et), np.array(er), np.array(held)
+    kf = pipe.kalman
+    return {
+        "frames": len(frames),
+        "frames_lt4_leds": int(sum(len(f[1]) < 4 for f in frames)),
+        "frames_3_leds": int(sum(len(f[1]) == 3 for f in frames)),
+        "no_pose_frames": no_pose,
+        "t_median_mm": np.median(et_a, axis=0).tolist(),
+        "t_mean_mm": np.mean(et_a, axis=0).tolist(),
+        "t_p99_mm": np.percentile(et_a, 99, axis=0).tolist(),
+        "t_max_mm": np.max(et_a, axis=0).tolist(),
+        "t_mean_held_mm": np.mean(et_a[h], axis=0).tolist(),
+        "t_mean_moving_mm": np.mean(et_a[~h], axis=0).tolist(),
+        "t_p99_moving_mm": np.percentile(et_a[~h], 99, axis=0).tolist(),
+        "rot_median_deg": np.median(er_a, axis=0).tolist(),
+        "rot_p99_deg": np.percentile(er_a, 99, axis=0).tolist(),
+        "rot_max_deg": np.max(er_a, axis=0).tolist(),
+        "gated_updates": None if kf is None else kf.gated,
+        "partial_updates": None if kf is None else kf.partial_updates,
+        "filter_resets": None if kf is None else kf.resets,
+    }
+
+
+def _worst(per_seed: dict[str, dict]) -> dict:
+    """Per key the worst (largest) value over the seeds, axis by axis, and which seed it came from."""
+    out: dict = {}
+    for key in next(iter(per_seed.values())):
+        vals = {s: r[key] for s, r in per_seed.items() if r[key] is not None}
+        if not vals:
+            out[key] = None
+            continue
+        arr = np.array(list(vals.values()), dtype=float)
+        out[key] = arr.max(axis=0).tolist()
+        if arr.ndim == 2:
+            out[key + "_seed"] = [list(vals)[i] for i in arr.argmax(axis=0)]
+    return out
+
+
+def _ratios(r: dict) -> dict:
+    med = np.array(r["t_median_mm"])
+    return {
+        "p99_over_median": (np.array(r["t_p99_mm"]) / med).tolist(),
+        "max_over_median": (np.array(r["t_max_mm"]) / med).tolist(),
+    }
+
+
+def matrix(
+    seconds: float,
+    seeds: tuple[int, ...],
+    settings: KalmanSettings | None = None,
+    rows: tuple[str, ...] | None = None,
+    estimators: tuple[str, ...] = ESTIMATORS,
+) -> dict:
+    """One row per variation, each estimator scored per seed on the same frames; targets checked per seed."""
+    out: dict = {}
+    for name, v in VARIATIONS.items():
+        if rows is not None and name not in rows:
+            continue
+        per: dict[str, dict[str, dict]] = {e: {} for e in ESTIMATORS}
+        checks: dict[str, dict] = {}
+        for seed in seeds:
+            frames = render(
+                v.beacon, seconds, v.noise_px, seed, camera=v.camera, dropout=v.dropout, speed=v.speed,
+                depth_mm=v.depth_mm,
+            )  # fmt: skip
+            for e in estimators:
+                r = score(frames, _estimator(e, v, settings))
+                r.update(_ratios(r))
+                per[e][str(seed)] = r
+            if len(estimators) < 2:
+                continue
+            k, b = per[ESTIMATORS[0]][str(seed)], per[ESTIMATORS[1]][str(seed)]
+            checks[str(seed)] = {
+                "p99_le_3x_median": bool(max(k["p99_over_median"]) <= 3.0),
+                "max_le_6x_median": bool(max(k["max_over_median"]) <= 6.0),
+                "p99_le_pnp_p99": bool(all(a <= c for a, c in zip(k["t_p99_mm"], b["t_p99_mm"], strict=True))),
+                "max_le_pnp_max": bool(all(a <= c for a, c in zip(k["t_max_mm"], b["t_max_mm"], strict=True))),
+            }
+        out[name] = {
+            "note": v.note,
+            "per_seed": per,
+            "worst_seed": {e: _worst(per[e]) for e in estimators},
+            "targets_per_seed": checks,
+            "targets_all_seeds": {c: all(checks[s][c] for s in checks) for c in next(iter(checks.values()), {})},
+        }
+    base = out.get("baseline")
+    if base is not None:
+        bk = np.array(base["worst_seed"][ESTIMATORS[0]]["t_p99_mm"])
+        for row in out.values():
+            rk = np.array(row["worst_seed"][ESTIMATORS[0]]["t_p99_mm"])
+            row["p99_vs_baseline"] = (rk / bk).tolist()
+    return out
+
+
+def matrix_table(mx: dict) -> str:
+    e0 = ESTIMATORS[0]
+    lines = [
+        "\n== variation matrix: calibrated + Kalman, worst evaluation seed, every frame (mm, |error| per axis) ==",
+        f"{'variation':36s} {'<4 LED':>6s} {'median x,y,z':>17s} {'p99 x,y,z':>17s} {'max x,y,z':>18s}"
+        f" {'p99/med':>5s} {'max/med':>6s} {'PnP max x,y,z':>18s} {'p99 vs base':>11s}",
+    ]
+
+    def f3(a: list, w: int = 5, d: int = 1) -> str:
+        return ",".join(f"{x:{w}.{d}f}" for x in a)
+
+    for name, row in mx.items():
+        k, b = row["worst_seed"][e0], row["worst_seed"][ESTIMATORS[1]]
+        lines.append(
+            f"{name:36s} {k['frames_lt4_leds']:6.0f} {f3(k['t_median_mm'])} {f3(k['t_p99_mm'])} "
+            f"{f3(k['t_max_mm'], 5, 1)} {max(k['p99_over_median']):5.1f} {max(k['max_over_median']):6.1f} "
+            f"{f3(b['t_max_mm'], 5, 1)} {max(row.get('p99_vs_baseline', [float('nan')])):11.2f}"
+        )
+    return "\n".join(lines)
+
+
+def tune(seconds: float) -> dict:
+    """Grid over the Kalman process noise on the tuning seeds only; objective: the worst row's worst-axis p99
+    over baseline, dropout and fast motion (every frame counted). Prints the grid; returns the best settings."""
+    rows = ("baseline", "dropout 3 %", "faster motion 2.5x")
+    grid = []
+    for acc in (100.0, 500.0, 2000.0):
+        for ang in (0.1, 0.5, 2.0):
+            st = KalmanSettings(accel_mm_s2=acc, ang_accel_rad_s2=ang)
+            mx = matrix(seconds, TUNING_SEEDS, st, rows, ESTIMATORS[:1])
+            obj = max(max(np.array(r["worst_seed"][ESTIMATORS[0]]["t_p99_mm"]) / [1, 1, 10]) for r in mx.values())
+            grid.append({"accel_mm_s2": acc, "ang_accel_rad_s2": ang, "objective": float(obj)})
+            print(f"accel {acc:6.0f} ang {ang:4.1f}: worst p99 (z/10) {obj:.3f} mm")
+    best = min(grid, key=lambda g: g["objective"])
+    print("best:", best)
+    return {"seeds": TUNING_SEEDS, "rows": rows, "grid": grid, "best": best}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="one pass of 6 stations (12 s) instead of 24 s")
+    ap.add_argument("--quick", action="store_true", help="8 s runs and 2 evaluation seeds instead of 12 s and 3")
     ap.add_argument("--noise", type=float, default=0.5, help="pixel noise σ (default 0.5)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=EVAL_SEEDS[0], help="seed of the Table-1 run (an evaluation seed)")
+    ap.add_argument("--tune", action="store_true", help="grid the Kalman noise on the tuning seeds, then exit")
+    ap.add_argument("--matrix-only", action="store_true", help="skip the Table-1 run")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "pose.json"))
     args = ap.parse_args()
-    seconds = 12.0 if args.quick else 24.0
+    seconds = 8.0 if args.quick else 12.0  # the matrix runs 12 rows x seeds x 2 estimators
     from app.wiimote import fastpath
 
     warm = fastpath.warm_up()
     print(f"compiled fast path: {f'numba, warmed up in {warm:.1f} s' if fastpath.active() else 'off (numpy)'}")
+    if args.tune:
+        t = tune(seconds)
+        Path(args.out).with_name("pose_tuning.json").write_text(json.dumps(t, indent=1))
+        return 0
+    seeds = EVAL_SEEDS[:2] if args.quick else EVAL_SEEDS
+    t0 = time.perf_counter()
+    mx = matrix(seconds, seeds)
+    print(matrix_table(mx))
+    print(f"matrix: {time.perf_counter() - t0:.0f} s")
+    worst_name = max(mx, key=lambda n: max(mx[n]["p99_vs_baseline"]))
+    if args.matrix_only:
+        return 0
     results = {
         "default (non-coplanar)": run(
             DEFAULT_BEACON, ["calibrated", "dual-quaternion", "sqpnp"], seconds, args.noise, args.seed
@@ -241,7 +472,30 @@ def main() -> int:
         json.dumps(
             {
                 "quick": args.quick,
+                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                 "seconds": seconds,
+                "seeds": {
+                    "tuning": list(TUNING_SEEDS),
+                    "evaluation": list(seeds),
+                    "table1": args.seed,
+                    "note": "KalmanSettings were tuned on the tuning seeds (bench/pose.py --tune); every figure"
+                    " here is from evaluation seeds",
+                },
+                "rig": {
+                    "true_camera": {"fx": RIG_CAMERA.fx, "fy": RIG_CAMERA.fy, "cx": RIG_CAMERA.cx, "cy": RIG_CAMERA.cy},
+                    "assumed_camera": "PAPER_CAMERA (1320, 1320, 512, 384)",
+                    "assumed_sigma_px": ASSUMED_SIGMA_PX,
+                    "note": "every matrix row but 'exact model' runs the estimator with these wrong intrinsics"
+                    " and σ; the Table-1 run uses the exact model",
+                },
+                "matrix": mx,
+                "matrix_worst_row": worst_name,
+                "matrix_targets": {
+                    "p99_le_3x_median": "p99 |error| <= 3x median, every axis (a Gaussian error has 3.82x)",
+                    "max_le_6x_median": "max |error| <= 6x median, every axis",
+                    "p99_le_pnp_p99/max_le_pnp_max": "no worse than per-frame PnP of the same points",
+                },
+                "paper_comparison_note": "simulation vs the paper's real Wiimote on a robot arm: not like for like",
                 "paper": PAPER,
                 "targets": {"t_mean_cm": TARGET_T_CM, "rot_mean_deg": TARGET_ROT_DEG},
                 "verdict": verdict,

@@ -92,8 +92,8 @@ class KalmanSettings:
     real jump, e.g. the hand re-entering the view); a partial (3-LED) frame never does.
     """
 
-    accel_mm_s2: float = 100.0
-    ang_accel_rad_s2: float = 0.1
+    accel_mm_s2: float = 2000.0  # bench/pose.py --tune on its tuning seeds (bench/results/pose_tuning.json)
+    ang_accel_rad_s2: float = 0.5
     reset_after_s: float = 0.5  # no measurement for this long -> the next one re-initialises
     gate_chi2: float = 22.5  # χ²(6) at p = 0.999
     reinit_after: int = 8  # consecutive gated 4-LED fixes that re-initialise (80 ms at 100 Hz)
