@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from app.wiimote import reports as rp
 from app.wiimote.beacon import DEFAULT_BEACON
@@ -97,3 +98,12 @@ def test_steering_api():
     _ready(sim)
     assert rp.decode_input(sim.tick(0)[0]).buttons == {"b"}
     np.testing.assert_allclose(sim.truth(0).t, [10.0, 0.0, -1495.0])
+
+
+def test_dropout_hides_one_led_in_that_share_of_frames_and_rejects_a_bad_share():
+    sim = SimulatedWiimote(noise_px=0.0, seed=3, dropout=0.25)
+    counts = [sum(p is not None for p in sim.observe(k * 10_000_000)[0]) for k in range(2000)]
+    assert set(counts) == {3, 4}
+    assert 0.21 < counts.count(3) / len(counts) < 0.29
+    with pytest.raises(ValueError, match="probability"):
+        SimulatedWiimote(dropout=1.5)
