@@ -45,9 +45,9 @@ def measurement_cov(pose_beacon_cam: Pose, leds_mm: F64, camera: IRCamera, sigma
     _, J = reprojection_jacobian_beacon_cam(pose_beacon_cam, leds_mm, camera)
     H = J.T @ J
     try:
-        return sigma_px**2 * np.linalg.inv(H)
+        return np.asarray(sigma_px**2 * np.linalg.inv(H), dtype=np.float64)
     except np.linalg.LinAlgError:
-        return sigma_px**2 * np.linalg.pinv(H)
+        return np.asarray(sigma_px**2 * np.linalg.pinv(H), dtype=np.float64)
 
 
 def cov_beacon_cam_from_information(pose_cam_beacon: Pose, info: F64, sigma_px: float) -> F64:
@@ -105,20 +105,20 @@ _CHI2_999 = {2: 13.82, 4: 18.47, 6: 22.46, 8: 26.12}
 
 def _inflation(A: F64, R: F64, y: F64, gate: float) -> tuple[float, F64, float]:
     """The smallest ``α ≥ 1`` with ``yᵀ(A + αR)⁻¹y ≤ gate`` (to 1 %): returns (α, (A + αR)⁻¹, χ² at α=1)."""
-    Si = np.linalg.inv(A + R)
+    Si: F64 = np.asarray(np.linalg.inv(A + R), dtype=np.float64)
     chi2 = float(y @ Si @ y)
     if chi2 <= gate:
         return 1.0, Si, chi2
     lo, hi = 1.0, chi2 / gate
     # the distance falls monotonically in α; bracket the root by doubling, then bisect
     for _ in range(60):
-        Si_hi = np.linalg.inv(A + hi * R)
+        Si_hi: F64 = np.asarray(np.linalg.inv(A + hi * R), dtype=np.float64)
         if float(y @ Si_hi @ y) <= gate:
             break
         lo, hi = hi, hi * 2.0
     for _ in range(30):  # bisection in log α
         mid = math.sqrt(lo * hi)
-        Si_m = np.linalg.inv(A + mid * R)
+        Si_m: F64 = np.asarray(np.linalg.inv(A + mid * R), dtype=np.float64)
         if float(y @ Si_m @ y) <= gate:
             hi, Si_hi = mid, Si_m
         else:
