@@ -1,4 +1,12 @@
-"""Pose benchmark: the paper's Table 1 evaluation (section 3) on the simulated Wiimote.
+"""Pose benchmark: a variation matrix on held-out seeds, and the paper's Table 1 evaluation (section 3), both on
+the simulated Wiimote (simulation: not like for like with the paper's real Wiimote on a robot arm).
+
+Variation matrix (:data:`VARIATIONS`): beacon shapes, LED dropouts, faster motion, noise, distance, with the
+estimator on a mis-specified rig (wrong intrinsics and σ) and every frame scored (held and moving; a frame
+without a pose counts as the last one shown); per axis median, p99 and max of |error|, the frames with fewer
+than 4 LEDs, per seed and the worst seed, against per-frame PnP on the same frames and the baseline row of the
+same run. The Kalman noise is tuned with ``--tune`` on :data:`TUNING_SEEDS` only; figures come from
+:data:`EVAL_SEEDS`.
 
 A robot-arm-like sweep (:func:`app.wiimote.simulated.robot_sweep`: 12 known stations 1-2 m from the beacon,
 held 1.2 s, smooth 0.8 s moves) is rendered by the simulator into byte-exact HID reports at 100 Hz with
@@ -13,7 +21,7 @@ model at the true pose, σ = noise combined with quantisation), and that bound d
 effective averaging (its steady-state variance reduction, measured by a Monte-Carlo run of the same filter on
 measurements drawn exactly at the bound). Times: µs per frame of correspondence + pose (+ filter), one core.
 
-Usage: ``.venv/bin/python bench/pose.py [--quick]``; writes ``bench/results/pose.json``.
+Usage: ``.venv/bin/python bench/pose.py [--quick] [--tune] [--matrix-only]``; writes ``bench/results/pose.json``.
 """
 
 from __future__ import annotations
