@@ -148,14 +148,23 @@ def _pose() -> Row:
     d = _load("pose.json")
     m = d["results"]["default (non-coplanar)"]["methods"]["calibrated/kalman"]
     t_mm = ", ".join(f"{10 * x:.2g}" for x in m["t_mean_cm"])
-    moving = ", ".join(f"{10 * x:.2g}" for x in m["moving_t_rms_cm"])
     paper = ", ".join(f"{10 * x:.3g}" for x in d["paper"]["t_mean_cm"])
+
+    def worst(row: str) -> tuple[str, str]:
+        w = d["matrix"][row]["worst_seed"]["calibrated + Kalman"]
+        return (", ".join(f"{x:.2g}" for x in w["t_p99_mm"]), ", ".join(f"{x:.3g}" for x in w["t_max_mm"]))
+
+    worst_name = d["matrix_worst_row"]
+    wp99, wmax = worst(worst_name)
+    dp99, dmax = worst("dropout 3 %")
     return (
-        "Wiimote pose (Table 1 of paper 001)",
-        f"simulated: Kalman-filtered error ({t_mm}) mm and ≤ {max(m['rot_mean_deg']):.3f}° on still frames, RMS "
-        f"({moving}) mm while moving; the paper's hardware ({paper}) mm; {m['cpu_us_median']:.0f} µs CPU per frame",
+        "Wiimote pose (Table 1 of paper 001; simulation, the paper is real hardware)",
+        f"still frames, exact model: Kalman-filtered error ({t_mm}) mm and ≤ {max(m['rot_mean_deg']):.3f}° vs the "
+        f"paper's ({paper}) mm; variation matrix, every frame, mis-specified rig, worst of "
+        f"{len(d['seeds']['evaluation'])} held-out seeds: worst row {worst_name} p99 ({wp99}) mm, max ({wmax}) mm; "
+        f"3 % LED dropouts p99 ({dp99}) mm, max ({dmax}) mm; {m['cpu_us_median']:.0f} µs CPU per frame",
         "`bench/pose.py`",
-        ["pose.json"],
+        ["pose.json", "pose_tuning.json"],
     )
 
 
