@@ -120,7 +120,11 @@ class OperationSite:
         commands; on the site link they are re-numbered from one counter, so the surgery site can refuse
         anything replayed or out of order. Stops go with seq 0: a stop is always safe to apply."""
         if isinstance(msg, CommandMsg):
-            msg = msg.model_copy(update={"t_relayed_ns": self.clock_ns(), "seq": self._next_seq})
+            now = self.clock_ns()
+            # On the surgery site's clock, for its freshness rule (docs/security.md, "Hold or disarm"); never
+            # what a browser put there.
+            fwd = self.link.clock.local_to_remote(now) if self.link.clock.synced else None
+            msg = msg.model_copy(update={"t_relayed_ns": now, "t_forwarded_ns": fwd, "seq": self._next_seq})
             self._next_seq += 1
         else:
             msg = msg.model_copy(update={"seq": 0})

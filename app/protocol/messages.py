@@ -61,6 +61,9 @@ class CommandMsg(_Msg):
     rotate_deg_s: Speed
     t_client_ns: Int64
     t_relayed_ns: Int64 | None = None  # set by the operation site when it forwards the command
+    # Set by the operation site when it forwards the command: that moment on the *surgery site's* clock (its
+    # synced estimate), None until its clock is synced. The surgery site drops late moving commands by it.
+    t_forwarded_ns: Int64 | None = None
     source: str = Field(default="keyboard", max_length=32)
     # Dead-man: True only while the operator's input is held (key down, Wiimote B). False -> zero speed.
     deadman: bool = True

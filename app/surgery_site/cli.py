@@ -7,7 +7,7 @@ import os
 
 from app.serving import add_tls_arguments, serve_forever
 from app.surgery_site.server import create_app
-from app.surgery_site.settings import DEFAULT_WATCHDOG_MS, TRACKERS, SurgerySettings
+from app.surgery_site.settings import DEFAULT_HOLD_LIMIT_MS, DEFAULT_WATCHDOG_MS, TRACKERS, SurgerySettings
 from app.surgery_site.world import make_reconstructor, make_tracker, make_world
 
 __all__ = ["add_surgery_arguments", "register", "settings_from_args"]
@@ -32,7 +32,14 @@ def add_surgery_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
         "--watchdog-ms",
         type=int,
         default=None,
-        help=f"stop and disarm if no command for this long while moving (default {DEFAULT_WATCHDOG_MS})",
+        help=f"hold (decelerate, stay armed) if no fresh command for this long while moving; commands older "
+        f"on arrival are dropped (default {DEFAULT_WATCHDOG_MS})",
+    )
+    p.add_argument(
+        "--hold-limit-ms",
+        type=int,
+        default=None,
+        help=f"disarm when a hold lasts longer than this (default {DEFAULT_HOLD_LIMIT_MS}; TELECATH_HOLD_LIMIT_MS)",
     )
     p.add_argument(
         "--stereo",
@@ -61,6 +68,7 @@ def settings_from_args(args: argparse.Namespace, **extra: object) -> SurgerySett
         "tracker": getattr(args, "tracker", None),
         "fps": args.fps,
         "watchdog_ms": args.watchdog_ms,
+        "hold_limit_ms": getattr(args, "hold_limit_ms", None),
         "use_stereo": getattr(args, "stereo", None),
         "stereo_calibration": getattr(args, "stereo_calibration", None),
         "stereo_every": getattr(args, "stereo_every", None),

@@ -3,9 +3,11 @@
 One :class:`CommandGate` lives as long as the surgery site (across control connections), so its
 :class:`~app.sessions.guards.SequenceGuard` refuses a replayed or reordered command even after the operation site
 reconnects; each new control connection is told ``last_command_seq`` and continues above it. Order of checks
-for a command: sequence (a replay must not even feed the watchdog), then the :class:`SafetySupervisor`
-(dead-man, armed, force limit; it feeds the watchdog), then the manipulator's own limits. Seq 0 is never a
-valid command: it is reserved for the operation site's own safe stops.
+for a command: sequence (a replay must not even feed the watchdog), then freshness (a command older on
+arrival than the window, by ``t_forwarded_ns``, is late: dropped if it moves, applied as zero if it does not;
+it feeds nothing), then the :class:`SafetySupervisor` (dead-man, armed, force limit; it feeds the watchdog
+and ends a hold), then the manipulator's own limits. Seq 0 is never a valid command: it is reserved for the
+operation site's own safe stops.
 
 Pure given the world (time passed in); the server logs and broadcasts the :class:`GateEvent` s it returns.
 """
@@ -26,7 +28,8 @@ __all__ = ["CommandGate", "GateEvent", "ReplayRefused"]
 @dataclass(frozen=True, slots=True)
 class GateEvent:
     """Something every participant must see: ``kind`` is the :class:`~app.protocol.messages.EventMsg` kind
-    (``stop``, ``watchdog_stop``, ``link_stop``, ``emergency_stop``, ``force_limit``, ``arm``)."""
+    (``stop``, ``hold``, ``resume``, ``hold_timeout``, ``link_stop``, ``emergency_stop``, ``force_limit``,
+    ``arm``)."""
 
     kind: str
     reason: str
@@ -47,6 +50,8 @@ class CommandGate:
         self.guard = guard or SequenceGuard(last_seq=0)
         self.commands = 0
         self.refused = 0
+        self.late = 0  # commands older on arrival than the window (dropped if moving, applied as zero if not)
+        self.last_age_ns: int | None = None  # the last command's age on arrival (None: unknown, clock unsynced)
 
     @property
     def last_command_seq(self) -> int:
@@ -55,10 +60,20 @@ class CommandGate:
 
     def command(self, msg: CommandMsg, now_ns: int) -> GateEvent | None:
         """Apply a command. Raises :class:`SafetyError` (:class:`ReplayRefused`, ``NotArmed``, beyond the
-        limits) when it is refused; a refused command does not use up its sequence number."""
+        limits) when it is refused; a refused command does not use up its sequence number. A late command
+        (:meth:`SafetySupervisor.is_late`) uses it up but is not applied when it moves (``late_dropped``)."""
         before = self.guard.last_seq
         try:
             self.guard.accept(msg.seq)
+            age = now_ns - msg.t_forwarded_ns if msg.t_forwarded_ns is not None else None
+            self.last_age_ns = age
+            if self.supervisor.is_late(age):
+                self.late += 1
+                if msg.deadman and (msg.insert_mm_s != 0.0 or msg.rotate_deg_s != 0.0):
+                    self.supervisor.late_dropped += 1
+                else:  # a late release is still a release: zero speed, as a stop always applies
+                    self.world.command(0.0, 0.0, now_ns)
+                return None
             force = self.world.update(now_ns).force_n
             ins, rot, ev = self.supervisor.filter_command(msg.insert_mm_s, msg.rotate_deg_s, msg.deadman, force, now_ns)
             self.world.command(ins, rot, now_ns)
@@ -98,17 +113,18 @@ class CommandGate:
         return _event(self.supervisor.link_down(now_ns, detail), "link_stop")
 
     def tick(self, now_ns: int) -> tuple[ManipulatorState, GateEvent | None]:
-        """Check the watchdog and the force limit (call every ~20 ms). The watchdog watches *commanded* motion:
-        a catheter decelerating after a zero command is already stopping, and must not disarm."""
+        """Check the watchdog, the hold limit and the force limit (call every ~20 ms). The watchdog watches
+        *commanded* motion: a catheter decelerating after a zero command is already stopping, and must not
+        hold. A ``hold`` decelerates to a standstill and stays armed; a ``hold_timeout`` disarms."""
         state = self.world.update(now_ns)
         commanded = state.commanded_insert_mm_s != 0 or state.commanded_rotate_deg_s != 0
         inserting = state.commanded_insert_mm_s > 0
         ev = self.supervisor.tick(now_ns, commanded, inserting, state.force_n)
         if ev is None:
             return state, None
-        if ev.disarmed:  # the watchdog
+        if ev.kind in ("hold", "hold_timeout", "stop"):
             self.world.stop(ev.reason, now_ns)
-            return self.world.update(now_ns), _event(ev, "watchdog_stop")
+            return self.world.update(now_ns), _event(ev)
         # The force limit stops insertion only; rotation and retraction stay so the operator can back off.
         self.world.command(0.0, state.commanded_rotate_deg_s, now_ns)
         return self.world.update(now_ns), _event(ev)

@@ -168,7 +168,12 @@ class SurgerySite:
         )
         self.fanout = Fanout(prepare=lambda raw: stamp_sent(raw, self.clock_ns()))
         self.watchdog = Watchdog(settings.watchdog_ms)
-        self.supervisor = SafetySupervisor(self.watchdog, settings.force_limit_n, start_armed=settings.start_armed)
+        self.supervisor = SafetySupervisor(
+            self.watchdog,
+            settings.force_limit_n,
+            start_armed=settings.start_armed,
+            hold_limit_ms=settings.hold_limit_ms,
+        )
         self.gate = CommandGate(world, self.supervisor)
         self.last_command = CommandRecord()
         self.latest: Telemetry | None = None
@@ -279,7 +284,7 @@ class SurgerySite:
         if len(self.stops) < 10_000:
             self.stops.append(ev)
         self.broadcast(EventMsg(kind=ev.kind, detail=ev.reason[:500], t_ns=ev.t_ns))
-        if ev.disarmed or ev.kind == "arm":  # arming changed: the status says so at once, not at the next tick
+        if ev.disarmed or ev.kind in ("arm", "hold", "resume"):  # the status says so at once, not at the next tick
             self.broadcast(StatusMsg(t_ns=ev.t_ns, state=_jsonable(self.status())))
 
     async def _supervise(self) -> None:
@@ -325,6 +330,14 @@ class SurgerySite:
             "bad_messages": self.bad_messages,
             "watchdog_fired": self.watchdog.fired_count,
             "watchdog_ms": self.settings.watchdog_ms,
+            "holding": self.supervisor.holding,
+            "hold_ms": round(self.supervisor.hold_ms(s.t_ns), 1),
+            "holds": self.supervisor.holds,
+            "holds_last_minute": self.supervisor.holds_per_minute(s.t_ns),
+            "hold_limit_ms": self.settings.hold_limit_ms,
+            "late_commands": self.gate.late,
+            "late_dropped": self.supervisor.late_dropped,
+            "last_command_age_ms": round(self.gate.last_age_ns / 1e6, 1) if self.gate.last_age_ns is not None else None,
             "last_command_seq": self.gate.last_command_seq,
             "capture_error": self.capture_error,
         }
@@ -346,13 +359,15 @@ class SurgerySite:
         if isinstance(msg, ControlMsg):
             self.announce(self.gate.control(msg, now_ns))
             return
+        late = self.gate.late
         if isinstance(msg, StopMsg):
             self.announce(self.gate.stop(msg, now_ns))
         else:
             ev = self.gate.command(msg, now_ns)
             if ev is not None:
                 self.announce(ev)
-        if msg.seq > 0:  # the operation site's seq-0 safe stops are not commands of the operator
+        # The operation site's seq-0 safe stops are not commands of the operator; a late command was not applied.
+        if msg.seq > 0 and self.gate.late == late:
             self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns())
 
     def control_lost(self, detail: str) -> None:

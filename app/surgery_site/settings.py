@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 
 from app.errors import ConfigError
 from app.interfaces import ManipulatorLimits
+from app.surgery_site.safety import DEFAULT_HOLD_LIMIT_MS
 
 __all__ = [
+    "DEFAULT_HOLD_LIMIT_MS",
     "DEFAULT_SURGERY_PORT",
     "DEFAULT_WATCHDOG_MS",
     "FEEDBACK_MODES",
@@ -68,7 +70,10 @@ class SurgerySettings:
     ``video:PATH`` (real frames, stand-in manipulator; :mod:`app.surgery_site.world`).
     ``tracker``: ``paper`` (:class:`app.vision.tracker.PaperTracker`), ``simple`` (the dark-tip detector) or
     ``auto`` (simple for ``--source simple``, whose synthetic look it is exact for; paper otherwise).
-    ``watchdog_ms``: if no command arrives for this long while a motion is commanded, stop and disarm.
+    ``watchdog_ms``: if no fresh command arrives for this long while a motion is commanded, decelerate to a
+    standstill and *hold* (stay armed; the next fresh command resumes); commands older than this on arrival
+    are late and not replayed (docs/security.md, "Hold or disarm").
+    ``hold_limit_ms``: a hold longer than this disarms.
     ``use_stereo``: render the left/right pair (sim) and reconstruct the 3D shape when the source has them.
     ``stereo_calibration``: the stereo calibration file ("" = ``calibration/sim_stereo.yaml`` for the sim).
     ``stereo_every``: reconstruct every Nth frame. Default 2 (3D at 15 Hz, 2D at 30 Hz). Measured with
@@ -88,6 +93,7 @@ class SurgerySettings:
     tracker: str = "auto"
     fps: float = 30.0
     watchdog_ms: int = DEFAULT_WATCHDOG_MS
+    hold_limit_ms: int = DEFAULT_HOLD_LIMIT_MS
     status_hz: float = 2.0
     use_stereo: bool = True
     stereo_calibration: str = ""
@@ -121,6 +127,10 @@ class SurgerySettings:
             raise ConfigError(f"--fps must be in [1, 240], got {self.fps}")
         if not (20 <= self.watchdog_ms <= 60_000):
             raise ConfigError(f"--watchdog-ms must be in [20, 60000], got {self.watchdog_ms}")
+        if not (self.watchdog_ms <= self.hold_limit_ms <= 600_000):
+            raise ConfigError(
+                f"--hold-limit-ms must be in [--watchdog-ms ({self.watchdog_ms}), 600000], got {self.hold_limit_ms}"
+            )
         if not (0.1 <= self.status_hz <= 50):
             raise ConfigError(f"status rate must be in [0.1, 50] Hz, got {self.status_hz}")
 
@@ -138,6 +148,7 @@ class SurgerySettings:
             "TELECATH_FORCE_LIMIT_N": ("force_limit_n", float),
             "TELECATH_FPS": ("fps", float),
             "TELECATH_WATCHDOG_MS": ("watchdog_ms", int),
+            "TELECATH_HOLD_LIMIT_MS": ("hold_limit_ms", int),
             "TELECATH_PHANTOM": ("phantom", str),
         }
         for var, (name, typ) in conv.items():

@@ -2,7 +2,8 @@
 
 A moving catheter whose operator link has gone quiet is the dangerous case of tele-operation (the paper's
 time-delay discussion, section I): the master may be frozen while the slave keeps its last speed. The watchdog
-fires once per quiet spell and re-arms on the next command. Time is passed in.
+fires once per quiet spell and re-arms on the next command; what firing means (hold, not disarm) is
+:class:`~app.surgery_site.safety.SafetySupervisor`'s rule. Time is passed in.
 """
 
 from __future__ import annotations
@@ -20,6 +21,11 @@ class Watchdog:
         self._last_ns: int | None = None
         self._fired = False
         self.fired_count = 0
+
+    @property
+    def last_ns(self) -> int | None:
+        """When the last command was fed (``None``: never)."""
+        return self._last_ns
 
     def feed(self, now_ns: int) -> None:
         """A command (or stop) arrived at ``now_ns``."""

@@ -18,7 +18,7 @@ from app.interfaces import Frame, Shape3D
 from app.protocol.messages import JoinMsg, PingMsg, dump_message
 from app.protocol.telemetry import decode_telemetry
 from app.surgery_site.simple_world import SimpleWorld
-from tests.wsutil import drive_until_tip_moves, open_joined, recv_frame, recv_json
+from tests.wsutil import command, drive_until_tip_moves, open_joined, recv_frame, recv_json
 
 
 def browser_ws(served: Any, role: str = "instructor") -> ClientConnection:
@@ -48,6 +48,27 @@ def test_command_from_browser_moves_catheter(sites: Any, tmo: Callable[[float], 
         assert frame.manip.depth_mm > start.manip.depth_mm + 3
         assert world.truth()["depth_mm"] > start.manip.depth_mm + 3
     assert sites.operation.site.commands_forwarded >= 1
+
+
+def test_forwarded_commands_carry_the_surgery_clock_not_the_browsers_stamp(
+    sites: Any, tmo: Callable[[float], float], wait: Callable[..., Any]
+) -> None:
+    """The surgery site's freshness rule reads ``t_forwarded_ns``: the operation site sets it (its synced
+    estimate of the surgery clock) over whatever a browser sent; an ancient stamp from a browser would have the
+    command dropped as late, a future one would make every command look fresh."""
+    gate = sites.surgery.site.gate
+    wait(lambda: sites.operation.site.link.clock.synced, 10, "the site link's clock sync")
+    with browser_ws(sites.operation) as b:
+        recv_frame(b, tmo(5))
+        for seq, stamp in enumerate((1, 2**62), start=1):
+            n = gate.commands
+            msg = json.loads(command(seq, 2.0))
+            b.send(json.dumps(msg | {"t_forwarded_ns": stamp}))
+            wait(lambda n=n: gate.commands > n, 5, "the command to be applied")
+            # One machine, one monotonic clock: the age is the loopback hop, well inside the window.
+            assert gate.last_age_ns is not None and 0 <= gate.last_age_ns < 50_000_000, gate.last_age_ns
+        b.send(command(3, 0.0, deadman=False))
+    assert gate.late == 0
 
 
 def test_browser_ping_pong_uses_operation_clock(sites: Any, tmo: Callable[[float], float]) -> None:

@@ -35,7 +35,7 @@ from tests.wsutil import command, join, recv_frame, recv_json
 
 STOP_LIMIT_MS = 150.0  # issue 9 target: the manipulator stops within 150 ms of the last command
 KEY = "instructor-key-for-fault-tests"
-STOPS = ("link_stop", "watchdog_stop")
+STOPS = ("link_stop", "hold")
 # join(..., max_queue=None): a stand-in that stops reading must still read the closing handshake at the end.
 
 
@@ -206,7 +206,7 @@ def test_restarted_surgery_site_refuses_motion_until_armed(surgery: Any, operati
 
 @pytest.mark.parametrize(
     ("sig", "expected"),
-    [(signal.SIGKILL, ("link_stop", "watchdog_stop")), (signal.SIGSTOP, ("watchdog_stop",))],
+    [(signal.SIGKILL, ("link_stop", "hold")), (signal.SIGSTOP, ("hold",))],
     ids=["killed", "frozen"],
 )
 def test_operation_site_lost_while_inserting(
@@ -217,8 +217,9 @@ def test_operation_site_lost_while_inserting(
     sig: signal.Signals,
     expected: tuple[str, ...],
 ) -> None:
-    """Killed, the control socket closes (link drop); frozen, it stays open and only the watchdog can act.
-    Either way the surgery site stops within the limit of the last command and stays stopped."""
+    """Killed, the control socket closes (link drop: disarmed); frozen, it stays open and only the watchdog can
+    act (a hold: stopped, still armed). Either way the surgery site stops within the limit of the last command
+    and stays stopped."""
     s = surgery(watchdog_ms=DEFAULT_WATCHDOG_MS)  # the production watchdog (the fixture's default is lax)
     op = operation_process(s.ws_url)
     ctl, _ = join(op.ws_url, op.tokens["instructor"], "controller", tmo(5), max_queue=None)
@@ -231,7 +232,7 @@ def test_operation_site_lost_while_inserting(
         t_fault = time.monotonic_ns()
         os.kill(op.proc.pid, sig)
         ev = wait(lambda: _stop_after(site, t_fault), 5, f"a stop after {sig.name}")
-        assert ev.kind in expected and ev.disarmed, ev
+        assert ev.kind in expected and ev.disarmed == (ev.kind == "link_stop"), ev
         # Measured from the last command the manipulator got: a command the frozen operation site never
         # forwarded is not one (from the controller's last send it can be one command period, 33 ms, more).
         last_applied = site.last_command.t_applied_ns
@@ -248,7 +249,11 @@ def test_operation_site_lost_while_inserting(
         wait(lambda: site.frames >= frames + 15, 5, "15 more frames")
         state = site.world.update(time.monotonic_ns())
         assert state.depth_mm == depth and state.commanded_insert_mm_s == 0
-        assert not site.supervisor.armed and len([e for e in site.stops if e.t_ns >= t_fault]) == 1
+        after = [e.kind for e in site.stops if e.t_ns >= t_fault]
+        if sig == signal.SIGSTOP:  # frozen: a hold, armed, nothing else (the hold limit is 3 s away)
+            assert site.supervisor.armed and site.supervisor.holding and after == ["hold"], after
+        else:  # killed: the link drop disarms (a hold may come first if the close is seen late)
+            assert not site.supervisor.armed and after in (["link_stop"], ["hold", "link_stop"]), after
     finally:
         driver.close()
         op.close()  # before closing the browser: a frozen peer would hold its closing handshake

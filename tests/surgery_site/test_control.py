@@ -1,9 +1,14 @@
 """The command gate (pure, time passed in): sequence before safety, refused commands keep their number, stops
-always pass, watchdog on commanded motion only, force limit, arm / emergency stop, link drop."""
+always pass, watchdog hold on commanded motion only, late commands dropped, hold limit, force limit, arm /
+emergency stop, link drop."""
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from app.errors import ProtocolError, SafetyError
 from app.protocol.messages import CommandMsg, ControlMsg, StopMsg
@@ -56,7 +61,7 @@ def test_deadman_released_applies_zero() -> None:
     assert (st.commanded_insert_mm_s, st.commanded_rotate_deg_s) == (0.0, 0.0)
 
 
-def test_watchdog_watches_commanded_motion_and_disarms() -> None:
+def test_watchdog_watches_commanded_motion_and_holds_armed() -> None:
     g = gate()
     g.command(cmd(1, 10.0), 0)
     g.command(cmd(2, 0.0), 50 * MS)  # released: the catheter decelerates, nothing is commanded
@@ -64,13 +69,63 @@ def test_watchdog_watches_commanded_motion_and_disarms() -> None:
     g.command(cmd(3, 10.0), 400 * MS)
     assert g.tick(480 * MS)[1] is None
     state, ev = g.tick(501 * MS)
-    assert ev is not None and ev.kind == "watchdog_stop" and ev.disarmed and "re-arm" in ev.reason
-    assert state.commanded_insert_mm_s == 0
+    assert ev is not None and ev.kind == "hold" and not ev.disarmed and "link stalled 101 ms" in ev.reason
+    assert state.commanded_insert_mm_s == 0 and g.supervisor.armed
+    # Decelerating within the acceleration limit (100 mm/s^2): at a standstill 100 ms later, i.e. 201 ms after
+    # the last command (the watchdog's window plus a 20 ms tick plus the ramp from 10 mm/s).
+    assert g.world.update(601 * MS).insert_mm_s == 0
+    assert g.tick(620 * MS)[1] is None  # one hold per stall
+    ev2 = g.command(cmd(4, 10.0), 650 * MS)  # the next fresh command resumes: no re-arm
+    assert ev2 is not None and ev2.kind == "resume" and "250 ms" in ev2.reason
+    assert g.world.update(660 * MS).commanded_insert_mm_s == 10.0
+
+
+def fwd(seq: int, insert: float, t_forwarded_ns: int, deadman: bool = True) -> CommandMsg:
+    return cmd(seq, insert, deadman=deadman).model_copy(update={"t_forwarded_ns": t_forwarded_ns})
+
+
+def test_a_burst_after_a_stall_is_dropped_not_replayed() -> None:
+    """Commands sent every 33 ms; the link stalls 200 ms and then delivers its backlog at once (as TCP does
+    after a retransmission): the old ones are late and dropped, the hold goes on until a fresh one resumes."""
+    g = gate()
+    for i in range(3):
+        g.command(fwd(i + 1, 10.0, i * 33 * MS), i * 33 * MS + 5 * MS)
+    _, ev = g.tick(66 * MS + 105 * MS)
+    assert ev is not None and ev.kind == "hold"
+    before = g.commands
+    burst_at = 300 * MS
+    for i in range(3, 9):  # forwarded at 99..264 ms, all arriving at 300 ms: ages 201, 168, 135, 102, 69, 36 ms
+        out = g.command(fwd(i + 1, 10.0, i * 33 * MS), burst_at)
+        st = g.world.update(burst_at)
+        if burst_at - i * 33 * MS > 100 * MS:
+            assert out is None and st.commanded_insert_mm_s == 0 and g.supervisor.holding, i
+        else:  # the first fresh one resumes
+            assert st.commanded_insert_mm_s == 10.0 and not g.supervisor.holding
+    assert g.late == 4 and g.supervisor.late_dropped == 4 and g.commands == before + 2
+    assert g.last_command_seq == 9  # late commands used up their numbers: they can never be replayed
+
+
+def test_a_late_release_is_applied_as_zero_and_feeds_nothing() -> None:
+    g = gate()
+    g.command(fwd(1, 10.0, 0), 1 * MS)
+    g.command(fwd(2, 10.0, 0, deadman=False), 150 * MS)  # 150 ms old: late, but a release is a stop
+    assert g.world.update(151 * MS).commanded_insert_mm_s == 0 and g.late == 1 and g.supervisor.late_dropped == 0
+    g.command(fwd(3, 10.0, 10 * MS), 200 * MS)  # late moving: dropped, and it does not feed the watchdog
+    assert g.world.update(201 * MS).commanded_insert_mm_s == 0 and g.supervisor.watchdog.last_ns == 1 * MS
+
+
+def test_a_hold_longer_than_the_limit_disarms() -> None:
+    g = CommandGate(SimpleWorld(now_ns=0), SafetySupervisor(Watchdog(100), 1.5, start_armed=True, hold_limit_ms=500))
+    g.command(cmd(1, 10.0), 0)
+    assert g.tick(120 * MS)[1].kind == "hold"  # type: ignore[union-attr]
+    for t in range(140, 500, 20):
+        assert g.tick(t * MS)[1] is None
+    _, ev = g.tick(520 * MS)
+    assert ev is not None and ev.kind == "hold_timeout" and ev.disarmed and not g.supervisor.armed
     with pytest.raises(NotArmed):
-        g.command(cmd(4, 10.0), 510 * MS)
-    g.command(cmd(4, 0.0), 520 * MS)  # a heartbeat still passes (and takes seq 4)
-    assert g.control(ControlMsg(action="arm"), 530 * MS).kind == "arm"
-    g.command(cmd(5, 10.0), 540 * MS)
+        g.command(cmd(2, 10.0), 540 * MS)
+    assert g.control(ControlMsg(action="arm"), 560 * MS).kind == "arm"  # re-arming stays explicit
+    g.command(cmd(3, 10.0), 570 * MS)
 
 
 def test_force_limit_stops_insertion_and_keeps_rotation() -> None:
@@ -95,3 +150,34 @@ def test_emergency_stop_and_link_drop_stop_and_disarm() -> None:
     with pytest.raises(ProtocolError) as info:
         gate().control(ControlMsg(action="take"), 0)
     assert info.value.code == "not_allowed"
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 400), st.integers(0, 300), st.booleans()), min_size=1, max_size=60))
+def test_motion_only_on_fresh_commands_and_disarm_only_past_the_hold_limit(
+    steps: list[tuple[int, int, bool]],
+) -> None:
+    """Any schedule of commands (gap before each, age on arrival, dead-man): the catheter is commanded to move
+    only within the watchdog window plus one tick of a fresh moving command, and it disarms only when no fresh
+    command came for longer than the hold limit."""
+    g = gate()
+    t, last_fresh, last_fresh_moving = 0, 0, 0
+    g.command(fwd(1, 10.0, 0), 0)
+    for seq, (gap_ms, age_ms, deadman) in enumerate(steps, start=2):
+        end = t + gap_ms * MS
+        while t + 20 * MS <= end:
+            t += 20 * MS
+            state, _ = g.tick(t)
+            if state.commanded_insert_mm_s != 0:
+                assert t - last_fresh_moving <= 120 * MS
+            if not g.supervisor.armed:
+                assert t - last_fresh > 3000 * MS
+        t = end
+        with contextlib.suppress(NotArmed):
+            g.command(fwd(seq, 10.0, t - age_ms * MS, deadman), t)
+        if age_ms <= 100:
+            last_fresh = t
+            if deadman and g.supervisor.armed:
+                last_fresh_moving = t
+        if g.world.update(t).commanded_insert_mm_s != 0:
+            assert t - last_fresh_moving <= 120 * MS

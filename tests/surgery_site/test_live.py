@@ -244,7 +244,7 @@ def test_force_limit_stops_insertion_but_allows_retraction(
             assert s.site.supervisor.armed  # the force limit does not disarm
 
 
-def test_watchdog_stops_within_150_ms_of_the_last_command_when_the_link_is_cut(
+def test_watchdog_holds_within_150_ms_of_the_last_command_when_the_link_is_cut(
     surgery: Callable[..., Any], tmo: Callable[[float], float]
 ) -> None:
     from app.surgery_site.settings import DEFAULT_WATCHDOG_MS
@@ -259,13 +259,16 @@ def test_watchdog_stops_within_150_ms_of_the_last_command_when_the_link_is_cut(
                 recv_frame(tel, tmo(5), skip_images=True)
             # The link is cut: nothing more arrives (the socket stays open, so only the watchdog can notice).
             ev = recv_json(tel, lambda d: d["type"] == "event", tmo(5))
-            assert ev["kind"] == "watchdog_stop"
+            assert ev["kind"] == "hold"
             quiet_ms = (ev["t_ns"] - s.site.last_command.t_applied_ns) / 1e6
-            assert 95 <= quiet_ms <= 150 * tmo(1), f"watchdog stop {quiet_ms:.0f} ms after the last command"
-            st = recv_json(tel, lambda d: d["type"] == "status" and d["state"]["armed"] is False, tmo(5))
-            assert "watchdog" in st["state"]["disarm_reason"]
+            assert 95 <= quiet_ms <= 150 * tmo(1), f"hold {quiet_ms:.0f} ms after the last command"
+            st = recv_json(tel, lambda d: d["type"] == "status" and d["state"]["holding"], tmo(5))
+            assert st["state"]["armed"] and "link stalled" in s.site.world.update(time.monotonic_ns()).stopped_reason
+            # The link is back: the next fresh command resumes without a re-arm (the hold limit is 3 s).
             ctl.send(command(16, 10.0))
-            assert recv_json(ctl, lambda d: d["type"] == "error", tmo(5))["code"] == "not_armed"
+            ev = recv_json(tel, lambda d: d["type"] == "event", tmo(5))
+            assert ev["kind"] == "resume" and "resumed after the link stalled" in ev["detail"]
+            assert s.site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 10.0
 
 
 def test_feedback_mode_images_then_back_to_coordinates(

@@ -1,4 +1,4 @@
-"""Safety rules: dead-man, watchdog disarm and re-arm, link drop, force limit, emergency stop."""
+"""Safety rules: dead-man, watchdog hold and resume, hold limit, lateness, link drop, force limit, e-stop."""
 
 from __future__ import annotations
 
@@ -28,17 +28,48 @@ def test_deadman_released_means_zero() -> None:
     assert s.filter_command(10.0, 30.0, True, None, 0)[:2] == (10.0, 30.0)
 
 
-def test_watchdog_disarms_and_needs_rearm() -> None:
+def test_watchdog_holds_armed_and_the_next_fresh_command_resumes() -> None:
     s = sup()
     s.filter_command(10.0, 0.0, True, None, 0)
     assert s.tick(50 * MS, moving=True, inserting=True, force_n=None) is None
     ev = s.tick(101 * MS, moving=True, inserting=True, force_n=None)
-    assert ev is not None and ev.disarmed and "watchdog" in ev.reason
+    assert ev is not None and ev.kind == "hold" and not ev.disarmed and "link stalled 101 ms" in ev.reason
+    assert s.armed and s.holding and s.holds == 1 and s.hold_ms(180 * MS) == 180.0
+    assert s.tick(120 * MS, moving=False, inserting=False, force_n=None) is None  # stopping: nothing more
+    ins, rot, resumed = s.filter_command(10.0, 0.0, True, None, 180 * MS)
+    assert (ins, rot) == (10.0, 0.0) and resumed is not None and resumed.kind == "resume"
+    assert "resumed after the link stalled 180 ms" in resumed.reason and not s.holding
+    assert s.holds_per_minute(200 * MS) == 1 and s.holds_per_minute(61_000 * MS) == 0
+
+
+def test_a_release_ends_a_hold_without_moving() -> None:
+    s = sup()
+    s.filter_command(10.0, 0.0, True, None, 0)
+    assert s.tick(110 * MS, moving=True, inserting=True, force_n=None) is not None
+    ins, rot, ev = s.filter_command(10.0, 0.0, False, None, 200 * MS)
+    assert (ins, rot) == (0.0, 0.0) and ev is not None and ev.kind == "resume" and "hold ended" in ev.reason
+
+
+def test_a_hold_longer_than_the_limit_disarms_and_needs_rearm() -> None:
+    s = SafetySupervisor(Watchdog(100), force_limit_n=1.0, start_armed=True, hold_limit_ms=1000)
+    s.filter_command(10.0, 0.0, True, None, 0)
+    assert s.tick(110 * MS, moving=True, inserting=True, force_n=None).kind == "hold"  # type: ignore[union-attr]
+    assert s.tick(1000 * MS, moving=False, inserting=False, force_n=None) is None  # at the limit: still holding
+    ev = s.tick(1001 * MS, moving=False, inserting=False, force_n=None)
+    assert ev is not None and ev.kind == "hold_timeout" and ev.disarmed and not s.armed and not s.holding
+    assert "1001 ms" in ev.reason and "hold limit of 1000 ms" in ev.reason
     with pytest.raises(NotArmed, match="re-arm"):
-        s.filter_command(10.0, 0.0, True, None, 120 * MS)
-    assert s.filter_command(0.0, 0.0, True, None, 130 * MS)[:2] == (0.0, 0.0)  # heartbeats still accepted
-    s.arm(140 * MS, "instructor")
-    assert s.filter_command(10.0, 0.0, True, None, 150 * MS)[:2] == (10.0, 0.0)
+        s.filter_command(10.0, 0.0, True, None, 1020 * MS)
+    assert s.filter_command(0.0, 0.0, True, None, 1030 * MS)[:2] == (0.0, 0.0)  # heartbeats still accepted
+    s.arm(1040 * MS, "instructor")
+    assert s.filter_command(10.0, 0.0, True, None, 1050 * MS)[:2] == (10.0, 0.0)
+
+
+def test_lateness_is_the_window_unless_set() -> None:
+    s = sup()
+    assert not s.is_late(None) and not s.is_late(100 * MS) and s.is_late(100 * MS + 1)
+    s2 = SafetySupervisor(Watchdog(100), force_limit_n=1.0, max_age_ms=250)
+    assert not s2.is_late(250 * MS) and s2.is_late(251 * MS)
 
 
 def test_link_drop_and_emergency_stop_disarm() -> None:

@@ -14,7 +14,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection
 
 from app.protocol.messages import PingMsg, StopMsg, dump_message
-from tests.wsutil import bearer_ws, command, drive_until_tip_moves, recv_frame, recv_type
+from tests.wsutil import bearer_ws, command, drive_until_tip_moves, recv_frame, recv_json, recv_type
 
 TOKEN = "test-link-token-0123456789"
 
@@ -100,19 +100,23 @@ def test_malformed_control_messages_are_answered_and_link_survives(
     assert s.site.bad_messages == 2
 
 
-def test_watchdog_stops_a_moving_catheter(surgery: Callable[..., Any], tmo: Callable[[float], float]) -> None:
+def test_watchdog_holds_a_moving_catheter(surgery: Callable[..., Any], tmo: Callable[[float], float]) -> None:
     s = surgery(watchdog_ms=150)
     with ws(s.ws_url + "/ws/telemetry") as tel, ws(s.ws_url + "/ws/control") as ctl:
         ctl.send(command(1, 10.0))
         t_sent = time.monotonic()
         ev = recv_type(tel, "event", tmo(5))
         quiet = time.monotonic() - t_sent
-        assert ev["kind"] == "watchdog_stop" and "no command" in ev["detail"]
+        assert ev["kind"] == "hold" and "holding: link stalled" in ev["detail"]
         assert quiet >= 0.14
+        st = recv_json(tel, lambda d: d["type"] == "status" and d["state"]["holding"], tmo(5))["state"]
+        assert st["armed"] and st["holds"] == 1 and st["holds_last_minute"] == 1 and st["hold_ms"] >= 140
         state = s.site.world.update(time.monotonic_ns())
         assert state.commanded_insert_mm_s == 0 and "watchdog" in state.stopped_reason
-        # Re-armed by the next command; idle at zero speed it does not fire again.
+        # The next fresh command ends the hold (a release here: no motion); idle at zero it does not fire again.
         ctl.send(command(2, 0.0))
+        ev = recv_type(tel, "event", tmo(5))
+        assert ev["kind"] == "resume" and "hold ended" in ev["detail"] and s.site.supervisor.armed
         deadline = time.monotonic() + 0.5
         while time.monotonic() < deadline:
             m = tel.recv(timeout=1)
