@@ -14,7 +14,7 @@ records to SQLite), then:
    memory every second; "flat" = the last quarter's median within 10 % (and 20 MB) of the second quarter's.
 3. recording: every frame id any observer received is in that session's SQLite recording.
 4. link cut: the controller inserts at 30 Hz, then the operation site is frozen (SIGSTOP: its sockets stay
-   open, so only the surgery site's watchdog can stop the catheter), resumed and re-armed, then killed
+   open, so only the surgery site's watchdog can stop the catheter: a hold, still armed), resumed, then killed
    (SIGKILL: the control socket closes). For each, the surgery site's stop event time minus the last command's
    send time must be <= 150 ms; "after applied" is measured from the last command the surgery site applied
    (the frames' MANIP section).
@@ -22,7 +22,7 @@ records to SQLite), then:
    phases 1-4 run it with ``--no-3d`` (relay, dashboard, recorder), what a class server runs.
 
 The controller re-arms (at most twice a second) when its commands are refused as not armed, as an operator
-would; "wd stops" counts the watchdog stops it was shown while driving normally (a command gap over the 100 ms
+would; "holds" counts the watchdog holds it was shown while driving normally (a command gap over the 100 ms
 limit under load). This machine is shared: ``--nice -10`` runs every process of the benchmark ahead of the other
 jobs, to measure the software rather than its neighbours; the load average and the nice value are reported.
 
@@ -462,8 +462,8 @@ async def link_cut(sites: Sites) -> dict[str, Any]:
     try:
         await asyncio.wait_for(ctl.joined.wait(), 30)
         for name, sig, kinds in (
-            ("freeze (SIGSTOP): watchdog", signal.SIGSTOP, ("watchdog_stop",)),
-            ("kill (SIGKILL): link drop", signal.SIGKILL, ("link_stop", "watchdog_stop")),
+            ("freeze (SIGSTOP): watchdog hold", signal.SIGSTOP, ("hold",)),
+            ("kill (SIGKILL): link drop", signal.SIGKILL, ("link_stop", "hold")),
         ):
             t_drive = time.monotonic_ns()
             if not await watcher.wait_applied_after(t_drive, 10):
@@ -491,7 +491,7 @@ async def link_cut(sites: Sites) -> dict[str, Any]:
             out[name] = r
             if sig == signal.SIGSTOP:
                 os.kill(pid, signal.SIGCONT)
-                ctl.arm_now.set()  # motion resumes only after an explicit arm
+                ctl.arm_now.set()  # a hold resumes by itself; this re-arms should the hold have timed out
         out["controller_errors"] = ctl.errors
     finally:
         ctl.stop.set()
@@ -600,7 +600,7 @@ def main() -> int:
     out.write_text(json.dumps(r, indent=1))
     print(
         f"{'case':<34} {'obs':>4} {'median ms':>9} {'p99 ms':>7} {'max ms':>7} {'floor p99':>9} {'fps/obs':>7} "
-        f"{'op CPU%':>7} {'cli CPU%':>8} {'wd stops':>8}"
+        f"{'op CPU%':>7} {'cli CPU%':>8} {'holds':>8}"
     )
     rows = [("baseline (1 observer)", r["baseline_1_observer"]), ("load (+1 controller)", r["load"])]
     rows.append((f"soak {args.soak_s:.0f} s", r["soak"]))
@@ -611,7 +611,7 @@ def main() -> int:
             f"{name:<34} {x['observers']:>4} {x['median_ms']:>9.2f} {x['p99_ms']:>7.2f} {x['max_ms']:>7.1f} "
             f"{x['fastest_observer_per_frame']['p99_ms']:>9.2f} {x['fps_per_observer']:>7.1f} "
             f"{x['cpu_percent']['operation']:>7.0f} "
-            f"{x['cpu_percent']['observers']:>8.0f} {x['safety_stops_while_driving'].get('watchdog_stop', 0):>8}"
+            f"{x['cpu_percent']['observers']:>8.0f} {x['safety_stops_while_driving'].get('hold', 0):>8}"
         )
     print("floor p99: p99 over frames of the fastest observer's delay (high = the server was late for everyone)")
     s = r["soak"]

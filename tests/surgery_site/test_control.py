@@ -181,3 +181,31 @@ def test_motion_only_on_fresh_commands_and_disarm_only_past_the_hold_limit(
                 last_fresh_moving = t
         if g.world.update(t).commanded_insert_mm_s != 0:
             assert t - last_fresh_moving <= 120 * MS
+
+
+def test_coasting_after_the_last_command_at_10_mm_s_with_the_production_window() -> None:
+    """The figures docs/security.md quotes ("Hold or disarm"): at 10 mm/s with the 100 ms window checked every
+    20 ms (the server's tick), the hold comes 100-120 ms after the last command and the 100 mm/s^2 ramp then
+    takes 100 ms: standstill <= 220 ms and <= 1.7 mm after the last command, the same as the disarm before."""
+    worst_mm, worst_ms = 0.0, 0.0
+    for phase_ms in range(0, 20, 2):  # where the last command falls between two ticks
+        g = gate()
+        t = 0
+        while t < 500 * MS:  # reach 10 mm/s, commands every 33 ms
+            g.command(cmd(t // (33 * MS) + 1, 10.0), t)
+            t += 33 * MS
+        last = t - 33 * MS
+        depth0 = g.world.update(last).depth_mm
+        tick = last + phase_ms * MS
+        while True:
+            tick += 20 * MS
+            g.tick(tick)
+            if g.supervisor.holding:
+                break
+        t_hold = tick
+        while g.world.update(tick).insert_mm_s != 0:
+            tick += 1 * MS
+        worst_mm = max(worst_mm, g.world.update(tick).depth_mm - depth0)
+        worst_ms = max(worst_ms, (tick - last) / MS)
+        assert 100 * MS <= t_hold - last <= 120 * MS and g.supervisor.armed
+    assert 1.5 <= worst_mm <= 1.7 and worst_ms <= 221, (worst_mm, worst_ms)
