@@ -34,16 +34,68 @@ from app.net.metrics import CONTENT_TYPE, render_metrics
 from app.net.presets import PRESETS, preset
 from app.operation_site.components import SiteContext
 from app.protocol.image_frame import ImageFrame
-from app.protocol.messages import CommandMsg, DrawnMsg, EventMsg, FeedbackModeMsg
+from app.protocol.messages import CommandMsg, DrawnMsg, EventMsg, FeedbackModeMsg, StatusMsg
 from app.protocol.telemetry import Telemetry
 
-__all__ = ["DEFAULT_TRAINEE", "DelayMonitor", "ImpairmentComponent", "dashboard_router", "install_dashboard"]
+__all__ = [
+    "DEFAULT_TRAINEE",
+    "ControlState",
+    "DelayMonitor",
+    "ImpairmentComponent",
+    "dashboard_router",
+    "install_dashboard",
+]
 
 log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).resolve().parent.parent / "static"
 DEFAULT_TRAINEE = "browser"
 Mode = Literal["coordinates", "images", "both"]
+
+
+class ControlState:
+    """The surgery site's hold / disarm state as the dashboard shows it, from its ``status`` and ``event``
+    messages (docs/security.md, "Hold or disarm"). Pure: fed messages, read with :meth:`snapshot`."""
+
+    def __init__(self) -> None:
+        self.armed: bool | None = None
+        self.holding = False
+        self.hold_ms = 0.0
+        self.holds = 0  # holds seen (events) since this operation site started
+        self.holds_last_minute = 0  # the surgery site's own count
+        self.disarms = 0  # armed -> disarmed transitions seen
+        self.late_dropped = 0
+        self.last = ""  # the latest hold / resume / disarm detail
+
+    def on_event(self, msg: EventMsg) -> None:
+        if msg.kind == "hold":
+            self.holding, self.holds, self.last = True, self.holds + 1, msg.detail
+        elif msg.kind in ("resume", "hold_timeout", "link_stop", "emergency_stop"):
+            self.holding, self.last = False, msg.detail
+
+    def on_status(self, state: dict[str, Any]) -> None:
+        armed = state.get("armed")
+        if isinstance(armed, bool):
+            if self.armed and not armed:
+                self.disarms += 1
+            self.armed = armed
+        if isinstance(state.get("holding"), bool):
+            self.holding = state["holding"]
+        for key in ("hold_ms", "holds_last_minute", "late_dropped"):
+            if isinstance(state.get(key), int | float):
+                setattr(self, key, state[key])
+
+    def snapshot(self) -> dict[str, Any]:
+        return {
+            "armed": self.armed,
+            "holding": self.holding,
+            "hold_ms": self.hold_ms if self.holding else 0.0,
+            "holds": self.holds,
+            "holds_last_minute": self.holds_last_minute,
+            "disarms": self.disarms,
+            "late_dropped": self.late_dropped,
+            "last": self.last,
+        }
 
 
 class DelayMonitor:
@@ -70,6 +122,7 @@ class DelayMonitor:
         self.mode: Mode = "coordinates"
         self._ctx: SiteContext | None = None
         self.bad_inputs = 0
+        self.control = ControlState()
 
     # -- Component ---------------------------------------------------------------------------------------------
     async def start(self, ctx: SiteContext) -> None:
@@ -94,7 +147,11 @@ class DelayMonitor:
     def on_message(self, msg: BaseModel) -> None:
         """Messages from the site; a DrawnMsg or CommandMsg without a client name counts for ``"browser"``.
         The surgery site's ``feedback_mode`` event (it switched streams) starts a new loss-counting run."""
+        if isinstance(msg, StatusMsg):
+            self.control.on_status(msg.state)
+            return
         if isinstance(msg, EventMsg):
+            self.control.on_event(msg)
             if msg.kind == "feedback_mode" and msg.detail in ("coordinates", "images", "both"):
                 self.mode = msg.detail  # type: ignore[assignment]
                 self.tracker.new_run()
@@ -127,6 +184,7 @@ class DelayMonitor:
         out["series"] = self.tracker.series(now)
         out["mode"] = self.mode
         out["link"] = self.proxy.stats() if self.proxy is not None else None
+        out["control"] = self.control.snapshot()
         return out
 
     def link_state(self) -> dict[str, Any]:

@@ -172,6 +172,17 @@
     for (const b of document.querySelectorAll("button.mode")) b.classList.toggle("on", b.dataset.mode === mode);
   }
 
+  // Hold vs disarm (docs/security.md): a hold is amber and names the stall, not a red DISARMED.
+  function showControl(c) {
+    const el = $("control");
+    if (!c) return;
+    const per = `${c.holds_last_minute} hold${c.holds_last_minute === 1 ? "" : "s"}/min`;
+    if (c.holding) { el.textContent = `holding: link stalled ${Math.round(c.hold_ms)} ms · ${per}`; el.className = "hold"; }
+    else if (c.armed === false) { el.textContent = `disarmed · ${per} · ${c.disarms} disarms`; el.className = "bad"; }
+    else { el.textContent = `armed · ${per} · ${c.disarms} disarms`; el.className = "muted"; }
+    el.title = c.last || "the surgery site's hold / disarm state";
+  }
+
   async function poll() {
     try {
       const r = await fetch("/api/delays", { cache: "no-store", headers: AUTH });
@@ -183,6 +194,7 @@
       summary(d);
       showLink(d);
       showMode(d.mode);
+      showControl(d.control);
       state.dirty = true;
     } catch (e) {
       $("error").textContent = `dashboard: ${e}`;

@@ -17,7 +17,7 @@ from app.net.dashboard import DelayMonitor, ImpairmentComponent, dashboard_route
 from app.net.fake_site import FakeSite
 from app.net.impairment import ImpairmentProxy
 from app.net.presets import preset
-from app.protocol.messages import FeedbackModeMsg
+from app.protocol.messages import EventMsg, FeedbackModeMsg, StatusMsg
 
 
 def _app(with_proxy: bool) -> tuple[FastAPI, DelayMonitor, FakeSite]:
@@ -174,3 +174,24 @@ def test_routes_can_be_guarded(serve: Callable[..., Any]) -> None:
     with httpx.Client(base_url=serve(app).base_url, timeout=10) as c:
         assert c.get("/api/delays").status_code == 403
         assert c.get("/api/delays", headers={"x-key": "sesame"}).status_code == 200
+
+
+def test_dashboard_shows_holds_not_disarms(client: tuple[httpx.Client, DelayMonitor]) -> None:
+    """The surgery site's hold and resume (events) and its status reach /api/delays as ``control``: a hold is
+    counted as a hold, and only an armed -> disarmed status counts as a disarm."""
+    c, monitor = client
+    assert c.get("/api/delays").json()["control"]["holds"] == 0
+    monitor.on_message(StatusMsg(t_ns=1, state={"armed": True, "holding": False}))
+    monitor.on_message(EventMsg(kind="hold", detail="holding: link stalled 112 ms", t_ns=2))
+    monitor.on_message(
+        StatusMsg(t_ns=3, state={"armed": True, "holding": True, "hold_ms": 180.0, "holds_last_minute": 1})
+    )
+    ctl = c.get("/api/delays").json()["control"]
+    assert ctl == ctl | {"armed": True, "holding": True, "hold_ms": 180.0, "holds": 1, "holds_last_minute": 1}
+    assert ctl["disarms"] == 0 and ctl["last"] == "holding: link stalled 112 ms"
+    monitor.on_message(EventMsg(kind="resume", detail="resumed after the link stalled 190 ms", t_ns=4))
+    monitor.on_message(StatusMsg(t_ns=5, state={"armed": False, "holding": False, "disarm_reason": "link lost"}))
+    ctl = c.get("/api/delays").json()["control"]
+    assert not ctl["holding"] and ctl["hold_ms"] == 0.0 and ctl["disarms"] == 1 and not ctl["armed"]
+    monitor.on_message(StatusMsg(t_ns=6, state={"armed": "yes", "holding": 3, "hold_ms": "x"}))  # junk: ignored
+    assert c.get("/api/delays").json()["control"]["disarms"] == 1
