@@ -4,6 +4,10 @@
   "use strict";
   const P = window.TelecathProtocol;
   const COMMAND_PERIOD_MS = 33; // ~30 Hz while a control is held
+  // The sender's clock ticks three times a period; a command is due once the last one is a period old (less a
+  // little slack for the tick's own jitter), so a late tick is caught up by the next one, not a period later.
+  const SENDER_TICK_MS = COMMAND_PERIOD_MS / 3;
+  const DUE_SLACK_MS = 3;
   // After a release, zero commands keep coming at the full rate for a second: the stop is repeated if one is
   // lost, and the surgery site's watchdog (which acts while the catheter still moves, i.e. while it decelerates)
   // keeps hearing from us. Idle after that: the watchdog does not act on a catheter at rest.
@@ -17,7 +21,10 @@
     link: "connecting", linkDetail: "", socket: "closed", hello: null, chartLoaded: false,
     tip: null, path: [], delayMs: null, delayP99Ms: null, framesReceived: 0, framesDrawn: 0, lastFrameId: null,
     lastFrame: null, offsetNs: null, offsetErrorNs: null, command: { insert_mm_s: 0, rotate_deg_s: 0 },
-    commandsSent: 0, stopsSent: 0, errors: [], events: [], gamepad: null, fps: 0,
+    commandsSent: 0, stopsSent: 0, errors: [], events: [], gamepad: null, fps: 0, releases: 0,
+    // the sender's clock: intervals (ms) between consecutive commands while a control is held, newest last
+    sender: { timer: "none", intervals: [], intervalMs: null, intervalP99Ms: null, intervalMaxMs: null, text: "idle" },
+    controlText: "",
     delayLog: [], // every capture -> received delay in ms, newest last (capped), for tools and benchmarks
   };
   window.telecath = state;
@@ -134,7 +141,7 @@
         dirty = true;
         break;
       case "chart": loadChart(m); break;
-      case "event": logEvent(`${m.kind}: ${m.detail}`, m.kind.includes("stop") ? "error" : ""); break;
+      case "event": logEvent(`${m.kind}: ${m.detail}`, m.kind.includes("stop") || m.kind === "hold_timeout" ? "error" : m.kind === "hold" || m.kind === "resume" ? "hold" : ""); break;
       case "error":
         state.errors.push(m);
         if (state.errors.length > 50) state.errors.shift();
@@ -142,6 +149,8 @@
         break;
       case "status":
         state.status = m.state;
+        // A hold's stall is shown growing from the moment this status said how long it already was.
+        holdSince = m.state.holding ? performance.now() - (+m.state.hold_ms || 0) : null;
         if (m.state.feedback_mode) state.feedbackMode = m.state.feedback_mode;
         break;
       case "welcome":
@@ -286,8 +295,33 @@
 
   function animate() {
     pollGamepad();
+    commandTick(); // the animation frame is the sender's second clock (a Worker's tick is the first)
     render();
+    updateSenderReadouts();
     requestAnimationFrame(animate);
+  }
+
+  // Hold vs disarm (docs/security.md): a hold is amber and names the stall; only a disarm is DISARMED (session.js).
+  let holdSince = null;
+  function updateSenderReadouts() {
+    const s = state.status;
+    if (s) {
+      const per = +s.holds_last_minute || 0;
+      let text = s.armed === false ? "disarmed" : "armed";
+      if (s.holding && holdSince !== null) text = `holding: link stalled ${Math.round(performance.now() - holdSince)} ms`;
+      text += ` · ${per} hold${per === 1 ? "" : "s"}/min`;
+      if (text !== state.controlText) {
+        state.controlText = text;
+        const el = $("control-state");
+        el.textContent = text;
+        el.className = s.holding ? "holding" : s.armed === false ? "disarmed" : "";
+      }
+    }
+    const snd = state.sender;
+    const text = snd.intervalMs === null || performance.now() - lastSent > 4 * COMMAND_PERIOD_MS
+      ? `idle (${snd.timer} timer)`
+      : `every ${snd.intervalMs.toFixed(0)} ms (p99 ${snd.intervalP99Ms.toFixed(0)}, max ${snd.intervalMaxMs.toFixed(0)})`;
+    if (text !== snd.text) { snd.text = text; $("sender").textContent = text; }
   }
 
   function render() {
@@ -315,7 +349,8 @@
   // ---- master handle ------------------------------------------------------------------------------------------
   let padAxes = [0, 0];
   function pollGamepad() {
-    const pads = navigator.getGamepads ? navigator.getGamepads() : [];
+    // An unfocused or hidden page does not drive: its dead-man is released (releaseDeadman).
+    const pads = navigator.getGamepads && document.hasFocus() && !document.hidden ? navigator.getGamepads() : [];
     let found = null;
     for (const g of pads) if (g && g.connected) { found = g; break; }
     if (!found) { padAxes = [0, 0]; state.gamepad = null; return; }
@@ -337,25 +372,68 @@
     return { insert_mm_s: ins * vIns, rotate_deg_s: rot * vRot, source: padAxes[0] || padAxes[1] ? "gamepad" : "keyboard" };
   }
 
-  let lastActive = -Infinity, lastSent = -Infinity, wasActive = false;
+  // Deadline-driven: called by the sender's clock (a Worker's tick, three a period) and by every animation
+  // frame; it sends when a command is due, so whichever clock runs first sends it and a late one adds nothing.
+  let lastActive = -Infinity, lastSent = -Infinity, wasActive = false, lastActiveSent = null;
+  let lastCommandText = "";
   function commandTick() {
     const now = performance.now();
     const t = target();
     const active = t.insert_mm_s !== 0 || t.rotate_deg_s !== 0;
     state.command = { insert_mm_s: t.insert_mm_s, rotate_deg_s: t.rotate_deg_s };
-    $("command").textContent = `${t.insert_mm_s.toFixed(1)} mm/s · ${t.rotate_deg_s.toFixed(0)} °/s`;
+    const ctext = `${t.insert_mm_s.toFixed(1)} mm/s · ${t.rotate_deg_s.toFixed(0)} °/s`;
+    if (ctext !== lastCommandText) { lastCommandText = ctext; $("command").textContent = ctext; }
     let due = false;
-    if (active) { due = true; lastActive = now; }
+    const periodDue = now - lastSent >= COMMAND_PERIOD_MS - DUE_SLACK_MS;
+    if (active) { due = periodDue || !wasActive; lastActive = now; } // pressed: at once, then every period
     else if (wasActive) due = true; // released: send the zero at once
-    else if (now - lastActive < HEARTBEAT_FOR_MS && now - lastSent >= HEARTBEAT_MS) due = true;
+    else if (now - lastActive < HEARTBEAT_FOR_MS && now - lastSent >= HEARTBEAT_MS - DUE_SLACK_MS) due = true;
     wasActive = active;
     if (due && state.link === "up") {
       seq = (seq + 1) % 4294967296;
       // deadman: true only while a control is held; the release and the heartbeats after it carry false.
-      if (send(P.makeCommand(seq, t.insert_mm_s, t.rotate_deg_s, nowNs(), t.source, active))) { state.commandsSent++; lastSent = now; }
+      if (send(P.makeCommand(seq, t.insert_mm_s, t.rotate_deg_s, nowNs(), t.source, active))) {
+        state.commandsSent++;
+        lastSent = now;
+        if (active && lastActiveSent !== null) noteInterval(now - lastActiveSent);
+        lastActiveSent = active ? now : null;
+      }
     }
   }
-  setInterval(commandTick, COMMAND_PERIOD_MS);
+
+  function noteInterval(ms) {
+    const snd = state.sender;
+    snd.intervals.push(ms);
+    if (snd.intervals.length > 20000) snd.intervals.splice(0, 10000);
+    const recent = snd.intervals.slice(-90).sort((a, b) => a - b); // the last ~3 s
+    snd.intervalMs = recent[Math.floor(recent.length / 2)];
+    snd.intervalP99Ms = recent[Math.min(recent.length - 1, Math.floor(recent.length * 0.99))];
+    snd.intervalMaxMs = recent[recent.length - 1];
+  }
+
+  // The sender's clock: a dedicated Worker's timer. The page's own timers wait behind whatever its main thread
+  // is doing and are throttled in the background; a Worker's keep time (its ticks still run commandTick on the
+  // main thread, which catches up at once because sending is deadline-driven). Self-correcting: tick k is
+  // scheduled for start + k * tick, so lateness does not accumulate. Falls back to setInterval.
+  function startSenderClock() {
+    const src = `const P = ${SENDER_TICK_MS}; const t0 = performance.now(); let k = 0;
+      function tick() { k++; postMessage(k); setTimeout(tick, Math.max(0, t0 + (k + 1) * P - performance.now())); }
+      setTimeout(tick, P);`;
+    try {
+      const url = URL.createObjectURL(new Blob([src], { type: "text/javascript" }));
+      const w = new Worker(url);
+      w.onmessage = commandTick;
+      w.onerror = () => { w.terminate(); fallback(); };
+      state.sender.timer = "worker";
+    } catch (e) {
+      fallback();
+    }
+    function fallback() {
+      state.sender.timer = "main";
+      setInterval(commandTick, SENDER_TICK_MS);
+    }
+  }
+  startSenderClock();
 
   function stop(reason) {
     seq = (seq + 1) % 4294967296;
@@ -363,13 +441,26 @@
     if (send(P.makeStop(seq, reason, nowNs()))) state.stopsSent++;
   }
 
+  // A hidden or unfocused page must not keep a control held (its timers would be throttled, and the operator is
+  // looking elsewhere): release the dead-man with an explicit stop, if anything was held or just released.
+  function releaseDeadman(why) {
+    const wasDriving = held.size > 0 || wasActive || padAxes[0] !== 0 || padAxes[1] !== 0;
+    padAxes = [0, 0];
+    for (const b of document.querySelectorAll(".pad button.active")) b.classList.remove("active");
+    if (!wasDriving) { held.clear(); return; }
+    state.releases++;
+    stop(why);
+    logEvent(`dead-man released: ${why}`);
+  }
+
   window.addEventListener("keydown", (e) => {
     if (e.code === "Space") { e.preventDefault(); if (!e.repeat) stop("operator stop (Space)"); return; }
     if (KEYS[e.code]) { e.preventDefault(); held.add(e.code); }
   });
   window.addEventListener("keyup", (e) => { if (KEYS[e.code]) { e.preventDefault(); held.delete(e.code); } });
-  window.addEventListener("blur", () => held.clear());
-  document.addEventListener("visibilitychange", () => { if (document.hidden) held.clear(); });
+  window.addEventListener("blur", () => releaseDeadman("the page lost focus"));
+  document.addEventListener("visibilitychange", () => { if (document.hidden) releaseDeadman("the page was hidden"); });
+  window.addEventListener("pagehide", () => releaseDeadman("the page was closed"));
   for (const b of document.querySelectorAll(".pad button")) {
     const key = b.dataset.key;
     b.addEventListener("pointerdown", (e) => {
