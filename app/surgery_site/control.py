@@ -2,12 +2,12 @@
 
 One :class:`CommandGate` lives as long as the surgery site (across control connections), so its
 :class:`~app.sessions.guards.SequenceGuard` refuses a replayed or reordered command even after the operation site
-reconnects; each new control connection is told ``last_command_seq`` and continues above it. Order of checks
-for a command: sequence (a replay must not even feed the watchdog), then freshness (a command older on
-arrival than the window, by ``t_forwarded_ns``, is late: dropped if it moves, applied as zero if it does not;
-it feeds nothing), then the :class:`SafetySupervisor` (dead-man, armed, force limit; it feeds the watchdog
-and ends a hold), then the manipulator's own limits. Seq 0 is never a valid command: it is reserved for the
-operation site's own safe stops.
+reconnects; each new control connection is told ``last_command_seq`` and continues above it. Order of checks for a
+command: sequence (a replay must not even feed the watchdog), then freshness (a command whose age on arrival, by
+``t_forwarded_ns``, exceeds the link's usual age by more than the window is late: dropped if it moves, applied as
+zero if it does not; it feeds nothing), then the :class:`SafetySupervisor` (dead-man, armed, force limit; it feeds
+the watchdog and ends a hold), then the manipulator's own limits. Seq 0 is never a valid command: it is reserved
+for the operation site's own safe stops.
 
 Pure given the world (time passed in); the server logs and broadcasts the :class:`GateEvent` s it returns.
 """
@@ -67,7 +67,7 @@ class CommandGate:
             self.guard.accept(msg.seq)
             age = now_ns - msg.t_forwarded_ns if msg.t_forwarded_ns is not None else None
             self.last_age_ns = age
-            if self.supervisor.is_late(age):
+            if self.supervisor.is_late(age, now_ns):
                 self.late += 1
                 if msg.deadman and (msg.insert_mm_s != 0.0 or msg.rotate_deg_s != 0.0):
                     self.supervisor.late_dropped += 1

@@ -5,10 +5,12 @@
 - **Hold** (:class:`~app.surgery_site.watchdog.Watchdog`): no *fresh* command for the watchdog window while
   a motion is commanded and the link is open -> decelerate to standstill and *hold*: stay armed, resume with
   the next fresh dead-man command. A hold longer than ``hold_limit_ms`` disarms.
-- **Freshness**: a command older on arrival than ``max_age_ms`` (by the synced clocks: the operation site
-  stamps when it forwarded it on this site's clock) is late, e.g. one of a burst after a stall: a late moving
-  command is dropped, never replayed; a late zero (released dead-man) is applied, as a stop always is. Late
-  commands do not feed the watchdog, so they neither end a hold nor keep the catheter moving.
+- **Freshness** (:class:`Lateness`): a command is late when its age on arrival (by the synced clocks: the
+  operation site stamps when it forwarded it on this site's clock) exceeds the link's usual age (the least of
+  the last 10 s) by more than the window, e.g. one of a burst after a stall; or when it is older than the hold
+  limit at all. A late moving command is dropped, never replayed; a late zero (released dead-man) is applied,
+  as a stop always is. Late commands do not feed the watchdog, so they neither end a hold nor keep the
+  catheter moving.
 - **Link drop**: the control link closing -> stop and disarm. Motion resumes only after an explicit
   ``arm`` (from the instructor, or the controller), never by itself on reconnection.
 - **Force limit**: load-cell force at or above the limit stops insertion; retraction and rotation stay
@@ -27,13 +29,43 @@ from dataclasses import dataclass
 from app.errors import SafetyError
 from app.surgery_site.watchdog import Watchdog
 
-__all__ = ["DEFAULT_HOLD_LIMIT_MS", "NotArmed", "SafetyEvent", "SafetySupervisor"]
+__all__ = ["DEFAULT_HOLD_LIMIT_MS", "Lateness", "NotArmed", "SafetyEvent", "SafetySupervisor"]
 
 #: A hold (no fresh command while the link is open) longer than this disarms: 3 s is well past any stall a
 #: working TCP link recovers from (the poor-link preset's are 200 ms), short enough that a link that has
 #: really gone quiet ends in an explicit re-arm.
 DEFAULT_HOLD_LIMIT_MS = 3000
 _MINUTE_NS = 60_000_000_000
+#: How far back the link's usual command age is taken from (the least age seen in this span).
+USUAL_AGE_SPAN_NS = 10_000_000_000
+
+
+class Lateness:
+    """How late a command is: its age on arrival minus the link's usual age, the least age of the commands
+    of the last :data:`USUAL_AGE_SPAN_NS` (a sliding minimum; pure, time passed in).
+
+    Relative, not absolute: a link whose commands always take 80 ms (a long route) is not late, only the ones
+    held back beyond that (a stall's backlog). A constant error of the clock offset cancels out too. A first
+    command after a quiet spell has no history and counts as on time; the absolute cap (the hold limit) still
+    applies to it."""
+
+    def __init__(self, span_ns: int = USUAL_AGE_SPAN_NS) -> None:
+        self.span_ns = span_ns
+        self._ages: deque[tuple[int, int]] = deque()  # (arrival, age), ages increasing: a monotonic queue
+
+    def late_by(self, age_ns: int, now_ns: int) -> int:
+        """Record a command of age ``age_ns`` arriving at ``now_ns``; return how late it is (>= 0)."""
+        while self._ages and self._ages[0][0] < now_ns - self.span_ns:
+            self._ages.popleft()
+        while self._ages and self._ages[-1][1] >= age_ns:
+            self._ages.pop()
+        self._ages.append((now_ns, age_ns))
+        return age_ns - self._ages[0][1]
+
+    @property
+    def usual_ns(self) -> int | None:
+        """The least age in the span (None: no command yet)."""
+        return self._ages[0][1] if self._ages else None
 
 
 class NotArmed(SafetyError):
@@ -51,8 +83,8 @@ class SafetyEvent:
 
 
 class SafetySupervisor:
-    """``max_age_ms``: commands older than this on arrival are late (default: the watchdog window).
-    ``hold_limit_ms``: a hold that lasts longer disarms."""
+    """``max_late_ms``: commands later than this (:class:`Lateness`) are late (default: the watchdog window).
+    ``hold_limit_ms``: a hold that lasts longer disarms; a command older than it is late whatever the link."""
 
     def __init__(
         self,
@@ -60,7 +92,7 @@ class SafetySupervisor:
         force_limit_n: float,
         start_armed: bool = False,
         hold_limit_ms: int = DEFAULT_HOLD_LIMIT_MS,
-        max_age_ms: int | None = None,
+        max_late_ms: int | None = None,
     ) -> None:
         self.watchdog = watchdog
         self.force_limit_n = force_limit_n
@@ -68,7 +100,9 @@ class SafetySupervisor:
         self.disarm_reason = "" if start_armed else "not armed since the surgery site started; press Arm"
         self.force_limited = False
         self.hold_limit_ns = int(hold_limit_ms * 1_000_000)
-        self.max_age_ns = int(max_age_ms * 1_000_000) if max_age_ms is not None else watchdog.timeout_ns
+        self.max_late_ns = int(max_late_ms * 1_000_000) if max_late_ms is not None else watchdog.timeout_ns
+        self.lateness = Lateness()
+        self.last_late_by_ns: int | None = None
         self.holding = False
         self.hold_since_ns = 0  # the last fresh command before the hold: the stall is measured from it
         self.holds = 0
@@ -84,10 +118,14 @@ class SafetySupervisor:
         self.armed, self.disarm_reason, self.holding = False, reason, False
         return SafetyEvent(kind, reason, now_ns, disarmed=True)
 
-    def is_late(self, age_ns: int | None) -> bool:
-        """Whether a command that was ``age_ns`` old on arrival (``None``: unknown, the operation site's clock
-        is not synced yet) is too old to act on."""
-        return age_ns is not None and age_ns > self.max_age_ns
+    def is_late(self, age_ns: int | None, now_ns: int) -> bool:
+        """Whether a command that was ``age_ns`` old on arrival at ``now_ns`` (``None``: unknown, the operation
+        site's clock is not synced yet) is too late to act on. Records its age (:class:`Lateness`)."""
+        if age_ns is None:
+            self.last_late_by_ns = None
+            return False
+        self.last_late_by_ns = self.lateness.late_by(age_ns, now_ns)
+        return self.last_late_by_ns > self.max_late_ns or age_ns > self.hold_limit_ns
 
     def hold_ms(self, now_ns: int) -> float:
         """How long the current hold has lasted since the last fresh command (0 when not holding)."""

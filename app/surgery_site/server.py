@@ -144,6 +144,10 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _ms_or_none(ns: int | None) -> float | None:
+    return round(ns / 1e6, 1) if ns is not None else None
+
+
 class SurgerySite:
     """The surgery site's state and loops; one per app. ``world`` is a FrameSource and a Manipulator.
     ``reconstructor`` is the stereo shape reconstructor, or ``None`` (2D only)."""
@@ -337,7 +341,9 @@ class SurgerySite:
             "hold_limit_ms": self.settings.hold_limit_ms,
             "late_commands": self.gate.late,
             "late_dropped": self.supervisor.late_dropped,
-            "last_command_age_ms": round(self.gate.last_age_ns / 1e6, 1) if self.gate.last_age_ns is not None else None,
+            "last_command_age_ms": _ms_or_none(self.gate.last_age_ns),
+            "last_command_late_ms": _ms_or_none(self.supervisor.last_late_by_ns),
+            "usual_command_age_ms": _ms_or_none(self.supervisor.lateness.usual_ns),
             "last_command_seq": self.gate.last_command_seq,
             "capture_error": self.capture_error,
         }

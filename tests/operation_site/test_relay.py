@@ -65,8 +65,10 @@ def test_forwarded_commands_carry_the_surgery_clock_not_the_browsers_stamp(
             msg = json.loads(command(seq, 2.0))
             b.send(json.dumps(msg | {"t_forwarded_ns": stamp}))
             wait(lambda n=n: gate.commands > n, 5, "the command to be applied")
-            # One machine, one monotonic clock: the age is the loopback hop, well inside the window.
-            assert gate.last_age_ns is not None and 0 <= gate.last_age_ns < 50_000_000, gate.last_age_ns
+            # One machine, one monotonic clock: the age is the loopback hop (within the offset's error bound).
+            err = sites.operation.site.link.clock.error_ns or 0
+            age = gate.last_age_ns
+            assert age is not None and -err - 1_000_000 <= age < 50_000_000, (age, err)
         b.send(command(3, 0.0, deadman=False))
     assert gate.late == 0
 

@@ -94,14 +94,15 @@ def test_a_burst_after_a_stall_is_dropped_not_replayed() -> None:
     assert ev is not None and ev.kind == "hold"
     before = g.commands
     burst_at = 300 * MS
-    for i in range(3, 9):  # forwarded at 99..264 ms, all arriving at 300 ms: ages 201, 168, 135, 102, 69, 36 ms
+    # Forwarded at 99..264 ms, all arriving at 300 ms: ages 201, 168, 135, 102, 69, 36 ms against the usual 5 ms.
+    for i in range(3, 9):
         out = g.command(fwd(i + 1, 10.0, i * 33 * MS), burst_at)
         st = g.world.update(burst_at)
-        if burst_at - i * 33 * MS > 100 * MS:
+        if burst_at - i * 33 * MS - 5 * MS > 100 * MS:
             assert out is None and st.commanded_insert_mm_s == 0 and g.supervisor.holding, i
         else:  # the first fresh one resumes
             assert st.commanded_insert_mm_s == 10.0 and not g.supervisor.holding
-    assert g.late == 4 and g.supervisor.late_dropped == 4 and g.commands == before + 2
+    assert g.late == 3 and g.supervisor.late_dropped == 3 and g.commands == before + 3
     assert g.last_command_seq == 9  # late commands used up their numbers: they can never be replayed
 
 
@@ -159,9 +160,11 @@ def test_motion_only_on_fresh_commands_and_disarm_only_past_the_hold_limit(
 ) -> None:
     """Any schedule of commands (gap before each, age on arrival, dead-man): the catheter is commanded to move
     only within the watchdog window plus one tick of a fresh moving command, and it disarms only when no fresh
-    command came for longer than the hold limit."""
+    command came for longer than the hold limit. Fresh: at most 100 ms older than the least age of the last
+    10 s (the model of :class:`Lateness` written out here)."""
     g = gate()
     t, last_fresh, last_fresh_moving = 0, 0, 0
+    ages = [(0, 0)]
     g.command(fwd(1, 10.0, 0), 0)
     for seq, (gap_ms, age_ms, deadman) in enumerate(steps, start=2):
         end = t + gap_ms * MS
@@ -175,7 +178,9 @@ def test_motion_only_on_fresh_commands_and_disarm_only_past_the_hold_limit(
         t = end
         with contextlib.suppress(NotArmed):
             g.command(fwd(seq, 10.0, t - age_ms * MS, deadman), t)
-        if age_ms <= 100:
+        ages.append((t, age_ms * MS))
+        usual = min(a for (ta, a) in ages if ta >= t - 10_000 * MS)
+        if age_ms * MS - usual <= 100 * MS:
             last_fresh = t
             if deadman and g.supervisor.armed:
                 last_fresh_moving = t

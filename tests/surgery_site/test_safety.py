@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from app.surgery_site.safety import NotArmed, SafetySupervisor
+from app.surgery_site.safety import Lateness, NotArmed, SafetySupervisor
 from app.surgery_site.watchdog import Watchdog
 
 MS = 1_000_000
@@ -65,11 +67,28 @@ def test_a_hold_longer_than_the_limit_disarms_and_needs_rearm() -> None:
     assert s.filter_command(10.0, 0.0, True, None, 1050 * MS)[:2] == (10.0, 0.0)
 
 
-def test_lateness_is_the_window_unless_set() -> None:
+def test_lateness_is_relative_to_the_links_usual_age() -> None:
+    """A long route's commands (80 ms old) are on time; the ones held back more than the window beyond the
+    least age of the last 10 s are late; older than the hold limit is late whatever the link."""
     s = sup()
-    assert not s.is_late(None) and not s.is_late(100 * MS) and s.is_late(100 * MS + 1)
-    s2 = SafetySupervisor(Watchdog(100), force_limit_n=1.0, max_age_ms=250)
-    assert not s2.is_late(250 * MS) and s2.is_late(251 * MS)
+    assert not s.is_late(None, 0)
+    assert not s.is_late(80 * MS, 0) and not s.is_late(85 * MS, 33 * MS)
+    assert s.is_late(181 * MS, 66 * MS) and s.last_late_by_ns == 101 * MS
+    assert not s.is_late(180 * MS, 99 * MS) and s.lateness.usual_ns == 80 * MS
+    assert not s.is_late(200 * MS, 20_000 * MS) and s.lateness.usual_ns == 200 * MS  # the span moved on
+    s2 = SafetySupervisor(Watchdog(100), force_limit_n=1.0, max_late_ms=250, hold_limit_ms=1000)
+    assert not s2.is_late(10 * MS, 0) and not s2.is_late(260 * MS, 1 * MS) and s2.is_late(261 * MS, 2 * MS)
+    assert SafetySupervisor(Watchdog(100), 1.0, hold_limit_ms=1000).is_late(1001 * MS, 0)  # no history: the cap
+
+
+@given(st.lists(st.tuples(st.integers(0, 3_000), st.integers(0, 500)), min_size=1, max_size=80))
+def test_lateness_is_age_minus_the_least_age_of_the_span(steps: list[tuple[int, int]]) -> None:
+    late, t, seen = Lateness(span_ns=2_000 * MS), 0, []
+    for gap_ms, age_ms in steps:
+        t += gap_ms * MS
+        seen.append((t, age_ms * MS))
+        usual = min(a for (ta, a) in seen if ta >= t - 2_000 * MS)
+        assert late.late_by(age_ms * MS, t) == age_ms * MS - usual
 
 
 def test_link_drop_and_emergency_stop_disarm() -> None:

@@ -1,0 +1,394 @@
+"""Drive benchmark (issue 16): a trainee drives 10 s at 3 mm/s in headless Chromium over each impaired link.
+
+    .venv/bin/python bench/drive.py [--quick] [--seconds S] [--presets a,b] [--modes coordinates,images]
+                                    [--kernel-loss 1,3 | --no-kernel-loss]
+
+For each row: a fresh surgery site in its own process (the 2D simple world with the paper's tracker, as
+bench/delay.py; production safety: disarmed at start, 100 ms watchdog, 3 s hold limit; its speed limit set to
+6 mm/s so that the page's key speed, half the limit, is 3 mm/s), the operation site in this process dialling it
+through the link, and two Chromium pages on the real page: the instructor hands control to the trainee, the
+trainee presses Arm and holds ↑ for ``--seconds``. Measured per row and feedback mode:
+
+- travel achieved / commanded: the manipulator's depth change (the frames' MANIP section, 1 s after the key is
+  released) over 3 mm/s times the time the key was held;
+- disarms (armed -> disarmed in the surgery site's status, plus commands refused as ``not_armed``) and holds
+  (``hold`` events), late commands dropped by the surgery site;
+- command -> applied p50/p99 (key press in the browser -> applied by the manipulator, delay tracker) and
+  capture -> drawn p50/p99 (every frame the trainee's page drew; frames it never drew have no figure, and the
+  count of frames drawn is given);
+- the page's send interval p50/p99/max.
+
+Links: every preset of app/net/presets.py through the in-project proxy (app/net/impairment.py: loss modelled as
+stalls), and ``--kernel-loss`` rows: the surgery site inside a network namespace behind a veth pair whose
+receiving side drops N % of packets with nftables (app/net/netns.py), with the china-japan delay and jitter of
+the proxy stacked on top (loss 0 in the proxy: the kernel's TCP recovers real lost packets). Those rows need
+root, ``ip``/``tc``/``nft`` and app/net/netns.py; otherwise they are reported as skipped with the reason.
+
+Targets: >= 98 % of the commanded travel on china-japan, >= 85 % on poor-link and at 1 % kernel loss, 0 disarms
+on every row. Timing figures depend on the machine's load (the load average is written with them).
+Writes bench/results/drive.json and prints the table (docs/delay.md, "Driving over the link").
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from delay import CHROMIUM_ARGS, TOKEN, Served, q, wait_for  # noqa: E402
+
+from app.errors import ConfigError  # noqa: E402
+from app.interfaces import ManipulatorLimits  # noqa: E402
+from app.net.dashboard import DelayMonitor, ImpairmentComponent  # noqa: E402
+from app.net.impairment import ImpairmentProxy  # noqa: E402
+from app.net.link_settings import LinkSettings  # noqa: E402
+from app.net.presets import PRESETS, preset  # noqa: E402
+from app.operation_site.server import create_app as create_operation_app  # noqa: E402
+from app.operation_site.settings import OperationSettings  # noqa: E402
+from app.serving import QuietServer, bound_port, make_config  # noqa: E402
+from app.surgery_site.server import create_app as create_surgery_app  # noqa: E402
+from app.surgery_site.settings import SurgerySettings  # noqa: E402
+from app.surgery_site.world import make_tracker, make_world  # noqa: E402
+
+SPEED_MM_S = 3.0
+TRAINEE = "trainee"  # the driving page's participant name (its rows in the delay tracker)
+KEY_TIMES_JS = """() => {
+  if (!window.__drive) {
+    const now = () => performance.now();
+    const up = (e) => e.code === "ArrowUp";
+    addEventListener("keydown", (e) => { if (up(e) && __drive.down === null) __drive.down = now(); }, true);
+    addEventListener("keyup", (e) => { if (up(e)) __drive.up = now(); }, true);
+  }
+  window.__drive = { down: null, up: null };
+}"""
+KERNEL_DELAY_PRESET = "china-japan"
+TARGETS = {"china-japan": 0.98, "poor-link": 0.85, "kernel-loss-1%": 0.85}
+
+
+# ---- the surgery site (its own process; inside a namespace for the kernel rows) ----------------------------------
+def serve_surgery(host: str) -> int:
+    """Production safety, the speed limit at 2 x 3 mm/s; prints ``PORT n`` and runs until stdin closes."""
+    settings = SurgerySettings(
+        link_token=TOKEN,
+        host=host,
+        port=0,
+        fps=30.0,
+        tracker="paper",
+        source="simple",
+        use_stereo=False,
+        limits=ManipulatorLimits(max_insert_mm_s=2 * SPEED_MM_S),
+    )
+    world = make_world(settings)
+    app = create_surgery_app(settings, world, make_tracker(settings, world), reconstructor=None)
+    server = QuietServer(make_config(app, host, 0))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        if not thread.is_alive():
+            return 1
+        time.sleep(0.01)
+    print(f"PORT {bound_port(server)}", flush=True)
+    sys.stdin.read()
+    server.should_exit = True
+    thread.join(10)
+    return 0
+
+
+class SurgeryProcess:
+    def __init__(self, host: str = "127.0.0.1", netns: Any = None) -> None:
+        argv = [sys.executable, __file__, "--role", "surgery", "--host", host]
+        kw: dict[str, Any] = {"stdin": subprocess.PIPE, "stdout": subprocess.PIPE, "text": True}
+        self.proc = netns.popen("a", argv, **kw) if netns is not None else subprocess.Popen(argv, **kw)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line.startswith("PORT "):
+            raise RuntimeError(f"surgery site did not start: {line!r}")
+        self.port = int(line.split()[1])
+
+    def stop(self) -> None:
+        assert self.proc.stdin is not None
+        with contextlib.suppress(OSError):
+            self.proc.stdin.close()
+        try:
+            self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+
+
+# ---- links ------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Row:
+    name: str
+    link: LinkSettings
+    kernel_loss_pct: float | None = None  # None: the proxy's model only
+
+
+def without_loss(link: LinkSettings) -> LinkSettings:
+    """The preset's delay, jitter and bandwidth with no modelled loss (the kernel supplies real loss)."""
+    return dataclasses.replace(
+        link,
+        name=f"{link.name} (no model loss)",
+        up=dataclasses.replace(link.up, loss_pct=0.0),
+        down=dataclasses.replace(link.down, loss_pct=0.0),
+    )
+
+
+def kernel_unavailable() -> str | None:
+    try:
+        from app.net import netns
+    except ImportError:
+        return "app/net/netns.py (the kernel link helper) is not on this branch yet"
+    why: str | None = netns.unavailable_reason()
+    return why
+
+
+@contextlib.contextmanager
+def surgery_behind(row: Row) -> Iterator[tuple[SurgeryProcess, str, Any]]:
+    """The surgery site, and the host:port the operation site's link proxy must dial to reach it."""
+    if row.kernel_loss_pct is None:
+        s = SurgeryProcess()
+        try:
+            yield s, f"127.0.0.1:{s.port}", None
+        finally:
+            s.stop()
+        return
+    from app.net.netns import kernel_link
+
+    # Loss into both namespaces: A (the surgery site: commands arrive there) and B (telemetry arrives there).
+    with kernel_link(loss_pct=row.kernel_loss_pct) as link:
+        s = SurgeryProcess(host=link.a_addr, netns=link)
+        try:
+            port = link.forward(link.a_addr, s.port)  # 127.0.0.1:port here -> B -> lossy veth -> A
+            yield s, f"127.0.0.1:{port}", link
+        finally:
+            s.stop()
+
+
+# ---- one row ----------------------------------------------------------------------------------------------------
+def _open(browser: Any, url: str) -> Any:
+    page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
+    page.goto(url)
+    return page
+
+
+def _pct(values: list[float], p: float) -> float | None:
+    return round(q(values, p), 1) if values else None
+
+
+def drive_once(op: Served, monitor: DelayMonitor, trainee: Any, inst: Any, mode: str, seconds: float) -> dict[str, Any]:
+    site = op.app.state.site
+    ctl = monitor.control
+    if mode != "coordinates":
+        inst.click(f"button[data-mode='{mode}']")
+        wait_for(lambda: monitor.mode == mode, 10, f"the {mode} feedback mode")
+        time.sleep(1.0)  # the stream has switched (settling, not synchronisation)
+    depth0 = site.latest.manip.depth_mm
+    holds0, disarms0, late0 = ctl.holds, ctl.disarms, ctl.late_dropped
+    refused0 = trainee.evaluate("() => telecath.errors.filter(e => e.code === 'not_armed').length")
+    n_send0 = trainee.evaluate("() => telecath.sender.intervals.length")
+    n_log0 = len(monitor.tracker.log)
+    frames0 = site.frames_relayed
+    # How long the key was held as the page saw it (its own keydown / keyup), not as this process sent them.
+    trainee.evaluate(KEY_TIMES_JS)
+    trainee.keyboard.down("ArrowUp")
+    time.sleep(seconds)  # the trainee holds the key: the measuring window, not synchronisation
+    trainee.keyboard.up("ArrowUp")
+    trainee.wait_for_function("() => window.__drive.up !== null", timeout=10000)
+    held_s = trainee.evaluate("() => (window.__drive.up - window.__drive.down) / 1000")
+    time.sleep(1.0)  # commands in flight arrive, the catheter comes to rest
+    depth1 = site.latest.manip.depth_mm
+    frames_relayed = site.frames_relayed - frames0
+    speed = trainee.evaluate("() => (telecath.hello.limits.max_insert_mm_s || 0) * 0.5")
+    rows = list(monitor.tracker.log)[n_log0:]
+    mine = [r for r in rows if r.trainee == TRAINEE]
+    frames = [r.values["feedback"] for r in mine if r.kind == "frame" and "feedback" in r.values]
+    commands = [r.values["command"] for r in mine if r.kind == "command" and "command" in r.values]
+    intervals = trainee.evaluate(f"() => telecath.sender.intervals.slice({n_send0})")
+    refused = trainee.evaluate("() => telecath.errors.filter(e => e.code === 'not_armed').length") - refused0
+    commanded = speed * held_s
+    return {
+        "mode": mode,
+        "held_s": round(held_s, 2),
+        "travel_mm": round(depth1 - depth0, 2),
+        "commanded_mm": round(commanded, 2),
+        "travel_ratio": round((depth1 - depth0) / commanded, 4) if commanded > 0 else None,
+        "disarms": (ctl.disarms - disarms0) + refused,
+        "not_armed_refusals": refused,
+        "holds": ctl.holds - holds0,
+        "late_dropped": int(ctl.late_dropped - late0),
+        "command_applied_ms": {"n": len(commands), "p50": _pct(commands, 50), "p99": _pct(commands, 99)},
+        # n: frames the trainee's page drew (and reported) of ``relayed``: a frame never drawn has no figure
+        "capture_drawn_ms": {
+            "n": len(frames),
+            "relayed": frames_relayed,
+            "p50": _pct(frames, 50),
+            "p99": _pct(frames, 99),
+        },
+        "send_interval_ms": {
+            "n": len(intervals),
+            "p50": _pct(intervals, 50),
+            "p99": _pct(intervals, 99),
+            "max": round(max(intervals), 1) if intervals else None,
+        },
+    }
+
+
+def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[str, Any]:
+    with surgery_behind(row) as (_surgery, target, netns):
+        host, port = target.rsplit(":", 1)
+        proxy = ImpairmentProxy(host, int(port), row.link, seed=1)
+        monitor = DelayMonitor(proxy=proxy)
+        op = Served(
+            create_operation_app(
+                OperationSettings(link_token=TOKEN, surgery_url=f"ws://{proxy.url_host_port}", port=0),
+                (ImpairmentComponent(proxy), monitor),
+            )
+        )
+        pages: list[Any] = []
+        try:
+            site = op.app.state.site
+            wait_for(lambda: site.link.up and site.latest is not None, 30, "the link")
+            _, links = site.sessions.create("drive bench", time.monotonic_ns())
+            base = f"http://127.0.0.1:{op.port}"
+            url = {role: base + "/#" + link.split("/#", 1)[1] for role, link in links.items()}
+            inst = _open(browser, url["instructor"])
+            pages.append(inst)
+            inst.wait_for_function("() => telecath.hasControl === true && telecath.link === 'up'", timeout=30000)
+            trainee = _open(browser, url["trainee"] + f"&name={TRAINEE}")
+            pages.append(trainee)
+            trainee.wait_for_function("() => telecath.role === 'trainee' && telecath.framesReceived > 5", timeout=30000)
+            inst.click(f"button[data-grant='{trainee.evaluate('() => telecath.participantId')}']")
+            trainee.wait_for_function("() => telecath.hasControl === true", timeout=30000)
+            trainee.click("#arm")  # the control holder arms (production sites start disarmed)
+            wait_for(lambda: monitor.control.armed is True, 10, "the surgery site to be armed")
+            trainee.bring_to_front()
+            drops0 = netns.dropped() if netns is not None else None
+            out = {
+                "row": row.name,
+                "link": row.link.to_dict(),
+                "kernel_loss_pct": row.kernel_loss_pct,
+                "modes": [drive_once(op, monitor, trainee, inst, m, seconds) for m in modes],
+            }
+            if netns is not None and drops0 is not None:
+                d = netns.dropped()
+                out["kernel_dropped_packets"] = {k: d[k] - drops0[k] for k in d}
+                out["kernel_tcp_retrans_segs"] = {s: netns.tcp_stats(s).get("RetransSegs") for s in ("a", "b")}
+            return out
+        finally:
+            for p in pages:
+                with contextlib.suppress(Exception):
+                    p.context.close()
+            op.stop()
+
+
+# ---- table ------------------------------------------------------------------------------------------------------
+def table(results: list[dict[str, Any]]) -> str:
+    head = (
+        "| link | feedback | travel / commanded | disarms | holds | late dropped | command → applied p50 / p99 ms "
+        "| capture → drawn p50 / p99 ms (frames drawn of relayed) | send interval p50 / p99 / max ms |"
+    )
+    lines = [head, "|" + "---|" * 9]
+    for r in results:
+        if "skipped" in r:
+            lines.append(f"| {r['row']} | — | skipped: {r['skipped']} | | | | | | |")
+            continue
+        for m in r["modes"]:
+            c, f, s = m["command_applied_ms"], m["capture_drawn_ms"], m["send_interval_ms"]
+            ratio = f"{100 * m['travel_ratio']:.1f} %" if m["travel_ratio"] is not None else "—"
+            lines.append(
+                f"| {r['row']} | {m['mode']} | {m['travel_mm']:.1f} / {m['commanded_mm']:.1f} mm ({ratio}) "
+                f"| {m['disarms']} | {m['holds']} | {m['late_dropped']} | {c['p50']} / {c['p99']} "
+                f"| {f['p50']} / {f['p99']} ({f['n']} of {f['relayed']}) | {s['p50']} / {s['p99']} / {s['max']} |"
+            )
+    return "\n".join(lines)
+
+
+def check_targets(results: list[dict[str, Any]]) -> list[str]:
+    """What missed a target (empty: all met)."""
+    missed = []
+    for r in results:
+        for m in r.get("modes", []):
+            if m["disarms"]:
+                missed.append(f"{r['row']} ({m['mode']}): {m['disarms']} disarms")
+            want = TARGETS.get(r["row"])
+            if want is not None and m["mode"] == "coordinates" and (m["travel_ratio"] or 0) < want:
+                missed.append(f"{r['row']}: travel {100 * (m['travel_ratio'] or 0):.1f} % < {100 * want:.0f} %")
+    return missed
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0])
+    ap.add_argument("--role", default="bench", help=argparse.SUPPRESS)
+    ap.add_argument("--host", default="127.0.0.1", help=argparse.SUPPRESS)
+    ap.add_argument("--quick", action="store_true", help="5 s drives, coordinates only")
+    ap.add_argument("--seconds", type=float, default=None, help="how long the trainee holds the key (default 10)")
+    ap.add_argument("--presets", default=",".join(PRESETS), help="comma-separated presets (default: all)")
+    ap.add_argument("--modes", default=None, help="coordinates,images (default both; --quick: coordinates)")
+    ap.add_argument(
+        "--kernel-loss",
+        default="1,3",
+        help=f"comma-separated kernel loss percentages under the {KERNEL_DELAY_PRESET} delay (default 1,3)",
+    )
+    ap.add_argument("--no-kernel-loss", action="store_true", help="skip the kernel-loss rows")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "drive.json"))
+    args = ap.parse_args()
+    if args.role == "surgery":
+        return serve_surgery(args.host)
+    seconds = args.seconds or (5.0 if args.quick else 10.0)
+    modes = (args.modes or ("coordinates" if args.quick else "coordinates,images")).split(",")
+    rows = [Row(name, preset(name)) for name in args.presets.split(",") if name]
+    kernel = [] if args.no_kernel_loss else [float(x) for x in args.kernel_loss.split(",") if x]
+    why = kernel_unavailable() if kernel else None
+    for pct in kernel:
+        rows.append(Row(f"kernel-loss-{pct:g}%", without_loss(preset(KERNEL_DELAY_PRESET)), kernel_loss_pct=pct))
+
+    from playwright.sync_api import sync_playwright
+
+    results: list[dict[str, Any]] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
+        try:
+            for row in rows:
+                if row.kernel_loss_pct is not None and why is not None:
+                    results.append({"row": row.name, "skipped": why})
+                    continue
+                print(f"driving over {row.name} ...", flush=True)
+                try:
+                    results.append(run_row(row, modes, seconds, browser))
+                except (ConfigError, RuntimeError, OSError) as exc:
+                    results.append({"row": row.name, "skipped": f"{type(exc).__name__}: {exc}"})
+        finally:
+            browser.close()
+    missed = check_targets(results)
+    out = {
+        "seconds": seconds,
+        "speed_mm_s": SPEED_MM_S,
+        "load_average": os.getloadavg(),
+        "cpus": os.cpu_count(),
+        "results": results,
+        "targets_missed": missed,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=1))
+    print(table(results))
+    print(f"load average {out['load_average'][0]:.1f} on {out['cpus']} CPUs; wrote {args.out}")
+    print("targets: all met" if not missed else "targets missed: " + "; ".join(missed))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
