@@ -9,11 +9,12 @@ bench/delay.py; production safety: disarmed at start, 100 ms watchdog, 3 s hold 
 through the link, and two Chromium pages on the real page: the instructor hands control to the trainee, the
 trainee presses Arm and holds ↑ for ``--seconds``. Measured per row and feedback mode:
 
-- travel achieved / commanded: the manipulator's depth change (the frames' MANIP section, 1 s after the key is
-  released) over 3 mm/s times the time the key was held;
+- travel achieved / commanded: the manipulator's depth change (the surgery site's status, before the key is
+  pressed and 1 s after it is released) over 3 mm/s times the time the page saw the key held;
 - disarms (armed -> disarmed in the surgery site's status, plus commands refused as ``not_armed``) and holds
   (``hold`` events), late commands dropped by the surgery site;
-- command -> applied p50/p99 (key press in the browser -> applied by the manipulator, delay tracker) and
+- command -> applied p50/p99 (key press in the browser -> applied by the manipulator, delay tracker; from the
+  frames' MANIP section, so coordinates mode only) and
   capture -> drawn p50/p99 (every frame the trainee's page drew; frames it never drew have no figure, and the
   count of frames drawn is given);
 - the page's send interval p50/p99/max.
@@ -58,6 +59,7 @@ from app.net.link_settings import LinkSettings  # noqa: E402
 from app.net.presets import PRESETS, preset  # noqa: E402
 from app.operation_site.server import create_app as create_operation_app  # noqa: E402
 from app.operation_site.settings import OperationSettings  # noqa: E402
+from app.protocol.messages import StatusMsg  # noqa: E402
 from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.surgery_site.server import create_app as create_surgery_app  # noqa: E402
 from app.surgery_site.settings import SurgerySettings  # noqa: E402
@@ -189,19 +191,50 @@ def _pct(values: list[float], p: float) -> float | None:
     return round(q(values, p), 1) if values else None
 
 
-def drive_once(op: Served, monitor: DelayMonitor, trainee: Any, inst: Any, mode: str, seconds: float) -> dict[str, Any]:
+class StatusTap:
+    """A subscriber of the operation site that keeps the surgery site's latest ``status`` (2 Hz, and at once on
+    arm / hold / resume): the depth comes from it in both feedback modes (image mode has no MANIP section)."""
+
+    name = "status-tap"
+
+    def __init__(self) -> None:
+        self.state: dict[str, Any] = {}
+        self.received = 0
+
+    async def start(self, ctx: Any) -> None:
+        ctx.subscribe(self)
+
+    async def stop(self) -> None:
+        pass
+
+    def on_telemetry(self, frame: Any, raw: bytes) -> None:
+        pass
+
+    def on_message(self, msg: Any) -> None:
+        if isinstance(msg, StatusMsg):
+            self.state, self.received = dict(msg.state), self.received + 1
+
+    def depth_after(self, n: int) -> float:
+        """The depth from a status sent after the ``n``-th one (waits for it)."""
+        wait_for(lambda: self.received > n, 10, "a status from the surgery site")
+        return float(self.state["depth_mm"])
+
+
+def drive_once(
+    op: Served, monitor: DelayMonitor, tap: StatusTap, trainee: Any, inst: Any, mode: str, seconds: float
+) -> dict[str, Any]:
     site = op.app.state.site
     ctl = monitor.control
     if mode != "coordinates":
         inst.click(f"button[data-mode='{mode}']")
         wait_for(lambda: monitor.mode == mode, 10, f"the {mode} feedback mode")
         time.sleep(1.0)  # the stream has switched (settling, not synchronisation)
-    depth0 = site.latest.manip.depth_mm
+    depth0 = tap.depth_after(tap.received)
     holds0, disarms0, late0 = ctl.holds, ctl.disarms, ctl.late_dropped
     refused0 = trainee.evaluate("() => telecath.errors.filter(e => e.code === 'not_armed').length")
     n_send0 = trainee.evaluate("() => telecath.sender.intervals.length")
     n_log0 = len(monitor.tracker.log)
-    frames0 = site.frames_relayed
+    frames0 = site.frames_relayed if mode == "coordinates" else site.images_relayed
     # How long the key was held as the page saw it (its own keydown / keyup), not as this process sent them.
     trainee.evaluate(KEY_TIMES_JS)
     trainee.keyboard.down("ArrowUp")
@@ -210,8 +243,8 @@ def drive_once(op: Served, monitor: DelayMonitor, trainee: Any, inst: Any, mode:
     trainee.wait_for_function("() => window.__drive.up !== null", timeout=10000)
     held_s = trainee.evaluate("() => (window.__drive.up - window.__drive.down) / 1000")
     time.sleep(1.0)  # commands in flight arrive, the catheter comes to rest
-    depth1 = site.latest.manip.depth_mm
-    frames_relayed = site.frames_relayed - frames0
+    depth1 = tap.depth_after(tap.received)
+    frames_relayed = (site.frames_relayed if mode == "coordinates" else site.images_relayed) - frames0
     speed = trainee.evaluate("() => (telecath.hello.limits.max_insert_mm_s || 0) * 0.5")
     rows = list(monitor.tracker.log)[n_log0:]
     mine = [r for r in rows if r.trainee == TRAINEE]
@@ -252,10 +285,11 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
         host, port = target.rsplit(":", 1)
         proxy = ImpairmentProxy(host, int(port), row.link, seed=1)
         monitor = DelayMonitor(proxy=proxy)
+        tap = StatusTap()
         op = Served(
             create_operation_app(
                 OperationSettings(link_token=TOKEN, surgery_url=f"ws://{proxy.url_host_port}", port=0),
-                (ImpairmentComponent(proxy), monitor),
+                (ImpairmentComponent(proxy), monitor, tap),
             )
         )
         pages: list[Any] = []
@@ -281,7 +315,7 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
                 "row": row.name,
                 "link": row.link.to_dict(),
                 "kernel_loss_pct": row.kernel_loss_pct,
-                "modes": [drive_once(op, monitor, trainee, inst, m, seconds) for m in modes],
+                "modes": [drive_once(op, monitor, tap, trainee, inst, m, seconds) for m in modes],
             }
             if netns is not None and drops0 is not None:
                 d = netns.dropped()
