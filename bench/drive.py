@@ -51,7 +51,6 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from delay import CHROMIUM_ARGS, TOKEN, Served, q, wait_for  # noqa: E402
 
-from app.errors import ConfigError  # noqa: E402
 from app.interfaces import ManipulatorLimits  # noqa: E402
 from app.net.dashboard import DelayMonitor, ImpairmentComponent  # noqa: E402
 from app.net.impairment import ImpairmentProxy  # noqa: E402
@@ -77,6 +76,7 @@ KEY_TIMES_JS = """() => {
   window.__drive = { down: null, up: null };
 }"""
 KERNEL_DELAY_PRESET = "china-japan"
+LOAD_START = os.getloadavg()  # when the bench started (the machine is shared; figures depend on it)
 TARGETS = {"china-japan": 0.98, "poor-link": 0.85, "kernel-loss-1%": 0.85}
 
 
@@ -229,6 +229,11 @@ def drive_once(
         inst.click(f"button[data-mode='{mode}']")
         wait_for(lambda: monitor.mode == mode, 10, f"the {mode} feedback mode")
         time.sleep(1.0)  # the stream has switched (settling, not synchronisation)
+        # The click focused the instructor's page; an unfocused page releases the dead-man (app.js), so the
+        # trainee's page must be in front again or it would never send a moving command.
+        trainee.bring_to_front()
+        with contextlib.suppress(Exception):  # headless Chromium may not report focus; the drive shows it
+            trainee.wait_for_function("() => document.hasFocus()", timeout=5000)
     depth0 = tap.depth_after(tap.received)
     holds0, disarms0, late0 = ctl.holds, ctl.disarms, ctl.late_dropped
     refused0 = trainee.evaluate("() => telecath.errors.filter(e => e.code === 'not_armed').length")
@@ -284,7 +289,12 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
     with surgery_behind(row) as (_surgery, target, netns):
         host, port = target.rsplit(":", 1)
         proxy = ImpairmentProxy(host, int(port), row.link, seed=1)
-        monitor = DelayMonitor(proxy=proxy)
+        op_box: list[Served] = []
+
+        async def send_mode(msg: Any) -> None:  # the dashboard's mode switch reaches the surgery site (assemble.py)
+            await op_box[0].app.state.site.link.send(msg)
+
+        monitor = DelayMonitor(proxy=proxy, send_feedback_mode=send_mode)
         tap = StatusTap()
         op = Served(
             create_operation_app(
@@ -292,6 +302,7 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
                 (ImpairmentComponent(proxy), monitor, tap),
             )
         )
+        op_box.append(op)
         pages: list[Any] = []
         try:
             site = op.app.state.site
@@ -364,6 +375,22 @@ def check_targets(results: list[dict[str, Any]]) -> list[str]:
     return missed
 
 
+def write(path: str, seconds: float, results: list[dict[str, Any]], partial: bool) -> dict[str, Any]:
+    out = {
+        "seconds": seconds,
+        "speed_mm_s": SPEED_MM_S,
+        "load_average_start": LOAD_START,
+        "load_average": os.getloadavg(),  # at the time of writing (the end of the run)
+        "cpus": os.cpu_count(),
+        "partial": partial,
+        "results": results,
+        "targets_missed": check_targets(results),
+    }
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(out, indent=1))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0])
     ap.add_argument("--role", default="bench", help=argparse.SUPPRESS)
@@ -403,21 +430,13 @@ def main() -> int:
                 print(f"driving over {row.name} ...", flush=True)
                 try:
                     results.append(run_row(row, modes, seconds, browser))
-                except (ConfigError, RuntimeError, OSError) as exc:
-                    results.append({"row": row.name, "skipped": f"{type(exc).__name__}: {exc}"})
+                except Exception as exc:  # a row that could not run (e.g. a page timing out) is reported
+                    results.append({"row": row.name, "skipped": f"{type(exc).__name__}: {exc}"[:500]})
+                write(args.out, seconds, results, partial=True)  # a long run keeps what it measured so far
         finally:
             browser.close()
-    missed = check_targets(results)
-    out = {
-        "seconds": seconds,
-        "speed_mm_s": SPEED_MM_S,
-        "load_average": os.getloadavg(),
-        "cpus": os.cpu_count(),
-        "results": results,
-        "targets_missed": missed,
-    }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=1))
+    out = write(args.out, seconds, results, partial=False)
+    missed = out["targets_missed"]
     print(table(results))
     print(f"load average {out['load_average'][0]:.1f} on {out['cpus']} CPUs; wrote {args.out}")
     print("targets: all met" if not missed else "targets missed: " + "; ".join(missed))

@@ -106,8 +106,9 @@ def wait_http(url: str, seconds: float) -> None:
 class Sites:
     """The surgery site and one operation site (restartable) as subprocesses, with one session per start."""
 
-    def __init__(self, tmp: Path, nice: int = 0, log_dir: Path | None = None) -> None:
+    def __init__(self, tmp: Path, nice: int = 0, log_dir: Path | None = None, startup_s: float = 30) -> None:
         self.nice = nice
+        self.startup_s = startup_s  # a busy machine starts a site slowly (bench/stop.py waits longer)
         self.log_dir = log_dir
         self.token = secrets.token_urlsafe(24)
         self.key = secrets.token_urlsafe(24)
@@ -115,7 +116,12 @@ class Sites:
         self.env = {**os.environ, "TELECATH_LINK_TOKEN": self.token, "TELECATH_INSTRUCTOR_KEY": self.key}
         self.sp = free_port()
         self.surgery = self._spawn("surgery-site", "--source", "simple", "--port", str(self.sp))
-        wait_http(f"http://127.0.0.1:{self.sp}/healthz", 30)
+        try:
+            wait_http(f"http://127.0.0.1:{self.sp}/healthz", startup_s)
+        except RuntimeError:
+            self.surgery.kill()
+            self.surgery.wait(5)
+            raise
         self.operation: subprocess.Popen[bytes] | None = None
         self.op = 0
         self.session_id = ""
@@ -139,7 +145,7 @@ class Sites:
             "operation-site", "--surgery", f"ws://127.0.0.1:{self.sp}", "--port", str(self.op), "--db", str(self.db),
             *extra,
         )  # fmt: skip
-        wait_http(f"http://127.0.0.1:{self.op}/healthz", 60)
+        wait_http(f"http://127.0.0.1:{self.op}/healthz", max(60, self.startup_s))
         req = urllib.request.Request(
             f"http://127.0.0.1:{self.op}/api/sessions",
             data=json.dumps({"name": "load"}).encode(),
