@@ -375,13 +375,14 @@ def check_targets(results: list[dict[str, Any]]) -> list[str]:
     return missed
 
 
-def write(path: str, seconds: float, results: list[dict[str, Any]], partial: bool) -> dict[str, Any]:
+def write(path: str, seconds: float, results: list[dict[str, Any]], partial: bool, nice: int) -> dict[str, Any]:
     out = {
         "seconds": seconds,
         "speed_mm_s": SPEED_MM_S,
         "load_average_start": LOAD_START,
         "load_average": os.getloadavg(),  # at the time of writing (the end of the run)
         "cpus": os.cpu_count(),
+        "nice": nice,
         "partial": partial,
         "results": results,
         "targets_missed": check_targets(results),
@@ -406,9 +407,18 @@ def main() -> int:
     )
     ap.add_argument("--no-kernel-loss", action="store_true", help="skip the kernel-loss rows")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "drive.json"))
+    ap.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="run the bench and every process it starts (sites, Chromium) at this nice value (e.g. -10, needs "
+        "root), as bench/load.py does: on a shared machine it measures the software rather than its neighbours",
+    )
     args = ap.parse_args()
     if args.role == "surgery":
         return serve_surgery(args.host)
+    if args.nice:
+        os.nice(args.nice)  # inherited by the surgery site's process and Chromium
     seconds = args.seconds or (5.0 if args.quick else 10.0)
     modes = (args.modes or ("coordinates" if args.quick else "coordinates,images")).split(",")
     rows = [Row(name, preset(name)) for name in args.presets.split(",") if name]
@@ -432,10 +442,11 @@ def main() -> int:
                     results.append(run_row(row, modes, seconds, browser))
                 except Exception as exc:  # a row that could not run (e.g. a page timing out) is reported
                     results.append({"row": row.name, "skipped": f"{type(exc).__name__}: {exc}"[:500]})
-                write(args.out, seconds, results, partial=True)  # a long run keeps what it measured so far
+                # a long run keeps what it measured so far
+                write(args.out, seconds, results, partial=True, nice=args.nice)
         finally:
             browser.close()
-    out = write(args.out, seconds, results, partial=False)
+    out = write(args.out, seconds, results, partial=False, nice=args.nice)
     missed = out["targets_missed"]
     print(table(results))
     print(f"load average {out['load_average'][0]:.1f} on {out['cpus']} CPUs; wrote {args.out}")

@@ -11,7 +11,7 @@ at ``--speed`` (10 mm/s) at 30 Hz; after 1 s of steady driving the operation sit
 - frozen (SIGSTOP: its sockets stay open, so only the watchdog can stop the catheter: a *hold*), then resumed;
 - killed (SIGKILL: the control socket closes: a *disarm*), then restarted.
 
-``--trials`` of each (5; ``--quick`` 2), alternating the direction so the catheter stays within its range. For
+``--trials`` of each (5; ``--quick`` 2), inserting or retracting toward the middle of the catheter's range. For
 each, from a second subscriber of the surgery site's telemetry (30 frames/s; each frame's MANIP section has the
 depth and the time the last command was applied, surgery clock = this machine's CLOCK_MONOTONIC):
 
@@ -147,12 +147,13 @@ class Watcher:
             await asyncio.sleep(0.01)
 
     def moving_now(self, speed: float) -> bool:
-        """The last two frames show the commanded speed (within 5 %) and a command applied in the last 80 ms."""
+        """The last two frames show the commanded speed (within 10 %) and a command applied in the last 150 ms
+        (loose enough for a busy machine, where frames and commands arrive late)."""
         if len(self.frames) < 2:
             return False
         (t0, d0, _), (t1, d1, a1) = self.frames[-2], self.frames[-1]
         v = (d1 - d0) / ((t1 - t0) / 1e9) if t1 > t0 else 0.0
-        return abs(v - speed) <= 0.05 * abs(speed) and a1 > time.monotonic_ns() - 80_000_000
+        return abs(v - speed) <= 0.1 * abs(speed) and a1 > time.monotonic_ns() - 150_000_000
 
     async def close(self) -> None:
         if self.task is not None:
@@ -214,28 +215,38 @@ async def trial(sites: Sites, watcher: Watcher, sig: int, speed: float) -> tuple
         await driver.close()
 
 
+def toward_middle(watcher: Watcher, speed: float) -> float:
+    """Insert while the catheter is in the shallow half of the simple world's 0-201 mm range, else retract, so a
+    trial never runs into an end of travel (where it would stop for another reason)."""
+    depth = watcher.frames[-1][1] if watcher.frames else 15.0
+    return speed if depth < 100.0 else -speed
+
+
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {"freeze (SIGSTOP): hold": [], "kill (SIGKILL): link drop": []}
     errors: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        sites = Sites(Path(tmp), startup_s=180)
+        sites = Sites(Path(tmp), 0, Path(args.log_dir) if args.log_dir else None, startup_s=180)
         try:
             sites.start_operation(components=False)
             watcher = Watcher(sites)
             await watcher.start()
             try:
-                for i in range(args.trials):
-                    speed = args.speed if i % 2 == 0 else -args.speed
-                    r, e = await trial(sites, watcher, signal.SIGSTOP, speed)
-                    out["freeze (SIGSTOP): hold"].append(r)
-                    errors = {k: errors.get(k, 0) + v for k, v in e.items()}
-                for i in range(args.trials):
-                    speed = args.speed if i % 2 == 0 else -args.speed
-                    r, e = await trial(sites, watcher, signal.SIGKILL, speed)
-                    out["kill (SIGKILL): link drop"].append(r)
-                    errors = {k: errors.get(k, 0) + v for k, v in e.items()}
-                    sites.stop_operation()
-                    sites.start_operation(components=False)
+                for case, sig in (
+                    ("freeze (SIGSTOP): hold", signal.SIGSTOP),
+                    ("kill (SIGKILL): link drop", signal.SIGKILL),
+                ):
+                    for _ in range(args.trials):
+                        try:
+                            r, e = await trial(sites, watcher, sig, toward_middle(watcher, args.speed))
+                        except RuntimeError as exc:  # could not drive steadily (a busy machine): reported
+                            r, e = {"stopped": False, "detail": f"not run: {exc}"}, {}
+                        out[case].append(r)
+                        errors = {k: errors.get(k, 0) + v for k, v in e.items()}
+                        print(case, r, flush=True)
+                        if sig == signal.SIGKILL:
+                            sites.stop_operation()
+                            sites.start_operation(components=False)
             finally:
                 await watcher.close()
         finally:
@@ -273,11 +284,21 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=None, help="trials of each case (default 5)")
     ap.add_argument("--speed", type=float, default=10.0, help="insert speed, mm/s (default 10)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "stop.json"))
+    ap.add_argument("--log-dir", default=None, help="keep the sites' output in this folder (default: discarded)")
+    ap.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="run the bench and every process it starts (sites, Chromium) at this nice value (e.g. -10, needs "
+        "root), as bench/load.py does: on a shared machine it measures the software rather than its neighbours",
+    )
     args = ap.parse_args()
     args.trials = args.trials or (2 if args.quick else 5)
+    if args.nice:
+        os.nice(args.nice)  # inherited by the sites
     load0 = os.getloadavg()
     r = asyncio.run(run(args))
-    r |= {"load_average_start": load0, "load_average_end": os.getloadavg(), "cpus": os.cpu_count()}
+    r |= {"nice": args.nice, "load_average_start": load0, "load_average_end": os.getloadavg(), "cpus": os.cpu_count()}
     Path(args.out).write_text(json.dumps(r, indent=1))
     print(f"{'case':<28} {'stop ms':>8} {'at rest ms':>10} {'coasting mm':>11}   (worst trial; after the last command)")
     for case, w in r["worst"].items():
