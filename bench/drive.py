@@ -1,7 +1,7 @@
 """Drive benchmark (issue 16): a trainee drives 10 s at 3 mm/s in headless Chromium over each impaired link.
 
     .venv/bin/python bench/drive.py [--quick] [--seconds S] [--presets a,b] [--modes coordinates,images]
-                                    [--kernel-loss 1,3 | --no-kernel-loss]
+                                    [--kernel-loss 1,3 | --no-kernel-loss] [--nice N]
 
 For each row: a fresh surgery site in its own process (the 2D simple world with the paper's tracker, as
 bench/delay.py; production safety: disarmed at start, 100 ms watchdog, 3 s hold limit; its speed limit set to
