@@ -289,6 +289,48 @@ def _load_row() -> Row:
     )
 
 
+def _drive() -> Row:
+    d = _load("drive.json")
+    coords = {r["row"]: m for r in d["results"] for m in r["modes"] if m["mode"] == "coordinates"}
+    ratios = [m["travel_ratio"] for m in coords.values()]
+    disarms = sum(m["disarms"] for r in d["results"] for m in r["modes"])
+    rows_with_disarms = sum(1 for r in d["results"] for m in r["modes"] if m["disarms"])
+    n_rows = sum(len(r["modes"]) for r in d["results"])
+    pick = ", ".join(
+        f"{name} {100 * coords[name]['travel_ratio']:.0f} %"
+        for name in ("china-japan", "poor-link", "kernel-loss-1%", "transparent")
+        if name in coords
+    )
+    return (
+        "a trainee driving 10 s at 3 mm/s in Chromium, every preset + 1 % / 3 % real packet loss (kernel)",
+        f"coordinates feedback: {100 * min(ratios):.0f}–{100 * max(ratios):.0f} % of the commanded travel ({pick}); "
+        f"{disarms} disarms in {rows_with_disarms} of {n_rows} rows; {len(d['targets_missed'])} targets missed "
+        "(≥ 98 % china-japan, ≥ 85 % poor-link and 1 % kernel loss, 0 disarms): the machine's load, not the link, "
+        'dominates this run (docs/delay.md "Driving over the link")',
+        "`bench/drive.py`",
+        ["drive.json", "drive_coordinates_2.json"],
+    )
+
+
+def _stop() -> Row:
+    d = _load("stop.json")
+    w = d["worst"]
+    fr = w["freeze (SIGSTOP): hold"]
+    ki = w["kill (SIGKILL): link drop"]
+    met = d["targets_met"]
+    verdict = "met" if all(met.values()) else "not met"
+    return (
+        "stopping from 10 mm/s when the operation site freezes (SIGSTOP) or dies (SIGKILL), worst trial",
+        f"frozen: hold {fr['stop_after_last_applied_ms']:.0f} ms after the last command, at rest by "
+        f"{fr['at_rest_after_last_applied_ms']:.0f} ms, coasting {fr['coasting_mm']:.2f} mm; killed "
+        f"({ki['stopped']} of {ki['trials']} trials ran): {ki['stop_after_last_applied_ms']:.0f} ms, at rest by "
+        f"{ki['at_rest_after_last_applied_ms']:.0f} ms, {ki['coasting_mm']:.2f} mm; targets (at rest ≤ 150 ms, "
+        f'≤ 1 mm) {verdict} (docs/security.md "Hold or disarm")',
+        "`bench/stop.py`",
+        ["stop.json"],
+    )
+
+
 def _igtl() -> Row:
     d = _load("igtl.json")
     sz = d["sizes_bytes"]
@@ -333,6 +375,8 @@ ROWS: list[Callable[[], Row]] = [
     _kernels,
     _scene,
     _load_row,
+    _drive,
+    _stop,
     _igtl,
 ]
 
