@@ -16,6 +16,7 @@ from typing import Any
 import uvicorn
 
 from app.errors import ConfigError
+from app.log_hygiene import install_log_hygiene
 
 __all__ = [
     "GIL_SWITCH_INTERVAL_S",
@@ -89,7 +90,10 @@ def bound_port(server: uvicorn.Server) -> int:
 
 
 def site_lifespan(site: Any) -> Callable[[Any], contextlib.AbstractAsyncContextManager[None]]:
-    """A FastAPI lifespan that starts ``site`` (``await site.start()``) and always stops it."""
+    """A FastAPI lifespan that starts ``site`` (``await site.start()``) and always stops it. Building it installs
+    the log hygiene (:mod:`app.log_hygiene`: query strings redacted, control characters escaped) for the
+    process, so both sites have it whoever serves them."""
+    install_log_hygiene()
 
     @contextlib.asynccontextmanager
     async def lifespan(app: Any) -> AsyncIterator[None]:

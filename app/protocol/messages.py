@@ -8,9 +8,10 @@ field that was wrong; callers answer with an :class:`ErrorMsg` and keep the conn
 from __future__ import annotations
 
 import json
+import re
 from typing import Annotated, Any, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
 from app.errors import ProtocolError
 
@@ -29,11 +30,13 @@ __all__ = [
     "LinkMsg",
     "Message",
     "PingMsg",
+    "PlainText",
     "PongMsg",
     "SessionStateMsg",
     "StatusMsg",
     "StopMsg",
     "WelcomeMsg",
+    "check_plain_text",
     "dump_message",
     "parse_message",
 ]
@@ -46,10 +49,35 @@ Seq = Annotated[int, Field(ge=0, le=2**32 - 1)]
 # Structural bounds only: the manipulator's own limits (ManipulatorLimits) are checked at the surgery site.
 Speed = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]
 
+# Control characters (C0, DEL, C1) and the Unicode line/paragraph separators: a name or reason holding them
+# could forge a log line or a line of the page (issue 15, item 7). Refused at the boundary.
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def check_plain_text(value: str) -> str:
+    """Return ``value`` unless it holds a control character (newline, tab, escape...); raise ValueError naming it."""
+    m = _CONTROL.search(value)
+    if m is not None:
+        raise ValueError(
+            f"control character U+{ord(m.group()):04X} at position {m.start()} is not allowed; send one line of text"
+        )
+    return value
+
+
+PlainText = Annotated[str, AfterValidator(check_plain_text)]
+
 
 class _Msg(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
     v: Literal[1] = PROTOCOL_VERSION
+
+    @field_validator("v", mode="before")
+    @classmethod
+    def _version_is_an_integer(cls, v: object) -> object:
+        # Literal[1] compares by equality, and True == 1: strict mode alone lets {"v": true} through.
+        if type(v) is not int:
+            raise ValueError(f"the protocol version must be the integer {PROTOCOL_VERSION}, got {v!r}")
+        return v
 
 
 class CommandMsg(_Msg):
@@ -61,7 +89,7 @@ class CommandMsg(_Msg):
     rotate_deg_s: Speed
     t_client_ns: Int64
     t_relayed_ns: Int64 | None = None  # set by the operation site when it forwards the command
-    source: str = Field(default="keyboard", max_length=32)
+    source: PlainText = Field(default="keyboard", max_length=32)
     # Dead-man: True only while the operator's input is held (key down, Wiimote B). False -> zero speed.
     deadman: bool = True
 
@@ -71,7 +99,7 @@ class StopMsg(_Msg):
 
     type: Literal["stop"] = "stop"
     seq: Seq
-    reason: str = Field(default="operator stop", max_length=200)
+    reason: PlainText = Field(default="operator stop", max_length=200)
     t_client_ns: Int64 = 0
 
 
@@ -177,7 +205,7 @@ class JoinMsg(_Msg):
 
     type: Literal["join"] = "join"
     token: str = Field(min_length=16, max_length=256)
-    name: str = Field(default="", max_length=40)
+    name: PlainText = Field(default="", max_length=40)
 
 
 class WelcomeMsg(_Msg):
@@ -194,7 +222,7 @@ class ControlMsg(_Msg):
 
     type: Literal["control"] = "control"
     action: Literal["grant", "revoke", "take", "arm", "emergency_stop"]
-    target: str | None = Field(default=None, max_length=64)  # participant id, for grant
+    target: PlainText | None = Field(default=None, max_length=64)  # participant id, for grant
 
 
 class SessionStateMsg(_Msg):
@@ -271,7 +299,8 @@ def parse_message(text: str | bytes, allowed: tuple[type[BaseModel], ...] | None
     kind = raw.get("type")
     if kind not in _TYPES:
         raise ProtocolError(f"unknown message type {kind!r}; expected one of {', '.join(_TYPES)}", "unknown_type")
-    if raw.get("v", PROTOCOL_VERSION) != PROTOCOL_VERSION:
+    version = raw.get("v", PROTOCOL_VERSION)
+    if type(version) is not int or version != PROTOCOL_VERSION:  # True == 1 in Python: booleans are refused
         raise ProtocolError(
             f"protocol version {raw.get('v')!r} is not supported (this build speaks {PROTOCOL_VERSION})", "bad_version"
         )

@@ -28,6 +28,7 @@ from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, Field
 
 from app.errors import InputFileError, PhantomError
+from app.protocol.messages import PlainText
 from app.sessions.export import export_csv, export_json
 from app.sessions.recorder import open_recording
 from app.sessions.registry import Unauthorized
@@ -41,7 +42,7 @@ __all__ = ["make_router"]
 
 
 class CreateSession(BaseModel):
-    name: str = Field(min_length=1, max_length=100)
+    name: PlainText = Field(min_length=1, max_length=100)  # one line: no control characters (log injection)
 
 
 def _bearer(authorization: str | None) -> str:

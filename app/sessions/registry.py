@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 from app.errors import ConfigError
+from app.protocol.messages import check_plain_text
 from app.sessions.roles import Action, PermissionDenied, Role, check
 
 __all__ = ["ControlChange", "Participant", "Session", "SessionRegistry", "Unauthorized"]
@@ -85,6 +86,10 @@ class SessionRegistry:
         """Create a session; returns it and the invitation token of each role (shown once, never stored)."""
         if not name or len(name) > 100:
             raise ConfigError("a session needs a name of 1 to 100 characters")
+        try:
+            check_plain_text(name)
+        except ValueError as exc:
+            raise ConfigError(f"session name: {exc}") from exc
         sid = session_id or secrets.token_hex(4)
         if sid in self._sessions:
             raise ConfigError(f"session {sid!r} exists already")

@@ -16,14 +16,16 @@ i64 = st.integers(-(2**63), 2**63 - 1)
 u32 = st.integers(0, 2**32 - 1)
 speed = st.floats(-1e4, 1e4, allow_nan=False)
 text = st.text(max_size=30)
+# Names, reasons and sources are one line of text: no control characters (issue 15, item 7).
+line = st.text(alphabet=st.characters(blacklist_categories=("Cc", "Cs", "Zl", "Zp")))
 jsonish = st.dictionaries(st.text(max_size=8), st.none() | st.booleans() | st.integers(-1000, 1000) | text, max_size=4)
 
 MESSAGES: dict[type[BaseModel], st.SearchStrategy[BaseModel]] = {
     m.CommandMsg: st.builds(
         m.CommandMsg, seq=u32, insert_mm_s=speed, rotate_deg_s=speed, t_client_ns=i64,
-        t_relayed_ns=st.none() | i64, source=st.text(max_size=32), deadman=st.booleans(),
+        t_relayed_ns=st.none() | i64, source=line.filter(lambda x: len(x) <= 32), deadman=st.booleans(),
     ),
-    m.StopMsg: st.builds(m.StopMsg, seq=u32, reason=st.text(max_size=200), t_client_ns=i64),
+    m.StopMsg: st.builds(m.StopMsg, seq=u32, reason=line.filter(lambda x: len(x) <= 200), t_client_ns=i64),
     m.PingMsg: st.builds(m.PingMsg, id=u32, t0_ns=i64),
     m.PongMsg: st.builds(m.PongMsg, id=u32, t0_ns=i64, t1_ns=i64, t2_ns=i64),
     m.HelloMsg: st.builds(
@@ -42,13 +44,13 @@ MESSAGES: dict[type[BaseModel], st.SearchStrategy[BaseModel]] = {
         m.DrawnMsg, frame_id=u32, t_received_ns=i64, t_drawn_ns=i64, offset_ns=i64, offset_error_ns=i64
     ),
     m.FeedbackModeMsg: st.builds(m.FeedbackModeMsg, mode=st.sampled_from(["coordinates", "images", "both"])),
-    m.JoinMsg: st.builds(m.JoinMsg, token=st.text(min_size=16, max_size=64), name=st.text(max_size=40)),
+    m.JoinMsg: st.builds(m.JoinMsg, token=st.text(min_size=16, max_size=64), name=line.filter(lambda x: len(x) <= 40)),
     m.WelcomeMsg: st.builds(
         m.WelcomeMsg, participant_id=text, role=st.sampled_from(["instructor", "trainee", "observer"]), session=jsonish
     ),
     m.ControlMsg: st.builds(
         m.ControlMsg, action=st.sampled_from(["grant", "revoke", "take", "arm", "emergency_stop"]),
-        target=st.none() | st.text(max_size=64),
+        target=st.none() | line.filter(lambda x: len(x) <= 64),
     ),
     m.SessionStateMsg: st.builds(m.SessionStateMsg, state=jsonish),
 }  # fmt: skip
@@ -82,6 +84,8 @@ CMD = {"type": "command", "v": 1, "seq": 1, "insert_mm_s": 1.0, "rotate_deg_s": 
         ('{"v": 1}', "unknown_type"),
         ('{"type": "teleport", "v": 1}', "unknown_type"),
         (json.dumps({**CMD, "v": 2}), "bad_version"),
+        (json.dumps({**CMD, "v": True}), "bad_version"),  # True == 1 in Python; a boolean is no version
+        (json.dumps({**CMD, "v": 1.0}), "bad_version"),
         (json.dumps({**CMD, "seq": "1"}), "invalid"),  # wrong type (strict: no coercion)
         (json.dumps({**CMD, "insert_mm_s": "fast"}), "invalid"),
         (json.dumps({**CMD, "seq": -1}), "invalid"),  # out of range
@@ -123,3 +127,23 @@ def test_protocol_doc_covers_every_message_and_its_example_frame() -> None:
     assert {json.loads(e)["type"] for e in examples} == set(m._TYPES) - {"feedback_mode"}
     for e in examples:
         m.parse_message(e)
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [
+        {"type": "join", "v": 1, "token": "t" * 20, "name": "eve\n12:00:01 WARNING safety emergency_stop (disarmed)"},
+        {"type": "stop", "v": 1, "seq": 0, "reason": "ok\r\nsafety emergency_stop: forged (disarmed)"},
+        {"type": "stop", "v": 1, "seq": 0, "reason": "esc \x1b[2J clears a terminal"},
+        {"type": "stop", "v": 1, "seq": 0, "reason": "line\u2028separator"},
+        {**CMD, "source": "pad\x00"},
+        {"type": "control", "v": 1, "action": "grant", "target": "p1\nforged"},
+    ],
+)
+def test_control_characters_in_names_and_reasons_are_refused(raw: dict[str, object]) -> None:
+    """Log injection (issue 15, item 7): a name or reason with a newline could forge a log line; it is refused
+    as invalid, naming the character."""
+    with pytest.raises(ProtocolError) as info:
+        m.parse_message(json.dumps(raw))
+    assert info.value.code == "invalid"
+    assert "control character U+" in str(info.value)
