@@ -38,6 +38,7 @@ from app.protocol.telemetry import Telemetry, decode_telemetry
 from app.scene.mapping import TelemetryMapper, camera_infos
 from app.scene.replay_clock import SPEEDS, ReplayClock, frames_due
 from app.scene.scene import SceneServer, SceneSettings
+from app.scene.text import markdown_literal
 
 __all__ = ["NoSceneData", "RecordedSession", "ReplayRegistry", "ReplaySettings", "SceneReplay", "load_recording"]
 
@@ -295,7 +296,8 @@ class SceneReplay:
         rec = self.recording
         duration_s = rec.duration_ns / 1e9
         with server.gui.add_folder("Replay", order=-100):
-            server.gui.add_markdown(f"**{rec.name}** · {len(rec.frames)} frames · {duration_s:.1f} s")
+            # The name is the instructor's text: escaped, since viser's Markdown renders raw HTML (item 6).
+            server.gui.add_markdown(f"**{markdown_literal(rec.name)}** · {len(rec.frames)} frames · {duration_s:.1f} s")
             play = server.gui.add_button("Play")
             speed = server.gui.add_dropdown("Speed", options=_SPEED_LABELS, initial_value="1x")
             slider = server.gui.add_slider("Time (s)", min=0.0, max=max(duration_s, 0.01), step=0.05, initial_value=0.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -97,3 +98,42 @@ def test_replay_page_opens_the_session_in_3d(
     page.wait_for_function("() => replay.scene3d && replay.scene3d.error", timeout=t)
     assert "recording has no 3D data" in page.text_content("#open-3d-status")
     ctx.close()
+
+
+HOSTILE_NAME = (
+    '<iframe srcdoc="<script>parent.__pwned=1;alert(document.domain)</script>"></iframe>'
+    '<img src=x onerror="window.__pwned=2;alert(2)">[link](javascript:alert(3))'
+)
+
+
+def test_a_hostile_session_name_runs_no_script_in_the_3d_replay(
+    browser: Any, tmp_path: Path, tmo: Callable[[float], float]
+) -> None:
+    """Stored script injection (issue 15, item 6): viser's Markdown renders raw HTML, so the replay's title must
+    show a hostile session name as text. No dialog fires, no element of the name exists, the text is shown."""
+    from app.scene.replay import ReplayRegistry
+    from tests.scene.recordings import record_3d_session
+
+    t = int(tmo(20) * 1000)
+    db = tmp_path / "rec.sqlite"
+    record_3d_session(db, n=5, sid="evil", name=HOSTILE_NAME)
+    registry = ReplayRegistry()
+    # The replay starts its own asyncio loop; Playwright's sync API runs one in this thread: start it elsewhere.
+    pool = ThreadPoolExecutor(1)
+    replay = pool.submit(registry.open, db, "evil").result()
+    ctx = browser.new_context()
+    try:
+        page = ctx.new_page()
+        dialogs: list[str] = []
+        page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        page.goto(replay.url)
+        page.wait_for_function("() => document.body.innerText.includes('frames · ')", timeout=t)
+        assert page.evaluate("() => document.querySelectorAll('iframe[srcdoc], img[src=\"x\"]').length") == 0
+        assert page.evaluate("() => document.querySelectorAll('a[href^=\"javascript\"]').length") == 0
+        assert "<iframe srcdoc=" in page.inner_text("body")  # shown as the characters it is made of
+        assert page.evaluate("() => window.__pwned") is None
+        assert dialogs == []
+    finally:
+        ctx.close()
+        pool.submit(registry.stop_all).result()
+        pool.shutdown()

@@ -30,7 +30,9 @@ def sim_hello() -> HelloMsg:
     )
 
 
-def record_3d_session(path: Path, n: int = 30, dt_ms: int = 33, sid: str = "s1", hello_t_ns: int = 0) -> np.ndarray:
+def record_3d_session(
+    path: Path, n: int = 30, dt_ms: int = 33, sid: str = "s1", hello_t_ns: int = 0, name: str = "replay test"
+) -> np.ndarray:
     """A session of ``n`` stereo frames whose tip walks 1 mm per frame; returns the world tips (n, 3)."""
     h = sim_hello()
     T_world_left = T_from_row_major(h.camera_models["left"]["T_world_camera"])
@@ -39,7 +41,7 @@ def record_3d_session(path: Path, n: int = 30, dt_ms: int = 33, sid: str = "s1",
     world = np.array([start + k * step for k in range(n + 5)])
     left = world @ T_left_world[:3, :3].T + T_left_world[:3, 3]
     rec = Recorder(path)
-    rec.start_session(sid, "replay test", 0)
+    rec.start_session(sid, name, 0)
     rec.event(sid, hello_t_ns, "hello", h.model_dump(mode="json"))
     t0 = 5 * S
     for k in range(n):
