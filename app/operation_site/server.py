@@ -54,7 +54,7 @@ from app.serving import site_lifespan, tune_for_latency
 from app.sessions.api import make_router
 from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry
-from app.sessions.roles import Action, PermissionDenied
+from app.sessions.roles import Action, PermissionDenied, Role
 from app.sessions.service import Outbound, SessionService
 
 __all__ = ["OperationSite", "create_app"]
@@ -254,8 +254,22 @@ class OperationSite:
             self.deliver(self.sessions.surgery_status(msg))
         elif isinstance(msg, EventMsg):
             self.sessions.surgery_event(msg)
+        elif isinstance(msg, ErrorMsg):
+            # A refusal from the surgery site answers what the rig's controller sent: for the session that holds
+            # the rig and for instructors, not for every browser of every session (issue 15, item 11).
+            self._deliver_error(msg)
+            self._notify(msg)
+            return
         self.fanout.publish_json(dump_message(msg))
         self._notify(msg)
+
+    def _deliver_error(self, msg: ErrorMsg) -> None:
+        holder = self.sessions.rig_holder()
+        rig_session = holder.session_id if holder is not None else None
+        text = dump_message(msg)
+        for p, client in tuple(self.participants.values()):
+            if p.session_id == rig_session or p.role is Role.INSTRUCTOR:
+                client.offer_json(text)
 
     def deliver(self, outbound: Iterable[Outbound]) -> None:
         """Send session messages to the browsers they are for."""

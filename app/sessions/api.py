@@ -3,7 +3,9 @@
 - ``POST /api/sessions`` (instructor key) — create a session; returns its invitation links.
 - ``GET /api/sessions`` (instructor key) — sessions with who is connected and who has control.
 - ``GET /api/recordings/{session_id}`` (an invitation token of that session, or the instructor key) — the
-  recording for the replay page: telemetry rows, events, the chart and the trainee metrics.
+  recording for the replay page: telemetry rows, events, the chart and the trainee metrics; the full export
+  (every command with whether it was accepted) only for the session's instructors and the key
+  (docs/sessions.md, "Roles").
 - ``GET /api/recordings/{session_id}/export.csv`` (instructor token of that session, or the key).
 - ``POST /api/recordings/{session_id}/replay3d`` (any invitation token of that session, or the key) — starts a
   3D replay of the recording on its own viser port (:mod:`app.scene.replay`) and returns ``{"url": ...}``.
@@ -78,16 +80,18 @@ def make_router(
         if not is_key(_bearer(authorization)):
             raise HTTPException(403, "wrong instructor key (printed by the operation site at start)")
 
-    def require_session(authorization: str | None, session_id: str, roles: set[Role]) -> None:
+    def require_session(authorization: str | None, session_id: str, roles: set[Role]) -> Role:
+        """The role the bearer has in the session (the key counts as an instructor), or raise 401/403."""
         secret = _bearer(authorization)
         if is_key(secret):
-            return
+            return Role.INSTRUCTOR
         try:
             session, role = service.registry.authenticate(secret)
         except Unauthorized as exc:
             raise HTTPException(403, str(exc)) from exc
         if session.session_id != session_id or role not in roles:
             raise HTTPException(403, "this invitation does not give access to that recording")
+        return role
 
     @router.post("/api/sessions")
     def create(body: CreateSession, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
@@ -110,10 +114,13 @@ def make_router(
 
     @router.get("/api/recordings/{session_id}")
     def recording(session_id: str, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
-        require_session(authorization, session_id, set(Role))
+        role = require_session(authorization, session_id, set(Role))
         db = _db()
         try:
-            return export_json(db, session_id)
+            doc = export_json(db, session_id)
+            if role is not Role.INSTRUCTOR:  # the export (every command) is for instructors only
+                del doc["commands"]
+            return doc
         except InputFileError as exc:
             raise HTTPException(404, str(exc)) from exc
         finally:

@@ -300,3 +300,7 @@ class SessionService:
 
     def role_of(self, p: Participant) -> Role:
         return p.role
+
+    def rig_holder(self) -> Participant | None:
+        """Who holds control of the rig (in any session), or None."""
+        return self._controller()
