@@ -13,7 +13,9 @@ device                    type         content (RAS, mm; see :mod:`app.igtl.fram
 ========================  ===========  ==================================================================
 
 2D-only frames (no ``tip_mm``, no shape) send none of these: pixel coordinates have no place in a RAS scene.
-Instead the STATUS ``TelecathTracking`` turns to NOT_FOUND ("no 3D tip") and back to OK when 3D returns.
+Instead the STATUS ``TelecathTracking`` turns to NOT_FOUND ("no 3D tip") once no frame has carried 3D for
+:data:`TRACKING_LOST_S`, and back to OK with the next one: it is sent on change only. (With ``--stereo-every 2``
+every other frame is 2D-only; a per-frame status flipped 30 times a second.)
 Link state (``LinkMsg``) goes out as STATUS ``TelecathLink`` (up = OK, connecting = NOT_READY, down =
 TIMEOUT; also sent to clients that connect later), events (``EventMsg``: stops, re-arms) as STATUS
 ``TelecathEvent`` (:func:`event_code`: stops = PANIC, failures = UNKNOWN_ERROR, others OK).
@@ -139,6 +141,9 @@ def frame_messages(frame: Telemetry, t_ras_camera: npt.NDArray[np.float64]) -> l
     return out
 
 
+TRACKING_LOST_S = 0.5  # no 3D for this long (operation-site arrival time) -> TelecathTracking NOT_FOUND
+
+
 class IgtlBridge:
     """Operation-site component (``Component`` + ``TelemetrySubscriber``) serving OpenIGTLink on
     ``host:port`` (127.0.0.1 unless told otherwise; port 0 = ephemeral, read :attr:`port` after start)."""
@@ -171,6 +176,7 @@ class IgtlBridge:
         self._mappers: dict[str, HandleMapper] = {}
         self._seq = 0
         self._has_3d: bool | None = None
+        self._last_3d_ns: int | None = None  # arrival of the last frame with 3D (or of the first frame)
         self._limits: dict[str, float] = {}
         self.frames_sent = 0
 
@@ -252,8 +258,17 @@ class IgtlBridge:
 
     def _send_frame(self, frame: Telemetry, arrival_mono_ns: int) -> None:
         msgs = frame_messages(frame, self.t_ras_camera)
-        has_3d = bool(msgs)
-        if has_3d != self._has_3d:
+        # OK as soon as 3D arrives; NOT_FOUND only after TRACKING_LOST_S without it (frames in between may be
+        # 2D-only by design: the stereo step runs on every Nth frame).
+        has_3d: bool | None
+        if msgs:
+            self._last_3d_ns, has_3d = arrival_mono_ns, True
+        else:
+            if self._last_3d_ns is None:
+                self._last_3d_ns = arrival_mono_ns  # the first frame starts the clock
+            lost = arrival_mono_ns - self._last_3d_ns >= TRACKING_LOST_S * 1e9
+            has_3d = False if lost else self._has_3d
+        if has_3d is not None and has_3d != self._has_3d:
             self._has_3d = has_3d
             st = (
                 Status(int(StatusCode.OK), 0, "tracking", "3D tip tracked")

@@ -11,9 +11,9 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 import pytest
 
-from app.igtl.bridge import DEVICE_LINK, DEVICE_SHAPE, DEVICE_TIP, DEVICE_TRACKING, IgtlBridge
+from app.igtl.bridge import DEVICE_LINK, DEVICE_SHAPE, DEVICE_TIP, DEVICE_TRACKING, TRACKING_LOST_S, IgtlBridge
 from app.igtl.handle import HandleMapping
-from app.igtl.header import Header, pack_header, pack_message, unix_ns_from_timestamp
+from app.igtl.header import Header, pack_header, pack_message, unix_ns_from_timestamp, unpack_header
 from app.igtl.messages import PolyData, Status, StatusCode, Transform, encode_message
 from app.igtl.server import REPLY_DEVICE
 from app.protocol.messages import CommandMsg, EventMsg, LinkMsg
@@ -44,7 +44,8 @@ async def connected(bridge: IgtlBridge, **kw: object) -> RawClient:
 def test_frame_messages_reach_a_client_with_capture_timestamps() -> None:
     async def main() -> None:
         site = FakeSite()
-        bridge = await started(site, mono_ns=lambda: 5_000, wall_ns=lambda: 5_000 + WALL_MINUS_MONO)
+        now = [5_000]
+        bridge = await started(site, mono_ns=lambda: now[0], wall_ns=lambda: now[0] + WALL_MINUS_MONO)
         c = await connected(bridge)
         pts = shape_points(90)
         site.push(telemetry(7, tip_mm=tuple(pts[-1]), shape=pts, t_capture_ns=10**9, offset_ns=2 * 10**9))
@@ -63,7 +64,8 @@ def test_frame_messages_reach_a_client_with_capture_timestamps() -> None:
             assert r.header.timestamp == raw.header.timestamp  # one timestamp per frame
         assert devices == [DEVICE_TIP, "CatheterTipPoint", "CatheterTipPosition", DEVICE_SHAPE]
         assert isinstance(m, PolyData) and len(m.points_mm) == 90
-        # 2D-only frame: no 3D messages, the tracking status turns NOT_FOUND
+        # 2D-only frames for TRACKING_LOST_S: no 3D messages, the tracking status turns NOT_FOUND
+        now[0] += int(TRACKING_LOST_S * 1e9)
         site.push(telemetry(8))
         raw, st = await c.recv()
         assert raw.header.device_name == DEVICE_TRACKING
@@ -76,6 +78,35 @@ def test_frame_messages_reach_a_client_with_capture_timestamps() -> None:
         await bridge.stop()
 
     run(main)
+
+
+def test_tracking_status_is_sent_on_change_only() -> None:
+    """docs/openigtlink.md: ``TelecathTracking`` is sent when 3D availability changes. With the stereo step on
+    every other frame (the default ``stereo_every=2``) 3D and 2D-only frames alternate: one OK, not 30 a second;
+    NOT_FOUND once 3D has been missing for TRACKING_LOST_S, OK again with the next 3D frame."""
+    bridge = IgtlBridge(0)
+    statuses: list[str] = []
+    publish = bridge.server.publish
+
+    def spy(key: object, data: bytes, *, sticky: bool = False) -> None:
+        if key == ("STATUS", DEVICE_TRACKING):
+            statuses.append(unpack_header(data).device_name)
+        publish(key, data, sticky=sticky)  # type: ignore[arg-type]
+
+    bridge.server.publish = spy  # type: ignore[method-assign]
+    pts = shape_points(20)
+    t = 0
+    for k in range(90):  # 3 s at 30 fps, 3D on every other frame
+        f = telemetry(k, tip_mm=tuple(pts[-1]), shape=pts) if k % 2 == 0 else telemetry(k)
+        bridge._send_frame(f, t)
+        t += 33_000_000
+    assert len(statuses) == 1 and bridge._has_3d is True
+    for k in range(90, 120):  # 1 s of 2D only
+        bridge._send_frame(telemetry(k), t)
+        t += 33_000_000
+    assert len(statuses) == 2 and bridge._has_3d is False
+    bridge._send_frame(telemetry(120, tip_mm=tuple(pts[-1]), shape=pts), t)
+    assert len(statuses) == 3 and bridge._has_3d is True
 
 
 def test_v3_headers_carry_frame_id_metadata() -> None:
