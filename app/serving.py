@@ -22,6 +22,7 @@ __all__ = [
     "GIL_SWITCH_INTERVAL_S",
     "QuietServer",
     "add_tls_arguments",
+    "api_docs_options",
     "bound_port",
     "make_config",
     "serve_forever",
@@ -104,6 +105,12 @@ def site_lifespan(site: Any) -> Callable[[Any], contextlib.AbstractAsyncContextM
             await site.stop()
 
     return lifespan
+
+
+def api_docs_options(enabled: bool) -> dict[str, Any]:
+    """FastAPI's keyword arguments for its API docs: ``/docs``, ``/redoc`` and ``/openapi.json`` are served only
+    when a site is started with ``--api-docs`` (they list every endpoint to whoever asks)."""
+    return {} if enabled else {"docs_url": None, "redoc_url": None, "openapi_url": None}
 
 
 def add_tls_arguments(p: argparse.ArgumentParser, scheme: str) -> None:

@@ -23,6 +23,10 @@ def _run(args: argparse.Namespace) -> int:
         public_url=args.public_url
         or (f"https://{args.host or '127.0.0.1'}:{args.port or 8800}" if args.tls_cert else None),
         surgery_ca=Path(args.surgery_ca) if args.surgery_ca else None,
+        allowed_hosts=tuple(h.strip() for h in args.allowed_hosts.split(",") if h.strip())
+        if args.allowed_hosts
+        else None,
+        api_docs=True if args.api_docs else None,
     )
     app = build_operation_app(settings, args)
     site = app.state.site
@@ -50,6 +54,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--port", type=int, default=None, help="port (default 8800, 0 = any free)")
     p.add_argument("--db", default=None, help="record every session into this SQLite file (TELECATH_DB)")
     p.add_argument("--public-url", default=None, help="base URL in invitation links (default http://HOST:PORT)")
+    p.add_argument(
+        "--allowed-hosts",
+        default=None,
+        help="comma-separated host names the site answers to besides loopback, --host and --public-url's "
+        "(DNS rebinding defence; '*' = any; TELECATH_ALLOWED_HOSTS)",
+    )
+    p.add_argument("--api-docs", action="store_true", help="serve FastAPI's /docs and /openapi.json (default off)")
     add_tls_arguments(p, "https/wss")
     p.add_argument("--surgery-ca", default=None, help="CA file to verify a wss:// surgery site (default: system)")
     add_operation_arguments(p)

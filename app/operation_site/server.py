@@ -10,17 +10,20 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import hmac
 import logging
 import secrets
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Annotated, Any
+from urllib.parse import urlsplit
 
-from fastapi import FastAPI, WebSocket
+from fastapi import FastAPI, Header, HTTPException, WebSocket
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError
@@ -50,7 +53,7 @@ from app.protocol.messages import (
     parse_message,
 )
 from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
-from app.serving import site_lifespan, tune_for_latency
+from app.serving import api_docs_options, site_lifespan, tune_for_latency
 from app.sessions.api import make_router
 from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry
@@ -311,14 +314,51 @@ class OperationSite:
         }
 
 
-def origin_allowed(ws: WebSocket, allowed: tuple[str, ...]) -> bool:
-    """Browsers send ``Origin``: accept the site's own origin and configured ones (cross-site WebSocket
-    hijacking defence). Non-browser clients send none; they still need an invitation token."""
+_DEFAULT_PORTS = {"http": 80, "https": 443}
+
+
+def _origin_key(origin: str) -> tuple[str, str, int] | None:
+    """(scheme, host, port) of an http(s) origin, the port filled in; None for anything else."""
+    try:
+        parts = urlsplit(origin.strip())
+        port = parts.port
+    except ValueError:
+        return None
+    scheme = parts.scheme.lower()
+    if scheme not in _DEFAULT_PORTS or not parts.hostname:
+        return None
+    return scheme, parts.hostname.lower(), port if port is not None else _DEFAULT_PORTS[scheme]
+
+
+def origin_allowed(ws: WebSocket, allowed: tuple[str, ...], public_url: str = "") -> bool:
+    """Browsers send ``Origin``: accept the site's own origin (the scheme it is served with, the Host the
+    request came to, which TrustedHostMiddleware has checked against the allow-list), ``public_url``'s and the
+    configured ones, compared by scheme, host and port (cross-site WebSocket hijacking defence; ``evil://HOST``
+    or another port is refused). Non-browser clients send none; they still need an invitation token."""
     origin = ws.headers.get("origin")
     if origin is None:
         return True
-    host = ws.headers.get("host", "")
-    return origin in allowed or origin.split("://", 1)[-1] == host
+    key = _origin_key(origin)
+    if key is None:
+        return False
+    own_scheme = "https" if ws.url.scheme in ("wss", "https") else "http"
+    candidates = [f"{own_scheme}://{ws.headers.get('host', '')}", public_url, *allowed]
+    return any(key == _origin_key(c) for c in candidates if c)
+
+
+def _bearer_role(site: OperationSite, authorization: str | None) -> Role:
+    """The role an ``Authorization: Bearer`` secret gives (the instructor key counts as an instructor), or
+    raise 401 / 403. Any session's invitation will do: these are site-wide views."""
+    auth = authorization or ""
+    secret = auth[7:].strip() if auth.startswith("Bearer ") else ""
+    if not secret:
+        raise HTTPException(401, "send 'Authorization: Bearer <invitation token or instructor key>'")
+    if hmac.compare_digest(secret.encode(), site.instructor_key.encode()):
+        return Role.INSTRUCTOR
+    try:
+        return site.sessions.registry.authenticate(secret)[1]
+    except PermissionDenied as exc:
+        raise HTTPException(403, str(exc)) from exc
 
 
 async def _join(site: OperationSite, ws: WebSocket) -> tuple[Participant, list[Outbound]] | None:
@@ -372,7 +412,7 @@ async def _handle(site: OperationSite, p: Participant, client: Client, msg: Base
 
 async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     await ws.accept()
-    if not origin_allowed(ws, site.settings.allowed_origins):
+    if not origin_allowed(ws, site.settings.allowed_origins, site.settings.public_url):
         reason = f"origin {ws.headers.get('origin')!r} is not allowed (set TELECATH_ALLOWED_ORIGINS)"
         log.warning("refused a browser: %s", reason)
         await ws.close(code=CLOSE_POLICY, reason=reason[:120])
@@ -424,19 +464,27 @@ def create_app(
     ``app.state.site`` is the :class:`OperationSite` (the :class:`SiteContext` components receive)."""
     site = OperationSite(settings, components, clock_ns)
 
-    app = FastAPI(title="telecath operation site", lifespan=site_lifespan(site))
+    app = FastAPI(title="telecath operation site", lifespan=site_lifespan(site), **api_docs_options(settings.api_docs))
     app.state.site = site
+    # DNS rebinding: a page of evil.example whose name now resolves to this site sends Host: evil.example. Only
+    # the configured names are answered (HTTP 400 otherwise, WebSockets included).
+    if "*" not in settings.allowed_hosts:
+        app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(settings.trusted_hosts), www_redirect=False)
 
     @app.websocket("/ws")
     async def browser(ws: WebSocket) -> None:
         await _serve_browser(site, ws)
 
+    # Everything but the page's static files and /healthz needs a credential (issue 15, item 8).
     @app.get("/api/status")
-    async def status() -> JSONResponse:
+    async def status(authorization: Annotated[str | None, Header()] = None) -> JSONResponse:
+        if _bearer_role(site, authorization) is not Role.INSTRUCTOR:  # names, the recording's path: instructors
+            raise HTTPException(403, "the site's status is for instructors")
         return JSONResponse(site.status())
 
     @app.get("/api/views")
-    async def views() -> JSONResponse:
+    async def views(authorization: Annotated[str | None, Header()] = None) -> JSONResponse:
+        _bearer_role(site, authorization)
         return JSONResponse(site.views())
 
     @app.get("/healthz")

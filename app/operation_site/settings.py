@@ -43,6 +43,10 @@ class OperationSettings:
     allowed_origins: tuple[str, ...] = ()  # browser origins besides the site's own (e.g. a reverse proxy)
     join_timeout_s: float = 10.0
     surgery_ca: Path | None = None  # CA bundle to check a wss:// surgery site's certificate (default: system)
+    # Host names the site answers to (DNS rebinding defence) besides loopback, the bind address and the hosts of
+    # public_url and allowed_origins; "*" turns the check off. (TELECATH_ALLOWED_HOSTS)
+    allowed_hosts: tuple[str, ...] = ()
+    api_docs: bool = False  # serve FastAPI's /docs and /openapi.json (--api-docs); off: they map the attack surface
 
     def __post_init__(self) -> None:
         check_token(self.link_token)
@@ -59,6 +63,18 @@ class OperationSettings:
                 raise ConfigError(f"{name} must be in (0, 60] s, got {v}")
         if not self.static_dir.is_dir():
             raise ConfigError(f"static folder {self.static_dir} does not exist; reinstall telecath")
+
+    @property
+    def trusted_hosts(self) -> tuple[str, ...]:
+        """The Host header values (without port) the site accepts: Starlette's TrustedHostMiddleware."""
+        hosts = {"127.0.0.1", "localhost", *self.allowed_hosts}
+        if self.host not in ("", "0.0.0.0", "::"):
+            hosts.add(self.host)
+        for url in (self.public_url, *self.allowed_origins):
+            name = urlsplit(url).hostname if url else None
+            if name:
+                hosts.add(name)
+        return tuple(sorted(hosts))
 
     @property
     def telemetry_url(self) -> str:
@@ -86,6 +102,8 @@ class OperationSettings:
             values["allowed_origins"] = tuple(
                 o.strip() for o in env["TELECATH_ALLOWED_ORIGINS"].split(",") if o.strip()
             )
+        if env.get("TELECATH_ALLOWED_HOSTS"):
+            values["allowed_hosts"] = tuple(h.strip() for h in env["TELECATH_ALLOWED_HOSTS"].split(",") if h.strip())
         if env.get("TELECATH_OPERATION_HOST"):
             values["host"] = env["TELECATH_OPERATION_HOST"]
         if env.get("TELECATH_OPERATION_PORT"):

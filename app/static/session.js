@@ -75,7 +75,8 @@
   // Links to the other views: the 3D scene (its own port) and, for instructors, the delay dashboard.
   (async function views() {
     try {
-      const v = await (await fetch("/api/views", { cache: "no-store" })).json();
+      const token = new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
+      const v = await (await fetch("/api/views", { cache: "no-store", headers: { Authorization: `Bearer ${token}` } })).json();
       if (v.scene) {
         const a = $("view-3d");
         a.href = v.scene.replace("127.0.0.1", location.hostname);
@@ -84,7 +85,6 @@
       const waitRole = () => (T.role ? Promise.resolve() : new Promise((r) => setTimeout(() => r(waitRole()), 200)));
       await waitRole();
       if (T.role === "instructor") {
-        const token = new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
         const a = $("view-dashboard");
         a.href = `${v.dashboard}#join=${encodeURIComponent(token)}`;
         a.hidden = false;

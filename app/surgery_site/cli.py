@@ -18,6 +18,7 @@ def add_surgery_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
     if not prefix:
         p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1; TELECATH_SURGERY_HOST)")
         p.add_argument("--port", type=int, default=None, help="port (default 8700, 0 = free; TELECATH_SURGERY_PORT)")
+        p.add_argument("--api-docs", action="store_true", help="serve FastAPI's /docs and /openapi.json (default off)")
     p.add_argument(
         "--source",
         default=None,
@@ -66,6 +67,7 @@ def settings_from_args(args: argparse.Namespace, **extra: object) -> SurgerySett
         "stereo_every": getattr(args, "stereo_every", None),
         "force_limit_n": getattr(args, "force_limit_n", None),
         "jpeg_quality": getattr(args, "jpeg_quality", None),
+        "api_docs": True if getattr(args, "api_docs", False) else None,
     }
     overrides.update(extra)
     return SurgerySettings.from_env(os.environ, **overrides)

@@ -32,7 +32,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from fastapi import FastAPI, WebSocket
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.websockets import WebSocketDisconnect
@@ -56,7 +56,7 @@ from app.protocol.messages import (
     dump_message,
 )
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
-from app.serving import site_lifespan, tune_for_latency
+from app.serving import api_docs_options, site_lifespan, tune_for_latency
 from app.surgery_site.capture_loop import CaptureLoop
 from app.surgery_site.control import CommandGate, GateEvent
 from app.surgery_site.pipeline import CommandRecord, Pipeline
@@ -83,11 +83,18 @@ class Processed:
     images: tuple[bytes, ...] = ()
 
 
+def bearer_ok(authorization: str, token: str) -> bool:
+    """Does an ``Authorization`` header carry ``token`` as a bearer (compared in constant time)?"""
+    scheme, _, given = authorization.partition(" ")
+    return scheme.lower() == "bearer" and bool(given) and hmac.compare_digest(given.encode(), token.encode())
+
+
 async def authorize(ws: WebSocket, token: str) -> bool:
     """Accept ``ws`` and check its bearer token; on a mismatch close it with 1008 and a reason, return False."""
-    scheme, _, given = ws.headers.get("authorization", "").partition(" ")
+    auth = ws.headers.get("authorization", "")
+    given = auth.partition(" ")[2]
     await ws.accept()
-    if scheme.lower() == "bearer" and given and hmac.compare_digest(given.encode(), token.encode()):
+    if bearer_ok(auth, token):
         return True
     reason = "wrong link token" if given else "missing link token: send 'Authorization: Bearer <token>'"
     log.warning("refused %s from %s: %s", ws.url.path, ws.client, reason)
@@ -448,8 +455,13 @@ def create_app(
         reconstructor = make_reconstructor(settings, world)
     site = SurgerySite(settings, world, tracker, reconstructor, clock_ns)
 
-    app = FastAPI(title="telecath surgery site", lifespan=site_lifespan(site))
+    app = FastAPI(title="telecath surgery site", lifespan=site_lifespan(site), **api_docs_options(settings.api_docs))
     app.state.site = site
+
+    def require_link_token(request: Request) -> None:
+        """Everything but /healthz needs the link token: ground truth and counters are not for the network."""
+        if not bearer_ok(request.headers.get("authorization", ""), settings.link_token):
+            raise HTTPException(401, "send 'Authorization: Bearer <link token>' (TELECATH_LINK_TOKEN)")
 
     @app.websocket("/ws/telemetry")
     async def telemetry(ws: WebSocket) -> None:
@@ -459,13 +471,13 @@ def create_app(
     async def control(ws: WebSocket) -> None:
         await _serve_control(site, ws)
 
-    @app.get("/api/truth")
+    @app.get("/api/truth", dependencies=[Depends(require_link_token)])
     async def truth() -> JSONResponse:
         if not hasattr(site.world, "truth"):
             return JSONResponse({"error": "this source has no ground truth"}, status_code=404)
         return JSONResponse(_jsonable(site.world.truth()))
 
-    @app.get("/api/status")
+    @app.get("/api/status", dependencies=[Depends(require_link_token)])
     async def status() -> JSONResponse:
         return JSONResponse(_jsonable(site.status()))
 

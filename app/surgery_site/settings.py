@@ -100,6 +100,7 @@ class SurgerySettings:
     phantom: str = ""
     seed: int = 0
     limits: ManipulatorLimits = field(default_factory=ManipulatorLimits)
+    api_docs: bool = False  # serve FastAPI's /docs and /openapi.json (--api-docs)
 
     def __post_init__(self) -> None:
         check_token(self.link_token)

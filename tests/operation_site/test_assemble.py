@@ -35,4 +35,5 @@ def test_dashboard_data_is_for_instructors(
         assert link["available"] and link["settings"]["up"]["delay_ms"] > 0
         r = api.post("/api/link", json={"preset": "nowhere"}, headers={"Authorization": f"Bearer {KEY}"})
         assert r.status_code == 400 and "unknown link preset" in r.text
-        assert api.get("/api/views").json() == {"dashboard": "/dashboard"}
+        views = api.get("/api/views", headers={"Authorization": f"Bearer {tok['observer']}"})
+        assert views.json() == {"dashboard": "/dashboard"}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -11,7 +12,7 @@ from typing import Any
 import httpx
 import pytest
 
-from app.protocol.messages import PingMsg, dump_message
+from app.protocol.messages import JoinMsg, PingMsg, dump_message
 from tests.wsutil import command, join, recv_json, recv_type
 
 KEY = "instructor-key-for-tests-0123"
@@ -79,3 +80,108 @@ def test_a_boolean_version_is_refused_on_the_live_socket(sites: Any, v: str, tmo
         assert err["code"] == "bad_version"
         c.send(json.dumps({"type": "ping", "v": 1, "id": 2, "t0_ns": 0}))
         assert recv_type(c, "pong", tmo(5))["id"] == 2  # the socket stays open
+
+
+# ---- item 8: open information, API docs, DNS rebinding, Origin -------------------------------------------------
+
+
+def test_operation_site_needs_a_credential_for_all_but_the_page_and_healthz(
+    surgery: Any, operation: Any, tmo: Callable[[float], float]
+) -> None:
+    o = operation(surgery(), instructor_key=KEY)
+    _, links = o.site.sessions.create("other", time.monotonic_ns())
+    other_trainee = links["trainee"].split("#join=", 1)[1]
+    with httpx.Client(base_url=o.base_url, timeout=tmo(5)) as api:
+        assert api.get("/").status_code == 200 and api.get("/app.js").status_code == 200
+        assert api.get("/healthz").status_code == 200
+        for path in ("/docs", "/redoc", "/openapi.json"):
+            assert api.get(path).status_code == 404, path
+        for path in ("/api/status", "/api/views"):
+            assert api.get(path).status_code == 401, path
+            assert api.get(path, headers=_bearer("x" * 43)).status_code == 403, path
+        assert api.get("/api/status", headers=_bearer(o.tokens["trainee"])).status_code == 403
+        for secret in (o.tokens["instructor"], KEY):
+            status = api.get("/api/status", headers=_bearer(secret))
+            assert status.status_code == 200 and "recording" in status.json()
+        for secret in (o.tokens["observer"], other_trainee, KEY):
+            assert api.get("/api/views", headers=_bearer(secret)).json()["dashboard"] == "/dashboard"
+
+
+def test_surgery_site_needs_the_link_token_for_all_but_healthz(
+    surgery: Any, link_token: str, wait: Any, tmo: Callable[[float], float]
+) -> None:
+    s = surgery()
+    wait(lambda: s.site.frames > 0, 5, "a first frame")
+    with httpx.Client(base_url=s.base_url, timeout=tmo(5)) as api:
+        assert api.get("/healthz").status_code == 200
+        for path in ("/docs", "/redoc", "/openapi.json"):
+            assert api.get(path).status_code == 404, path
+        for path in ("/api/truth", "/api/status"):
+            assert api.get(path).status_code == 401, path
+            assert api.get(path, headers=_bearer("wrong-token-0123456789")).status_code == 401, path
+            assert api.get(path, headers=_bearer(link_token)).status_code == 200, path
+
+
+def test_api_docs_only_when_asked(surgery: Any, operation: Any, tmo: Callable[[float], float]) -> None:
+    s = surgery(api_docs=True)
+    o = operation(s, api_docs=True)
+    for site in (s, o):
+        assert httpx.get(site.base_url + "/openapi.json", timeout=tmo(5)).status_code == 200
+
+
+def test_dns_rebinding_a_foreign_host_is_refused(surgery: Any, operation: Any, tmo: Callable[[float], float]) -> None:
+    """A rebinding page sends Host (and Origin) of its own name: the HTTP API and /ws answer 400."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    o = operation(surgery(), instructor_key=KEY)
+    evil = f"evil.example:{o.port}"
+    with httpx.Client(base_url=o.base_url, timeout=tmo(5)) as api:
+        assert api.get("/", headers={"Host": evil}).status_code == 400
+        assert api.get("/api/status", headers={"Host": evil, **_bearer(KEY)}).status_code == 400
+        assert api.get("/api/status", headers={"Host": f"localhost:{o.port}", **_bearer(KEY)}).status_code == 200
+    # The browser resolved evil.example to 127.0.0.1: the socket goes there, the handshake names evil.example.
+    sock = socket.create_connection(("127.0.0.1", o.port), timeout=tmo(5))
+    with pytest.raises(InvalidStatus) as refused:
+        connect(f"ws://{evil}/ws", sock=sock, origin=f"http://{evil}", open_timeout=tmo(5))  # type: ignore[arg-type]
+    sock.close()
+    assert refused.value.response.status_code == 400
+
+
+def test_public_url_and_allowed_hosts_are_answered(surgery: Any, operation: Any, tmo: Callable[[float], float]) -> None:
+    o = operation(surgery(), public_url="https://telecath.example", allowed_hosts=("lab-pc.local",))
+    for host in ("telecath.example", "lab-pc.local:8800", "127.0.0.1"):
+        assert httpx.get(o.base_url + "/healthz", headers={"Host": host}, timeout=tmo(5)).status_code == 200, host
+    assert httpx.get(o.base_url + "/healthz", headers={"Host": "other.example"}, timeout=tmo(5)).status_code == 400
+
+
+@pytest.mark.parametrize(
+    ("origin", "accepted"),
+    [
+        ("http://127.0.0.1:{port}", True),
+        ("HTTP://127.0.0.1:{port}", True),
+        ("evil://127.0.0.1:{port}", False),  # scheme is compared: it used to pass
+        ("https://127.0.0.1:{port}", False),  # the site is served over http
+        ("http://127.0.0.1:1", False),  # another port
+        ("http://127.0.0.1", False),
+        ("null", False),
+    ],
+)
+def test_origin_is_compared_by_scheme_host_and_port(
+    sites: Any, origin: str, accepted: bool, tmo: Callable[[float], float]
+) -> None:
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    o = sites.operation
+    join_msg = dump_message(JoinMsg(token=o.tokens["observer"], name="obs"))
+    with connect(o.ws_url + "/ws", origin=origin.format(port=o.port), open_timeout=tmo(5)) as c:  # type: ignore[arg-type]
+        if accepted:
+            c.send(join_msg)
+            assert recv_type(c, "welcome", tmo(5))["role"] == "observer"
+        else:
+            with pytest.raises(ConnectionClosed) as closed:
+                c.send(join_msg)
+                while True:
+                    c.recv(timeout=tmo(5))
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008

@@ -115,7 +115,9 @@ def test_stereo_telemetry_carries_shape_and_tip_near_the_truth(
                 m = tel.recv(timeout=tmo(5))
                 raw = m if isinstance(m, bytes) else None
             frames.append((decode_telemetry(raw), len(raw)))
-    truth = httpx.get(s.base_url + "/api/truth", timeout=tmo(5)).json()  # the catheter has not moved
+    truth = httpx.get(
+        s.base_url + "/api/truth", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=tmo(5)
+    ).json()  # the catheter has not moved
     tip_true = np.asarray(truth["tip_mm"])
     shape_true = np.asarray(truth["shape_mm"])
     assert s.site.settings.stereo_every == 2
@@ -340,7 +342,10 @@ def test_video_source_serves_recorded_frames_with_the_stand_in_manipulator(
             ctl.send(command(1, 10.0))
             assert not sync(ctl, tmo(5))  # the stand-in manipulator takes the command (it moves no robot)
             assert s.site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 10.0
-    assert httpx.get(s.base_url + "/api/truth", timeout=tmo(5)).status_code == 404  # real frames: no truth
+    assert (
+        httpx.get(s.base_url + "/api/truth", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=tmo(5)).status_code
+        == 404
+    )  # real frames: no truth
 
 
 def test_bad_sources_get_a_clear_error() -> None:

@@ -123,7 +123,7 @@ def test_watchdog_stops_a_moving_catheter(surgery: Callable[..., Any], tmo: Call
 def test_truth_and_health_endpoints(surgery: Callable[..., Any], wait: Callable[..., Any]) -> None:
     s = surgery()
     wait(lambda: s.site.frames > 0, 5, "a first frame")
-    truth = httpx.get(s.base_url + "/api/truth", timeout=5).json()
+    truth = httpx.get(s.base_url + "/api/truth", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=5).json()
     assert len(truth["tip_px"]) == 2 and truth["depth_mm"] > 0
     health = httpx.get(s.base_url + "/healthz", timeout=5)
     assert health.status_code == 200 and health.json()["ok"] is True
