@@ -27,6 +27,7 @@ def _run(args: argparse.Namespace) -> int:
         if args.allowed_hosts
         else None,
         api_docs=True if args.api_docs else None,
+        invitation_ttl_s=args.invitation_ttl_h * 3600 if args.invitation_ttl_h is not None else None,
     )
     app = build_operation_app(settings, args)
     site = app.state.site
@@ -38,6 +39,9 @@ def _run(args: argparse.Namespace) -> int:
     print("  create a session: telecath sessions create --site URL --name NAME", flush=True)
     if settings.db_path is not None:
         print(f"  recording to {settings.db_path}", flush=True)
+        restored = len(site.sessions.registry.sessions())
+        if restored:
+            print(f"  {restored} session(s) from the recording still have live invitations", flush=True)
     return serve_forever(app, settings.host, settings.port, args)
 
 
@@ -59,6 +63,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=None,
         help="comma-separated host names the site answers to besides loopback, --host and --public-url's "
         "(DNS rebinding defence; '*' = any; TELECATH_ALLOWED_HOSTS)",
+    )
+    p.add_argument(
+        "--invitation-ttl-h",
+        type=float,
+        default=None,
+        help="invitations expire this many hours after they are issued (default 24; TELECATH_INVITATION_TTL_H)",
     )
     p.add_argument("--api-docs", action="store_true", help="serve FastAPI's /docs and /openapi.json (default off)")
     add_tls_arguments(p, "https/wss")

@@ -76,6 +76,7 @@ class OperationSite:
         settings: OperationSettings,
         components: Iterable[Component] = (),
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.settings = settings
         self.components = tuple(components)
@@ -96,12 +97,14 @@ class OperationSite:
         self.instructor_key = settings.instructor_key or secrets.token_urlsafe(24)
         self.recorder = Recorder(settings.db_path) if settings.db_path is not None else None
         self.sessions = SessionService(
-            SessionRegistry(),
+            SessionRegistry(ttl_s=settings.invitation_ttl_s, wall_ns=wall_ns),
             ManipulatorLimits(),
             settings.public_url or f"http://{settings.host}:{settings.port}",
             recorder=self.recorder,
         )
         self.participants: dict[str, tuple[Participant, Client]] = {}
+        self.sockets: dict[str, WebSocket] = {}  # participant id -> its /ws (to disconnect on revoke / end)
+        self.sessions.restore()  # invitations kept in the recording work across a restart until they expire
         self._next_seq = 1  # commands are re-sequenced on the site link (continuing above the surgery site's)
 
     # ---- SiteContext ----------------------------------------------------------------------------------------------
@@ -274,6 +277,19 @@ class OperationSite:
             if p.session_id == rig_session or p.role is Role.INSTRUCTOR:
                 client.offer_json(text)
 
+    async def disconnect(self, participants: Iterable[Participant], reason: str) -> int:
+        """Close the /ws of these participants (1008 with ``reason``); their leaving runs as usual, so a
+        controller's leaving stops the rig. Returns how many were connected."""
+        n = 0
+        for p in participants:
+            ws = self.sockets.get(p.participant_id)
+            if ws is None:
+                continue
+            n += 1
+            with contextlib.suppress(Exception):
+                await ws.close(code=CLOSE_POLICY, reason=reason[:120])
+        return n
+
     def deliver(self, outbound: Iterable[Outbound]) -> None:
         """Send session messages to the browsers they are for."""
         for o in outbound:
@@ -423,6 +439,7 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     p, outbound = joined
     client = site.fanout.add(ws.send_bytes, ws.send_text, initial=site.initial_messages(), name=p.name)
     site.participants[p.participant_id] = (p, client)
+    site.sockets[p.participant_id] = ws
     site.deliver(outbound)
     watcher = asyncio.create_task(close_when_dropped(client, ws))
 
@@ -447,6 +464,7 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     finally:
         watcher.cancel()
         site.participants.pop(p.participant_id, None)
+        site.sockets.pop(p.participant_id, None)
         await site.fanout.remove(client)
         outbound, stop = site.sessions.leave(p, site.clock_ns())
         site.deliver(outbound)
@@ -459,10 +477,11 @@ def create_app(
     settings: OperationSettings,
     components: Iterable[Component] = (),
     clock_ns: Callable[[], int] = time.monotonic_ns,
+    wall_ns: Callable[[], int] = time.time_ns,
 ) -> FastAPI:
     """The operation site as an ASGI app; the link and the components start and stop with its lifespan.
     ``app.state.site`` is the :class:`OperationSite` (the :class:`SiteContext` components receive)."""
-    site = OperationSite(settings, components, clock_ns)
+    site = OperationSite(settings, components, clock_ns, wall_ns)
 
     app = FastAPI(title="telecath operation site", lifespan=site_lifespan(site), **api_docs_options(settings.api_docs))
     app.state.site = site
@@ -491,7 +510,7 @@ def create_app(
     async def healthz() -> JSONResponse:
         return JSONResponse({"ok": True, "site": "operation", "link": site.link.state.state})
 
-    app.include_router(make_router(site.sessions, site.instructor_key, site.clock_ns))
+    app.include_router(make_router(site.sessions, site.instructor_key, site.clock_ns, disconnect=site.disconnect))
 
     app.mount("/", StaticFiles(directory=settings.static_dir, html=True), name="static")
     return app

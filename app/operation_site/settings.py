@@ -46,6 +46,7 @@ class OperationSettings:
     # Host names the site answers to (DNS rebinding defence) besides loopback, the bind address and the hosts of
     # public_url and allowed_origins; "*" turns the check off. (TELECATH_ALLOWED_HOSTS)
     allowed_hosts: tuple[str, ...] = ()
+    invitation_ttl_s: float = 24 * 3600.0  # invitations expire this long after they are issued (docs/sessions.md)
     api_docs: bool = False  # serve FastAPI's /docs and /openapi.json (--api-docs); off: they map the attack surface
 
     def __post_init__(self) -> None:
@@ -61,6 +62,8 @@ class OperationSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 60):
                 raise ConfigError(f"{name} must be in (0, 60] s, got {v}")
+        if not (math.isfinite(self.invitation_ttl_s) and 60 <= self.invitation_ttl_s <= 366 * 24 * 3600):
+            raise ConfigError(f"invitations must live 1 minute to 366 days, got {self.invitation_ttl_s:g} s")
         if not self.static_dir.is_dir():
             raise ConfigError(f"static folder {self.static_dir} does not exist; reinstall telecath")
 
@@ -102,6 +105,13 @@ class OperationSettings:
             values["allowed_origins"] = tuple(
                 o.strip() for o in env["TELECATH_ALLOWED_ORIGINS"].split(",") if o.strip()
             )
+        if env.get("TELECATH_INVITATION_TTL_H"):
+            try:
+                values["invitation_ttl_s"] = float(env["TELECATH_INVITATION_TTL_H"]) * 3600
+            except ValueError as exc:
+                raise ConfigError(
+                    f"TELECATH_INVITATION_TTL_H={env['TELECATH_INVITATION_TTL_H']!r} is not a number of hours"
+                ) from exc
         if env.get("TELECATH_ALLOWED_HOSTS"):
             values["allowed_hosts"] = tuple(h.strip() for h in env["TELECATH_ALLOWED_HOSTS"].split(",") if h.strip())
         if env.get("TELECATH_OPERATION_HOST"):

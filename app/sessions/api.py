@@ -2,6 +2,12 @@
 
 - ``POST /api/sessions`` (instructor key) — create a session; returns its invitation links.
 - ``GET /api/sessions`` (instructor key) — sessions with who is connected and who has control.
+- ``POST /api/sessions/{session_id}/revoke`` ``{"roles": [...]}`` (the key, or an instructor invitation of that
+  session) — those roles' invitations stop working (default: all) and their holders are disconnected.
+- ``POST /api/sessions/{session_id}/invitations`` ``{"role": ...}`` (same) — a new link for a role.
+- ``POST /api/sessions/{session_id}/end`` (same) — end the session: everyone is disconnected and nobody may join;
+  its invitations still open the recording until they expire. Invitations expire ``invitation_ttl_s`` after
+  they were issued (``telecath operation-site --invitation-ttl-h``).
 - ``GET /api/recordings/{session_id}`` (an invitation token of that session, or the instructor key) — the
   recording for the replay page: telemetry rows, events, the chart and the trainee metrics; the full export
   (every command with whether it was accepted) only for the session's instructors and the key
@@ -22,18 +28,19 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import APIRouter, Header, HTTPException
 from fastapi.responses import PlainTextResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.errors import InputFileError, PhantomError
 from app.protocol.messages import PlainText
 from app.sessions.export import export_csv, export_json
 from app.sessions.recorder import open_recording
-from app.sessions.registry import Unauthorized
+from app.sessions.registry import Participant, Unauthorized
 from app.sessions.roles import Role
 from app.sessions.service import SessionService
 
@@ -47,6 +54,23 @@ class CreateSession(BaseModel):
     name: PlainText = Field(min_length=1, max_length=100)  # one line: no control characters (log injection)
 
 
+class RevokeInvitations(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    roles: list[Role] = Field(default_factory=lambda: list(Role), min_length=1, max_length=3)
+
+
+class Reissue(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    role: Role
+
+
+def _expiry(session: Any) -> dict[str, str]:
+    return {
+        r.value: datetime.fromtimestamp(ns / 1e9, tz=UTC).isoformat(timespec="seconds")
+        for r, ns in session.expires_unix_ns.items()
+    }
+
+
 def _bearer(authorization: str | None) -> str:
     if not authorization or not authorization.startswith("Bearer "):
         raise HTTPException(401, "send 'Authorization: Bearer <instructor key or invitation token>'")
@@ -58,8 +82,10 @@ def make_router(
     instructor_key: str,
     clock_ns: Callable[[], int],
     replays: ReplayRegistry | None = None,
+    disconnect: Callable[[Iterable[Participant], str], Awaitable[int]] | None = None,
 ) -> APIRouter:
-    """The routes. ``replays`` keeps the 3D replays (default: a new registry, stopped with the app)."""
+    """The routes. ``replays`` keeps the 3D replays (default: a new registry, stopped with the app);
+    ``disconnect(participants, reason)`` closes the sockets of revoked or ended participants."""
     from app.scene.replay import NoSceneData, ReplayRegistry  # viser: only for the sites that serve this
 
     registry = replays if replays is not None else ReplayRegistry()
@@ -97,7 +123,53 @@ def make_router(
     def create(body: CreateSession, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
         require_key(authorization)
         session, links = service.create(body.name, clock_ns())
-        return {"session_id": session.session_id, "name": session.name, "links": links}
+        return {"session_id": session.session_id, "name": session.name, "links": links, "expires": _expiry(session)}
+
+    def _session(session_id: str) -> Any:
+        try:
+            return service.registry.get(session_id)
+        except Unauthorized as exc:
+            raise HTTPException(404, str(exc)) from exc
+
+    async def _disconnect(gone: list[Participant], reason: str) -> int:
+        return await disconnect(gone, reason) if disconnect is not None else 0
+
+    # Async routes: they change the registry, which lives on the event loop.
+    @router.post("/api/sessions/{session_id}/revoke")
+    async def revoke(
+        session_id: str, body: RevokeInvitations, authorization: Annotated[str | None, Header()] = None
+    ) -> dict[str, Any]:
+        require_session(authorization, session_id, {Role.INSTRUCTOR})
+        _session(session_id)
+        roles = set(body.roles)
+        gone = service.revoke_invitations(session_id, roles, clock_ns())
+        n = await _disconnect(gone, "your invitation was revoked by the instructor")
+        return {"session_id": session_id, "revoked": sorted(r.value for r in roles), "disconnected": n}
+
+    @router.post("/api/sessions/{session_id}/invitations")
+    async def reissue(
+        session_id: str, body: Reissue, authorization: Annotated[str | None, Header()] = None
+    ) -> dict[str, Any]:
+        require_session(authorization, session_id, {Role.INSTRUCTOR})
+        _session(session_id)
+        try:
+            link = service.reissue(session_id, body.role, clock_ns())
+        except Unauthorized as exc:
+            raise HTTPException(409, str(exc)) from exc
+        return {
+            "session_id": session_id,
+            "role": body.role.value,
+            "link": link,
+            "expires": _expiry(_session(session_id))[body.role.value],
+        }
+
+    @router.post("/api/sessions/{session_id}/end")
+    async def end(session_id: str, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
+        require_session(authorization, session_id, {Role.INSTRUCTOR})
+        _session(session_id)
+        gone = service.end(session_id, clock_ns())
+        n = await _disconnect(gone, "the instructor ended the session")
+        return {"session_id": session_id, "ended": True, "disconnected": n}
 
     @router.get("/api/sessions")
     def sessions(authorization: Annotated[str | None, Header()] = None) -> list[dict[str, Any]]:

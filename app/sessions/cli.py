@@ -1,8 +1,9 @@
-"""``telecath sessions create|list|export``.
+"""``telecath sessions create|revoke|invite|end|list|export``.
 
 ``create`` asks a running operation site for a new session (needs the site's instructor key, from
-``TELECATH_INSTRUCTOR_KEY`` or ``--key``) and prints the invitation links; ``list`` and ``export`` read a
-recording file offline.
+``TELECATH_INSTRUCTOR_KEY`` or ``--key``) and prints the invitation links; ``revoke`` makes a session's
+invitations stop working (and disconnects who joined with them), ``invite`` issues a new link for a role,
+``end`` ends a session; ``list`` and ``export`` read a recording file offline.
 """
 
 from __future__ import annotations
@@ -12,8 +13,10 @@ import json
 import os
 import sys
 import urllib.error
+import urllib.parse
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 from app.errors import ConfigError, DeviceError
 from app.sessions.export import export_csv, export_json
@@ -34,6 +37,24 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     c.add_argument("--key", default=None, help="instructor key (default: $TELECATH_INSTRUCTOR_KEY)")
     c.set_defaults(func=_create)
 
+    r = ss.add_parser("revoke", help="revoke a session's invitations on a running operation site")
+    r.add_argument("session_id")
+    r.add_argument(
+        "--role",
+        action="append",
+        choices=("instructor", "trainee", "observer"),
+        help="revoke this role's link (repeatable; default: every role)",
+    )
+    i = ss.add_parser("invite", help="issue a new invitation link for a role (the old one stops working)")
+    i.add_argument("session_id")
+    i.add_argument("--role", required=True, choices=("instructor", "trainee", "observer"))
+    en = ss.add_parser("end", help="end a session: disconnect everyone; its recording stays")
+    en.add_argument("session_id")
+    for sp, func in ((r, _revoke), (i, _invite), (en, _end)):
+        sp.add_argument("--site", default="http://127.0.0.1:8800", help="operation site base URL")
+        sp.add_argument("--key", default=None, help="instructor key (default: $TELECATH_INSTRUCTOR_KEY)")
+        sp.set_defaults(func=func)
+
     ls = ss.add_parser("list", help="list the sessions in a recording")
     ls.add_argument("--db", default=DEFAULT_DB, help=f"recording file (default {DEFAULT_DB})")
     ls.set_defaults(func=_list)
@@ -46,26 +67,58 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     e.set_defaults(func=_export)
 
 
-def _create(args: argparse.Namespace) -> int:
+def _post(args: argparse.Namespace, path: str, payload: dict[str, Any]) -> dict[str, Any]:
     key = args.key or os.environ.get("TELECATH_INSTRUCTOR_KEY")
     if not key:
         raise ConfigError("no instructor key: pass --key or set TELECATH_INSTRUCTOR_KEY (printed by the site)")
     req = urllib.request.Request(
-        args.site.rstrip("/") + "/api/sessions",
-        data=json.dumps({"name": args.name}).encode(),
+        args.site.rstrip("/") + path,
+        data=json.dumps(payload).encode(),
         headers={"Content-Type": "application/json", "Authorization": f"Bearer {key}"},
         method="POST",
     )
     try:
         with urllib.request.urlopen(req, timeout=10) as resp:
-            body = json.loads(resp.read())
+            body: dict[str, Any] = json.loads(resp.read())
+            return body
     except urllib.error.HTTPError as exc:
         raise ConfigError(f"the operation site refused: {exc.code} {exc.read().decode(errors='replace')}") from exc
     except (urllib.error.URLError, OSError) as exc:
         raise DeviceError(f"cannot reach the operation site at {args.site} ({exc}); is it running?") from exc
+
+
+def _create(args: argparse.Namespace) -> int:
+    body = _post(args, "/api/sessions", {"name": args.name})
     print(f"session {body['session_id']} ({body['name']})")
     for role, link in body["links"].items():
         print(f"  {role:<10} {link}")
+    expires = sorted(set(body.get("expires", {}).values()))
+    if expires:
+        print(f"  the links expire at {expires[0]} (UTC)")
+    return 0
+
+
+def _sid(session_id: str) -> str:
+    return urllib.parse.quote(session_id, safe="")
+
+
+def _revoke(args: argparse.Namespace) -> int:
+    payload = {"roles": args.role} if args.role else {}
+    body = _post(args, f"/api/sessions/{_sid(args.session_id)}/revoke", payload)
+    print(f"session {body['session_id']}: revoked {', '.join(body['revoked'])}; {body['disconnected']} disconnected")
+    return 0
+
+
+def _invite(args: argparse.Namespace) -> int:
+    body = _post(args, f"/api/sessions/{_sid(args.session_id)}/invitations", {"role": args.role})
+    print(f"session {body['session_id']}: new {body['role']} link (expires {body['expires']} UTC)")
+    print(f"  {body['link']}")
+    return 0
+
+
+def _end(args: argparse.Namespace) -> int:
+    body = _post(args, f"/api/sessions/{_sid(args.session_id)}/end", {})
+    print(f"session {body['session_id']} ended; {body['disconnected']} disconnected")
     return 0
 
 

@@ -6,6 +6,10 @@ a committed transaction survives a process kill; only an OS crash or power loss 
 Each call commits its own small transaction — a batch of one frame, which measured ~20-60 µs here.
 
 Call from one thread only (the operation site's event loop).
+
+The ``invitations`` table keeps, per session and role, the SHA-256 *digest* of the live invitation token and
+its expiry (UNIX ns), never the token: the operation site reads them back at start so that links survive a
+restart until they expire (issue 15, item 9). A revoked invitation's row is deleted.
 """
 
 from __future__ import annotations
@@ -38,6 +42,9 @@ CREATE TABLE IF NOT EXISTS commands (
 CREATE TABLE IF NOT EXISTS events (
   id INTEGER PRIMARY KEY, session_id TEXT NOT NULL, t_ns INTEGER NOT NULL, kind TEXT NOT NULL,
   detail TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS invitations (
+  session_id TEXT NOT NULL, role TEXT NOT NULL, digest BLOB NOT NULL, expires_unix_ns INTEGER NOT NULL,
+  PRIMARY KEY (session_id, role));
 """
 
 
@@ -80,6 +87,25 @@ class Recorder:
             "INSERT OR IGNORE INTO sessions(session_id, name, created_ns) VALUES (?, ?, ?)",
             (session_id, name, created_ns),
         )
+
+    def invitation(self, session_id: str, role: str, digest: bytes, expires_unix_ns: int) -> None:
+        self._db.execute(
+            "INSERT OR REPLACE INTO invitations(session_id, role, digest, expires_unix_ns) VALUES (?, ?, ?, ?)",
+            (session_id, role, digest, expires_unix_ns),
+        )
+
+    def revoke_invitation(self, session_id: str, role: str) -> None:
+        self._db.execute("DELETE FROM invitations WHERE session_id = ? AND role = ?", (session_id, role))
+
+    def live_invitations(self, now_unix_ns: int) -> list[tuple[str, str, int, bool, str, bytes, int]]:
+        """``(session_id, name, created_ns, ended, role, digest, expires_unix_ns)`` of every invitation that has
+        not expired (expired ones are deleted)."""
+        self._db.execute("DELETE FROM invitations WHERE expires_unix_ns <= ?", (now_unix_ns,))
+        rows = self._db.execute(
+            "SELECT s.session_id, s.name, s.created_ns, s.ended_ns IS NOT NULL, i.role, i.digest, i.expires_unix_ns"
+            " FROM invitations i JOIN sessions s ON s.session_id = i.session_id ORDER BY s.created_ns"
+        ).fetchall()
+        return [(str(a), str(b), int(c), bool(d), str(e), bytes(f), int(g)) for a, b, c, d, e, f, g in rows]
 
     def end_session(self, session_id: str, ended_ns: int) -> None:
         self._db.execute("UPDATE sessions SET ended_ns = ? WHERE session_id = ?", (ended_ns, session_id))

@@ -4,6 +4,12 @@ An instructor creates a session and gets one invitation token per role. Tokens a
 (``secrets.token_urlsafe(32)``); the registry keeps only their SHA-256 and compares in constant time, so a
 leaked database or log line does not leak a working token. Invitation links carry the token in the URL
 *fragment* (``/#join=...``), which browsers never send to the server, so it never reaches an access log.
+
+Invitations expire (``ttl_s`` after they were issued, on the *wall* clock so that an expiry survives a
+restart; default :data:`DEFAULT_INVITATION_TTL_S`), can be revoked one role at a time, and a session can be
+ended: nobody joins an ended session, but its invitations still open its recording until they expire. The
+operation site keeps the digests and expiries in its SQLite file (:meth:`restore` reads them back), so links
+work across a restart.
 """
 
 from __future__ import annotations
@@ -11,14 +17,26 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
 from app.errors import ConfigError
 from app.protocol.messages import check_plain_text
 from app.sessions.roles import Action, PermissionDenied, Role, check
 
-__all__ = ["ControlChange", "Participant", "Session", "SessionRegistry", "Unauthorized"]
+__all__ = [
+    "DEFAULT_INVITATION_TTL_S",
+    "ControlChange",
+    "Invitation",
+    "Participant",
+    "Session",
+    "SessionRegistry",
+    "Unauthorized",
+    "token_digest",
+]
+
+DEFAULT_INVITATION_TTL_S = 24 * 3600.0  # a day: a class, a re-run the next morning
 
 
 class Unauthorized(PermissionDenied):
@@ -27,8 +45,19 @@ class Unauthorized(PermissionDenied):
     code = "unauthorized"
 
 
-def _digest(token: str) -> bytes:
+def token_digest(token: str) -> bytes:
     return hashlib.sha256(token.encode("utf-8")).digest()
+
+
+_digest = token_digest
+
+
+@dataclass(frozen=True, slots=True)
+class Invitation:
+    """What is kept of one role's invitation: the SHA-256 of its token and when it expires (UNIX ns)."""
+
+    digest: bytes
+    expires_unix_ns: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,6 +89,11 @@ class Session:
     token_digests: dict[Role, bytes]
     participants: dict[str, Participant] = field(default_factory=dict)
     controller: str | None = None
+    expires_unix_ns: dict[Role, int] = field(default_factory=dict)  # per role; absent = never (tests' sessions)
+    ended: bool = False
+
+    def invitations(self) -> dict[Role, Invitation]:
+        return {r: Invitation(d, self.expires_unix_ns.get(r, 2**63 - 1)) for r, d in self.token_digests.items()}
 
     def public(self) -> dict[str, object]:
         """What every participant may see: who is here and who has control (no tokens)."""
@@ -77,9 +111,17 @@ class Session:
 class SessionRegistry:
     """All sessions of one operation site. Not thread-safe: call it from the site's event loop."""
 
-    def __init__(self, token_factory: Callable[[], str] | None = None) -> None:
+    def __init__(
+        self,
+        token_factory: Callable[[], str] | None = None,
+        *,
+        ttl_s: float = DEFAULT_INVITATION_TTL_S,
+        wall_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
         self._new_token = token_factory or (lambda: secrets.token_urlsafe(32))
         self._sessions: dict[str, Session] = {}
+        self.ttl_s = ttl_s
+        self.wall_ns = wall_ns
 
     # -- sessions -------------------------------------------------------------------------------------------
     def create(self, name: str, now_ns: int, session_id: str | None = None) -> tuple[Session, dict[Role, str]]:
@@ -94,11 +136,57 @@ class SessionRegistry:
         if sid in self._sessions:
             raise ConfigError(f"session {sid!r} exists already")
         tokens = {role: self._new_token() for role in Role}
-        self._sessions[sid] = Session(sid, name, now_ns, {r: _digest(t) for r, t in tokens.items()})
+        expires = self.wall_ns() + round(self.ttl_s * 1e9)
+        self._sessions[sid] = Session(
+            sid, name, now_ns, {r: _digest(t) for r, t in tokens.items()}, expires_unix_ns=dict.fromkeys(Role, expires)
+        )
         return self._sessions[sid], tokens
 
+    def restore(
+        self, session_id: str, name: str, created_ns: int, invitations: dict[Role, Invitation], ended: bool
+    ) -> Session:
+        """Put back a session kept in the database (after a restart): its invitations still work until they
+        expire; nobody is connected and nobody holds control."""
+        s = Session(
+            session_id,
+            name,
+            created_ns,
+            {r: i.digest for r, i in invitations.items()},
+            expires_unix_ns={r: i.expires_unix_ns for r, i in invitations.items()},
+            ended=ended,
+        )
+        self._sessions[session_id] = s
+        return s
+
     def sessions(self) -> list[Session]:
-        return list(self._sessions.values())
+        """The live sessions (not ended)."""
+        return [s for s in self._sessions.values() if not s.ended]
+
+    def reissue(self, session_id: str, role: Role) -> str:
+        """A new invitation for ``role`` (the old one stops working); returns its token."""
+        s = self.get(session_id)
+        if s.ended:
+            raise Unauthorized(f"session {session_id!r} has ended; create a new one")
+        token = self._new_token()
+        s.token_digests[role] = _digest(token)
+        s.expires_unix_ns[role] = self.wall_ns() + round(self.ttl_s * 1e9)
+        return token
+
+    def revoke_invitations(self, session_id: str, roles: Iterable[Role]) -> list[Participant]:
+        """Make the invitations of ``roles`` stop working; returns who is connected with them (to disconnect)."""
+        s = self.get(session_id)
+        roles = set(roles)
+        for r in roles:
+            s.token_digests.pop(r, None)
+            s.expires_unix_ns.pop(r, None)
+        return [p for p in s.participants.values() if p.connected and p.role in roles]
+
+    def end(self, session_id: str) -> list[Participant]:
+        """End a session: nobody may join it any more (its invitations still open the recording until they
+        expire). Returns who is connected (to disconnect)."""
+        s = self.get(session_id)
+        s.ended = True
+        return [p for p in s.participants.values() if p.connected]
 
     def get(self, session_id: str) -> Session:
         try:
@@ -112,12 +200,16 @@ class SessionRegistry:
         for s in self._sessions.values():
             for role, digest in s.token_digests.items():
                 if hmac.compare_digest(d, digest):
+                    if self.wall_ns() >= s.expires_unix_ns.get(role, 2**63 - 1):
+                        raise Unauthorized("this invitation has expired; ask the instructor for a new link")
                     return s, role
-        raise Unauthorized("unknown or expired invitation token; ask the instructor for a new link")
+        raise Unauthorized("unknown or expired invitation token (or revoked); ask the instructor for a new link")
 
     # -- participants ---------------------------------------------------------------------------------------
     def join(self, token: str, name: str, now_ns: int) -> Participant:
         session, role = self.authenticate(token)
+        if session.ended:
+            raise Unauthorized(f"session {session.session_id!r} has ended; its recording can still be replayed")
         pid = secrets.token_hex(6)
         p = Participant(pid, session.session_id, (name or role.value)[:40], role, now_ns)
         session.participants[pid] = p

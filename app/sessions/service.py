@@ -30,7 +30,7 @@ from app.protocol.messages import (
 from app.protocol.telemetry import Telemetry
 from app.sessions.guards import CommandRateLimit, SequenceGuard
 from app.sessions.recorder import Recorder
-from app.sessions.registry import ControlChange, Participant, Session, SessionRegistry
+from app.sessions.registry import ControlChange, Invitation, Participant, Session, SessionRegistry
 from app.sessions.roles import Action, PermissionDenied, Role
 from app.sessions.targets import branch_targets_px
 
@@ -77,10 +77,58 @@ class SessionService:
         session, tokens = self.registry.create(name, now_ns, session_id)
         if self.recorder is not None:
             self.recorder.start_session(session.session_id, name, now_ns)
+            self._record_invitations(session)
             if self.chart is not None:
                 self._record_chart(session.session_id, now_ns, self.chart)
             self._record_hello(session.session_id, now_ns)
-        return session, {role.value: f"{self.base_url}/#join={tok}" for role, tok in tokens.items()}
+        return session, {role.value: self.link(tok) for role, tok in tokens.items()}
+
+    def link(self, token: str) -> str:
+        """The invitation link of ``token`` (the token in the fragment)."""
+        return f"{self.base_url}/#join={token}"
+
+    # -- invitations: expiry, revocation, ending (issue 15, item 9) ------------------------------------------
+    def _record_invitations(self, session: Session) -> None:
+        if self.recorder is None:
+            return
+        for role, inv in session.invitations().items():
+            self.recorder.invitation(session.session_id, role.value, inv.digest, inv.expires_unix_ns)
+
+    def restore(self) -> int:
+        """Read the invitations kept in the recording back (after a restart); returns how many sessions."""
+        if self.recorder is None:
+            return 0
+        found: dict[str, tuple[str, int, bool, dict[Role, Invitation]]] = {}
+        for sid, name, created, ended, role, digest, expires in self.recorder.live_invitations(self.registry.wall_ns()):
+            found.setdefault(sid, (name, created, ended, {}))[3][Role(role)] = Invitation(digest, expires)
+        for sid, (name, created, ended, invitations) in found.items():
+            self.registry.restore(sid, name, created, invitations, ended)
+        return len(found)
+
+    def revoke_invitations(self, session_id: str, roles: set[Role], now_ns: int) -> list[Participant]:
+        """Revoke the invitations of ``roles``; returns the participants to disconnect."""
+        gone = self.registry.revoke_invitations(session_id, roles)
+        if self.recorder is not None:
+            for r in roles:
+                self.recorder.revoke_invitation(session_id, r.value)
+        self._event(session_id, now_ns, "invitations_revoked", {"roles": sorted(r.value for r in roles)})
+        return gone
+
+    def reissue(self, session_id: str, role: Role, now_ns: int) -> str:
+        """A new invitation link for ``role`` (the old one stops working)."""
+        token = self.registry.reissue(session_id, role)
+        self._record_invitations(self.registry.get(session_id))
+        self._event(session_id, now_ns, "invitation_reissued", {"role": role.value})
+        return self.link(token)
+
+    def end(self, session_id: str, now_ns: int) -> list[Participant]:
+        """End a session; returns the participants to disconnect (their leaving stops the rig if one of them
+        held control)."""
+        gone = self.registry.end(session_id)
+        if self.recorder is not None:
+            self.recorder.end_session(session_id, now_ns)
+        self._event(session_id, now_ns, "session_ended", {})
+        return gone
 
     def state(self, session: Session) -> SessionStateMsg:
         holder = self._controller()

@@ -19,6 +19,24 @@
   for (const b of document.querySelectorAll("button[data-mode]")) {
     b.onclick = () => { if (T.send) T.send(P.makeFeedbackMode(b.dataset.mode)); };
   }
+  // Instructors revoke a role's invitation (its holders are disconnected) or end the session (docs/sessions.md).
+  // The server checks that the bearer is an instructor of this session.
+  async function sessionAdmin(action, body) {
+    const token = new URLSearchParams(location.hash.replace(/^#/, "")).get("join");
+    const sid = T.session ? T.session.session_id : "";
+    const r = await fetch(`/api/sessions/${encodeURIComponent(sid)}/${action}`, {
+      method: "POST", headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json" },
+      body: JSON.stringify(body),
+    });
+    const d = await r.json().catch(() => ({}));
+    $("session-admin").textContent = !r.ok ? `refused: ${d.detail || r.status}`
+      : action === "end" ? `session ended; ${d.disconnected} disconnected`
+      : `revoked the ${d.revoked.join(", ")} link; ${d.disconnected} disconnected (new link: telecath sessions invite)`;
+  }
+  for (const b of document.querySelectorAll("button[data-revoke]")) {
+    b.onclick = () => sessionAdmin("revoke", { roles: [b.dataset.revoke] });
+  }
+  $("end-session").onclick = () => sessionAdmin("end", {});
   document.addEventListener("keydown", (e) => { // Escape = emergency stop for the instructor
     if (e.code === "Escape" && T.role === "instructor") control("emergency_stop");
   });

@@ -52,3 +52,37 @@ def test_hand_off_in_the_browser(sites: Any, browser: Any, tmo: Callable[[float]
     finally:
         for p in (inst, trainee, observer):
             p.context.close()
+
+
+def test_instructor_revokes_a_link_and_ends_the_session_on_the_page(
+    sites: Any, browser: Any, tmo: Callable[[float], float], wait: Any
+) -> None:
+    """Issue 15, items 8 and 9: the page reads /api/views with its invitation as bearer (the dashboard link
+    appears), and an instructor revokes the trainee link (the trainee is disconnected) and ends the session."""
+    from app.sessions.registry import Unauthorized
+
+    t = int(tmo(10) * 1000)
+    o = sites.operation
+    inst = _open(browser, o.join_url("instructor"))
+    trainee = _open(browser, o.join_url("trainee"))
+    try:
+        inst.wait_for_function("() => telecath.role === 'instructor' && telecath.session", timeout=t)
+        trainee.wait_for_function("() => telecath.role === 'trainee'", timeout=t)
+        inst.wait_for_selector("#view-dashboard:not([hidden])", timeout=t)  # /api/views answered the page
+        assert trainee.is_hidden("button[data-revoke='trainee']") and trainee.is_hidden("#end-session")
+        inst.click("button[data-revoke='trainee']")
+        admin = "document.getElementById('session-admin').textContent"
+        inst.wait_for_function(f"() => /revoked the trainee link; 1 disconnected/.test({admin})", timeout=t)
+        wait(
+            lambda: not [p for p in o.site.participants.values() if p[0].role.value == "trainee"],
+            10,
+            "the trainee to go",
+        )
+        with pytest.raises(Unauthorized):
+            o.site.sessions.registry.authenticate(o.tokens["trainee"])
+        inst.click("#end-session")
+        wait(lambda: not o.site.participants, 10, "everyone to be disconnected")
+        assert o.site.sessions.registry.sessions() == []
+    finally:
+        for p in (inst, trainee):
+            p.context.close()

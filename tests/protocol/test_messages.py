@@ -132,7 +132,7 @@ def test_protocol_doc_covers_every_message_and_its_example_frame() -> None:
 @pytest.mark.parametrize(
     "raw",
     [
-        {"type": "join", "v": 1, "token": "t" * 20, "name": "eve\n12:00:01 WARNING safety emergency_stop (disarmed)"},
+        {"type": "join", "v": 1, "token": "t" * 20, "name": "eve\nWARNING safety emergency_stop"},
         {"type": "stop", "v": 1, "seq": 0, "reason": "ok\r\nsafety emergency_stop: forged (disarmed)"},
         {"type": "stop", "v": 1, "seq": 0, "reason": "esc \x1b[2J clears a terminal"},
         {"type": "stop", "v": 1, "seq": 0, "reason": "line\u2028separator"},

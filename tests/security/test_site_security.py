@@ -185,3 +185,116 @@ def test_origin_is_compared_by_scheme_host_and_port(
                 while True:
                     c.recv(timeout=tmo(5))
             assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+
+
+# ---- item 9: invitations expire, can be revoked, sessions end, links survive a restart --------------------------
+
+
+def _refused(o: Any, token: str, tmo: Callable[[float], float]) -> str:
+    """Join with ``token`` and expect the refusal: returns its detail."""
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    with connect(o.ws_url + "/ws", open_timeout=tmo(5)) as c:
+        c.send(dump_message(JoinMsg(token=token, name="x")))
+        err = recv_type(c, "error", tmo(5))
+        assert err["code"] == "unauthorized"
+        with pytest.raises(ConnectionClosed):
+            while True:
+                c.recv(timeout=tmo(5))
+    return str(err["detail"])
+
+
+def _closed_with(c: Any, tmo: Callable[[float], float]) -> tuple[int, str]:
+    from websockets.exceptions import ConnectionClosed
+
+    with pytest.raises(ConnectionClosed) as closed:
+        while True:
+            c.recv(timeout=tmo(5))
+    assert closed.value.rcvd is not None
+    return closed.value.rcvd.code, closed.value.rcvd.reason
+
+
+def test_invitations_survive_a_restart_until_they_expire(
+    surgery: Any, serve: Any, link_token: str, tmp_path: Path, tmo: Callable[[float], float]
+) -> None:
+    from app.operation_site.server import create_app
+    from app.operation_site.settings import OperationSettings
+
+    wall = [1_800_000_000 * 10**9]
+    s = surgery()
+    settings = OperationSettings(
+        link_token=link_token,
+        surgery_url=s.ws_url,
+        port=0,
+        instructor_key=KEY,
+        db_path=tmp_path / "rec.sqlite",
+        invitation_ttl_s=3600,
+    )
+    first = serve(create_app(settings, wall_ns=lambda: wall[0]))
+    body = httpx.post(first.base_url + "/api/sessions", json={"name": "A"}, headers=_bearer(KEY), timeout=tmo(5))
+    sid, links = body.json()["session_id"], body.json()["links"]
+    assert set(body.json()["expires"]) == {"instructor", "trainee", "observer"}
+    tok = {role: link.split("#join=", 1)[1] for role, link in links.items()}
+    c, _ = join(first.ws_url, tok["trainee"], "t", tmo(5))
+    c.close()
+    r = httpx.post(
+        f"{first.base_url}/api/sessions/{sid}/revoke", json={"roles": ["observer"]}, headers=_bearer(KEY), timeout=5
+    )
+    assert r.json()["revoked"] == ["observer"]
+    first.stop()  # the operation site restarts
+
+    wall[0] += 1800 * 10**9
+    again = serve(create_app(settings, wall_ns=lambda: wall[0]))
+    c, welcome = join(again.ws_url, tok["trainee"], "t", tmo(5))  # the old link still works
+    c.close()
+    assert welcome["role"] == "trainee" and welcome["session"]["session_id"] == sid
+    assert httpx.get(f"{again.base_url}/api/recordings/{sid}", headers=_bearer(tok["trainee"]), timeout=5).is_success
+    assert "unknown" in _refused(again, tok["observer"], tmo)  # revoked before the restart: stays revoked
+    wall[0] += 1800 * 10**9  # an hour after it was issued
+    assert "expired" in _refused(again, tok["trainee"], tmo)
+    assert (
+        httpx.get(f"{again.base_url}/api/recordings/{sid}", headers=_bearer(tok["trainee"]), timeout=5).status_code
+        == 403
+    )
+
+
+def test_revoke_reissue_and_end_a_live_session(
+    sites: Any, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmo: Callable[[float], float]
+) -> None:
+    from app.cli import main
+
+    o = sites.operation
+    sid = o.site.sessions.registry.sessions()[0].session_id
+    api = f"{o.base_url}/api/sessions/{sid}"
+    inst, _ = join(o.ws_url, o.tokens["instructor"], "inst", tmo(5))  # holds control
+    tr, _ = join(o.ws_url, o.tokens["trainee"], "tr", tmo(5))
+    obs, _ = join(o.ws_url, o.tokens["observer"], "obs", tmo(5))
+    try:
+        # Only the session's instructors may: a trainee's invitation is refused.
+        assert httpx.post(api + "/revoke", json={}, headers=_bearer(o.tokens["trainee"]), timeout=5).status_code == 403
+        # As the page does it: the instructor's own invitation as bearer.
+        r = httpx.post(api + "/revoke", json={"roles": ["trainee"]}, headers=_bearer(o.tokens["instructor"]), timeout=5)
+        assert r.json() == {"session_id": sid, "revoked": ["trainee"], "disconnected": 1}
+        assert _closed_with(tr, tmo) == (1008, "your invitation was revoked by the instructor")
+        assert "unknown" in _refused(o, o.tokens["trainee"], tmo)
+        new = httpx.post(
+            api + "/invitations", json={"role": "trainee"}, headers=_bearer(o.tokens["instructor"]), timeout=5
+        ).json()
+        c, welcome = join(o.ws_url, new["link"].split("#join=", 1)[1], "tr2", tmo(5))
+        c.close()
+        assert welcome["role"] == "trainee"
+        # The CLI ends it: everyone is disconnected, control drops (the rig is stopped), nobody may join again.
+        monkeypatch.setenv("TELECATH_INSTRUCTOR_KEY", o.site.instructor_key)
+        assert main(["sessions", "end", sid, "--site", o.base_url]) == 0
+        assert "ended; 2 disconnected" in capsys.readouterr().out
+        for c in (inst, obs):
+            assert _closed_with(c, tmo) == (1008, "the instructor ended the session")
+        assert o.site.sessions.rig_holder() is None
+        assert "ended" in _refused(o, o.tokens["observer"], tmo)
+        assert main(["sessions", "revoke", sid, "--site", o.base_url, "--role", "observer"]) == 0
+        assert "revoked observer" in capsys.readouterr().out
+        assert main(["sessions", "invite", sid, "--site", o.base_url, "--role", "trainee"]) == 2  # 409: ended
+    finally:
+        for c in (inst, tr, obs):
+            c.close()

@@ -38,6 +38,47 @@ def test_unknown_token_refused(reg: SessionRegistry) -> None:
         reg.join("not-a-token", "eve", 2)
 
 
+def test_invitations_expire_on_the_wall_clock() -> None:
+    """Issue 15, item 9: an invitation works for ``ttl_s`` from when it was issued, then is refused."""
+    wall = [10**18]
+    reg = SessionRegistry(ttl_s=3600, wall_ns=lambda: wall[0])
+    s, t = reg.create("A", 0)
+    assert reg.authenticate(t[Role.TRAINEE]) == (s, Role.TRAINEE)
+    wall[0] += 3600 * 10**9 - 1
+    reg.join(t[Role.TRAINEE], "t", 1)
+    wall[0] += 1
+    with pytest.raises(Unauthorized, match="expired"):
+        reg.join(t[Role.TRAINEE], "t", 2)
+    with pytest.raises(Unauthorized, match="expired"):
+        reg.authenticate(t[Role.INSTRUCTOR])
+
+
+def test_revoke_reissue_and_end(reg: SessionRegistry) -> None:
+    s, t = reg.create("A", 0)
+    tr = reg.join(t[Role.TRAINEE], "t", 1)
+    obs = reg.join(t[Role.OBSERVER], "o", 1)
+    assert reg.revoke_invitations(s.session_id, [Role.TRAINEE]) == [tr]  # who to disconnect
+    with pytest.raises(Unauthorized):
+        reg.join(t[Role.TRAINEE], "t", 2)
+    new = reg.reissue(s.session_id, Role.TRAINEE)
+    assert reg.join(new, "t2", 3).role is Role.TRAINEE
+    assert reg.authenticate(t[Role.OBSERVER]) == (s, Role.OBSERVER)  # other roles untouched
+    connected = reg.end(s.session_id)
+    assert obs in connected and reg.sessions() == []
+    with pytest.raises(Unauthorized, match="ended"):
+        reg.join(t[Role.OBSERVER], "o", 4)
+    assert reg.authenticate(t[Role.OBSERVER]) == (s, Role.OBSERVER)  # the recording stays open to it
+    with pytest.raises(Unauthorized, match="ended"):
+        reg.reissue(s.session_id, Role.TRAINEE)
+
+
+def test_restore_keeps_the_links_of_a_restarted_site(reg: SessionRegistry) -> None:
+    s, t = reg.create("A", 0)
+    again = SessionRegistry()
+    again.restore(s.session_id, s.name, s.created_ns, s.invitations(), ended=False)
+    assert again.join(t[Role.TRAINEE], "t", 1).session_id == s.session_id
+
+
 def test_tokens_do_not_cross_sessions(reg: SessionRegistry) -> None:
     a, _ta = reg.create("A", 1)
     b, tb = reg.create("B", 1)
