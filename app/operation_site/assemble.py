@@ -90,7 +90,7 @@ def _instructor_guard(app_ref: Callable[[], FastAPI]) -> Any:
         if hmac.compare_digest(secret.encode(), site.instructor_key.encode()):
             return
         try:
-            _, role = site.sessions.registry.authenticate(secret)
+            _, role = site.sessions.registry.authenticate(secret, live=True)
         except Unauthorized as exc:
             raise HTTPException(403, str(exc)) from exc
         if role is not Role.INSTRUCTOR:

@@ -372,7 +372,7 @@ def _bearer_role(site: OperationSite, authorization: str | None) -> Role:
     if hmac.compare_digest(secret.encode(), site.instructor_key.encode()):
         return Role.INSTRUCTOR
     try:
-        return site.sessions.registry.authenticate(secret)[1]
+        return site.sessions.registry.authenticate(secret, live=True)[1]
     except PermissionDenied as exc:
         raise HTTPException(403, str(exc)) from exc
 
@@ -510,7 +510,15 @@ def create_app(
     async def healthz() -> JSONResponse:
         return JSONResponse({"ok": True, "site": "operation", "link": site.link.state.state})
 
-    app.include_router(make_router(site.sessions, site.instructor_key, site.clock_ns, disconnect=site.disconnect))
+    app.include_router(
+        make_router(
+            site.sessions,
+            site.instructor_key,
+            site.clock_ns,
+            disconnect=site.disconnect,
+            public_url=settings.public_url,
+        )
+    )
 
     app.mount("/", StaticFiles(directory=settings.static_dir, html=True), name="static")
     return app

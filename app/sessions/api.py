@@ -32,7 +32,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Annotated, Any
 
-from fastapi import APIRouter, Header, HTTPException
+from fastapi import APIRouter, Header, HTTPException, Request
 from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -83,9 +83,12 @@ def make_router(
     clock_ns: Callable[[], int],
     replays: ReplayRegistry | None = None,
     disconnect: Callable[[Iterable[Participant], str], Awaitable[int]] | None = None,
+    public_url: str | None = None,
 ) -> APIRouter:
     """The routes. ``replays`` keeps the 3D replays (default: a new registry, stopped with the app);
-    ``disconnect(participants, reason)`` closes the sockets of revoked or ended participants."""
+    ``disconnect(participants, reason)`` closes the sockets of revoked or ended participants. Links are on
+    ``public_url``, or else on the address the request came to (its Host, which TrustedHostMiddleware checked):
+    a site started on port 0 would otherwise hand out ``http://HOST:0/`` links."""
     from app.scene.replay import NoSceneData, ReplayRegistry  # viser: only for the sites that serve this
 
     registry = replays if replays is not None else ReplayRegistry()
@@ -106,7 +109,9 @@ def make_router(
         if not is_key(_bearer(authorization)):
             raise HTTPException(403, "wrong instructor key (printed by the operation site at start)")
 
-    def require_session(authorization: str | None, session_id: str, roles: set[Role]) -> Role:
+    def require_session(
+        authorization: str | None, session_id: str, roles: set[Role], what: str = "that recording"
+    ) -> Role:
         """The role the bearer has in the session (the key counts as an instructor), or raise 401/403."""
         secret = _bearer(authorization)
         if is_key(secret):
@@ -115,14 +120,22 @@ def make_router(
             session, role = service.registry.authenticate(secret)
         except Unauthorized as exc:
             raise HTTPException(403, str(exc)) from exc
-        if session.session_id != session_id or role not in roles:
-            raise HTTPException(403, "this invitation does not give access to that recording")
+        if session.session_id != session_id:
+            raise HTTPException(403, f"this invitation is for another session; it does not give access to {what}")
+        if role not in roles:
+            allowed = " or ".join(sorted(r.value for r in roles))
+            raise HTTPException(403, f"a {role.value} invitation does not give access to {what} ({allowed} only)")
         return role
 
+    def base_of(request: Request) -> str:
+        return public_url or str(request.base_url)
+
     @router.post("/api/sessions")
-    def create(body: CreateSession, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
+    def create(
+        body: CreateSession, request: Request, authorization: Annotated[str | None, Header()] = None
+    ) -> dict[str, Any]:
         require_key(authorization)
-        session, links = service.create(body.name, clock_ns())
+        session, links = service.create(body.name, clock_ns(), base_url=base_of(request))
         return {"session_id": session.session_id, "name": session.name, "links": links, "expires": _expiry(session)}
 
     def _session(session_id: str) -> Any:
@@ -139,7 +152,7 @@ def make_router(
     async def revoke(
         session_id: str, body: RevokeInvitations, authorization: Annotated[str | None, Header()] = None
     ) -> dict[str, Any]:
-        require_session(authorization, session_id, {Role.INSTRUCTOR})
+        require_session(authorization, session_id, {Role.INSTRUCTOR}, "revoking its links")
         _session(session_id)
         roles = set(body.roles)
         gone = service.revoke_invitations(session_id, roles, clock_ns())
@@ -148,12 +161,12 @@ def make_router(
 
     @router.post("/api/sessions/{session_id}/invitations")
     async def reissue(
-        session_id: str, body: Reissue, authorization: Annotated[str | None, Header()] = None
+        session_id: str, body: Reissue, request: Request, authorization: Annotated[str | None, Header()] = None
     ) -> dict[str, Any]:
-        require_session(authorization, session_id, {Role.INSTRUCTOR})
+        require_session(authorization, session_id, {Role.INSTRUCTOR}, "new links")
         _session(session_id)
         try:
-            link = service.reissue(session_id, body.role, clock_ns())
+            link = service.reissue(session_id, body.role, clock_ns(), base_url=base_of(request))
         except Unauthorized as exc:
             raise HTTPException(409, str(exc)) from exc
         return {
@@ -165,7 +178,7 @@ def make_router(
 
     @router.post("/api/sessions/{session_id}/end")
     async def end(session_id: str, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
-        require_session(authorization, session_id, {Role.INSTRUCTOR})
+        require_session(authorization, session_id, {Role.INSTRUCTOR}, "ending the session")
         _session(session_id)
         gone = service.end(session_id, clock_ns())
         n = await _disconnect(gone, "the instructor ended the session")

@@ -194,14 +194,20 @@ class SessionRegistry:
         except KeyError:
             raise Unauthorized(f"no session {session_id!r}") from None
 
-    def authenticate(self, token: str) -> tuple[Session, Role]:
-        """Find the session and role an invitation token belongs to, or raise :class:`Unauthorized`."""
+    def authenticate(self, token: str, *, live: bool = False) -> tuple[Session, Role]:
+        """Find the session and role an invitation token belongs to, or raise :class:`Unauthorized`. ``live``:
+        for what acts on the running site (the dashboard, the link, the views), where an ended session's
+        invitation no longer counts; its recording stays open to it (``live=False``) until it expires."""
         d = _digest(token)
         for s in self._sessions.values():
             for role, digest in s.token_digests.items():
                 if hmac.compare_digest(d, digest):
                     if self.wall_ns() >= s.expires_unix_ns.get(role, 2**63 - 1):
                         raise Unauthorized("this invitation has expired; ask the instructor for a new link")
+                    if live and s.ended:
+                        raise Unauthorized(
+                            f"session {s.session_id!r} has ended: its links open only its recording (/replay.html)"
+                        )
                     return s, role
         raise Unauthorized("unknown or expired invitation token (or revoked); ask the instructor for a new link")
 

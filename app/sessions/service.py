@@ -72,7 +72,9 @@ class SessionService:
         self.hello: HelloMsg | None = None
 
     # -- sessions -------------------------------------------------------------------------------------------
-    def create(self, name: str, now_ns: int, session_id: str | None = None) -> tuple[Session, dict[str, str]]:
+    def create(
+        self, name: str, now_ns: int, session_id: str | None = None, *, base_url: str | None = None
+    ) -> tuple[Session, dict[str, str]]:
         """A new session and its invitation links (token in the fragment: never sent to a server log)."""
         session, tokens = self.registry.create(name, now_ns, session_id)
         if self.recorder is not None:
@@ -81,11 +83,11 @@ class SessionService:
             if self.chart is not None:
                 self._record_chart(session.session_id, now_ns, self.chart)
             self._record_hello(session.session_id, now_ns)
-        return session, {role.value: self.link(tok) for role, tok in tokens.items()}
+        return session, {role.value: self.link(tok, base_url) for role, tok in tokens.items()}
 
-    def link(self, token: str) -> str:
-        """The invitation link of ``token`` (the token in the fragment)."""
-        return f"{self.base_url}/#join={token}"
+    def link(self, token: str, base_url: str | None = None) -> str:
+        """The invitation link of ``token`` (the token in the fragment) on ``base_url`` (default: the site's)."""
+        return f"{(base_url or self.base_url).rstrip('/')}/#join={token}"
 
     # -- invitations: expiry, revocation, ending (issue 15, item 9) ------------------------------------------
     def _record_invitations(self, session: Session) -> None:
@@ -114,12 +116,12 @@ class SessionService:
         self._event(session_id, now_ns, "invitations_revoked", {"roles": sorted(r.value for r in roles)})
         return gone
 
-    def reissue(self, session_id: str, role: Role, now_ns: int) -> str:
+    def reissue(self, session_id: str, role: Role, now_ns: int, *, base_url: str | None = None) -> str:
         """A new invitation link for ``role`` (the old one stops working)."""
         token = self.registry.reissue(session_id, role)
         self._record_invitations(self.registry.get(session_id))
         self._event(session_id, now_ns, "invitation_reissued", {"role": role.value})
-        return self.link(token)
+        return self.link(token, base_url)
 
     def end(self, session_id: str, now_ns: int) -> list[Participant]:
         """End a session; returns the participants to disconnect (their leaving stops the rig if one of them

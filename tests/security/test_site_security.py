@@ -272,7 +272,8 @@ def test_revoke_reissue_and_end_a_live_session(
     obs, _ = join(o.ws_url, o.tokens["observer"], "obs", tmo(5))
     try:
         # Only the session's instructors may: a trainee's invitation is refused.
-        assert httpx.post(api + "/revoke", json={}, headers=_bearer(o.tokens["trainee"]), timeout=5).status_code == 403
+        r = httpx.post(api + "/revoke", json={}, headers=_bearer(o.tokens["trainee"]), timeout=5)
+        assert r.status_code == 403 and r.json()["detail"].startswith("a trainee invitation does not give access to")
         # As the page does it: the instructor's own invitation as bearer.
         r = httpx.post(api + "/revoke", json={"roles": ["trainee"]}, headers=_bearer(o.tokens["instructor"]), timeout=5)
         assert r.json() == {"session_id": sid, "revoked": ["trainee"], "disconnected": 1}
@@ -298,3 +299,78 @@ def test_revoke_reissue_and_end_a_live_session(
     finally:
         for c in (inst, tr, obs):
             c.close()
+
+
+def test_an_ended_sessions_links_open_only_its_recording(
+    surgery: Any, serve: Any, link_token: str, tmp_path: Path, wait: Any, tmo: Callable[[float], float]
+) -> None:
+    """After ``end`` its instructor invitation no longer reaches the live site (dashboard, link impairment, views,
+    status); it still opens the session's recording until it expires."""
+    import argparse
+
+    from app.operation_site.assemble import build_operation_app
+    from app.operation_site.settings import OperationSettings
+
+    s = surgery()
+    settings = OperationSettings(
+        link_token=link_token, surgery_url=s.ws_url, port=0, instructor_key=KEY, db_path=tmp_path / "rec.sqlite"
+    )
+    args = argparse.Namespace(impair="transparent", no_3d=True, scene_port=0, wiimote="none", igtl_port=None)
+    o = serve(build_operation_app(settings, args))
+    wait(lambda: o.site.link.up, 10, "the link")
+    with httpx.Client(base_url=o.base_url, timeout=tmo(5)) as api:
+        body = api.post("/api/sessions", json={"name": "A"}, headers=_bearer(KEY)).json()
+        sid, inst = body["session_id"], body["links"]["instructor"].split("#join=", 1)[1]
+        live = [("GET", "/api/views"), ("GET", "/api/status"), ("GET", "/api/delays"), ("GET", "/api/link")]
+        for method, path in live:
+            assert api.request(method, path, headers=_bearer(inst)).status_code == 200, path
+        assert api.post(f"/api/sessions/{sid}/end", headers=_bearer(inst)).json()["ended"] is True
+        for method, path in [*live, ("POST", "/api/link"), ("POST", "/api/feedback_mode")]:
+            r = api.request(method, path, headers=_bearer(inst), json={"preset": "poor-link"})
+            assert r.status_code == 403 and "has ended" in r.json()["detail"], (path, r.text)
+        assert api.get(f"/api/recordings/{sid}", headers=_bearer(inst)).is_success
+        assert api.get(f"/api/recordings/{sid}/export.csv", headers=_bearer(inst)).is_success
+        assert api.get("/api/link", headers=_bearer(KEY)).json()["settings"]["description"] == "no impairment"
+
+
+def test_a_reissued_link_names_the_port_the_site_listens_on(sites: Any, tmo: Callable[[float], float]) -> None:
+    """Started with port 0 (as the demo does) and no --public-url, links must carry the bound port, not ':0'."""
+    o = sites.operation
+    sid = o.site.sessions.registry.sessions()[0].session_id
+    with httpx.Client(base_url=o.base_url, timeout=tmo(5)) as api:
+        new = api.post(
+            f"/api/sessions/{sid}/invitations", json={"role": "observer"}, headers=_bearer(o.tokens["instructor"])
+        )
+        created = api.post("/api/sessions", json={"name": "B"}, headers=_bearer(o.site.instructor_key))
+    links = [new.json()["link"], *created.json()["links"].values()]
+    for link in links:
+        assert link.startswith(f"http://127.0.0.1:{o.port}/#join="), link
+    c, welcome = join(o.ws_url, links[0].split("#join=", 1)[1], "obs", tmo(5))
+    c.close()
+    assert welcome["role"] == "observer"
+
+
+def test_the_recording_holds_no_token_or_key(
+    tmp_path: Path, surgery: Any, operation: Any, tmo: Callable[[float], float]
+) -> None:
+    """A leaked recording file gives no working link: only SHA-256 digests of the invitations are kept."""
+    db = tmp_path / "rec.sqlite"
+    o = operation(surgery(), instructor_key=KEY, db_path=db)
+    body = httpx.post(o.base_url + "/api/sessions", json={"name": "A"}, headers=_bearer(KEY), timeout=tmo(5)).json()
+    tokens = [link.split("#join=", 1)[1] for link in body["links"].values()]
+    new = httpx.post(
+        f"{o.base_url}/api/sessions/{body['session_id']}/invitations",
+        json={"role": "trainee"},
+        headers=_bearer(KEY),
+        timeout=tmo(5),
+    ).json()
+    tokens.append(new["link"].split("#join=", 1)[1])
+    c, _ = join(o.ws_url, tokens[-1], "t", tmo(5))
+    c.close()
+    o.stop()
+    raw = b"".join(p.read_bytes() for p in tmp_path.iterdir() if p.name.startswith("rec.sqlite"))
+    for secret in [*tokens, *o.tokens.values(), KEY]:
+        assert secret.encode() not in raw
+    import hashlib
+
+    assert hashlib.sha256(tokens[0].encode()).digest() in raw  # what is kept instead
