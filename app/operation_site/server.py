@@ -23,7 +23,10 @@ from fastapi import FastAPI, Header, HTTPException, WebSocket
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
-from starlette.middleware.trustedhost import TrustedHostMiddleware
+from starlette.datastructures import Headers
+from starlette.middleware.trustedhost import TrustedHostMiddleware, parse_host_header
+from starlette.responses import PlainTextResponse
+from starlette.types import Receive, Scope, Send
 from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError
@@ -330,6 +333,28 @@ class OperationSite:
         }
 
 
+class AllowedHosts(TrustedHostMiddleware):
+    """Starlette's TrustedHostMiddleware (the DNS rebinding defence) whose refusal says what was wrong and what
+    to do, and is logged: a user who reaches the site by an address nobody configured sees why."""
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if not self.allow_any and scope["type"] in ("http", "websocket"):
+            parsed = parse_host_header(Headers(scope=scope).get("host"))
+            host = parsed.host.lower() if parsed is not None else None
+            if host is None or not any(
+                host == p or (p.startswith("*") and host.endswith(p[1:])) for p in self.allowed_hosts
+            ):
+                detail = (
+                    f"Invalid host header: this operation site does not answer to {host!r:.80} (DNS rebinding"
+                    " defence); its operator adds the name with --allowed-hosts or TELECATH_ALLOWED_HOSTS"
+                    " (or --public-url)"
+                )
+                log.warning("refused a request for host %.80r from %s", host, scope.get("client"))
+                await PlainTextResponse(detail, status_code=400)(scope, receive, send)
+                return
+        await super().__call__(scope, receive, send)
+
+
 _DEFAULT_PORTS = {"http": 80, "https": 443}
 
 
@@ -488,7 +513,7 @@ def create_app(
     # DNS rebinding: a page of evil.example whose name now resolves to this site sends Host: evil.example. Only
     # the configured names are answered (HTTP 400 otherwise, WebSockets included).
     if "*" not in settings.allowed_hosts:
-        app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(settings.trusted_hosts), www_redirect=False)
+        app.add_middleware(AllowedHosts, allowed_hosts=list(settings.trusted_hosts), www_redirect=False)
 
     @app.websocket("/ws")
     async def browser(ws: WebSocket) -> None:

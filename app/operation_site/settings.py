@@ -70,14 +70,15 @@ class OperationSettings:
     @property
     def trusted_hosts(self) -> tuple[str, ...]:
         """The Host header values (without port) the site accepts: Starlette's TrustedHostMiddleware."""
-        hosts = {"127.0.0.1", "localhost", *self.allowed_hosts}
+        names = ["127.0.0.1", "localhost", "::1", *self.allowed_hosts]
         if self.host not in ("", "0.0.0.0", "::"):
-            hosts.add(self.host)
+            names.append(self.host)
         for url in (self.public_url, *self.allowed_origins):
             name = urlsplit(url).hostname if url else None
             if name:
-                hosts.add(name)
-        return tuple(sorted(hosts))
+                names.append(name)
+        # An IPv6 address arrives in brackets (Host: [::1]:8800).
+        return tuple(sorted({f"[{n.strip('[]')}]" if ":" in n else n.lower() for n in names}))
 
     @property
     def telemetry_url(self) -> str:

@@ -137,7 +137,9 @@ def test_dns_rebinding_a_foreign_host_is_refused(surgery: Any, operation: Any, t
     o = operation(surgery(), instructor_key=KEY)
     evil = f"evil.example:{o.port}"
     with httpx.Client(base_url=o.base_url, timeout=tmo(5)) as api:
-        assert api.get("/", headers={"Host": evil}).status_code == 400
+        refused = api.get("/", headers={"Host": evil})
+        assert refused.status_code == 400 and "'evil.example'" in refused.text  # says what was wrong
+        assert "--allowed-hosts" in refused.text and "TELECATH_ALLOWED_HOSTS" in refused.text  # and what to do
         assert api.get("/api/status", headers={"Host": evil, **_bearer(KEY)}).status_code == 400
         assert api.get("/api/status", headers={"Host": f"localhost:{o.port}", **_bearer(KEY)}).status_code == 200
     # The browser resolved evil.example to 127.0.0.1: the socket goes there, the handshake names evil.example.
@@ -150,7 +152,7 @@ def test_dns_rebinding_a_foreign_host_is_refused(surgery: Any, operation: Any, t
 
 def test_public_url_and_allowed_hosts_are_answered(surgery: Any, operation: Any, tmo: Callable[[float], float]) -> None:
     o = operation(surgery(), public_url="https://telecath.example", allowed_hosts=("lab-pc.local",))
-    for host in ("telecath.example", "lab-pc.local:8800", "127.0.0.1"):
+    for host in ("telecath.example", "lab-pc.local:8800", "127.0.0.1", "[::1]:8800", "LOCALHOST"):
         assert httpx.get(o.base_url + "/healthz", headers={"Host": host}, timeout=tmo(5)).status_code == 200, host
     assert httpx.get(o.base_url + "/healthz", headers={"Host": "other.example"}, timeout=tmo(5)).status_code == 400
 
