@@ -52,7 +52,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     en.add_argument("session_id")
     for sp, func in ((r, _revoke), (i, _invite), (en, _end)):
         sp.add_argument("--site", default="http://127.0.0.1:8800", help="operation site base URL")
-        sp.add_argument("--key", default=None, help="instructor key (default: $TELECATH_INSTRUCTOR_KEY)")
+        sp.add_argument(
+            "--key",
+            default=None,
+            help="instructor key, or an instructor invitation token of that session ($TELECATH_INSTRUCTOR_KEY)",
+        )
         sp.set_defaults(func=func)
 
     ls = ss.add_parser("list", help="list the sessions in a recording")

@@ -287,6 +287,16 @@ def test_revoke_reissue_and_end_a_live_session(
         c, welcome = join(o.ws_url, new["link"].split("#join=", 1)[1], "tr2", tmo(5))
         c.close()
         assert welcome["role"] == "trainee"
+        # The CLI with the instructor's invitation as --key (the demo prints no key).
+        assert (
+            main(
+                ["sessions", "invite", sid, "--site", o.base_url, "--role", "observer", "--key", o.tokens["instructor"]]
+            )
+            == 0
+        )
+        out = capsys.readouterr().out
+        assert f"http://127.0.0.1:{o.port}/#join=" in out
+        observer = out.rsplit("#join=", 1)[1].strip()
         # The CLI ends it: everyone is disconnected, control drops (the rig is stopped), nobody may join again.
         monkeypatch.setenv("TELECATH_INSTRUCTOR_KEY", o.site.instructor_key)
         assert main(["sessions", "end", sid, "--site", o.base_url]) == 0
@@ -294,7 +304,8 @@ def test_revoke_reissue_and_end_a_live_session(
         for c in (inst, obs):
             assert _closed_with(c, tmo) == (1008, "the instructor ended the session")
         assert o.site.sessions.rig_holder() is None
-        assert "ended" in _refused(o, o.tokens["observer"], tmo)
+        assert "unknown" in _refused(o, o.tokens["observer"], tmo)  # re-issued above
+        assert "ended" in _refused(o, observer, tmo)
         assert main(["sessions", "revoke", sid, "--site", o.base_url, "--role", "observer"]) == 0
         assert "revoked observer" in capsys.readouterr().out
         assert main(["sessions", "invite", sid, "--site", o.base_url, "--role", "trainee"]) == 2  # 409: ended
