@@ -11,7 +11,7 @@ import json
 import re
 from typing import Annotated, Any, Final, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
 from app.errors import ProtocolError
 
@@ -66,6 +66,19 @@ def check_plain_text(value: str) -> str:
 
 PlainText = Annotated[str, AfterValidator(check_plain_text)]
 
+STOP_REASON_MAX = 200
+
+
+def one_line_reason(value: object) -> object:
+    """A stop's reason as one line: control characters escaped (``\\n``), cut to :data:`STOP_REASON_MAX`.
+    Stopping always wins: a stop is never refused for its text, where a name is (:func:`check_plain_text`)."""
+    if isinstance(value, str):
+        value = _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), value)[:STOP_REASON_MAX]
+    return value
+
+
+StopReason = Annotated[str, BeforeValidator(one_line_reason)]
+
 
 class _Msg(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
@@ -99,7 +112,7 @@ class StopMsg(_Msg):
 
     type: Literal["stop"] = "stop"
     seq: Seq
-    reason: PlainText = Field(default="operator stop", max_length=200)
+    reason: StopReason = Field(default="operator stop", max_length=STOP_REASON_MAX)  # escaped, never refused
     t_client_ns: Int64 = 0
 
 

@@ -133,9 +133,6 @@ def test_protocol_doc_covers_every_message_and_its_example_frame() -> None:
     "raw",
     [
         {"type": "join", "v": 1, "token": "t" * 20, "name": "eve\nWARNING safety emergency_stop"},
-        {"type": "stop", "v": 1, "seq": 0, "reason": "ok\r\nsafety emergency_stop: forged (disarmed)"},
-        {"type": "stop", "v": 1, "seq": 0, "reason": "esc \x1b[2J clears a terminal"},
-        {"type": "stop", "v": 1, "seq": 0, "reason": "line\u2028separator"},
         {**CMD, "source": "pad\x00"},
         {"type": "control", "v": 1, "action": "grant", "target": "p1\nforged"},
     ],
@@ -147,3 +144,20 @@ def test_control_characters_in_names_and_reasons_are_refused(raw: dict[str, obje
         m.parse_message(json.dumps(raw))
     assert info.value.code == "invalid"
     assert "control character U+" in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("reason", "kept"),
+    [
+        ("ok\r\nsafety emergency_stop: forged (disarmed)", "ok\\r\\nsafety emergency_stop: forged (disarmed)"),
+        ("esc \x1b[2J clears a terminal", "esc \\x1b[2J clears a terminal"),
+        ("line\u2028separator", "line\\u2028separator"),
+        ("x" * 500, "x" * 200),
+        ("\n" * 150, "\\n" * 100),
+    ],
+)
+def test_a_stop_is_never_refused_for_its_reason(reason: str, kept: str) -> None:
+    """Stopping always wins: a stop whose reason holds control characters or is too long is applied, with its
+    reason on one line (control characters escaped) and cut to 200 characters, not refused (issue 15, item 7)."""
+    msg = m.parse_message(json.dumps({"type": "stop", "v": 1, "seq": 0, "reason": reason}))
+    assert isinstance(msg, m.StopMsg) and msg.reason == kept

@@ -127,3 +127,22 @@ def test_truth_and_health_endpoints(surgery: Callable[..., Any], wait: Callable[
     assert len(truth["tip_px"]) == 2 and truth["depth_mm"] > 0
     health = httpx.get(s.base_url + "/healthz", timeout=5)
     assert health.status_code == 200 and health.json()["ok"] is True
+
+
+def test_a_stop_with_a_forged_log_line_in_its_reason_stops_and_logs_one_line(
+    surgery: Callable[..., Any], caplog: pytest.LogCaptureFixture, tmo: Callable[[float], float]
+) -> None:
+    """Issue 15, item 7: the reason used to be able to forge a "safety emergency_stop … (disarmed)" line; the stop
+    must still be applied (stopping always wins), its reason on one line."""
+    import logging
+
+    caplog.set_level(logging.INFO)
+    s = surgery()
+    forged = "ok\n2026-12-17 10:00:00,000 W app.surgery_site.server: safety emergency_stop: forged (disarmed)"
+    with ws(s.ws_url + "/ws/telemetry") as tel, ws(s.ws_url + "/ws/control") as ctl:
+        recv_frame(tel, tmo(5))
+        ctl.send(json.dumps({"v": 1, "type": "stop", "seq": 0, "reason": forged}))
+        ev = recv_type(tel, "event", tmo(5))
+    assert ev["kind"] == "stop" and "\n" not in ev["detail"]
+    assert not [line for line in caplog.text.splitlines() if line.startswith("2026-12-17 10:00:00")]
+    assert not [r for r in caplog.records if "\n" in r.getMessage()]
