@@ -24,7 +24,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 from starlette.datastructures import Headers
-from starlette.middleware.trustedhost import TrustedHostMiddleware, parse_host_header
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.responses import PlainTextResponse
 from starlette.types import Receive, Scope, Send
 from starlette.websockets import WebSocketDisconnect
@@ -333,15 +333,22 @@ class OperationSite:
         }
 
 
+def _host_name(header: str) -> str:
+    """The name in a Host header, without its port, lower-case; IPv6 addresses keep their brackets."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[: header.find("]") + 1] if "]" in header else ""
+    return header.split(":", 1)[0]
+
+
 class AllowedHosts(TrustedHostMiddleware):
     """Starlette's TrustedHostMiddleware (the DNS rebinding defence) whose refusal says what was wrong and what
     to do, and is logged: a user who reaches the site by an address nobody configured sees why."""
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if not self.allow_any and scope["type"] in ("http", "websocket"):
-            parsed = parse_host_header(Headers(scope=scope).get("host"))
-            host = parsed.host.lower() if parsed is not None else None
-            if host is None or not any(
+            host = _host_name(Headers(scope=scope).get("host", ""))
+            if not host or not any(
                 host == p or (p.startswith("*") and host.endswith(p[1:])) for p in self.allowed_hosts
             ):
                 detail = (
