@@ -16,11 +16,13 @@ from typing import Any
 import uvicorn
 
 from app.errors import ConfigError
+from app.log_hygiene import install_log_hygiene
 
 __all__ = [
     "GIL_SWITCH_INTERVAL_S",
     "QuietServer",
     "add_tls_arguments",
+    "api_docs_options",
     "bound_port",
     "make_config",
     "serve_forever",
@@ -89,7 +91,10 @@ def bound_port(server: uvicorn.Server) -> int:
 
 
 def site_lifespan(site: Any) -> Callable[[Any], contextlib.AbstractAsyncContextManager[None]]:
-    """A FastAPI lifespan that starts ``site`` (``await site.start()``) and always stops it."""
+    """A FastAPI lifespan that starts ``site`` (``await site.start()``) and always stops it. Building it installs
+    the log hygiene (:mod:`app.log_hygiene`: query strings redacted, control characters escaped) for the
+    process, so both sites have it whoever serves them."""
+    install_log_hygiene()
 
     @contextlib.asynccontextmanager
     async def lifespan(app: Any) -> AsyncIterator[None]:
@@ -100,6 +105,12 @@ def site_lifespan(site: Any) -> Callable[[Any], contextlib.AbstractAsyncContextM
             await site.stop()
 
     return lifespan
+
+
+def api_docs_options(enabled: bool) -> dict[str, Any]:
+    """FastAPI's keyword arguments for its API docs: ``/docs``, ``/redoc`` and ``/openapi.json`` are served only
+    when a site is started with ``--api-docs`` (they list every endpoint to whoever asks)."""
+    return {} if enabled else {"docs_url": None, "redoc_url": None, "openapi_url": None}
 
 
 def add_tls_arguments(p: argparse.ArgumentParser, scheme: str) -> None:

@@ -53,7 +53,11 @@ def add_operation_arguments(
         default=0,
         help="loopback port of viser behind /3d/ (default: any free port); browsers use /3d/ on the site's port",
     )
-    g.add_argument("--scene-mesh", default=None, help="STL/OBJ/PLY (world frame, mm) to show instead of the phantom")
+    g.add_argument(
+        "--scene-mesh",
+        default=None,
+        help="STL/OBJ/PLY (world frame, mm) to show instead of the phantom (default: the phantom's own mesh)",
+    )
     g.add_argument(
         "--wiimote-handle",
         action="store_true",
@@ -97,7 +101,7 @@ def _instructor_guard(app_ref: Callable[[], FastAPI]) -> Any:
         if hmac.compare_digest(secret.encode(), site.instructor_key.encode()):
             return
         try:
-            _, role = site.sessions.registry.authenticate(secret)
+            _, role = site.sessions.registry.authenticate(secret, live=True)
         except Unauthorized as exc:
             raise HTTPException(403, str(exc)) from exc
         if role is not Role.INSTRUCTOR:

@@ -10,17 +10,23 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import hmac
 import logging
 import secrets
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Annotated, Any
+from urllib.parse import urlsplit
 
-from fastapi import FastAPI, WebSocket
+from fastapi import FastAPI, Header, HTTPException, WebSocket
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
+from starlette.datastructures import Headers
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+from starlette.responses import PlainTextResponse
+from starlette.types import Receive, Scope, Send
 from starlette.websockets import WebSocketDisconnect
 
 from app.errors import ProtocolError, SafetyError
@@ -52,11 +58,11 @@ from app.protocol.messages import (
     parse_message,
 )
 from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
-from app.serving import site_lifespan, tune_for_latency
+from app.serving import api_docs_options, site_lifespan, tune_for_latency
 from app.sessions.api import make_router
 from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry
-from app.sessions.roles import Action, PermissionDenied
+from app.sessions.roles import Action, PermissionDenied, Role
 from app.sessions.service import Outbound, SessionService
 
 __all__ = ["OperationSite", "create_app"]
@@ -75,6 +81,7 @@ class OperationSite:
         settings: OperationSettings,
         components: Iterable[Component] = (),
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.settings = settings
         self.components = tuple(components)
@@ -95,13 +102,15 @@ class OperationSite:
         self.instructor_key = settings.instructor_key or secrets.token_urlsafe(24)
         self.recorder = Recorder(settings.db_path) if settings.db_path is not None else None
         self.sessions = SessionService(
-            SessionRegistry(),
+            SessionRegistry(ttl_s=settings.invitation_ttl_s, wall_ns=wall_ns),
             ManipulatorLimits(),
             settings.public_url or f"http://{settings.host}:{settings.port}",
             recorder=self.recorder,
         )
         self.participants: dict[str, tuple[Participant, Client]] = {}
         self.scene_gate = SceneGate()  # who may open the 3D views under /3d/ (app/operation_site/scene_proxy.py)
+        self.sockets: dict[str, WebSocket] = {}  # participant id -> its /ws (to disconnect on revoke / end)
+        self.sessions.restore()  # invitations kept in the recording work across a restart until they expire
         self._next_seq = 1  # commands are re-sequenced on the site link (continuing above the surgery site's)
 
     # ---- SiteContext ----------------------------------------------------------------------------------------------
@@ -267,8 +276,35 @@ class OperationSite:
             self.deliver(self.sessions.surgery_status(msg))
         elif isinstance(msg, EventMsg):
             self.sessions.surgery_event(msg)
+        elif isinstance(msg, ErrorMsg):
+            # A refusal from the surgery site answers what the rig's controller sent: for the session that holds
+            # the rig and for instructors, not for every browser of every session (issue 15, item 11).
+            self._deliver_error(msg)
+            self._notify(msg)
+            return
         self.fanout.publish_json(dump_message(msg))
         self._notify(msg)
+
+    def _deliver_error(self, msg: ErrorMsg) -> None:
+        holder = self.sessions.rig_holder()
+        rig_session = holder.session_id if holder is not None else None
+        text = dump_message(msg)
+        for p, client in tuple(self.participants.values()):
+            if p.session_id == rig_session or p.role is Role.INSTRUCTOR:
+                client.offer_json(text)
+
+    async def disconnect(self, participants: Iterable[Participant], reason: str) -> int:
+        """Close the /ws of these participants (1008 with ``reason``); their leaving runs as usual, so a
+        controller's leaving stops the rig. Returns how many were connected."""
+        n = 0
+        for p in participants:
+            ws = self.sockets.get(p.participant_id)
+            if ws is None:
+                continue
+            n += 1
+            with contextlib.suppress(Exception):
+                await ws.close(code=CLOSE_POLICY, reason=reason[:120])
+        return n
 
     def deliver(self, outbound: Iterable[Outbound]) -> None:
         """Send session messages to the browsers they are for."""
@@ -310,14 +346,80 @@ class OperationSite:
         }
 
 
-def origin_allowed(ws: WebSocket, allowed: tuple[str, ...]) -> bool:
-    """Browsers send ``Origin``: accept the site's own origin and configured ones (cross-site WebSocket
-    hijacking defence). Non-browser clients send none; they still need an invitation token."""
+def _host_name(header: str) -> str:
+    """The name in a Host header, without its port, lower-case; IPv6 addresses keep their brackets."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[: header.find("]") + 1] if "]" in header else ""
+    return header.split(":", 1)[0]
+
+
+class AllowedHosts(TrustedHostMiddleware):
+    """Starlette's TrustedHostMiddleware (the DNS rebinding defence) whose refusal says what was wrong and what
+    to do, and is logged: a user who reaches the site by an address nobody configured sees why."""
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if not self.allow_any and scope["type"] in ("http", "websocket"):
+            host = _host_name(Headers(scope=scope).get("host", ""))
+            if not host or not any(
+                host == p or (p.startswith("*") and host.endswith(p[1:])) for p in self.allowed_hosts
+            ):
+                detail = (
+                    f"Invalid host header: this operation site does not answer to {host!r:.80} (DNS rebinding"
+                    " defence); its operator adds the name with --allowed-hosts or TELECATH_ALLOWED_HOSTS"
+                    " (or --public-url)"
+                )
+                log.warning("refused a request for host %.80r from %s", host, scope.get("client"))
+                await PlainTextResponse(detail, status_code=400)(scope, receive, send)
+                return
+        await super().__call__(scope, receive, send)
+
+
+_DEFAULT_PORTS = {"http": 80, "https": 443}
+
+
+def _origin_key(origin: str) -> tuple[str, str, int] | None:
+    """(scheme, host, port) of an http(s) origin, the port filled in; None for anything else."""
+    try:
+        parts = urlsplit(origin.strip())
+        port = parts.port
+    except ValueError:
+        return None
+    scheme = parts.scheme.lower()
+    if scheme not in _DEFAULT_PORTS or not parts.hostname:
+        return None
+    return scheme, parts.hostname.lower(), port if port is not None else _DEFAULT_PORTS[scheme]
+
+
+def origin_allowed(ws: WebSocket, allowed: tuple[str, ...], public_url: str = "") -> bool:
+    """Browsers send ``Origin``: accept the site's own origin (the scheme it is served with, the Host the
+    request came to, which TrustedHostMiddleware has checked against the allow-list), ``public_url``'s and the
+    configured ones, compared by scheme, host and port (cross-site WebSocket hijacking defence; ``evil://HOST``
+    or another port is refused). Non-browser clients send none; they still need an invitation token."""
     origin = ws.headers.get("origin")
     if origin is None:
         return True
-    host = ws.headers.get("host", "")
-    return origin in allowed or origin.split("://", 1)[-1] == host
+    key = _origin_key(origin)
+    if key is None:
+        return False
+    own_scheme = "https" if ws.url.scheme in ("wss", "https") else "http"
+    candidates = [f"{own_scheme}://{ws.headers.get('host', '')}", public_url, *allowed]
+    return any(key == _origin_key(c) for c in candidates if c)
+
+
+def _bearer_role(site: OperationSite, authorization: str | None) -> Role:
+    """The role an ``Authorization: Bearer`` secret gives (the instructor key counts as an instructor), or
+    raise 401 / 403. Any session's invitation will do: these are site-wide views."""
+    auth = authorization or ""
+    secret = auth[7:].strip() if auth.startswith("Bearer ") else ""
+    if not secret:
+        raise HTTPException(401, "send 'Authorization: Bearer <invitation token or instructor key>'")
+    if hmac.compare_digest(secret.encode(), site.instructor_key.encode()):
+        return Role.INSTRUCTOR
+    try:
+        return site.sessions.registry.authenticate(secret, live=True)[1]
+    except PermissionDenied as exc:
+        raise HTTPException(403, str(exc)) from exc
 
 
 async def _join(site: OperationSite, ws: WebSocket) -> tuple[Participant, list[Outbound]] | None:
@@ -371,7 +473,7 @@ async def _handle(site: OperationSite, p: Participant, client: Client, msg: Base
 
 async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     await ws.accept()
-    if not origin_allowed(ws, site.settings.allowed_origins):
+    if not origin_allowed(ws, site.settings.allowed_origins, site.settings.public_url):
         reason = f"origin {ws.headers.get('origin')!r} is not allowed (set TELECATH_ALLOWED_ORIGINS)"
         log.warning("refused a browser: %s", reason)
         await ws.close(code=CLOSE_POLICY, reason=reason[:120])
@@ -382,6 +484,7 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     p, outbound = joined
     client = site.fanout.add(ws.send_bytes, ws.send_text, initial=site.initial_messages(), name=p.name)
     site.participants[p.participant_id] = (p, client)
+    site.sockets[p.participant_id] = ws
     site.deliver(outbound)
     watcher = asyncio.create_task(close_when_dropped(client, ws))
 
@@ -406,6 +509,7 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
     finally:
         watcher.cancel()
         site.participants.pop(p.participant_id, None)
+        site.sockets.pop(p.participant_id, None)
         await site.fanout.remove(client)
         outbound, stop = site.sessions.leave(p, site.clock_ns())
         site.deliver(outbound)
@@ -418,24 +522,33 @@ def create_app(
     settings: OperationSettings,
     components: Iterable[Component] = (),
     clock_ns: Callable[[], int] = time.monotonic_ns,
+    wall_ns: Callable[[], int] = time.time_ns,
 ) -> FastAPI:
     """The operation site as an ASGI app; the link and the components start and stop with its lifespan.
     ``app.state.site`` is the :class:`OperationSite` (the :class:`SiteContext` components receive)."""
-    site = OperationSite(settings, components, clock_ns)
+    site = OperationSite(settings, components, clock_ns, wall_ns)
 
-    app = FastAPI(title="telecath operation site", lifespan=site_lifespan(site))
+    app = FastAPI(title="telecath operation site", lifespan=site_lifespan(site), **api_docs_options(settings.api_docs))
     app.state.site = site
+    # DNS rebinding: a page of evil.example whose name now resolves to this site sends Host: evil.example. Only
+    # the configured names are answered (HTTP 400 otherwise, WebSockets included).
+    if "*" not in settings.allowed_hosts:
+        app.add_middleware(AllowedHosts, allowed_hosts=list(settings.trusted_hosts), www_redirect=False)
 
     @app.websocket("/ws")
     async def browser(ws: WebSocket) -> None:
         await _serve_browser(site, ws)
 
+    # Everything but the page's static files and /healthz needs a credential (issue 15, item 8).
     @app.get("/api/status")
-    async def status() -> JSONResponse:
+    async def status(authorization: Annotated[str | None, Header()] = None) -> JSONResponse:
+        if _bearer_role(site, authorization) is not Role.INSTRUCTOR:  # names, the recording's path: instructors
+            raise HTTPException(403, "the site's status is for instructors")
         return JSONResponse(site.status())
 
     @app.get("/api/views")
-    async def views() -> JSONResponse:
+    async def views(authorization: Annotated[str | None, Header()] = None) -> JSONResponse:
+        _bearer_role(site, authorization)
         return JSONResponse(site.views())
 
     @app.get("/healthz")
@@ -454,7 +567,15 @@ def create_app(
         return replay.port if replay is not None else None
 
     app.include_router(
-        make_router(site.sessions, site.instructor_key, site.clock_ns, replays=replays, scene_gate=site.scene_gate)
+        make_router(
+            site.sessions,
+            site.instructor_key,
+            site.clock_ns,
+            replays=replays,
+            scene_gate=site.scene_gate,
+            disconnect=site.disconnect,
+            public_url=settings.public_url,
+        )
     )
     app.include_router(
         scene_router(

@@ -2,8 +2,16 @@
 
 - ``POST /api/sessions`` (instructor key) — create a session; returns its invitation links.
 - ``GET /api/sessions`` (instructor key) — sessions with who is connected and who has control.
+- ``POST /api/sessions/{session_id}/revoke`` ``{"roles": [...]}`` (the key, or an instructor invitation of that
+  session) — those roles' invitations stop working (default: all) and their holders are disconnected.
+- ``POST /api/sessions/{session_id}/invitations`` ``{"role": ...}`` (same) — a new link for a role.
+- ``POST /api/sessions/{session_id}/end`` (same) — end the session: everyone is disconnected and nobody may join;
+  its invitations still open the recording until they expire. Invitations expire ``invitation_ttl_s`` after
+  they were issued (``telecath operation-site --invitation-ttl-h``).
 - ``GET /api/recordings/{session_id}`` (an invitation token of that session, or the instructor key) — the
-  recording for the replay page: telemetry rows, events, the chart and the trainee metrics.
+  recording for the replay page: telemetry rows, events, the chart and the trainee metrics; the full export
+  (every command with whether it was accepted) only for the session's instructors and the key
+  (docs/sessions.md, "Roles").
 - ``GET /api/recordings/{session_id}/export.csv`` (instructor token of that session, or the key); likewise
   ``export.parquet`` and ``export.mcap`` (for Foxglove, docs/foxglove.md; ``?mesh=false`` leaves the phantom
   mesh out), built in a temporary file and sent as a download.
@@ -25,18 +33,20 @@ import asyncio
 import contextlib
 import hmac
 import tempfile
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
-from fastapi import APIRouter, Header, HTTPException
+from fastapi import APIRouter, Header, HTTPException, Request
 from fastapi.responses import PlainTextResponse, Response
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.errors import InputFileError, PhantomError
+from app.protocol.messages import PlainText
 from app.sessions.export import export_csv, export_json, export_mcap, export_parquet
 from app.sessions.recorder import open_recording
-from app.sessions.registry import Unauthorized
+from app.sessions.registry import Participant, Unauthorized
 from app.sessions.roles import Role
 from app.sessions.service import SessionService
 
@@ -50,7 +60,24 @@ _BINARY_EXPORTS = {"mcap": "application/octet-stream", "parquet": "application/v
 
 
 class CreateSession(BaseModel):
-    name: str = Field(min_length=1, max_length=100)
+    name: PlainText = Field(min_length=1, max_length=100)  # one line: no control characters (log injection)
+
+
+class RevokeInvitations(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    roles: list[Role] = Field(default_factory=lambda: list(Role), min_length=1, max_length=3)
+
+
+class Reissue(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    role: Role
+
+
+def _expiry(session: Any) -> dict[str, str]:
+    return {
+        r.value: datetime.fromtimestamp(ns / 1e9, tz=UTC).isoformat(timespec="seconds")
+        for r, ns in session.expires_unix_ns.items()
+    }
 
 
 def _bearer(authorization: str | None) -> str:
@@ -65,8 +92,13 @@ def make_router(
     clock_ns: Callable[[], int],
     replays: ReplayRegistry | None = None,
     scene_gate: SceneGate | None = None,
+    disconnect: Callable[[Iterable[Participant], str], Awaitable[int]] | None = None,
+    public_url: str | None = None,
 ) -> APIRouter:
-    """The routes. ``replays`` keeps the 3D replays (default: a new registry, stopped with the app)."""
+    """The routes. ``replays`` keeps the 3D replays (default: a new registry, stopped with the app);
+    ``disconnect(participants, reason)`` closes the sockets of revoked or ended participants. Links are on
+    ``public_url``, or else on the address the request came to (its Host, which TrustedHostMiddleware checked):
+    a site started on port 0 would otherwise hand out ``http://HOST:0/`` links."""
     from app.scene.replay import NoSceneData, ReplayRegistry  # viser: only for the sites that serve this
 
     registry = replays if replays is not None else ReplayRegistry()
@@ -87,22 +119,80 @@ def make_router(
         if not is_key(_bearer(authorization)):
             raise HTTPException(403, "wrong instructor key (printed by the operation site at start)")
 
-    def require_session(authorization: str | None, session_id: str, roles: set[Role]) -> None:
+    def require_session(
+        authorization: str | None, session_id: str, roles: set[Role], what: str = "that recording"
+    ) -> Role:
+        """The role the bearer has in the session (the key counts as an instructor), or raise 401/403."""
         secret = _bearer(authorization)
         if is_key(secret):
-            return
+            return Role.INSTRUCTOR
         try:
             session, role = service.registry.authenticate(secret)
         except Unauthorized as exc:
             raise HTTPException(403, str(exc)) from exc
-        if session.session_id != session_id or role not in roles:
-            raise HTTPException(403, "this invitation does not give access to that recording")
+        if session.session_id != session_id:
+            raise HTTPException(403, f"this invitation is for another session; it does not give access to {what}")
+        if role not in roles:
+            allowed = " or ".join(sorted(r.value for r in roles))
+            raise HTTPException(403, f"a {role.value} invitation does not give access to {what} ({allowed} only)")
+        return role
+
+    def base_of(request: Request) -> str:
+        return public_url or str(request.base_url)
 
     @router.post("/api/sessions")
-    def create(body: CreateSession, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
+    def create(
+        body: CreateSession, request: Request, authorization: Annotated[str | None, Header()] = None
+    ) -> dict[str, Any]:
         require_key(authorization)
-        session, links = service.create(body.name, clock_ns())
-        return {"session_id": session.session_id, "name": session.name, "links": links}
+        session, links = service.create(body.name, clock_ns(), base_url=base_of(request))
+        return {"session_id": session.session_id, "name": session.name, "links": links, "expires": _expiry(session)}
+
+    def _session(session_id: str) -> Any:
+        try:
+            return service.registry.get(session_id)
+        except Unauthorized as exc:
+            raise HTTPException(404, str(exc)) from exc
+
+    async def _disconnect(gone: list[Participant], reason: str) -> int:
+        return await disconnect(gone, reason) if disconnect is not None else 0
+
+    # Async routes: they change the registry, which lives on the event loop.
+    @router.post("/api/sessions/{session_id}/revoke")
+    async def revoke(
+        session_id: str, body: RevokeInvitations, authorization: Annotated[str | None, Header()] = None
+    ) -> dict[str, Any]:
+        require_session(authorization, session_id, {Role.INSTRUCTOR}, "revoking its links")
+        _session(session_id)
+        roles = set(body.roles)
+        gone = service.revoke_invitations(session_id, roles, clock_ns())
+        n = await _disconnect(gone, "your invitation was revoked by the instructor")
+        return {"session_id": session_id, "revoked": sorted(r.value for r in roles), "disconnected": n}
+
+    @router.post("/api/sessions/{session_id}/invitations")
+    async def reissue(
+        session_id: str, body: Reissue, request: Request, authorization: Annotated[str | None, Header()] = None
+    ) -> dict[str, Any]:
+        require_session(authorization, session_id, {Role.INSTRUCTOR}, "new links")
+        _session(session_id)
+        try:
+            link = service.reissue(session_id, body.role, clock_ns(), base_url=base_of(request))
+        except Unauthorized as exc:
+            raise HTTPException(409, str(exc)) from exc
+        return {
+            "session_id": session_id,
+            "role": body.role.value,
+            "link": link,
+            "expires": _expiry(_session(session_id))[body.role.value],
+        }
+
+    @router.post("/api/sessions/{session_id}/end")
+    async def end(session_id: str, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
+        require_session(authorization, session_id, {Role.INSTRUCTOR}, "ending the session")
+        _session(session_id)
+        gone = service.end(session_id, clock_ns())
+        n = await _disconnect(gone, "the instructor ended the session")
+        return {"session_id": session_id, "ended": True, "disconnected": n}
 
     @router.get("/api/sessions")
     def sessions(authorization: Annotated[str | None, Header()] = None) -> list[dict[str, Any]]:
@@ -119,10 +209,13 @@ def make_router(
 
     @router.get("/api/recordings/{session_id}")
     def recording(session_id: str, authorization: Annotated[str | None, Header()] = None) -> dict[str, Any]:
-        require_session(authorization, session_id, set(Role))
+        role = require_session(authorization, session_id, set(Role))
         db = _db()
         try:
-            return export_json(db, session_id)
+            doc = export_json(db, session_id)
+            if role is not Role.INSTRUCTOR:  # the export (every command) is for instructors only
+                del doc["commands"]
+            return doc
         except InputFileError as exc:
             raise HTTPException(404, str(exc)) from exc
         finally:
