@@ -8,6 +8,7 @@ field that was wrong; callers answer with an :class:`ErrorMsg` and keep the conn
 from __future__ import annotations
 
 import json
+import re
 from typing import Annotated, Any, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
@@ -16,6 +17,7 @@ from app.errors import ProtocolError
 
 __all__ = [
     "MAX_MESSAGE_BYTES",
+    "MAX_NESTING_DEPTH",
     "PROTOCOL_VERSION",
     "ChartMsg",
     "CommandMsg",
@@ -40,6 +42,9 @@ __all__ = [
 
 PROTOCOL_VERSION: Final = 1  # Final: mypy reads it as Literal[1]
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a chart PNG fits; anything larger is refused before parsing
+# Nesting of arrays/objects a message may have (the deepest real one, a hello's camera model, has 3); bounded
+# before parsing, so ``"[" * 20000`` is an ``invalid`` error instead of a RecursionError that kills the socket.
+MAX_NESTING_DEPTH = 16
 
 Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
 Seq = Annotated[int, Field(ge=0, le=2**32 - 1)]
@@ -253,19 +258,44 @@ _TYPES = (
 )
 
 
+_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"')  # a JSON string literal (unrolled: linear time)
+_BRACKET = re.compile(r"[\[\]{}]")
+
+
+def _check_nesting(text: str) -> None:
+    """Raise ``invalid`` when arrays/objects nest deeper than :data:`MAX_NESTING_DEPTH` (strings skipped).
+    Hand-written: the standard ``json`` module has no depth limit short of the interpreter's recursion limit."""
+    depth = 0
+    for m in _BRACKET.finditer(_STRING.sub("", text)):
+        if m.group() in "[{":
+            depth += 1
+            if depth > MAX_NESTING_DEPTH:
+                raise ProtocolError(
+                    f"arrays/objects nested deeper than {MAX_NESTING_DEPTH} levels; no message needs that", "invalid"
+                )
+        else:
+            depth -= 1
+
+
 def parse_message(text: str | bytes, allowed: tuple[type[BaseModel], ...] | None = None) -> Message:
     """Parse and validate one JSON message.
 
     ``allowed`` restricts the accepted types (e.g. the control socket takes commands, stops and pings only).
     Raises :class:`ProtocolError` with a code (``too_large``, ``bad_json``, ``unknown_type``, ``bad_version``,
-    ``invalid``, ``not_allowed``) and a sentence naming what was wrong.
+    ``invalid``, ``not_allowed``) and a sentence naming what was wrong; never anything else, whatever the input
+    (nesting beyond :data:`MAX_NESTING_DEPTH` is ``invalid``, checked before parsing).
     """
     if len(text) > MAX_MESSAGE_BYTES:
         raise ProtocolError(f"message of {len(text)} bytes exceeds {MAX_MESSAGE_BYTES}", "too_large")
     try:
+        if isinstance(text, bytes):
+            text = text.decode("utf-8")
+        _check_nesting(text)
         raw = json.loads(text)
     except (ValueError, UnicodeDecodeError) as exc:
         raise ProtocolError(f"not JSON: {exc}", "bad_json") from exc
+    except RecursionError as exc:  # belt and braces: the depth check above should make this unreachable
+        raise ProtocolError("message nested too deeply to parse", "invalid") from exc
     if not isinstance(raw, dict):
         raise ProtocolError(f"a message must be a JSON object, got {type(raw).__name__}", "bad_json")
     kind = raw.get("type")
@@ -281,6 +311,8 @@ def parse_message(text: str | bytes, allowed: tuple[type[BaseModel], ...] | None
         raw["cameras"] = tuple(raw["cameras"])
     try:
         msg = _ADAPTER.validate_python(raw)
+    except RecursionError as exc:
+        raise ProtocolError(f"{kind}: nested too deeply to validate", "invalid") from exc
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"][1:]) or "message"

@@ -123,3 +123,30 @@ def test_protocol_doc_covers_every_message_and_its_example_frame() -> None:
     assert {json.loads(e)["type"] for e in examples} == set(m._TYPES) - {"feedback_mode"}
     for e in examples:
         m.parse_message(e)
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [
+        "[" * 20000 + "]" * 20000,  # the review's repro: a RecursionError in json.loads before the depth bound
+        "{" * 20000,
+        '{"type":"ping","v":1,"id":1,"t0_ns":0,"x":' + "[" * 5000 + "]" * 5000 + "}",
+        ('{"a":' * 3000 + "1" + "}" * 3000).encode(),
+        '{"type":"status","v":1,"t_ns":0,"state":'
+        + '{"a":' * (m.MAX_NESTING_DEPTH)
+        + "1"
+        + "}" * m.MAX_NESTING_DEPTH
+        + "}",
+    ],
+)
+def test_deep_nesting_is_an_invalid_error(raw: str | bytes) -> None:
+    with pytest.raises(ProtocolError) as err:
+        m.parse_message(raw)
+    assert err.value.code == "invalid" and "nested" in str(err.value)
+
+
+def test_nesting_within_the_bound_and_brackets_in_strings_parse() -> None:
+    inner = '{"a":' * (m.MAX_NESTING_DEPTH - 2) + "1" + "}" * (m.MAX_NESTING_DEPTH - 2)
+    assert isinstance(m.parse_message('{"type":"status","v":1,"t_ns":0,"state":' + inner + "}"), m.StatusMsg)
+    text = '{"type":"stop","v":1,"seq":1,"reason":"' + "[{" * 90 + '\\"[["}'
+    assert m.parse_message(text).reason.startswith("[{")  # type: ignore[union-attr]

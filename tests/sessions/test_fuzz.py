@@ -50,7 +50,20 @@ objects = st.builds(
     st.dictionaries(st.sampled_from(FIELDS), values, max_size=6),
     st.sampled_from([1, 1, 1, 2, "1"]),
 )
+# Deep nesting (the review's ``"[" * 20000``): bare, or as the value of a field of a real message type.
+deep = st.builds(
+    lambda n, opener, wrap: (
+        (f'{{"type": "{wrap}", "v": 1, "seq": 1, "x": ' if wrap else "")
+        + (opener * n)
+        + ("]" * n if opener == "[" else "")
+        + ("}" if wrap else "")
+    ),
+    st.integers(min_value=1, max_value=30_000),
+    st.sampled_from(["[", "{", '{"a":', "[{"]),
+    st.sampled_from(["", "stop", "command", "ping"]),
+)
 garbage = st.one_of(
+    deep,
     st.text(max_size=60),
     st.binary(max_size=80),
     st.builds(json.dumps, st.recursive(values, lambda c: st.lists(c, max_size=3), max_leaves=5)),
@@ -66,6 +79,7 @@ class Probe:
         self.allowed = allowed
         self.ping_id = 1_000_000
         self.errors = 0
+        self.codes: list[str] = []  # error codes of the last case
 
     def expect_bad(self, case: str | bytes) -> bool:
         if isinstance(case, bytes):
@@ -82,6 +96,7 @@ class Probe:
         self.ping_id += 1
         self.conn.send(dump_message(PingMsg(id=self.ping_id, t0_ns=time.monotonic_ns())))
         errors = 0
+        self.codes = []
         deadline = time.monotonic() + scaled(5)
         while True:
             assert time.monotonic() < deadline, f"no pong after {case!r}: the connection stopped serving"
@@ -92,6 +107,7 @@ class Probe:
             if d["type"] == "error":
                 errors += 1
                 assert d["detail"] and d["code"]
+                self.codes.append(d["code"])
             elif d["type"] == "pong" and d["id"] == self.ping_id:
                 break
         if bad:
@@ -145,6 +161,24 @@ def test_fuzz_surgery_control_socket(live: dict[str, Any], case: str | bytes) ->
         )
         probe = live["control_probe"] = Probe(conn, (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg))
     probe.send_and_check(case)
+
+
+@pytest.mark.parametrize("socket", ["browser_probe", "control_probe"])
+def test_deep_nesting_answered_and_socket_kept(live: dict[str, Any], socket: str) -> None:
+    """The review's repro: ``"[" * 20000 + "]" * 20000`` raised RecursionError and dropped the socket (on
+    /ws/control a link loss that stopped and disarmed the rig). Now: an ``invalid`` error, the pong after it,
+    and the surgery site saw no link loss."""
+    probe = live.get(socket)
+    if probe is None:
+        pytest.skip("the fuzz test of this socket did not run")
+    s = live["surgery"].site
+    links_lost = sum(1 for ev in s.stops if ev.kind == "link_stop")
+    before = probe.errors
+    for case in ("[" * 20000 + "]" * 20000, '{"type": "stop", "v": 1, "seq": 1, "reason": ' + "[" * 20000 + "}"):
+        probe.send_and_check(case)
+        assert probe.codes == ["invalid"], probe.codes
+    assert probe.errors >= before + 2
+    assert sum(1 for ev in s.stops if ev.kind == "link_stop") == links_lost
 
 
 def test_servers_survived(live: dict[str, Any]) -> None:
