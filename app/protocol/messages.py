@@ -200,6 +200,9 @@ class ControlMsg(_Msg):
     type: Literal["control"] = "control"
     action: Literal["grant", "revoke", "take", "arm", "emergency_stop"]
     target: str | None = Field(default=None, max_length=64)  # participant id, for grant
+    # Who acts, set by the operation site when it forwards arm / emergency_stop (the surgery site logs it); what a
+    # browser puts here is overwritten.
+    by: str | None = Field(default=None, max_length=160)
 
 
 class SessionStateMsg(_Msg):

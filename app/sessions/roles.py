@@ -46,8 +46,9 @@ MATRIX: dict[Role, frozenset[Action]] = {
     Role.TRAINEE: frozenset({Action.VIEW, Action.REPLAY}),
     Role.OBSERVER: frozenset({Action.VIEW, Action.REPLAY}),
 }
-# What holding control adds (instructors already have everything; observers can never hold control).
-WITH_CONTROL: frozenset[Action] = frozenset({Action.COMMAND, Action.STOP, Action.ARM})
+# What holding control adds (instructors already have everything; observers can never hold control). Whoever
+# may move may also stop and emergency-stop: the one at the handle sees the danger first.
+WITH_CONTROL: frozenset[Action] = frozenset({Action.COMMAND, Action.STOP, Action.EMERGENCY_STOP, Action.ARM})
 # Moving needs control even for the instructor: one mover at a time.
 NEEDS_CONTROL: frozenset[Action] = frozenset({Action.COMMAND})
 

@@ -131,14 +131,27 @@ class SessionService:
     # -- commands -------------------------------------------------------------------------------------------
     def command(self, p: Participant, msg: CommandMsg | StopMsg, now_ns: int) -> CommandMsg | StopMsg:
         """Check a browser's command; return what to forward, or raise a :class:`SafetyError` to answer."""
-        action = Action.COMMAND if isinstance(msg, CommandMsg) else Action.STOP
+        if isinstance(msg, StopMsg):
+            return self._stop(p, msg, now_ns)
         g = self._guards.setdefault(p.participant_id, _Guards())
         try:
-            self.registry.check(p, action)
+            self.registry.check(p, Action.COMMAND)
             g.rate.take(now_ns)
             g.seq.accept(msg.seq)
             if isinstance(msg, CommandMsg):
                 self._check_range(msg)
+        except SafetyError as exc:
+            self._record_command(p, msg, now_ns, accepted=False, reason=str(exc))
+            raise
+        self._record_command(p, msg, now_ns, accepted=True)
+        return msg
+
+    def _stop(self, p: Participant, msg: StopMsg, now_ns: int) -> StopMsg:
+        """A stop from anyone allowed to stop (docs/sessions.md) is applied whatever its ``seq`` and whatever the
+        rate: it is neither rate-limited nor sequence-checked, uses up no rate token and does not move the
+        sequence guard (so it cannot block the commands after it). Only the role is checked."""
+        try:
+            self.registry.check(p, Action.STOP)
         except SafetyError as exc:
             self._record_command(p, msg, now_ns, accepted=False, reason=str(exc))
             raise
@@ -215,12 +228,26 @@ class SessionService:
             to_surgery.append(StopMsg(seq=0, reason="control revoked", t_client_ns=now_ns))
         elif msg.action == "arm":
             self.registry.check(p, Action.ARM)
-            to_surgery.append(msg)
+            holder = self._controller()
+            if holder is None or holder.session_id != p.session_id:
+                # The rig is shared: only the session whose participant moves it may re-arm it (an instructor
+                # of another session re-arming after A's emergency stop would let A's trainee move again).
+                raise PermissionDenied(
+                    "the manipulator is controlled from another session; only that session may arm it"
+                    if holder is not None
+                    else "nobody holds control; take control first, then arm"
+                )
+            to_surgery.append(msg.model_copy(update={"by": self._who(p)}))
         elif msg.action == "emergency_stop":
-            self.registry.check(p, Action.EMERGENCY_STOP)
-            to_surgery.append(msg)
+            self.registry.check(p, Action.EMERGENCY_STOP)  # any instructor, or whoever holds control
+            to_surgery.append(msg.model_copy(update={"by": self._who(p)}))
         self._event(p.session_id, now_ns, f"control.{msg.action}", {"by": p.participant_id, "target": msg.target})
         return [Outbound(s.session_id, self.state(s))], to_surgery
+
+    def _who(self, p: Participant) -> str:
+        """How the surgery site's log names a participant: name, role, id and session."""
+        s = self.registry.get(p.session_id)
+        return f"{p.name} ({p.role.value} {p.participant_id}, session {s.session_id} {s.name!r})"[:160]
 
     def surgery_event(self, msg: EventMsg) -> None:
         """An event from the surgery site (stop, arm, force limit): recorded in every session. The site has

@@ -19,8 +19,8 @@
   for (const b of document.querySelectorAll("button[data-mode]")) {
     b.onclick = () => { if (T.send) T.send(P.makeFeedbackMode(b.dataset.mode)); };
   }
-  document.addEventListener("keydown", (e) => { // Escape = emergency stop for the instructor
-    if (e.code === "Escape" && T.role === "instructor") control("emergency_stop");
+  document.addEventListener("keydown", (e) => { // Escape = emergency stop: instructors and whoever holds control
+    if (e.code === "Escape" && (T.role === "instructor" || T.hasControl)) control("emergency_stop");
   });
 
   function render() {

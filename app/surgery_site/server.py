@@ -344,7 +344,7 @@ class SurgerySite:
                 self.broadcast(EventMsg(kind="feedback_mode", detail=msg.mode, t_ns=now_ns))
             return
         if isinstance(msg, ControlMsg):
-            self.announce(self.gate.control(msg, now_ns))
+            self.announce(self.gate.control(msg, now_ns, by=msg.by or "the operation site"))
             return
         if isinstance(msg, StopMsg):
             self.announce(self.gate.stop(msg, now_ns))

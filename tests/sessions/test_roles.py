@@ -9,7 +9,8 @@ from app.sessions.roles import Action, PermissionDenied, Role, check, is_allowed
 EXPECTED = {
     # role: (allowed without control, extra allowed with control)
     Role.INSTRUCTOR: (set(Action) - {Action.COMMAND}, {Action.COMMAND}),
-    Role.TRAINEE: ({Action.VIEW, Action.REPLAY}, {Action.COMMAND, Action.STOP, Action.ARM}),
+    # Whoever may move may also stop and emergency-stop (issue 15, item 2).
+    Role.TRAINEE: ({Action.VIEW, Action.REPLAY}, {Action.COMMAND, Action.STOP, Action.EMERGENCY_STOP, Action.ARM}),
     Role.OBSERVER: ({Action.VIEW, Action.REPLAY}, set()),
 }
 
@@ -36,3 +37,14 @@ def test_refusal_reasons_say_what_to_do() -> None:
         check(Role.OBSERVER, Action.COMMAND, True)
     with pytest.raises(PermissionDenied, match="trainees may not grant control"):
         check(Role.TRAINEE, Action.GRANT_CONTROL, True)
+
+
+@pytest.mark.parametrize("role", list(Role))
+def test_whoever_may_move_may_stop_and_emergency_stop(role: Role) -> None:
+    """Issue 15, item 2: a trainee holding control was refused ``emergency_stop`` ("only instructors may")."""
+    for has_control in (False, True):
+        if is_allowed(role, Action.COMMAND, has_control):
+            assert is_allowed(role, Action.STOP, has_control)
+            assert is_allowed(role, Action.EMERGENCY_STOP, has_control)
+    # An instructor may always stop, holding control or not.
+    assert is_allowed(Role.INSTRUCTOR, Action.STOP, False) and is_allowed(Role.INSTRUCTOR, Action.EMERGENCY_STOP, False)
