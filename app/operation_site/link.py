@@ -5,6 +5,10 @@ and errors back) with the link token as a bearer header. The link is ``up`` once
 the hello has arrived; on any failure it goes ``down``, closes both, and retries with exponential back-off
 (from ``backoff_initial_s`` doubling to ``backoff_max_s``). Clock sync pings the surgery site on the control
 socket every ``ping_interval_s`` (every 100 ms for the first 5), see :class:`app.net.clock.ClockSync`.
+
+Commands, stops and control actions go out through an :class:`~app.operation_site.outbox.Outbox` drained by one
+sender task per connection, with a small socket write buffer: on a congested link messages wait in the outbox,
+where a stop goes ahead of (and cancels) the commands still waiting, instead of behind them in the socket.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from app.errors import ProtocolError, SafetyError
 from app.net.clock import ClockSync
+from app.operation_site.outbox import Outbox
 from app.operation_site.settings import OperationSettings
 from app.protocol.messages import (
     MAX_MESSAGE_BYTES,
@@ -38,6 +43,9 @@ __all__ = ["SurgeryLink"]
 
 log = logging.getLogger(__name__)
 FAST_PINGS, FAST_PING_S = 5, 0.1
+# Socket write buffer of the control connection (bytes): about ten commands. Beyond it messages wait in the
+# outbox, where stops overtake; websockets' default (32 KiB) would hold ~150 commands ahead of a stop.
+CONTROL_WRITE_LIMIT = 2048
 
 
 class SurgeryLink:
@@ -66,6 +74,8 @@ class SurgeryLink:
         self._task: asyncio.Task[None] | None = None
         self._ping_id = 0
         self._pings: dict[int, int] = {}
+        self.outbox = Outbox()
+        self._outbox_ready = asyncio.Event()
 
     # ---- lifetime ---------------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -82,14 +92,22 @@ class SurgeryLink:
         return self.state.state == "up"
 
     async def send(self, msg: BaseModel) -> None:
-        """Send a command on the control socket. Raises :class:`SafetyError` when the link is not up."""
-        ws = self._control
-        if ws is None or not self.up:
+        """Queue a command, stop or control action for the control socket (the outbox's order: stops first).
+        Never waits for the network. Raises :class:`SafetyError` when the link is not up."""
+        if self._control is None or not self.up:
             raise SafetyError(f"the link to the surgery site is {self.state.state}; the command was not sent")
-        try:
+        self.outbox.put(msg)
+        self._outbox_ready.set()
+
+    async def _sender(self, ws: ClientConnection) -> None:
+        """Drain the outbox onto ``ws``, one message at a time (each send waits while the buffer is full)."""
+        while True:
+            msg = self.outbox.pop()
+            if msg is None:
+                self._outbox_ready.clear()
+                await self._outbox_ready.wait()
+                continue
             await ws.send(dump_message(msg))
-        except ConnectionClosed as exc:
-            raise SafetyError(f"the link to the surgery site dropped while sending ({exc}); not sent") from exc
 
     # ---- internals --------------------------------------------------------------------------------------------
     def _set_state(self, state: str, detail: str = "") -> None:
@@ -99,7 +117,7 @@ class SurgeryLink:
         log.info("link %s %s", state, detail)
         self.on_state(self.state)
 
-    def _connect(self, url: str) -> connect:
+    def _connect(self, url: str, write_limit: int = 32768) -> connect:
         tls: ssl.SSLContext | None = None
         if url.startswith("wss://"):
             ca = self.settings.surgery_ca
@@ -113,6 +131,7 @@ class SurgeryLink:
             open_timeout=self.settings.open_timeout_s,
             ping_interval=5,
             ping_timeout=10,
+            write_limit=write_limit,
         )
 
     async def _run(self) -> None:
@@ -123,7 +142,11 @@ class SurgeryLink:
             detail = ""
             was_up = False
             try:
-                async with self._connect(s.telemetry_url) as tws, self._connect(s.control_url) as cws:
+                async with (
+                    self._connect(s.telemetry_url) as tws,
+                    self._connect(s.control_url, CONTROL_WRITE_LIMIT) as cws,
+                ):
+                    self.outbox.clear()
                     self._control = cws
                     self.refusals = {}
                     self._pings.clear()
@@ -131,6 +154,7 @@ class SurgeryLink:
                         asyncio.create_task(self._read_telemetry(tws)),
                         asyncio.create_task(self._read_control(cws)),
                         asyncio.create_task(self._pinger(cws)),
+                        asyncio.create_task(self._sender(cws)),
                     ]
                     try:
                         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
@@ -153,6 +177,10 @@ class SurgeryLink:
                 detail = f"cannot reach {s.surgery_url}: {type(exc).__name__}: {exc}"
             finally:
                 self._control = None
+                # Nothing queued for the old connection may reach the next one (the surgery site has stopped and
+                # disarmed on the link loss; old commands would be stale).
+                if dropped := self.outbox.clear():
+                    log.warning("link down: %d queued command(s) not sent", dropped)
             if was_up:
                 delay = s.backoff_initial_s
             self._set_state("down", f"{detail}; retrying in {delay:.1f} s")
