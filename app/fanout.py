@@ -2,7 +2,10 @@
 
 Each client has one latest-value slot for binary telemetry (newest wins: a stalled client skips stale frames)
 and a small FIFO for JSON control messages (link, hello, chart, status, event, error), which are never dropped:
-a client whose control FIFO overflows is too far behind to be useful and is disconnected. One sender task per
+a client whose control FIFO overflows (``max_control`` messages or ``max_control_bytes`` bytes pending) is too
+far behind to be useful and is disconnected. Snapshots (a session's state, the surgery site's status) are
+offered with a ``key``: a newer snapshot replaces the pending one in its place, so a burst of joins or a slow
+reader never piles up copies of the same state. One sender task per
 client does all the awaiting (stack.md: a plain loop of ``await send_bytes`` let one stalled client delay every
 client by seconds). Used by both sites: the surgery site's ``/ws/telemetry`` and the operation site's ``/ws``.
 """
@@ -34,14 +37,21 @@ class Client:
         send_text: SendText,
         prepare: Callable[[bytes], bytes] | None = None,
         max_control: int = 256,
+        max_control_bytes: int = 4 << 20,
     ) -> None:
         self.name = name
         self._send_bytes = send_bytes
         self._send_text = send_text
         self._prepare = prepare
         self._slots: dict[int, bytes] = {}  # one latest-value slot per stream (binary kind: telemetry, image)
-        self._control: deque[str] = deque()
+        # Pending control messages in order; an entry is [text], or [None] once a newer snapshot replaced it.
+        self._control: deque[list[str | None]] = deque()
+        self._keyed: dict[str, list[str | None]] = {}  # snapshot key -> its pending entry
         self._max_control = max_control
+        self._max_control_bytes = max_control_bytes
+        self._pending = 0  # live (not replaced) entries
+        self.pending_bytes = 0
+        self.replaced_messages = 0
         self._wake = asyncio.Event()
         self.sent_frames = 0
         self.dropped_frames = 0
@@ -61,23 +71,47 @@ class Client:
         self._slots[stream] = raw
         self._wake.set()
 
-    def offer_json(self, text: str) -> None:
-        """Queue a control message (kept in order, never dropped)."""
+    def offer_json(self, text: str, key: str | None = None) -> None:
+        """Queue a control message (kept in order, never dropped). With ``key`` it is a snapshot: it replaces a
+        pending message of the same key (which is then not sent; this one goes last)."""
         if self.closed.is_set():
             return
-        if len(self._control) >= self._max_control:
-            self._close(f"{len(self._control)} control messages pending: client too slow")
+        if key is not None and (old := self._keyed.pop(key, None)) is not None and old[0] is not None:
+            self.pending_bytes -= len(old[0])
+            self._pending -= 1
+            old[0] = None
+            self.replaced_messages += 1
+        if self._pending >= self._max_control:
+            self._close(f"{self._pending} control messages pending: client too slow")
             return
-        self._control.append(text)
+        if self.pending_bytes + len(text) > self._max_control_bytes:
+            self._close(f"{self.pending_bytes + len(text)} bytes of control messages pending: client too slow")
+            return
+        entry: list[str | None] = [text]
+        self._control.append(entry)
+        if key is not None:
+            self._keyed[key] = entry
+        self._pending += 1
+        self.pending_bytes += len(text)
         self._wake.set()
+
+    def _next_control(self) -> str | None:
+        while self._control:
+            entry = self._control.popleft()
+            text, entry[0] = entry[0], None  # sent: a later snapshot of its key must not count it again
+            if text is not None:
+                self._pending -= 1
+                self.pending_bytes -= len(text)
+                return text
+        return None
 
     async def _run(self) -> None:
         try:
             while True:
                 await self._wake.wait()
                 self._wake.clear()
-                while self._control:
-                    await self._send_text(self._control.popleft())
+                while (text := self._next_control()) is not None:
+                    await self._send_text(text)
                     self.sent_messages += 1
                 for stream in sorted(self._slots):
                     raw = self._slots.pop(stream, None)
@@ -110,16 +144,24 @@ class Client:
 class Fanout:
     """The set of clients of one stream. All methods run on the server's loop."""
 
-    def __init__(self, prepare: Callable[[bytes], bytes] | None = None, max_control: int = 256) -> None:
+    def __init__(
+        self,
+        prepare: Callable[[bytes], bytes] | None = None,
+        max_control: int = 256,
+        max_control_bytes: int = 4 << 20,
+    ) -> None:
         self._clients: set[Client] = set()
         self._prepare = prepare
         self._max_control = max_control
+        self._max_control_bytes = max_control_bytes
         self._seq = 0
 
     def add(self, send_bytes: SendBytes, send_text: SendText, initial: Iterable[str] = (), name: str = "") -> Client:
         """Register a client; ``initial`` control messages go out before any frame."""
         self._seq += 1
-        client = Client(name or f"c{self._seq}", send_bytes, send_text, self._prepare, self._max_control)
+        client = Client(
+            name or f"c{self._seq}", send_bytes, send_text, self._prepare, self._max_control, self._max_control_bytes
+        )
         for text in initial:
             client.offer_json(text)
         self._clients.add(client)
@@ -134,9 +176,9 @@ class Fanout:
         for c in self._clients:
             c.offer_frame(raw, stream)
 
-    def publish_json(self, text: str) -> None:
+    def publish_json(self, text: str, key: str | None = None) -> None:
         for c in tuple(self._clients):
-            c.offer_json(text)
+            c.offer_json(text, key)
 
     @property
     def clients(self) -> tuple[Client, ...]:

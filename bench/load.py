@@ -112,7 +112,13 @@ class Sites:
         self.token = secrets.token_urlsafe(24)
         self.key = secrets.token_urlsafe(24)
         self.db = tmp / "load.sqlite"
-        self.env = {**os.environ, "TELECATH_LINK_TOKEN": self.token, "TELECATH_INSTRUCTOR_KEY": self.key}
+        self.env = {
+            **os.environ,
+            "TELECATH_LINK_TOKEN": self.token,
+            "TELECATH_INSTRUCTOR_KEY": self.key,
+            # Every observer joins from loopback with one invitation: lift the per-address/-invitation join limit.
+            "TELECATH_JOIN_BURST": "100000",
+        }
         self.sp = free_port()
         self.surgery = self._spawn("surgery-site", "--source", "simple", "--port", str(self.sp))
         wait_http(f"http://127.0.0.1:{self.sp}/healthz", 30)

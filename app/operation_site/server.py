@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import hashlib
 import logging
 import secrets
 import time
@@ -44,6 +45,7 @@ from app.protocol.messages import (
     JoinMsg,
     LinkMsg,
     PingMsg,
+    SessionStateMsg,
     StatusMsg,
     StopMsg,
     dump_message,
@@ -52,6 +54,7 @@ from app.protocol.messages import (
 from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
 from app.serving import site_lifespan, tune_for_latency
 from app.sessions.api import make_router
+from app.sessions.guards import KeyedRateLimit, RateLimited
 from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry
 from app.sessions.roles import Action, PermissionDenied
@@ -63,6 +66,7 @@ log = logging.getLogger(__name__)
 
 BROWSER_ACCEPTS = (CommandMsg, StopMsg, PingMsg, DrawnMsg, FeedbackModeMsg, ControlMsg)
 CLOSE_POLICY = 1008
+CLOSE_TRY_LATER = 1013
 
 
 class OperationSite:
@@ -99,6 +103,11 @@ class OperationSite:
             recorder=self.recorder,
         )
         self.participants: dict[str, tuple[Participant, Client]] = {}
+        # Joins per invitation and per address (an observer link must not be a way to flood every session).
+        self.join_limits = {
+            kind: KeyedRateLimit(settings.join_rate_per_s, settings.join_burst, f"join{what}")
+            for kind, what in (("invitation", " with this invitation"), ("address", " from this address"))
+        }
         self._next_seq = 1  # commands are re-sequenced on the site link (continuing above the surgery site's)
 
     # ---- SiteContext ----------------------------------------------------------------------------------------------
@@ -254,16 +263,18 @@ class OperationSite:
             self.deliver(self.sessions.surgery_status(msg))
         elif isinstance(msg, EventMsg):
             self.sessions.surgery_event(msg)
-        self.fanout.publish_json(dump_message(msg))
+        self.fanout.publish_json(dump_message(msg), "status" if isinstance(msg, StatusMsg) else None)
         self._notify(msg)
 
     def deliver(self, outbound: Iterable[Outbound]) -> None:
-        """Send session messages to the browsers they are for."""
+        """Send session messages to the browsers they are for. A session state is a snapshot: a newer one
+        replaces one still waiting in a browser's queue (:mod:`app.fanout`)."""
         for o in outbound:
             text = dump_message(o.msg)
+            key = "session" if isinstance(o.msg, SessionStateMsg) else None
             for pid, (p, client) in tuple(self.participants.items()):
                 if p.session_id == o.session_id and o.participant_id in (None, pid):
-                    client.offer_json(text)
+                    client.offer_json(text, key)
 
     def _on_state(self, msg: LinkMsg) -> None:
         self.fanout.publish_json(dump_message(msg))
@@ -318,15 +329,21 @@ async def _join(site: OperationSite, ws: WebSocket) -> tuple[Participant, list[O
             raise ProtocolError("send a JSON join message first", "unauthorized")
         msg = parse_message(text, allowed=(JoinMsg,))
         assert isinstance(msg, JoinMsg)
-        return site.sessions.join(msg, site.clock_ns())
-    except (ProtocolError, PermissionDenied, TimeoutError) as exc:
+        now = site.clock_ns()
+        site.join_limits["address"].take(ws.client.host if ws.client else "?", now)
+        site.join_limits["invitation"].take(hashlib.sha256(msg.token.encode()).hexdigest(), now)
+        return site.sessions.join(msg, now)
+    except (ProtocolError, PermissionDenied, TimeoutError, RateLimited) as exc:
         detail = str(exc) or "no join message in time"
         if isinstance(exc, ProtocolError) and exc.code == "not_allowed":
             detail = "join first: the first message must be {'type': 'join', 'token': <invitation token>}"
+        code, close = (
+            ("rate_limited", CLOSE_TRY_LATER) if isinstance(exc, RateLimited) else ("unauthorized", CLOSE_POLICY)
+        )
         log.warning("refused a browser from %s: %s", ws.client, detail)
         with contextlib.suppress(Exception):
-            await ws.send_text(dump_message(ErrorMsg(code="unauthorized", detail=detail[:1000], count=1)))
-            await ws.close(code=CLOSE_POLICY, reason=detail[:120])
+            await ws.send_text(dump_message(ErrorMsg(code=code, detail=detail[:1000], count=1)))
+            await ws.close(code=close, reason=detail[:120])
         return None
 
 

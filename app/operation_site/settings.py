@@ -42,6 +42,9 @@ class OperationSettings:
     public_url: str = ""  # base of invitation links; default http://HOST:PORT
     allowed_origins: tuple[str, ...] = ()  # browser origins besides the site's own (e.g. a reverse proxy)
     join_timeout_s: float = 10.0
+    # Joins allowed per invitation and per client address: join_burst at once, then join_rate_per_s.
+    join_rate_per_s: float = 1.0
+    join_burst: int = 30
     surgery_ca: Path | None = None  # CA bundle to check a wss:// surgery site's certificate (default: system)
 
     def __post_init__(self) -> None:
@@ -57,6 +60,11 @@ class OperationSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 60):
                 raise ConfigError(f"{name} must be in (0, 60] s, got {v}")
+        if not (math.isfinite(self.join_rate_per_s) and self.join_rate_per_s > 0 and self.join_burst >= 1):
+            raise ConfigError(
+                f"join limits must be > 0 (TELECATH_JOIN_RATE {self.join_rate_per_s}, TELECATH_JOIN_BURST "
+                f"{self.join_burst})"
+            )
         if not self.static_dir.is_dir():
             raise ConfigError(f"static folder {self.static_dir} does not exist; reinstall telecath")
 
@@ -86,6 +94,15 @@ class OperationSettings:
             values["allowed_origins"] = tuple(
                 o.strip() for o in env["TELECATH_ALLOWED_ORIGINS"].split(",") if o.strip()
             )
+        for var, field_name, kind in (
+            ("TELECATH_JOIN_RATE", "join_rate_per_s", float),
+            ("TELECATH_JOIN_BURST", "join_burst", int),
+        ):
+            if env.get(var):
+                try:
+                    values[field_name] = kind(env[var])
+                except ValueError as exc:
+                    raise ConfigError(f"{var}={env[var]!r} is not a number") from exc
         if env.get("TELECATH_OPERATION_HOST"):
             values["host"] = env["TELECATH_OPERATION_HOST"]
         if env.get("TELECATH_OPERATION_PORT"):

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from app.errors import SafetyError
 
-__all__ = ["CommandRateLimit", "RateLimited", "ReplayRefused", "SequenceGuard", "SlewLimit"]
+__all__ = ["CommandRateLimit", "KeyedRateLimit", "RateLimited", "ReplayRefused", "SequenceGuard", "SlewLimit"]
 
 
 class ReplayRefused(SafetyError):
@@ -59,6 +59,39 @@ class CommandRateLimit:
         if self._tokens < 1.0:
             raise RateLimited(f"more than {self.rate_hz:.0f} commands/s; slow the master down")
         self._tokens -= 1.0
+
+
+class KeyedRateLimit:
+    """One token bucket per key (an invitation, an address): ``rate_hz`` sustained, ``burst`` at once. A refused
+    attempt uses up no token. At most ``max_keys`` buckets are kept; beyond that, full (idle) ones are forgotten,
+    and if none is idle the key is refused (a flood of distinct keys must not grow memory)."""
+
+    def __init__(self, rate_hz: float, burst: float, what: str, max_keys: int = 10_000) -> None:
+        self.rate_hz, self.burst, self.what, self.max_keys = rate_hz, burst, what, max_keys
+        self._buckets: dict[str, CommandRateLimit] = {}
+        self.refused = 0
+
+    def take(self, key: str, now_ns: int) -> None:
+        bucket = self._buckets.get(key)
+        if bucket is None:
+            if len(self._buckets) >= self.max_keys:
+                self._forget_idle(now_ns)
+            if len(self._buckets) >= self.max_keys:
+                self.refused += 1
+                raise RateLimited(f"too many {self.what}s from too many places at once; try again in a minute")
+            bucket = self._buckets[key] = CommandRateLimit(self.rate_hz, self.burst)
+        try:
+            bucket.take(now_ns)
+        except RateLimited:
+            self.refused += 1
+            raise RateLimited(
+                f"more than {self.burst:g} {self.what}s at once or {self.rate_hz:g}/s; try again in a few seconds"
+            ) from None
+
+    def _forget_idle(self, now_ns: int) -> None:
+        for key, b in list(self._buckets.items()):
+            if b._tokens + (now_ns - b._t_ns) * 1e-9 * b.rate_hz >= b.burst:
+                del self._buckets[key]
 
 
 @dataclass(slots=True)

@@ -12,12 +12,14 @@ import hashlib
 import hmac
 import secrets
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from app.errors import ConfigError
 from app.sessions.roles import Action, PermissionDenied, Role, check
 
-__all__ = ["ControlChange", "Participant", "Session", "SessionRegistry", "Unauthorized"]
+__all__ = ["LISTED_OBSERVERS", "ControlChange", "Participant", "Session", "SessionRegistry", "Unauthorized"]
+
+LISTED_OBSERVERS = 20  # observers named in a session's state; the rest are only counted
 
 
 class Unauthorized(PermissionDenied):
@@ -61,15 +63,21 @@ class Session:
     controller: str | None = None
 
     def public(self) -> dict[str, object]:
-        """What every participant may see: who is here and who has control (no tokens)."""
+        """What every participant may see: who is here and who has control (no tokens). Instructors and
+        trainees are always listed; observers up to :data:`LISTED_OBSERVERS` (``observers`` counts them all),
+        so the message stays small however many watch."""
+        listed = [p for p in self.participants.values() if p.role is not Role.OBSERVER]
+        observers = [p for p in self.participants.values() if p.role is Role.OBSERVER]
+        listed += observers[:LISTED_OBSERVERS]
         return {
             "session_id": self.session_id,
             "name": self.name,
             "controller": self.controller,
             "participants": [
                 {"id": p.participant_id, "name": p.name, "role": p.role.value, "connected": p.connected}
-                for p in self.participants.values()
+                for p in listed
             ],
+            "observers": len(observers),
         }
 
 
@@ -119,10 +127,10 @@ class SessionRegistry:
         return p
 
     def leave(self, participant: Participant, now_ns: int) -> ControlChange | None:
-        """Mark a participant gone. If they held control, control falls back to nobody (motion stops)."""
+        """Forget a participant who left (the recording keeps their join and leave; live state only holds who
+        is here). If they held control, control falls back to nobody (motion stops)."""
         s = self.get(participant.session_id)
-        if participant.participant_id in s.participants:
-            s.participants[participant.participant_id] = replace(participant, connected=False)
+        s.participants.pop(participant.participant_id, None)
         if s.controller == participant.participant_id:
             s.controller = None
             return ControlChange(s.session_id, now_ns, participant.participant_id, None, Action.REVOKE_CONTROL)

@@ -62,6 +62,12 @@
         }
         ul.append(li);
       }
+      const listedObservers = s.participants.filter((p) => p.role === "observer").length;
+      if ((s.observers || 0) > listedObservers) { // the server names 20 observers and counts the rest
+        const li = document.createElement("li");
+        li.textContent = `… and ${s.observers - listedObservers} more observers`;
+        ul.append(li);
+      }
       for (const b of document.querySelectorAll("#session-actions [data-role]")) {
         const roles = b.dataset.role.split(" ");
         b.hidden = !(roles.includes(T.role) || (roles.includes("controller") && iHold));

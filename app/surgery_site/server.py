@@ -271,7 +271,8 @@ class SurgerySite:
         self.broadcast(EventMsg(kind="source_failed", detail=self.capture_error[:500], t_ns=self.clock_ns()))
 
     def broadcast(self, msg: EventMsg | StatusMsg) -> None:
-        self.fanout.publish_json(dump_message(msg))
+        # A status is a snapshot: a newer one replaces one still queued for a slow subscriber (app/fanout.py).
+        self.fanout.publish_json(dump_message(msg), "status" if isinstance(msg, StatusMsg) else None)
 
     def announce(self, ev: GateEvent) -> None:
         """Log a safety event with its reason and show it to everyone (telemetry subscribers)."""

@@ -102,3 +102,44 @@ def test_operation_settings_validate() -> None:
             OperationSettings(link_token=TOKEN, **kw)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="TELECATH_LINK_TOKEN"):
         OperationSettings.from_env({})
+
+
+def test_fanout_bounds_a_client_by_bytes_and_replaces_pending_snapshots() -> None:
+    """Issue 15, item 4: the per-browser queue counted messages, not bytes (256 session lists of 60 kB each
+    were 15 MB); and every join queued another whole copy of the session state."""
+
+    async def main() -> None:
+        gate = asyncio.Event()
+        got: list[str] = []
+
+        async def stalled_text(t: str) -> None:
+            await gate.wait()
+            got.append(t)
+
+        async def no_bytes(b: bytes) -> None:
+            pass
+
+        fan = Fanout(max_control=1000, max_control_bytes=10_000)
+        c = fan.add(no_bytes, stalled_text, initial=["hello"])
+        await asyncio.sleep(0)  # the sender now waits inside send_text("hello")
+        for k in range(500):  # 500 session states: only the newest is kept
+            fan.publish_json(f"session {k} " + "x" * 1000, key="session")
+        fan.publish_json("event a")
+        fan.publish_json("session last", key="session")
+        assert not c.closed.is_set() and c.replaced_messages == 500 and c.pending_bytes < 100
+        gate.set()
+        for _ in range(10):
+            await asyncio.sleep(0)
+        assert got == ["hello", "event a", "session last"]
+        gate.clear()
+        await asyncio.sleep(0)
+        fan.publish_json("first")  # the sender takes it and blocks in send_text: queued from here on
+        await asyncio.sleep(0)
+        for k in range(9):
+            fan.publish_json(f"{k}" * 1000)  # 9 kB pending: under the bound
+        assert not c.closed.is_set()
+        fan.publish_json("z" * 2000)  # 11 kB: beyond it
+        assert c.closed.is_set() and "bytes of control messages pending" in c.close_reason
+        await fan.aclose()
+
+    asyncio.run(main())

@@ -50,3 +50,25 @@ def test_slew_limit() -> None:
         sl.check(25.0, 1_000_000)  # +15 within 1 ms
     sl.check(20.0, 1_000_000)
     sl.check(0.0, 1_000_001)  # stopping is always allowed
+
+
+def test_keyed_rate_limit_per_key_and_bounded_memory() -> None:
+    """Joins per invitation and per address (issue 15, item 4): ``burst`` at once per key, then ``rate_hz``; a
+    refused attempt uses up no token; the buckets kept are bounded."""
+    from app.sessions.guards import KeyedRateLimit, RateLimited
+
+    lim = KeyedRateLimit(rate_hz=1.0, burst=3, what="join", max_keys=4)
+    for _ in range(3):
+        lim.take("a", 0)
+    with pytest.raises(RateLimited, match="more than 3 joins at once"):
+        lim.take("a", 0)
+    lim.take("b", 0)  # another key has its own bucket
+    with pytest.raises(RateLimited):
+        lim.take("a", 500_000_000)  # half a token
+    lim.take("a", 1_000_000_000)  # refused attempts did not use it up
+    lim.take("c", 0)
+    lim.take("d", 0)
+    with pytest.raises(RateLimited, match="too many places"):
+        lim.take("e", 0)  # 4 buckets, none idle
+    lim.take("e", 10**12)  # later the idle ones are forgotten
+    assert lim.refused == 3

@@ -90,6 +90,26 @@ def test_controller_leaving_drops_control(reg: SessionRegistry) -> None:
     reg.grant(inst, tr.participant_id, 2)
     change = reg.leave(tr, 3)
     assert change is not None and change.holder is None and s.controller is None
-    assert s.public()["participants"][1]["connected"] is False
+    assert [p["id"] for p in s.public()["participants"]] == [inst.participant_id]  # type: ignore[attr-defined]
     with pytest.raises(PermissionDenied, match="not connected"):
         reg.grant(inst, tr.participant_id, 4)
+
+
+def test_who_left_is_pruned_and_observers_are_capped(reg: SessionRegistry) -> None:
+    """Issue 15, item 4: leave only marked a participant gone, so 300 join-then-close cycles grew the list to
+    627 entries sent to everyone on every change. Who left is forgotten (the recording keeps them); observers
+    beyond LISTED_OBSERVERS are counted, not listed."""
+    from app.sessions.registry import LISTED_OBSERVERS
+
+    s, t = reg.create("A", 0)
+    inst = reg.join(t[Role.INSTRUCTOR], "i", 1)
+    for i in range(300):
+        reg.leave(reg.join(t[Role.OBSERVER], f"o{i}", 2 + i), 2 + i)
+    assert list(s.participants) == [inst.participant_id]
+    watchers = [reg.join(t[Role.OBSERVER], f"w{i}", 400) for i in range(LISTED_OBSERVERS + 30)]
+    tr = reg.join(t[Role.TRAINEE], "t", 401)
+    pub = s.public()
+    listed = pub["participants"]
+    assert isinstance(listed, list) and len(listed) == 2 + LISTED_OBSERVERS
+    assert {inst.participant_id, tr.participant_id} <= {p["id"] for p in listed}
+    assert pub["observers"] == len(watchers)
