@@ -74,8 +74,7 @@ class Session:
             "name": self.name,
             "controller": self.controller,
             "participants": [
-                {"id": p.participant_id, "name": p.name, "role": p.role.value, "connected": p.connected}
-                for p in listed
+                {"id": p.participant_id, "name": p.name, "role": p.role.value, "connected": p.connected} for p in listed
             ],
             "observers": len(observers),
         }

@@ -95,7 +95,8 @@ def test_observer_churn_leaves_the_controller_connected_with_a_short_list(
     ctl.close()
 
     print(
-        f"\nchurn: {outcomes}; frames relayed {relayed}, sent {sent}, replaced {dropped}; largest session message {reader.largest_session} B"
+        f"\nchurn: {outcomes}; frames relayed {relayed}, sent {sent}, replaced {dropped}; "
+        f"largest session message {reader.largest_session} B"
     )
     assert set(outcomes) <= {"welcome", "rate_limited"}, outcomes
     assert outcomes.get("rate_limited", 0) > 0  # joins are limited per invitation / address
