@@ -3,6 +3,8 @@ always pass, watchdog on commanded motion only, force limit, arm / emergency sto
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 
 from app.errors import ProtocolError, SafetyError
@@ -95,3 +97,18 @@ def test_emergency_stop_and_link_drop_stop_and_disarm() -> None:
     with pytest.raises(ProtocolError) as info:
         gate().control(ControlMsg(action="take"), 0)
     assert info.value.code == "not_allowed"
+
+
+def test_a_stop_behind_a_burst_is_applied_disarmed_or_not() -> None:
+    """Issue 15, item 1, the surgery site's side: after a burst of commands (accepted, replayed, beyond the
+    limits) a stop of any seq is applied and the catheter comes to rest; disarmed, too."""
+    g = gate()
+    for seq in range(1, 101):
+        with pytest.raises(SafetyError) if seq % 3 == 0 else contextlib.nullcontext():
+            g.command(cmd(seq if seq % 3 else 1, 10.0 if seq % 3 else 99.0), seq * 10_000)
+    assert g.world.update(2 * MS).commanded_insert_mm_s == 10.0
+    g.stop(StopMsg(seq=0, reason="burst stop"), 2 * MS)
+    assert g.world.update(2 * MS).commanded_insert_mm_s == 0.0
+    assert g.world.update(1000 * MS).insert_mm_s == 0.0  # at rest
+    g.control(ControlMsg(action="emergency_stop"), 1001 * MS)
+    assert g.stop(StopMsg(seq=0), 1002 * MS).kind == "stop"  # disarmed: still applied, never refused
