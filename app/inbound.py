@@ -1,10 +1,18 @@
 """The receive loop every inbound WebSocket of both sites shares (surgery ``/ws/telemetry`` and
 ``/ws/control``, operation ``/ws``): JSON text only, each message validated, each bad one answered with an
 :class:`~app.protocol.messages.ErrorMsg` (counted per connection) while the connection stays open.
+
+With ``stops_first`` (the operation site's ``/ws``) a reader task takes messages off the socket as they come
+and a stop waiting behind others is handled before them: the commands queued ahead of it are moot (a stop
+overrides them; applied after it they would restart the motion) and are handed to ``on_superseded`` instead of
+``handle``; every other message keeps its order. Stopping always wins, even behind a burst.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+from collections import deque
 from collections.abc import Awaitable, Callable
 from typing import Any
 
@@ -12,9 +20,11 @@ from pydantic import BaseModel
 from starlette.websockets import WebSocket
 
 from app.errors import ProtocolError, SafetyError
-from app.protocol.messages import ErrorMsg, PingMsg, PongMsg, dump_message, parse_message
+from app.protocol.messages import CommandMsg, ErrorMsg, PingMsg, PongMsg, StopMsg, dump_message, parse_message
 
 __all__ = ["pong", "serve_inbound"]
+
+MAX_READ_AHEAD = 256  # messages taken off the socket but not handled yet (beyond it: stop reading, back-pressure)
 
 
 def pong(msg: PingMsg, t1_ns: int, t2_ns: int) -> str:
@@ -31,26 +41,112 @@ async def serve_inbound(
     reply: Callable[[str], Awaitable[None] | None],
     clock_ns: Callable[[], int],
     on_refused: Callable[[ProtocolError | SafetyError], None] = lambda exc: None,
+    stops_first: bool = False,
+    on_superseded: Callable[[list[CommandMsg], int], None] = lambda msgs, t: None,
 ) -> None:
     """Read messages until the peer closes; ``handle(msg, t_received_ns)`` acts on each valid one and may
     raise :class:`ProtocolError` or :class:`SafetyError` to refuse it. A refusal is answered through
     ``reply`` (a coroutine function or a plain callable such as a fan-out client's ``offer_json``) and
     reported to ``on_refused``. Returns on a clean close; ``WebSocketDisconnect`` / ``RuntimeError`` from a
-    lost connection propagate to the caller, which knows what a loss means there."""
+    lost connection propagate to the caller, which knows what a loss means there. ``stops_first``: see the
+    module docstring."""
     bad = 0
-    while True:
-        message = await ws.receive()
-        t1 = clock_ns()
-        if message["type"] == "websocket.disconnect":
-            return
+
+    async def one(message: dict[str, Any], t1: int, parsed: Any = None) -> None:
+        nonlocal bad
         try:
             text = message.get("text")
             if text is None:
                 raise ProtocolError(f"binary messages are not accepted on {where}; send JSON text", "binary")
-            await handle(parse_message(text, allowed=allowed), t1)
+            await handle(parsed if parsed is not None else parse_message(text, allowed=allowed), t1)
         except (ProtocolError, SafetyError) as exc:
             bad += 1
             on_refused(exc)
             answer = reply(dump_message(ErrorMsg(code=exc.code, detail=str(exc)[:1000], count=bad)))
             if answer is not None:
                 await answer
+
+    if not stops_first:
+        while True:
+            message = await ws.receive()
+            t1 = clock_ns()
+            if message["type"] == "websocket.disconnect":
+                return
+            await one(message, t1)
+
+    ahead = _ReadAhead(ws, clock_ns)
+    reader = asyncio.create_task(ahead.read(), name=f"read-ahead {where}")
+    try:
+        while True:
+            message, t1, stop, superseded = await ahead.next()
+            if superseded:
+                on_superseded(superseded, t1)
+            if message["type"] == "websocket.disconnect":
+                return
+            await one(message, t1, stop)
+    finally:
+        reader.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await reader
+
+
+def _as(text: str | None, kind: type[Any]) -> Any:
+    """``text`` parsed as a ``kind`` message, or None (cheap test first: most messages are not stops)."""
+    if text is None or f'"{kind.model_fields["type"].default}"' not in text:
+        return None
+    try:
+        return parse_message(text, allowed=(kind,))
+    except ProtocolError:
+        return None
+
+
+class _ReadAhead:
+    """Messages taken off the socket as they arrive; :meth:`next` hands out a waiting stop first."""
+
+    def __init__(self, ws: WebSocket, clock_ns: Callable[[], int]) -> None:
+        self.ws, self.clock_ns = ws, clock_ns
+        self.queue: deque[tuple[dict[str, Any], int, StopMsg | None]] = deque()
+        self.stops = 0  # stops waiting in the queue
+        self.changed = asyncio.Event()
+        self.error: BaseException | None = None
+
+    async def read(self) -> None:
+        try:
+            while True:
+                while len(self.queue) >= MAX_READ_AHEAD:
+                    self.changed.clear()
+                    await self.changed.wait()
+                message = await self.ws.receive()
+                stop = _as(message.get("text"), StopMsg)
+                self.queue.append((message, self.clock_ns(), stop))
+                self.stops += stop is not None
+                self.changed.set()
+                if message["type"] == "websocket.disconnect":
+                    return
+        except Exception as exc:  # the connection was lost: the handler loop re-raises it in order
+            self.error = exc
+            self.changed.set()
+
+    async def next(self) -> tuple[dict[str, Any], int, StopMsg | None, list[CommandMsg]]:
+        while not self.queue:
+            if self.error is not None:
+                raise self.error
+            self.changed.clear()
+            await self.changed.wait()
+        superseded: list[CommandMsg] = []
+        if self.stops and self.queue[0][2] is None:
+            # A stop waits behind other messages: it goes first; commands queued before it are moot.
+            kept: deque[tuple[dict[str, Any], int, StopMsg | None]] = deque()
+            while self.queue[0][2] is None:
+                item = self.queue.popleft()
+                if (cmd := _as(item[0].get("text"), CommandMsg)) is not None:
+                    superseded.append(cmd)
+                else:
+                    kept.append(item)
+            stop_item = self.queue.popleft()
+            self.queue.extendleft(reversed(kept))
+        else:
+            stop_item = self.queue.popleft()
+        self.stops -= stop_item[2] is not None
+        self.changed.set()  # room for the reader
+        return stop_item[0], stop_item[1], stop_item[2], superseded

@@ -404,6 +404,8 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
             reply=client.offer_json,
             clock_ns=site.clock_ns,
             on_refused=refused,
+            stops_first=True,  # a stop behind a burst of this browser's commands is handled first
+            on_superseded=lambda cmds, t: site.sessions.superseded(p, cmds, t),
         )
     except (WebSocketDisconnect, RuntimeError):
         pass

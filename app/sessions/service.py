@@ -158,6 +158,12 @@ class SessionService:
         self._record_command(p, msg, now_ns, accepted=True)
         return msg
 
+    def superseded(self, p: Participant, cmds: list[CommandMsg], now_ns: int) -> None:
+        """Commands a later stop of the same browser overtook before they were handled (app/inbound.py): never
+        applied, recorded as refused."""
+        for msg in cmds:
+            self._record_command(p, msg, now_ns, accepted=False, reason="superseded by a stop sent after it")
+
     def local_master(self, origin: str, msg: CommandMsg | StopMsg, now_ns: int) -> CommandMsg | StopMsg:
         """Check a command from a master attached to the operation site itself (Wiimote handle, OpenIGTLink
         tool). It acts for the current control holder: refused while nobody holds control; the same range and

@@ -75,7 +75,7 @@ def test_stop_after_a_burst_of_100_commands_stops_the_catheter(
         rest = wait(lambda: (st := world.update(time.monotonic_ns())).insert_mm_s == 0.0 and st, 5, "standstill")
         coast_mm = rest.depth_mm - depth_at_stop
         errors = _pong(c, tmo, 1)
-        assert errors and {e["code"] for e in errors} == {"rate_limited"}  # commands refused, never the stop
+        assert {e["code"] for e in errors} <= {"rate_limited"}  # commands may be refused, never a stop
         # Nothing of the burst reached the manipulator after the stop: still commanded to zero, a few frames on.
         for _ in range(5):
             recv_frame(c, tmo(5))
@@ -88,10 +88,25 @@ def test_stop_after_a_burst_of_100_commands_stops_the_catheter(
         "the stops in the recording",
     )
     assert [r[:2] for r in stops] == [(seq + 1, 1), (seq + 2, 1), (seq + 3, 1)], stops  # recorded accepted
+    # Each command of the burst is recorded: accepted, refused by the rate limit, or overtaken by the stops
+    # before it was handled (app/inbound.py: never applied).
+    db = sqlite3.connect(f"file:{o.site.settings.db_path}?mode=ro", uri=True)
+    burst = db.execute(
+        "SELECT accepted, reason FROM commands WHERE session_id = ? AND kind = 'command' AND seq > ?",
+        (session_id, seq - 100),
+    ).fetchall()
+    db.close()
+    assert len(burst) == 100
+    outcome = {"accepted": 0, "rate limited": 0, "superseded": 0}
+    for accepted, reason in burst:
+        key = "accepted" if accepted else "superseded" if "superseded" in reason else "rate limited"
+        assert accepted or "superseded" in reason or "commands/s" in reason, reason
+        outcome[key] += 1
     # A figure, not a check (timings live in benchmarks): it depends on the machine's load.
     print(
         f"\ncoast after a stop sent behind 100 commands during a {INSERT_MM_S:g} mm/s insert: {coast_mm:.2f} mm "
-        f"(burst sent in {(t_stop - t_burst) / 1e6:.1f} ms, stop applied {stop_after_ms:.1f} ms after it was sent)"
+        f"(burst sent in {(t_stop - t_burst) / 1e6:.1f} ms, stop applied {stop_after_ms:.1f} ms after it was sent; "
+        f"burst: {outcome})"
     )
 
 
