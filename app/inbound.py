@@ -2,10 +2,12 @@
 ``/ws/control``, operation ``/ws``): JSON text only, each message validated, each bad one answered with an
 :class:`~app.protocol.messages.ErrorMsg` (counted per connection) while the connection stays open.
 
-With ``stops_first`` (the operation site's ``/ws``) a reader task takes messages off the socket as they come
-and a stop waiting behind others is handled before them: the commands queued ahead of it are moot (a stop
-overrides them; applied after it they would restart the motion) and are handed to ``on_superseded`` instead of
-``handle``; every other message keeps its order. Stopping always wins, even behind a burst.
+With ``stops_first`` (the operation site's ``/ws``, the surgery site's ``/ws/control``) a reader task takes
+messages off the socket as they come and a stop (``stop``, or ``control`` ``emergency_stop``) waiting behind
+others is handled before them: the commands queued ahead of it are moot (a stop overrides them; applied after it
+they would restart the motion) and are handed to ``on_superseded`` instead of ``handle``; so is an ``arm`` queued
+ahead of an emergency stop (handled after it, it would re-arm the rig the emergency stop disarmed). Every other
+message keeps its order. Stopping always wins, even behind a burst.
 """
 
 from __future__ import annotations
@@ -20,7 +22,16 @@ from pydantic import BaseModel
 from starlette.websockets import WebSocket
 
 from app.errors import ProtocolError, SafetyError
-from app.protocol.messages import CommandMsg, ErrorMsg, PingMsg, PongMsg, StopMsg, dump_message, parse_message
+from app.protocol.messages import (
+    CommandMsg,
+    ControlMsg,
+    ErrorMsg,
+    PingMsg,
+    PongMsg,
+    StopMsg,
+    dump_message,
+    parse_message,
+)
 
 __all__ = ["pong", "serve_inbound"]
 
@@ -42,7 +53,7 @@ async def serve_inbound(
     clock_ns: Callable[[], int],
     on_refused: Callable[[ProtocolError | SafetyError], None] = lambda exc: None,
     stops_first: bool = False,
-    on_superseded: Callable[[list[CommandMsg], int], None] = lambda msgs, t: None,
+    on_superseded: Callable[[list[CommandMsg | ControlMsg], int], None] = lambda msgs, t: None,
 ) -> None:
     """Read messages until the peer closes; ``handle(msg, t_received_ns)`` acts on each valid one and may
     raise :class:`ProtocolError` or :class:`SafetyError` to refuse it. A refusal is answered through
@@ -74,7 +85,7 @@ async def serve_inbound(
                 return
             await one(message, t1)
 
-    ahead = _ReadAhead(ws, clock_ns)
+    ahead = _ReadAhead(ws, clock_ns, allowed)
     reader = asyncio.create_task(ahead.read(), name=f"read-ahead {where}")
     try:
         while True:
@@ -100,12 +111,36 @@ def _as(text: str | None, kind: type[Any]) -> Any:
         return None
 
 
+Urgent = StopMsg | ControlMsg  # a stop, or a control emergency_stop
+
+
+def _urgent(text: str | None, allowed: tuple[type[BaseModel], ...]) -> Urgent | None:
+    """``text`` as a stop or an emergency stop this socket accepts, else None."""
+    if StopMsg in allowed and (stop := _as(text, StopMsg)) is not None:
+        return stop  # type: ignore[no-any-return]
+    if ControlMsg in allowed and text is not None and '"emergency_stop"' in text:
+        ctl = _as(text, ControlMsg)
+        if ctl is not None and ctl.action == "emergency_stop":
+            return ctl  # type: ignore[no-any-return]
+    return None
+
+
+def _moot(item_text: str | None, urgent: Urgent) -> CommandMsg | ControlMsg | None:
+    """What a message queued ahead of ``urgent`` is, if that makes it moot: a command (any stop overrides it), an
+    ``arm`` (an emergency stop disarms; arming after it would undo it). None: it keeps its order."""
+    if (cmd := _as(item_text, CommandMsg)) is not None:
+        return cmd  # type: ignore[no-any-return]
+    if isinstance(urgent, ControlMsg) and (ctl := _as(item_text, ControlMsg)) is not None and ctl.action == "arm":
+        return ctl  # type: ignore[no-any-return]
+    return None
+
+
 class _ReadAhead:
     """Messages taken off the socket as they arrive; :meth:`next` hands out a waiting stop first."""
 
-    def __init__(self, ws: WebSocket, clock_ns: Callable[[], int]) -> None:
-        self.ws, self.clock_ns = ws, clock_ns
-        self.queue: deque[tuple[dict[str, Any], int, StopMsg | None]] = deque()
+    def __init__(self, ws: WebSocket, clock_ns: Callable[[], int], allowed: tuple[type[BaseModel], ...]) -> None:
+        self.ws, self.clock_ns, self.allowed = ws, clock_ns, allowed
+        self.queue: deque[tuple[dict[str, Any], int, Urgent | None]] = deque()
         self.stops = 0  # stops waiting in the queue
         self.changed = asyncio.Event()
         self.error: BaseException | None = None
@@ -117,7 +152,7 @@ class _ReadAhead:
                     self.changed.clear()
                     await self.changed.wait()
                 message = await self.ws.receive()
-                stop = _as(message.get("text"), StopMsg)
+                stop = _urgent(message.get("text"), self.allowed)
                 self.queue.append((message, self.clock_ns(), stop))
                 self.stops += stop is not None
                 self.changed.set()
@@ -127,20 +162,21 @@ class _ReadAhead:
             self.error = exc
             self.changed.set()
 
-    async def next(self) -> tuple[dict[str, Any], int, StopMsg | None, list[CommandMsg]]:
+    async def next(self) -> tuple[dict[str, Any], int, Urgent | None, list[CommandMsg | ControlMsg]]:
         while not self.queue:
             if self.error is not None:
                 raise self.error
             self.changed.clear()
             await self.changed.wait()
-        superseded: list[CommandMsg] = []
+        superseded: list[CommandMsg | ControlMsg] = []
         if self.stops and self.queue[0][2] is None:
-            # A stop waits behind other messages: it goes first; commands queued before it are moot.
-            kept: deque[tuple[dict[str, Any], int, StopMsg | None]] = deque()
+            # A stop waits behind other messages: it goes first; what it makes moot is dropped.
+            urgent = next(item[2] for item in self.queue if item[2] is not None)
+            kept: deque[tuple[dict[str, Any], int, Urgent | None]] = deque()
             while self.queue[0][2] is None:
                 item = self.queue.popleft()
-                if (cmd := _as(item[0].get("text"), CommandMsg)) is not None:
-                    superseded.append(cmd)
+                if (moot := _moot(item[0].get("text"), urgent)) is not None:
+                    superseded.append(moot)
                 else:
                     kept.append(item)
             stop_item = self.queue.popleft()

@@ -158,11 +158,17 @@ class SessionService:
         self._record_command(p, msg, now_ns, accepted=True)
         return msg
 
-    def superseded(self, p: Participant, cmds: list[CommandMsg], now_ns: int) -> None:
-        """Commands a later stop of the same browser overtook before they were handled (app/inbound.py): never
-        applied, recorded as refused."""
-        for msg in cmds:
-            self._record_command(p, msg, now_ns, accepted=False, reason="superseded by a stop sent after it")
+    def superseded(self, p: Participant, msgs: list[CommandMsg | ControlMsg], now_ns: int) -> None:
+        """Commands (and an ``arm`` before an emergency stop) that a later stop of the same browser overtook
+        before they were handled (app/inbound.py): never applied; commands recorded as refused, the arm as an
+        event."""
+        for msg in msgs:
+            if isinstance(msg, CommandMsg):
+                self._record_command(p, msg, now_ns, accepted=False, reason="superseded by a stop sent after it")
+            else:
+                self._event(
+                    p.session_id, now_ns, "control.arm.superseded", {"by": p.participant_id, "reason": "emergency stop"}
+                )
 
     def local_master(self, origin: str, msg: CommandMsg | StopMsg, now_ns: int) -> CommandMsg | StopMsg:
         """Check a command from a master attached to the operation site itself (Wiimote handle, OpenIGTLink

@@ -177,6 +177,7 @@ class SurgerySite:
         self.images_sent = 0
         self.bad_messages = 0
         self.control_clients = 0
+        self.superseded = 0  # commands a later stop overtook before they were applied (app/inbound.py)
         self.telemetry_clients = 0  # read by the capture thread (an int: no locking needed)
         self.capture_error: str | None = None
         self.stops: list[GateEvent] = []  # every stop and safety event, for /api/status and the tests
@@ -323,6 +324,7 @@ class SurgerySite:
             "control_clients": self.control_clients,
             "commands": self.gate.commands,
             "refused_commands": self.gate.refused,
+            "superseded_commands": self.superseded,
             "bad_messages": self.bad_messages,
             "watchdog_fired": self.watchdog.fired_count,
             "watchdog_ms": self.settings.watchdog_ms,
@@ -355,6 +357,14 @@ class SurgerySite:
                 self.announce(ev)
         if msg.seq > 0:  # the operation site's seq-0 safe stops are not commands of the operator
             self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns())
+
+    def overtaken(self, msgs: list[CommandMsg | ControlMsg]) -> None:
+        """Messages a later stop overtook before they were applied (app/inbound.py): never applied; counted."""
+        for msg in msgs:
+            if isinstance(msg, CommandMsg):
+                self.superseded += 1
+            else:
+                log.warning("an arm sent before an emergency stop was dropped (%s)", msg.by or "the operation site")
 
     def control_lost(self, detail: str) -> None:
         """A control connection closed: stop and disarm (motion only after an explicit re-arm)."""
@@ -424,6 +434,8 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
             reply=ws.send_text,
             clock_ns=site.clock_ns,
             on_refused=refused,
+            stops_first=True,  # a stop behind queued commands is applied first; those commands are moot
+            on_superseded=lambda msgs, t: site.overtaken(msgs),
         )
     except WebSocketDisconnect as exc:
         detail = f"control connection closed (code {exc.code})"

@@ -9,7 +9,7 @@ import asyncio
 from typing import Any
 
 from app.inbound import serve_inbound
-from app.protocol.messages import CommandMsg, PingMsg, StopMsg, dump_message
+from app.protocol.messages import CommandMsg, ControlMsg, PingMsg, StopMsg, dump_message
 
 
 class BurstSocket:
@@ -75,3 +75,69 @@ def test_without_a_stop_the_order_is_kept() -> None:
         )
     )
     assert handled == list(range(1, 20))
+
+
+def test_an_emergency_stop_goes_first_and_an_arm_before_it_is_dropped() -> None:
+    """An emergency stop is a stop: it overtakes the commands ahead of it, and an ``arm`` queued before it is
+    dropped with them (handled after it, the arm would re-arm what the emergency stop disarmed). A plain stop
+    keeps the arm, in its order (stop, then arm: armed and at rest, as in the order sent)."""
+    arm = dump_message(ControlMsg(action="arm"))
+    estop = dump_message(ControlMsg(action="emergency_stop"))
+    texts = [cmd(1), arm, cmd(2), dump_message(PingMsg(id=1, t0_ns=0)), estop, arm, cmd(3)]
+    handled: list[Any] = []
+    superseded: list[Any] = []
+
+    async def handle(msg: Any, t1: int) -> None:
+        handled.append(msg)
+
+    def run(texts: list[str]) -> None:
+        handled.clear()
+        superseded.clear()
+        asyncio.run(
+            serve_inbound(
+                BurstSocket(texts),  # type: ignore[arg-type]
+                where="/ws/control",
+                allowed=(CommandMsg, StopMsg, PingMsg, ControlMsg),
+                handle=handle,
+                reply=lambda t: None,
+                clock_ns=lambda: 0,
+                stops_first=True,
+                on_superseded=lambda msgs, t: superseded.extend(msgs),
+            )
+        )
+
+    run(texts)
+    assert [getattr(m, "action", type(m).__name__) for m in handled] == [
+        "emergency_stop",
+        "PingMsg",
+        "arm",
+        "CommandMsg",
+    ]
+    assert handled[3].seq == 3  # the arm and the command sent after the emergency stop: handled, in order
+    assert [getattr(m, "action", getattr(m, "seq", None)) for m in superseded] == [1, "arm", 2]
+    run([cmd(1), arm, dump_message(StopMsg(seq=0))])
+    assert [type(m).__name__ for m in handled] == ["StopMsg", "ControlMsg"] and handled[1].action == "arm"
+    assert [m.seq for m in superseded] == [1]
+
+
+def test_a_stop_the_socket_does_not_accept_is_not_pre_parsed() -> None:
+    """Read-ahead must not let a stop past ``allowed``: on a socket without stops it is refused in its order."""
+    replies: list[str] = []
+    handled: list[Any] = []
+
+    async def handle(msg: Any, t1: int) -> None:
+        handled.append(msg)
+
+    asyncio.run(
+        serve_inbound(
+            BurstSocket([dump_message(PingMsg(id=1, t0_ns=0)), dump_message(StopMsg(seq=0))]),  # type: ignore[arg-type]
+            where="/ws/telemetry",
+            allowed=(PingMsg,),
+            handle=handle,
+            reply=replies.append,
+            clock_ns=lambda: 0,
+            stops_first=True,
+        )
+    )
+    assert [type(m).__name__ for m in handled] == ["PingMsg"]
+    assert len(replies) == 1 and '"not_allowed"' in replies[0]

@@ -3,9 +3,14 @@ the watchdog."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import struct
+import termios
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import httpx
@@ -13,7 +18,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection
 
-from app.protocol.messages import PingMsg, StopMsg, dump_message
+from app.protocol.messages import ControlMsg, PingMsg, StopMsg, dump_message
 from tests.wsutil import bearer_ws, command, drive_until_tip_moves, recv_frame, recv_type
 
 TOKEN = "test-link-token-0123456789"
@@ -127,3 +132,69 @@ def test_truth_and_health_endpoints(surgery: Callable[..., Any], wait: Callable[
     assert len(truth["tip_px"]) == 2 and truth["depth_mm"] > 0
     health = httpx.get(s.base_url + "/healthz", timeout=5)
     assert health.status_code == 200 and health.json()["ok"] is True
+
+
+def unacked_bytes(conn: ClientConnection) -> int:
+    """Bytes this connection sent that the peer's kernel has not acknowledged yet (Linux ``TIOCOUTQ``): 0 once
+    everything sent sits in the server's receive buffer."""
+    out = fcntl.ioctl(conn.socket.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
+    return int(struct.unpack("i", out)[0])
+
+
+@contextlib.contextmanager
+def loop_held(site: Any, timeout: float) -> Iterator[None]:
+    """Hold the surgery site's event loop (a callback blocks it on an event) so that what the test sends meanwhile
+    waits unread in the socket, as behind a busy loop; released on exit. Synchronised by events, not sleeps."""
+    loop = site._capture.loop
+    entered, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        entered.set()
+        release.wait(timeout)
+
+    loop.call_soon_threadsafe(hold)
+    assert entered.wait(timeout), "the surgery site's loop did not take the hold"
+    try:
+        yield
+    finally:
+        release.set()
+
+
+@pytest.mark.parametrize("urgent", ["stop", "emergency_stop"])
+def test_a_stop_behind_queued_commands_is_applied_first(
+    surgery: Callable[..., Any], tmo: Callable[[float], float], wait: Callable[..., Any], urgent: str
+) -> None:
+    """Issue 15, item 1 (the surgery site's side): a stop, or an emergency stop, that arrives behind a backlog of
+    commands (the site's loop was busy) is applied before them; the commands ahead of it are moot and never
+    applied (applied after the stop they would restart motion), and an ``arm`` ahead of an emergency stop must
+    not re-arm the rig after it (ahead of a plain stop it is kept, after the stop: armed and at rest, as sent).
+    The backlog reaches the server's socket while its loop is held, so it is read at once: without stops first
+    all 100 commands would be applied before the stop."""
+    s = surgery()
+    site = s.site
+    with ws(s.ws_url + "/ws/control") as ctl:
+        assert json.loads(ctl.recv(timeout=tmo(5)))["type"] == "status"
+        applied0, events0 = site.gate.commands, len(site.stops)
+        with loop_held(site, tmo(10)):
+            for seq in range(1, 51):
+                ctl.send(command(seq, 5.0))
+            ctl.send(dump_message(ControlMsg(action="arm")))
+            for seq in range(51, 101):
+                ctl.send(command(seq, 5.0))
+            ctl.send(
+                dump_message(StopMsg(seq=0, reason="backlog stop"))
+                if urgent == "stop"
+                else dump_message(ControlMsg(action="emergency_stop", by="test"))
+            )
+            ctl.send(dump_message(PingMsg(id=9, t0_ns=0)))
+            wait(lambda: unacked_bytes(ctl) == 0, 5, "the backlog in the server's receive buffer")
+        while (m := json.loads(ctl.recv(timeout=tmo(5))))["type"] != "pong":  # everything sent has been handled
+            assert m["type"] != "error", m
+        applied = site.gate.commands - applied0
+        kinds = [e.kind for e in site.stops[events0:]]
+        print(f"\n{urgent} behind 100 commands and an arm: {site.superseded} overtaken, {applied} applied, {kinds}")
+        assert (site.superseded, applied) == (100, 0)
+        assert kinds == (["stop", "arm"] if urgent == "stop" else ["emergency_stop"]), kinds
+        assert site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 0.0
+        assert site.supervisor.armed is (urgent == "stop")  # the arm before an emergency stop did not re-arm
+        assert site.status()["superseded_commands"] == 100
