@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import hashlib
 import logging
 import secrets
 import time
@@ -331,7 +330,9 @@ async def _join(site: OperationSite, ws: WebSocket) -> tuple[Participant, list[O
         assert isinstance(msg, JoinMsg)
         now = site.clock_ns()
         site.join_limits["address"].take(ws.client.host if ws.client else "?", now)
-        site.join_limits["invitation"].take(hashlib.sha256(msg.token.encode()).hexdigest(), now)
+        # Per invitation: keyed by the session and role a valid token opens, so made-up tokens grow nothing.
+        session, role = site.sessions.registry.authenticate(msg.token)
+        site.join_limits["invitation"].take(f"{session.session_id}/{role.value}", now)
         return site.sessions.join(msg, now)
     except (ProtocolError, PermissionDenied, TimeoutError, RateLimited) as exc:
         detail = str(exc) or "no join message in time"

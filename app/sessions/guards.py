@@ -71,6 +71,10 @@ class KeyedRateLimit:
         self._buckets: dict[str, CommandRateLimit] = {}
         self.refused = 0
 
+    def __len__(self) -> int:
+        """How many keys have a bucket now."""
+        return len(self._buckets)
+
     def take(self, key: str, now_ns: int) -> None:
         bucket = self._buckets.get(key)
         if bucket is None:

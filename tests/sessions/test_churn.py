@@ -111,3 +111,65 @@ def test_observer_churn_leaves_the_controller_connected_with_a_short_list(
     )
     db.close()
     assert kinds.get("join", 0) == outcomes["welcome"] + 1 and kinds.get("leave", 0) >= outcomes["welcome"]
+
+
+def test_unlimited_churn_with_a_controller_not_reading_keeps_it_connected(
+    surgery: Any, operation: Any, wait: Any, tmo: Callable[[float], float], tmp_path: Path
+) -> None:
+    """The review's repro without the join limit (lifted here, as for a crowd of real observers behind one
+    address): 300 observers join and leave while the controller does not read at all (a page on a poor link,
+    at its worst). Every churner is welcomed; the participant list stays one entry, no session message the
+    controller gets names more than 20 observers, and afterwards the controller is still connected, holds
+    control and gets frames. (Before the fix each message listed everyone who ever joined.)"""
+    s = surgery()
+    o = operation(s, db_path=tmp_path / "rec.sqlite", join_burst=10 * CYCLES)
+    wait(lambda: o.site.link.up, 10, "the link")
+    site, session = o.site, o.site.sessions.registry.sessions()[0]
+    ctl, welcome = join(o.ws_url, o.tokens["instructor"], "Dr I", tmo(5))  # bounded client buffer: stops reading
+    client = site.participants[welcome["participant_id"]][1]
+    relayed0, sent0, dropped0 = site.frames_relayed, client.sent_frames, client.dropped_frames
+    outcomes: dict[str, int] = {}
+    for _ in range(CYCLES):  # the controller reads nothing meanwhile
+        r = _churn_once(o.ws_url, o.tokens["observer"], tmo(5))
+        outcomes[r] = outcomes.get(r, 0) + 1
+    assert outcomes == {"welcome": CYCLES}, outcomes
+    wait(lambda: len(site.participants) == 1, 10, "the churners to be gone")
+    assert not client.closed.is_set(), f"controller closed: {client.close_reason}"
+    # Now read everything that waited, up to a pong: the largest session message, and frames.
+    largest = frames = 0
+    ctl.send(dump_message(PingMsg(id=78, t0_ns=0)))
+    while True:
+        m = ctl.recv(timeout=tmo(5))
+        if isinstance(m, bytes):
+            frames += 1
+            continue
+        if '"type":"session"' in m:
+            largest = max(largest, len(m))
+        elif json.loads(m).get("id") == 78:
+            break
+    relayed = site.frames_relayed - relayed0
+    sent, dropped = client.sent_frames - sent0, client.dropped_frames - dropped0
+    print(
+        f"\nunlimited churn, controller not reading: {outcomes}; frames relayed {relayed}, sent {sent}, replaced "
+        f"{dropped}; largest session message {largest} B; control messages replaced {client.replaced_messages}"
+    )
+    assert 0 < largest < 4000, largest
+    assert frames > 0 and sent + dropped >= relayed - 2, (frames, relayed, sent, dropped)
+    assert session.controller == welcome["participant_id"]
+    assert [p["id"] for p in session.public()["participants"]] == [welcome["participant_id"]]  # type: ignore[union-attr]
+    ctl.close()
+
+
+def test_made_up_invitations_grow_no_join_limit(
+    surgery: Any, operation: Any, wait: Any, tmo: Callable[[float], float]
+) -> None:
+    """The per-invitation join limit is keyed by the invitation a token opens, after checking it: joins with
+    made-up tokens are refused as unauthorized and leave no bucket behind (they only count against the address)."""
+    o = operation(surgery(), join_burst=100)
+    limits = o.site.join_limits
+    for i in range(5):
+        assert _churn_once(o.ws_url, f"made-up-invitation-token-{i:04d}", tmo(5)) == "unauthorized"
+    assert len(limits["invitation"]) == 0 and len(limits["address"]) == 1
+    assert _churn_once(o.ws_url, o.tokens["observer"], tmo(5)) == "welcome"
+    assert _churn_once(o.ws_url, o.tokens["observer"], tmo(5)) == "welcome"
+    assert len(limits["invitation"]) == 1
