@@ -173,10 +173,13 @@ class SessionService:
     def local_master(self, origin: str, msg: CommandMsg | StopMsg, now_ns: int) -> CommandMsg | StopMsg:
         """Check a command from a master attached to the operation site itself (Wiimote handle, OpenIGTLink
         tool). It acts for the current control holder: refused while nobody holds control; the same range and
-        rate limits as a browser. Stops are always allowed."""
-        if isinstance(msg, StopMsg):
-            return msg
+        rate limits as a browser. Stops are always allowed, and recorded accepted in the holder's session when
+        someone holds control."""
         holder = self._controller()
+        if isinstance(msg, StopMsg):
+            if holder is not None:
+                self._record_command(holder, msg, now_ns, accepted=True, reason=f"via {origin}: {msg.reason}")
+            return msg
         if holder is None:
             raise PermissionDenied(f"nobody holds control, so the {origin} handle may not move the catheter")
         self._guards.setdefault(f"local:{origin}", _Guards()).rate.take(now_ns)

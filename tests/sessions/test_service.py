@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -111,6 +112,22 @@ def test_a_stop_is_never_refused_for_rate_or_seq(svc: SessionService) -> None:
     assert len(stops) == 4 and all(r[2] == 1 for r in stops), stops
     # Stops use up neither rate tokens nor sequence numbers: the next command is judged as if they never were.
     assert svc.command(inst, cmd(101), 2_000_000_000).seq == 101
+
+
+def test_a_local_masters_stop_is_applied_and_recorded_accepted(svc: SessionService) -> None:
+    """Issue 15, item 1, for the masters attached to the operation site (Wiimote handle, OpenIGTLink tool): a stop
+    passes whatever its seq and rate, with or without a control holder, and is recorded accepted in the holder's
+    session."""
+    s, links = svc.create("A", 0)
+    assert svc.local_master("wiimote", StopMsg(seq=0, reason="handle stop"), 1).seq == 0  # nobody holds control
+    svc.join(JoinMsg(token=token(links["instructor"]), name="Dr I"), 2)  # holds control
+    for seq in range(1, 201):  # a burst beyond the rate limit
+        with contextlib.suppress(SafetyError):
+            svc.local_master("igtl", cmd(seq), 3)
+    for stop in (StopMsg(seq=0, reason="handle stop"), StopMsg(seq=7, reason="handle stop")):
+        assert svc.local_master("igtl", stop, 3) == stop
+    stops = [r for r in _commands(svc, s.session_id) if r[0] == "stop"]
+    assert [r[2] for r in stops] == [1, 1], stops
 
 
 def test_who_may_stop(svc: SessionService) -> None:
