@@ -36,6 +36,7 @@ from app.protocol.messages import (
 __all__ = ["pong", "serve_inbound"]
 
 MAX_READ_AHEAD = 256  # messages taken off the socket but not handled yet (beyond it: stop reading, back-pressure)
+MAX_READ_AHEAD_BYTES = 4 << 20  # and their bytes: a burst of 1 MiB messages must not pile up in memory
 
 
 def pong(msg: PingMsg, t1_ns: int, t2_ns: int) -> str:
@@ -135,6 +136,11 @@ def _moot(item_text: str | None, urgent: Urgent) -> CommandMsg | ControlMsg | No
     return None
 
 
+def _size(message: dict[str, Any]) -> int:
+    data = message.get("text") or message.get("bytes") or b""
+    return len(data)
+
+
 class _ReadAhead:
     """Messages taken off the socket as they arrive; :meth:`next` hands out a waiting stop first."""
 
@@ -142,19 +148,21 @@ class _ReadAhead:
         self.ws, self.clock_ns, self.allowed = ws, clock_ns, allowed
         self.queue: deque[tuple[dict[str, Any], int, Urgent | None]] = deque()
         self.stops = 0  # stops waiting in the queue
+        self.bytes = 0  # bytes waiting in the queue
         self.changed = asyncio.Event()
         self.error: BaseException | None = None
 
     async def read(self) -> None:
         try:
             while True:
-                while len(self.queue) >= MAX_READ_AHEAD:
+                while len(self.queue) >= MAX_READ_AHEAD or self.bytes >= MAX_READ_AHEAD_BYTES:
                     self.changed.clear()
                     await self.changed.wait()
                 message = await self.ws.receive()
                 stop = _urgent(message.get("text"), self.allowed)
                 self.queue.append((message, self.clock_ns(), stop))
                 self.stops += stop is not None
+                self.bytes += _size(message)
                 self.changed.set()
                 if message["type"] == "websocket.disconnect":
                     return
@@ -177,6 +185,7 @@ class _ReadAhead:
                 item = self.queue.popleft()
                 if (moot := _moot(item[0].get("text"), urgent)) is not None:
                     superseded.append(moot)
+                    self.bytes -= _size(item[0])
                 else:
                     kept.append(item)
             stop_item = self.queue.popleft()
@@ -184,5 +193,6 @@ class _ReadAhead:
         else:
             stop_item = self.queue.popleft()
         self.stops -= stop_item[2] is not None
+        self.bytes -= _size(stop_item[0])
         self.changed.set()  # room for the reader
         return stop_item[0], stop_item[1], stop_item[2], superseded

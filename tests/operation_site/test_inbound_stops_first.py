@@ -8,7 +8,7 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
-from app.inbound import serve_inbound
+from app.inbound import MAX_READ_AHEAD_BYTES, serve_inbound
 from app.protocol.messages import CommandMsg, ControlMsg, PingMsg, StopMsg, dump_message
 
 
@@ -141,3 +141,48 @@ def test_a_stop_the_socket_does_not_accept_is_not_pre_parsed() -> None:
     )
     assert [type(m).__name__ for m in handled] == ["PingMsg"]
     assert len(replies) == 1 and '"not_allowed"' in replies[0]
+
+
+def test_read_ahead_is_bounded_in_bytes() -> None:
+    """A burst of large messages waits in the socket, not in memory: while the handler is busy the reader takes
+    at most about ``MAX_READ_AHEAD_BYTES`` off the socket; every message is still handled, in order."""
+    big = dump_message(PingMsg(id=1, t0_ns=0))[:-1] + ', "pad": "' + "x" * 900_000 + '"}'  # invalid: extra field
+    sock = BurstSocket([big] * 12)
+    received = 0
+    original = sock.receive
+
+    async def counting_receive() -> dict[str, Any]:
+        nonlocal received
+        received += 1
+        return await original()
+
+    sock.receive = counting_receive  # type: ignore[method-assign]
+    replies: list[str] = []
+    go = asyncio.Event()
+
+    async def reply(text: str) -> None:
+        replies.append(text)
+        await go.wait()  # the handler is stuck on the first answer
+
+    async def main() -> int:
+        task = asyncio.create_task(
+            serve_inbound(
+                sock,  # type: ignore[arg-type]
+                where="/ws",
+                allowed=(PingMsg, StopMsg),
+                handle=lambda msg, t: asyncio.sleep(0),
+                reply=reply,
+                clock_ns=lambda: 0,
+                stops_first=True,
+            )
+        )
+        for _ in range(200):  # let the reader run as far as it may (yields, not a timed wait)
+            await asyncio.sleep(0)
+        taken = received
+        go.set()
+        await task
+        return taken
+
+    taken = asyncio.run(main())
+    assert taken <= MAX_READ_AHEAD_BYTES // 900_000 + 2 < 12, taken  # not the whole burst
+    assert len(replies) == 12 and all('"invalid"' in r for r in replies)
