@@ -131,6 +131,12 @@ def live() -> Iterator[dict[str, Any]]:
         s.stop()
 
 
+# The servers run in threads of this process and websockets' keepalive pings draw from the global ``random``
+# (``random.getrandbits``); Hypothesis sees the global state change during a draw and blames the strategies,
+# more often on a loaded machine. Our strategies use no ``random``: that one warning is not an error here.
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:Do not use the `random` module inside strategies:hypothesis.errors.HypothesisDeprecationWarning"
+)
 FUZZ = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
