@@ -52,6 +52,7 @@ from app.protocol.messages import (
     JoinMsg,
     LinkMsg,
     PingMsg,
+    SessionStateMsg,
     StatusMsg,
     StopMsg,
     dump_message,
@@ -60,6 +61,7 @@ from app.protocol.messages import (
 from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
 from app.serving import api_docs_options, site_lifespan, tune_for_latency
 from app.sessions.api import make_router
+from app.sessions.guards import KeyedRateLimit, RateLimited
 from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry
 from app.sessions.roles import Action, PermissionDenied, Role
@@ -71,6 +73,7 @@ log = logging.getLogger(__name__)
 
 BROWSER_ACCEPTS = (CommandMsg, StopMsg, PingMsg, DrawnMsg, FeedbackModeMsg, ControlMsg)
 CLOSE_POLICY = 1008
+CLOSE_TRY_LATER = 1013
 
 
 class OperationSite:
@@ -111,6 +114,11 @@ class OperationSite:
         self.scene_gate = SceneGate()  # who may open the 3D views under /3d/ (app/operation_site/scene_proxy.py)
         self.sockets: dict[str, WebSocket] = {}  # participant id -> its /ws (to disconnect on revoke / end)
         self.sessions.restore()  # invitations kept in the recording work across a restart until they expire
+        # Joins per invitation and per address (an observer link must not be a way to flood every session).
+        self.join_limits = {
+            kind: KeyedRateLimit(settings.join_rate_per_s, settings.join_burst, f"join{what}")
+            for kind, what in (("invitation", " with this invitation"), ("address", " from this address"))
+        }
         self._next_seq = 1  # commands are re-sequenced on the site link (continuing above the surgery site's)
 
     # ---- SiteContext ----------------------------------------------------------------------------------------------
@@ -282,7 +290,7 @@ class OperationSite:
             self._deliver_error(msg)
             self._notify(msg)
             return
-        self.fanout.publish_json(dump_message(msg))
+        self.fanout.publish_json(dump_message(msg), "status" if isinstance(msg, StatusMsg) else None)
         self._notify(msg)
 
     def _deliver_error(self, msg: ErrorMsg) -> None:
@@ -307,12 +315,14 @@ class OperationSite:
         return n
 
     def deliver(self, outbound: Iterable[Outbound]) -> None:
-        """Send session messages to the browsers they are for."""
+        """Send session messages to the browsers they are for. A session state is a snapshot: a newer one
+        replaces one still waiting in a browser's queue (:mod:`app.fanout`)."""
         for o in outbound:
             text = dump_message(o.msg)
+            key = "session" if isinstance(o.msg, SessionStateMsg) else None
             for pid, (p, client) in tuple(self.participants.items()):
                 if p.session_id == o.session_id and o.participant_id in (None, pid):
-                    client.offer_json(text)
+                    client.offer_json(text, key)
 
     def _on_state(self, msg: LinkMsg) -> None:
         self.fanout.publish_json(dump_message(msg))
@@ -433,15 +443,23 @@ async def _join(site: OperationSite, ws: WebSocket) -> tuple[Participant, list[O
             raise ProtocolError("send a JSON join message first", "unauthorized")
         msg = parse_message(text, allowed=(JoinMsg,))
         assert isinstance(msg, JoinMsg)
-        return site.sessions.join(msg, site.clock_ns())
-    except (ProtocolError, PermissionDenied, TimeoutError) as exc:
+        now = site.clock_ns()
+        site.join_limits["address"].take(ws.client.host if ws.client else "?", now)
+        # Per invitation: keyed by the session and role a valid token opens, so made-up tokens grow nothing.
+        session, role = site.sessions.registry.authenticate(msg.token)
+        site.join_limits["invitation"].take(f"{session.session_id}/{role.value}", now)
+        return site.sessions.join(msg, now)
+    except (ProtocolError, PermissionDenied, TimeoutError, RateLimited) as exc:
         detail = str(exc) or "no join message in time"
         if isinstance(exc, ProtocolError) and exc.code == "not_allowed":
             detail = "join first: the first message must be {'type': 'join', 'token': <invitation token>}"
+        code, close = (
+            ("rate_limited", CLOSE_TRY_LATER) if isinstance(exc, RateLimited) else ("unauthorized", CLOSE_POLICY)
+        )
         log.warning("refused a browser from %s: %s", ws.client, detail)
         with contextlib.suppress(Exception):
-            await ws.send_text(dump_message(ErrorMsg(code="unauthorized", detail=detail[:1000], count=1)))
-            await ws.close(code=CLOSE_POLICY, reason=detail[:120])
+            await ws.send_text(dump_message(ErrorMsg(code=code, detail=detail[:1000], count=1)))
+            await ws.close(code=close, reason=detail[:120])
         return None
 
 
@@ -503,6 +521,8 @@ async def _serve_browser(site: OperationSite, ws: WebSocket) -> None:
             reply=client.offer_json,
             clock_ns=site.clock_ns,
             on_refused=refused,
+            stops_first=True,  # a stop behind a burst of this browser's commands is handled first
+            on_superseded=lambda cmds, t: site.sessions.superseded(p, cmds, t),
         )
     except (WebSocketDisconnect, RuntimeError):
         pass

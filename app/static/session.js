@@ -37,8 +37,8 @@
     b.onclick = () => sessionAdmin("revoke", { roles: [b.dataset.revoke] });
   }
   $("end-session").onclick = () => sessionAdmin("end", {});
-  document.addEventListener("keydown", (e) => { // Escape = emergency stop for the instructor
-    if (e.code === "Escape" && T.role === "instructor") control("emergency_stop");
+  document.addEventListener("keydown", (e) => { // Escape = emergency stop: instructors and whoever holds control
+    if (e.code === "Escape" && (T.role === "instructor" || T.hasControl)) control("emergency_stop");
   });
 
   function render() {
@@ -78,6 +78,12 @@
           b.onclick = () => control("grant", p.id);
           li.append(b);
         }
+        ul.append(li);
+      }
+      const listedObservers = s.participants.filter((p) => p.role === "observer").length;
+      if ((s.observers || 0) > listedObservers) { // the server names 20 observers and counts the rest
+        const li = document.createElement("li");
+        li.textContent = `… and ${s.observers - listedObservers} more observers`;
         ul.append(li);
       }
       for (const b of document.querySelectorAll("#session-actions [data-role]")) {

@@ -193,6 +193,7 @@ class SurgerySite:
         self.images_sent = 0
         self.bad_messages = 0
         self.control_clients = 0
+        self.superseded = 0  # commands a later stop overtook before they were applied (app/inbound.py)
         self.telemetry_clients = 0  # read by the capture thread (an int: no locking needed)
         self.capture_error: str | None = None
         self.stops: list[GateEvent] = []  # every stop and safety event, for /api/status and the tests
@@ -287,7 +288,8 @@ class SurgerySite:
         self.broadcast(EventMsg(kind="source_failed", detail=self.capture_error[:500], t_ns=self.clock_ns()))
 
     def broadcast(self, msg: EventMsg | StatusMsg) -> None:
-        self.fanout.publish_json(dump_message(msg))
+        # A status is a snapshot: a newer one replaces one still queued for a slow subscriber (app/fanout.py).
+        self.fanout.publish_json(dump_message(msg), "status" if isinstance(msg, StatusMsg) else None)
 
     def announce(self, ev: GateEvent) -> None:
         """Log a safety event with its reason and show it to everyone (telemetry subscribers)."""
@@ -338,6 +340,7 @@ class SurgerySite:
             "control_clients": self.control_clients,
             "commands": self.gate.commands,
             "refused_commands": self.gate.refused,
+            "superseded_commands": self.superseded,
             "bad_messages": self.bad_messages,
             "watchdog_fired": self.watchdog.fired_count,
             "watchdog_ms": self.settings.watchdog_ms,
@@ -370,7 +373,7 @@ class SurgerySite:
                 self.broadcast(EventMsg(kind="feedback_mode", detail=msg.mode, t_ns=now_ns))
             return
         if isinstance(msg, ControlMsg):
-            self.announce(self.gate.control(msg, now_ns))
+            self.announce(self.gate.control(msg, now_ns, by=msg.by or "the operation site"))
             return
         late = self.gate.late
         if isinstance(msg, StopMsg):
@@ -382,6 +385,14 @@ class SurgerySite:
         # The operation site's seq-0 safe stops are not commands of the operator; a late command was not applied.
         if msg.seq > 0 and self.gate.late == late:
             self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns())
+
+    def overtaken(self, msgs: list[CommandMsg | ControlMsg]) -> None:
+        """Messages a later stop overtook before they were applied (app/inbound.py): never applied; counted."""
+        for msg in msgs:
+            if isinstance(msg, CommandMsg):
+                self.superseded += 1
+            else:
+                log.warning("an arm sent before an emergency stop was dropped (%s)", msg.by or "the operation site")
 
     def control_lost(self, detail: str) -> None:
         """A control connection closed: stop and disarm (motion only after an explicit re-arm)."""
@@ -451,6 +462,8 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
             reply=ws.send_text,
             clock_ns=site.clock_ns,
             on_refused=refused,
+            stops_first=True,  # a stop behind queued commands is applied first; those commands are moot
+            on_superseded=lambda msgs, t: site.overtaken(msgs),
         )
     except WebSocketDisconnect as exc:
         detail = f"control connection closed (code {exc.code})"

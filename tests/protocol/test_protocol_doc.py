@@ -115,8 +115,8 @@ def test_session_objects_are_documented_key_for_key() -> None:
     documented_session = _keys("The `welcome.session` object:")
     assert documented_session == list(session)
     assert _keys("The `session.state` object:") == [k for k in state if k not in session]
-    participants = _table(_section("5. JSON messages").split("The `welcome.session` object:", 1)[1])[-1]
-    assert participants[0] == "`participants`"
+    rows = _table(_section("5. JSON messages").split("The `welcome.session` object:", 1)[1])
+    participants = next(r for r in rows if r[0] == "`participants`")
     assert _ticked(participants[1]) == list(session["participants"][0])
     # the documented example has exactly the real shape
     example = next(json.loads(t) for t in EXAMPLES if '"type":"session"' in t)
