@@ -8,8 +8,9 @@ Reuse them from any test folder:
   ``served.tokens[role]`` are its invitation tokens, ``served.join_url(role)`` the page URL that joins it
   (the first instructor to join holds control).
 - ``browser`` (session) and ``page`` drive /usr/bin/chromium through Playwright with the team's launch args.
-- ``tmo(seconds)`` scales a timeout by ``TELECATH_TEST_TIMEOUT_FACTOR``; ``wait_until(pred, seconds, what)``
-  waits for a condition (no sleeps as synchronisation).
+- ``tmo(seconds)`` scales a timeout by the machine's load and ``TELECATH_TEST_TIMEOUT_FACTOR``
+  (:mod:`tests.timeouts`); ``wait_until(pred, seconds, what)`` waits for a condition (no sleeps as
+  synchronisation).
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
 from app.surgery_site.world import make_tracker
+from tests.timeouts import scaled, timeout_factor
 
-TIMEOUT_FACTOR = float(os.environ.get("TELECATH_TEST_TIMEOUT_FACTOR", "1"))
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
     "--headless=new",
@@ -46,26 +47,22 @@ CHROMIUM_ARGS = [
 TEST_TOKEN = "test-link-token-0123456789"
 
 
-def scaled(seconds: float) -> float:
-    """A timeout scaled by TELECATH_TEST_TIMEOUT_FACTOR."""
-    return seconds * TIMEOUT_FACTOR
-
-
 def wait_until(predicate: Callable[[], Any], seconds: float, what: str, interval_s: float = 0.005) -> Any:
     """Poll ``predicate`` until it returns something truthy (returned), or fail after ``seconds`` (scaled)."""
-    deadline = time.monotonic() + scaled(seconds)
+    limit = scaled(seconds)
+    deadline = time.monotonic() + limit
     while True:
         value = predicate()
         if value:
             return value
         if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {scaled(seconds):.1f} s waiting for {what}")
+            pytest.fail(f"timed out after {limit:.1f} s (x{timeout_factor():.1f} for load) waiting for {what}")
         time.sleep(interval_s)
 
 
 @pytest.fixture
 def tmo() -> Callable[[float], float]:
-    """``tmo(seconds)``: a timeout scaled by TELECATH_TEST_TIMEOUT_FACTOR."""
+    """``tmo(seconds)``: a timeout scaled by the machine's load and TELECATH_TEST_TIMEOUT_FACTOR."""
     return scaled
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import os
 from typing import Any
 
 import numpy as np
@@ -15,12 +14,7 @@ from app.igtl.messages import IgtlMessage, decode
 from app.operation_site.components import TelemetrySubscriber
 from app.protocol.messages import CommandMsg, StopMsg
 from app.protocol.telemetry import Relay, Telemetry, encode_telemetry, quantise_shape
-
-FACTOR = float(os.environ.get("TELECATH_TEST_TIMEOUT_FACTOR", "1"))
-
-
-def timeout(seconds: float) -> float:
-    return seconds * FACTOR
+from tests.timeouts import scaled as timeout  # load-aware: see tests/timeouts.py
 
 
 class FakeSite:

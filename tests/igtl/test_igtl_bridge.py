@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import socket
 import struct
-import time
 from collections.abc import Awaitable, Callable
 
 import numpy as np
@@ -17,6 +16,7 @@ from app.igtl.header import Header, pack_header, pack_message, unix_ns_from_time
 from app.igtl.messages import PolyData, Status, StatusCode, Transform, encode_message
 from app.igtl.server import REPLY_DEVICE
 from app.protocol.messages import CommandMsg, EventMsg, LinkMsg
+from app.protocol.telemetry import Telemetry
 
 from .fakes import FakeSite, RawClient, shape_points, telemetry, timeout
 
@@ -205,16 +205,18 @@ def test_other_transforms_reach_the_pose_hook_in_world_frame() -> None:
 
 
 def test_client_that_stops_reading_delays_nobody() -> None:
-    """A stalled client: publishing stays O(µs), a reading client gets every frame at once, the stalled
-    client's buffer stays bounded and, when it reads again, it gets the newest frame, not a backlog."""
+    """A stalled client: every frame still reaches, in order, the subscriber called right after the bridge (during
+    the same push) and a reading client (before the next frame is pushed); the stalled client's buffer stays
+    bounded and, when it reads again, it gets the newest frame, not a backlog. What happened is checked (frames,
+    order, counts), not how long a push took: timings are in bench/igtl.py."""
 
     async def main() -> None:
         site = FakeSite()
         arrivals: list[int] = []
 
-        class Browser:  # the browsers' stand-in: another subscriber on the same loop
-            def on_telemetry(self, frame: object, raw: bytes) -> None:
-                arrivals.append(time.perf_counter_ns())
+        class Browser:  # the browsers' stand-in: another subscriber on the same loop, called after the bridge
+            def on_telemetry(self, frame: Telemetry, raw: bytes) -> None:
+                arrivals.append(frame.frame_id)
 
             def on_message(self, msg: object) -> None:
                 pass
@@ -229,17 +231,14 @@ def test_client_that_stops_reading_delays_nobody() -> None:
         fast = await connected(bridge)
         pts = shape_points(90)
         n_frames = 400
-        push_ns = []
         for i in range(1, n_frames + 1):
-            t0 = time.perf_counter_ns()
             site.push(telemetry(i, tip_mm=(float(i), 0.0, 100.0), shape=pts))
-            push_ns.append(time.perf_counter_ns() - t0)
+            # the bridge's handler returned without waiting for the stalled socket: the next subscriber already
+            # has frame i, before this loop ran anything else
+            assert arrivals[-1] == i
             raw, tip = await fast.recv_until(DEVICE_TIP, seconds=2)
-            assert isinstance(tip, Transform) and tip.matrix[0, 3] == -float(i)
-        assert len(arrivals) == n_frames
-        # on_telemetry returns at once: the browser stand-in, called right after it, is not held up
-        assert sorted(push_ns)[len(push_ns) // 2] < 1_000_000 * timeout(1)
-        assert max(push_ns) < 20_000_000 * timeout(1)
+            assert isinstance(tip, Transform) and tip.matrix[0, 3] == -float(i)  # the reading client: every frame
+        assert arrivals == list(range(1, n_frames + 1))
         stats = {s["peer"]: s for s in bridge.server.stats()}
         slow = next(s for p, s in stats.items() if p.endswith(f":{stalled.getsockname()[1]}"))
         assert int(slow["overwritten"]) > 0  # stale frames were replaced, not queued

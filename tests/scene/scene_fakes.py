@@ -12,9 +12,8 @@ import pytest
 
 from app.protocol.messages import CommandMsg, HelloMsg, StopMsg
 from app.protocol.telemetry import Relay, Telemetry, quantise_shape
-from tests.conftest import TIMEOUT_FACTOR, scaled, wait_until
+from tests.conftest import scaled, wait_until
 
-FACTOR = TIMEOUT_FACTOR  # kept under its old name (tests import it from here)
 wait_for = wait_until  # the one shared poller; ``wait_for(pred, seconds, what)`` as before
 
 

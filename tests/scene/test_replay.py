@@ -18,7 +18,8 @@ from app.scene.replay import NoSceneData, ReplayRegistry, ReplaySettings, SceneR
 from app.scene.replay_clock import SPEEDS, ReplayClock, frames_due
 from app.sessions.recorder import Recorder
 from tests.scene.recordings import record_3d_session
-from tests.scene.scene_fakes import FACTOR, Viewer, await_for, wait_for
+from tests.scene.scene_fakes import Viewer, await_for, wait_for
+from tests.timeouts import scaled
 from tests.wsutil import join
 
 S = 1_000_000_000
@@ -150,11 +151,11 @@ def test_replay_feeds_the_frames_in_order_at_the_chosen_speed(replay: SceneRepla
         for _fid, pos, wall in fed:
             lag = (wall - t_play) - pos / speed
             assert lag > -2_000_000, f"frame at {pos} ns handed over {-lag} ns early"
-            assert lag < 300_000_000 * FACTOR, f"frame at {pos} ns handed over {lag / 1e6:.0f} ms late"
+            assert lag < scaled(0.3) * 1e9, f"frame at {pos} ns handed over {lag / 1e6:.0f} ms late"
         span = (fed[-1][2] - t_play) / 1e9
         expected = rec.duration_ns / 1e9 / speed
         print(f"{speed}x: {span:.3f} s for {expected:.3f} s of recording/speed")
-        assert expected - 0.005 <= span <= expected + 0.3 * FACTOR
+        assert expected - 0.005 <= span <= expected + scaled(0.3)
         wait_for(lambda: not replay.clock.playing, 5, "the replay to pause at the end")
         # The scene drew the last frame: tip node at the recorded world tip.
         wait_for(lambda: replay.scene.stats.sent and replay.scene.stats.sent[-1][0] == 129, 5, "the last frame")
@@ -243,7 +244,7 @@ def test_replay_stops_when_idle(recording: Any) -> None:
     r = SceneReplay(load_recording(recording[0], "s1"), ReplaySettings(mesh_voxel_mm=3.0, idle_timeout_s=0.3))
     r.start()
     url = r.url
-    assert r.stopped.wait(10 * FACTOR), "an idle replay did not stop"
+    assert r.stopped.wait(scaled(10)), "an idle replay did not stop"
     assert r.stop_reason.startswith("idle") and r.scene.server is None
     with pytest.raises(httpx.TransportError):
         httpx.get(url, timeout=2)
@@ -283,7 +284,7 @@ def test_replay3d_endpoint_auth_errors_and_shutdown(
 
     def post(session: str, secret: str | None) -> httpx.Response:
         headers = {"Authorization": f"Bearer {secret}"} if secret is not None else {}
-        return httpx.post(f"{api}/{session}/replay3d", headers=headers, timeout=30 * FACTOR)
+        return httpx.post(f"{api}/{session}/replay3d", headers=headers, timeout=scaled(30))
 
     assert post(live, None).status_code == 401
     assert post(live, "not-a-token").status_code == 403
@@ -329,13 +330,13 @@ def test_replay3d_of_a_live_simulated_session(
     world = SiteSimWorld(SimWorld(cameras=("front",), seed=3))
     o = operation(surgery(world=world, use_stereo=False), db_path=tmp_path / "live.sqlite")
     sid = o.site.sessions.registry.sessions()[0].session_id
-    watcher, _ = join(o.ws_url, o.tokens["observer"], "watcher", 10 * FACTOR)  # sessions record while joined
+    watcher, _ = join(o.ws_url, o.tokens["observer"], "watcher", scaled(10))  # sessions record while joined
     wait_for(lambda: o.site.sessions.hello is not None and o.site.recorder.frames_written > 12, 30, "a recording")
     watcher.close()
     r = httpx.post(
         f"{o.base_url}/api/recordings/{sid}/replay3d",
         headers={"Authorization": f"Bearer {o.tokens['observer']}"},
-        timeout=30 * FACTOR,
+        timeout=scaled(30),
     )
     assert r.status_code == 200, r.text
     assert r.json()["frames"] > 12
