@@ -7,10 +7,9 @@ from app.errors import CalibrationError
 from app.protocol.messages import HelloMsg
 from app.scene.mapping import TelemetryMapper, camera_infos
 from app.scene.vessels import tree_from_phantom
+from app.sim import cameras as sim_cameras
+from app.sim import phantom as sim_phantom
 from tests.scene.scene_fakes import telemetry
-
-sim_cameras = pytest.importorskip("app.sim.cameras")
-sim_phantom = pytest.importorskip("app.sim.phantom")
 
 
 @pytest.fixture(scope="module")

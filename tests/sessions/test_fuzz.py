@@ -116,8 +116,16 @@ def live() -> Iterator[dict[str, Any]]:
 
 
 FUZZ = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# The servers' threads draw from the global ``random`` while hypothesis draws an example (websockets' keepalive
+# ping payload, ``random.getrandbits``: the operation site's link pings every 5 s, uvicorn every 20 s).
+# Hypothesis then warns that a strategy used ``random``, which under filterwarnings=error failed the test now
+# and then. The strategies here use no ``random``: that one warning is ignored, nothing else.
+OTHER_THREADS_RANDOM = pytest.mark.filterwarnings(
+    "ignore:Do not use the `random` module inside strategies:hypothesis.errors.HypothesisDeprecationWarning"
+)
 
 
+@OTHER_THREADS_RANDOM
 @FUZZ
 @given(case=cases)
 def test_fuzz_browser_socket(live: dict[str, Any], case: str | bytes) -> None:
@@ -129,6 +137,7 @@ def test_fuzz_browser_socket(live: dict[str, Any], case: str | bytes) -> None:
     probe.send_and_check(case)
 
 
+@OTHER_THREADS_RANDOM
 @FUZZ
 @given(case=cases)
 def test_fuzz_surgery_control_socket(live: dict[str, Any], case: str | bytes) -> None:

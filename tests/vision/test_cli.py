@@ -112,7 +112,6 @@ def test_track_a_simulator_recording_against_its_truth(tmp_path: Path) -> None:
     """``telecath sim record`` -> ``telecath track`` on its video: the whole offline path, scored by the truth."""
     import json
 
-    pytest.importorskip("app.sim.record")
     rec = tmp_path / "rec"
     assert main(["sim", "record", "--seconds", "1.5", "--out", str(rec), "--cameras", "front", "--no-png"]) == 0
     out = tmp_path / "tips.csv"

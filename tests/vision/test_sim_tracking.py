@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
-sim_world = pytest.importorskip("app.sim.world")
-sim_catheter = pytest.importorskip("app.sim.catheter")
-
-from app.vision.tracker import PaperTracker  # noqa: E402
+from app.sim import catheter as sim_catheter
+from app.sim import world as sim_world
+from app.vision.tracker import PaperTracker
 
 FPS = 30.0
 
