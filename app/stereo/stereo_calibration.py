@@ -251,7 +251,10 @@ def rectify_points(st: StereoCalibration, side: str, pts_px: npt.ArrayLike) -> F
     if len(p) == 0:
         return np.zeros((0, 2))
     cam, Rr, P = (st.left, st.R1, st.P1) if side == "left" else (st.right, st.R2, st.P2)
-    out = cv2.undistortPoints(p, cam.K, cam.dist, R=Rr, P=P, criteria=_UNDISTORT)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x: only this variant takes the iteration criteria
+        out = cv2.undistortPointsIter(p, cam.K, cam.dist, Rr, P, _UNDISTORT)
+    else:  # OpenCV 5: undistortPoints took them over (undistortPointsIter is gone)
+        out = cv2.undistortPoints(p, cam.K, cam.dist, R=Rr, P=P, criteria=_UNDISTORT)
     return np.asarray(out, np.float64).reshape(-1, 2)
 
 
