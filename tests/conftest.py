@@ -7,6 +7,7 @@ Reuse them from any test folder:
   pair with the link up. ``link_token`` is the token both use. The operation site comes with one session:
   ``served.tokens[role]`` are its invitation tokens, ``served.join_url(role)`` the page URL that joins it
   (the first instructor to join holds control).
+- ``no_leaks`` (autouse) fails the test that leaked a socket, transport, task or thread (tests/leaks.py).
 - ``browser`` (session) and ``page`` drive /usr/bin/chromium through Playwright with the team's launch args.
 - ``tmo(seconds)`` scales a timeout by the machine's load and ``TELECATH_TEST_TIMEOUT_FACTOR``
   (:mod:`tests.timeouts`); ``wait_until(pred, seconds, what)`` waits for a condition (no sleeps as
@@ -31,6 +32,7 @@ from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
 from app.surgery_site.world import make_tracker
+from tests import leaks
 from tests.timeouts import scaled, timeout_factor
 
 CHROMIUM = "/usr/bin/chromium"
@@ -58,6 +60,30 @@ def wait_until(predicate: Callable[[], Any], seconds: float, what: str, interval
         if time.monotonic() > deadline:
             pytest.fail(f"timed out after {limit:.1f} s (x{timeout_factor():.1f} for load) waiting for {what}")
         time.sleep(interval_s)
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Any:
+    """pytest-timeout's per-test limit (pyproject's ``timeout``, or a test's ``@pytest.mark.timeout``) scales
+    with the load like every other wait (tests/timeouts.py), read as the test starts."""
+    marker = item.get_closest_marker("timeout")
+    base = float(marker.args[0]) if marker is not None and marker.args else float(item.config.getini("timeout"))
+    if base > 0:
+        item.add_marker(pytest.mark.timeout(scaled(base)), append=False)
+    return (yield)
+
+
+@pytest.fixture(autouse=True)
+def no_leaks() -> Iterator[None]:
+    """Fails the test that leaked a socket, transport, file, event loop, pending asyncio task or thread
+    (tests/leaks.py): garbage is collected at its teardown, after its own fixtures closed what they opened."""
+    threads = set(threading.enumerate())
+    with leaks.watch() as log:
+        yield
+        found = leaks.collect_leaks()
+    found += log.found + leaks.new_threads_alive(threads)
+    if found:
+        pytest.fail("this test leaked (close what it opens):\n  " + "\n  ".join(found), pytrace=False)
 
 
 @pytest.fixture

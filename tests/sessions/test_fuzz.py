@@ -20,7 +20,16 @@ from app.errors import ProtocolError
 from app.operation_site.server import BROWSER_ACCEPTS
 from app.operation_site.server import create_app as create_operation_app
 from app.operation_site.settings import OperationSettings
-from app.protocol.messages import JoinMsg, PingMsg, dump_message, parse_message
+from app.protocol.messages import (
+    CommandMsg,
+    ControlMsg,
+    FeedbackModeMsg,
+    JoinMsg,
+    PingMsg,
+    StopMsg,
+    dump_message,
+    parse_message,
+)
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
@@ -108,9 +117,29 @@ def live() -> Iterator[dict[str, Any]]:
     o = start_server(create_operation_app(o_settings))
     wait_until(lambda: o.site.link.up, 10, "the link")
     _, links = o.site.sessions.create("fuzz", time.monotonic_ns())
+    token = links["instructor"].split("#join=")[1]
+    # The probes' sockets live as long as the module's servers (opened here, closed at its teardown): a
+    # connection a test opened and left to the next would count as its leak (tests/leaks.py).
+    browser = connect(o.ws_url + "/ws", compression=None, open_timeout=scaled(5), max_size=None)
+    browser.send(dump_message(JoinMsg(token=token, name="fuzzer")))
+    control = connect(
+        s.ws_url + "/ws/control",
+        additional_headers={"Authorization": f"Bearer {TEST_TOKEN}"},
+        compression=None,
+        open_timeout=scaled(5),
+        max_size=None,
+    )
     try:
-        yield {"surgery": s, "operation": o, "token": links["instructor"].split("#join=")[1]}
+        yield {
+            "surgery": s,
+            "operation": o,
+            "token": token,
+            "browser_probe": Probe(browser, BROWSER_ACCEPTS),
+            "control_probe": Probe(control, (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg)),
+        }
     finally:
+        browser.close()
+        control.close()
         o.stop()
         s.stop()
 
@@ -129,31 +158,14 @@ OTHER_THREADS_RANDOM = pytest.mark.filterwarnings(
 @FUZZ
 @given(case=cases)
 def test_fuzz_browser_socket(live: dict[str, Any], case: str | bytes) -> None:
-    probe = live.setdefault("browser_probe", None)
-    if probe is None:
-        conn = connect(live["operation"].ws_url + "/ws", compression=None, open_timeout=5, max_size=None)
-        conn.send(dump_message(JoinMsg(token=live["token"], name="fuzzer")))
-        probe = live["browser_probe"] = Probe(conn, BROWSER_ACCEPTS)
-    probe.send_and_check(case)
+    live["browser_probe"].send_and_check(case)
 
 
 @OTHER_THREADS_RANDOM
 @FUZZ
 @given(case=cases)
 def test_fuzz_surgery_control_socket(live: dict[str, Any], case: str | bytes) -> None:
-    from app.protocol.messages import CommandMsg, ControlMsg, FeedbackModeMsg, StopMsg
-
-    probe = live.setdefault("control_probe", None)
-    if probe is None:
-        conn = connect(
-            live["surgery"].ws_url + "/ws/control",
-            additional_headers={"Authorization": f"Bearer {TEST_TOKEN}"},
-            compression=None,
-            open_timeout=5,
-            max_size=None,
-        )
-        probe = live["control_probe"] = Probe(conn, (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg))
-    probe.send_and_check(case)
+    live["control_probe"].send_and_check(case)
 
 
 def test_servers_survived(live: dict[str, Any]) -> None:
@@ -162,7 +174,3 @@ def test_servers_survived(live: dict[str, Any]) -> None:
     wait_until(lambda: o.site.link.up, 10, "the link after fuzzing")
     n = o.site.frames_relayed
     wait_until(lambda: o.site.frames_relayed > n + 5, 10, "telemetry after fuzzing")
-    for key in ("browser_probe", "control_probe"):
-        probe = live.get(key)
-        if probe is not None:
-            probe.conn.close()
