@@ -77,11 +77,21 @@ def collect_leaks() -> list[str]:
     return found
 
 
-def new_threads_alive(before: set[threading.Thread], grace_s: float = 2.0) -> list[str]:
-    """Threads started since ``before`` that are still alive after ``grace_s`` (load-scaled) seconds."""
+def new_threads_alive(
+    before: set[threading.Thread], grace_s: float = 2.0, ignore: frozenset[str] = frozenset()
+) -> list[str]:
+    """Threads started since ``before`` still alive after ``grace_s`` (load-scaled) seconds. Not counted: names
+    in :data:`PROCESS_THREADS` or ``ignore``, and ``asyncio_N`` executor workers when ``ignore`` holds
+    ``"asyncio_*"``."""
     deadline = time.monotonic() + scaled(grace_s)
+
+    def counted(t: threading.Thread) -> bool:
+        if t in before or not t.is_alive() or t.name in PROCESS_THREADS or t.name in ignore:
+            return False
+        return not ("asyncio_*" in ignore and t.name.startswith("asyncio_"))
+
     while True:
-        alive = [t for t in threading.enumerate() if t not in before and t.is_alive() and t.name not in PROCESS_THREADS]
+        alive = [t for t in threading.enumerate() if counted(t)]
         if not alive or time.monotonic() > deadline:
             return [f"thread {t.name!r} (daemon={t.daemon})" for t in alive]
         time.sleep(0.01)
