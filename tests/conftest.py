@@ -9,6 +9,7 @@ Reuse them from any test folder:
   (the first instructor to join holds control).
 - ``no_leaks`` (autouse) fails the test that leaked a socket, transport, task or thread (tests/leaks.py).
 - ``browser`` (session) and ``page`` drive /usr/bin/chromium through Playwright with the team's launch args.
+- Hypothesis runs without its per-example deadline or too-slow check (the ``telecath`` profile): no wall clock.
 - ``tmo(seconds)`` scales a timeout by the machine's load and ``TELECATH_TEST_TIMEOUT_FACTOR``
   (:mod:`tests.timeouts`); ``wait_until(pred, seconds, what)`` waits for a condition (no sleeps as
   synchronisation).
@@ -24,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from app.operation_site.server import create_app as create_operation_app
 from app.operation_site.settings import OperationSettings
@@ -47,6 +49,12 @@ CHROMIUM_ARGS = [
     "--disable-quic",
 ]
 TEST_TOKEN = "test-link-token-0123456789"
+
+# Hypothesis's per-example deadline (200 ms) and its too-slow health check are wall-clock assertions: on a loaded
+# 2-core machine they failed tests/wiimote/test_reports.py::test_round_trip_0x33 although every example passed.
+# Timings belong in bench/; a test decides on what happened.
+settings.register_profile("telecath", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("telecath")
 
 
 def wait_until(predicate: Callable[[], Any], seconds: float, what: str, interval_s: float = 0.005) -> Any:
@@ -74,14 +82,18 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
 
 
 @pytest.fixture(autouse=True)
-def no_leaks() -> Iterator[None]:
+def no_leaks(request: pytest.FixtureRequest) -> Iterator[None]:
     """Fails the test that leaked a socket, transport, file, event loop, pending asyncio task or thread
-    (tests/leaks.py): garbage is collected at its teardown, after its own fixtures closed what they opened."""
+    (tests/leaks.py): garbage is collected at its teardown, after its own fixtures closed what they opened.
+
+    Playwright's sync API runs an asyncio loop for the module's ``browser``; that loop's executor threads
+    (``asyncio_N``) start when a page first needs one and belong to the module fixture, not to the test."""
     threads = set(threading.enumerate())
+    ignore = frozenset({"asyncio_*"}) if "browser" in request.fixturenames else frozenset()
     with leaks.watch() as log:
         yield
         found = leaks.collect_leaks()
-    found += log.found + leaks.new_threads_alive(threads)
+    found += log.found + leaks.new_threads_alive(threads, ignore=ignore)
     if found:
         pytest.fail("this test leaked (close what it opens):\n  " + "\n  ".join(found), pytrace=False)
 
@@ -224,6 +236,23 @@ def sites(surgery: Callable[..., Served], operation: Callable[..., Served]) -> S
     return Sites(surgery=s, operation=o)
 
 
+class ScaledBrowser:
+    """A Playwright browser whose contexts' default timeouts (30 s for clicks, screenshots, navigations) scale
+    with the load like every other wait (tests/timeouts.py); everything else is the browser's own."""
+
+    def __init__(self, browser: Any) -> None:
+        self._browser = browser
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._browser, name)
+
+    def new_context(self, **kw: Any) -> Any:
+        context = self._browser.new_context(**kw)
+        context.set_default_timeout(scaled(30) * 1000)
+        context.set_default_navigation_timeout(scaled(30) * 1000)
+        return context
+
+
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     """Debian Chromium through Playwright (never skipped: the browser must be installed).
@@ -236,7 +265,7 @@ def browser() -> Iterator[Any]:
     with sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
         try:
-            yield b
+            yield ScaledBrowser(b)
         finally:
             b.close()
 

@@ -150,8 +150,9 @@ def test_scene_view_connects_shows_nodes_and_flies(
                        && Math.abs(o.position.y - {tip[1]}) < 0.01; }}""",
         timeout=t,
     )
-    for btn in page.locator("button.mantine-Notification-closeButton, .mantine-Notification-root button").all():
-        btn.click()  # the "software WebGL" notice would cover the picture
+    # The "software WebGL" notice would cover the picture. Hidden by style, not clicked: its close button animates
+    # and, under load, never became "stable" for Playwright's click (the test timed out there on a busy machine).
+    page.add_style_tag(content=".mantine-Notification-root, .mantine-Notifications-root { display: none !important; }")
     page.wait_for_timeout(500)  # let the last frames render for the picture (not synchronisation)
     DOCS_IMG.mkdir(parents=True, exist_ok=True)
     shot = DOCS_IMG / "scene_overview.png"
