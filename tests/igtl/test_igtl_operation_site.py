@@ -47,15 +47,18 @@ def test_bridge_in_the_real_operation_site(
         link = seen[DEVICE_LINK]
         assert isinstance(link, Status) and (link.code, link.error_name) == (StatusCode.OK, "up")
         assert s.ws_url in link.text
-        # the simple world is 2D-only unless stereo runs: either a 3D tip arrives or the status says why not
+        # the simple world renders no stereo pair (2D only): no 3D tip, and the tracking status says why
         tracking = seen.get(DEVICE_TRACKING)
-        assert DEVICE_TIP in seen or (isinstance(tracking, Status) and tracking.code == StatusCode.NOT_FOUND)
+        assert DEVICE_TIP not in seen
+        assert isinstance(tracking, Status) and (tracking.code, tracking.error_name) == (StatusCode.NOT_FOUND, "no_3d")
         # A tool from PLUS acts for the control holder: refused while nobody holds control (docs/security.md) ...
         before = o.site.commands_forwarded
         sock.sendall(encode_message(Transform(np.eye(4)), "TelecathHandle"))
-        _, refused = _recv(sock)
+        raw, refused = _recv(sock)
+        seen[raw.header.device_name] = refused
         while not (isinstance(refused, Status) and "control" in refused.text):
-            _, refused = _recv(sock)
+            raw, refused = _recv(sock)
+            seen[raw.header.device_name] = refused
         assert o.site.commands_forwarded == before
         # ... and forwarded once an instructor (who takes the free rig) has joined.
         with connect(o.ws_url + "/ws", open_timeout=5) as browser:
@@ -63,4 +66,5 @@ def test_bridge_in_the_real_operation_site(
             wait(lambda: o.site.sessions.registry.sessions()[0].controller is not None, 10, "the instructor")
             sock.sendall(encode_message(Transform(np.eye(4)), "TelecathHandle"))
             wait(lambda: o.site.commands_forwarded > before, 10, "the handle command to reach the surgery site")
-        assert isinstance(seen.get(DEVICE_TIP, Transform(np.eye(4))), Transform)
+        # every message read meanwhile was the 2D-only world's: still no 3D tip was invented
+        assert DEVICE_TIP not in seen
