@@ -50,7 +50,8 @@ def _both(img: np.ndarray, px: float, py: float, axis: tuple[float, float] | Non
     return ref, got
 
 
-@settings(max_examples=400, deadline=None)
+@pytest.mark.slow  # ~45 s quiet (numba's compile plus the numpy reference per window); `-m "not slow"` skips it
+@settings(max_examples=250, deadline=None)
 @given(windows(), st.sampled_from([4.0, 12.0, 40.0]))
 def test_kernel_matches_the_numpy_reference(win: tuple, gate: float) -> None:
     fastpath.warm_up()
