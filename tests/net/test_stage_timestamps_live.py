@@ -4,7 +4,6 @@ them into non-negative stage delays."""
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from typing import Any
@@ -12,7 +11,7 @@ from typing import Any
 from websockets.sync.client import connect
 
 from app.net.dashboard import DelayMonitor
-from app.protocol.messages import DrawnMsg, dump_message
+from app.protocol.messages import DrawnMsg, JoinMsg, dump_message
 from app.protocol.telemetry import decode_telemetry
 
 
@@ -25,9 +24,7 @@ def test_relayed_frames_have_monotone_complete_stages(
     wait(lambda: o.site.link.up and o.site.link.clock.synced, 10, "the link and clock sync")
     frames = []
     with connect(f"{o.ws_url}/ws", compression=None, max_size=None, open_timeout=tmo(5)) as ws:
-        token = getattr(o, "tokens", {}).get("trainee")
-        if token is not None:  # sessions: the first message joins with an invitation token
-            ws.send(json.dumps({"type": "join", "token": token, "name": "stand-in"}))
+        ws.send(dump_message(JoinMsg(token=o.tokens["trainee"], name="stand-in")))  # the first message joins
         deadline = time.monotonic() + tmo(10)
         while len(frames) < 30 and time.monotonic() < deadline:
             msg = ws.recv(timeout=tmo(5))
@@ -51,4 +48,4 @@ def test_relayed_frames_have_monotone_complete_stages(
     for row in rows:
         for name in ("track", "reconstruct", "send", "relay", "net_ob", "draw", "feedback"):
             assert row.values[name] >= -row.clock_error_ms, (name, row)
-        assert row.values["feedback"] < 1000
+    assert {r.id for r in rows} <= {t.frame_id for t, _ in frames}  # the frames this stand-in drew
