@@ -132,17 +132,15 @@ async def _run_handle() -> None:
         sc.on_pose(wm.sample(0))
         wm.buttons.add("b")
         wm.push_mm = 13.0
-        sc.on_pose(wm.sample(10_000_000))
-        await asyncio.sleep(0)  # let the loop run the submitted send (no command expected: handle off)
-        assert site.commands == []
+        sc.on_pose(wm.sample(10_000_000))  # handle off: this pose must send nothing
         sc.enable_handle(True)
-        site.commands.clear()
         sc.on_pose(wm.sample(20_000_000))  # press edge: neutral here, (0, 0)
         wm.push_mm = 26.0
         sc.on_pose(wm.sample(60_000_000))
+        # Sends run on this loop in submission order: a command from the handle-off pose would come first.
         await await_for(lambda: len(site.commands) >= 2, 5, "two wiimote commands")
         (c0, o0), (c1, o1) = site.commands[:2]
-        assert o0 == o1 == "wiimote" and c0.insert_mm_s == 0.0 and c1.insert_mm_s == 20.0
+        assert o0 == o1 == "wiimote" and (c0.insert_mm_s, c1.insert_mm_s) == (0.0, 20.0), site.commands
     finally:
         await sc.stop()
 
