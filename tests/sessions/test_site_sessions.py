@@ -38,15 +38,20 @@ def site(surgery: Any, operation: Any, wait: Any, tmp_path: Path) -> Any:
         dump_message(PingMsg(id=1, t0_ns=0)),
         dump_message(JoinMsg(token="x" * 43)),
         "{not json",
+        b"\x00\x01 a binary frame instead of join",
     ],
 )
-def test_join_is_required(surgery: Any, operation: Any, first: str | None, tmo: Callable[[float], float]) -> None:
+def test_join_is_required(
+    surgery: Any, operation: Any, first: str | bytes | None, tmo: Callable[[float], float]
+) -> None:
     o = operation(surgery(), join_timeout_s=0.3)
-    with connect(o.ws_url + "/ws", compression=None, open_timeout=5) as c:
+    with connect(o.ws_url + "/ws", compression=None, open_timeout=tmo(5)) as c:
         if first is not None:
             c.send(first)
         err = json.loads(c.recv(timeout=tmo(5)))
         assert err["type"] == "error" and err["code"] == "unauthorized" and err["detail"]
+        if isinstance(first, bytes):
+            assert "JSON join message" in err["detail"], err
         with pytest.raises(ConnectionClosed) as closed:
             while True:
                 assert not isinstance(c.recv(timeout=tmo(5)), bytes), "telemetry before joining"
