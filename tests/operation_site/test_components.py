@@ -1,9 +1,12 @@
 """A component that fails is isolated: the others and the browsers keep their frames and messages, and a
-component whose ``stop`` raises does not keep the others from stopping."""
+component whose ``stop`` raises does not keep the others from stopping. A master attached to the site
+(``send_command``, through the sessions' ``local_master``) may always stop and is held to the limits."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -11,8 +14,10 @@ import pytest
 from pydantic import BaseModel
 from websockets.sync.client import connect
 
-from app.protocol.messages import JoinMsg, dump_message
+from app.errors import SafetyError
+from app.protocol.messages import CommandMsg, JoinMsg, StopMsg, dump_message
 from app.protocol.telemetry import Telemetry
+from app.sessions.roles import PermissionDenied
 
 
 class Counting:
@@ -79,3 +84,46 @@ def test_a_failing_component_does_not_reach_the_others_or_the_browsers(
     s.stop()
     o.stop()  # the failing component's stop raises; the site still stops the other one and itself
     assert failing.stopped and counting.stopped
+
+
+class LocalMaster:
+    """A master attached to the operation site (as the Wiimote handle and OpenIGTLink are): keeps its context and
+    loop so the test can send through ``ctx.send_command`` on the site's loop."""
+
+    name = "local-master"
+
+    async def start(self, ctx: Any) -> None:
+        self.ctx = ctx
+        self.loop = asyncio.get_running_loop()
+
+    async def stop(self) -> None:
+        pass
+
+    def send(self, msg: CommandMsg | StopMsg, timeout_s: float) -> None:
+        fut = asyncio.run_coroutine_threadsafe(self.ctx.send_command(msg, origin="handle"), self.loop)
+        fut.result(timeout_s)
+
+
+def test_a_local_master_stops_without_control_and_is_held_to_the_limits(
+    surgery: Callable[..., Any], operation: Callable[..., Any], wait: Callable[..., Any], tmo: Callable[[float], float]
+) -> None:
+    master = LocalMaster()
+    s = surgery()
+    o = operation(s, components=(master,))
+    wait(lambda: o.site.link.up, 10, "the link")
+    before = o.site.commands_forwarded
+    # nobody holds control: a move is refused, a stop always goes through
+    with pytest.raises(PermissionDenied, match="nobody holds control"):
+        master.send(CommandMsg(seq=1, insert_mm_s=1.0, rotate_deg_s=0.0, t_client_ns=1), tmo(5))
+    master.send(StopMsg(seq=1, reason="local master stop"), tmo(5))
+    assert o.site.commands_forwarded == before + 1
+    wait(lambda: "local master stop" in s.site.world.update(time.monotonic_ns()).stopped_reason, 10, "the stop")
+    with connect(o.ws_url + "/ws", open_timeout=tmo(5)) as ws:
+        ws.send(dump_message(JoinMsg(token=o.tokens["instructor"], name="instructor")))
+        wait(lambda: o.site.sessions.registry.sessions()[0].controller is not None, 10, "the instructor")
+        limit = o.site.sessions.limits.max_rotate_deg_s
+        with pytest.raises(SafetyError, match="beyond the limit"):
+            master.send(CommandMsg(seq=2, insert_mm_s=0.0, rotate_deg_s=limit + 1, t_client_ns=2), tmo(5))
+        assert o.site.commands_forwarded == before + 1  # the over-limit rotation was not forwarded
+        master.send(CommandMsg(seq=3, insert_mm_s=0.0, rotate_deg_s=limit, t_client_ns=3), tmo(5))
+        assert o.site.commands_forwarded == before + 2  # at the limit it is
