@@ -117,7 +117,7 @@ def test_a_local_master_stops_without_control_and_is_held_to_the_limits(
         master.send(CommandMsg(seq=1, insert_mm_s=1.0, rotate_deg_s=0.0, t_client_ns=1), tmo(5))
     master.send(StopMsg(seq=1, reason="local master stop"), tmo(5))
     assert o.site.commands_forwarded == before + 1
-    wait(lambda: "local master stop" in s.site.world.update(time.monotonic_ns()).stopped_reason, 10, "the stop")
+    wait(lambda: "local master stop" in (s.site.world.update(time.monotonic_ns()).stopped_reason or ""), 10, "stop")
     with connect(o.ws_url + "/ws", open_timeout=tmo(5)) as ws:
         ws.send(dump_message(JoinMsg(token=o.tokens["instructor"], name="instructor")))
         wait(lambda: o.site.sessions.registry.sessions()[0].controller is not None, 10, "the instructor")
