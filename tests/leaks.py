@@ -56,7 +56,13 @@ class AsyncioLeakLog(logging.Handler):
 
 
 def collect_leaks() -> list[str]:
-    """``gc.collect()`` with ResourceWarning as an error; returns what finalisers complained about."""
+    """``gc.collect()`` with ResourceWarning as an error; returns what finalisers complained about.
+
+    Cheap because of ``gc.freeze()``: what survives one test's collection moves to the permanent generation, so
+    the next test's collection visits only the objects created since (not the whole heap of numba, OpenCV,
+    hypothesis...: a full collection took about a second per test on a loaded 2-core machine). Frozen objects
+    are still freed by reference counting; only reference cycles among them that die later are never collected
+    (a module fixture's garbage, torn down after its last test), which costs a little memory, not a check."""
     found: list[str] = []
     old_hook = sys.unraisablehook
 
@@ -74,6 +80,7 @@ def collect_leaks() -> list[str]:
             gc.collect()
     finally:
         sys.unraisablehook = old_hook
+        gc.freeze()
     return found
 
 
