@@ -16,7 +16,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from websockets.sync.client import ClientConnection, connect
 
-from app.errors import ProtocolError
 from app.operation_site.server import BROWSER_ACCEPTS
 from app.operation_site.server import create_app as create_operation_app
 from app.operation_site.settings import OperationSettings
@@ -28,7 +27,6 @@ from app.protocol.messages import (
     PingMsg,
     StopMsg,
     dump_message,
-    parse_message,
 )
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
@@ -67,23 +65,41 @@ garbage = st.one_of(
 cases = st.one_of(objects, objects, garbage)
 
 
+# Required fields of the messages a fuzz case can carry (docs/protocol.md), written out here, not read from
+# the models the parser validates with.
+REQUIRED = {
+    "command": {"seq", "insert_mm_s", "rotate_deg_s", "t_client_ns"},
+    "stop": {"seq"},
+    "ping": {"id", "t0_ns"},
+}
+
+
 class Probe:
     """One live connection and the bookkeeping of what came back."""
 
     def __init__(self, conn: ClientConnection, allowed: tuple[type, ...]) -> None:
         self.conn = conn
         self.allowed = allowed
+        self.type_names = {t.model_fields["type"].default for t in allowed}
         self.ping_id = 1_000_000
         self.errors = 0
 
     def expect_bad(self, case: str | bytes) -> bool:
+        """Certainly bad by docs/protocol.md's rules, decided here without the parser under test: binary on a
+        JSON socket, not JSON, not an object, a type this socket does not take, a version other than 1, or a
+        command/stop/ping without its required fields. Anything else may still be refused (role, replay,
+        limits, a field's range) with an error, which is fine; only the connection must keep serving."""
         if isinstance(case, bytes):
             return True
         try:
-            parse_message(case, allowed=self.allowed)
-        except ProtocolError:
+            raw = json.loads(case)
+        except ValueError:
             return True
-        return False  # valid: it may still be refused (role, replay, limits), with an error, which is fine
+        if not isinstance(raw, dict):
+            return True
+        if raw.get("type") not in self.type_names or raw.get("v", 1) != 1:
+            return True
+        return not REQUIRED.get(raw["type"], set()) <= raw.keys()
 
     def send_and_check(self, case: str | bytes) -> None:
         bad = self.expect_bad(case)
@@ -169,7 +185,12 @@ def test_fuzz_surgery_control_socket(live: dict[str, Any], case: str | bytes) ->
 
 
 def test_servers_survived(live: dict[str, Any]) -> None:
-    """After the fuzzing both sites are still linked and streaming."""
+    """After the fuzzing both sites are still linked and streaming, and both sockets still answer bad input with
+    an error (run alone, this test sends those cases itself: it never passes on nothing)."""
+    for key in ("browser_probe", "control_probe"):
+        for case in (b"\x00\x01", "{not json", json.dumps({"type": "nonsense", "v": 1}), '{"type": "command"}'):
+            assert live[key].expect_bad(case)
+            live[key].send_and_check(case)
     o = live["operation"]
     wait_until(lambda: o.site.link.up, 10, "the link after fuzzing")
     n = o.site.frames_relayed
