@@ -7,9 +7,12 @@ Reuse them from any test folder:
   pair with the link up. ``link_token`` is the token both use. The operation site comes with one session:
   ``served.tokens[role]`` are its invitation tokens, ``served.join_url(role)`` the page URL that joins it
   (the first instructor to join holds control).
+- ``no_leaks`` (autouse) fails the test that leaked a socket, transport, task or thread (tests/leaks.py).
 - ``browser`` (session) and ``page`` drive /usr/bin/chromium through Playwright with the team's launch args.
-- ``tmo(seconds)`` scales a timeout by ``TELECATH_TEST_TIMEOUT_FACTOR``; ``wait_until(pred, seconds, what)``
-  waits for a condition (no sleeps as synchronisation).
+- Hypothesis runs without its per-example deadline or too-slow check (the ``telecath`` profile): no wall clock.
+- ``tmo(seconds)`` scales a timeout by the machine's load and ``TELECATH_TEST_TIMEOUT_FACTOR``
+  (:mod:`tests.timeouts`); ``wait_until(pred, seconds, what)`` waits for a condition (no sleeps as
+  synchronisation).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from app.operation_site.server import create_app as create_operation_app
 from app.operation_site.settings import OperationSettings
@@ -30,8 +34,9 @@ from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
 from app.surgery_site.world import make_tracker
+from tests import leaks
+from tests.timeouts import scaled, timeout_factor
 
-TIMEOUT_FACTOR = float(os.environ.get("TELECATH_TEST_TIMEOUT_FACTOR", "1"))
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
     "--headless=new",
@@ -45,27 +50,57 @@ CHROMIUM_ARGS = [
 ]
 TEST_TOKEN = "test-link-token-0123456789"
 
-
-def scaled(seconds: float) -> float:
-    """A timeout scaled by TELECATH_TEST_TIMEOUT_FACTOR."""
-    return seconds * TIMEOUT_FACTOR
+# Hypothesis's per-example deadline (200 ms) and its too-slow health check are wall-clock assertions: on a loaded
+# 2-core machine they failed tests/wiimote/test_reports.py::test_round_trip_0x33 although every example passed.
+# Timings belong in bench/; a test decides on what happened.
+settings.register_profile("telecath", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("telecath")
 
 
 def wait_until(predicate: Callable[[], Any], seconds: float, what: str, interval_s: float = 0.005) -> Any:
     """Poll ``predicate`` until it returns something truthy (returned), or fail after ``seconds`` (scaled)."""
-    deadline = time.monotonic() + scaled(seconds)
+    limit = scaled(seconds)
+    deadline = time.monotonic() + limit
     while True:
         value = predicate()
         if value:
             return value
         if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {scaled(seconds):.1f} s waiting for {what}")
+            pytest.fail(f"timed out after {limit:.1f} s (x{timeout_factor():.1f} for load) waiting for {what}")
         time.sleep(interval_s)
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Any:
+    """pytest-timeout's per-test limit (pyproject's ``timeout``, or a test's ``@pytest.mark.timeout``) scales
+    with the load like every other wait (tests/timeouts.py), read as the test starts."""
+    marker = item.get_closest_marker("timeout")
+    base = float(marker.args[0]) if marker is not None and marker.args else float(item.config.getini("timeout"))
+    if base > 0:
+        item.add_marker(pytest.mark.timeout(scaled(base)), append=False)
+    return (yield)
+
+
+@pytest.fixture(autouse=True)
+def no_leaks(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Fails the test that leaked a socket, transport, file, event loop, pending asyncio task or thread
+    (tests/leaks.py): garbage is collected at its teardown, after its own fixtures closed what they opened.
+
+    Playwright's sync API runs an asyncio loop for the module's ``browser``; that loop's executor threads
+    (``asyncio_N``) start when a page first needs one and belong to the module fixture, not to the test."""
+    threads = set(threading.enumerate())
+    ignore = frozenset({"asyncio_*"}) if "browser" in request.fixturenames else frozenset()
+    with leaks.watch() as log:
+        yield
+        found = leaks.collect_leaks()
+    found += log.found + leaks.new_threads_alive(threads, ignore=ignore)
+    if found:
+        pytest.fail("this test leaked (close what it opens):\n  " + "\n  ".join(found), pytrace=False)
 
 
 @pytest.fixture
 def tmo() -> Callable[[float], float]:
-    """``tmo(seconds)``: a timeout scaled by TELECATH_TEST_TIMEOUT_FACTOR."""
+    """``tmo(seconds)``: a timeout scaled by the machine's load and TELECATH_TEST_TIMEOUT_FACTOR."""
     return scaled
 
 
@@ -201,6 +236,23 @@ def sites(surgery: Callable[..., Served], operation: Callable[..., Served]) -> S
     return Sites(surgery=s, operation=o)
 
 
+class ScaledBrowser:
+    """A Playwright browser whose contexts' default timeouts (30 s for clicks, screenshots, navigations) scale
+    with the load like every other wait (tests/timeouts.py); everything else is the browser's own."""
+
+    def __init__(self, browser: Any) -> None:
+        self._browser = browser
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._browser, name)
+
+    def new_context(self, **kw: Any) -> Any:
+        context = self._browser.new_context(**kw)
+        context.set_default_timeout(scaled(30) * 1000)
+        context.set_default_navigation_timeout(scaled(30) * 1000)
+        return context
+
+
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     """Debian Chromium through Playwright (never skipped: the browser must be installed).
@@ -213,7 +265,7 @@ def browser() -> Iterator[Any]:
     with sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
         try:
-            yield b
+            yield ScaledBrowser(b)
         finally:
             b.close()
 

@@ -16,11 +16,18 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from websockets.sync.client import ClientConnection, connect
 
-from app.errors import ProtocolError
 from app.operation_site.server import BROWSER_ACCEPTS
 from app.operation_site.server import create_app as create_operation_app
 from app.operation_site.settings import OperationSettings
-from app.protocol.messages import JoinMsg, PingMsg, dump_message, parse_message
+from app.protocol.messages import (
+    CommandMsg,
+    ControlMsg,
+    FeedbackModeMsg,
+    JoinMsg,
+    PingMsg,
+    StopMsg,
+    dump_message,
+)
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
@@ -71,24 +78,42 @@ garbage = st.one_of(
 cases = st.one_of(objects, objects, garbage)
 
 
+# Required fields of the messages a fuzz case can carry (docs/protocol.md), written out here, not read from
+# the models the parser validates with.
+REQUIRED = {
+    "command": {"seq", "insert_mm_s", "rotate_deg_s", "t_client_ns"},
+    "stop": {"seq"},
+    "ping": {"id", "t0_ns"},
+}
+
+
 class Probe:
     """One live connection and the bookkeeping of what came back."""
 
     def __init__(self, conn: ClientConnection, allowed: tuple[type, ...]) -> None:
         self.conn = conn
         self.allowed = allowed
+        self.type_names = {t.model_fields["type"].default for t in allowed}
         self.ping_id = 1_000_000
         self.errors = 0
         self.codes: list[str] = []  # error codes of the last case
 
     def expect_bad(self, case: str | bytes) -> bool:
+        """Certainly bad by docs/protocol.md's rules, decided here without the parser under test: binary on a
+        JSON socket, not JSON, not an object, a type this socket does not take, a version other than 1, or a
+        command/stop/ping without its required fields. Anything else may still be refused (role, replay,
+        limits, a field's range) with an error, which is fine; only the connection must keep serving."""
         if isinstance(case, bytes):
             return True
         try:
-            parse_message(case, allowed=self.allowed)
-        except ProtocolError:
+            raw = json.loads(case)
+        except ValueError:
             return True
-        return False  # valid: it may still be refused (role, replay, limits), with an error, which is fine
+        if not isinstance(raw, dict):
+            return True
+        if raw.get("type") not in self.type_names or raw.get("v", 1) != 1:
+            return True
+        return not REQUIRED.get(raw["type"], set()) <= raw.keys()
 
     def send_and_check(self, case: str | bytes) -> None:
         bad = self.expect_bad(case)
@@ -124,9 +149,29 @@ def live() -> Iterator[dict[str, Any]]:
     o = start_server(create_operation_app(o_settings))
     wait_until(lambda: o.site.link.up, 10, "the link")
     _, links = o.site.sessions.create("fuzz", time.monotonic_ns())
+    token = links["instructor"].split("#join=")[1]
+    # The probes' sockets live as long as the module's servers (opened here, closed at its teardown): a
+    # connection a test opened and left to the next would count as its leak (tests/leaks.py).
+    browser = connect(o.ws_url + "/ws", compression=None, open_timeout=scaled(5), max_size=None)
+    browser.send(dump_message(JoinMsg(token=token, name="fuzzer")))
+    control = connect(
+        s.ws_url + "/ws/control",
+        additional_headers={"Authorization": f"Bearer {TEST_TOKEN}"},
+        compression=None,
+        open_timeout=scaled(5),
+        max_size=None,
+    )
     try:
-        yield {"surgery": s, "operation": o, "token": links["instructor"].split("#join=")[1]}
+        yield {
+            "surgery": s,
+            "operation": o,
+            "token": token,
+            "browser_probe": Probe(browser, BROWSER_ACCEPTS),
+            "control_probe": Probe(control, (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg)),
+        }
     finally:
+        browser.close()
+        control.close()
         o.stop()
         s.stop()
 
@@ -138,35 +183,27 @@ pytestmark = pytest.mark.filterwarnings(
     "ignore:Do not use the `random` module inside strategies:hypothesis.errors.HypothesisDeprecationWarning"
 )
 FUZZ = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# The servers' threads draw from the global ``random`` while hypothesis draws an example (websockets' keepalive
+# ping payload, ``random.getrandbits``: the operation site's link pings every 5 s, uvicorn every 20 s).
+# Hypothesis then warns that a strategy used ``random``, which under filterwarnings=error failed the test now
+# and then. The strategies here use no ``random``: that one warning is ignored, nothing else.
+OTHER_THREADS_RANDOM = pytest.mark.filterwarnings(
+    "ignore:Do not use the `random` module inside strategies:hypothesis.errors.HypothesisDeprecationWarning"
+)
 
 
+@OTHER_THREADS_RANDOM
 @FUZZ
 @given(case=cases)
 def test_fuzz_browser_socket(live: dict[str, Any], case: str | bytes) -> None:
-    probe = live.setdefault("browser_probe", None)
-    if probe is None:
-        conn = connect(live["operation"].ws_url + "/ws", compression=None, open_timeout=5, max_size=None)
-        conn.send(dump_message(JoinMsg(token=live["token"], name="fuzzer")))
-        probe = live["browser_probe"] = Probe(conn, BROWSER_ACCEPTS)
-    probe.send_and_check(case)
+    live["browser_probe"].send_and_check(case)
 
 
+@OTHER_THREADS_RANDOM
 @FUZZ
 @given(case=cases)
 def test_fuzz_surgery_control_socket(live: dict[str, Any], case: str | bytes) -> None:
-    from app.protocol.messages import CommandMsg, ControlMsg, FeedbackModeMsg, StopMsg
-
-    probe = live.setdefault("control_probe", None)
-    if probe is None:
-        conn = connect(
-            live["surgery"].ws_url + "/ws/control",
-            additional_headers={"Authorization": f"Bearer {TEST_TOKEN}"},
-            compression=None,
-            open_timeout=5,
-            max_size=None,
-        )
-        probe = live["control_probe"] = Probe(conn, (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg))
-    probe.send_and_check(case)
+    live["control_probe"].send_and_check(case)
 
 
 @pytest.mark.parametrize("socket", ["browser_probe", "control_probe"])
@@ -188,12 +225,13 @@ def test_deep_nesting_answered_and_socket_kept(live: dict[str, Any], socket: str
 
 
 def test_servers_survived(live: dict[str, Any]) -> None:
-    """After the fuzzing both sites are still linked and streaming."""
+    """After the fuzzing both sites are still linked and streaming, and both sockets still answer bad input with
+    an error (run alone, this test sends those cases itself: it never passes on nothing)."""
+    for key in ("browser_probe", "control_probe"):
+        for case in (b"\x00\x01", "{not json", json.dumps({"type": "nonsense", "v": 1}), '{"type": "command"}'):
+            assert live[key].expect_bad(case)
+            live[key].send_and_check(case)
     o = live["operation"]
     wait_until(lambda: o.site.link.up, 10, "the link after fuzzing")
     n = o.site.frames_relayed
     wait_until(lambda: o.site.frames_relayed > n + 5, 10, "telemetry after fuzzing")
-    for key in ("browser_probe", "control_probe"):
-        probe = live.get(key)
-        if probe is not None:
-            probe.conn.close()
