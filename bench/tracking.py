@@ -11,8 +11,15 @@ against the truth ``moving``, and throughput: frames/s of ``track`` alone, best 
 wall clock and on this process's CPU time (``time.process_time``; single thread, so CPU frames/s is frames/s
 on one core, and it does not drop when other work shares the machine, as wall-clock frames/s does).
 
+The appearance/disturbance matrix (issue 17): the paper's tracker on the same kind of session with one thing
+varied per row — catheter grey level (contrast 50 / 30 / 20 %), width 2 and 6 px, a lighting gradient, wall
+texture, sensor noise, camera shake (+-1 px), faster motion, and everything at once — each row against the
+baseline row of the same run, on *evaluation* seeds that no parameter was tuned on (the tuning seeds are the
+main table's; the JSON says which is which). The README quotes the worst row.
+
     .venv/bin/python bench/tracking.py            # 3 seeds, ~35 s of simulated session each, two branches
-    .venv/bin/python bench/tracking.py --quick    # 1 seed, one branch
+    .venv/bin/python bench/tracking.py --quick    # 1 seed, one branch (matrix: 1 seed)
+    .venv/bin/python bench/tracking.py --matrix-only   # only the matrix (no baselines, no timing)
 
 Writes ``bench/results/tracking.json``.
 """
@@ -31,9 +38,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.interfaces import Tracker
+from app.interfaces import ManipulatorLimits, Tracker
 from app.sim.catheter import rotation_for_branch
-from app.sim.render import HardCases
+from app.sim.render import HardCases, RenderSettings
 from app.sim.world import SimWorld
 from app.vision.baseline import DarkBlobTracker, FullFrameGradientTracker
 from app.vision.tracker import PaperTracker
@@ -60,36 +67,44 @@ class Run:
 TURN_AT_MM = {"left_subclavian": 150.0, "left_common_carotid": 170.0, "brachiocephalic": 186.0}
 
 
-def _session(rng: np.random.Generator, quick: bool) -> list[tuple[str, float, float]]:
-    """Actions: ("insert", mm/s, until depth mm), ("pause", s, 0), ("rotate", to branch index, deg/s)."""
+def _session(rng: np.random.Generator, quick: bool, speed: float = 1.0) -> list[tuple[str, float, float]]:
+    """Actions: ("insert", mm/s, until depth mm), ("pause", s, 0), ("rotate", to branch index, deg/s).
+    ``speed`` scales the insertion speeds (the faster-motion variation)."""
     order = list(rng.permutation(len(BRANCHES)))
-    v = lambda lo, hi: float(rng.uniform(lo, hi))  # noqa: E731
+
+    def v(lo: float, hi: float) -> float:
+        return float(rng.uniform(lo, hi))
+
+    def sp(lo: float, hi: float) -> float:  # an insertion/pull-back speed, mm/s
+        return v(lo, hi) * speed
+
     acts: list[tuple[str, float, float]] = [
-        ("insert", v(12, 18), v(95, 110)),  # up the descending aorta
+        ("insert", sp(12, 18), v(95, 110)),  # up the descending aorta
         ("pause", v(0.6, 1.2), 0.0),
-        ("insert", -v(4, 8), v(80, 90)),  # pull back
+        ("insert", -sp(4, 8), v(80, 90)),  # pull back
         ("pause", v(0.4, 0.8), 0.0),
     ]
     for n, b in enumerate(order[: 1 if quick else 2]):
         name = BRANCHES[b]
         acts += [
             ("rotate", float(b) + 0.5, v(120, 180)),  # turned away from the branches before this one
-            ("insert", v(12, 18), TURN_AT_MM[name]),
+            ("insert", sp(12, 18), TURN_AT_MM[name]),
             ("pause", v(0.2, 0.5), 0.0),
             ("rotate", float(b), v(120, 180)),  # towards this branch
-            ("insert", v(8, 14), TURN_AT_MM[name] + v(28, 36)),  # into it
+            ("insert", sp(8, 14), TURN_AT_MM[name] + v(28, 36)),  # into it
             ("pause", v(0.6, 1.0), 0.0),
-            ("insert", -v(12, 18), 140.0),  # back into the arch (the branch is forgotten)
+            ("insert", -sp(12, 18), 140.0),  # back into the arch (the branch is forgotten)
             ("pause", v(0.4, 0.8), 0.0),
         ]
         if n == 1:
-            acts += [("insert", -v(3, 6), 120.0)]  # a slow pull-back
+            acts += [("insert", -sp(3, 6), 120.0)]  # a slow pull-back
     return acts
 
 
-def simulate(seed: int, quick: bool, bubbles: int = 0) -> Run:
+def simulate(seed: int, quick: bool, bubbles: int = 0, render: RenderSettings | None = None, speed: float = 1.0) -> Run:
     rng = np.random.default_rng(seed)
-    world = SimWorld(cameras=("front",), seed=seed, hard=HardCases(bubbles=bubbles))
+    limits = ManipulatorLimits(max_insert_mm_s=20.0 * max(1.0, speed))
+    world = SimWorld(cameras=("front",), seed=seed, hard=HardCases(bubbles=bubbles), render=render, limits=limits)
     images: list[np.ndarray] = []
     tips, vis, mov, br = [], [], [], []
     i = 0
@@ -109,7 +124,7 @@ def simulate(seed: int, quick: bool, bubbles: int = 0) -> Run:
         i += 1
         return f.truth  # type: ignore[return-value]
 
-    for kind, a, b in _session(rng, quick):
+    for kind, a, b in _session(rng, quick, speed):
         if kind == "pause":
             world.command(0.0, 0.0, now())
             for _ in range(round(a * FPS)):
@@ -181,13 +196,143 @@ def summarize(parts: list[dict[str, object]]) -> dict[str, float]:
     }
 
 
+# The appearance/disturbance matrix: name -> (what varies, render settings, insertion-speed factor). The default
+# render is the baseline; the tracker's parameters were set on the main table's seeds (TUNING_SEEDS) and the
+# default look, and the matrix runs on EVAL_SEEDS, never used to choose a parameter.
+TUNING_SEEDS = (100, 101, 102)
+EVAL_SEEDS = (301, 302, 303)
+MATRIX: dict[str, tuple[str, RenderSettings, float]] = {
+    "baseline": ("the simulator's default look (dark tube, ~85 % contrast, 4 px)", RenderSettings(), 1.0),
+    "grey 50 %": ("catheter 50 % darker than its background", RenderSettings(catheter_contrast=0.5), 1.0),
+    "grey 30 %, noise 5": (
+        "catheter 30 % darker than the lumen, sensor noise sigma 5",
+        RenderSettings(catheter_contrast=0.3, noise_sigma=5.0),
+        1.0,
+    ),
+    "faint 20 %": ("catheter 20 % darker than its background", RenderSettings(catheter_contrast=0.2), 1.0),
+    "width 2 px": ("a thin catheter, 2 px wide", RenderSettings(catheter_width_px=2.0), 1.0),
+    "width 6 px": ("a thick catheter, 6 px wide", RenderSettings(catheter_width_px=6.0), 1.0),
+    "lighting gradient": ("a 90-grey-level ramp across the view", RenderSettings(light_gradient=90.0), 1.0),
+    "wall texture": ("+-15 % smooth random texture on the phantom", RenderSettings(wall_texture=0.15), 1.0),
+    "noise 6": ("sensor noise sigma 6 (3x the default)", RenderSettings(noise_sigma=6.0), 1.0),
+    "shake 1 px": ("camera vibrating +-1 px at 3.5 / 4.4 Hz", RenderSettings(shake_px=1.0), 1.0),
+    "fast x2": ("insertion and pull-back twice as fast (up to 36 mm/s)", RenderSettings(), 2.0),
+    "all at once": (
+        "grey 30 %, 3 px wide, noise 5, gradient, texture, shake 1 px",
+        RenderSettings(
+            catheter_contrast=0.3, catheter_width_px=3.0, noise_sigma=5.0, light_gradient=60.0, wall_texture=0.1,
+            shake_px=1.0,
+        ),
+        1.0,
+    ),
+}  # fmt: skip
+ROW_TARGETS = {"median_px": 1.0, "p95_px": 3.0, "flag_accuracy": 0.95, "lost_after_1s": 0}
+
+
+def run_matrix(seeds: tuple[int, ...], quick: bool) -> dict[str, dict[str, object]]:
+    """One row per variation: the paper's tracker (compiled path) over ``seeds``, pooled and per seed."""
+    rows: dict[str, dict[str, object]] = {}
+    for name, (what, render, speed) in MATRIX.items():
+        parts = [evaluate(PaperTracker, simulate(seed, quick, render=render, speed=speed), 1) for seed in seeds]
+        row: dict[str, object] = {"what": what, **summarize(parts)}
+        row.pop("fps_median")
+        row.pop("fps_cpu_median")
+        per_seed = [summarize([p]) for p in parts]
+        row["worst_seed"] = {
+            "median_px": max(float(p["median_px"]) for p in per_seed),
+            "p95_px": max(float(p["p95_px"]) for p in per_seed),
+            "flag_accuracy": min(float(p["flag_accuracy"]) for p in per_seed),
+            "lost_after_1s": max(int(p["lost_after_1s"]) for p in per_seed),
+        }
+        w = row["worst_seed"]
+        assert isinstance(w, dict)
+        met = {
+            "median_px": w["median_px"] <= ROW_TARGETS["median_px"],
+            "p95_px": w["p95_px"] <= ROW_TARGETS["p95_px"],
+            "flag_accuracy": w["flag_accuracy"] >= ROW_TARGETS["flag_accuracy"],
+            "lost_after_1s": w["lost_after_1s"] <= ROW_TARGETS["lost_after_1s"],
+        }
+        row["targets_met"] = met
+        row["met"] = all(met.values())
+        rows[name] = row
+    base = rows["baseline"]
+    for row in rows.values():
+        row["vs_baseline"] = {
+            "median_px": float(row["median_px"]) - float(base["median_px"]),  # type: ignore[arg-type]
+            "p95_px": float(row["p95_px"]) - float(base["p95_px"]),  # type: ignore[arg-type]
+            "flag_accuracy": float(row["flag_accuracy"]) - float(base["flag_accuracy"]),  # type: ignore[arg-type]
+        }
+    return rows
+
+
+def worst_row(rows: dict[str, dict[str, object]]) -> str:
+    """The row with the largest worst-seed p95 error (ties: the lowest flag accuracy)."""
+    return max(
+        rows,
+        key=lambda n: (
+            int(rows[n]["lost_after_1s"]) > 0,  # type: ignore[call-overload]
+            float(rows[n]["worst_seed"]["p95_px"]),  # type: ignore[index]
+            -float(rows[n]["worst_seed"]["flag_accuracy"]),  # type: ignore[index]
+        ),
+    )
+
+
+def print_matrix(rows: dict[str, dict[str, object]]) -> None:
+    head = f"{'variation':20s} {'med px':>7s} {'p95 px':>7s} {'max px':>7s} {'lost>1s':>7s} {'flag %':>7s}"
+    head += f" {'worst-seed p95':>14s} {'flag':>6s}  met"
+    print(head)
+    print("-" * len(head))
+    for name, r in rows.items():
+        w = r["worst_seed"]
+        assert isinstance(w, dict)
+        print(
+            f"{name:20s} {r['median_px']:7.3f} {r['p95_px']:7.3f} {r['max_px']:7.2f} {r['lost_after_1s']:7d} "
+            f"{100 * float(r['flag_accuracy']):7.2f} {w['p95_px']:14.3f} {100 * w['flag_accuracy']:6.1f}  "  # type: ignore[arg-type]
+            f"{'yes' if r['met'] else 'NO'}"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="one seed, a shorter session")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds (default 4, --quick 1)")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--matrix-only", action="store_true", help="only the appearance/disturbance matrix")
+    ap.add_argument("--no-matrix", action="store_true", help="skip the appearance/disturbance matrix")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
+    from app.vision import fastpath
+
+    fastpath.warm_up()  # time and evaluate the path the surgery site runs
+    matrix: dict[str, dict[str, object]] | None = None
+    eval_seeds = EVAL_SEEDS[:1] if args.quick else EVAL_SEEDS
+    if not args.no_matrix:
+        t_m = time.perf_counter()
+        matrix = run_matrix(eval_seeds, args.quick)
+        print(f"appearance/disturbance matrix, evaluation seeds {list(eval_seeds)} ({time.perf_counter() - t_m:.0f} s)")
+        print_matrix(matrix)
+        print(f"worst row: {worst_row(matrix)}\n")
+    doc_matrix = None
+    if matrix is not None:
+        doc_matrix = {
+            "evaluation_seeds": list(eval_seeds),
+            "tuning_seeds": list(TUNING_SEEDS),
+            "tuning_scenes": "the default look (row 'baseline') on the tuning seeds; no parameter was set on a matrix "
+            "row or on an evaluation seed",
+            "row_targets": ROW_TARGETS,
+            "row_targets_note": "flag accuracy 95 % per row (issue 17's shake target); the main table keeps 98 %",
+            "worst_row": worst_row(matrix),
+            "rows": matrix,
+        }
+    if args.matrix_only:
+        if doc_matrix is None:
+            ap.error("--matrix-only and --no-matrix exclude each other")
+        prev = json.loads(args.out.read_text()) if args.out.exists() else {"bench": "tracking"}
+        prev["matrix"] = doc_matrix
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(prev, indent=2) + "\n")
+        print(f"wrote the matrix into {args.out}")
+        return 0
     n_seeds = args.seeds or (1 if args.quick else 3)
     passes = 2 if args.quick else 3
     t0 = time.perf_counter()
@@ -246,6 +391,7 @@ def main(argv: list[str] | None = None) -> int:
         "bench": "tracking",
         "quick": args.quick,
         "seeds": [r.seed for r in runs],
+        "seed_role": "tuning: the tracker's defaults were measured on these seeds; the matrix is the evaluation set",
         "frames": sum(len(r.images) for r in runs),
         "fps_camera": FPS,
         "image_size": [640, 480],
@@ -256,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
         "targets": targets,
         "targets_met": met,
     }
+    if doc_matrix is not None:
+        doc["matrix"] = doc_matrix
     args.out.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0

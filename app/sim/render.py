@@ -60,6 +60,30 @@ class RenderSettings:
     exposure_ms: float = 12.0
     color: bool = True  # BGR (H, W, 3); False gives grey (H, W)
     cache_background: bool = True  # False re-renders the static background every frame (bench baseline)
+    # Appearance variations (issue 17's matrix; the defaults are the look above). ``catheter_contrast``: how
+    # much darker than the background the tube's core is (0..1; None = the dark tube, core 0.85, rim 0.76; a
+    # value keeps the same core/rim ratio). ``catheter_width_px``: draw the tube this wide in the image
+    # (None = projected from the catheter's diameter, ~4 px on the front camera). ``light_gradient``: a linear
+    # ramp of this many grey levels across the image (left darker). ``wall_texture``: relative amplitude of a
+    # smooth random texture on the phantom (0.1 = +-10 % light). ``shake_px``: the camera vibrates by up to
+    # this many px (two sines at ``shake_hz`` and 1.27x it; the truth moves with the image).
+    catheter_contrast: float | None = None
+    catheter_width_px: float | None = None
+    light_gradient: float = 0.0
+    wall_texture: float = 0.0
+    shake_px: float = 0.0
+    shake_hz: float = 3.5
+
+    def shake_offset(self, t_s: float, seed: int = 0) -> tuple[float, float]:
+        """The image shift (px) of the camera shake at ``t_s`` (0, 0 without shake)."""
+        if self.shake_px <= 0:
+            return 0.0, 0.0
+        ph = 0.37 * (seed % 17)
+        f = 2 * np.pi * self.shake_hz
+        return (
+            float(self.shake_px * np.sin(f * t_s + ph)),
+            float(self.shake_px * np.sin(1.27 * f * t_s + 1.1 + ph)),
+        )
 
 
 _SHIFT = 4  # cv2 drawing: 4 fractional bits (1/16 px)
@@ -97,6 +121,11 @@ class CameraRenderer:
         self._noise_pos = np.clip(bank, 0, 255).astype(np.uint8)
         self._noise_neg = np.clip(-bank, 0, 255).astype(np.uint8)
         self._pad = pad
+        c = settings.catheter_contrast
+        if c is not None and not 0.0 <= c <= 1.0:
+            raise ValueError(f"RenderSettings.catheter_contrast must be in 0..1, got {c}")
+        self._core = 38 if c is None else round(255 * (1.0 - c))
+        self._rim = 62 if c is None else round(255 * (1.0 - c * (193.0 / 217.0)))
 
     # ------------------------------------------------------------------------------------------ background
     def _background(self) -> npt.NDArray[np.float32]:
@@ -140,6 +169,13 @@ class CameraRenderer:
                 - 0.10 * np.exp(-((inside - wall_px) ** 2) / 1.0) * lumen
                 + 0.04 * np.exp(-((inside - wall_px - 1.5) ** 2) / 1.5) * lumen
             )
+        if st.light_gradient:
+            light = light + st.light_gradient * (xx / w - 0.5)
+        if st.wall_texture > 0:
+            tex = np.random.default_rng(self._seed + 202).normal(0.0, 1.0, (h // 4 + 1, w // 4 + 1))
+            tex = cv2.resize(cv2.GaussianBlur(tex.astype(np.float32), (0, 0), 1.5), (w, h), cv2.INTER_CUBIC)
+            tex = tex / max(float(np.std(tex)), 1e-6)
+            light = light * (1.0 + st.wall_texture * np.clip(tex, -2.5, 2.5) / 2.5)
         bg = light * trans
         bg = cv2.GaussianBlur(bg.astype(np.float32), (0, 0), 1.2 if st.style == "xray" else 0.6)
         return np.asarray(bg, dtype=np.float32)
@@ -158,12 +194,14 @@ class CameraRenderer:
         bubble_radius_mm: float = 1.2,
         axes: list[F64 | None] | None = None,
         refraction_m: float = 1.0,
+        shift_px: tuple[float, float] = (0.0, 0.0),
     ) -> U8:
         """Render one frame.
 
         ``tubes`` is a list of ``(shape_world (N, 3), weight)``; weights sum to 1 (two entries for motion blur:
         the shapes at the start and the end of the exposure). ``axes`` optionally gives, per tube, the vessel
-        centerline points for the refraction hard case (``refraction_m`` > 1).
+        centerline points for the refraction hard case (``refraction_m`` > 1). ``shift_px`` moves the whole
+        view (camera shake), sub-pixel, before the sensor noise.
         """
         st = self.settings
         w, h = self.size
@@ -195,6 +233,9 @@ class CameraRenderer:
                 img[roi] = np.clip(bg_f[roi] * factor + 0.5, 0, 255).astype(np.uint8)
         if bubbles_world is not None and len(bubbles_world):
             self._draw_bubbles(img, bg_f, bubbles_world, bubble_radius_mm)
+        if shift_px != (0.0, 0.0):
+            m = np.array([[1.0, 0.0, shift_px[0]], [0.0, 1.0, shift_px[1]]])
+            img = np.asarray(cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
         if st.noise_sigma > 0:
             k = int(rng.integers(0, 3))
             ox, oy = (int(v) for v in rng.integers(0, self._pad, size=2))
@@ -210,16 +251,17 @@ class CameraRenderer:
         ss = max(1, int(self.settings.supersample))
         canvas = np.full(((y1 - y0) * ss, (x1 - x0) * ss), 255, np.uint8)
         pts, z = px.copy(), z.copy()
+        r_end = float(rpx[-1]) if self.settings.catheter_width_px is None else self.settings.catheter_width_px / 2
         # End the polyline one radius before the apex so the round cap ends at the apex (the true tip):
         # drop the points closer than a radius to the apex and put the last one a radius back.
         if len(pts) >= 2:
             k = len(pts) - 2
-            while k > 0 and np.linalg.norm(pts[-1] - pts[k]) < rpx[-1]:
+            while k > 0 and np.linalg.norm(pts[-1] - pts[k]) < r_end:
                 k -= 1
             d = pts[-1] - pts[k]
             n = float(np.linalg.norm(d))
             if n > 1e-9:
-                end = pts[-1] - d / n * min(rpx[-1], n)
+                end = pts[-1] - d / n * min(r_end, n)
                 pts = np.vstack([pts[: k + 1], end])
                 z = np.append(z[: k + 1], z[-1])
         c = np.round(((pts - np.array([x0, y0]) + 0.5) * ss - 0.5) * (1 << _SHIFT)).astype(np.int32)
@@ -230,13 +272,13 @@ class CameraRenderer:
             order.append((float(np.mean(z[i:j])), i, j))
         order.sort(reverse=True)  # far first
         line = cv2.LINE_AA  # anti-aliased even when supersampled: edges move continuously with the truth
-        r_mean = float(np.mean(rpx))
+        r_mean = float(np.mean(rpx)) if self.settings.catheter_width_px is None else self.settings.catheter_width_px / 2
         th_rim = max(1, round(2.0 * r_mean * ss))
         th_core = max(1, round(1.1 * r_mean * ss))
         for _, i, j in order:
             seg = c[i:j].reshape(-1, 1, 2)
-            cv2.polylines(canvas, [seg], False, 62, th_rim, line, _SHIFT)
-            cv2.polylines(canvas, [seg], False, 38, th_core, line, _SHIFT)
+            cv2.polylines(canvas, [seg], False, self._rim, th_rim, line, _SHIFT)
+            cv2.polylines(canvas, [seg], False, self._core, th_core, line, _SHIFT)
         if ss > 1:
             canvas = np.asarray(cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA), np.uint8)
         return canvas.astype(np.float32) * (1.0 / 255.0)

@@ -35,7 +35,7 @@ __all__ = ["CAMERA_NAMES", "SimWorld", "default_cameras"]
 CAMERA_NAMES = ("front", "left", "right")
 F64 = npt.NDArray[np.float64]
 # What a camera draws this frame: tubes (shape, weight) for motion blur, their vessel axes, bubble centres.
-_Plan = tuple[list[tuple[F64, float]], list[F64 | None], F64]
+_Plan = tuple[list[tuple[F64, float]], list[F64 | None], F64, tuple[float, float]]
 
 
 def default_cameras(fps: float = 30.0, epipolar_aligned: bool = False) -> dict[str, CameraModel]:
@@ -79,6 +79,7 @@ class SimWorld:
             n: CameraRenderer(self._models[n], self.tree, self.settings, seed + i) for i, n in enumerate(names)
         }
         self._rng = np.random.default_rng(seed)
+        self._seed = seed
         self._lock = threading.RLock()
         self._render_lock = threading.Lock()  # renderers and their noise generator: one grab at a time
         self._frame_id = 0
@@ -252,7 +253,7 @@ class SimWorld:
             "tip_world_mm": tip.copy(),
             "shape_world_mm": shape,
         }
-        t_s = (int(now_ns) - (self._t0_ns or int(now_ns))) * 1e-9
+        t_s = (int(now_ns) - (self._t0_ns if self._t0_ns is not None else int(now_ns))) * 1e-9
         cams: dict[str, dict[str, object]] = {}
         plans: dict[str, _Plan] = {}
         for name in self._names:
@@ -265,6 +266,9 @@ class SimWorld:
             px, z = project_points(cam, c_shape)
             pc = cam.world_to_camera(c_shape)
             w, h = cam.size
+            shift = self.settings.shake_offset(t_s - offset_s, self._seed + self._names.index(name))
+            if shift != (0.0, 0.0):
+                px = px + np.array(shift)  # the shaken view: the truth moves with the image
             tip_px = px[-1]
             bubbles = self._bubble_positions(t_s - offset_s) if self._bubbles else np.zeros((0, 3))
             bpx = project_points(cam, bubbles)[0] if len(bubbles) else np.zeros((0, 2))
@@ -286,7 +290,7 @@ class SimWorld:
                 early, early_axis = self._shape_at(offset_s + exposure, st)
                 tubes = [(c_shape, 0.5), (early, 0.5)]
                 axes = [c_axis, early_axis]
-            plans[name] = (tubes, axes, bubbles)
+            plans[name] = (tubes, axes, bubbles, shift)
         truth["cameras"] = cams
         if "left" in self._models:
             left = self._models["left"]
@@ -295,7 +299,7 @@ class SimWorld:
         return truth, plans
 
     def _render(self, name: str, plan: _Plan) -> npt.NDArray[np.uint8]:
-        tubes, axes, bubbles = plan
+        tubes, axes, bubbles, shift = plan
         m = self.hard.refraction_magnification if self.hard.refraction else 1.0
         return self._renderers[name].render(
             tubes,
@@ -304,4 +308,5 @@ class SimWorld:
             bubbles if len(bubbles) else None,
             axes=axes,
             refraction_m=m,
+            shift_px=shift,
         )

@@ -77,6 +77,7 @@ class TipFix:
     axis: tuple[float, float]
     level: float
     end: tuple[float, float]
+    peak: float = 0.0  # the tube's contrast: darkness across its middle, median along the tube behind the end
 
 
 _PROFILE_STEP = 0.5
@@ -122,8 +123,8 @@ def locate_tip(
     fix = _subpixel_end(pre.dark, ex, ey, ax, settings)
     if fix is None:
         return None
-    tx, ty, level = fix
-    return TipFix(tip=(tx + win.x0, ty + win.y0), axis=ax, level=level, end=(ex + win.x0, ey + win.y0))
+    tx, ty, level, peak = fix
+    return TipFix(tip=(tx + win.x0, ty + win.y0), axis=ax, level=level, end=(ex + win.x0, ey + win.y0), peak=peak)
 
 
 def _tube_end_numpy(
@@ -195,8 +196,8 @@ def _principal_axis(
 
 def _subpixel_end(
     dark: npt.NDArray[np.uint8], ex: float, ey: float, ax: tuple[float, float], s: TipSettings
-) -> tuple[float, float, float] | None:
-    """Fit the tube end along ``ax`` through the coarse end (ex, ey) of window ``dark``."""
+) -> tuple[float, float, float, float] | None:
+    """Fit the tube end along ``ax`` through the coarse end (ex, ey) of window ``dark``: (x, y, level, peak)."""
     ss = np.arange(-s.profile_back_px, s.profile_fwd_px + 1e-9, _PROFILE_STEP, dtype=np.float32)
     uu = np.arange(-s.half_width_px, s.half_width_px + 1, 1.0, dtype=np.float32)
     nx, ny = -ax[1], ax[0]
@@ -211,6 +212,8 @@ def _subpixel_end(
     level = float(np.partition(pb, pb.size // 2)[pb.size // 2])  # median of the tube behind the end
     if level <= 0:
         return None
+    cross = samp[:, back].max(axis=0)  # the darkest across the tube, per step behind the end
+    peak = float(np.partition(cross, cross.size // 2)[cross.size // 2]) + float(s.profile_floor)
     half = 0.5 * level
     # last index (going forward from the body) where the profile is still above half
     start = int(np.argmax(ss >= -2.0))
@@ -232,7 +235,7 @@ def _subpixel_end(
     else:
         u_c = 0.0
     s_tip = s_end - s.tip_offset_px
-    return ex + s_tip * ax[0] + u_c * nx, ey + s_tip * ax[1] + u_c * ny, level
+    return ex + s_tip * ax[0] + u_c * nx, ey + s_tip * ax[1] + u_c * ny, level, peak
 
 
 @dataclass(frozen=True, slots=True)

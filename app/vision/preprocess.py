@@ -48,21 +48,45 @@ class PreprocessSettings:
     ``blur_ksize``: odd Gaussian kernel for noise suppression (3 keeps a 4-px catheter sharp, halves the
     sensor noise). ``background_ksize``: odd box size of the local background mean (the adaptive threshold's
     block; several catheter widths so the tube does not darken its own background much).
-    ``threshold``: grey levels darker than the local background for a pixel to count as catheter (the
-    simulator's catheter is ~120-150 darker, its vessel walls at most ~30: 50 keeps the walls out).
+    ``threshold``: grey levels darker than the local background for a pixel to count as catheter. ``None``
+    (the default) = adaptive: the tracker measures the catheter's own contrast against its local background
+    (from the acquisition, then from every fix) and thresholds at ``contrast_fraction`` of it, never below
+    ``min_threshold`` nor ``noise_sigmas`` times the measured noise — so a black, grey or faint catheter is
+    segmented alike. A number is an expert override (the old fixed 50 suited only the simulator's dark tube,
+    ~120-150 darker than its background, with walls at most ~30).
     """
 
     blur_ksize: int = 3
     background_ksize: int = 21
-    threshold: int = 50
+    threshold: int | None = None
+    contrast_fraction: float = 0.5
+    min_threshold: int = 6
+    noise_sigmas: float = 4.0
+    fallback_threshold: int = 50
 
     def __post_init__(self) -> None:
         for name in ("blur_ksize", "background_ksize"):
             v = getattr(self, name)
             if v < 1 or v % 2 == 0:
                 raise TrackingError(f"PreprocessSettings.{name} must be a positive odd integer, got {v}")
-        if not 1 <= self.threshold <= 254:
-            raise TrackingError(f"PreprocessSettings.threshold must be in 1..254, got {self.threshold}")
+        if self.threshold is not None and not 1 <= self.threshold <= 254:
+            raise TrackingError(
+                f"PreprocessSettings.threshold must be in 1..254 (or None: adaptive), got {self.threshold}"
+            )
+        if not 0.05 <= self.contrast_fraction <= 0.95:
+            raise TrackingError(
+                f"PreprocessSettings.contrast_fraction must be in 0.05..0.95, got {self.contrast_fraction}"
+            )
+        if not 1 <= self.min_threshold <= 254 or not 1 <= self.fallback_threshold <= 254:
+            raise TrackingError("PreprocessSettings.min_threshold and fallback_threshold must be in 1..254")
+
+    def adaptive_threshold(self, contrast: float, noise_sigma: float) -> int:
+        """The binary threshold for a catheter ``contrast`` grey levels darker than its background in an image
+        whose darkness noise is ``noise_sigma`` (the override ``threshold`` when set)."""
+        if self.threshold is not None:
+            return self.threshold
+        t = max(self.contrast_fraction * contrast, self.noise_sigmas * noise_sigma, float(self.min_threshold))
+        return int(min(254, round(t)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,12 +210,17 @@ def preprocess(
     window: Window,
     settings: PreprocessSettings,
     roi_mask: Image | None = None,
+    threshold: int | None = None,
 ) -> Preprocessed:
     """Run the three pre-process filters on ``window`` of ``image`` (grey or BGR frame).
 
     ``roi_mask`` (uint8 H x W of the frame, non-zero inside the phantom) masks free-form regions; the
-    rectangular ROI is applied by the caller choosing ``window`` inside it.
+    rectangular ROI is applied by the caller choosing ``window`` inside it. ``threshold``: the binary
+    threshold to use (the tracker's adaptive one); default ``settings.threshold``, else
+    ``settings.fallback_threshold``.
     """
+    if threshold is None:
+        threshold = settings.threshold if settings.threshold is not None else settings.fallback_threshold
     h, w = image.shape[:2]
     m = settings.background_ksize // 2 + settings.blur_ksize // 2
     ex0, ey0 = max(0, window.x0 - m), max(0, window.y0 - m)
@@ -209,5 +238,5 @@ def preprocess(
         dark = np.where(mask > 0, dark, 0).astype(np.uint8)
     else:
         dark = np.ascontiguousarray(dark, dtype=np.uint8)
-    binary = (dark > settings.threshold).view(np.uint8)
+    binary = (dark > threshold).view(np.uint8)
     return Preprocessed(dark=dark, binary=binary, window=window)

@@ -13,6 +13,19 @@ frame, and once it covers the whole ROI the tip is re-acquired from it (:mod:`ap
 how the very first tip is found (or from ``first_tip`` when given). A tip whose tube runs out of the ROI is lost
 until it comes back.
 
+Appearance-adaptive: no catheter colour is assumed. The acquisition finds the catheter at whatever contrast it
+has (:func:`app.vision.acquire.find_catheter`) and measures that contrast and the image noise; every fix then
+re-measures the tube's contrast behind the tip (:attr:`app.vision.motion.TipFix.peak`) and the binary threshold
+follows it (``PreprocessSettings.contrast_fraction`` of a running mean, never under the noise), so a grey tube
+on a bright phantom, a lighting change or a catheter that darkens as it fills are followed. A fixed
+``PreprocessSettings.threshold`` remains as an expert override. While nothing is found, :attr:`diagnosis` says
+why (the contrast seen, the noise, what to try).
+
+Shake-proof: before the time gradient the view's own shift since the previous frame is measured on the phantom
+around the search window (:mod:`app.vision.stabilize`) and removed — the earlier window is re-sampled onto the
+current one and the tip history that gives the velocity is kept in a stabilised frame — so a camera vibrating by
+a pixel is neither motion nor a moving tip.
+
 Use::
 
     tracker = PaperTracker()                       # whole frame as ROI, automatic first tip
@@ -26,16 +39,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
 from app.errors import TrackingError
 from app.interfaces import TipObservation
-from app.vision.acquire import AcquireSettings, acquire
+from app.vision.acquire import DARKNESS_NOISE_FULL, AcquireFailure, AcquireSettings, find_catheter
 from app.vision.frame_queue import FrameQueue, QueuedFrame
 from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings, locate_tip
 from app.vision.postfilter import GradientSummary, PostfilterSettings, postfilter
-from app.vision.preprocess import Preprocessed, PreprocessSettings, Roi, Window, check_image, preprocess
+from app.vision.preprocess import Preprocessed, PreprocessSettings, Roi, Window, check_image, crop_grey, preprocess
+from app.vision.stabilize import StabilizeSettings, view_shift
 from app.vision.time_gradient import GradientSettings, search_window, time_gradient
 
 __all__ = ["PaperTracker", "TrackerSettings"]
@@ -56,6 +71,10 @@ class TrackerSettings:
     held for up to ``coast_frames`` frames (then the new fix is taken: the catheter really is there). Off by
     default: on the simulator the tip really jumps when it snaps into a branch, and holding it cost up to 10 px,
     while bubbles are already kept out by the tube-shape test of :func:`app.vision.motion.locate_tip`.
+    ``stabilize``: global motion compensation (:mod:`app.vision.stabilize`). ``contrast_memory``: weight of the
+    previous contrast estimate in the running mean the adaptive threshold follows (per fix; each fix may move it
+    by at most -30 / +40 %). ``contrast_gate``: a fix whose tube is fainter than this fraction of the catheter's
+    learned contrast is not the catheter (a vessel wall): the tip counts as not found there.
     """
 
     preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
@@ -69,6 +88,9 @@ class TrackerSettings:
     first_tip_half_px: int = 40
     max_jump_margin_px: float = 3.0
     coast_frames: int = 0
+    stabilize: StabilizeSettings = field(default_factory=StabilizeSettings)
+    contrast_memory: float = 0.8
+    contrast_gate: float = 0.55
 
 
 class PaperTracker:
@@ -116,6 +138,26 @@ class PaperTracker:
         self._pres: dict[int, Preprocessed] = {}
         self._entry: tuple[float, float] | None = None
         self._coast = 0
+        self._contrast: float | None = None  # the catheter's darkness against its local background, grey levels
+        self._noise = 0.0  # the darkness image's noise sigma (full resolution)
+        self._drift = (0.0, 0.0)  # the view's accumulated shift (camera shake), px
+        self.last_shift: tuple[float, float] = (0.0, 0.0)
+        self.diagnosis: str | None = None
+
+    @property
+    def threshold(self) -> int:
+        """The binary threshold in use (grey levels darker than the local background)."""
+        p = self.settings.preprocess
+        if p.threshold is not None:
+            return p.threshold
+        if self._contrast is None:
+            return p.fallback_threshold
+        return p.adaptive_threshold(self._contrast, self._noise)
+
+    @property
+    def contrast(self) -> float | None:
+        """The catheter's measured contrast (grey levels darker than its local background), None before it."""
+        return self._contrast
 
     @property
     def roi(self) -> Roi | None:
@@ -184,7 +226,7 @@ class PaperTracker:
             self.last_window = window
             return self._lose(t)
 
-        grad = self._gradient(qf, pre)
+        grad = self._gradient(qf, pre, window)
         if self._tracking_jump(fix, dt):
             # a jump no catheter can make in one frame (a bubble or glint touching the tip pulls the tube's end
             # onto itself): hold the last tip for a few frames instead of following it
@@ -197,7 +239,10 @@ class PaperTracker:
         self._coast = 0
         if self._lost:
             self._motion.reset()
-        est = self._motion.update(t, fix, grad)
+        self._learn_contrast(fix)
+        self.diagnosis = None
+        dx, dy = self._drift  # the velocity in the stabilised frame: camera shake is not tip motion
+        est = self._motion.update(t, replace(fix, tip=(fix.tip[0] - dx, fix.tip[1] - dy)), grad)
         self._tip, self._axis, self._velocity = fix.tip, fix.axis, est.velocity_px_s
         self._have_tip = True
         self._lost = 0
@@ -211,6 +256,18 @@ class PaperTracker:
             speed_mm_s=est.speed_mm_s,
             lost_frames=0,
         )
+
+    def _learn_contrast(self, fix: TipFix) -> None:
+        if fix.peak <= 0:
+            return
+        a = self.settings.contrast_memory
+        if self._contrast is None:
+            self._contrast = fix.peak
+            return
+        # follow lighting changes, but at a bounded rate: one odd fix (the tube against a wall, a glint) cannot
+        # drag the threshold down to where the fainter walls come in
+        peak = min(max(fix.peak, 0.7 * self._contrast), 1.4 * self._contrast)
+        self._contrast = a * self._contrast + (1 - a) * peak
 
     def _tracking_jump(self, fix: TipFix, dt: float) -> bool:
         """True when ``fix`` lies farther from the prediction than the tip can move in ``dt`` (while tracking,
@@ -233,9 +290,17 @@ class PaperTracker:
         return self._acquire_fix(image, roi)
 
     def _acquire_fix(self, image: Image, roi: Roi) -> _Found:
-        acq = acquire(image, roi, self.settings.acquire, self._roi_mask, entry_hint=self._entry)
-        if acq is None:
+        acq = find_catheter(
+            image, roi, self.settings.acquire, self._roi_mask, entry_hint=self._entry, expect_contrast=self._contrast
+        )
+        if isinstance(acq, AcquireFailure):
+            self.diagnosis = acq.message
             return None, Window.of_roi(roi), None
+        # the contrast found at half resolution (a thin tube averages lighter there) and the darkness noise the
+        # sensor noise gives at full resolution: the start of the adaptive threshold, refined by the first fix
+        self._noise = DARKNESS_NOISE_FULL * acq.noise_sigma
+        if self._contrast is None or self.settings.preprocess.threshold is None:
+            self._contrast = acq.contrast
         if self._entry is None and acq.entry is not None:
             self._entry = acq.entry  # the insertion end does not move: it disambiguates later re-acquisitions
         half = self.settings.gradient.base_half_px
@@ -253,10 +318,22 @@ class PaperTracker:
         """Locate the tip in ``window``; widen it while the tube runs out of it (not out of the ROI)."""
         s = self.settings
         for _ in range(4):
-            pre = preprocess(image, window, s.preprocess, self._roi_mask)
+            pre = preprocess(image, window, s.preprocess, self._roi_mask, self.threshold)
             gate = s.tip.gate_px * s.gradient.grow ** min(self._lost, 8)  # widens with the search while lost
             fix = locate_tip(pre, predicted, axis, s.tip, gate_px=gate)
             if fix is None:
+                if self._have_tip or self._first_tip is not None:
+                    c = f"{self._contrast:.0f}" if self._contrast is not None else "unknown"
+                    self.diagnosis = (
+                        f"catheter not found near its predicted tip ({predicted[0]:.0f}, {predicted[1]:.0f}) px at "
+                        f"threshold {self.threshold} (its contrast was {c} grey levels against its background, "
+                        f"noise sigma {self._noise:.1f}); the search is widening. If it never comes back: check the "
+                        f"--roi, give --first-tip, or (expert) set a fixed threshold below the catheter's contrast"
+                    )
+                return None, window, None
+            if self._contrast is not None and self._have_tip and fix.peak < s.contrast_gate * self._contrast:
+                # much fainter than the catheter has been: a vessel wall or a shadow, not the catheter
+                fix = None
                 return None, window, None
             side = _exit_side(fix, window, s.tip.border_px)
             if side is None:
@@ -268,7 +345,7 @@ class PaperTracker:
             predicted, axis = fix.end, fix.axis
         return None, window, None
 
-    def _gradient(self, qf: QueuedFrame, now: Preprocessed) -> GradientSummary | None:
+    def _gradient(self, qf: QueuedFrame, now: Preprocessed, window: Window) -> GradientSummary | None:
         s = self.settings
         self._pres[qf.index] = now
         for k in [k for k in self._pres if k <= qf.index - self.queue.history_len]:
@@ -276,15 +353,45 @@ class PaperTracker:
         prev = self.queue.previous(s.gradient.span)
         if prev is None or prev.index == qf.index:
             return None
+        shift = (0.0, 0.0)
+        if s.stabilize.enabled and self._roi is not None:
+            shift = view_shift(qf.image, prev.image, window, self._roi, s.stabilize)
+            if s.gradient.span == 1:
+                self._drift = (self._drift[0] + shift[0], self._drift[1] + shift[1])
+        self.last_shift = shift
+        thr = self.threshold
         cached = self._pres.get(prev.index)
         common = cached.window.intersect(now.window) if cached is not None else None
-        if cached is not None and common is not None and common.width >= 8 and common.height >= 8:
+        still = abs(shift[0]) < 0.05 and abs(shift[1]) < 0.05
+        if still and cached is not None and common is not None and common.width >= 8 and common.height >= 8:
             # the earlier frame was pre-processed on an overlapping window already: reuse it (exact)
             now, before = now.crop(common), cached.crop(common)
+            before = replace(before, binary=(before.dark > thr).view(np.uint8))  # the threshold may have moved
+        elif still:
+            before = preprocess(prev.image, now.window, s.preprocess, self._roi_mask, thr)
         else:
-            before = preprocess(prev.image, now.window, s.preprocess, self._roi_mask)
+            before = self._aligned(prev.image, now.window, shift, thr)
         g = time_gradient(now.dark, before.dark)
         return postfilter(g, now.binary, before.binary, s.postfilter)
+
+    def _aligned(self, image: Image, window: Window, shift: tuple[float, float], thr: int) -> Preprocessed:
+        """Pre-process ``window`` of an earlier frame re-sampled by the view's ``shift`` (so it lines up with the
+        current frame): ``aligned(x) = image(x - shift)``."""
+        s = self.settings.preprocess
+        h, w = image.shape[:2]
+        m = s.background_ksize // 2 + s.blur_ksize // 2 + int(np.ceil(max(abs(shift[0]), abs(shift[1])))) + 2
+        x0, y0 = max(0, window.x0 - m), max(0, window.y0 - m)
+        x1, y1 = min(w, window.x1 + m), min(h, window.y1 + m)
+        grey = crop_grey(image, x0, y0, x1, y1)
+        mat = np.array([[1.0, 0.0, shift[0]], [0.0, 1.0, shift[1]]])
+        moved = np.asarray(
+            cv2.warpAffine(grey, mat, (x1 - x0, y1 - y0), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE),
+            dtype=np.uint8,
+        )
+        local = Window(window.x0 - x0, window.y0 - y0, window.x1 - x0, window.y1 - y0)
+        mask = None if self._roi_mask is None else np.ascontiguousarray(self._roi_mask[y0:y1, x0:x1])
+        pre = preprocess(moved, local, s, mask, thr)
+        return Preprocessed(dark=pre.dark, binary=pre.binary, window=window)
 
 
 def _exit_side(fix: TipFix, w: Window, border: float) -> str | None:

@@ -1,0 +1,157 @@
+"""Issue 17: the tracker assumes no catheter colour, says why when it finds nothing, and a shaking camera is
+neither motion nor a moving tip."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from app.vision.acquire import AcquireFailure, AcquireSettings, find_catheter
+from app.vision.motion import TipSettings
+from app.vision.preprocess import PreprocessSettings, Roi, Window
+from app.vision.stabilize import StabilizeSettings, view_shift
+from app.vision.tracker import PaperTracker, TrackerSettings
+
+from .synth import CURVE, background, render
+
+BG = background()
+# a phantom with structure in every direction (the plain one has only horizontal walls, against which a sideways
+# shift cannot be measured): the lumen's own texture, +-8 %
+_TEX = cv2.GaussianBlur(np.random.default_rng(11).normal(0, 1, (480, 640)).astype(np.float32), (0, 0), 4.0)
+TEXTURED = (BG * (1 + 0.08 * _TEX / _TEX.std())).astype(np.float32)
+FPS = 30.0
+SETTINGS = TrackerSettings(tip=TipSettings(tip_offset_px=1.4))  # the synthetic tube's round cap (test_tracker)
+ROI = Roi(0, 0, 640, 480)
+
+
+def _t(i: int) -> int:
+    return round(i * 1e9 / FPS)
+
+
+def _shifted(img: np.ndarray, d: tuple[float, float]) -> np.ndarray:
+    m = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]]])
+    return np.asarray(cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REFLECT), dtype=np.uint8)  # fmt: skip
+
+
+def _track(contrast: float, noise: float, lengths: list[float], seed: int = 0, width: float = 4.0) -> list:
+    rng = np.random.default_rng(seed)
+    tracker = PaperTracker(SETTINGS)
+    out = []
+    for i, length in enumerate(lengths):
+        img, truth = render(CURVE, length, bg=BG, rng=rng, contrast=contrast, noise=noise, width=width)
+        out.append((tracker.track(img, _t(i)), truth))
+    return out
+
+
+def test_mid_grey_catheter_at_30_percent_contrast_with_noise_5_is_tracked() -> None:
+    # the issue's failing case: a catheter only 30 % darker than the lumen, sensor noise sigma 5
+    lengths = [300 + 1.5 * i for i in range(40)] + [360.0] * 25
+    res = _track(0.30, 5.0, lengths)
+    assert all(o.tip_px is not None for o, _ in res)
+    err = np.array([np.hypot(o.tip_px[0] - t[0], o.tip_px[1] - t[1]) for o, t in res])
+    assert np.median(err) < 0.8 and err.max() < 3.0
+    moving = [o.moving for o, _ in res]
+    assert sum(moving[3:40]) >= 34 and sum(moving[45:]) <= 2  # noise sigma 5 on a faint tube: ~90 % still right
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    contrast=st.floats(0.2, 0.9),
+    noise=st.floats(0.0, 5.0),
+    width=st.floats(2.5, 6.0),
+    seed=st.integers(0, 2**16),
+)
+def test_any_contrast_from_black_to_20_percent_is_found_and_held(
+    contrast: float, noise: float, width: float, seed: int
+) -> None:
+    res = _track(contrast, noise, [330.0 + 1.0 * i for i in range(8)], seed=seed, width=width)
+    for o, t in res:
+        assert o.tip_px is not None
+        assert np.hypot(o.tip_px[0] - t[0], o.tip_px[1] - t[1]) < 3.0
+
+
+def test_the_threshold_follows_the_catheters_contrast() -> None:
+    dark = PaperTracker(SETTINGS)
+    grey = PaperTracker(SETTINGS)
+    for i in range(5):
+        dark.track(render(CURVE, 330.0 + i, bg=BG, contrast=0.8)[0], _t(i))
+        grey.track(render(CURVE, 330.0 + i, bg=BG, contrast=0.3)[0], _t(i))
+    assert dark.contrast is not None and grey.contrast is not None
+    assert dark.contrast > 2 * grey.contrast
+    assert dark.threshold > grey.threshold >= PreprocessSettings().min_threshold
+
+
+def test_a_fixed_threshold_remains_an_expert_override() -> None:
+    over = TrackerSettings(tip=SETTINGS.tip, preprocess=PreprocessSettings(threshold=33))
+    tracker = PaperTracker(over)
+    tracker.track(render(CURVE, 330.0, bg=BG, contrast=0.8)[0], 0)
+    assert tracker.threshold == 33
+
+
+def test_nothing_found_says_the_contrast_seen_and_what_to_try() -> None:
+    blank, _ = render(CURVE, 0.0, bg=BG, noise=2.0)
+    found = find_catheter(blank, ROI, AcquireSettings())
+    assert isinstance(found, AcquireFailure)
+    tracker = PaperTracker(SETTINGS)
+    obs = tracker.track(blank, 0)
+    assert obs.tip_px is None and tracker.diagnosis is not None
+    msg = tracker.diagnosis
+    assert "no catheter found" in msg and "grey levels below its local background" in msg and "noise" in msg
+    assert "--roi" in msg and "--first-tip" in msg and "threshold" in msg
+    # a catheter appears: found, and the diagnosis clears
+    img, _ = render(CURVE, 330.0, bg=BG, contrast=0.3)
+    assert tracker.track(img, _t(1)).tip_px is not None and tracker.diagnosis is None
+
+
+@settings(max_examples=25, deadline=None)
+@given(dx=st.floats(-2.0, 2.0), dy=st.floats(-2.0, 2.0), seed=st.integers(0, 2**16))
+def test_view_shift_measures_a_whole_view_move(dx: float, dy: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    img, tip = render(CURVE, 340.0, bg=TEXTURED, rng=rng, noise=0.0)
+    noise = rng.normal(0, 2.0, (2, *img.shape))
+    before = np.clip(img + noise[0], 0, 255).astype(np.uint8)
+    after = np.clip(_shifted(img, (dx, dy)) + noise[1], 0, 255).astype(np.uint8)
+    win = Window.around(tip[0] + dx, tip[1] + dy, 24, ROI)
+    got = view_shift(after, before, win, ROI, StabilizeSettings())
+    # an axis may be left at 0 only when its move is within noise of 0
+    assert abs(got[0] - dx) < 0.15 or (got[0] == 0.0 and abs(dx) < 0.3)
+    assert abs(got[1] - dy) < 0.15 or (got[1] == 0.0 and abs(dy) < 0.3)
+
+
+def test_a_still_view_is_not_moved() -> None:
+    rng = np.random.default_rng(3)
+    a, tip = render(CURVE, 340.0, bg=BG, rng=rng)
+    b, _ = render(CURVE, 340.0, bg=BG, rng=rng)
+    assert view_shift(b, a, Window.around(tip[0], tip[1], 24, ROI), ROI, StabilizeSettings()) == (0.0, 0.0)
+
+
+def _shaken(lengths: list[float], amp: float, seed: int, stabilize: bool) -> tuple[list, list[bool]]:
+    rng = np.random.default_rng(seed)
+    s = TrackerSettings(tip=SETTINGS.tip, stabilize=StabilizeSettings(enabled=stabilize))
+    tracker = PaperTracker(s)
+    out = []
+    for i, length in enumerate(lengths):
+        t = i / FPS
+        d = (amp * np.sin(2 * np.pi * 3.5 * t + 0.3), amp * np.sin(2 * np.pi * 4.4 * t + 1.4))
+        clean, truth = render(CURVE, length, bg=TEXTURED, rng=rng, noise=0.0)
+        img = np.clip(_shifted(clean, d) + rng.normal(0, 2.0, clean.shape), 0, 255).astype(np.uint8)
+        out.append((tracker.track(img, _t(i)), (truth[0] + d[0], truth[1] + d[1])))
+    truth_moving = [i < 30 for i in range(len(lengths))]
+    return out, truth_moving
+
+
+def test_camera_shake_of_1_px_is_neither_motion_nor_a_moving_tip() -> None:
+    lengths = [300 + 1.5 * i for i in range(30)] + [345.0] * 60
+    res, moving = _shaken(lengths, 1.0, seed=5, stabilize=True)
+    flags = [o.moving for o, _ in res]
+    right = sum(f == m for f, m in zip(flags[2:], moving[2:], strict=True)) / len(flags[2:])
+    assert right >= 0.95, right
+    assert sum(flags[36:]) <= 2  # standing still in a shaking view: (almost) no motion
+    err = np.array([np.hypot(o.tip_px[0] - t[0], o.tip_px[1] - t[1]) for o, t in res])
+    assert np.median(err) < 0.6  # the tip is reported where the (shaken) image shows it
+    # without the compensation the same shake raises the flag while the catheter stands still
+    res0, _ = _shaken(lengths, 1.0, seed=5, stabilize=False)
+    assert sum(o.moving for o, _ in res0[36:]) > 10
