@@ -18,7 +18,7 @@ baseline row of the same run, on *evaluation* seeds that no parameter was tuned 
 main table's; the JSON says which is which). The README quotes the worst row.
 
     .venv/bin/python bench/tracking.py            # 3 seeds, ~35 s of simulated session each, two branches
-    .venv/bin/python bench/tracking.py --quick    # 1 seed, one branch (matrix: 1 seed)
+    .venv/bin/python bench/tracking.py --quick    # 1 seed, one branch (matrix: 2 evaluation seeds)
     .venv/bin/python bench/tracking.py --matrix-only   # only the matrix (no baselines, no timing)
 
 Writes ``bench/results/tracking.json``.
@@ -305,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
 
     fastpath.warm_up()  # time and evaluate the path the surgery site runs
     matrix: dict[str, dict[str, object]] | None = None
-    eval_seeds = EVAL_SEEDS[:1] if args.quick else EVAL_SEEDS
+    eval_seeds = EVAL_SEEDS[:2] if args.quick else EVAL_SEEDS
     if not args.no_matrix:
         t_m = time.perf_counter()
         matrix = run_matrix(eval_seeds, args.quick)

@@ -190,17 +190,31 @@ def _reconstruct(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from app.stereo.reconstruct import StereoReconstructor
+    from app.stereo.segment import SegmentParams, mask_diagnosis
 
-    rec = StereoReconstructor(args.stereo, method=args.method)
+    seg = SegmentParams(dark_max=args.dark_max)
+    if args.method == "bm":
+        from app.stereo.block_matching import BMParams
+
+        rec = StereoReconstructor(args.stereo, method="bm", bm=BMParams(segment=seg))
+    else:
+        from app.stereo.sparse import SparseParams
+
+        rec = StereoReconstructor(args.stereo, sparse=SparseParams(segment=seg))
     out_lines: list[str] = []
     found = 0
+    missed: list[str] = []
     for label, a, b in tqdm(_frames(args.left, args.right), desc="reconstruct", unit="frame", file=sys.stderr):
         try:
             shape = rec.reconstruct(a, b)
         except TrackingError as exc:
             raise TrackingError(f"frame {label}: {exc}") from exc
         found += shape is not None
+        if shape is None and len(missed) < 3:  # say why, for the first few frames without a shape
+            missed.append(f"frame {label}: left: {mask_diagnosis(a, seg)}; right: {mask_diagnosis(b, seg)}")
         out_lines.append(json.dumps(_shape_json(shape)))
+    for line in missed:
+        print(line, file=sys.stderr)
     text = "\n".join(out_lines) + "\n"
     if args.out == "-":
         sys.stdout.write(text)
@@ -235,5 +249,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r.add_argument("--left", required=True, help="left image, folder of images or video")
     r.add_argument("--right", required=True, help="right image, folder of images or video")
     r.add_argument("--method", choices=("sparse", "bm"), default="sparse", help="correspondence (default sparse)")
+    r.add_argument(
+        "--dark-max",
+        type=int,
+        default=None,
+        help="expert override: a fixed brightness (0-255) the catheter is below (default: measured from each image)",
+    )
     r.add_argument("--out", default="-", help="output JSON lines, one object per frame (default stdout)")
     r.set_defaults(func=_reconstruct)

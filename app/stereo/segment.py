@@ -4,8 +4,13 @@ The paper first separates the catheter from the other objects (the blood-vessel 
 with Canny plus a dilation. Here the catheter is a dark tube on a bright phantom, so:
 
 1. :func:`catheter_mask`: at half size, the brightest colour channel (``max(B, G, R)``: a red or translucent
-   vessel stays bright in its own colour, the dark tube is dark in all three) below ``dark_max``, and the
-   largest connected component (specks, bubbles and the faint vessel walls are dropped);
+   vessel stays bright in its own colour, the dark tube is dark in all three); no catheter grey level is assumed:
+   the *darkness* (how much darker than its local mean each pixel is, so uneven light and a bright or dim
+   phantom do not matter) is thresholded down a ladder of levels until a thin, elongated component appears; its
+   contrast is measured and the mask is re-cut at ``contrast_fraction`` of it (hysteresis: only what touches
+   that component, across gaps of ``bridge_px``), so a black and a 20 %-grey catheter give the same mask.
+   ``dark_max`` (an absolute brightness) remains as an expert override; :func:`mask_diagnosis` says what was
+   seen when nothing is found;
 2. :func:`catheter_contour`: Canny on the mask's neighbourhood plus one dilation — the paper's feature region
    (the block-matching method only keeps disparities inside it);
 3. :func:`trace_centerline`: skeleton of the mask, its longest path, each point moved (at full size) to the
@@ -25,7 +30,7 @@ from scipy.ndimage import map_coordinates
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
-from app.errors import TrackingError
+from app.errors import ConfigError, TrackingError
 
 __all__ = [
     "Blob",
@@ -34,6 +39,7 @@ __all__ = [
     "brightness",
     "catheter_contour",
     "catheter_mask",
+    "mask_diagnosis",
     "trace_centerline",
 ]
 
@@ -43,13 +49,32 @@ U8 = npt.NDArray[np.uint8]
 
 @dataclass(frozen=True, slots=True)
 class SegmentParams:
-    """Segmentation settings. ``dark_max``: the tube's pixels are at most this bright (0-255, brightest
-    channel); ``min_area_px``: smaller blobs are not a catheter; ``step_px``: spacing of centerline samples."""
+    """Segmentation settings. ``dark_max``: ``None`` (default) = adaptive (see the module docstring); a number =
+    expert override, the tube's pixels are at most this bright (0-255, brightest channel; the old fixed 90
+    suited only the simulator's near-black tube). ``min_area_px``: smaller blobs are not a catheter;
+    ``step_px``: spacing of centerline samples. ``background_ksize``: box (half-size px) of the local mean.
+    ``ladder``: darkness levels tried, highest first; ``noise_sigmas``: levels under this many darkness-noise
+    sigmas are not tried; ``contrast_fraction``: the final cut, as a fraction of the catheter's measured
+    contrast."""
 
-    dark_max: int = 90
+    dark_max: int | None = None
     min_area_px: int = 30
     step_px: float = 2.0
     profile_halfwidth_px: int = 6
+    background_ksize: int = 21
+    ladder: tuple[int, ...] = (60, 45, 34, 26, 20, 15, 11, 8)
+    noise_sigmas: float = 4.0
+    contrast_fraction: float = 0.35
+    min_elongation: float = 3.0
+    bridge_px: int = 2
+
+    def __post_init__(self) -> None:
+        if self.dark_max is not None and not 1 <= self.dark_max <= 254:
+            raise ConfigError(
+                f"SegmentParams.dark_max must be a brightness in 1..254 or None (adaptive), got {self.dark_max}"
+            )
+        if not 0.0 < self.contrast_fraction < 1.0:
+            raise ConfigError(f"SegmentParams.contrast_fraction must be in (0, 1), got {self.contrast_fraction}")
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -92,17 +117,101 @@ class Blob:
         return np.asarray(cv2.resize(small, (W, H), interpolation=cv2.INTER_NEAREST), np.uint8)
 
 
+def _darkness(small: U8, params: SegmentParams) -> U8:
+    b = params.background_ksize
+    smooth = cv2.GaussianBlur(small, (3, 3), 0)
+    return np.asarray(cv2.subtract(cv2.blur(smooth, (b, b), borderType=cv2.BORDER_REPLICATE), smooth), np.uint8)
+
+
+def _elongated(labels: npt.NDArray[np.int32], stats: npt.NDArray[np.int32], lab: int, params: SegmentParams) -> bool:
+    x, y, w, h = (int(v) for v in stats[lab, :4])
+    area = float(stats[lab, cv2.CC_STAT_AREA])
+    if 4 * area < params.min_area_px:
+        return False
+    comp = (labels[y : y + h, x : x + w] == lab).astype(np.uint8)
+    hw = float(cv2.distanceTransform(comp, cv2.DIST_L2, 3).max())
+    return area >= params.min_elongation * np.pi * max(hw, 1.0) ** 2
+
+
+def _small_brightness(image: U8) -> U8:
+    H, W = image.shape[:2]
+    if H < 8 or W < 8:
+        raise TrackingError(f"image of {W}x{H} px is too small to segment")
+    return brightness(np.asarray(cv2.resize(image, (W // 2, H // 2), interpolation=cv2.INTER_AREA), np.uint8))
+
+
+def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, float]:
+    """``(binary 0/255 or None, contrast, noise sigma)`` of the adaptive cut (see the module docstring)."""
+    from app.vision.acquire import DARKNESS_NOISE_HALF, sensor_noise
+
+    darkness = _darkness(small, params)
+    sigma = 2.0 * sensor_noise(small)  # the half-size image's noise is about half the sensor's
+    floor = max(params.noise_sigmas * DARKNESS_NOISE_HALF * sigma, 4.0)
+    for level in (t for t in params.ladder if t >= floor):
+        binary = (darkness > level).astype(np.uint8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        if n <= 1:
+            continue
+        order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
+        seed = next((int(lab) for lab in order[:5] if _elongated(labels, stats, int(lab), params)), None)
+        if seed is None:
+            continue
+        contrast = float(np.percentile(darkness[labels == seed], 90))
+        cut = max(params.contrast_fraction * contrast, floor)
+        low = (darkness > cut).astype(np.uint8)
+        # A faint tube breaks up under noise: gaps up to ``bridge_px`` are bridged for the connectivity only.
+        g = 2 * params.bridge_px + 1
+        joined = cv2.dilate(low, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (g, g))) if params.bridge_px else low
+        _, low_labels = cv2.connectedComponents(joined, connectivity=8)
+        keep = low_labels[labels == seed]
+        keep = keep[keep > 0]
+        if keep.size == 0:
+            return np.where(labels == seed, np.uint8(255), np.uint8(0)), contrast, sigma
+        mine = np.bincount(keep).argmax()
+        part = (low_labels == mine) & ((low > 0) | (labels == seed))
+        if params.bridge_px:  # close the bridged gaps in the mask itself, so the skeleton stays one piece
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (g, g))
+            closed = cv2.morphologyEx(part.astype(np.uint8), cv2.MORPH_CLOSE, k)
+            part = closed.astype(bool) & (low_labels == mine)
+        return np.where(part, np.uint8(255), np.uint8(0)), contrast, sigma
+    return None, float(np.percentile(darkness, 99.9)), sigma
+
+
+def mask_diagnosis(image: U8, params: SegmentParams = SegmentParams()) -> str:
+    """Why :func:`catheter_mask` finds nothing in ``image``: the strongest dark structure's contrast, the noise,
+    and what to try."""
+    small = _small_brightness(image)
+    if params.dark_max is not None:
+        return (
+            f"no catheter: no component darker than the fixed dark_max {params.dark_max} (the image's darkest 0.1 % "
+            f"is below {np.percentile(small, 0.1):.0f}); drop the override to let the threshold adapt"
+        )
+    binary, contrast, sigma = _adaptive_dark(small, params)
+    if binary is not None:
+        return f"a catheter-like structure with contrast {contrast:.0f} grey levels was found"
+    return (
+        f"no catheter: no thin, elongated structure darker than its surroundings; the darkest is {contrast:.0f} grey "
+        f"levels below its local background, image noise sigma {sigma:.1f}. Try: more light or a contrasting "
+        f"catheter, check that both cameras see it, or (expert) SegmentParams.dark_max"
+    )
+
+
 def catheter_mask(image: U8, params: SegmentParams = SegmentParams()) -> Blob | None:
-    """The catheter's mask (largest dark component) in a BGR or grey image, or ``None`` when none is visible.
+    """The catheter's mask in a BGR or grey image, or ``None`` when none is visible (:func:`mask_diagnosis`
+    says why).
 
     Found on a half-size image (``INTER_AREA``: 4x fewer pixels, and less noise; the 2 mm tube stays
     connected and about 2 px wide). The centerline is refined at full resolution afterwards.
     """
     H, W = image.shape[:2]
-    if H < 8 or W < 8:
-        raise TrackingError(f"image of {W}x{H} px is too small to segment")
-    small = brightness(np.asarray(cv2.resize(image, (W // 2, H // 2), interpolation=cv2.INTER_AREA), np.uint8))
-    _, dark = cv2.threshold(small, params.dark_max, 255, cv2.THRESH_BINARY_INV)
+    small = _small_brightness(image)
+    if params.dark_max is not None:
+        _, dark = cv2.threshold(small, params.dark_max, 255, cv2.THRESH_BINARY_INV)
+    else:
+        cut, _, _ = _adaptive_dark(small, params)
+        if cut is None:
+            return None
+        dark = cut
     n, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
     if n <= 1:
         return None
@@ -250,7 +359,7 @@ def trace_centerline(image: U8, blob: Blob, params: SegmentParams = SegmentParam
     shift = np.where(good, np.clip(0.5 * (xa + xb), -1.5, 1.5), 0.0)
     pts = pts + shift[:, None] * nrm
     halfwidth = float(np.median(0.5 * (xb - xa)[good])) if good.any() else 1.0
-    bg_level = float(np.median(level[good])) if good.any() else float(params.dark_max)
+    bg_level = float(np.median(level[good])) if good.any() else float(params.dark_max or 90)
     pts = _smooth(pts, 1.0)
     tan = _tangents(_smooth(pts, 2.0))
     first = _extend_end(img, pts[0], -tan[0], bg_level, 4 * hw)

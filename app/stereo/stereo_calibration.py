@@ -238,10 +238,11 @@ def rectify_maps(st: StereoCalibration) -> RectifyMaps:
 def remap_pair(
     maps: RectifyMaps, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8]
 ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
-    """Rectify a distorted image pair (bilinear). Pixels outside the source are white (255), so the border
-    of the rectified view is not mistaken for the dark catheter."""
-    rl = cv2.remap(left, maps.left[0], maps.left[1], cv2.INTER_LINEAR, borderValue=255)
-    rr = cv2.remap(right, maps.right[0], maps.right[1], cv2.INTER_LINEAR, borderValue=255)
+    """Rectify a distorted image pair (bilinear). Pixels outside the source repeat the nearest edge pixel, so
+    the border of the rectified view is neither a dark structure nor a bright frame whose edge the adaptive
+    segmentation (darker than the local mean) would take for a thin dark line."""
+    rl = cv2.remap(left, maps.left[0], maps.left[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    rr = cv2.remap(right, maps.right[0], maps.right[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return np.asarray(rl, np.uint8), np.asarray(rr, np.uint8)
 
 
@@ -251,7 +252,9 @@ def rectify_points(st: StereoCalibration, side: str, pts_px: npt.ArrayLike) -> F
     if len(p) == 0:
         return np.zeros((0, 2))
     cam, Rr, P = (st.left, st.R1, st.P1) if side == "left" else (st.right, st.R2, st.P2)
-    out = cv2.undistortPoints(p, cam.K, cam.dist, R=Rr, P=P, criteria=_UNDISTORT)
+    # undistortPointsIter: undistortPoints with a termination criterion (OpenCV 4.14's undistortPoints no longer
+    # takes ``criteria``; the default 5 iterations leave ~0.1 px at the corners of a wide-angle view).
+    out = cv2.undistortPointsIter(p, cam.K, cam.dist, Rr, P, _UNDISTORT)
     return np.asarray(out, np.float64).reshape(-1, 2)
 
 

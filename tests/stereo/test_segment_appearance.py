@@ -1,0 +1,151 @@
+"""Issue 17 item 1 for stereo: the segmentation assumes no catheter grey level (black to ~20 % contrast, uneven
+light, textured walls, noise), a fixed threshold is only an expert override, and finding nothing says why."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from app.cli import main
+from app.errors import ConfigError
+from app.sim.render import RenderSettings
+from app.sim.world import SimWorld
+from app.stereo.reconstruct import StereoReconstructor, sim_reconstructor
+from app.stereo.segment import SegmentParams, catheter_mask, mask_diagnosis, trace_centerline
+from app.stereo.sparse import SparseParams
+
+from ..vision.synth import CURVE, background, render
+
+SIM_STEREO = str(Path(__file__).resolve().parents[2] / "calibration" / "sim_stereo.yaml")
+# uneven light (+-30 grey levels across the view), a textured phantom (+-10 %), noise sigma 5
+HARD_LOOK = {"light_gradient": 60.0, "wall_texture": 0.10, "noise_sigma": 5.0}
+
+
+def _pair(contrast: float | None, seed: int = 4, **look: float) -> object:
+    world = SimWorld(
+        cameras=("left", "right"),
+        initial_depth_mm=150.0,
+        seed=seed,
+        render=RenderSettings(catheter_contrast=contrast, **look),
+    )
+    world.command(12.0, 30.0, 0)
+    world.update(500_000_000)
+    return world.grab(500_000_000)
+
+
+@pytest.mark.parametrize(
+    ("contrast", "look"),
+    [
+        (None, {}),
+        (0.5, HARD_LOOK),
+        (0.3, {}),
+        (0.3, HARD_LOOK),
+        (0.2, {}),
+        (0.2, {"wall_texture": 0.1}),
+        (0.2, {"light_gradient": 60.0}),
+    ],
+    ids=["black", "half-hard", "grey30", "grey30-hard", "grey20", "grey20-textured", "grey20-uneven"],
+)
+def test_grey_catheters_are_reconstructed_with_the_adaptive_segmentation(contrast, look) -> None:
+    f = _pair(contrast, **look)
+    shape = sim_reconstructor().reconstruct(f.images["left"], f.images["right"])
+    assert shape is not None, mask_diagnosis(f.images["left"])
+    assert np.linalg.norm(np.asarray(shape.tip_mm) - np.asarray(f.truth["tip_mm"])) < 1.5
+
+
+def test_the_old_fixed_threshold_loses_a_mid_grey_catheter_and_remains_an_override() -> None:
+    # the issue's case: a catheter ~30 % darker than the lumen is brighter than the old dark_max 90
+    grey = _pair(0.3)
+    fixed = StereoReconstructor(SIM_STEREO, sparse=SparseParams(segment=SegmentParams(dark_max=90)))
+    assert fixed.reconstruct(grey.images["left"], grey.images["right"]) is None
+    assert "dark_max 90" in mask_diagnosis(grey.images["left"], SegmentParams(dark_max=90))
+    black = _pair(None)
+    assert fixed.reconstruct(black.images["left"], black.images["right"]) is not None
+
+
+def test_black_and_grey_catheters_give_the_same_mask() -> None:
+    masks = [catheter_mask(_pair(c).images["left"]) for c in (None, 0.2)]
+    assert all(m is not None for m in masks)
+    a, b = (m.full() > 0 for m in masks)  # type: ignore[union-attr]
+    assert np.count_nonzero(a & b) / np.count_nonzero(a | b) > 0.8
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    contrast=st.floats(0.2, 0.9),
+    noise=st.floats(0.0, 5.0),
+    width=st.floats(3.0, 6.0),
+    length=st.floats(300.0, 420.0),
+    seed=st.integers(0, 2**16),
+)
+def test_any_contrast_from_black_to_20_percent_is_segmented_to_its_tip(contrast, noise, width, length, seed) -> None:
+    img, tip = render(
+        CURVE, length, bg=BG, contrast=contrast, noise=noise, width=width, rng=np.random.default_rng(seed)
+    )
+    blob = catheter_mask(img)
+    assert blob is not None, mask_diagnosis(img)
+    cl = trace_centerline(img, blob)
+    assert cl is not None
+    # the traced apex is the tube's round end: half a width beyond the centreline's end
+    assert np.hypot(*(cl.points_px[-1] - np.asarray(tip))) < width / 2 + 2.0
+
+
+BG = background()
+
+
+def test_nothing_found_says_what_was_seen_and_what_to_try() -> None:
+    flat = np.full((480, 640, 3), 210, np.uint8)
+    assert catheter_mask(flat) is None
+    msg = mask_diagnosis(flat)
+    assert msg.startswith("no catheter") and "grey levels below its local background" in msg and "Try" in msg
+    # a faint smudge (5 % contrast, under the noise floor) is not a catheter either, and the message says so
+    smudge, _ = render(CURVE, 380.0, bg=BG, contrast=0.05, noise=5.0)
+    assert catheter_mask(smudge) is None
+    assert "noise sigma" in mask_diagnosis(smudge)
+    found, _ = render(CURVE, 380.0, bg=BG, contrast=0.3, noise=2.0)
+    assert "was found" in mask_diagnosis(found)
+
+
+def test_bad_overrides_are_refused_clearly() -> None:
+    with pytest.raises(ConfigError, match=r"dark_max must be a brightness in 1\.\.254"):
+        SegmentParams(dark_max=300)
+    with pytest.raises(ConfigError, match="contrast_fraction"):
+        SegmentParams(contrast_fraction=1.5)
+
+
+def test_reconstruct_command_says_why_nothing_was_found_and_takes_the_override(tmp_path: Path, capsys) -> None:
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    cv2.imwrite(str(a), np.full((480, 640, 3), 210, np.uint8))
+    cv2.imwrite(str(b), np.full((480, 640, 3), 210, np.uint8))
+    out = tmp_path / "o.jsonl"
+    rc = main(["reconstruct", "--stereo", SIM_STEREO, "--left", str(a), "--right", str(b), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "catheter found in 0" in err and "left: no catheter" in err and "Try" in err
+    assert json.loads(out.read_text())["tip_mm"] is None
+    f = _pair(0.3)
+    cv2.imwrite(str(a), f.images["left"])
+    cv2.imwrite(str(b), f.images["right"])
+    for extra, want in (([], 0), (["--dark-max", "90"], 1)):
+        rc = main(
+            ["reconstruct", "--stereo", SIM_STEREO, "--left", str(a), "--right", str(b), "--out", str(out), *extra]
+        )
+        assert rc == want, capsys.readouterr().err
+    assert "dark_max 90" in capsys.readouterr().err
+    rc = main(["reconstruct", "--stereo", SIM_STEREO, "--left", str(a), "--right", str(b), "--dark-max", "999"])
+    assert rc == 2 and "dark_max must be a brightness" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("contrast", [0.5, 0.3])
+def test_block_matching_path_segments_grey_catheters_too(contrast: float) -> None:
+    # (with noise sigma 5 on a textured phantom StereoBM itself finds no unique match on a faint tube; the
+    # stereo bench's matrix reports that row; the sparse default holds there, see above)
+    f = _pair(contrast)
+    shape = StereoReconstructor(SIM_STEREO, method="bm").reconstruct(f.images["left"], f.images["right"])
+    assert shape is not None
+    assert np.linalg.norm(np.asarray(shape.tip_mm) - np.asarray(f.truth["tip_mm"])) < 2.5
