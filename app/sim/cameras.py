@@ -24,6 +24,7 @@ __all__ = [
     "look_at",
     "paper_stereo_pair",
     "project_points",
+    "random_verging_rig",
     "undistort_normalized",
 ]
 
@@ -204,3 +205,38 @@ def front_camera(fps: float = 30.0) -> CameraModel:
         fps,
         {"source": "telecath choice (the paper does not list the 2D camera)"},
     )
+
+
+def random_verging_rig(seed: int, fps: float = 30.0) -> tuple[CameraModel, CameraModel, dict[str, float]]:
+    """A randomized non-parallel stereo rig the project was not tuned on (issue 17 item 3, the benches' matrix):
+    vergence 12-22 degrees, distance 450-600 mm, the cameras' heights, roll, focal lengths (850-1100 px),
+    principal points (+-12 px) and radial distortion drawn per camera. Returns ``(left, right, description)``."""
+    rng = np.random.default_rng(seed)
+    sep = float(rng.uniform(12.0, 22.0))
+    dist = float(rng.uniform(450.0, 600.0))
+    el = float(rng.uniform(-3.0, 3.0))
+    desc: dict[str, float] = {"vergence_deg": sep, "distance_mm": dist, "elevation_deg": el}
+    cams = []
+    for side, sign in (("left", -1.0), ("right", 1.0)):
+        f = float(rng.uniform(850.0, 1100.0))
+        cx, cy = 319.5 + float(rng.uniform(-12, 12)), 239.5 + float(rng.uniform(-12, 12))
+        k1, k2 = float(rng.uniform(-0.25, 0.0)), float(rng.uniform(0.0, 0.6))
+        roll = math.radians(float(rng.uniform(-3.0, 3.0)))
+        T = _orbit(ARCH_TARGET_MM, dist, sign * sep / 2.0, sign * el / 2.0)
+        Rz = np.array([[math.cos(roll), -math.sin(roll), 0, 0], [math.sin(roll), math.cos(roll), 0, 0],
+                       [0, 0, 1, 0], [0, 0, 0, 1.0]])  # fmt: skip
+        cams.append(
+            CameraModel(
+                side,
+                _K(f, cx, cy),
+                np.array([k1, k2, 0.0, 0.0, 0.0]),
+                (640, 480),
+                Rz @ T,
+                fps,
+                {"source": f"random_verging_rig(seed={seed})"},
+            )
+        )
+        desc[f"{side}_f_px"] = f
+    T_rl = cams[1].T_camera_world @ cams[0].T_world_camera
+    desc["baseline_mm"] = float(np.linalg.norm(T_rl[:3, 3]))
+    return cams[0], cams[1], desc

@@ -67,6 +67,7 @@ class SegmentParams:
     contrast_fraction: float = 0.35
     min_elongation: float = 3.0
     bridge_px: int = 2
+    max_growth: float = 15.0
 
     def __post_init__(self) -> None:
         if self.dark_max is not None and not 1 <= self.dark_max <= 254:
@@ -140,6 +141,24 @@ def _small_brightness(image: U8) -> U8:
     return brightness(np.asarray(cv2.resize(image, (W // 2, H // 2), interpolation=cv2.INTER_AREA), np.uint8))
 
 
+def _grow(darkness: U8, seed_mask: npt.NDArray[np.bool_], cut: float, bridge_px: int) -> npt.NDArray[np.bool_] | None:
+    """Pixels darker than ``cut`` connected to the seed (across gaps of ``bridge_px``), gaps closed."""
+    low = (darkness > cut).astype(np.uint8)
+    g = 2 * bridge_px + 1
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (g, g))
+    joined = cv2.dilate(low, k) if bridge_px else low
+    _, low_labels = cv2.connectedComponents(joined, connectivity=8)
+    keep = low_labels[seed_mask]
+    keep = keep[keep > 0]
+    if keep.size == 0:
+        return None
+    mine = low_labels == np.bincount(keep).argmax()
+    part = mine & ((low > 0) | seed_mask)
+    if bridge_px:  # close the bridged gaps in the mask itself, so the skeleton stays one piece
+        part = cv2.morphologyEx(part.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool) & mine
+    return np.asarray(part, bool)
+
+
 def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, float]:
     """``(binary 0/255 or None, contrast, noise sigma)`` of the adaptive cut (see the module docstring)."""
     from app.vision.acquire import DARKNESS_NOISE_HALF, sensor_noise
@@ -157,23 +176,15 @@ def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, 
         if seed is None:
             continue
         contrast = float(np.percentile(darkness[labels == seed], 90))
-        cut = max(params.contrast_fraction * contrast, floor)
-        low = (darkness > cut).astype(np.uint8)
-        # A faint tube breaks up under noise: gaps up to ``bridge_px`` are bridged for the connectivity only.
-        g = 2 * params.bridge_px + 1
-        joined = cv2.dilate(low, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (g, g))) if params.bridge_px else low
-        _, low_labels = cv2.connectedComponents(joined, connectivity=8)
-        keep = low_labels[labels == seed]
-        keep = keep[keep > 0]
-        if keep.size == 0:
-            return np.where(labels == seed, np.uint8(255), np.uint8(0)), contrast, sigma
-        mine = np.bincount(keep).argmax()
-        part = (low_labels == mine) & ((low > 0) | (labels == seed))
-        if params.bridge_px:  # close the bridged gaps in the mask itself, so the skeleton stays one piece
-            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (g, g))
-            closed = cv2.morphologyEx(part.astype(np.uint8), cv2.MORPH_CLOSE, k)
-            part = closed.astype(bool) & (low_labels == mine)
-        return np.where(part, np.uint8(255), np.uint8(0)), contrast, sigma
+        seed_mask = labels == seed
+        seed_area = int(stats[seed, cv2.CC_STAT_AREA])
+        # Grow from the seed at the lowest cut that does not leak into the vessel's walls (a leak multiplies the
+        # area: the walls are long); each retry cuts higher and bridges less.
+        for fraction, bridge in ((params.contrast_fraction, params.bridge_px), (0.5, 1), (0.7, 0)):
+            part = _grow(darkness, seed_mask, max(fraction * contrast, floor), bridge)
+            if part is not None and np.count_nonzero(part) <= params.max_growth * seed_area:
+                return np.where(part, np.uint8(255), np.uint8(0)), contrast, sigma
+        return np.where(seed_mask, np.uint8(255), np.uint8(0)), contrast, sigma
     return None, float(np.percentile(darkness, 99.9)), sigma
 
 

@@ -42,7 +42,8 @@ class SparseParams:
     """``min_weight``: matches crossing the rows at less than asin(min_weight) are dropped; ``max_jump_px``: a
     disparity this far from its neighbours' running median is a mismatch; ``apex_row_px``: the
     two apexes must be this close in rows to be triangulated as the tip; ``border_px``: an apex this close to the
-    image border is where the catheter leaves the view; ``bandwidth_px``: smoothing kernel along the left
+    image border is where the catheter leaves the view; ``apex_disparity_px``: the apexes' disparity must be
+    this close to the matched disparities nearest the tip; ``bandwidth_px``: smoothing kernel along the left
     centerline; ``n_points``: output polyline size."""
 
     segment: SegmentParams = field(default_factory=SegmentParams)
@@ -52,6 +53,7 @@ class SparseParams:
     border_px: float = 2.0
     bandwidth_px: float = 6.0
     n_points: int = 80
+    apex_disparity_px: float = 3.0
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -165,8 +167,18 @@ def shape_from_rectified(
     s, w = m.s[keep], m.weight[keep]
     # Tip: the two traced apexes, on the mean row (their row difference is the end-detection noise).
     tip = np.full(3, np.nan)
-    if tip_visible and abs(pl[-1, 1] - pr[-1, 1]) <= params.apex_row_px:
-        tip = triangulate_rectified(st, [pl[-1, 0]], [0.5 * (pl[-1, 1] + pr[-1, 1])], [pl[-1, 0] - pr[-1, 0]])[0]
+    d_apex = float(pl[-1, 0] - pr[-1, 0])
+    # The apexes' disparity must agree with the matched disparities nearest the tip: two apexes that are not the
+    # same point (one view's tip hidden or cut short by the segmentation) triangulate tens to hundreds of mm off
+    # (bench/stereo.py random rigs: the biggest part of the unseen rig's tip error); then the curve's end is
+    # the tip.
+    near = m.d[keep][-5:]
+    if (
+        tip_visible
+        and abs(pl[-1, 1] - pr[-1, 1]) <= params.apex_row_px
+        and abs(d_apex - float(np.median(near))) <= params.apex_disparity_px
+    ):
+        tip = triangulate_rectified(st, [pl[-1, 0]], [0.5 * (pl[-1, 1] + pr[-1, 1])], [d_apex])[0]
     if np.all(np.isfinite(tip)):
         pts = np.vstack([pts, tip])
         s = np.append(s, m.s[-1])
