@@ -31,7 +31,7 @@ from app.stereo.segment import SegmentParams, brightness, catheter_contour, cath
 from app.stereo.stereo_calibration import RectifyMaps, remap_pair
 from app.stereo.triangulate import disparity_for_depth, triangulate_rectified
 
-__all__ = ["BMParams", "BlockMatcher"]
+__all__ = ["BMParams", "BlockMatcher", "stereo_bm"]
 
 F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
@@ -67,6 +67,22 @@ def _isolate(img: U8, mask: U8, grow_px: int) -> U8:
     return out
 
 
+def stereo_bm(p: BMParams, min_disp: int, num_disp: int) -> cv2.StereoBM:
+    """``cv2.StereoBM`` with the block-matching path's settings (also scored on the Middlebury pair:
+    bench/stereo_matrix.py, tests/stereo/test_real_images.py)."""
+    bm = cv2.StereoBM_create(numDisparities=num_disp, blockSize=p.block_size)  # type: ignore[attr-defined]
+    bm.setMinDisparity(min_disp)
+    bm.setPreFilterType(cv2.STEREO_BM_PREFILTER_XSOBEL)
+    bm.setPreFilterCap(p.prefilter_cap)
+    bm.setPreFilterSize(p.prefilter_size)
+    bm.setTextureThreshold(p.texture_threshold)
+    bm.setUniquenessRatio(p.uniqueness_ratio)
+    bm.setSpeckleWindowSize(p.speckle_window)
+    bm.setSpeckleRange(p.speckle_range)
+    bm.setDisp12MaxDiff(p.disp12_max_diff)
+    return bm
+
+
 class BlockMatcher:
     """Block-matching reconstruction for one calibrated pair (holds the remap tables and the matcher)."""
 
@@ -79,17 +95,7 @@ class BlockMatcher:
         lo, hi = min(d_near, d_far), max(d_near, d_far)
         self.min_disp = math.floor(lo) - 2
         self.num_disp = math.ceil((hi - self.min_disp + 2) / 16.0) * 16
-        bm = cv2.StereoBM_create(numDisparities=self.num_disp, blockSize=p.block_size)  # type: ignore[attr-defined]
-        bm.setMinDisparity(self.min_disp)
-        bm.setPreFilterType(cv2.STEREO_BM_PREFILTER_XSOBEL)
-        bm.setPreFilterCap(p.prefilter_cap)
-        bm.setPreFilterSize(p.prefilter_size)
-        bm.setTextureThreshold(p.texture_threshold)
-        bm.setUniquenessRatio(p.uniqueness_ratio)
-        bm.setSpeckleWindowSize(p.speckle_window)
-        bm.setSpeckleRange(p.speckle_range)
-        bm.setDisp12MaxDiff(p.disp12_max_diff)
-        self.bm = bm
+        self.bm = stereo_bm(p, self.min_disp, self.num_disp)
 
     def disparity(self, rl: U8, rr: U8, rows: tuple[int, int], cols: tuple[int, int]) -> F64:
         """Float disparity (px) of the rectified left view in the box ``rows`` x ``cols`` (``nan`` where

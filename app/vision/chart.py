@@ -43,12 +43,19 @@ class ChartSettings:
     high: float = 100.0
     aperture: int = 3
     l2_gradient: bool = True
+    #: ``None`` = the fixed ``low``/``high`` above (tuned on the simulator's front view); a fraction such as 0.10
+    #: = ``high`` is the gradient magnitude that only this share of the image's (non-flat) pixels exceed and
+    #: ``low`` = 0.4 x ``high``, so a dim or low-contrast real photograph still gives a chart (docs/tracking.md,
+    #: the retina example; tests/stereo/test_real_images.py).
+    edge_share: float | None = None
 
     def __post_init__(self) -> None:
         if self.blur_ksize < 1 or self.blur_ksize % 2 == 0:
             raise TrackingError(f"chart blur_ksize must be a positive odd integer, got {self.blur_ksize}")
         if not 0 <= self.low < self.high:
             raise TrackingError(f"chart thresholds need 0 <= low < high, got low={self.low} high={self.high}")
+        if self.edge_share is not None and not 0.0 < self.edge_share < 1.0:
+            raise TrackingError(f"chart edge_share must be in (0, 1) or None, got {self.edge_share}")
         if self.aperture not in (3, 5, 7):
             raise TrackingError(f"chart aperture must be 3, 5 or 7, got {self.aperture}")
 
@@ -77,7 +84,15 @@ def navigation_chart(image: npt.NDArray[np.generic], settings: ChartSettings | N
     if grey.shape[0] < 3 or grey.shape[1] < 3:
         raise TrackingError(f"navigation_chart needs an image of at least 3x3 pixels, got {grey.shape}")
     blurred = cv2.GaussianBlur(grey, (s.blur_ksize, s.blur_ksize), s.blur_sigma)
-    edges = cv2.Canny(blurred, s.low, s.high, apertureSize=s.aperture, L2gradient=s.l2_gradient)
+    low, high = s.low, s.high
+    if s.edge_share is not None:
+        gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0, ksize=s.aperture)
+        gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=s.aperture)
+        mag = cv2.magnitude(gx, gy)
+        live = mag[mag > 1e-3]
+        high = float(np.percentile(live, 100.0 * (1.0 - s.edge_share))) if live.size else s.high
+        low = 0.4 * high
+    edges = cv2.Canny(blurred, low, high, apertureSize=s.aperture, L2gradient=s.l2_gradient)
     return np.ascontiguousarray(edges, dtype=np.uint8)
 
 
