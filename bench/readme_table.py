@@ -144,6 +144,53 @@ def _stereo() -> Row:
     )
 
 
+def _tracking_matrix() -> Row:
+    m = _load("tracking.json")["matrix"]
+    rows = m["rows"]
+    w = rows[m["worst_row"]]
+    shake = next((r for name, r in rows.items() if "shake" in name and "all" not in name), None)
+    shake_txt = (
+        f"; camera shake alone: tip p95 {shake['p95_px']:.2f} px, motion flag {100 * shake['flag_accuracy']:.0f} %"
+        if shake is not None
+        else ""
+    )
+    unmet = [name for name, r in rows.items() if not r["met"]]
+    return (
+        "2D tracker, worst row of the appearance / disturbance matrix (held-out seeds)",
+        f"{m['worst_row']} ({w['what']}): p95 {w['p95_px']:.0f} px, {w['lost_after_1s']} frames lost after 1 s, "
+        f"motion flag {100 * w['flag_accuracy']:.0f} %{shake_txt}; targets (p95 ≤ "
+        f"{m['row_targets']['p95_px']:g} px, flag ≥ {100 * m['row_targets']['flag_accuracy']:.0f} %, none lost) "
+        f"not met on {len(unmet)} of {len(rows)} rows",
+        "`bench/tracking.py` (`matrix`)",
+        ["tracking.json"],
+    )
+
+
+def _stereo_matrix() -> Row:
+    d = _load("stereo_matrix.json")
+    w = d["worst"]
+    at, ac = w["appearance_tip"], w["appearance_centerline"]
+    rigs = d["random_rigs"]
+    cal = {name: r["24-view calibration"] for name, r in rigs.items()}
+    worst_tip = max(cal.items(), key=lambda kv: kv[1]["tip_err_mm_median"])
+    worst_cl = max(r["centerline_rms_mm_median"] for r in cal.values())
+    mb = d["middlebury_motorcycle"]
+    bm = next(v for k, v in mb.items() if k.startswith("block matching"))
+    target = d["targets"]["tip_err_mm_median"]
+    verdict = "met" if worst_tip[1]["tip_err_mm_median"] <= target else "**not met**"
+    return (
+        "stereo, worst rows of the appearance / random-rig matrix (held-out seeds)",
+        f"appearance: worst tip median {at['tip_err_mm_median']:.2f} mm ({at['row']}; p90 "
+        f"{at['tip_err_mm_p90']:.1f} mm), worst centerline RMS {ac['centerline_rms_mm_median']:.2f} mm ({ac['row']}); "
+        f"random verging rigs with a 24-view calibration: worst tip median {worst_tip[1]['tip_err_mm_median']:.2f} mm "
+        f"({worst_tip[0]}; target {target:g}: {verdict}), centerline RMS ≤ {worst_cl:.2f} mm, worst tip p90 "
+        f"{max(r['tip_err_mm_p90'] for r in cal.values()):.0f} mm; Middlebury motorcycle, pixels off > 2 px: "
+        f"StereoBM {100 * bm['bad_2px_share']:.1f} % vs StereoSGBM {100 * mb['StereoSGBM']['bad_2px_share']:.1f} %",
+        "`bench/stereo_matrix.py`",
+        ["stereo_matrix.json"],
+    )
+
+
 def _pose() -> Row:
     d = _load("pose.json")
     m = d["results"]["default (non-coplanar)"]["methods"]["calibrated/kalman"]
@@ -365,6 +412,8 @@ ROWS: list[Callable[[], Row]] = [
     _telemetry_size,
     _tracking,
     _stereo,
+    _tracking_matrix,
+    _stereo_matrix,
     _pose,
     _render,
     _sim_record,
