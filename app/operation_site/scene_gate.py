@@ -102,6 +102,22 @@ class SceneGate:
             for k in [k for k, e in table.items() if e.scope == scope]:
                 table.pop(k, None)
 
+    def revoke_session(self, session_id: str, roles: set[str] | None = None) -> int:
+        """Forget the tickets and grants a session's invitations got (of ``roles`` only, or all of them and its
+        replays' when None): a revoked link or an ended session must not keep its 3D view. Returns how many
+        went; open 3D sockets of a forgotten grant are closed by the proxy's next check (:meth:`admits`)."""
+
+        def hit(who: str) -> bool:
+            sid, _, role = who.partition("/")
+            return sid == session_id and (roles is None or role in roles)
+
+        n = 0
+        for table in (self._tickets, self._grants):
+            for k in [k for k, e in table.items() if hit(e.who)]:
+                table.pop(k, None)
+                n += 1
+        return n
+
     def _prune(self) -> None:
         now = self._clock()
         for table in (self._tickets, self._grants):

@@ -176,9 +176,10 @@ def scene_router(
             log.warning("3D view %s: cannot reach viser on port %d: %s", scope, port, exc)
             await ws.close(code=CLOSE_TRY_AGAIN)
             return
+        grant = ws.cookies.get(cookie_name(scope))
         async with upstream:
             await ws.accept(subprotocol=upstream.subprotocol)
-            await _relay(ws, upstream)
+            await _relay(ws, upstream, lambda: gate.admits(grant, scope))
 
     @router.get("/3d")
     async def live_bare(request: Request) -> RedirectResponse:
@@ -204,8 +205,21 @@ def scene_router(
     return router
 
 
-async def _relay(ws: WebSocket, upstream: ClientConnection) -> None:
-    """Both directions until either side closes; the other side is then closed with the same code."""
+#: How often an open 3D socket checks that its grant still stands (a revoked link, an ended session).
+ADMISSION_CHECK_S = 0.5
+
+
+async def _relay(ws: WebSocket, upstream: ClientConnection, admitted: Callable[[], bool]) -> None:
+    """Both directions until either side closes; the other side is then closed with the same code. When
+    ``admitted()`` turns false (the grant was revoked or expired) both sides are closed, the browser's with 1008."""
+
+    async def watch() -> None:
+        while admitted():
+            await asyncio.sleep(ADMISSION_CHECK_S)
+        with contextlib.suppress(Exception):
+            await ws.close(code=CLOSE_POLICY, reason="3D access revoked: open the 3D view from a valid invitation")
+        with contextlib.suppress(Exception):
+            await upstream.close()
 
     async def down() -> None:
         try:
@@ -233,7 +247,7 @@ async def _relay(ws: WebSocket, upstream: ClientConnection) -> None:
         with contextlib.suppress(Exception):
             await upstream.close()
 
-    tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
+    tasks = [asyncio.create_task(down()), asyncio.create_task(up()), asyncio.create_task(watch())]
     try:
         await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     finally:

@@ -166,6 +166,8 @@ def make_router(
         _session(session_id)
         roles = set(body.roles)
         gone = service.revoke_invitations(session_id, roles, clock_ns())
+        if scene_gate is not None:  # their 3D view too (app/operation_site/scene_gate.py)
+            scene_gate.revoke_session(session_id, {r.value for r in roles})
         n = await _disconnect(gone, "your invitation was revoked by the instructor")
         return {"session_id": session_id, "revoked": sorted(r.value for r in roles), "disconnected": n}
 
@@ -191,6 +193,8 @@ def make_router(
         require_session(authorization, session_id, {Role.INSTRUCTOR}, "ending the session")
         _session(session_id)
         gone = service.end(session_id, clock_ns())
+        if scene_gate is not None:
+            scene_gate.revoke_session(session_id)
         n = await _disconnect(gone, "the instructor ended the session")
         return {"session_id": session_id, "ended": True, "disconnected": n}
 

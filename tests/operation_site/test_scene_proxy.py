@@ -54,6 +54,22 @@ def test_tickets_are_single_use_short_lived_and_scoped() -> None:
     assert not gate.admits(r, "replay:abc")
 
 
+def test_revoking_a_sessions_links_forgets_their_3d_tickets_and_grants() -> None:
+    gate = SceneGate()
+    trainee = gate.redeem(gate.issue_ticket(LIVE, "s1/trainee"), LIVE)
+    observer = gate.redeem(gate.issue_ticket(LIVE, "s1/observer"), LIVE)
+    other = gate.redeem(gate.issue_ticket(LIVE, "s2/trainee"), LIVE)
+    replay = gate.redeem(gate.issue_ticket("replay:r1", "s1"), "replay:r1")
+    pending = gate.issue_ticket(LIVE, "s1/trainee")
+    assert gate.revoke_session("s1", {"trainee"}) == 2  # the grant and the unused ticket
+    assert not gate.admits(trainee, LIVE) and gate.admits(observer, LIVE) and gate.admits(other, LIVE)
+    with pytest.raises(SceneAccessDenied):
+        gate.redeem(pending, LIVE)
+    assert gate.admits(replay, "replay:r1")  # a role's revoke leaves the session's replays
+    gate.revoke_session("s1")  # the session ended: everything of it
+    assert not gate.admits(observer, LIVE) and not gate.admits(replay, "replay:r1") and gate.admits(other, LIVE)
+
+
 # ------------------------------------------------------------------------------------------ real servers
 @pytest.fixture
 def scene_site(surgery: Callable[..., Any], operation: Callable[..., Any], wait: Callable[..., Any]) -> Iterator[Any]:
@@ -237,3 +253,30 @@ def test_one_certificate_covers_the_3d_view(
         open_timeout=10,
     ) as c:
         assert c.subprotocol == SUBPROTOCOL and _viser_messages(c.recv(timeout=10))
+
+
+def test_a_revoked_link_loses_its_open_3d_view(scene_site: Any, wait: Any, tmo: Callable[[float], float]) -> None:
+    """The instructor revokes the trainee link: the trainee's open 3D socket is closed with 1008 and the page
+    refused; the observer's 3D view stays; ending the session closes that one too."""
+    from websockets.exceptions import ConnectionClosed
+
+    o, _ = scene_site
+    sid = next(iter(o.site.sessions.registry.sessions())).session_id
+    trainee, _ = _grant(o.base_url, o.tokens["trainee"])
+    observer, _ = _grant(o.base_url, o.tokens["observer"])
+    auth = {"Authorization": f"Bearer {o.tokens['instructor']}"}
+    with _ws(o, trainee) as t, _ws(o, observer) as ob, httpx.Client(base_url=o.base_url, timeout=10) as api:
+        t.recv(timeout=tmo(10)), ob.recv(timeout=tmo(10))  # both relayed
+        r = api.post(f"/api/sessions/{sid}/revoke", json={"roles": ["trainee"]}, headers=auth)
+        assert r.status_code == 200, r.text
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                t.recv(timeout=tmo(10))
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+        assert api.get("/3d/", headers={"Cookie": f"telecath_3d={trainee}"}).status_code == 401
+        ob.recv(timeout=tmo(10))  # the observer's view goes on
+        assert api.post(f"/api/sessions/{sid}/end", headers=auth).status_code == 200
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                ob.recv(timeout=tmo(10))
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008

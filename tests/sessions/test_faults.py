@@ -84,9 +84,13 @@ class OperationProcess:
         with self.log.open("wb") as out:
             self.proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env)
         self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=5)
-        wait(self._link_up, 30, f"the operation site subprocess to link up (log: {self.log})")
-        r = self.http.post("/api/sessions", json={"name": "fault test"}, headers={"Authorization": f"Bearer {KEY}"})
-        r.raise_for_status()
+        try:
+            wait(self._link_up, 30, f"the operation site subprocess to link up (log: {self.log})")
+            r = self.http.post("/api/sessions", json={"name": "fault test"}, headers={"Authorization": f"Bearer {KEY}"})
+            r.raise_for_status()
+        except BaseException:
+            self.close()  # a child that never linked up must not outlive the test (it kept retrying before)
+            raise
         self.session_id = r.json()["session_id"]
         self.tokens = {role: link.split("#join=", 1)[1] for role, link in r.json()["links"].items()}
         self.ws_url = f"ws://127.0.0.1:{self.port}"
