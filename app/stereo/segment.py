@@ -131,7 +131,12 @@ def _elongated(labels: npt.NDArray[np.int32], stats: npt.NDArray[np.int32], lab:
         return False
     comp = (labels[y : y + h, x : x + w] == lab).astype(np.uint8)
     hw = float(cv2.distanceTransform(comp, cv2.DIST_L2, 3).max())
-    return area >= params.min_elongation * np.pi * max(hw, 1.0) ** 2
+    # Long for its width by area (a curved tube) or by extent (a short straight one, e.g. a catheter just
+    # entering the view: 8 x 19 px at half size, 5.7 px wide, fails the area test and a faint wall arc lower
+    # down the ladder would be taken instead).
+    return area >= params.min_elongation * np.pi * max(hw, 1.0) ** 2 or max(w, h) >= params.min_elongation * 2 * max(
+        hw, 1.0
+    )
 
 
 def _small_brightness(image: U8) -> U8:

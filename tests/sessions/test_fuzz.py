@@ -107,7 +107,7 @@ class Probe:
             return True
         try:
             raw = json.loads(case)
-        except ValueError:
+        except (ValueError, RecursionError):  # nested far past docs/protocol.md's bound of 16 levels
             return True
         if not isinstance(raw, dict):
             return True
