@@ -114,12 +114,18 @@ class ShapeReconstructor(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class ManipulatorLimits:
-    """Safety limits of the slave manipulator; commands beyond them are refused, not clipped silently."""
+    """Safety limits of the slave manipulator; commands beyond them are refused, not clipped silently.
+
+    ``max_insert_accel_mm_s2`` / ``max_rotate_accel_deg_s2`` limit speeding up; every slow-down (a stop, a
+    hold, a released dead-man, a slower command) uses the much higher ``max_stop_decel_*``: 1000 mm/s² stops
+    10 mm/s in 10 ms over 0.05 mm (docs/security.md, "Hold or disarm"; :func:`app.speed_ramp.ramp`)."""
 
     max_insert_mm_s: float = 20.0
     max_rotate_deg_s: float = 180.0
     max_insert_accel_mm_s2: float = 100.0
     max_rotate_accel_deg_s2: float = 720.0
+    max_stop_decel_mm_s2: float = 1000.0
+    max_stop_decel_deg_s2: float = 7200.0
     min_depth_mm: float = 0.0
     max_depth_mm: float = 600.0
     max_force_n: float = 2.0

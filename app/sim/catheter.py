@@ -35,6 +35,7 @@ import numpy.typing as npt
 from app.errors import PhantomError, SafetyError
 from app.interfaces import ManipulatorLimits, ManipulatorState
 from app.sim.phantom import Branch, VesselTree
+from app.speed_ramp import ramp
 
 __all__ = [
     "Catheter",
@@ -400,10 +401,9 @@ class SimManipulator:
 
     def _step(self, dt: float) -> None:
         lim, cath, sp = self._limits, self.catheter, self.catheter.spec
-        dv = lim.max_insert_accel_mm_s2 * dt
-        dw = lim.max_rotate_accel_deg_s2 * dt
-        self._v += float(np.clip(self._v_cmd - self._v, -dv, dv))
-        self._w += float(np.clip(self._w_cmd - self._w, -dw, dw))
+        # Speed up at the acceleration limit, slow down at the stopping deceleration (app/speed_ramp.py).
+        self._v = ramp(self._v, self._v_cmd, lim.max_insert_accel_mm_s2, lim.max_stop_decel_mm_s2, dt)[0]
+        self._w = ramp(self._w, self._w_cmd, lim.max_rotate_accel_deg_s2, lim.max_stop_decel_deg_s2, dt)[0]
         cath.rotation_deg += self._w * dt
         dz = self._v * dt
         axis = self.depth_mm

@@ -7,7 +7,13 @@ import os
 
 from app.serving import add_tls_arguments, serve_forever
 from app.surgery_site.server import create_app
-from app.surgery_site.settings import DEFAULT_HOLD_LIMIT_MS, DEFAULT_WATCHDOG_MS, TRACKERS, SurgerySettings
+from app.surgery_site.settings import (
+    DEFAULT_COAST_BUDGET_MM,
+    DEFAULT_HOLD_LIMIT_MS,
+    DEFAULT_WATCHDOG_MS,
+    TRACKERS,
+    SurgerySettings,
+)
 from app.surgery_site.world import make_reconstructor, make_tracker, make_world
 
 __all__ = ["add_surgery_arguments", "register", "settings_from_args"]
@@ -42,6 +48,13 @@ def add_surgery_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
         help=f"disarm when a hold lasts longer than this (default {DEFAULT_HOLD_LIMIT_MS}; TELECATH_HOLD_LIMIT_MS)",
     )
     p.add_argument(
+        "--coast-budget-mm",
+        type=float,
+        default=None,
+        help=f"shrink the watchdog window to this distance / speed when shorter, so at most this is covered on "
+        f"the last command (default {DEFAULT_COAST_BUDGET_MM}; TELECATH_COAST_BUDGET_MM)",
+    )
+    p.add_argument(
         "--stereo",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -69,6 +82,7 @@ def settings_from_args(args: argparse.Namespace, **extra: object) -> SurgerySett
         "fps": args.fps,
         "watchdog_ms": args.watchdog_ms,
         "hold_limit_ms": getattr(args, "hold_limit_ms", None),
+        "coast_budget_mm": getattr(args, "coast_budget_mm", None),
         "use_stereo": getattr(args, "stereo", None),
         "stereo_calibration": getattr(args, "stereo_calibration", None),
         "stereo_every": getattr(args, "stereo_every", None),

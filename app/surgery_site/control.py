@@ -37,6 +37,11 @@ class GateEvent:
     disarmed: bool = False
 
 
+def _speed(state: ManipulatorState) -> float:
+    """The insertion speed that sets the watchdog's window: commanded or actual, whichever is faster."""
+    return max(abs(state.commanded_insert_mm_s), abs(state.insert_mm_s))
+
+
 def _event(ev: SafetyEvent, kind: str | None = None) -> GateEvent:
     return GateEvent(kind or ev.kind, ev.reason, ev.t_ns, ev.disarmed)
 
@@ -112,14 +117,20 @@ class CommandGate:
         self.world.stop("control link lost", now_ns)
         return _event(self.supervisor.link_down(now_ns, detail), "link_stop")
 
+    def next_check_ns(self, now_ns: int) -> int | None:
+        """When the watchdog fires at the current speed if no fresh command comes first (``None``: no command
+        yet): the server's supervisor checks at this moment rather than at its next periodic tick."""
+        return self.supervisor.watchdog.deadline_ns(_speed(self.world.update(now_ns)))
+
     def tick(self, now_ns: int) -> tuple[ManipulatorState, GateEvent | None]:
-        """Check the watchdog, the hold limit and the force limit (call every ~20 ms). The watchdog watches
-        *commanded* motion: a catheter decelerating after a zero command is already stopping, and must not
-        hold. A ``hold`` decelerates to a standstill and stays armed; a ``hold_timeout`` disarms."""
+        """Check the watchdog, the hold limit and the force limit (call every ~10 ms and at
+        :meth:`next_check_ns`). The watchdog watches *commanded* motion: a catheter decelerating after a zero
+        command is already stopping, and must not hold. A ``hold`` stops (at the stopping deceleration) and
+        stays armed; a ``hold_timeout`` disarms."""
         state = self.world.update(now_ns)
         commanded = state.commanded_insert_mm_s != 0 or state.commanded_rotate_deg_s != 0
         inserting = state.commanded_insert_mm_s > 0
-        ev = self.supervisor.tick(now_ns, commanded, inserting, state.force_n)
+        ev = self.supervisor.tick(now_ns, commanded, inserting, state.force_n, _speed(state))
         if ev is None:
             return state, None
         if ev.kind in ("hold", "hold_timeout", "stop"):

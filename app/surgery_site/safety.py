@@ -173,9 +173,12 @@ class SafetySupervisor:
             self.force_limited = False
         return insert_mm_s, rotate_deg_s, event
 
-    def tick(self, now_ns: int, moving: bool, inserting: bool, force_n: float | None) -> SafetyEvent | None:
+    def tick(
+        self, now_ns: int, moving: bool, inserting: bool, force_n: float | None, speed_mm_s: float = 0.0
+    ) -> SafetyEvent | None:
         """Check the watchdog, the hold limit and the force limit; an event with ``kind`` ``hold`` or
-        ``hold_timeout`` means: stop the manipulator now (``hold`` stays armed, ``hold_timeout`` disarms)."""
+        ``hold_timeout`` means: stop the manipulator now (``hold`` stays armed, ``hold_timeout`` disarms).
+        ``speed_mm_s`` (the insertion speed) sets the watchdog's window (:meth:`Watchdog.window_ns`)."""
         if self.holding and now_ns - self.hold_since_ns > self.hold_limit_ns:
             stalled = (now_ns - self.hold_since_ns) / 1e6
             return self._disarm(
@@ -184,7 +187,7 @@ class SafetySupervisor:
                 "disarmed; re-arm to move",
                 now_ns,
             )
-        reason = self.watchdog.check(now_ns, moving)
+        reason = self.watchdog.check(now_ns, moving, speed_mm_s)
         if reason is not None:
             if not self.armed:  # cannot happen (a disarmed site commands no motion); stop all the same
                 return self._disarm("stop", reason + "; re-arm to move", now_ns)
@@ -196,7 +199,7 @@ class SafetySupervisor:
             return SafetyEvent(
                 "hold",
                 f"holding: link stalled {stalled:.0f} ms (no fresh command within the "
-                f"{self.watchdog.timeout_ns / 1e6:.0f} ms watchdog window); decelerating to a standstill, still "
+                f"{self.watchdog.window_ns(speed_mm_s) / 1e6:.0f} ms watchdog window); stopping, still "
                 "armed: the next fresh command resumes",
                 now_ns,
                 disarmed=False,

@@ -70,7 +70,9 @@ __all__ = ["SurgerySite", "authorize", "chart_message", "create_app"]
 log = logging.getLogger(__name__)
 
 CLOSE_POLICY = 1008
-WATCHDOG_TICK_S = 0.02
+#: The supervisor's periodic check (force limit, hold limit, status); the watchdog is also checked at its own
+#: deadline (CommandGate.next_check_ns), so a hold comes when the window ends, not up to a tick later.
+WATCHDOG_TICK_S = 0.01
 CONTROL_ACCEPTS = (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg)
 
 
@@ -171,7 +173,7 @@ class SurgerySite:
             stereo_every=settings.stereo_every,
         )
         self.fanout = Fanout(prepare=lambda raw: stamp_sent(raw, self.clock_ns()))
-        self.watchdog = Watchdog(settings.watchdog_ms)
+        self.watchdog = Watchdog(settings.watchdog_ms, settings.coast_budget_mm)
         self.supervisor = SafetySupervisor(
             self.watchdog,
             settings.force_limit_n,
@@ -292,11 +294,16 @@ class SurgerySite:
             self.broadcast(StatusMsg(t_ns=ev.t_ns, state=_jsonable(self.status())))
 
     async def _supervise(self) -> None:
-        """Watchdog and force limit (every 20 ms) and status (at ``status_hz``)."""
+        """Watchdog and force limit (every 10 ms, and at the watchdog's deadline) and status (at ``status_hz``)."""
         status_every_ns = int(1e9 / self.settings.status_hz)
         next_status = self.clock_ns()
         while True:
-            await asyncio.sleep(WATCHDOG_TICK_S)
+            now = self.clock_ns()
+            delay = WATCHDOG_TICK_S
+            deadline = self.gate.next_check_ns(now)
+            if deadline is not None and deadline > now:
+                delay = min(delay, (deadline - now) / 1e9 + 0.0002)  # just past it: the window is "no command for"
+            await asyncio.sleep(delay)
             now = self.clock_ns()
             state, ev = self.gate.tick(now)
             if ev is not None:

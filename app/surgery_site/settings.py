@@ -34,9 +34,12 @@ SOURCE_PREFIXES = ("camera:", "video:")
 TRACKERS = ("auto", "paper", "simple")
 FEEDBACK_MODES = ("coordinates", "images", "both")
 # 100 ms: the page sends commands every 33 ms while a control is held, so three in a row must be lost before
-# the watchdog fires; checked every 20 ms, the stop comes at most 120 ms after the last command (issue 9's
-# target is 150 ms when the link is cut).
+# the watchdog fires; checked at its deadline (and every 10 ms), the hold comes ~100 ms after the last command
+# (issue 16's target: at a standstill within 150 ms).
 DEFAULT_WATCHDOG_MS = 100
+# 0.8 mm: the window shrinks above 8 mm/s so no more than this is covered on the last command (80 ms at
+# 10 mm/s); with the 1000 mm/s² stop (0.05 mm from 10 mm/s) coasting stays under issue 16's 1 mm at 10 mm/s.
+DEFAULT_COAST_BUDGET_MM = 0.8
 
 
 def check_source(source: str) -> str:
@@ -74,6 +77,8 @@ class SurgerySettings:
     standstill and *hold* (stay armed; the next fresh command resumes); commands older than this on arrival
     are late and not replayed (docs/security.md, "Hold or disarm").
     ``hold_limit_ms``: a hold longer than this disarms.
+    ``coast_budget_mm``: the watchdog's window shrinks to ``coast_budget_mm / |speed|`` when that is shorter,
+    so the catheter covers at most this on its last command before it holds (docs/security.md).
     ``use_stereo``: render the left/right pair (sim) and reconstruct the 3D shape when the source has them.
     ``stereo_calibration``: the stereo calibration file ("" = ``calibration/sim_stereo.yaml`` for the sim).
     ``stereo_every``: reconstruct every Nth frame. Default 2 (3D at 15 Hz, 2D at 30 Hz). Measured with
@@ -94,6 +99,7 @@ class SurgerySettings:
     fps: float = 30.0
     watchdog_ms: int = DEFAULT_WATCHDOG_MS
     hold_limit_ms: int = DEFAULT_HOLD_LIMIT_MS
+    coast_budget_mm: float = DEFAULT_COAST_BUDGET_MM
     status_hz: float = 2.0
     use_stereo: bool = True
     stereo_calibration: str = ""
@@ -131,6 +137,8 @@ class SurgerySettings:
             raise ConfigError(
                 f"--hold-limit-ms must be in [--watchdog-ms ({self.watchdog_ms}), 600000], got {self.hold_limit_ms}"
             )
+        if not (math.isfinite(self.coast_budget_mm) and 0.05 <= self.coast_budget_mm <= 100):
+            raise ConfigError(f"--coast-budget-mm must be in [0.05, 100] mm, got {self.coast_budget_mm}")
         if not (0.1 <= self.status_hz <= 50):
             raise ConfigError(f"status rate must be in [0.1, 50] Hz, got {self.status_hz}")
 
@@ -149,6 +157,7 @@ class SurgerySettings:
             "TELECATH_FPS": ("fps", float),
             "TELECATH_WATCHDOG_MS": ("watchdog_ms", int),
             "TELECATH_HOLD_LIMIT_MS": ("hold_limit_ms", int),
+            "TELECATH_COAST_BUDGET_MM": ("coast_budget_mm", float),
             "TELECATH_PHANTOM": ("phantom", str),
         }
         for var, (name, typ) in conv.items():

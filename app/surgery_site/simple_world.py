@@ -3,7 +3,8 @@
 Stands in for the camera + EVE phantom + slave manipulator of the paper (section II.A, Fig. 2) until the full
 simulator (:mod:`app.sim`) is used. It is both a :class:`~app.interfaces.FrameSource` (640x480 grey frames,
 camera ``"front"``) and a :class:`~app.interfaces.Manipulator` (insert along the path, rotate about the axis),
-with the speed and acceleration limits of :class:`~app.interfaces.ManipulatorLimits`.
+with the speed, acceleration and stopping-deceleration limits of :class:`~app.interfaces.ManipulatorLimits`
+(:func:`app.speed_ramp.ramp`).
 
 Rendering (chosen to look like the paper's camera images: a light vessel lumen on a mid-grey phantom, a dark
 catheter whose radiopaque tip is darkest): background 150, lumen 205 with walls 110, shaft 70, tip disc 15.
@@ -23,6 +24,7 @@ import numpy.typing as npt
 
 from app.errors import DeviceError, SafetyError
 from app.interfaces import Frame, ManipulatorLimits, ManipulatorState
+from app.speed_ramp import ramp
 
 __all__ = ["PATH_CONTROL_PX", "SimpleWorld", "vessel_path_px"]
 
@@ -70,16 +72,6 @@ def vessel_path_px(step_px: float = 1.0) -> npt.NDArray[np.float64]:
     s = np.concatenate([[0.0], np.cumsum(seg)])
     targets = np.arange(0.0, s[-1], step_px)
     return np.column_stack([np.interp(targets, s, dense[:, 0]), np.interp(targets, s, dense[:, 1])])
-
-
-def _ramp(v: float, target: float, accel: float, dt: float) -> tuple[float, float]:
-    """Exact constant-acceleration ramp from ``v`` towards ``target``: (speed after ``dt``, distance covered)."""
-    gap = target - v
-    t_acc = min(dt, abs(gap) / accel) if accel > 0 else 0.0
-    # Reaches the target within dt (then cruises), or ends the step still accelerating.
-    v_end = target if t_acc < dt or abs(gap) <= accel * dt else v + math.copysign(accel * dt, gap)
-    dist = 0.5 * (v + v_end) * t_acc + v_end * (dt - t_acc)
-    return v_end, dist
 
 
 class SimpleWorld:
@@ -219,13 +211,17 @@ class SimpleWorld:
         dt = max(0, now_ns - self._t_ns) / 1e9  # calls from two threads may arrive slightly out of order
         self._t_ns = max(self._t_ns, now_ns)
         if dt > 0:
-            self._v_ins, dist = _ramp(self._v_ins, self._cmd_ins, lim.max_insert_accel_mm_s2, dt)
+            self._v_ins, dist = ramp(
+                self._v_ins, self._cmd_ins, lim.max_insert_accel_mm_s2, lim.max_stop_decel_mm_s2, dt
+            )
             depth = self._depth + dist
             if depth <= lim.min_depth_mm or depth >= lim.max_depth_mm:
                 depth = min(max(depth, lim.min_depth_mm), lim.max_depth_mm)
                 self._v_ins = 0.0
             self._depth = depth
-            self._v_rot, turn = _ramp(self._v_rot, self._cmd_rot, lim.max_rotate_accel_deg_s2, dt)
+            self._v_rot, turn = ramp(
+                self._v_rot, self._cmd_rot, lim.max_rotate_accel_deg_s2, lim.max_stop_decel_deg_s2, dt
+            )
             self._rot = (self._rot + turn + 180.0) % 360.0 - 180.0
         at_end = self._depth >= lim.max_depth_mm and self._cmd_ins > 0
         # A toy load cell: viscous friction plus a push against the end of the vessel.

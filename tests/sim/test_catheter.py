@@ -56,12 +56,26 @@ def test_manipulator_respects_speed_and_acceleration_limits(cmds: list[tuple[flo
             s = m.update(t)
             assert abs(s.insert_mm_s) <= lim.max_insert_mm_s + 1e-9
             assert abs(s.rotate_deg_s) <= lim.max_rotate_deg_s + 1e-9
-            assert abs(s.insert_mm_s - prev.insert_mm_s) <= lim.max_insert_accel_mm_s2 * 0.02 + 1e-9
-            assert abs(s.rotate_deg_s - prev.rotate_deg_s) <= lim.max_rotate_accel_deg_s2 * 0.02 + 1e-9
+            # speeding up within the acceleration limit, slowing down within the stop deceleration
+            assert abs(s.insert_mm_s) - abs(prev.insert_mm_s) <= lim.max_insert_accel_mm_s2 * 0.02 + 1e-9
+            assert abs(s.rotate_deg_s) - abs(prev.rotate_deg_s) <= lim.max_rotate_accel_deg_s2 * 0.02 + 1e-9
+            assert abs(s.insert_mm_s - prev.insert_mm_s) <= lim.max_stop_decel_mm_s2 * 0.02 + 1e-9
+            assert abs(s.rotate_deg_s - prev.rotate_deg_s) <= lim.max_stop_decel_deg_s2 * 0.02 + 1e-9
             assert lim.min_depth_mm - 1e-9 <= s.depth_mm <= lim.max_depth_mm + 1e-9
             prev = s
         # driven by commands only, the catheter is still inside the lumen
         assert TREE.clearance_mm(m.catheter.shape()).min() >= m.catheter.spec.radius_mm - 1e-6
+
+
+def test_manipulator_stops_from_10_mm_s_within_10_ms() -> None:
+    """A stop brakes at ``max_stop_decel_mm_s2`` (1000 mm/s²), not the 100 mm/s² acceleration limit."""
+    m = SimManipulator(Catheter(TREE, depth_mm=50.0), ManipulatorLimits())
+    m.command(10.0, 0.0, 0)
+    assert m.update(500 * MS).insert_mm_s == pytest.approx(10.0)
+    depth = m.depth_mm
+    m.stop("test", 500 * MS)
+    assert m.update(508 * MS).insert_mm_s > 0
+    assert m.update(510 * MS).insert_mm_s == 0 and 0 < m.depth_mm - depth <= 0.05 + 1e-9  # v²/2d at most
 
 
 @pytest.mark.parametrize("branch", BRANCHES)
@@ -146,7 +160,9 @@ def test_force_rises_at_a_dead_end_and_stops_the_manipulator() -> None:
             break
     assert cath.at_dead_end
     assert moving_force is not None and 0.0 < moving_force < 1.0  # friction while sliding
-    assert max(forces) > m.limits.max_force_n  # contact force rises beyond the limit ...
+    # contact force rises to the limit (sampled every 10 ms, after the stop's 1000 mm/s² braking: the friction
+    # part has fallen by then) ...
+    assert max(forces) > 0.9 * m.limits.max_force_n
     assert s.stopped_reason is not None and "force" in s.stopped_reason  # ... and the manipulator stops
     # retracting relieves the contact force first
     m.command(-5.0, 0.0, t)

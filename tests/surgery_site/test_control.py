@@ -15,6 +15,8 @@ from app.protocol.messages import CommandMsg, ControlMsg, StopMsg
 from app.sessions.guards import ReplayRefused
 from app.surgery_site.control import CommandGate
 from app.surgery_site.safety import NotArmed, SafetySupervisor
+from app.surgery_site.server import WATCHDOG_TICK_S
+from app.surgery_site.settings import DEFAULT_COAST_BUDGET_MM, DEFAULT_WATCHDOG_MS
 from app.surgery_site.simple_world import SimpleWorld
 from app.surgery_site.watchdog import Watchdog
 
@@ -71,9 +73,9 @@ def test_watchdog_watches_commanded_motion_and_holds_armed() -> None:
     state, ev = g.tick(501 * MS)
     assert ev is not None and ev.kind == "hold" and not ev.disarmed and "link stalled 101 ms" in ev.reason
     assert state.commanded_insert_mm_s == 0 and g.supervisor.armed
-    # Decelerating within the acceleration limit (100 mm/s^2): at a standstill 100 ms later, i.e. 201 ms after
-    # the last command (the watchdog's window plus a 20 ms tick plus the ramp from 10 mm/s).
-    assert g.world.update(601 * MS).insert_mm_s == 0
+    # Braking at the stopping deceleration (1000 mm/s^2): at a standstill 10 ms later, 111 ms after the last
+    # command (this gate has the plain 100 ms window, checked here 1 ms late).
+    assert g.world.update(510 * MS).insert_mm_s > 0 and g.world.update(511 * MS).insert_mm_s == 0
     assert g.tick(620 * MS)[1] is None  # one hold per stall
     ev2 = g.command(cmd(4, 10.0), 650 * MS)  # the next fresh command resumes: no re-arm
     assert ev2 is not None and ev2.kind == "resume" and "250 ms" in ev2.reason
@@ -188,29 +190,93 @@ def test_motion_only_on_fresh_commands_and_disarm_only_past_the_hold_limit(
             assert t - last_fresh_moving <= 120 * MS
 
 
+def production_gate(start_depth_mm: float = 100.0) -> CommandGate:
+    """The gate as the server builds it: the production window and coasting budget, the default limits."""
+    watchdog = Watchdog(DEFAULT_WATCHDOG_MS, DEFAULT_COAST_BUDGET_MM)
+    world = SimpleWorld(now_ns=0, start_depth_mm=start_depth_mm)
+    return CommandGate(world, SafetySupervisor(watchdog, 1.5, start_armed=True))
+
+
+def run_supervisor(
+    g: CommandGate, t: int, until: int, slip_ns: int = 0, to_hold: bool = False
+) -> tuple[list[str], list[int]]:
+    """The server's ``_supervise`` schedule written out: sleep the 10 ms tick or until just past the watchdog's
+    deadline, whichever is first, wake ``slip_ns`` late (a busy loop), tick. Returns the time reached and
+    the reasons and times of the holds (``to_hold``: return at the first)."""
+    holds: list[int] = []
+    reasons: list[str] = []
+    while True:
+        delay = WATCHDOG_TICK_S * 1e9
+        deadline = g.next_check_ns(t)
+        if deadline is not None and deadline > t:
+            delay = min(delay, deadline - t + 200_000)
+        if t + int(delay) + slip_ns > until:
+            return reasons, holds
+        t += int(delay) + slip_ns
+        _, ev = g.tick(t)
+        if ev is not None and ev.kind == "hold":
+            holds.append(t)
+            reasons.append(ev.reason)
+            if to_hold:
+                return reasons, holds
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.floats(-20.0, 20.0).filter(lambda v: abs(v) >= 0.1),
+    st.lists(st.integers(1, 150), min_size=1, max_size=12),
+    st.integers(0, 5),
+)
+def test_coasting_after_the_last_fresh_command_stays_within_the_budget(
+    speed: float, gaps_ms: list[int], slip_ms: int
+) -> None:
+    """Any speed within the limit, any gaps between commands, a supervisor waking up to 5 ms late: when the
+    commands stop, the catheter covers at most the budget (0.8 mm) plus the stopping distance (v²/2·1000 mm/s²)
+    plus what the late check adds (v x lag) after the last command, and is at a standstill within 150 ms of it.
+    The window (:meth:`Watchdog.window_ns`) is never longer than 100 ms."""
+    g = production_gate()
+    lim = g.world.limits
+    t = 0
+    g.command(cmd(1, speed), t)
+    for seq, gap in enumerate(gaps_ms, start=2):
+        _, _ = run_supervisor(g, t, t + gap * MS, slip_ms * MS)
+        t += gap * MS
+        g.command(cmd(seq, speed), t)
+    last = t
+    depth0 = g.world.update(last).depth_mm
+    _, holds = run_supervisor(g, last, last + 400 * MS, slip_ms * MS, to_hold=True)
+    assert len(holds) == 1 and g.supervisor.armed and g.supervisor.holding
+    assert g.world.update(holds[0]).commanded_insert_mm_s == 0
+    rest = holds[0] + int(abs(speed) / lim.max_stop_decel_mm_s2 * 1e9) + 1000
+    assert g.world.update(rest).insert_mm_s == 0 and rest - last <= 150 * MS
+    _, more = run_supervisor(g, rest, last + 400 * MS, slip_ms * MS)
+    assert more == [] and g.world.update(last + 400 * MS).insert_mm_s == 0  # one hold, and it stays at rest
+    coast = abs(g.world.update(last + 400 * MS).depth_mm - depth0)
+    lag_s = (slip_ms + 0.2) / 1e3
+    bound = DEFAULT_COAST_BUDGET_MM + speed**2 / (2 * lim.max_stop_decel_mm_s2) + abs(speed) * lag_s
+    assert coast <= bound + 1e-9, (coast, bound)
+    assert holds[0] - last <= DEFAULT_WATCHDOG_MS * MS + (slip_ms + 0.2) * MS + 1
+
+
 def test_coasting_after_the_last_command_at_10_mm_s_with_the_production_window() -> None:
-    """The figures docs/security.md quotes ("Hold or disarm"): at 10 mm/s with the 100 ms window checked every
-    20 ms (the server's tick), the hold comes 100-120 ms after the last command and the 100 mm/s^2 ramp then
-    takes 100 ms: standstill <= 220 ms and <= 1.7 mm after the last command, the same as the disarm before."""
-    worst_mm, worst_ms = 0.0, 0.0
-    for phase_ms in range(0, 20, 2):  # where the last command falls between two ticks
-        g = gate()
+    """The figures docs/security.md quotes ("Hold or disarm"): at 10 mm/s (commands every 33 ms) the window
+    is 80 ms (0.8 mm / 10 mm/s), checked at its deadline; the 1000 mm/s² stop then takes 10 ms over 0.05 mm:
+    standstill 90 ms and 0.85 mm after the last command (before: 100-120 ms to the hold, 100 ms of ramp,
+    1.5-1.7 mm)."""
+    for phase_ms in range(0, 10, 2):  # where the last command falls between two ticks
+        g = production_gate(15.0)
         t = 0
-        while t < 500 * MS:  # reach 10 mm/s, commands every 33 ms
+        while t < 500 * MS:  # reach 10 mm/s
             g.command(cmd(t // (33 * MS) + 1, 10.0), t)
             t += 33 * MS
         last = t - 33 * MS
         depth0 = g.world.update(last).depth_mm
-        tick = last + phase_ms * MS
-        while True:
-            tick += 20 * MS
-            g.tick(tick)
-            if g.supervisor.holding:
-                break
-        t_hold = tick
-        while g.world.update(tick).insert_mm_s != 0:
-            tick += 1 * MS
-        worst_mm = max(worst_mm, g.world.update(tick).depth_mm - depth0)
-        worst_ms = max(worst_ms, (tick - last) / MS)
-        assert 100 * MS <= t_hold - last <= 120 * MS and g.supervisor.armed
-    assert 1.5 <= worst_mm <= 1.7 and worst_ms <= 221, (worst_mm, worst_ms)
+        reasons, holds = run_supervisor(g, last + phase_ms * MS, last + 300 * MS, to_hold=True)
+        assert len(holds) == 1 and g.supervisor.armed
+        assert 80 * MS <= holds[0] - last <= 81 * MS
+        assert "80 ms watchdog window" in reasons[0], reasons
+        rest = holds[0] + 10 * MS
+        assert g.world.update(rest - 1 * MS).insert_mm_s > 0  # braking: 1 mm/s left 1 ms before
+        assert g.world.update(rest).insert_mm_s == 0
+        coast = g.world.update(last + 300 * MS).depth_mm - depth0
+        assert 0.8 <= coast <= 0.86, coast

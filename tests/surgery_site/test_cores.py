@@ -9,9 +9,12 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from app.errors import ConfigError, DeviceError, SafetyError, TrackingError
 from app.interfaces import Frame, FrameSource, Manipulator, ManipulatorLimits, Shape3D, TipObservation, Tracker
+from app.speed_ramp import ramp
 from app.surgery_site.capture_loop import CaptureLoop
 from app.surgery_site.detector import DarkTipDetector
 from app.surgery_site.pipeline import CommandRecord, Pipeline
@@ -38,6 +41,51 @@ def test_watchdog_fires_once_only_while_moving() -> None:
     assert w.check(800 * MS, moving=True) is not None
     assert w.fired_count == 2
     assert Watchdog(50).check(0, moving=True) is not None  # moving with no command ever: stop
+
+
+def test_watchdog_window_shrinks_with_speed_to_keep_the_coasting_budget() -> None:
+    w = Watchdog(100, coast_budget_mm=0.8)
+    assert [w.window_ns(v) for v in (0.0, 3.0, 8.0, -10.0, 20.0)] == [100 * MS, 100 * MS, 100 * MS, 80 * MS, 40 * MS]
+    assert Watchdog(100).window_ns(20.0) == 100 * MS  # no budget: the fixed window
+    assert w.deadline_ns(10.0) is None  # never fed
+    w.feed(1000 * MS)
+    assert w.deadline_ns(10.0) == 1080 * MS and w.deadline_ns(3.0) == 1100 * MS
+    assert w.check(1079 * MS, moving=True, speed_mm_s=10.0) is None
+    reason = w.check(1080 * MS, moving=True, speed_mm_s=10.0)
+    assert reason is not None and "no command for 80 ms" in reason and "limit 80 ms" in reason
+    w.feed(2000 * MS)
+    assert w.check(2090 * MS, moving=True, speed_mm_s=3.0) is None  # training speed: still the 100 ms window
+    with pytest.raises(ValueError, match="coast_budget_mm"):
+        Watchdog(100, coast_budget_mm=0.0)
+
+
+speeds = st.floats(-20.0, 20.0)
+steps = st.floats(0.0, 0.3)
+
+
+@settings(max_examples=300, deadline=None)
+@given(speeds, speeds, steps, steps)
+def test_ramp_speeds_up_at_the_acceleration_limit_and_brakes_at_the_stop_deceleration(
+    v: float, target: float, dt1: float, dt2: float
+) -> None:
+    a, d = 100.0, 1000.0
+    v1, x1 = ramp(v, target, a, d, dt1)
+    assert abs(v1) - abs(v) <= a * dt1 + 1e-9  # speeding up: never faster than the acceleration limit
+    assert abs(v1 - v) <= d * dt1 + 1e-9  # any change: never harder than the stop deceleration
+    assert min(v, target) - 1e-9 <= v1 <= max(v, target) + 1e-9  # no overshoot
+    assert abs(x1) <= max(abs(v), abs(target)) * dt1 + 1e-9
+    # exact: two steps cover what one step of the sum covers (so the distance does not depend on the tick)
+    v2, x2 = ramp(v1, target, a, d, dt2)
+    v12, x12 = ramp(v, target, a, d, dt1 + dt2)
+    assert v2 == pytest.approx(v12, abs=1e-6) and x1 + x2 == pytest.approx(x12, abs=1e-6)
+
+
+def test_ramp_stops_from_10_mm_s_in_10_ms_over_0_05_mm() -> None:
+    assert ramp(10.0, 0.0, 100.0, 1000.0, 0.005) == pytest.approx((5.0, 0.0375))
+    assert ramp(10.0, 0.0, 100.0, 1000.0, 0.5) == pytest.approx((0.0, 0.05))  # v²/2d, then at rest
+    assert ramp(-10.0, 0.0, 100.0, 1000.0, 0.5) == pytest.approx((0.0, -0.05))
+    assert ramp(0.0, 10.0, 100.0, 1000.0, 0.1) == pytest.approx((10.0, 0.5))  # speeding up: 100 mm/s²
+    assert ramp(10.0, 5.0, 100.0, 1000.0, 0.1) == pytest.approx((5.0, 0.5125))  # slower: brakes in 5 ms
 
 
 def test_world_implements_both_interfaces() -> None:
@@ -71,8 +119,10 @@ def test_world_respects_acceleration_and_only_moves_under_command() -> None:
     # depth = 20 + ramp (0.2 s, 2 mm) + 0.8 s at 20 mm/s = 38 mm
     assert st.depth_mm == pytest.approx(38.0, abs=1e-6)
     world.stop("test", 11 * S)
-    st = world.update(11 * S + 300 * MS)
-    assert st.insert_mm_s == 0 and st.stopped_reason == "test"
+    # stopping brakes at max_stop_decel_mm_s2 (1000 mm/s²): 20 mm/s in 20 ms over 0.2 mm
+    assert world.update(11 * S + 19 * MS).insert_mm_s > 0
+    st = world.update(11 * S + 20 * MS)
+    assert st.insert_mm_s == 0 and st.stopped_reason == "test" and st.depth_mm == pytest.approx(38.2, abs=1e-6)
 
 
 def test_world_clamps_at_the_end_of_the_vessel() -> None:
