@@ -159,6 +159,9 @@ def surgery(serve: Callable[..., Served], link_token: str) -> Callable[..., Serv
         # Tests drive the catheter with commands paced by frames; on a loaded CI machine a pause longer than the
         # 100 ms production watchdog would disarm it mid-test. Watchdog tests pass watchdog_ms explicitly.
         kw.setdefault("watchdog_ms", 500)
+        # The same for the window's shrinking with speed (0.8 mm: 80 ms at 10 mm/s): lax unless a test asks for
+        # the production budget (settings.DEFAULT_COAST_BUDGET_MM) with the production watchdog.
+        kw.setdefault("coast_budget_mm", 100.0)
         # Production sites start disarmed (an explicit arm is needed); tests that drive the catheter start armed.
         # tests/surgery_site/test_safety.py and tests/sessions/test_faults.py check the production default.
         kw.setdefault("start_armed", True)

@@ -183,7 +183,9 @@ def test_site_link_over_kernel_loss(
 ) -> None:
     """The surgery site in namespace A, the operation site dialling it through B over 3 % loss each way: the
     link comes up, telemetry frames arrive in order and every command sent arrives and is applied."""
-    settings = SurgerySettings(link_token=link_token, port=0, watchdog_ms=5000, hold_limit_ms=60_000, start_armed=True)
+    settings = SurgerySettings(
+        link_token=link_token, port=0, watchdog_ms=5000, hold_limit_ms=60_000, start_armed=True, coast_budget_mm=100.0
+    )
     world = SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
     app = create_surgery_app(settings, world, make_tracker(settings, world))
     sock = link3.listen("a")

@@ -30,7 +30,7 @@ from websockets.sync.client import ClientConnection
 
 from app.protocol.messages import ControlMsg, dump_message
 from app.protocol.telemetry import decode_telemetry
-from app.surgery_site.settings import DEFAULT_WATCHDOG_MS
+from app.surgery_site.settings import DEFAULT_COAST_BUDGET_MM, DEFAULT_WATCHDOG_MS
 from tests.wsutil import command, join, recv_frame, recv_json
 
 STOP_LIMIT_MS = 150.0  # issue 9 target: the manipulator stops within 150 ms of the last command
@@ -220,7 +220,9 @@ def test_operation_site_lost_while_inserting(
     """Killed, the control socket closes (link drop: disarmed); frozen, it stays open and only the watchdog can
     act (a hold: stopped, still armed). Either way the surgery site stops within the limit of the last command
     and stays stopped."""
-    s = surgery(watchdog_ms=DEFAULT_WATCHDOG_MS)  # the production watchdog (the fixture's default is lax)
+    s = surgery(
+        watchdog_ms=DEFAULT_WATCHDOG_MS, coast_budget_mm=DEFAULT_COAST_BUDGET_MM
+    )  # the production watchdog (the fixture's default is lax)
     op = operation_process(s.ws_url)
     ctl, _ = join(op.ws_url, op.tokens["instructor"], "controller", tmo(5), max_queue=None)
     driver = Driver(ctl)
