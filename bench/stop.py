@@ -3,8 +3,9 @@ operation site freezes or dies while a master inserts at 10 mm/s.
 
     .venv/bin/python bench/stop.py [--quick] [--trials N] [--speed MM_S]
 
-The surgery site (``surgery-site --source simple``: production safety, 100 ms watchdog window checked every
-20 ms, 3 s hold limit, 100 mm/s² acceleration limit) and an operation site run as subprocesses on 127.0.0.1
+The surgery site (``surgery-site --source simple``: production safety, 100 ms watchdog window shrunk to
+0.8 mm / speed (80 ms at 10 mm/s) and checked at its deadline, 3 s hold limit, 100 mm/s² acceleration and
+1000 mm/s² stopping deceleration) and an operation site run as subprocesses on 127.0.0.1
 (bench/load.py's ``Sites``). A controller (the instructor's browser stand-in) arms and sends a dead-man insert
 at ``--speed`` (10 mm/s) at 30 Hz; after 1 s of steady driving the operation site is
 
@@ -16,8 +17,10 @@ each, from a second subscriber of the surgery site's telemetry (30 frames/s; eac
 depth and the time the last command was applied, surgery clock = this machine's CLOCK_MONOTONIC):
 
 - stop after last command: the surgery site's ``hold`` / ``link_stop`` event time - the last command applied;
-- at rest after last command: the first frame whose depth equals the previous frame's, minus the last command
-  applied (an upper bound: the catheter came to rest between those two frames, 33 ms apart);
+- at rest after last command: the first of the first two frames with the same depth, minus the last command
+  applied (an upper bound, up to one frame period late: the catheter did not move between the two, and a
+  stopping axis moves one way only; the second of the two, one frame later, as the runs before 2026-12-17
+  reported it, is kept as ``still_pair_end_after_last_applied_ms``);
 - coasting: the depth at rest - the depth when the last command was applied (interpolated between the frames
   around it; the catheter moves at a constant speed there).
 
@@ -167,9 +170,13 @@ def analyse(frames: list[tuple[int, float, int]], ev: dict[str, Any], t_sig: int
     """Stop, rest and coasting figures of one trial from the frames around the signal."""
     after = [f for f in frames if f[0] >= t_sig]
     last_applied = max(a for _, _, a in frames if a > 0)  # the last command the surgery site ever applied
-    rest = next((cur for prev, cur in itertools.pairwise(after) if cur[1] == prev[1]), None)
-    if rest is None:
+    # The first pair of frames with the same depth: the catheter did not move between them, and a stopping axis
+    # moves one way only, so it was at rest by the first of the two (``rest``; before this run the second was
+    # reported, one frame period, 33 ms, later: kept as ``still_pair_end``).
+    pair = next(((prev, cur) for prev, cur in itertools.pairwise(after) if cur[1] == prev[1]), None)
+    if pair is None:
         return {"stopped": False, "detail": "no frame at rest after the signal"}
+    rest, still_pair_end = pair
     # depth when the last command was applied: between the frames around that moment, at constant speed
     before = [f for f in frames if f[0] <= last_applied]
     later = [f for f in frames if f[0] > last_applied]
@@ -183,12 +190,14 @@ def analyse(frames: list[tuple[int, float, int]], ev: dict[str, Any], t_sig: int
         "stop_after_last_applied_ms": round((ev["t_ns"] - last_applied) / 1e6, 1),
         "stop_after_last_sent_ms": round((ev["t_ns"] - last_sent) / 1e6, 1),
         "at_rest_after_last_applied_ms": round((rest[0] - last_applied) / 1e6, 1),
+        "still_pair_end_after_last_applied_ms": round((still_pair_end[0] - last_applied) / 1e6, 1),
         "coasting_mm": round(abs(rest[1] - d_last), 3),
     }
 
 
 async def trial(sites: Sites, watcher: Watcher, sig: int, speed: float) -> tuple[dict[str, Any], dict[str, int]]:
     driver = Driver(sites.url, sites.tokens["instructor"], speed)
+    t0 = time.monotonic_ns()
     try:
         await asyncio.wait_for(driver.joined.wait(), 90)
         # a fresh operation site on a busy machine takes a while to link, arm and drive
@@ -205,10 +214,17 @@ async def trial(sites: Sites, watcher: Watcher, sig: int, speed: float) -> tuple
             5,
             f"a {'/'.join(kinds)} event",
         )
-        ev = next(e for e in watcher.events if e["kind"] in kinds and e["t_ns"] >= t_sig - 300_000_000)
         n = len(watcher.frames)
         await watcher.until(lambda: len(watcher.frames) > n + 15, 5, "half a second of frames after the stop")
-        return analyse(list(watcher.frames), ev, t_sig, driver.sent), driver.errors
+        # the stop of this fault: the first after the last command applied (a hold while driving, a stall of a
+        # busy machine that the next command resumed, is counted, not taken for it)
+        last_applied = max(a for _, _, a in watcher.frames if a > 0)
+        ev = next(e for e in watcher.events if e["kind"] in kinds and e["t_ns"] >= last_applied)
+        row = analyse(list(watcher.frames), ev, t_sig, driver.sent)
+        row["holds_while_driving"] = sum(
+            1 for e in watcher.events if e["kind"] == "hold" and t0 <= e["t_ns"] < last_applied
+        )
+        return row, driver.errors
     finally:
         if sig == signal.SIGSTOP:
             with contextlib.suppress(ProcessLookupError):
@@ -264,9 +280,11 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                     "stop_after_last_applied_ms",
                     "stop_after_last_sent_ms",
                     "at_rest_after_last_applied_ms",
+                    "still_pair_end_after_last_applied_ms",
                     "coasting_mm",
                 )
             },
+            "holds_while_driving": sum(r.get("holds_while_driving", 0) for r in ok),
         }
     met = {
         "at_rest_within_150ms": all(

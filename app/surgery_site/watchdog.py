@@ -18,7 +18,7 @@ __all__ = ["Watchdog"]
 
 
 class Watchdog:
-    """Call :meth:`feed` on every command and :meth:`check` often (every few tens of ms)."""
+    """Call :meth:`feed` on every command and :meth:`check` often (every 10 ms, and at :meth:`deadline_ns`)."""
 
     def __init__(self, timeout_ms: int, coast_budget_mm: float | None = None) -> None:
         if timeout_ms <= 0:
