@@ -24,19 +24,29 @@ error bounds used. Metric names (all ms):
 ``feedback``           capture -> drawn: the end-to-end visual feedback delay
 ``command``            key/handle press (browser) -> applied by the manipulator (surgery site)
 ``loop``               command sent -> first frame that shows it drawn (browser clock only: no offset)
+``age``                capture -> shown, for **every** frame the surgery site captured (see below)
 ===================== ==========================================================================
+
+Age at display (:func:`ages_at_display`): the newest-wins slots (surgery site, operation site) and the page
+(one draw for the frames received since the last) skip frames by design, so a figure over the frames drawn
+counts only the survivors: under a stall exactly the late frames are replaced and vanish from it. What the
+trainee sees of a captured frame ``i`` is the first draw of any frame ``k >= i``: until then the screen shows
+something older. So every captured frame gets ``age = t_drawn(first k >= i) - t_capture(i)``; a frame that was
+never drawn counts as shown when the next one was. Hand-written: no library computes this.
 """
 
 from __future__ import annotations
 
+import bisect
 import csv
 import io
+import math
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from app.net.rolling import RateMeter, RfcJitter, RollingWindow
+from app.net.rolling import RateMeter, RfcJitter, RollingWindow, percentile
 from app.protocol.image_frame import ImageFrame
 from app.protocol.telemetry import Relay, Telemetry
 
@@ -44,8 +54,12 @@ __all__ = [
     "FRAME_METRICS",
     "METRICS",
     "MODES",
+    "AgeReport",
     "DelayRow",
     "DelayTracker",
+    "FrameAge",
+    "ages_at_display",
+    "capture_window_ids",
     "image_inputs",
     "rows_to_csv",
     "stage_delays_ms",
@@ -55,7 +69,7 @@ __all__ = [
 
 MODES = ("coordinates", "images")
 FRAME_METRICS = ("track", "reconstruct", "encode", "send", "net_so", "relay", "net_ob", "draw", "feedback")
-METRICS = (*FRAME_METRICS, "command", "loop")
+METRICS = (*FRAME_METRICS, "command", "loop", "age")
 SITE_METRICS = ("track", "reconstruct", "encode", "send", "net_so", "relay")
 CSV_COLUMNS = ("kind", "trainee", "mode", "id", "t_ns", "bytes", *METRICS, "clock_error_ms")
 
@@ -111,6 +125,7 @@ class _Stats:
     offset_error_ns: int = 0
     commands: dict[int, _Command] = field(default_factory=dict)
     last_seen: int = 0
+    shown_upto: dict[str, int] = field(default_factory=dict)  # mode -> highest frame id this trainee was shown
 
 
 class DelayTracker:
@@ -136,6 +151,9 @@ class DelayTracker:
         self.log: deque[DelayRow] = deque(maxlen=max_log_rows)
         self._ids: dict[str, tuple[int, int, int]] = {}  # mode -> (first id, last id, received) of this run
         self._lost_before: dict[str, int] = {}  # mode -> frames lost in the runs before this one
+        # mode -> frame id -> capture time (operation timeline) of the frames relayed lately: the ages at display
+        # of the frames a trainee's draw hides (replaced newest-wins, or skipped by the page)
+        self._captures: dict[str, dict[int, int]] = {}
 
     def _new_stats(self) -> _Stats:
         return _Stats(
@@ -191,6 +209,10 @@ class DelayTracker:
         st.offset_ns, st.offset_error_ns = offset_ns, offset_error_ns
         if last_command_seq is not None and t_command_applied_ns is not None:
             self._commands_applied(last_command_seq, t_command_applied_ns + offset_ns, offset_error_ns, now_ns)
+        caps = self._captures.setdefault(mode, {})
+        caps[frame_id] = t_capture_ns + offset_ns
+        if len(caps) > self._max_pending:
+            caps.pop(next(iter(caps)))
         key = (mode, frame_id)
         self._pending[key] = _Pending(
             mode,
@@ -250,15 +272,35 @@ class DelayTracker:
         st.rates.setdefault(p.mode, RateMeter(self.window_ns)).add(now_ns, p.nbytes)
         st.jitter.setdefault(p.mode, RfcJitter()).add(p.t_capture_op, t_drawn_op)
         st.counts[f"drawn_{p.mode}"] = st.counts.get(f"drawn_{p.mode}", 0) + 1
+        self._ages(st, p.mode, p.frame_id, t_drawn_op, now_ns)
         st.series.append(
             ((now_ns - self.t0_ns) / 1e9, MODES.index(p.mode), *(v.get(m, float("nan")) for m in FRAME_METRICS))
         )
+        v["age"] = v["feedback"]  # the drawn frame's own age (the log holds drawn frames; the window holds all)
         err_ms = _ms(p.error_ns + offset_error_ns)
         row = DelayRow("frame", trainee, p.mode, p.frame_id, t_drawn_op, p.nbytes, v, err_ms)
         self.log.append(row)
         if p.last_command_seq is not None:
             self._loop_seen(st, trainee, p.last_command_seq, t_drawn_ns, now_ns)
         return row
+
+    def _ages(self, st: _Stats, mode: str, frame_id: int, t_drawn_op: int, now_ns: int) -> None:
+        """Age at display (``age``) of the frames this draw shows the trainee: the frame drawn and every frame
+        since the last one shown to them that a newest-wins slot or the page skipped. The first draw counts only
+        its own frame (the frames before it are the start-up)."""
+        last = st.shown_upto.get(mode)
+        if last is not None and last >= frame_id:
+            return  # a stale frame drawn again shows nothing new
+        first = frame_id if last is None or frame_id - last > self._max_pending else last + 1
+        caps = self._captures.get(mode, {})
+        seen = {i: caps[i] for i in range(first - 1, frame_id + 1) if i in caps}
+        rep = ages_at_display(seen, [(frame_id, t_drawn_op)], first_id=first, last_id=frame_id)
+        for a in rep.ages:
+            st.windows["age"].add(now_ns, a.age_ms)
+        replaced = sum(not a.drawn for a in rep.ages)
+        if replaced:
+            st.counts[f"replaced_{mode}"] = st.counts.get(f"replaced_{mode}", 0) + replaced
+        st.shown_upto[mode] = frame_id
 
     def on_command(
         self,
@@ -473,3 +515,126 @@ def image_inputs(f: ImageFrame) -> dict[str, Any]:
         "t_encoded_ns": f.t_encoded_ns,
         **_relay_inputs(f.relay, f.t_sent_ns),
     }
+
+
+# -- age at display: every captured frame, replaced or not ------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class FrameAge:
+    """One captured frame: when it (or a newer frame, which hides it) was first shown. ``drawn`` False: replaced
+    newest-wins or lost on the way, shown by a newer frame's draw. ``estimated``: the capture time was not
+    observed (the frame never reached the observer) and is interpolated between its observed neighbours."""
+
+    frame_id: int
+    t_capture_ns: int
+    t_shown_ns: int
+    drawn: bool
+    estimated: bool
+
+    @property
+    def age_ms(self) -> float:
+        return _ms(self.t_shown_ns - self.t_capture_ns)
+
+
+@dataclass(frozen=True, slots=True)
+class AgeReport:
+    """:func:`ages_at_display`'s answer. ``not_shown``: frames of the range captured after the last draw (the
+    window closed before anything showed them); ``unbracketed``: frames never observed with no observed
+    capture on one side, so no capture time can be interpolated (left out)."""
+
+    ages: tuple[FrameAge, ...]
+    not_shown: int
+    unbracketed: int
+
+    def ages_ms(self) -> list[float]:
+        return [a.age_ms for a in self.ages]
+
+    def summary(self) -> dict[str, Any]:
+        """``n``, ``median``, ``p99``, ``max`` (ms, rounded to µs) over every frame shown, with the counts:
+        ``drawn`` (frames drawn themselves), ``replaced`` (never drawn: shown by a newer frame's draw),
+        ``estimated`` (capture time interpolated), ``not_shown``, ``unbracketed``."""
+        vals = sorted(self.ages_ms())
+
+        def r(x: float) -> float:
+            return round(x, 3) if math.isfinite(x) else math.nan
+
+        drawn = sum(a.drawn for a in self.ages)
+        return {
+            "n": len(vals),
+            "median": r(percentile(vals, 50)),
+            "p99": r(percentile(vals, 99)),
+            "max": r(vals[-1]) if vals else math.nan,
+            "drawn": drawn,
+            "replaced": len(vals) - drawn,
+            "estimated": sum(a.estimated for a in self.ages),
+            "not_shown": self.not_shown,
+            "unbracketed": self.unbracketed,
+        }
+
+
+def _interpolated(captures: Mapping[int, int], known: list[int], i: int) -> int | None:
+    """Capture time of id ``i`` between its nearest observed neighbours (ids sorted in ``known``), or None."""
+
+    j = bisect.bisect_left(known, i)
+    if j == 0 or j == len(known):
+        return None
+    lo, hi = known[j - 1], known[j]
+    t_lo, t_hi = captures[lo], captures[hi]
+    return t_lo + (t_hi - t_lo) * (i - lo) // (hi - lo)
+
+
+def ages_at_display(
+    captures: Mapping[int, int],
+    draws: Iterable[tuple[int, int]],
+    *,
+    first_id: int | None = None,
+    last_id: int | None = None,
+) -> AgeReport:
+    """Age at display of every frame id in ``[first_id, last_id]`` (defaults: the lowest and highest id in
+    ``captures``). ``captures``: frame id -> capture time (ns, on the draws' timeline) of the frames observed;
+    ids in the range missing from it (dropped before the observer) get an interpolated capture time.
+    ``draws``: ``(frame_id, t_drawn_ns)`` of the frames drawn, in any order; each draw shows every not yet shown
+    frame with an id up to its own, a draw of an id already surpassed shows nothing new. Frames below
+    ``first_id`` (start-up) are not counted even when a draw shows them."""
+    if not captures:
+        return AgeReport((), 0, 0)
+    known = sorted(captures)
+    lo = known[0] if first_id is None else first_id
+    hi = known[-1] if last_id is None else last_id
+    drawn_ids = set()
+    shown: dict[int, int] = {}
+    upto = lo - 1
+    for k, t in sorted(draws, key=lambda d: (d[1], d[0])):
+        if k <= upto:
+            continue
+        drawn_ids.add(k)
+        for i in range(upto + 1, min(k, hi) + 1):
+            shown[i] = t
+        upto = k
+        if upto >= hi:
+            break
+    ages: list[FrameAge] = []
+    not_shown = unbracketed = 0
+    for i in range(lo, hi + 1):
+        t_shown = shown.get(i)
+        if i in captures:
+            t_cap, est = captures[i], False
+        else:
+            c = _interpolated(captures, known, i)
+            if c is None:
+                unbracketed += 1
+                continue
+            t_cap, est = c, True
+        if t_shown is None:
+            not_shown += 1
+            continue
+        ages.append(FrameAge(i, t_cap, t_shown, i in drawn_ids, est))
+    return AgeReport(tuple(ages), not_shown, unbracketed)
+
+
+def capture_window_ids(captures: Mapping[int, int], t_start_ns: int, t_end_ns: int) -> tuple[int, int] | None:
+    """The lowest and highest frame id captured in ``[t_start_ns, t_end_ns]``: the one measuring window every
+    client of a benchmark counts (start-up frames before it, and frames after it, are left out the same way)."""
+    ids = [i for i, t in captures.items() if t_start_ns <= t <= t_end_ns]
+    return (min(ids), max(ids)) if ids else None
