@@ -352,6 +352,11 @@ class DelayTracker:
             self._lost_before[mode] = self.frames_lost(mode)
         self._ids.clear()
 
+    def captures(self, mode: str) -> dict[int, int]:
+        """Frame id -> capture time (operation timeline) of the latest frames of ``mode`` relayed here (up to
+        ``max_pending``): with the drawn rows of :attr:`log`, the input of :func:`ages_at_display`."""
+        return dict(self._captures.get(mode, {}))
+
     def frames_lost(self, mode: str) -> int:
         """Frame ids never seen at the operation site between the first and the last seen (per mode, per run
         of a feedback mode: see :meth:`new_run`)."""
@@ -522,15 +527,21 @@ def image_inputs(f: ImageFrame) -> dict[str, Any]:
 
 @dataclass(frozen=True, slots=True)
 class FrameAge:
-    """One captured frame: when it (or a newer frame, which hides it) was first shown. ``drawn`` False: replaced
-    newest-wins or lost on the way, shown by a newer frame's draw. ``estimated``: the capture time was not
-    observed (the frame never reached the observer) and is interpolated between its observed neighbours."""
+    """One captured frame: when it (or a newer frame, which hides it) was first shown, and by which frame's draw
+    (``shown_by``; None: nothing showed it before the ``censor_at_ns`` of :func:`ages_at_display`, whose time
+    is then ``t_shown_ns``: its age is at least that). ``estimated``: the capture time was not observed (the
+    frame never reached the observer) and is interpolated between its observed neighbours."""
 
     frame_id: int
     t_capture_ns: int
     t_shown_ns: int
-    drawn: bool
+    shown_by: int | None
     estimated: bool
+
+    @property
+    def drawn(self) -> bool:
+        """The frame itself was drawn (else it was replaced newest-wins, lost on the way, or never shown)."""
+        return self.shown_by == self.frame_id
 
     @property
     def age_ms(self) -> float:
@@ -539,8 +550,8 @@ class FrameAge:
 
 @dataclass(frozen=True, slots=True)
 class AgeReport:
-    """:func:`ages_at_display`'s answer. ``not_shown``: frames of the range captured after the last draw (the
-    window closed before anything showed them); ``unbracketed``: frames never observed with no observed
+    """:func:`ages_at_display`'s answer. ``not_shown``: frames of the range that nothing showed (left out, or
+    with ``censor_at_ns`` counted as shown then); ``unbracketed``: frames never observed with no observed
     capture on one side, so no capture time can be interpolated (left out)."""
 
     ages: tuple[FrameAge, ...]
@@ -550,23 +561,29 @@ class AgeReport:
     def ages_ms(self) -> list[float]:
         return [a.age_ms for a in self.ages]
 
-    def summary(self) -> dict[str, Any]:
-        """``n``, ``median``, ``p99``, ``max`` (ms, rounded to µs) over every frame shown, with the counts:
+    def summary(self, extra_ms: Mapping[int, float] | None = None) -> dict[str, Any]:
+        """``n``, ``median``, ``p99``, ``max`` (ms, rounded to µs) over every frame counted, with the counts:
         ``drawn`` (frames drawn themselves), ``replaced`` (never drawn: shown by a newer frame's draw),
-        ``estimated`` (capture time interpolated), ``not_shown``, ``unbracketed``."""
-        vals = sorted(self.ages_ms())
+        ``estimated`` (capture time interpolated), ``not_shown``, ``unbracketed``. ``extra_ms``: added to each
+        frame's age by the id of the frame that showed it (e.g. the clock-error bound of that draw)."""
+        extra = extra_ms or {}
+        vals = sorted(
+            a.age_ms + (extra.get(a.shown_by, 0.0) if a.shown_by is not None else max(extra.values(), default=0.0))
+            for a in self.ages
+        )
 
         def r(x: float) -> float:
             return round(x, 3) if math.isfinite(x) else math.nan
 
         drawn = sum(a.drawn for a in self.ages)
+        shown = sum(a.shown_by is not None for a in self.ages)
         return {
             "n": len(vals),
             "median": r(percentile(vals, 50)),
             "p99": r(percentile(vals, 99)),
             "max": r(vals[-1]) if vals else math.nan,
             "drawn": drawn,
-            "replaced": len(vals) - drawn,
+            "replaced": shown - drawn,
             "estimated": sum(a.estimated for a in self.ages),
             "not_shown": self.not_shown,
             "unbracketed": self.unbracketed,
@@ -590,34 +607,35 @@ def ages_at_display(
     *,
     first_id: int | None = None,
     last_id: int | None = None,
+    censor_at_ns: int | None = None,
 ) -> AgeReport:
     """Age at display of every frame id in ``[first_id, last_id]`` (defaults: the lowest and highest id in
     ``captures``). ``captures``: frame id -> capture time (ns, on the draws' timeline) of the frames observed;
     ids in the range missing from it (dropped before the observer) get an interpolated capture time.
     ``draws``: ``(frame_id, t_drawn_ns)`` of the frames drawn, in any order; each draw shows every not yet shown
     frame with an id up to its own, a draw of an id already surpassed shows nothing new. Frames below
-    ``first_id`` (start-up) are not counted even when a draw shows them."""
+    ``first_id`` (start-up) are not counted even when a draw shows them. A frame nothing showed is left out
+    (``not_shown``), or with ``censor_at_ns`` (when the observation ended) counted as shown then: a lower
+    bound on its age, so a stream that stops showing frames cannot look fast."""
     if not captures:
         return AgeReport((), 0, 0)
     known = sorted(captures)
     lo = known[0] if first_id is None else first_id
     hi = known[-1] if last_id is None else last_id
-    drawn_ids = set()
-    shown: dict[int, int] = {}
+    shown: dict[int, tuple[int, int]] = {}  # frame id -> (time shown, id of the frame drawn then)
     upto = lo - 1
     for k, t in sorted(draws, key=lambda d: (d[1], d[0])):
         if k <= upto:
             continue
-        drawn_ids.add(k)
         for i in range(upto + 1, min(k, hi) + 1):
-            shown[i] = t
+            shown[i] = (t, k)
         upto = k
         if upto >= hi:
             break
     ages: list[FrameAge] = []
     not_shown = unbracketed = 0
     for i in range(lo, hi + 1):
-        t_shown = shown.get(i)
+        by = shown.get(i)
         if i in captures:
             t_cap, est = captures[i], False
         else:
@@ -626,10 +644,12 @@ def ages_at_display(
                 unbracketed += 1
                 continue
             t_cap, est = c, True
-        if t_shown is None:
+        if by is None:
             not_shown += 1
+            if censor_at_ns is not None:
+                ages.append(FrameAge(i, t_cap, max(censor_at_ns, t_cap), None, est))
             continue
-        ages.append(FrameAge(i, t_cap, t_shown, i in drawn_ids, est))
+        ages.append(FrameAge(i, t_cap, by[0], by[1], est))
     return AgeReport(tuple(ages), not_shown, unbracketed)
 
 

@@ -141,3 +141,21 @@ def test_the_tracker_counts_the_frames_a_trainees_draw_hid() -> None:
     assert age["count"] == 10 and fb["count"] == 5
     assert snap["counts"]["replaced_coordinates"] == 5
     assert fb["max"] == 10.0 and age["max"] == 10.0 + 3 * 33.0  # frame 3, hidden until frame 6 was drawn
+
+
+def test_frames_nothing_showed_count_as_at_least_the_end_of_the_run() -> None:
+    captures = {i: i * 10 * MS for i in range(10)}
+    draws = [(4, 60 * MS)]
+    left_out = ages_at_display(captures, draws)
+    assert left_out.not_shown == 5 and len(left_out.ages) == 5
+    censored = ages_at_display(captures, draws, censor_at_ns=500 * MS)
+    assert censored.not_shown == 5 and len(censored.ages) == 10
+    assert [a.shown_by for a in censored.ages[5:]] == [None] * 5
+    assert censored.ages[5].age_ms == 450.0 and censored.summary()["replaced"] == 4
+
+
+def test_an_extra_per_draw_bound_is_added_to_the_frames_that_draw_showed() -> None:
+    captures = {i: i * 10 * MS for i in range(4)}
+    rep = ages_at_display(captures, [(1, 15 * MS), (3, 35 * MS)])
+    plain, bound = rep.summary(), rep.summary({1: 0.5, 3: 2.0})
+    assert plain["max"] == 15.0 and bound["max"] == 17.0  # frame 2 (20 ms) shown by 3's draw, + its 2 ms bound
