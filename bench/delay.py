@@ -1,20 +1,35 @@
-"""Delay benchmark (issue 8): where the milliseconds go, on loopback, with the real servers.
+"""Delay benchmark (issues 8, 21): where the milliseconds go, on loopback, with the real servers.
 
     .venv/bin/python bench/delay.py [--quick]
 
+Every figure is the **age at display of every captured frame** (app/net/delay_stats.py, ``ages_at_display``):
+a frame replaced newest-wins, skipped by the page or lost on the way counts as shown when the next frame is
+drawn (what the trainee sees), a frame nothing showed by the end of the run counts as at least that old; each
+age has the clock-error bound of the draw that showed it added (the sites' RELAY bound plus the browser's own).
+The figure over the frames drawn only (``survivors_ms``, what this benchmark reported before) is kept beside
+it, with the drop counts per stage. Start-up is left out the same way for every client: a frame counts when it
+was captured in the measuring window, which opens ``WARMUP_S`` after the client has its clock offset and frames
+flow, and lasts the part's seconds; the run goes on ``TAIL_S`` so that the window's last frames can be shown.
+
+Two surgery-site configurations, named in the results: ``default`` (what ``telecath surgery-site`` runs: the
+simulator, the paper's tracker, stereo 3D every 2nd frame) and ``simple-2d`` (the cheap 2D world, stereo off:
+the software's own share). Targets are gated on ``default``.
+
 1. Software-added feedback delay at 30 fps, transparent link (configured link delay 0): capture -> drawn,
    (a) in headless Chromium on the real chart page (drawn = the canvas holds the frame, reported by the page),
-   (b) with a WebSocket client standing in for the browser (drawn = received; no display wait).
+   (b) with a WebSocket client standing in for the browser (drawn = received; no display wait), syncing its
+   clock with ping/pong like the page (the same offset maths and error bound).
    Target: median <= 3 ms, p99 <= 10 ms.
 2. Bytes per frame: coordinates (telemetry frames as the operation site relays them) vs images (JPEG q90 of
    the simulator's front camera, binary kind 2). Target: >= 100x smaller.
-3. Poor link (preset ``poor-link``), the real servers in both feedback modes: coordinates (the default) and
+3. Poor link (preset ``poor-link``), the real servers (``default``) in both feedback modes: coordinates and
    image mode (the surgery site streams JPEG frames of the simulator's front camera, the paper's baseline,
    switched on by an instructor's ``feedback_mode`` message), against the link's own delay for tiny probes
-   measured in the same run (the baseline). Target: coordinates p99 <= link p99 + 10 ms while image mode's
-   delay grows.
-4. Clock offset error bound on loopback (operation site <- surgery site; stand-in browser <- operation site).
-   Target: <= 1 ms.
+   sent newest-wins through a proxy of their own in the same run (the baseline; a probe skipped because the
+   previous one is still queued counts as shown when the next arrives). Target: coordinates p99 <= link p99
+   + 10 ms while image mode's delay grows.
+4. Clock offset error bound on loopback (operation site <- surgery site; the stand-in browser and Chromium
+   <- operation site). Target: <= 1 ms (p99 over the frames for the browsers).
 
 Writes bench/results/delay.json.
 """
@@ -24,6 +39,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import socket
 import statistics
@@ -43,6 +59,7 @@ from websockets.asyncio.client import connect  # noqa: E402
 
 from app.net.clock import ClockSync  # noqa: E402
 from app.net.dashboard import DelayMonitor, ImpairmentComponent  # noqa: E402
+from app.net.delay_stats import ages_at_display, capture_window_ids  # noqa: E402
 from app.net.impairment import ImpairmentProxy  # noqa: E402
 from app.net.jpeg_feedback import image_frames_for_capture  # noqa: E402
 from app.net.presets import preset  # noqa: E402
@@ -54,9 +71,22 @@ from app.protocol.telemetry import decode_telemetry  # noqa: E402
 from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.surgery_site.server import create_app as create_surgery_app  # noqa: E402
 from app.surgery_site.settings import SurgerySettings  # noqa: E402
-from app.surgery_site.world import make_tracker, make_world  # noqa: E402
+from app.surgery_site.world import make_reconstructor, make_tracker, make_world  # noqa: E402
 
 TOKEN = "bench-link-token-0123456789"
+WARMUP_S = 1.0  # the measuring window opens this long after a client has its clock offset and frames flow
+TAIL_S = 0.5  # the run goes on this long after the window, so its last frames can be shown
+#: The surgery-site configurations measured (``SurgerySettings`` fields beyond the link and 30 fps).
+CONFIGS: dict[str, dict[str, Any]] = {
+    # what `telecath surgery-site` runs with no options: the simulator, stereo 3D every 2nd frame
+    "default": {"source": "sim", "tracker": "auto", "use_stereo": True, "stereo_every": 2},
+    # the cheap 2D world with stereo off: the software's own share, not the renderer's or the stereo's
+    "simple-2d": {"source": "simple", "tracker": "paper", "use_stereo": False},
+}
+CONFIG_LABELS = {
+    "default": "default: simulator, stereo 3D every 2nd frame",
+    "simple-2d": "simple 2D world, stereo off",
+}
 CHROMIUM_ARGS = [
     "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
     "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
@@ -113,9 +143,9 @@ def wait_for(pred: Callable[[], Any], seconds: float, what: str) -> None:
 class SurgeryProcess:
     """The surgery site in its own process (as in reality: no GIL shared with the operation site)."""
 
-    def __init__(self, source: str = "simple") -> None:
+    def __init__(self, config: str = "default") -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, __file__, "--role", "surgery", "--source", source],
+            [sys.executable, __file__, "--role", "surgery", "--config", config],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
@@ -136,13 +166,13 @@ class SurgeryProcess:
             self.proc.wait(5)
 
 
-def serve_surgery(source: str) -> int:
-    # "simple": the paper's tracker (the production tracker of the simulator and camera sources) on the cheap
-    # 2D world, so that the delay measured is the software's, not the renderer's. "sim": the simulator's front
-    # camera (2D only), whose JPEG frames are the image mode's payload.
-    settings = SurgerySettings(link_token=TOKEN, port=0, fps=30.0, tracker="paper", source=source, use_stereo=False)
+def serve_surgery(config: str) -> int:
+    settings = SurgerySettings(link_token=TOKEN, port=0, fps=30.0, **CONFIGS[config])
     world = make_world(settings)
-    served = Served(create_surgery_app(settings, world, make_tracker(settings, world), reconstructor=None))
+    app = create_surgery_app(
+        settings, world, make_tracker(settings, world), reconstructor=make_reconstructor(settings, world)
+    )
+    served = Served(app)
     print(f"PORT {served.port}", flush=True)
     sys.stdin.read()  # until the parent closes our stdin
     served.stop()
@@ -165,11 +195,11 @@ def standin_process(
 
 
 def start_sites(
-    link: str | None, source: str = "simple"
+    link: str | None, config: str = "default"
 ) -> tuple[SurgeryProcess, Served, DelayMonitor, ImpairmentProxy | None]:
     """Both sites (the surgery site in its own process), with ``op.join_token`` (a trainee's) and
     ``op.instructor_token`` for the stand-in browser."""
-    surgery = SurgeryProcess(source)
+    surgery = SurgeryProcess(config)
     proxy = None
     components: list[Any] = []
     url = f"ws://127.0.0.1:{surgery.port}"
@@ -197,78 +227,137 @@ def start_sites(
 async def standin_browser(
     port: int, seconds: float, report: bool = True, token: str | None = None, mode: str = "coordinates"
 ) -> dict[str, Any]:
-    """A WebSocket client in place of the browser: 'draws' on receipt, reports drawn, syncs its clock. In
-    ``mode="images"`` it switches the session to image feedback and measures the JPEG frames instead."""
-    feedback: list[float] = []
-    parts: dict[str, list[float]] = {
-        "track": [], "to_socket": [], "net_so": [], "relay": [], "net_ob": [], "after_tracking": [],
-    }  # fmt: skip
+    """A WebSocket client in place of the browser: 'draws' on receipt, reports drawn, syncs its clock with
+    ping/pong as the page does (``t_operation = t_local + offset``, error bound from :class:`ClockSync`). In
+    ``mode="images"`` it switches the session to image feedback and measures the JPEG frames instead.
+
+    Returns, per frame of ``mode`` received once synced, ``[frame id, capture, received]`` (ns, operation
+    timeline) and the clock-error bound (ns, the RELAY's plus its own), and the measuring window: it opens
+    ``WARMUP_S`` after the first synced frame and lasts ``seconds``; the run ends ``TAIL_S`` after it."""
+    frames: list[list[int]] = []
+    parts: dict[str, list[float]] = {"track": [], "to_socket": [], "net_so": [], "relay": [], "net_ob": []}
     sizes: list[int] = []
     sync = ClockSync()
     pings: dict[int, int] = {}
+    window: list[int] = []  # [start, end] on the local clock, once the first synced frame arrived
     async with connect(f"ws://127.0.0.1:{port}/ws", compression=None, max_size=None) as ws:
         if token is not None:
             await ws.send(json.dumps({"type": "join", "token": token, "name": "stand-in"}))
         if mode != "coordinates":
             await ws.send(dump_message(FeedbackModeMsg(mode=mode)))  # type: ignore[arg-type]
-        end = time.monotonic() + seconds
+        give_up = time.monotonic_ns() + int((seconds + 60) * 1e9)
         next_ping = 0.0
         pid = 0
-        while time.monotonic() < end:
+        while time.monotonic_ns() < (window[1] + int(TAIL_S * 1e9) if window else give_up):
             if time.monotonic() >= next_ping:
                 pid += 1
                 pings[pid] = time.monotonic_ns()
                 await ws.send(dump_message(PingMsg(id=pid, t0_ns=pings[pid])))
-                next_ping = time.monotonic() + 0.2
+                next_ping = time.monotonic() + (0.1 if pid < 5 else 0.2)
             try:
-                msg = await asyncio.wait_for(ws.recv(), 0.5)
+                msg = await asyncio.wait_for(ws.recv(), 0.1)
             except TimeoutError:
                 continue
             t_recv = time.monotonic_ns()
-            if isinstance(msg, bytes) and msg[1] == KIND_IMAGE:
-                if mode == "coordinates":
-                    continue
-                img = decode_image_frame(msg)
-                if img.relay is not None:
-                    sizes.append(len(msg))
-                    off = -sync.offset_ns
-                    feedback.append((t_recv + off - img.t_capture_ns - img.relay.offset_ns) / 1e6)
-                continue
-            if isinstance(msg, bytes):
-                if msg[1] != 1 or mode == "images":
-                    continue
-                t = decode_telemetry(msg)
-                if t.relay is None:
-                    continue
-                sizes.append(len(msg))
-                # browser clock = operation clock + (-offset); the stand-in shares the machine's monotonic clock
-                t_cap_op = t.t_capture_ns + t.relay.offset_ns
-                off = -sync.offset_ns
-                feedback.append((t_recv + off - t_cap_op) / 1e6)
-                r = t.relay
-                parts["track"].append((t.t_processed_ns - t.t_capture_ns) / 1e6)
-                parts["to_socket"].append((t.t_sent_ns - t.t_processed_ns) / 1e6)
-                parts["net_so"].append((r.t_received_ns - t.t_sent_ns - r.offset_ns) / 1e6)
-                parts["relay"].append((r.t_relayed_ns - r.t_received_ns) / 1e6)
-                parts["net_ob"].append((t_recv + off - r.t_relayed_ns) / 1e6)
-                parts["after_tracking"].append(feedback[-1] - parts["track"][-1])
-                if report:
-                    await ws.send(
-                        dump_message(
-                            DrawnMsg(
-                                frame_id=t.frame_id,
-                                t_received_ns=t_recv,
-                                t_drawn_ns=t_recv,
-                                offset_ns=off,
-                                offset_error_ns=sync.error_ns or 0,
-                            )
-                        )
-                    )
-            else:
+            if isinstance(msg, str):
                 m = parse_message(msg)
                 if isinstance(m, PongMsg) and m.id in pings:
                     sync.add_sample(pings.pop(m.id), m.t1_ns, m.t2_ns, t_recv)
-    return {"feedback_ms": feedback, "parts_ms": parts, "bytes": sizes, "clock_error_ns": sync.error_ns}
+                continue
+            kind = "images" if msg[1] == KIND_IMAGE else "coordinates" if msg[1] == 1 else None
+            if kind != mode:
+                continue
+            f: Any = decode_image_frame(msg) if kind == "images" else decode_telemetry(msg)
+            r = f.relay
+            if r is None or r.offset_error_ns < 0 or not sync.synced:
+                continue  # as the page: no delay computed across two unsynchronised clocks
+            if not window:
+                start = t_recv + int(WARMUP_S * 1e9)
+                window = [start, start + int(seconds * 1e9)]
+            off, err = sync.offset_ns, (sync.error_ns or 0) + r.offset_error_ns
+            frames.append([f.frame_id, f.t_capture_ns + r.offset_ns, t_recv + off, err])
+            sizes.append(len(msg))
+            if kind == "coordinates":
+                parts["track"].append((f.t_processed_ns - f.t_capture_ns) / 1e6)
+                parts["to_socket"].append((f.t_sent_ns - f.t_processed_ns) / 1e6)
+                parts["net_so"].append((r.t_received_ns - f.t_sent_ns - r.offset_ns) / 1e6)
+                parts["relay"].append((r.t_relayed_ns - r.t_received_ns) / 1e6)
+                parts["net_ob"].append((t_recv + off - r.t_relayed_ns) / 1e6)
+                if report:
+                    drawn = DrawnMsg(
+                        frame_id=f.frame_id,
+                        t_received_ns=t_recv,
+                        t_drawn_ns=t_recv,
+                        offset_ns=off,
+                        offset_error_ns=sync.error_ns or 0,
+                    )
+                    await ws.send(dump_message(drawn))
+        off = sync.offset_ns
+    return {
+        "frames": frames,
+        "window": [window[0] + off, window[1] + off] if window else None,
+        "end": time.monotonic_ns() + off,
+        "parts_ms": parts,
+        "bytes": sizes,
+        "clock_error_ns": sync.error_ns,
+    }
+
+
+def every_frame(
+    captures: dict[int, int],
+    draws: list[tuple[int, int]],
+    err_ms: dict[int, float],
+    window: tuple[int, int],
+    end_ns: int,
+    relayed: dict[int, int] | None = None,
+    received: set[int] | None = None,
+) -> dict[str, Any]:
+    """The figures of one client over the measuring ``window`` (capture times, operation timeline): the age at
+    display of every captured frame with the draw's clock-error bound added (``age_ms``), without it
+    (``age_estimate_ms``), the drawn frames alone as before (``survivors_ms``) and the drops per stage.
+    ``relayed``: the frames the operation site relayed (its delay monitor), ``received``: ids the client got."""
+    ids = capture_window_ids(captures, *window)
+    if ids is None:
+        return {"error": "no frame captured in the measuring window"}
+    lo, hi = ids
+    rep = ages_at_display(captures, draws, first_id=lo, last_id=hi, censor_at_ns=end_ns)
+    drawn = [a for a in rep.ages if a.drawn]
+    produced = hi - lo + 1
+    drops: dict[str, int] = {"produced": produced}
+    if relayed is not None:
+        n_rel = sum(lo <= i <= hi for i in relayed)
+        drops["not_relayed"] = produced - n_rel  # lost before the operation site (surgery site's slot, link)
+        if received is not None:
+            n_recv = sum(lo <= i <= hi for i in received)
+            drops["relayed_not_received"] = n_rel - n_recv  # replaced in the operation site's slot to this client
+            drops["received_not_drawn"] = n_recv - len(drawn)  # skipped by the page
+        else:
+            drops["relayed_not_drawn"] = n_rel - len(drawn)  # the operation site's slot or the page
+    drops["drawn"] = len(drawn)
+    drops["not_shown_by_the_end"] = rep.not_shown
+    return {
+        "age_ms": rep.summary(err_ms),
+        "age_estimate_ms": rep.summary(),
+        "survivors_ms": stats([a.age_ms + err_ms.get(a.frame_id, 0.0) for a in drawn]),
+        "drops": drops,
+        "clock_error_ms": stats(list(err_ms.values())),
+        "ages_in_capture_order_ms": [round(a.age_ms, 3) for a in rep.ages],
+    }
+
+
+def standin_figures(res: dict[str, Any], relayed: dict[int, int] | None = None) -> dict[str, Any]:
+    """:func:`every_frame` of a stand-in run (it draws what it receives)."""
+    if res["window"] is None:
+        return {"error": "the stand-in never had a synced frame"}
+    fr = res["frames"]
+    captures = {i: c for i, c, _, _ in fr}
+    draws = [(i, t) for i, _, t, _ in fr]
+    err = {i: e / 1e6 for i, _, _, e in fr}
+    out = every_frame(captures | (relayed or {}), draws, err, tuple(res["window"]), res["end"], relayed, set(captures))
+    w0, w1 = res["window"]
+    inside = [k for k, (_, c, _, _) in enumerate(fr) if w0 <= c <= w1]
+    out["parts_ms"] = {k: stats([v[j] for j in inside if j < len(v)]) for k, v in res["parts_ms"].items() if v}
+    return out
 
 
 def run_async(coro: Any) -> Any:
@@ -279,10 +368,18 @@ def run_async(coro: Any) -> Any:
     return out[0]
 
 
-def part_transparent(seconds: float) -> dict[str, Any]:
-    surgery, op, monitor, _ = start_sites(None)
+def monitor_draws(monitor: DelayMonitor, mode: str) -> tuple[list[tuple[int, int]], dict[int, float]]:
+    """The drawn reports the operation site's delay monitor logged: (frame id, drawn, operation timeline) and
+    each row's clock-error bound (ms: the RELAY's plus the browser's)."""
+    rows = [r for r in list(monitor.tracker.log) if r.kind == "frame" and r.mode == mode]
+    return [(r.id, r.t_ns) for r in rows], {r.id: r.clock_error_ms for r in rows}
+
+
+def part_transparent(seconds: float, config: str) -> dict[str, Any]:
+    surgery, op, monitor, _ = start_sites(None, config)
     try:
-        standin = standin_process(op.port, seconds, op.join_token, report=False)
+        res = standin_process(op.port, seconds, op.join_token, report=False)
+        standin = standin_figures(res, monitor.tracker.captures("coordinates"))
         chromium: dict[str, Any] = {}
         try:
             from playwright.sync_api import sync_playwright
@@ -291,32 +388,41 @@ def part_transparent(seconds: float) -> dict[str, Any]:
                 b = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
                 page = b.new_page()
                 page.goto(op.join_url)
-                page.wait_for_function("() => window.telecath && telecath.framesReceived > 10", timeout=20000)
-                n0 = len(monitor.tracker.log)
-                time.sleep(seconds)  # measuring window, not synchronisation
-                rows = [r for r in list(monitor.tracker.log)[n0:] if r.kind == "frame"]
+                page.wait_for_function(
+                    "() => window.telecath && telecath.offsetNs !== null && telecath.framesDrawn > 0", timeout=30000
+                )
+                start = time.monotonic_ns() + int(WARMUP_S * 1e9)  # the operation site's clock is this process's
+                window = (start, start + int(seconds * 1e9))
+                time.sleep(WARMUP_S + seconds + TAIL_S)  # measuring window, not synchronisation
+                end = time.monotonic_ns()
+                page_log = page.evaluate("() => telecath.ageLog.slice()")
                 b.close()
-            fb = [r.values["feedback"] for r in rows]
-            pre_draw = [r.values["feedback"] - r.values["draw"] for r in rows]
-            chromium = {
-                "feedback_ms": stats(fb),
-                "capture_to_received_ms": stats(pre_draw),
-                "draw_wait_ms": stats([r.values["draw"] for r in rows]),
-                "track_ms": stats([r.values["track"] for r in rows if "track" in r.values]),
-                "clock_error_ms": stats([r.clock_error_ms for r in rows]),
-            }
+            draws, err = monitor_draws(monitor, "coordinates")
+            relayed = monitor.tracker.captures("coordinates")
+            chromium = every_frame(relayed, draws, err, window, end, relayed)
+            rows = [
+                r
+                for r in monitor.tracker.log
+                if r.kind == "frame" and window[0] <= r.t_ns - r.values["feedback"] * 1e6 <= window[1]
+            ]
+            chromium["draw_wait_ms"] = stats([r.values["draw"] for r in rows])
+            chromium["track_ms"] = stats([r.values["track"] for r in rows if "track" in r.values])
+            # the page's own readout: the same every-frame age (app.js), over the same frame ids
+            ids = capture_window_ids(relayed, *window)
+            if ids is not None:
+                own = [age for i, age, _ in page_log if ids[0] <= i <= ids[1]]
+                chromium["page_readout_age_ms"] = stats(own)
         except Exception as exc:  # Chromium missing or failing: the stand-in figure remains
             chromium = {"error": f"{type(exc).__name__}: {exc}"}
         site_err = op.app.state.site.link.clock.error_ns
         return {
-            "standin": {
-                "feedback_ms": stats(standin["feedback_ms"]),
-                "parts_ms": {k: stats(v) for k, v in standin["parts_ms"].items()},
-                "clock_error_ms": (standin["clock_error_ns"] or 0) / 1e6,
-            },
+            "config": config,
+            "label": CONFIG_LABELS[config],
+            "settings": CONFIGS[config],
+            "standin": standin,
             "chromium": chromium,
             "site_clock_error_ms": (site_err or 0) / 1e6,
-            "coordinates_bytes_per_frame": statistics.fmean(standin["bytes"]) if standin["bytes"] else None,
+            "coordinates_bytes_per_frame": statistics.fmean(res["bytes"]) if res["bytes"] else None,
         }
     finally:
         op.stop()
@@ -346,75 +452,67 @@ async def stream_through(
     link: str, payload: bytes, seconds: float, fps: float = 30.0, sndbuf: int | None = None
 ) -> dict[str, Any]:
     """Frames of ``payload`` size at ``fps`` through a fresh proxy with ``link``; newest-wins sending (a frame
-    is skipped while the previous one is still in the sender's buffer). Delay = capture -> last byte in.
-    ``sndbuf`` shrinks the sender's kernel buffer so that newest-wins acts before frames pile up there."""
-    arrivals: asyncio.Queue[int] = asyncio.Queue()
+    is skipped while the previous one is still in the sender's buffer). Each frame carries its capture time
+    and number; its age at display is capture -> last byte in, a skipped one counts as shown when the next
+    arrives (as the sites' frames are measured). Window: frames captured ``WARMUP_S`` after the start, for
+    ``seconds``. ``sndbuf`` shrinks the sender's kernel buffer so that newest-wins acts before frames pile up."""
+    arrivals: list[tuple[int, int]] = []
     n = len(payload)
 
     async def sink(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
             while True:
-                head = await reader.readexactly(8)
-                await reader.readexactly(n - 8)
-                arrivals.put_nowait(int.from_bytes(head, "little"))
-                _ = time.monotonic_ns()
+                head = await reader.readexactly(16)
+                await reader.readexactly(n - 16)
+                arrivals.append((int.from_bytes(head[8:16], "little"), time.monotonic_ns()))
         except (asyncio.IncompleteReadError, ConnectionError):
             pass
 
-    delays: list[float] = []
-
-    async def collect() -> None:
-        while True:
-            t_cap = await arrivals.get()
-            delays.append((time.monotonic_ns() - t_cap) / 1e6)
-
     server = await asyncio.start_server(sink, "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
-    collector = asyncio.create_task(collect())
+    offered: dict[int, int] = {}
     sent = skipped = 0
     async with ImpairmentProxy("127.0.0.1", port, preset(link), seed=2) as proxy:
         _, writer = await asyncio.open_connection("127.0.0.1", proxy.port)
         if sndbuf is not None:
             writer.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf)
-        end = time.monotonic() + seconds
+        t0 = time.monotonic_ns()
+        window = (t0 + int(WARMUP_S * 1e9), t0 + int((WARMUP_S + seconds) * 1e9))
         period = 1 / fps
         nxt = time.monotonic()
-        while time.monotonic() < end:
+        seq = 0
+        while time.monotonic_ns() < window[1]:
             nxt += period
+            seq += 1
+            offered[seq] = t = time.monotonic_ns()
             if writer.transport.get_write_buffer_size() > 0:
                 skipped += 1  # the previous frame is still queued: newest wins, this one is dropped
             else:
-                writer.write(time.monotonic_ns().to_bytes(8, "little") + payload[8:])
+                writer.write(t.to_bytes(8, "little") + seq.to_bytes(8, "little") + payload[16:])
                 sent += 1
             await asyncio.sleep(max(0.0, nxt - time.monotonic()))
-        await asyncio.sleep(1.0)  # let the last frames arrive
+        await asyncio.sleep(TAIL_S + 0.5)  # let the last frames arrive
+        end = time.monotonic_ns()
         writer.close()
-    collector.cancel()
     server.close()
-    first, last = delays[: len(delays) // 4 or 1], delays[-(len(delays) // 4 or 1) :]
-    return {
-        **stats(delays),
-        "sent": sent,
-        "skipped": skipped,
-        "delivered_fps": round(len(delays) / seconds, 2),
-        "first_quarter_median": round(q(first, 50), 3),
-        "last_quarter_median": round(q(last, 50), 3),
-    }
+    out = every_frame(offered, arrivals, {}, window, end, relayed=None)
+    out.update(sent=sent, skipped=skipped, delivered_fps=round(len(arrivals) / (WARMUP_S + seconds), 2))
+    return out
 
 
-def part_poor_link(seconds: float) -> dict[str, Any]:
-    """Coordinates, then image mode, each through fresh sites on the simulator behind a ``poor-link`` proxy;
-    the link's own delay is probed through a proxy of its own during the coordinates run."""
+def quarters(ages: list[float]) -> dict[str, float]:
+    """Median age of the first and the last quarter of the frames (capture order): does the delay grow?"""
+    k = len(ages) // 4 or 1
+    return {"first_quarter_median": round(q(ages[:k], 50), 3), "last_quarter_median": round(q(ages[-k:], 50), 3)}
 
-    def quarters(values: list[float]) -> dict[str, float]:
-        k = len(values) // 4 or 1
-        first, last = q(values[:k], 50), q(values[-k:], 50)
-        return {"first_quarter_median": round(first, 3), "last_quarter_median": round(last, 3)}
 
-    out: dict[str, Any] = {"link": preset("poor-link").to_dict()}
+def part_poor_link(seconds: float, config: str = "default") -> dict[str, Any]:
+    """Coordinates, then image mode, each through fresh sites (``config``) behind a ``poor-link`` proxy; the
+    link's own delay is probed through a proxy of its own during the coordinates run."""
+    out: dict[str, Any] = {"config": config, "label": CONFIG_LABELS[config], "link": preset("poor-link").to_dict()}
     probe: list[Any] = []
     for mode in ("coordinates", "images"):
-        surgery, op, _, _ = start_sites("poor-link", source="sim")
+        surgery, op, monitor, _ = start_sites("poor-link", config)
         try:
             streams = None
             if mode == "coordinates":
@@ -426,11 +524,12 @@ def part_poor_link(seconds: float) -> dict[str, Any]:
             res = standin_process(op.port, seconds, token, report=mode == "coordinates", mode=mode)
             if streams is not None:
                 streams.join()
-                out["link_probe_ms"] = probe[0]
-            fb = res["feedback_ms"]
-            out[f"{mode}_feedback_ms"] = {**stats(fb), **quarters(fb)}
-            out[f"{mode}_fps"] = round(len(fb) / seconds, 2)
-            out[f"{mode}_bytes_per_frame"] = round(statistics.fmean(res["bytes"]), 1) if res["bytes"] else None
+                out["probes"] = probe[0]
+            fig = standin_figures(res, monitor.tracker.captures(mode))
+            fig.update(quarters(fig.get("ages_in_capture_order_ms", [])))
+            fig["fps"] = round(fig.get("drops", {}).get("drawn", 0) / seconds, 2)
+            fig["bytes_per_frame"] = round(statistics.fmean(res["bytes"]), 1) if res["bytes"] else None
+            out[mode] = fig
         finally:
             op.stop()
             surgery.stop()
@@ -439,87 +538,98 @@ def part_poor_link(seconds: float) -> dict[str, Any]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="short run (about 25 s)")
+    ap.add_argument("--quick", action="store_true", help="short run (about a minute)")
     ap.add_argument("--role", choices=("bench", "surgery", "standin"), default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, default=4.0, help=argparse.SUPPRESS)
     ap.add_argument("--token", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--source", default="simple", help=argparse.SUPPRESS)
+    ap.add_argument("--config", default="default", choices=sorted(CONFIGS), help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="coordinates", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.role == "surgery":
-        return serve_surgery(args.source)
+        return serve_surgery(args.config)
     if args.role == "standin":
         res = asyncio.run(standin_browser(args.port, args.seconds, not args.no_report, args.token, args.mode))
         print(json.dumps(res))
         return 0
     secs = 4.0 if args.quick else 12.0
     t0 = time.time()
-    tr = part_transparent(secs)
+    transparent = {config: part_transparent(secs, config) for config in CONFIGS}
+    tr = transparent["default"]  # the targets are gated on the configuration users run
     img_b = image_bytes_per_frame()
     co_b = tr["coordinates_bytes_per_frame"] or float("nan")
-    poor = part_poor_link(secs * 1.5)
-    sa, ch = tr["standin"]["feedback_ms"], tr["chromium"]
-    pc, pp, pi = poor["coordinates_feedback_ms"], poor["link_probe_ms"], poor["images_feedback_ms"]
+    poor = part_poor_link(secs * 1.5, "default")
+    nan = {"median": math.nan, "p99": math.nan}
+    sa, ch = tr["standin"].get("age_ms", nan), tr["chromium"].get("age_ms", nan)
+    pc, pp = poor["coordinates"].get("age_ms", nan), poor["probes"].get("age_ms", nan)
+    pi = {**poor["images"].get("age_ms", nan), **quarters(poor["images"].get("ages_in_capture_order_ms", []))}
+    browser_err = [tr["standin"].get("clock_error_ms", nan)["p99"], tr["chromium"].get("clock_error_ms", nan)["p99"]]
     checks = {
         "software_feedback_standin_median_le_3ms": sa["median"] <= 3.0,
         "software_feedback_standin_p99_le_10ms": sa["p99"] <= 10.0,
-        "software_feedback_chromium_median_le_3ms": ch.get("feedback_ms", {}).get("median", 99) <= 3.0,
-        "software_feedback_chromium_p99_le_10ms": ch.get("feedback_ms", {}).get("p99", 99) <= 10.0,
+        "software_feedback_chromium_median_le_3ms": ch["median"] <= 3.0,
+        "software_feedback_chromium_p99_le_10ms": ch["p99"] <= 10.0,
         "bytes_ratio_ge_100": img_b / co_b >= 100,
         "poor_link_coordinates_p99_le_link_p99_plus_10ms": pc["p99"] <= pp["p99"] + 10.0,
         "poor_link_coordinates_median_le_link_median_plus_10ms": pc["median"] <= pp["median"] + 10.0,
         # image mode's delay grows: far above the link's own, and still rising at the end of the run
         "poor_link_images_grow": pi["median"] > pp["median"] + 50
         and pi["last_quarter_median"] > pi["first_quarter_median"],
-        "clock_error_le_1ms": tr["site_clock_error_ms"] <= 1.0 and tr["standin"]["clock_error_ms"] <= 1.0,
+        "clock_error_p99_le_1ms": tr["site_clock_error_ms"] <= 1.0 and max(browser_err) <= 1.0,
     }
     result = {
         "quick": args.quick,
         "seconds_per_part": secs,
-        "transparent": tr,
+        "warmup_s": WARMUP_S,
+        "tail_s": TAIL_S,
+        "gated_config": "default",
+        "configs": CONFIG_LABELS,
+        "transparent": transparent,
         "bytes_per_frame": {"coordinates": co_b, "images": img_b, "ratio": img_b / co_b},
         "poor_link": poor,
         "checks": checks,
         "wall_s": round(time.time() - t0, 1),
-        "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
-        "cpus": os.cpu_count(),
     }
     out = ROOT / "bench" / "results" / "delay.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
     write_results(out, result, quick=args.quick)
 
     def row(name: str, s: dict[str, Any]) -> str:
         p99 = f"{s['p99']:>9.2f}" if "p99" in s else " " * 9
         n = f"{s['n']:>6}" if "n" in s else ""
-        return f"{name:<58} {s.get('median', float('nan')):>9.2f} {p99} {n}"
+        return f"{name:<62} {s.get('median', float('nan')):>9.2f} {p99} {n}"
 
-    print(f"{'delay (ms) — loopback, 30 fps':<58} {'median':>9} {'p99':>9} {'n':>6}")
-    print(row("software-added feedback, stand-in browser (capture->recv)", sa))
-    for k, v in tr["standin"]["parts_ms"].items():
-        print(row(f"  of which {k}", v))
-    if "feedback_ms" in ch:
-        print(row("software-added feedback, Chromium (capture->drawn)", ch["feedback_ms"]))
-        print(row("  of which capture->received in Chromium", ch["capture_to_received_ms"]))
-        print(row("  of which received->drawn (canvas updated)", ch["draw_wait_ms"]))
-        print(row("  of which capture->tracked (surgery site)", ch["track_ms"]))
-    else:
-        print(f"Chromium part failed: {ch.get('error')}")
-    print(row("poor link: coordinates feedback (real servers, simulator)", pc))
-    print(row("poor link: image-mode feedback (real servers, simulator)", pi))
+    print(f"{'age at display of every frame (ms) — loopback, 30 fps':<62} {'median':>9} {'p99':>9} {'n':>6}")
+    for t in transparent.values():
+        print(f"[{t['label']}]")
+        for who in ("standin", "chromium"):
+            f = t[who]
+            if "age_ms" not in f:
+                print(f"  {who}: {f.get('error')}")
+                continue
+            print(row(f"  {who}: capture -> shown, + clock-error bound", f["age_ms"]))
+            print(row(f"  {who}: drawn frames only (the old figure)", f["survivors_ms"]))
+            print(row(f"  {who}: clock-error bound", f["clock_error_ms"]))
+            print(f"    drops: {f['drops']}")
+        for k, v in t["standin"].get("parts_ms", {}).items():
+            print(row(f"    stand-in, of which {k}", v))
+    print(f"[poor link, {poor['label']}]")
+    for name in ("coordinates", "images", "probes"):
+        f = poor[name]
+        if "age_ms" not in f:
+            print(f"  {name}: {f.get('error')}")
+            continue
+        print(row(f"  {name}: every frame", f["age_ms"]))
+        print(row(f"  {name}: drawn/arrived only (the old figure)", f["survivors_ms"]))
+        print(f"    drops: {f['drops']}")
     print(row("  image mode, first quarter of the run (median)", {"median": pi["first_quarter_median"]}))
     print(row("  image mode, last quarter of the run (median)", {"median": pi["last_quarter_median"]}))
-    print(row("poor link: the link itself (16-byte probes, baseline)", pp))
     print(f"bytes/frame: coordinates {co_b:,.0f} B, images {img_b:,.0f} B, ratio {img_b / co_b:.0f}x "
-          f"(image mode through the servers: {poor['images_bytes_per_frame'] or 0:,.0f} B)")  # fmt: skip
-    print(f"delivered on the poor link: image mode {poor['images_fps']} fps, coordinates {poor['coordinates_fps']} "
-          "fps (30 captured)")  # fmt: skip
-    print(f"clock offset error bound: sites {tr['site_clock_error_ms']:.3f} ms, "
-          f"stand-in browser {tr['standin']['clock_error_ms']:.3f} ms")  # fmt: skip
+          f"(image mode through the servers: {poor['images'].get('bytes_per_frame') or 0:,.0f} B)")  # fmt: skip
+    print(f"clock offset error bound: sites {tr['site_clock_error_ms']:.3f} ms, browsers' p99 {browser_err}")
     for k, v in checks.items():
         print(f"  {'PASS' if v else 'FAIL'} {k}")
-    print(f"machine load average {result['load_average_1_5_15']} on {os.cpu_count()} CPUs (shared with other work)")
+    print(f"machine load average {[round(x, 2) for x in os.getloadavg()]} on {os.cpu_count()} CPUs")
     print(f"wrote {out.relative_to(ROOT)} ({result['wall_s']} s)")
     return 0
 

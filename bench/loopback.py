@@ -9,6 +9,14 @@ Starts ``telecath demo`` in a subprocess (both sites on 127.0.0.1, free ports), 
 - a master handle sending insert/retract commands at 30 Hz through the operation site, so the catheter moves.
 All three run on one machine, so the raw monotonic difference is also printed as a check of the clock maths.
 
+Every client measures the same window, and every figure counts every frame (issue 21): once all clients are
+ready (clock offset known, frames flowing) and ``WARMUP_S`` has passed, the window holds the frames the surgery
+site captured in the next N seconds (their ids, from the direct client's capture times; the same ids for the
+page), and the run goes on ``TAIL_S`` so its last frames can arrive. Each frame's figure is its age at display
+(app/net/delay_stats.py, ``ages_at_display``): capture -> received, a frame replaced newest-wins counting as
+shown when the next one arrived, with the client's clock-error bound added (the RELAY's and its own ping
+offset's). The page's figure is its own readout (app/static/ages.js: capture -> drawn, every frame).
+
     .venv/bin/python bench/loopback.py [--quick] [--seconds N]
 
 Prints a table and writes bench/results/loopback.json.
@@ -34,11 +42,14 @@ from results_io import write_results
 from websockets.asyncio.client import ClientConnection, connect
 
 from app.net.clock import ClockSync
+from app.net.delay_stats import ages_at_display, capture_window_ids
 from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, PingMsg, PongMsg, dump_message, parse_message
 from app.protocol.telemetry import decode_telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "loopback.json"
+WARMUP_S = 1.0  # the common window opens this long after every client is ready (the same rule as bench/delay.py)
+TAIL_S = 0.5  # the run goes on this long after the window, so that its last frames can arrive
 
 
 async def _pinger(ws: ClientConnection, pings: dict[int, int], stop: asyncio.Event) -> None:
@@ -50,13 +61,12 @@ async def _pinger(ws: ClientConnection, pings: dict[int, int], stop: asyncio.Eve
         await asyncio.sleep(0.1 if i < 5 else 0.5)
 
 
-async def _client(
-    url: str, headers: dict[str, str], relayed: bool, stop: asyncio.Event, warmup_s: float, join: str | None
-) -> dict:
+async def _client(url: str, headers: dict[str, str], relayed: bool, stop: asyncio.Event, join: str | None) -> dict:
+    """Every synced frame: ``[id, capture (surgery clock), capture and received on the server's timeline,
+    received (this machine's raw clock), clock-error bound]``, ns."""
     clock = ClockSync()
     pings: dict[int, int] = {}
-    est, raw, sizes, proc_ns, ids = [], [], [], [], []
-    t_start = time.monotonic() + warmup_s
+    frames: list[list[int]] = []
     async with connect(url, additional_headers=headers, compression=None) as ws:
         if join:
             await ws.send(dump_message(JoinMsg(token=join, name="bench-observer")))
@@ -74,35 +84,49 @@ async def _client(
                         clock.add_sample(pings.pop(msg.id), msg.t1_ns, msg.t2_ns, t)
                     continue
                 f = decode_telemetry(data)
-                if time.monotonic() < t_start or not clock.synced:
+                if not clock.synced:
                     continue
                 # clock.offset_ns = server minus this client.
+                err = clock.error_ns or 0
                 if relayed:
                     assert f.relay is not None
                     if f.relay.offset_error_ns < 0:
                         continue
-                    est.append((t + clock.offset_ns) - (f.t_capture_ns + f.relay.offset_ns))
+                    cap_srv = f.t_capture_ns + f.relay.offset_ns
+                    err += f.relay.offset_error_ns
                 else:
-                    est.append((t + clock.offset_ns) - f.t_capture_ns)
-                raw.append(t - f.t_capture_ns)
-                sizes.append(len(data))
-                proc_ns.append(f.t_sent_ns - f.t_capture_ns)  # surgery site: capture -> tracked -> on the socket
-                ids.append(f.frame_id)
+                    cap_srv = f.t_capture_ns
+                frames.append([f.frame_id, f.t_capture_ns, cap_srv, t + clock.offset_ns, t, err, len(data)])
+                frames[-1].append(f.t_sent_ns - f.t_capture_ns)  # surgery site: capture -> tracked -> on the socket
         finally:
             ping_task.cancel()
+    return {"frames": frames, "clock_error_ns": clock.error_ns}
+
+
+def _every_frame(res: dict, ids: tuple[int, int], end_raw: int) -> dict[str, Any]:
+    """The window's figures of one client, every frame: server-timeline ages with the clock bound added
+    (``est``), raw same-machine ages (``raw``), the surgery site's own share, and the counts."""
+    fr = [r for r in res["frames"] if ids[0] - 1 <= r[0] <= ids[1] + 1] or res["frames"]
+    est = ages_at_display({r[0]: r[2] for r in fr}, [(r[0], r[3]) for r in fr], first_id=ids[0], last_id=ids[1])
+    raw = ages_at_display(
+        {r[0]: r[1] for r in fr}, [(r[0], r[4]) for r in fr], first_id=ids[0], last_id=ids[1], censor_at_ns=end_raw
+    )
+    err = {r[0]: r[5] for r in fr}
+    inside = [r for r in fr if ids[0] <= r[0] <= ids[1]]
     return {
-        "est_ns": est,
-        "raw_ns": raw,
-        "sizes": sizes,
-        "proc_ns": proc_ns,
-        "clock_error_ns": clock.error_ns,
-        "frames_received": len(ids),
-        "frames_produced": (max(ids) - min(ids) + 1) if ids else 0,  # frame ids the surgery site made meanwhile
+        "est_ns": [int(a.t_shown_ns - a.t_capture_ns + err.get(a.shown_by or -1, 0)) for a in est.ages],
+        "raw_ns": [a.t_shown_ns - a.t_capture_ns for a in raw.ages],
+        "proc_ns": [r[7] for r in inside],
+        "sizes": [r[6] for r in inside],
+        "frames_received": len(inside),
+        "frames_produced": ids[1] - ids[0] + 1,  # frame ids the surgery site made in the window
+        "not_shown": raw.not_shown,
+        "clock_error_ns": res["clock_error_ns"],
     }
 
 
-async def _browser(url: str, stop: asyncio.Event, warmup_s: float, ready: asyncio.Event) -> dict:
-    """Debian Chromium on the page itself: the delays the page computes (telecath.delayLog, ms)."""
+async def _browser(url: str, stop: asyncio.Event, ready: asyncio.Event) -> dict:
+    """Debian Chromium on the page itself: the ages at display the page computes (telecath.ageLog)."""
     from playwright.async_api import async_playwright
 
     args = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -113,16 +137,14 @@ async def _browser(url: str, stop: asyncio.Event, warmup_s: float, ready: asynci
             page = await browser.new_page()
             await page.goto(url)
             await page.wait_for_function("() => window.telecath && telecath.delayMs !== null", timeout=30_000)
-            await asyncio.sleep(warmup_s)
-            start = await page.evaluate("() => telecath.delayLog.length")
             ready.set()
             await stop.wait()
-            log = await page.evaluate(f"() => telecath.delayLog.slice({start})")
+            log = await page.evaluate("() => telecath.ageLog.slice()")
             counters = await page.evaluate("() => ({frames: telecath.framesReceived, drawn: telecath.framesDrawn})")
             size = await page.evaluate("() => telecath.lastFrameSize")
         finally:
             await browser.close()
-    return {"est_ns": [int(v * 1e6) for v in log], "size": size, "counters": counters}
+    return {"log": log, "size": size, "counters": counters}
 
 
 async def _driver(url: str, stop: asyncio.Event, join: str | None, joined: asyncio.Event) -> int:
@@ -202,9 +224,9 @@ async def _run(
         driver = asyncio.create_task(_driver(operation, stop, invitations.get("instructor"), joined))
         await joined.wait()
         tasks = [
-            asyncio.create_task(_client(operation, {}, True, stop, 1.0, invitations.get("observer"))),
+            asyncio.create_task(_client(operation, {}, True, stop, invitations.get("observer"))),
             asyncio.create_task(
-                _client(surgery + "/ws/telemetry", {"Authorization": f"Bearer {token}"}, False, stop, 1.0, None)
+                _client(surgery + "/ws/telemetry", {"Authorization": f"Bearer {token}"}, False, stop, None)
             ),
             driver,
         ]
@@ -212,11 +234,14 @@ async def _run(
             page_url = operation.replace("ws://", "http://").removesuffix("/ws") + "/"
             if "observer" in invitations:
                 page_url += "#join=" + invitations["observer"]
-            tasks.append(asyncio.create_task(_browser(page_url, stop, 1.0, ready)))
+            tasks.append(asyncio.create_task(_browser(page_url, stop, ready)))
         else:
             ready.set()
         await asyncio.wait_for(ready.wait(), 60)  # everyone measures over the same window
-        await asyncio.sleep(seconds)
+        await asyncio.sleep(WARMUP_S)
+        window = (time.monotonic_ns(), time.monotonic_ns() + int(seconds * 1e9))  # capture times, surgery clock
+        await asyncio.sleep(seconds + TAIL_S)
+        end_raw = time.monotonic_ns()
         stop.set()
         relayed, direct, commands, *page = await asyncio.gather(*tasks)
     finally:
@@ -225,7 +250,23 @@ async def _run(
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
-    return {"relayed": relayed, "direct": direct, "commands": commands, "browser": page[0] if page else None}
+    # the window's frame ids, from the direct client's capture times (it sees every frame the surgery site sends it)
+    ids = capture_window_ids({r[0]: r[1] for r in direct["frames"] + relayed["frames"]}, *window)
+    if ids is None:
+        raise RuntimeError("no frame was captured in the measuring window")
+    browser = page[0] if page else None
+    if browser is not None:
+        browser["est_ns"] = [int(age * 1e6) for i, age, _ in browser["log"] if ids[0] <= i <= ids[1]]
+        browser["ids_counted"] = sum(ids[0] <= i <= ids[1] for i, _, _ in browser["log"])
+        browser["drawn"] = sum(d for i, _, d in browser["log"] if ids[0] <= i <= ids[1])
+        del browser["log"]
+    return {
+        "relayed": _every_frame(relayed, ids, end_raw),
+        "direct": _every_frame(direct, ids, end_raw),
+        "commands": commands,
+        "browser": browser,
+        "window_ids": list(ids),
+    }
 
 
 def main() -> int:
@@ -241,7 +282,7 @@ def main() -> int:
     out = asyncio.run(_run(seconds, env, args.source, not args.no_browser, args.demo_args.split()))
     rows = {}
     if out["browser"] is not None and out["browser"]["est_ns"]:
-        rows["Chromium page (its own delay readout maths)"] = _stats(out["browser"]["est_ns"])
+        rows["Chromium page (its own readout: capture -> drawn, every frame)"] = _stats(out["browser"]["est_ns"])
     rows |= {
         "relayed (operation /ws, RELAY + ping offsets)": _stats(out["relayed"]["est_ns"]),
         "relayed, raw same-machine clock": _stats(out["relayed"]["raw_ns"]),
@@ -257,6 +298,7 @@ def main() -> int:
         f"loopback delay, capture -> client received, source {args.source}, {seconds:.0f} s at 30 fps, "
         f"{out['commands']} commands sent, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
     )
+    print("every frame of one common window: age at display (+ clock-error bound), replaced frames included")
     print(f"{'path':52s} {'n':>5s} {'median ms':>10s} {'p99 ms':>8s} {'max ms':>8s}")
     for name, r in rows.items():
         print(f"{name:52s} {r['n']:5d} {r['median_ms']:10.2f} {r['p99_ms']:8.2f} {r['max_ms']:8.2f}")
@@ -266,10 +308,14 @@ def main() -> int:
     print(f"frame bytes: direct {sizes_dir}, relayed {sizes_rel} (RELAY section adds 35)")
     for name in ("direct", "relayed"):
         got, made = out[name]["frames_received"], out[name]["frames_produced"]
-        print(f"{name}: received {got} of the {made} frames produced meanwhile (newest-wins skips the rest)")
+        print(f"{name}: received {got} of the {made} frames produced in the window (newest-wins skips the rest)")
     result = {
         "benchmark": "loopback",
         "seconds": seconds,
+        "warmup_s": WARMUP_S,
+        "tail_s": TAIL_S,
+        "window_ids": out["window_ids"],
+        "figure": "age at display of every frame captured in one common window, + clock-error bound",
         "source": args.source,
         "demo_args": args.demo_args,
         "load_average_1min": os.getloadavg()[0],
@@ -279,7 +325,11 @@ def main() -> int:
         "ratio_relayed_over_direct": {"median": ratio_med, "p99": ratio_p99},
         "frame_bytes": {"direct": sizes_dir, "relayed": sizes_rel},
         "frames": {
-            k: {"received": out[k]["frames_received"], "produced": out[k]["frames_produced"]}
+            k: {
+                "received": out[k]["frames_received"],
+                "produced": out[k]["frames_produced"],
+                "not_shown": out[k]["not_shown"],
+            }
             for k in ("direct", "relayed")
         },
         "browser": {k: v for k, v in (out["browser"] or {}).items() if k != "est_ns"},

@@ -193,7 +193,7 @@ def _loopback() -> Row:
     rows = _load("loopback.json")["rows"]
     rel = rows["relayed (operation /ws, RELAY + ping offsets)"]
     dire = rows["direct (surgery /ws/telemetry, baseline)"]
-    page = rows["Chromium page (its own delay readout maths)"]
+    page = rows["Chromium page (its own readout: capture -> drawn, every frame)"]
     return (
         "loopback delay, capture → received",
         f"through the operation site {_ms(rel['median_ms'])} ms median / {_ms(rel['p99_ms'])} ms p99; direct from the "

@@ -3,6 +3,7 @@
 (function () {
   "use strict";
   const P = window.TelecathProtocol;
+  const A = window.TelecathAges;
   const COMMAND_PERIOD_MS = 33; // ~30 Hz while a control is held
   // After a release, zero commands keep coming at the full rate for a second: the stop is repeated if one is
   // lost, and the surgery site's watchdog (which acts while the catheter still moves, i.e. while it decelerates)
@@ -18,7 +19,10 @@
     tip: null, path: [], delayMs: null, delayP99Ms: null, framesReceived: 0, framesDrawn: 0, lastFrameId: null,
     lastFrame: null, offsetNs: null, offsetErrorNs: null, command: { insert_mm_s: 0, rotate_deg_s: 0 },
     commandsSent: 0, stopsSent: 0, errors: [], events: [], gamepad: null, fps: 0,
-    delayLog: [], // every capture -> received delay in ms, newest last (capped), for tools and benchmarks
+    // The delay readout is the age at display of EVERY frame (app/static/ages.js): capture -> the draw that first
+    // showed it or a newer frame, so frames replaced newest-wins or received between two draws count as the
+    // trainee saw them. delayLog: those ages (ms, capture order, capped); ageLog: [frame id, age ms, drawn 0/1].
+    delayLog: [], ageLog: [],
   };
   window.telecath = state;
 
@@ -33,7 +37,8 @@
   let pingId = 0;
   const pings = new Map();
   const clockSamples = []; // {offset, delay} of the last 16 pings (operation clock minus browser clock)
-  const delays = []; // {t, d} browser-clock receive time and capture->received delay, ns
+  const delays = []; // {t, d} browser-clock draw time and age at display, ns (the readout's window)
+  let shownUpto = null; // [id, capture ns on the operation clock] of the newest frame shown
   const drawnQueue = [];
   const frameTimes = [];
   const held = new Set();
@@ -226,19 +231,10 @@
       }
     }
     state.tip = f.tip_px;
-    // capture -> received: both ends mapped onto the operation site's clock
-    // (surgery -> operation by the RELAY offset, browser -> operation by our own ping/pong offset).
-    if (f.relay && f.relay.offset_error_ns >= 0 && state.offsetNs !== null) {
-      const d = tRecv + state.offsetNs - (f.t_capture_ns + f.relay.offset_ns);
-      delays.push({ t: tRecv, d });
-      state.delayLog.push(d / 1e6);
-      if (state.delayLog.length > 20000) state.delayLog.splice(0, 10000);
-      while (delays.length && delays[0].t < tRecv - DELAY_WINDOW_NS) delays.shift();
-      const sorted = delays.map((x) => x.d).sort((a, b) => a - b);
-      state.delayMs = sorted[Math.floor(sorted.length / 2)] / 1e6;
-      state.delayP99Ms = sorted[Math.min(sorted.length - 1, Math.floor(sorted.length * 0.99))] / 1e6;
-    }
-    drawnQueue.push({ id: f.frame_id, t: tRecv });
+    // capture on the operation site's clock (surgery -> operation by the RELAY offset); the draw is mapped there
+    // by our own ping/pong offset in render()
+    const cap = f.relay && f.relay.offset_error_ns >= 0 ? f.t_capture_ns + f.relay.offset_ns : null;
+    drawnQueue.push({ id: f.frame_id, t: tRecv, cap });
     dirty = true;
     renderSoon();
   }
@@ -320,6 +316,33 @@
     requestAnimationFrame(animate);
   }
 
+  // Ages at display of the frames this draw shows: every id since the newest frame shown before, those never
+  // received with a capture time interpolated between their received neighbours (the first draw counts only its
+  // own frame: the frames before it are the start-up).
+  function recordAges(queue, drawnOp) {
+    const got = queue.filter((q) => q.cap !== null);
+    if (!got.length) return;
+    const newest = got[got.length - 1];
+    if (shownUpto && newest.id <= shownUpto[0]) return;
+    const first = !shownUpto || newest.id - shownUpto[0] > 1000 ? newest.id : shownUpto[0] + 1;
+    const caps = got.map((q) => [q.id, q.cap]);
+    if (shownUpto) caps.unshift(shownUpto);
+    const res = A.agesAtDisplay(caps, [[newest.id, drawnOp]], first, newest.id);
+    const tNow = nowNs();
+    for (const [id, c, shown, by] of res.ages) {
+      const d = shown - c;
+      delays.push({ t: tNow, d });
+      state.delayLog.push(d / 1e6);
+      state.ageLog.push([id, d / 1e6, by === id ? 1 : 0]);
+    }
+    if (state.delayLog.length > 20000) { state.delayLog.splice(0, 10000); state.ageLog.splice(0, 10000); }
+    shownUpto = [newest.id, newest.cap];
+    while (delays.length && delays[0].t < tNow - DELAY_WINDOW_NS) delays.shift();
+    const sorted = delays.map((x) => x.d).sort((a, b) => a - b);
+    state.delayMs = sorted[Math.floor(sorted.length / 2)] / 1e6;
+    state.delayP99Ms = sorted[Math.min(sorted.length - 1, Math.floor(sorted.length * 0.99))] / 1e6;
+  }
+
   function render() {
     if (!dirty) return;
     dirty = false;
@@ -328,7 +351,8 @@
     // A drawn report is on the operation site's timeline only once the clock offset is known (the first pong):
     // frames drawn before it are shown but not reported, so no delay is computed across two clocks.
     const synced = state.offsetNs !== null;
-    while (drawnQueue.length) { // one DrawnMsg for the newest frame drawn; the skipped ones were never shown
+    if (synced && drawnQueue.length) recordAges(drawnQueue, drawnAt + state.offsetNs);
+    while (drawnQueue.length) { // one DrawnMsg for the newest frame drawn (the site counts the ones it hid)
       const d = drawnQueue.pop();
       drawnQueue.length = 0;
       if (synced) send(P.makeDrawn(d.id, d.t, drawnAt, state.offsetNs, state.offsetErrorNs));

@@ -51,6 +51,9 @@ def test_page_draws_chart_and_arrowup_advances_tip(
     delay = page.evaluate("() => telecath.delayMs")
     assert 0 < delay < 500, f"implausible loopback delay readout {delay} ms"
     assert "delay" in page.inner_text("#delay")
+    # the readout counts every frame id once, drawn or hidden by a newer frame's draw (app/static/ages.js)
+    ids = page.evaluate("() => telecath.ageLog.map((r) => r[0])")
+    assert len(ids) > 5 and ids == list(range(ids[0], ids[0] + len(ids)))
     shot = tmp_path / "chart.png"
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 5000
