@@ -195,7 +195,7 @@ def _loopback() -> Row:
     dire = rows["direct (surgery /ws/telemetry, baseline)"]
     page = rows["Chromium page (its own readout: capture -> drawn, every frame)"]
     return (
-        "loopback delay, capture → received",
+        "loopback delay, capture → received, every frame of one window",
         f"through the operation site {_ms(rel['median_ms'])} ms median / {_ms(rel['p99_ms'])} ms p99; direct from the "
         f"surgery site {_ms(dire['median_ms'])} / {_ms(dire['p99_ms'])}; the Chromium page "
         f"{_ms(page['median_ms'])} / {_ms(page['p99_ms'])}",
@@ -205,14 +205,21 @@ def _loopback() -> Row:
 
 
 def _software_delay() -> Row:
-    t = _load("delay.json")["transparent"]
-    c, s = t["chromium"], t["standin"]
+    d = _load("delay.json")
+    t = d["transparent"]
+
+    def one(config: str) -> str:
+        c, s = t[config]["chromium"], t[config]["standin"]
+        return (
+            f"{t[config]['label']}: headless Chromium {c['age_ms']['median']:.2f} ms median, p99 "
+            f"{c['age_ms']['p99']:.2f} ms ({c['age_ms']['replaced']} of {c['age_ms']['n']} frames replaced; drawn "
+            f"frames only {c['survivors_ms']['median']:.2f} / {c['survivors_ms']['p99']:.2f}); stand-in browser "
+            f"{s['age_ms']['median']:.2f} / {s['age_ms']['p99']:.2f}"
+        )
+
     return (
-        "software-added feedback delay (simple 2D world, stereo off)",
-        f"headless Chromium capture → drawn {c['feedback_ms']['median']:.2f} ms median, p99 "
-        f"{c['feedback_ms']['p99']:.2f} ms (its clock-error bound, median {c['clock_error_ms']['median']:.2f} ms, "
-        f"not added); stand-in browser {s['feedback_ms']['median']:.2f} / {s['feedback_ms']['p99']:.2f} "
-        "(target 3 / 10)",
+        "software-added feedback delay, capture → shown, every frame + clock-error bound",
+        f"{one(d['gated_config'])} (target 3 / 10, gated here); {one('simple-2d')}",
         "`bench/delay.py`",
         ["delay.json"],
     )
@@ -220,13 +227,15 @@ def _software_delay() -> Row:
 
 def _poor_link() -> Row:
     p = _load("delay.json")["poor_link"]
-    link, coord, img = p["link_probe_ms"], p["coordinates_feedback_ms"], p["images_feedback_ms"]
+    link, coord, img = p["probes"]["age_ms"], p["coordinates"]["age_ms"], p["images"]
+    old = p["coordinates"]["survivors_ms"]
     return (
-        "poor link (2 Mbit/s, 150 ms, 1 % stalls)",
-        f"coordinates {_ms(coord['median'])} ms median / {_ms(coord['p99'])} p99 over the {coord['n']} frames received "
-        f"of {link['sent']} sent (frames replaced newest-wins are not counted) against the link's own "
-        f"{_ms(link['median'])} / {_ms(link['p99'])}; image mode {img['median'] / 1000:.1f} s median, growing from "
-        f"{img['first_quarter_median'] / 1000:.1f} to {img['last_quarter_median'] / 1000:.1f} s",
+        "poor link (2 Mbit/s, 150 ms, 1 % stalls), every frame",
+        f"coordinates {_ms(coord['median'])} ms median / {_ms(coord['p99'])} p99 over all {coord['n']} frames "
+        f"captured ({coord['replaced']} replaced newest-wins; the frames received alone: {_ms(old['median'])} / "
+        f"{_ms(old['p99'])}) against the link's own {_ms(link['median'])} / {_ms(link['p99'])} (16-byte probes, "
+        f"newest-wins, {link['replaced']} of {link['n']} replaced); image mode {img['age_ms']['median'] / 1000:.1f} s "
+        f"median, growing from {img['first_quarter_median'] / 1000:.1f} to {img['last_quarter_median'] / 1000:.1f} s",
         "`bench/delay.py`",
         ["delay.json"],
     )

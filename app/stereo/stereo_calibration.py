@@ -251,7 +251,9 @@ def rectify_points(st: StereoCalibration, side: str, pts_px: npt.ArrayLike) -> F
     if len(p) == 0:
         return np.zeros((0, 2))
     cam, Rr, P = (st.left, st.R1, st.P1) if side == "left" else (st.right, st.R2, st.P2)
-    out = cv2.undistortPoints(p, cam.K, cam.dist, R=Rr, P=P, criteria=_UNDISTORT)
+    # undistortPointsIter: the overload with termination criteria (OpenCV 4.14's undistortPoints has none, and a
+    # criteria= keyword made it raise, which stopped the default configuration's capture at its first 3D frame)
+    out = cv2.undistortPointsIter(p, cam.K, cam.dist, Rr, P, _UNDISTORT)
     return np.asarray(out, np.float64).reshape(-1, 2)
 
 
