@@ -10,8 +10,12 @@ records to SQLite), then:
    shared by every process of one machine, so no clock sync is involved. The observers run in ``--procs``
    worker processes (default 3): 100 Python clients in one process saturate its core and then measure their
    own backlog, not the server's.
-2. soak: the same load for ``--soak-s`` seconds (120 by default), sampling the operation site's resident
-   memory every second; "flat" = the last quarter's median within 10 % (and 20 MB) of the second quarter's.
+2. soak: the same load for ``--soak-minutes`` (10 by default, 20 s with ``--quick``; ``--soak-s`` in
+   seconds), sampling the operation site's resident memory every second. The leak test is the memory's
+   **slope**: a least-squares line (numpy.polyfit) through the samples after the first quarter (start-up:
+   caches, buffers, the recorder's first pages), in MB/min, against ``TARGET_SLOPE_MB_MIN``; a quick run's
+   short soak gives a noisy slope, so only a full run's counts. "flat" (kept) = the last quarter's median
+   within 10 % (and 20 MB) of the second quarter's.
 3. recording: every frame id any observer received is in that session's SQLite recording.
 4. link cut: the controller inserts at 30 Hz, then the operation site is frozen (SIGSTOP: its sockets stay
    open, so only the surgery site's watchdog can stop the catheter), resumed and re-armed, then killed
@@ -26,7 +30,7 @@ would; "wd stops" counts the watchdog stops it was shown while driving normally 
 limit under load). This machine is shared: ``--nice -10`` runs every process of the benchmark ahead of the other
 jobs, to measure the software rather than its neighbours; the load average and the nice value are reported.
 
-    .venv/bin/python bench/load.py [--quick] [--observers N] [--procs P] [--measure-s S] [--soak-s S] [--nice N]
+    .venv/bin/python bench/load.py [--quick] [--observers N] [--procs P] [--measure-s S] [--soak-minutes M] [--nice N]
 
 Prints a table and writes bench/results/load.json (load_nice-10.json with ``--nice -10``). Loopback only;
 every loop is bounded in count and time.
@@ -64,6 +68,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "load.json"
 TELECATH = [sys.executable, "-m", "app.cli"]
 TARGET_P99_MS = 20.0
+# A leak shows as a steady climb: 0.5 MB/min is 5 MB over the 10-minute soak (the old 2-minute soak's samples
+# never fell, ~1.4 MB/min, issue 21)
+TARGET_SLOPE_MB_MIN = 0.5
 TARGET_STOP_MS = 150.0
 NEVER = 2**62
 _RELAY_TAIL = struct.Struct("<BHqqqq")  # the RELAY section the operation site appends last: tag, len, 4 x i64
@@ -405,8 +412,10 @@ async def load_phase(sites: Sites, n: int, seconds: float, procs: int, memory: b
     t0 = time.monotonic_ns()
     window[0], window[1] = t0, t0 + int(seconds * 1e9)
     rss: list[float] = []
+    rss_t: list[float] = []
     while time.monotonic_ns() < window[1]:
         rss.append(rss_mb(sites.operation.pid))
+        rss_t.append((time.monotonic_ns() - t0) / 1e9)
         await asyncio.sleep(min(1.0, max(0.0, (window[1] - time.monotonic_ns()) / 1e9)))
     cpu = {k: (cpu_s(p) - cpu0[k]) / seconds * 100 for k, p in pids.items()}
     await ctl.close()
@@ -448,6 +457,7 @@ async def load_phase(sites: Sites, n: int, seconds: float, procs: int, memory: b
     }
     if memory:
         out["rss_mb_samples"] = rss
+        out["rss_t_s"] = rss_t
     return out
 
 
@@ -535,6 +545,8 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
         finally:
             sites.stop()
     memory = soak.pop("rss_mb_samples")
+    memory_t = soak.pop("rss_t_s")
+    slope = memory_slope_mb_min(memory_t, memory)
     q = max(1, len(memory) // 4)
     mem_early, mem_late = float(np.median(memory[q : 2 * q])), float(np.median(memory[-q:]))
     cut_ok = all(
@@ -552,6 +564,8 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
             "rss_mb_second_quarter": mem_early,
             "rss_mb_last_quarter": mem_late,
             "flat": mem_late <= max(mem_early * 1.1, mem_early + 20),
+            "rss_slope_mb_per_min": slope,
+            "slope_target_mb_per_min": TARGET_SLOPE_MB_MIN,
         },
         "load_with_3d_and_simulated_wiimote": comp,
         "recording": recording,
@@ -562,9 +576,19 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
             "fanout_p99_soak": soak["p99_ms"] <= TARGET_P99_MS,
             "no_frame_lost": recording["missing_from_recording"] == 0,
             "memory_flat": mem_late <= max(mem_early * 1.1, mem_early + 20),
+            "memory_slope_le_target": slope <= TARGET_SLOPE_MB_MIN,
             "stop_within_150ms": cut_ok,
         },
     }
+
+
+def memory_slope_mb_min(t_s: list[float], rss_mb: list[float]) -> float:
+    """Least-squares slope (MB/min) of the memory samples after the first quarter (start-up left out)."""
+    k = len(rss_mb) // 4
+    t, m = np.asarray(t_s[k:], np.float64), np.asarray(rss_mb[k:], np.float64)
+    if len(t) < 2 or np.ptp(t) == 0:
+        return float("nan")
+    return float(np.polyfit(t / 60.0, m, 1)[0])
 
 
 def main() -> int:
@@ -574,6 +598,7 @@ def main() -> int:
     ap.add_argument("--procs", type=int, default=3, help="observer worker processes (default 3)")
     ap.add_argument("--measure-s", type=float, default=None)
     ap.add_argument("--soak-s", type=float, default=None)
+    ap.add_argument("--soak-minutes", type=float, default=None, help="soak length (default 10; --quick 20 s)")
     ap.add_argument(
         "--nice",
         type=int,
@@ -586,7 +611,9 @@ def main() -> int:
     args = ap.parse_args()
     args.observers = args.observers or (30 if args.quick else 100)
     args.measure_s = args.measure_s or (5.0 if args.quick else 15.0)
-    args.soak_s = args.soak_s or (20.0 if args.quick else 120.0)
+    if args.soak_minutes is not None:
+        args.soak_s = args.soak_minutes * 60.0
+    args.soak_s = args.soak_s or (20.0 if args.quick else 600.0)
     t0, load_start = time.monotonic(), os.getloadavg()
     if args.nice:
         os.nice(args.nice)
@@ -621,7 +648,9 @@ def main() -> int:
     print(f"p99 ratio load/baseline: {r['ratio_p99_load_vs_baseline']:.2f}  (target p99 <= {TARGET_P99_MS:.0f} ms)")
     print(
         f"memory (RSS, operation site): {s['rss_mb_second_quarter']:.1f} MB -> {s['rss_mb_last_quarter']:.1f} MB "
-        f"over {s['seconds']:.0f} s: {'flat' if s['flat'] else 'GROWING'}"
+        f"over {s['seconds']:.0f} s: {'flat' if s['flat'] else 'GROWING'}; "
+        f"slope {s['rss_slope_mb_per_min']:.2f} MB/min "
+        f"(target <= {TARGET_SLOPE_MB_MIN} MB/min{', quick run: too short to count' if args.quick else ''})"
     )
     rec = r["recording"]
     print(f"recording: {rec['frames_seen_by_observers']} frames seen, {rec['missing_from_recording']} missing")
