@@ -340,7 +340,8 @@ def every_frame(
         "age_estimate_ms": rep.summary(),
         "survivors_ms": stats([a.age_ms + err_ms.get(a.frame_id, 0.0) for a in drawn]),
         "drops": drops,
-        "clock_error_ms": stats(list(err_ms.values())),
+        # the bounds of the draws that showed the window's frames
+        "clock_error_ms": stats([err_ms[k] for k in sorted({a.shown_by for a in rep.ages} & set(err_ms))]),
         "ages_in_capture_order_ms": [round(a.age_ms, 3) for a in rep.ages],
     }
 
@@ -586,7 +587,12 @@ def main() -> int:
         "gated_config": "default",
         "configs": CONFIG_LABELS,
         "transparent": transparent,
-        "bytes_per_frame": {"coordinates": co_b, "images": img_b, "ratio": img_b / co_b},
+        "bytes_per_frame": {
+            "coordinates": co_b,
+            "images": img_b,
+            "ratio": img_b / co_b,
+            "coordinates_by_config": {c: t["coordinates_bytes_per_frame"] for c, t in transparent.items()},
+        },
         "poor_link": poor,
         "checks": checks,
         "wall_s": round(time.time() - t0, 1),

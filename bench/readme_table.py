@@ -190,12 +190,13 @@ def _transmission() -> Row:
 
 
 def _loopback() -> Row:
-    rows = _load("loopback.json")["rows"]
+    d = _load("loopback.json")
+    rows = d["rows"]
     rel = rows["relayed (operation /ws, RELAY + ping offsets)"]
     dire = rows["direct (surgery /ws/telemetry, baseline)"]
     page = rows["Chromium page (its own readout: capture -> drawn, every frame)"]
     return (
-        "loopback delay, capture → received, every frame of one window",
+        f"loopback delay (`telecath demo --source {d['source']}`), capture → received, every frame of one window",
         f"through the operation site {_ms(rel['median_ms'])} ms median / {_ms(rel['p99_ms'])} ms p99; direct from the "
         f"surgery site {_ms(dire['median_ms'])} / {_ms(dire['p99_ms'])}; the Chromium page "
         f"{_ms(page['median_ms'])} / {_ms(page['p99_ms'])}",
@@ -279,7 +280,13 @@ def _load_row() -> Row:
     return (
         f"{d['load']['observers']} observers + 1 controller at 30 Hz",
         f"fan-out p99 {_ms(d['load']['p99_ms'])} ms ({d['soak']['seconds']:.0f} s soak "
-        f"{_ms(d['soak']['p99_ms'])} ms), memory {'flat' if d['soak']['flat'] else 'growing'}, "
+        f"{_ms(d['soak']['p99_ms'])} ms), memory {'flat' if d['soak']['flat'] else 'growing'}"
+        + (
+            f" (slope {d['soak']['rss_slope_mb_per_min']:.2f} MB/min, target ≤ {d['soak']['slope_target_mb_per_min']})"
+            if "rss_slope_mb_per_min" in d["soak"]
+            else " (no slope: this result predates the slope test)"
+        )
+        + ", "
         f"{d['recording']['missing_from_recording']} frames missing from the recording, stop "
         f"{freeze['stop_after_last_sent_ms']:.0f} ms (frozen link) / {kill['stop_after_last_sent_ms']:.0f} ms (killed) "
         f"after the last command; with `--nice -10`: p99 {nice['load']['p99_ms']:.0f} ms "
