@@ -213,7 +213,7 @@ def _software_delay() -> Row:
         c, s = t[config]["chromium"], t[config]["standin"]
         return (
             f"{t[config]['label']}: headless Chromium {c['age_ms']['median']:.2f} ms median, p99 "
-            f"{c['age_ms']['p99']:.2f} ms ({c['age_ms']['replaced']} of {c['age_ms']['n']} frames replaced; drawn "
+            f"{c['age_ms']['p99']:.2f} ms ({c['age_ms']['replaced']} of {c['age_ms']['n']} frames never drawn; drawn "
             f"frames only {c['survivors_ms']['median']:.2f} / {c['survivors_ms']['p99']:.2f}); stand-in browser "
             f"{s['age_ms']['median']:.2f} / {s['age_ms']['p99']:.2f}"
         )
@@ -233,7 +233,8 @@ def _poor_link() -> Row:
     return (
         "poor link (2 Mbit/s, 150 ms, 1 % stalls), every frame",
         f"coordinates {_ms(coord['median'])} ms median / {_ms(coord['p99'])} p99 over all {coord['n']} frames "
-        f"captured ({coord['replaced']} replaced newest-wins; the frames received alone: {_ms(old['median'])} / "
+        f"captured ({coord['replaced']} never drawn, counted at the next draw; the frames received alone: "
+        f"{_ms(old['median'])} / "
         f"{_ms(old['p99'])}) against the link's own {_ms(link['median'])} / {_ms(link['p99'])} (16-byte probes, "
         f"newest-wins, {link['replaced']} of {link['n']} replaced); image mode {img['age_ms']['median'] / 1000:.1f} s "
         f"median, growing from {img['first_quarter_median'] / 1000:.1f} to {img['last_quarter_median'] / 1000:.1f} s",
