@@ -24,6 +24,7 @@
     track: "capture → tracked", reconstruct: "tracked → 3D", encode: "capture → JPEG", send: "→ socket",
     net_so: "net surgery → operation", relay: "relay", net_ob: "net operation → browser", draw: "received → drawn",
     feedback: "feedback (capture → drawn)", command: "command (press → applied)", loop: "loop (press → seen)",
+    age: "age at display (every frame, replaced ones too)",
   };
   const COLORS = ["#5cc8ff", "#ffb347", "#c792ea", "#5cdb8b", "#ff5c5c", "#f6e05e", "#4fd1c5", "#f687b3", "#a0aec0"];
   const state = { data: null, dirty: false, polls: 0, draws: 0, trainee: "", jitter: [[], [], [], [], []], t0: null };
