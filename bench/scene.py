@@ -327,7 +327,48 @@ async def run_config(
         "cpu_server_cores": cpu_server,
         "cpu_clients_cores": cpu_clients,
         "loadavg_1min": os.getloadavg()[0],
+        # the samples behind the percentiles, pooled across passes by pool_passes (not written to scene.json)
+        "_samples": {
+            "tick_ms": tick_ms,
+            "camera_ms": cam_ms,
+            "update_ms": total,
+            "scene_delay_ms": tip_d,
+            "camera_delay_ms": cam_d if mode == "fly-through" else [],
+            "canvas_delay_ms": can_d,
+        },
     }
+
+
+#: Figure key -> (sample list, percentile): recomputed over the samples of every pass pooled.
+POOLED = {
+    f"{name}_{stat}": (name, q)
+    for name in ("tick_ms", "camera_ms", "update_ms", "scene_delay_ms", "camera_delay_ms", "canvas_delay_ms")
+    for stat, q in (("median", 50), ("p99", 99))
+}
+
+
+def pool_passes(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """One configuration's figures over all its passes: every delay percentile over the samples of all passes
+    pooled (a p99 over all frames, not the median of each pass's p99); other numbers the median over passes
+    (the machine is shared: passes differ); the added-vs-2D figures from the pooled percentiles."""
+    agg: dict[str, Any] = {k: v for k, v in rows[0].items() if k != "_samples"}
+    for k, v in rows[0].items():
+        if k == "_samples" or k in POOLED:
+            continue
+        if isinstance(v, float) or (v is None and any(isinstance(r[k], float) for r in rows)):
+            vals = [r[k] for r in rows if isinstance(r[k], float) and not np.isnan(r[k])]
+            agg[k] = float(np.median(vals)) if vals else None
+    for k, (name, q) in POOLED.items():
+        if rows[0].get(k) is None:
+            continue  # not measured in this configuration (e.g. no camera in overview)
+        pooled = [x for r in rows for x in r["_samples"][name]]
+        agg[k] = _pct(pooled, q) if pooled else None
+    if agg.get("scene_delay_ms_median") is not None and agg.get("canvas_delay_ms_median") is not None:
+        agg["added_vs_2d_ms_median"] = agg["scene_delay_ms_median"] - agg["canvas_delay_ms_median"]
+        agg["added_vs_2d_ms_p99"] = agg["scene_delay_ms_p99"] - agg["canvas_delay_ms_p99"]
+    agg["passes"] = len(rows)
+    agg["samples_pooled"] = {name: sum(len(r["_samples"][name]) for r in rows) for name in rows[0]["_samples"]}
+    return agg
 
 
 def _fmt(v: Any, spec: str = ".2f") -> str:
@@ -384,17 +425,8 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
         passes.append(one)
-    # Per configuration, the median over passes of every figure (the machine is shared: passes differ).
-    results = []
-    for i in range(len(runs)):
-        rows = [p[i] for p in passes]
-        agg: dict[str, Any] = dict(rows[0])
-        for k, v in rows[0].items():
-            if isinstance(v, float) or (v is None and any(isinstance(r[k], float) for r in rows)):
-                vals = [r[k] for r in rows if isinstance(r[k], float) and not np.isnan(r[k])]
-                agg[k] = float(np.median(vals)) if vals else None
-        agg["passes"] = len(rows)
-        results.append(agg)
+    # Per configuration: percentiles over the samples of all passes pooled, other figures the median over passes.
+    results = [pool_passes([p[i] for p in passes]) for i in range(len(runs))]
     hdr = (
         f"{'clients':>7} {'mode':<11} {'cam path':<8} {'update ms p50/p99':>18} {'3D delay ms p50/p99':>20} "
         f"{'3D deliv':>8} {'cam delay p50/p99':>18} {'cam deliv':>9} {'2D delay p50/p99':>17} {'2D deliv':>8} "
@@ -450,7 +482,7 @@ def main(argv: list[str] | None = None) -> int:
             "echo_ms": args.echo_ms,
             "cpu_count": os.cpu_count(),
             "runs": results,
-            "passes": passes,
+            "passes": [[{k: v for k, v in r.items() if k != "_samples"} for r in p] for p in passes],
             "target": target,
         },
         quick=args.quick,
