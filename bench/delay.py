@@ -232,7 +232,7 @@ async def standin_browser(
     ``mode="images"`` it switches the session to image feedback and measures the JPEG frames instead.
 
     Returns, per frame of ``mode`` received once synced, ``[frame id, capture, received]`` (ns, operation
-    timeline) and the clock-error bound (ns, the RELAY's plus its own), and the measuring window: it opens
+    timeline) and the clock-error bounds (ns: its own offset's, the RELAY's), and the measuring window: it opens
     ``WARMUP_S`` after the first synced frame and lasts ``seconds``; the run ends ``TAIL_S`` after it."""
     frames: list[list[int]] = []
     parts: dict[str, list[float]] = {"track": [], "to_socket": [], "net_so": [], "relay": [], "net_ob": []}
@@ -274,8 +274,10 @@ async def standin_browser(
             if not window:
                 start = t_recv + int(WARMUP_S * 1e9)
                 window = [start, start + int(seconds * 1e9)]
-            off, err = sync.offset_ns, (sync.error_ns or 0) + r.offset_error_ns
-            frames.append([f.frame_id, f.t_capture_ns + r.offset_ns, t_recv + off, err])
+            off = sync.offset_ns
+            frames.append(
+                [f.frame_id, f.t_capture_ns + r.offset_ns, t_recv + off, sync.error_ns or 0, r.offset_error_ns]
+            )
             sizes.append(len(msg))
             if kind == "coordinates":
                 parts["track"].append((f.t_processed_ns - f.t_capture_ns) / 1e6)
@@ -346,17 +348,22 @@ def every_frame(
     }
 
 
-def standin_figures(res: dict[str, Any], relayed: dict[int, int] | None = None) -> dict[str, Any]:
-    """:func:`every_frame` of a stand-in run (it draws what it receives)."""
+def standin_figures(
+    res: dict[str, Any], relayed: dict[int, int] | None = None, site_bound: bool = True
+) -> dict[str, Any]:
+    """:func:`every_frame` of a stand-in run (it draws what it receives). The bound added is the stand-in's own
+    offset's plus, with ``site_bound``, the RELAY's (as the page's drawn rows carry both: like for like with
+    Chromium); without, the RELAY's bound is reported apart (``site_clock_error_ms``)."""
     if res["window"] is None:
         return {"error": "the stand-in never had a synced frame"}
     fr = res["frames"]
-    captures = {i: c for i, c, _, _ in fr}
-    draws = [(i, t) for i, _, t, _ in fr]
-    err = {i: e / 1e6 for i, _, _, e in fr}
+    captures = {r[0]: r[1] for r in fr}
+    draws = [(r[0], r[2]) for r in fr]
+    err = {r[0]: (r[3] + (r[4] if site_bound else 0)) / 1e6 for r in fr}
     out = every_frame(captures | (relayed or {}), draws, err, tuple(res["window"]), res["end"], relayed, set(captures))
+    out["site_clock_error_ms"] = stats([r[4] / 1e6 for r in fr])
     w0, w1 = res["window"]
-    inside = [k for k, (_, c, _, _) in enumerate(fr) if w0 <= c <= w1]
+    inside = [k for k, r in enumerate(fr) if w0 <= r[1] <= w1]
     out["parts_ms"] = {k: stats([v[j] for j in inside if j < len(v)]) for k, v in res["parts_ms"].items() if v}
     return out
 
@@ -526,7 +533,9 @@ def part_poor_link(seconds: float, config: str = "default") -> dict[str, Any]:
             if streams is not None:
                 streams.join()
                 out["probes"] = probe[0]
-            fig = standin_figures(res, monitor.tracker.captures(mode))
+            # the browser's own bound only: the sites' offset over a 150 ms round trip is bounded by about
+            # +-75 ms whatever its true error, and the probes (one shared clock) carry no bound to compare with
+            fig = standin_figures(res, monitor.tracker.captures(mode), site_bound=False)
             fig.update(quarters(fig.get("ages_in_capture_order_ms", [])))
             fig["fps"] = round(fig.get("drops", {}).get("drawn", 0) / seconds, 2)
             fig["bytes_per_frame"] = round(statistics.fmean(res["bytes"]), 1) if res["bytes"] else None
