@@ -2,14 +2,16 @@
 
     .venv/bin/python bench/delay.py [--quick]
 
-Every figure is the **age at display of every captured frame** (app/net/delay_stats.py, ``ages_at_display``):
-a frame replaced newest-wins, skipped by the page or lost on the way counts as shown when the next frame is
-drawn (what the trainee sees), a frame nothing showed by the end of the run counts as at least that old; each
-age has the clock-error bound of the draw that showed it added (the sites' RELAY bound plus the browser's own).
-The figure over the frames drawn only (``survivors_ms``, what this benchmark reported before) is kept beside
-it, with the drop counts per stage. Start-up is left out the same way for every client: a frame counts when it
-was captured in the measuring window, which opens ``WARMUP_S`` after the client has its clock offset and frames
-flow, and lasts the part's seconds; the run goes on ``TAIL_S`` so that the window's last frames can be shown.
+Every figure is the **age at display of every captured frame** (app/net/delay_stats.py, ``ages_at_display``): a
+frame replaced newest-wins, skipped by the page or lost on the way counts as shown when the next frame is drawn
+(what the trainee sees), a frame nothing showed by the end of the run counts as at least that old; each age has the
+clock-error bound of the draw that showed it added (the sites' RELAY bound plus the browser's own; on the poor link
+the browser's own only, the RELAY's reported apart: over a 150 ms round trip it is ~75 ms whatever the true error,
+and the probes it is compared with run on one clock). The figure over the frames drawn only (``survivors_ms``, what
+this benchmark reported before) is kept beside it, with the drop counts per stage. Start-up is left out the same
+way for every client: a frame counts when it was captured in the measuring window, which opens ``WARMUP_S`` after
+the client has its clock offset and frames flow, and lasts the part's seconds; the run goes on ``TAIL_S`` so that
+the window's last frames can be shown.
 
 Two surgery-site configurations, named in the results: ``default`` (what ``telecath surgery-site`` runs: the
 simulator, the paper's tracker, stereo 3D every 2nd frame) and ``simple-2d`` (the cheap 2D world, stereo off:
