@@ -130,7 +130,10 @@ async def _browser(url: str, stop: asyncio.Event, ready: asyncio.Event) -> dict:
     from playwright.async_api import async_playwright
 
     args = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]  # fmt: skip
+            "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
+            # as bench/delay.py: an operation-site page is the foreground task of its machine
+            "--disable-renderer-backgrounding", "--disable-background-timer-throttling",
+            "--disable-backgrounding-occluded-windows"]  # fmt: skip
     async with async_playwright() as pw:
         browser = await pw.chromium.launch(executable_path="/usr/bin/chromium", args=args)
         try:
