@@ -199,7 +199,13 @@ def _loopback() -> Row:
         f"loopback delay (`telecath demo --source {d['source']}`), capture → received, every frame of one window",
         f"through the operation site {_ms(rel['median_ms'])} ms median / {_ms(rel['p99_ms'])} ms p99; direct from the "
         f"surgery site {_ms(dire['median_ms'])} / {_ms(dire['p99_ms'])}; the Chromium page "
-        f"{_ms(page['median_ms'])} / {_ms(page['p99_ms'])}",
+        f"{_ms(page['median_ms'])} / {_ms(page['p99_ms'])}"
+        + (
+            f" (it had shown {d['browser']['ids_counted']} of the window's "
+            f"{d['frames']['direct']['produced']} frames by the end)"
+            if "ids_counted" in d.get("browser", {})
+            else ""
+        ),
         "`bench/loopback.py`",
         ["loopback.json"],
     )
