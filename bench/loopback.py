@@ -15,7 +15,9 @@ site captured in the next N seconds (their ids, from the direct client's capture
 page), and the run goes on ``TAIL_S`` so its last frames can arrive. Each frame's figure is its age at display
 (app/net/delay_stats.py, ``ages_at_display``): capture -> received, a frame replaced newest-wins counting as
 shown when the next one arrived, with the client's clock-error bound added (the RELAY's and its own ping
-offset's). The page's figure is its own readout (app/static/ages.js: capture -> drawn, every frame).
+offset's). The page's figure is its own readout (app/static/ages.js: capture -> drawn, every frame; no bound
+added, the page keeps none per frame); frames of the window the page had not shown when the run ended are not
+in it (``browser.ids_counted`` says how many are).
 
     .venv/bin/python bench/loopback.py [--quick] [--seconds N]
 
