@@ -251,9 +251,10 @@ def rectify_points(st: StereoCalibration, side: str, pts_px: npt.ArrayLike) -> F
     if len(p) == 0:
         return np.zeros((0, 2))
     cam, Rr, P = (st.left, st.R1, st.P1) if side == "left" else (st.right, st.R2, st.P2)
-    # undistortPointsIter: the overload with termination criteria (OpenCV 4.14's undistortPoints has none, and a
-    # criteria= keyword made it raise, which stopped the default configuration's capture at its first 3D frame)
-    out = cv2.undistortPointsIter(p, cam.K, cam.dist, Rr, P, _UNDISTORT)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x: only this variant takes the iteration criteria
+        out = cv2.undistortPointsIter(p, cam.K, cam.dist, Rr, P, _UNDISTORT)
+    else:  # OpenCV 5: undistortPoints took them over (undistortPointsIter is gone)
+        out = cv2.undistortPoints(p, cam.K, cam.dist, R=Rr, P=P, criteria=_UNDISTORT)
     return np.asarray(out, np.float64).reshape(-1, 2)
 
 
