@@ -19,12 +19,13 @@
     tip: null, path: [], delayMs: null, delayP99Ms: null, framesReceived: 0, framesDrawn: 0, lastFrameId: null,
     lastFrame: null, offsetNs: null, offsetErrorNs: null, command: { insert_mm_s: 0, rotate_deg_s: 0 },
     commandsSent: 0, stopsSent: 0, errors: [], events: [], gamepad: null, fps: 0,
-    // The delay readout is the age at display of EVERY frame (app/static/ages.js): capture -> the draw that first
-    // showed it or a newer frame, so frames replaced newest-wins or received between two draws count as the
-    // trainee saw them. delayLog: those ages (ms, capture order, capped); ageLog: [frame id, age ms, drawn 0/1].
-    delayLog: [], ageLog: [],
+    delayLog: [], // every capture -> received delay in ms, newest last (capped), for tools and benchmarks
   };
   window.telecath = state;
+  // The delay readout is the age at display of EVERY frame (app/static/ages.js): capture -> the draw that first
+  // showed it or a newer frame, so frames replaced newest-wins or received between two draws count as the
+  // trainee saw them. delayLog: those ages (ms, capture order, capped); ageLog: [frame id, age ms, drawn 0/1].
+  state.ageLog = [];
 
   const $ = (id) => document.getElementById(id);
   const canvas = $("chart");
@@ -239,6 +240,33 @@
     renderSoon();
   }
 
+  // Ages at display of the frames this draw shows: every id since the newest frame shown before, those never
+  // received with a capture time interpolated between their received neighbours (the first draw counts only its
+  // own frame: the frames before it are the start-up).
+  function recordAges(queue, drawnOp) {
+    const got = queue.filter((q) => q.cap !== null);
+    if (!got.length) return;
+    const newest = got[got.length - 1];
+    if (shownUpto && newest.id <= shownUpto[0]) return;
+    const first = !shownUpto || newest.id - shownUpto[0] > 1000 ? newest.id : shownUpto[0] + 1;
+    const caps = got.map((q) => [q.id, q.cap]);
+    if (shownUpto) caps.unshift(shownUpto);
+    const res = A.agesAtDisplay(caps, [[newest.id, drawnOp]], first, newest.id);
+    const tNow = nowNs();
+    for (const [id, c, shown, by] of res.ages) {
+      const d = shown - c;
+      delays.push({ t: tNow, d });
+      state.delayLog.push(d / 1e6);
+      state.ageLog.push([id, d / 1e6, by === id ? 1 : 0]);
+    }
+    if (state.delayLog.length > 20000) { state.delayLog.splice(0, 10000); state.ageLog.splice(0, 10000); }
+    shownUpto = [newest.id, newest.cap];
+    while (delays.length && delays[0].t < tNow - DELAY_WINDOW_NS) delays.shift();
+    const sorted = delays.map((x) => x.d).sort((a, b) => a - b);
+    state.delayMs = sorted[Math.floor(sorted.length / 2)] / 1e6;
+    state.delayP99Ms = sorted[Math.min(sorted.length - 1, Math.floor(sorted.length * 0.99))] / 1e6;
+  }
+
   // Image feedback mode (the paper's baseline): the camera's JPEG is the background instead of the chart.
   let cameraImage = null; // ImageBitmap of the newest JPEG
   let imageDecoding = false;
@@ -314,33 +342,6 @@
     pollGamepad();
     render();
     requestAnimationFrame(animate);
-  }
-
-  // Ages at display of the frames this draw shows: every id since the newest frame shown before, those never
-  // received with a capture time interpolated between their received neighbours (the first draw counts only its
-  // own frame: the frames before it are the start-up).
-  function recordAges(queue, drawnOp) {
-    const got = queue.filter((q) => q.cap !== null);
-    if (!got.length) return;
-    const newest = got[got.length - 1];
-    if (shownUpto && newest.id <= shownUpto[0]) return;
-    const first = !shownUpto || newest.id - shownUpto[0] > 1000 ? newest.id : shownUpto[0] + 1;
-    const caps = got.map((q) => [q.id, q.cap]);
-    if (shownUpto) caps.unshift(shownUpto);
-    const res = A.agesAtDisplay(caps, [[newest.id, drawnOp]], first, newest.id);
-    const tNow = nowNs();
-    for (const [id, c, shown, by] of res.ages) {
-      const d = shown - c;
-      delays.push({ t: tNow, d });
-      state.delayLog.push(d / 1e6);
-      state.ageLog.push([id, d / 1e6, by === id ? 1 : 0]);
-    }
-    if (state.delayLog.length > 20000) { state.delayLog.splice(0, 10000); state.ageLog.splice(0, 10000); }
-    shownUpto = [newest.id, newest.cap];
-    while (delays.length && delays[0].t < tNow - DELAY_WINDOW_NS) delays.shift();
-    const sorted = delays.map((x) => x.d).sort((a, b) => a - b);
-    state.delayMs = sorted[Math.floor(sorted.length / 2)] / 1e6;
-    state.delayP99Ms = sorted[Math.min(sorted.length - 1, Math.floor(sorted.length * 0.99))] / 1e6;
   }
 
   function render() {
