@@ -18,7 +18,6 @@ import asyncio
 import contextlib
 import ctypes
 import os
-import secrets
 import signal
 import socket
 import subprocess
@@ -32,6 +31,7 @@ from app.errors import ConfigError
 from app.operation_site.assemble import add_operation_arguments, build_operation_app
 from app.operation_site.settings import DEFAULT_OPERATION_PORT, OperationSettings
 from app.serving import QuietServer, bound_port, make_config
+from app.sessions.registry import cli_safe_token
 from app.surgery_site.cli import add_surgery_arguments, settings_from_args
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import DEFAULT_SURGERY_PORT
@@ -173,7 +173,7 @@ async def _stop_process(proc: subprocess.Popen[bytes]) -> None:
 
 async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Callable[[DemoUrls], None]) -> None:
     """Run both sites until ``stop`` is set. ``on_ready`` gets the URLs once both listen."""
-    token = os.environ.get("TELECATH_LINK_TOKEN") or secrets.token_urlsafe(24)
+    token = os.environ.get("TELECATH_LINK_TOKEN") or cli_safe_token(24)
     child: subprocess.Popen[bytes] | None = None
     s_server: QuietServer | None = None
     s_task: asyncio.Task[None] | None = None

@@ -12,7 +12,6 @@ import contextlib
 import dataclasses
 import hmac
 import logging
-import secrets
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -63,7 +62,7 @@ from app.serving import api_docs_options, site_lifespan, tune_for_latency
 from app.sessions.api import make_router
 from app.sessions.guards import KeyedRateLimit, RateLimited
 from app.sessions.recorder import Recorder
-from app.sessions.registry import Participant, SessionRegistry
+from app.sessions.registry import Participant, SessionRegistry, cli_safe_token
 from app.sessions.roles import Action, PermissionDenied, Role
 from app.sessions.service import Outbound, SessionService
 
@@ -102,7 +101,7 @@ class OperationSite:
         self.commands_forwarded = 0
         self.drawn: deque[DrawnMsg] = deque(maxlen=600)
         # Sessions: who may do what (docs/security.md). The key creates sessions; keep it out of logs.
-        self.instructor_key = settings.instructor_key or secrets.token_urlsafe(24)
+        self.instructor_key = settings.instructor_key or cli_safe_token(24)
         self.recorder = Recorder(settings.db_path) if settings.db_path is not None else None
         self.sessions = SessionService(
             SessionRegistry(ttl_s=settings.invitation_ttl_s, wall_ns=wall_ns),

@@ -34,12 +34,22 @@ __all__ = [
     "Session",
     "SessionRegistry",
     "Unauthorized",
+    "cli_safe_token",
     "token_digest",
 ]
 
 DEFAULT_INVITATION_TTL_S = 24 * 3600.0  # a day: a class, a re-run the next morning
 
 LISTED_OBSERVERS = 20  # observers named in a session's state; the rest are only counted
+
+
+def cli_safe_token(nbytes: int = 32) -> str:
+    """``secrets.token_urlsafe(nbytes)`` that does not start with ``-``: a token is passed on command lines
+    (``telecath sessions invite ... --key TOKEN``), where argparse reads a leading ``-`` as an option."""
+    while True:
+        token = secrets.token_urlsafe(nbytes)
+        if not token.startswith("-"):
+            return token
 
 
 class Unauthorized(PermissionDenied):
@@ -126,7 +136,7 @@ class SessionRegistry:
         ttl_s: float = DEFAULT_INVITATION_TTL_S,
         wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
-        self._new_token = token_factory or (lambda: secrets.token_urlsafe(32))
+        self._new_token = token_factory or cli_safe_token
         self._sessions: dict[str, Session] = {}
         self.ttl_s = ttl_s
         self.wall_ns = wall_ns

@@ -192,6 +192,7 @@ def test_site_link_over_kernel_loss(
     server = QuietServer(make_config(app, link3.a_addr, sock.getsockname()[1]))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
+    o = None
     try:
         wait(lambda: server.started, 10, "the surgery site in namespace A")
         port = link3.forward(link3.a_addr, sock.getsockname()[1])
@@ -217,6 +218,10 @@ def test_site_link_over_kernel_loss(
         assert frames == sorted(set(frames)), "telemetry frames out of order or repeated"
         assert link3.tcp_stats("a")["RetransSegs"] > 0 and link3.tcp_stats("b")["RetransSegs"] > 0
     finally:
+        # The operation site first, while its link's peer still answers: stopped after the surgery site, its
+        # link kept redialling through the forwarder and its shutdown outlasted the fixture's wait.
+        if o is not None:
+            o.stop()
         server.should_exit = True
         thread.join(tmo(10))
         sock.close()

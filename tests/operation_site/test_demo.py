@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import httpx
 
@@ -37,11 +38,24 @@ def test_ready_lines_label_the_instructor_link_and_print_a_random_key() -> None:
     assert any("link token (surgery site): random, not shown; export TELECATH_LINK_TOKEN" in ln for ln in lines)
 
 
-def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], float]) -> None:
+def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], float], tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "TELECATH_LINK_TOKEN"}  # the demo makes its own
     env["TELECATH_INSTRUCTOR_KEY"] = key = "demo-instructor-key-0123456789"  # honoured, as docs/configuration.md says
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "demo", "--surgery-port", "0", "--operation-port", "0", "--source", "simple"],
+        [
+            sys.executable,
+            "-m",
+            "app.cli",
+            "demo",
+            "--surgery-port",
+            "0",
+            "--operation-port",
+            "0",
+            "--source",
+            "simple",
+            "--db",
+            str(tmp_path / "demo.sqlite"),
+        ],  # its own recording: earlier demos' sessions are restored from one
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

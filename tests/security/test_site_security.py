@@ -290,7 +290,16 @@ def test_revoke_reissue_and_end_a_live_session(
         # The CLI with the instructor's invitation as --key (the demo prints no key).
         assert (
             main(
-                ["sessions", "invite", sid, "--site", o.base_url, "--role", "observer", "--key", o.tokens["instructor"]]
+                [
+                    "sessions",
+                    "invite",
+                    sid,
+                    "--site",
+                    o.base_url,
+                    "--role",
+                    "observer",
+                    f"--key={o.tokens['instructor']}",
+                ]
             )
             == 0
         )

@@ -154,3 +154,13 @@ def test_who_left_is_pruned_and_observers_are_capped(reg: SessionRegistry) -> No
     assert isinstance(listed, list) and len(listed) == 2 + LISTED_OBSERVERS
     assert {inst.participant_id, tr.participant_id} <= {p["id"] for p in listed}
     assert pub["observers"] == len(watchers)
+
+
+def test_tokens_never_start_with_a_dash_so_command_lines_take_them() -> None:
+    """``telecath sessions invite ... --key TOKEN``: argparse reads a leading '-' as an option (a CI run failed
+    on it: about one token in 64 starts with '-'). 2,000 draws without the rule would almost surely show one."""
+    from app.sessions.registry import cli_safe_token
+
+    tokens = [cli_safe_token() for _ in range(2000)]
+    assert not [t for t in tokens if t.startswith("-")]
+    assert len(set(tokens)) == 2000 and all(len(t) == 43 for t in tokens)
