@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
+from hypothesis import settings as hypothesis_settings
 
 from app.operation_site.server import create_app as create_operation_app
 from app.operation_site.settings import OperationSettings
@@ -44,6 +45,12 @@ CHROMIUM_ARGS = [
     "--disable-quic",
 ]
 TEST_TOKEN = "test-link-token-0123456789"
+
+# scripts/mutation runs pytest with --hypothesis-profile=mutation: the same examples for every mutant (derandomized,
+# so a mutant's verdict does not depend on a random seed), fewer of them (each mutant reruns its tests; the
+# deterministic edge tests carry the boundaries), no deadline (mutmut's trampolines slow every call), and no example
+# database (a failure found against one mutant must not leak into the next one's run).
+hypothesis_settings.register_profile("mutation", derandomize=True, max_examples=25, deadline=None, database=None)
 
 
 def scaled(seconds: float) -> float:

@@ -50,3 +50,86 @@ def test_slew_limit() -> None:
         sl.check(25.0, 1_000_000)  # +15 within 1 ms
     sl.check(20.0, 1_000_000)
     sl.check(0.0, 1_000_001)  # stopping is always allowed
+
+
+# ---- boundaries (each pins a rule the surgery site relies on; scripts/mutation checks they bite) -------------
+
+
+def test_a_fresh_guard_accepts_zero_and_refuses_a_repeat_with_its_code_and_count() -> None:
+    g = SequenceGuard()
+    assert g.last_seq == -1 and g.refused == 0  # nothing accepted yet
+    g.accept(0)
+    for _ in range(2):
+        with pytest.raises(ReplayRefused, match=r"seq 0 is not above the last accepted 0") as err:
+            g.accept(0)
+        assert err.value.code == "replayed"
+    assert g.refused == 2 and g.last_seq == 0
+    g.accept(1)
+    assert g.refused == 2 and g.last_seq == 1
+
+
+def test_default_rate_limit_is_a_burst_of_30_then_120_per_second() -> None:
+    rl = CommandRateLimit()
+    t = 10**12
+    for _ in range(30):
+        rl.take(t)
+    with pytest.raises(RateLimited, match="more than 120 commands/s") as err:
+        rl.take(t)
+    assert err.value.code == "rate_limited"
+    step = 1_000_000_000 // 120  # one token's worth, rounded down: not quite a whole token yet
+    with pytest.raises(RateLimited):
+        rl.take(t + step)
+    t += step + 1
+    rl.take(t)  # now it is
+    for _ in range(200):  # a steady 120 Hz master is never refused
+        t += 1_000_000_000 // 120 + 1
+        rl.take(t)
+
+
+def test_rate_limit_refills_at_its_rate_up_to_the_burst_only() -> None:
+    rl = CommandRateLimit(rate_hz=10, burst=3)
+    rl.take(0)
+    rl.take(0)
+    rl.take(60 * 1_000_000_000)  # a minute idle refills to the burst, no further
+    rl.take(60 * 1_000_000_000)
+    rl.take(60 * 1_000_000_000)
+    with pytest.raises(RateLimited, match="more than 10 commands/s"):
+        rl.take(60 * 1_000_000_000)
+    rl.take(60 * 1_000_000_000 + 100_000_000)  # 100 ms at 10 Hz: exactly one token back
+    with pytest.raises(RateLimited):
+        rl.take(60 * 1_000_000_000 + 199_000_000)  # 99 ms later: 0.99 of one
+
+
+def test_the_first_slew_step_is_limited_to_max_step_however_late_it_comes() -> None:
+    with pytest.raises(SafetyError, match=r"speed step \+10.50 exceeds 10.00 allowed \(acceleration limit 100/s²\)"):
+        SlewLimit(max_accel=100.0, max_step=10.0).check(10.5, 10**12)
+    SlewLimit(max_accel=100.0, max_step=10.0).check(10.0, 10**12)  # exactly max_step is allowed
+    SlewLimit(max_accel=100.0, max_step=10.0).check(-10.0, 10**12)
+
+
+def test_slew_allowance_grows_with_the_time_since_the_last_accepted_command() -> None:
+    sl = SlewLimit(max_accel=100.0, max_step=10.0)
+    sl.check(10.0, 0)
+    sl.check(30.0, 100_000_000)  # 100 ms: 10 + 100 x 0.1 = 20 allowed, a step of exactly 20
+    with pytest.raises(SafetyError):
+        sl.check(50.5, 200_000_000)  # 20.5 > 20
+    sl.check(50.0, 200_000_000)  # the refused command did not move the reference: 50 - 30 = 20
+    with pytest.raises(SafetyError):
+        sl.check(70.0, 150_000_000)  # time going backwards counts as no time: only max_step
+    sl.check(60.0, 150_000_000)
+
+
+def test_slowing_down_is_always_allowed_and_becomes_the_new_reference() -> None:
+    sl = SlewLimit(max_accel=100.0, max_step=10.0)
+    sl.check(10.0, 0)
+    sl.check(20.0, 0)
+    sl.check(5.0, 0)  # slower, same direction: allowed at once
+    with pytest.raises(SafetyError):
+        sl.check(15.5, 0)  # measured from 5, not from 20
+    sl.check(15.0, 0)
+    sl.check(0.0, 0)  # a stop from any speed
+    with pytest.raises(SafetyError):
+        sl.check(-10.5, 0)  # measured from the stop
+    sl.check(-10.0, 0)
+    with pytest.raises(SafetyError, match=r"speed step \+20.00"):
+        sl.check(10.0, 0)  # reversing is not slowing down: the whole step counts
