@@ -1,0 +1,276 @@
+"""The operation site's link against a scripted surgery site: a real WebSocket server on an ephemeral loopback
+port that says exactly what each test needs (no hello yet, a wrong pong, a clean close), so the link's rules are
+checked one at a time: nothing is sent or relayed before the link is up, only the answer to a ping of ours feeds
+clock sync, and the back-off restarts once the link was up. scripts/mutation counts on these (docs/testing.md)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any
+
+import pytest
+from pydantic import BaseModel
+from websockets.asyncio.server import ServerConnection, serve
+
+from app.errors import SafetyError
+from app.operation_site.link import SurgeryLink
+from app.operation_site.settings import OperationSettings
+from app.protocol.messages import (
+    ErrorMsg,
+    EventMsg,
+    HelloMsg,
+    LinkMsg,
+    PingMsg,
+    PongMsg,
+    StopMsg,
+    dump_message,
+    parse_message,
+)
+from tests.conftest import TEST_TOKEN, scaled
+
+HELLO = dump_message(HelloMsg(site="surgery", image_size=(64, 48), fps=30.0))
+
+
+class Peer:
+    """A scripted surgery site: records what arrives; each test drives what it says through the live sockets."""
+
+    def __init__(self) -> None:
+        self.telemetry: asyncio.Queue[ServerConnection] = asyncio.Queue()
+        self.control: asyncio.Queue[ServerConnection] = asyncio.Queue()
+        self.pings: asyncio.Queue[PingMsg] = asyncio.Queue()
+        self.commands: list[BaseModel] = []
+        self.auth: list[str | None] = []
+        self.refuse = False  # answer the handshake with 403
+        self.url = ""
+
+    async def handler(self, ws: ServerConnection) -> None:
+        assert ws.request is not None
+        self.auth.append(ws.request.headers.get("Authorization"))
+        if ws.request.path == "/ws/telemetry":
+            await self.telemetry.put(ws)
+            await ws.wait_closed()
+            return
+        await self.control.put(ws)
+        with contextlib.suppress(Exception):
+            async for text in ws:
+                msg = parse_message(text)
+                if isinstance(msg, PingMsg):
+                    await self.pings.put(msg)
+                else:
+                    self.commands.append(msg)
+
+    def process_request(self, conn: Any, request: Any) -> Any:
+        if self.refuse:
+            return conn.respond(403, "refused by the test\n")
+        return None
+
+
+@contextlib.asynccontextmanager
+async def peer() -> AsyncIterator[Peer]:
+    p = Peer()
+    async with serve(p.handler, "127.0.0.1", 0, process_request=p.process_request, compression=None) as server:
+        port = server.sockets[0].getsockname()[1]  # type: ignore[index]
+        p.url = f"ws://127.0.0.1:{port}"
+        yield p
+
+
+class Watch:
+    """The link's callbacks, recorded, with a way to wait (bounded) for a condition on them."""
+
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+        self.messages: list[BaseModel] = []
+        self.states: list[LinkMsg] = []
+        self.changed = asyncio.Event()
+
+    def on_frame(self, raw: bytes, t_received_ns: int) -> None:
+        self.frames.append(raw)
+        self.changed.set()
+
+    def on_message(self, msg: BaseModel) -> None:
+        self.messages.append(msg)
+        self.changed.set()
+
+    def on_state(self, msg: LinkMsg) -> None:
+        self.states.append(msg)
+        self.changed.set()
+
+    async def until(self, predicate: Callable[[], Any], what: str, seconds: float = 10) -> Any:
+        async def loop() -> Any:
+            while not (value := predicate()):
+                self.changed.clear()
+                await self.changed.wait()
+            return value
+
+        try:
+            return await asyncio.wait_for(loop(), scaled(seconds))
+        except TimeoutError:
+            pytest.fail(f"timed out waiting for {what}")
+
+
+def settings(url: str, **kw: Any) -> OperationSettings:
+    kw.setdefault("ping_interval_s", 60.0)  # after the first five fast pings, none during a test
+    return OperationSettings(link_token=TEST_TOKEN, surgery_url=url, **kw)
+
+
+def run(body: Callable[[Peer, SurgeryLink, Watch], Awaitable[None]], **kw: Any) -> None:
+    async def main() -> None:
+        async with peer() as p:
+            watch = Watch()
+            link = SurgeryLink(settings(p.url, **kw), watch.on_frame, watch.on_message, watch.on_state)
+            link.start()
+            try:
+                await asyncio.wait_for(body(p, link, watch), scaled(30))
+            finally:
+                await link.stop()
+
+    asyncio.run(main())
+
+
+async def get(queue: asyncio.Queue[Any]) -> Any:
+    return await asyncio.wait_for(queue.get(), scaled(10))
+
+
+def test_nothing_is_sent_or_relayed_before_the_hello() -> None:
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, _ = await get(p.telemetry), await get(p.control)
+        await get(p.pings)  # the control socket is open and in use
+        assert not link.up and link.state.state == "connecting"
+        with pytest.raises(SafetyError, match=r"^the link to the surgery site is connecting; the command was not sent"):
+            await link.send(StopMsg(seq=1))
+        await tws.send(b"\x01" * 44)  # a frame before the hello: not relayed
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up, "the link to come up")
+        assert watch.states[-1].detail == f"connected to {p.url}" and link.connects == 1
+        assert isinstance(watch.messages[-1], HelloMsg)
+        await tws.send(b"\x02" * 44)
+        await watch.until(lambda: watch.frames, "a frame")
+        assert watch.frames == [b"\x02" * 44]
+        await link.send(StopMsg(seq=2))
+        while not p.commands:
+            await get(p.pings)  # the stop arrives on the control socket, among the pings
+        assert p.commands == [StopMsg(seq=2)]
+        assert p.auth == [f"Bearer {TEST_TOKEN}", f"Bearer {TEST_TOKEN}"]
+
+    run(body)
+
+
+def test_sending_on_a_link_that_is_down_is_refused() -> None:
+    async def main() -> None:
+        watch = Watch()
+        link = SurgeryLink(settings("ws://127.0.0.1:9"), watch.on_frame, watch.on_message, watch.on_state)
+        with pytest.raises(SafetyError, match=r"^the link to the surgery site is connecting; the command was not sent"):
+            await link.send(StopMsg(seq=1))
+
+    asyncio.run(main())
+
+
+def test_only_the_answer_to_our_own_ping_feeds_clock_sync() -> None:
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, cws = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        first, second, third = await get(p.pings), await get(p.pings), await get(p.pings)
+        assert (first.id, second.id, third.id) == (1, 2, 3)
+
+        def pong(ping: PingMsg, t0: int | None = None, pid: int | None = None) -> str:
+            t0 = ping.t0_ns if t0 is None else t0
+            return dump_message(PongMsg(id=ping.id if pid is None else pid, t0_ns=t0, t1_ns=t0 + 5, t2_ns=t0 + 6))
+
+        async def fence(n: int) -> None:  # an error message after the pongs: once it is seen, they were read
+            await cws.send(dump_message(ErrorMsg(code=f"fence{n}", detail="", count=0)))
+            await watch.until(
+                lambda: any(isinstance(m, ErrorMsg) and m.code == f"fence{n}" for m in watch.messages), "the fence"
+            )
+
+        await cws.send(pong(first, t0=first.t0_ns + 1))  # our id, a time we never sent
+        await cws.send(pong(first, pid=999))  # an id we never sent
+        await fence(1)
+        assert link.clock.samples == 0 and not link.clock.synced
+        await cws.send(pong(second))
+        await cws.send(pong(second))  # the same answer again: that ping was answered already
+        await fence(2)
+        assert link.clock.samples == 1 and link.clock.synced
+        await cws.send(pong(first))  # the first answer to an id settles it, even a wrong one
+        await cws.send(pong(third))
+        await fence(3)
+        assert link.clock.samples == 2
+        assert not any(isinstance(m, PongMsg) for m in watch.messages)  # pongs are the link's own business
+
+    run(body)
+
+
+def test_unanswered_pings_are_forgotten_after_64() -> None:
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, cws = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        pings = [await get(p.pings) for _ in range(66)]
+        assert [q.id for q in pings] == list(range(1, 67))
+        for q in (pings[0], pings[1], pings[2], pings[-1]):  # 1 and 2 pruned, 3 the oldest one kept
+            await cws.send(dump_message(PongMsg(id=q.id, t0_ns=q.t0_ns, t1_ns=q.t0_ns, t2_ns=q.t0_ns)))
+        await cws.send(dump_message(ErrorMsg(code="fence", detail="", count=0)))
+        await watch.until(lambda: any(isinstance(m, ErrorMsg) for m in watch.messages), "the fence")
+        assert link.clock.samples == 2
+
+    run(body, ping_interval_s=0.001)
+
+
+def test_refusals_bad_messages_and_events_from_the_surgery_site(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.DEBUG, logger="app.operation_site.link")
+
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, cws = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up, "the link to come up")
+        await tws.send("{not json")
+        await cws.send("[]")
+        for _ in range(3):
+            await cws.send(dump_message(ErrorMsg(code="not_armed", detail="disarmed", count=1)))
+        await tws.send(dump_message(EventMsg(kind="stop", detail="watchdog")))
+        await cws.send(dump_message(EventMsg(kind="arm", detail="by the instructor")))
+        await watch.until(lambda: sum(isinstance(m, EventMsg) for m in watch.messages) == 2, "both events")
+        await watch.until(lambda: link.refusals.get("not_armed") == 3, "three refusals")
+        assert link.bad_messages == 2 and link.up  # the link survives what it cannot parse
+        errors = [m for m in watch.messages if isinstance(m, ErrorMsg)]
+        assert [e.code for e in errors] == ["not_armed"] * 3
+        levels = [r.levelno for r in caplog.records if "refused a message (not_armed" in r.getMessage()]
+        assert levels == [logging.WARNING, logging.DEBUG, logging.DEBUG]  # one warning, then quiet
+        assert "1 so far on this link" in caplog.text and "3 so far on this link" in caplog.text
+        assert sum("bad message from the surgery site" in r.getMessage() for r in caplog.records) == 2
+
+    run(body)
+
+
+def test_back_off_doubles_while_refused_and_restarts_once_the_link_was_up() -> None:
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        def downs() -> list[LinkMsg]:
+            return [s for s in watch.states if s.state == "down"]
+
+        tws, cws = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up, "the link to come up")
+        p.refuse = True
+        await tws.close()  # a clean close by the surgery site
+        await watch.until(lambda: len(downs()) >= 4, "four failed attempts")
+        detail = downs()[0].detail
+        assert detail == "surgery site closed the link; retrying in 0.01 s"  # back to the start: no attempt count
+        assert [s.detail.split("; ", 1)[1] for s in downs()[1:4]] == [
+            "retrying in 0.02 s (attempt 2; back-off capped at 0.04 s)",
+            "retrying in 0.04 s (attempt 3; back-off capped at 0.04 s)",
+            "retrying in 0.04 s (attempt 4; back-off capped at 0.04 s)",
+        ]
+        connecting = [s.detail for s in watch.states if s.state == "connecting"]
+        assert connecting[:4] == ["attempt 1", "attempt 1", "attempt 2", "attempt 3"]
+        p.refuse = False
+        tws, cws = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up and link.connects == 2, "the link to come up again")
+        n = len(downs())
+        await cws.close(1011, "boom")  # the control socket dies: the whole link goes down
+        await watch.until(lambda: len(downs()) > n, "the link to go down")
+        assert downs()[n].detail == "closed by the surgery site: 1011 boom; retrying in 0.01 s"
+        assert link.retry_delay_s == 0.01 and link.attempts == 0
+
+    run(body, backoff_initial_s=0.01, backoff_max_s=0.04)
