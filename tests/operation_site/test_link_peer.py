@@ -203,16 +203,21 @@ def test_only_the_answer_to_our_own_ping_feeds_clock_sync() -> None:
 
 
 def test_unanswered_pings_are_forgotten_after_64() -> None:
+    """The pinger keeps going while the answers travel, so only the ends are certain: the first of 66 unanswered
+    pings is forgotten, the newest is not (the exact boundary would race the pinger)."""
+
     async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
         tws, cws = await get(p.telemetry), await get(p.control)
         await tws.send(HELLO)
         pings = [await get(p.pings) for _ in range(66)]
         assert [q.id for q in pings] == list(range(1, 67))
-        for q in (pings[0], pings[1], pings[2], pings[-1]):  # 1 and 2 pruned, 3 the oldest one kept
+        while not p.pings.empty():
+            pings.append(p.pings.get_nowait())
+        for q in (pings[0], pings[-1]):
             await cws.send(dump_message(PongMsg(id=q.id, t0_ns=q.t0_ns, t1_ns=q.t0_ns, t2_ns=q.t0_ns)))
         await cws.send(dump_message(ErrorMsg(code="fence", detail="", count=0)))
         await watch.until(lambda: any(isinstance(m, ErrorMsg) for m in watch.messages), "the fence")
-        assert link.clock.samples == 2
+        assert link.clock.samples == 1
 
     run(body, ping_interval_s=0.001)
 
