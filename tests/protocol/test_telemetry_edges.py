@@ -319,3 +319,21 @@ def test_quantise_refusals_name_the_problem() -> None:
             "bad_shape",
             rf"^quantum_mm must be > 0, got {quantum}$",
         )
+
+
+def test_shapes_are_equal_only_when_quantum_origin_and_points_all_are() -> None:
+    q = np.array([[1, 2, 3]], dtype=np.int16)
+    base = Shape(0.5, (1.0, 2.0, 3.0), q)
+    assert base == Shape(0.5, (1.0, 2.0, 3.0), q.copy())
+    assert base != Shape(0.25, (1.0, 2.0, 3.0), q)
+    assert base != Shape(0.5, (1.0, 2.0, 4.0), q)
+    assert base != Shape(0.5, (1.0, 2.0, 3.0), q + 1)
+    assert base != "a shape"
+
+
+def test_shape_points_are_int16_on_the_wire_and_after_decoding() -> None:
+    wide = Shape(1.0, (0.0, 0.0, 0.0), np.array([[1, -2, 300]], dtype=np.int64))  # a caller's wider integers
+    raw = encode_telemetry(tip_only(shape=wide))
+    assert raw[HEAD_SIZE + 3 + 18 :] == struct.pack("<hhh", 1, -2, 300)
+    back = decode_telemetry(raw).shape
+    assert back is not None and back.q.dtype == np.int16 and back.q.tolist() == [[1, -2, 300]]

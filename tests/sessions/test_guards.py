@@ -133,3 +133,19 @@ def test_slowing_down_is_always_allowed_and_becomes_the_new_reference() -> None:
     sl.check(-10.0, 0)
     with pytest.raises(SafetyError, match=r"speed step \+20.00"):
         sl.check(10.0, 0)  # reversing is not slowing down: the whole step counts
+
+
+def test_reversing_is_limited_even_to_a_slow_speed() -> None:
+    sl = SlewLimit(max_accel=0.0, max_step=10.0)
+    sl.check(-10.0, 0)
+    with pytest.raises(SafetyError, match=r"speed step \+11.00"):
+        sl.check(1.0, 0)  # slower than before, but the other way: a step of 11
+
+
+def test_slowing_down_below_one_unit_is_allowed_at_once() -> None:
+    sl = SlewLimit(max_accel=0.0, max_step=0.125)
+    for k in range(1, 6):
+        sl.check(k / 8, 0)  # ramp to 0.625 in allowed steps
+    sl.check(0.125, 0)  # a step of -0.5, more than max_step, but slowing down
+    with pytest.raises(SafetyError):
+        sl.check(0.375, 0)  # measured from 0.125
