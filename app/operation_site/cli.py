@@ -23,6 +23,11 @@ def _run(args: argparse.Namespace) -> int:
         public_url=args.public_url
         or (f"https://{args.host or '127.0.0.1'}:{args.port or 8800}" if args.tls_cert else None),
         surgery_ca=Path(args.surgery_ca) if args.surgery_ca else None,
+        allowed_hosts=tuple(h.strip() for h in args.allowed_hosts.split(",") if h.strip())
+        if args.allowed_hosts
+        else None,
+        api_docs=True if args.api_docs else None,
+        invitation_ttl_s=args.invitation_ttl_h * 3600 if args.invitation_ttl_h is not None else None,
     )
     app = build_operation_app(settings, args)
     site = app.state.site
@@ -34,6 +39,9 @@ def _run(args: argparse.Namespace) -> int:
     print("  create a session: telecath sessions create --site URL --name NAME", flush=True)
     if settings.db_path is not None:
         print(f"  recording to {settings.db_path}", flush=True)
+        restored = len(site.sessions.registry.sessions())
+        if restored:
+            print(f"  {restored} session(s) from the recording still have live invitations", flush=True)
     return serve_forever(app, settings.host, settings.port, args)
 
 
@@ -52,6 +60,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--db", default=None, help="record every session into this SQLite file (TELECATH_DB; default: no recording)"
     )
     p.add_argument("--public-url", default=None, help="base URL in invitation links (default http://HOST:PORT)")
+    p.add_argument(
+        "--allowed-hosts",
+        default=None,
+        help="comma-separated host names the site answers to besides loopback, --host and --public-url's "
+        "(DNS rebinding defence; '*' = any; default $TELECATH_ALLOWED_HOSTS, else none)",
+    )
+    p.add_argument(
+        "--invitation-ttl-h",
+        type=float,
+        default=None,
+        help="invitations expire this many hours after they are issued (default 24; TELECATH_INVITATION_TTL_H)",
+    )
+    p.add_argument("--api-docs", action="store_true", help="serve FastAPI's /docs and /openapi.json (default off)")
     add_tls_arguments(p, "https/wss")
     p.add_argument("--surgery-ca", default=None, help="CA file to verify a wss:// surgery site (default: system)")
     add_operation_arguments(p)

@@ -42,7 +42,15 @@ class OperationSettings:
     public_url: str = ""  # base of invitation links; default http://HOST:PORT
     allowed_origins: tuple[str, ...] = ()  # browser origins besides the site's own (e.g. a reverse proxy)
     join_timeout_s: float = 10.0
+    # Joins allowed per invitation and per client address: join_burst at once, then join_rate_per_s.
+    join_rate_per_s: float = 1.0
+    join_burst: int = 30
     surgery_ca: Path | None = None  # CA bundle to check a wss:// surgery site's certificate (default: system)
+    # Host names the site answers to (DNS rebinding defence) besides loopback, the bind address and the hosts of
+    # public_url and allowed_origins; "*" turns the check off. (TELECATH_ALLOWED_HOSTS)
+    allowed_hosts: tuple[str, ...] = ()
+    invitation_ttl_s: float = 24 * 3600.0  # invitations expire this long after they are issued (docs/sessions.md)
+    api_docs: bool = False  # serve FastAPI's /docs and /openapi.json (--api-docs); off: they map the attack surface
 
     def __post_init__(self) -> None:
         check_token(self.link_token)
@@ -57,8 +65,28 @@ class OperationSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 60):
                 raise ConfigError(f"{name} must be in (0, 60] s, got {v}")
+        if not (math.isfinite(self.invitation_ttl_s) and 60 <= self.invitation_ttl_s <= 366 * 24 * 3600):
+            raise ConfigError(f"invitations must live 1 minute to 366 days, got {self.invitation_ttl_s:g} s")
+        if not (math.isfinite(self.join_rate_per_s) and self.join_rate_per_s > 0 and self.join_burst >= 1):
+            raise ConfigError(
+                f"join limits must be > 0 (TELECATH_JOIN_RATE {self.join_rate_per_s}, TELECATH_JOIN_BURST "
+                f"{self.join_burst})"
+            )
         if not self.static_dir.is_dir():
             raise ConfigError(f"static folder {self.static_dir} does not exist; reinstall telecath")
+
+    @property
+    def trusted_hosts(self) -> tuple[str, ...]:
+        """The Host header values (without port) the site accepts: Starlette's TrustedHostMiddleware."""
+        names = ["127.0.0.1", "localhost", "::1", *self.allowed_hosts]
+        if self.host not in ("", "0.0.0.0", "::"):
+            names.append(self.host)
+        for url in (self.public_url, *self.allowed_origins):
+            name = urlsplit(url).hostname if url else None
+            if name:
+                names.append(name)
+        # An IPv6 address arrives in brackets (Host: [::1]:8800).
+        return tuple(sorted({f"[{n.strip('[]')}]" if ":" in n else n.lower() for n in names}))
 
     @property
     def telemetry_url(self) -> str:
@@ -86,6 +114,24 @@ class OperationSettings:
             values["allowed_origins"] = tuple(
                 o.strip() for o in env["TELECATH_ALLOWED_ORIGINS"].split(",") if o.strip()
             )
+        if env.get("TELECATH_INVITATION_TTL_H"):
+            try:
+                values["invitation_ttl_s"] = float(env["TELECATH_INVITATION_TTL_H"]) * 3600
+            except ValueError as exc:
+                raise ConfigError(
+                    f"TELECATH_INVITATION_TTL_H={env['TELECATH_INVITATION_TTL_H']!r} is not a number of hours"
+                ) from exc
+        if env.get("TELECATH_ALLOWED_HOSTS"):
+            values["allowed_hosts"] = tuple(h.strip() for h in env["TELECATH_ALLOWED_HOSTS"].split(",") if h.strip())
+        for var, field_name, kind in (
+            ("TELECATH_JOIN_RATE", "join_rate_per_s", float),
+            ("TELECATH_JOIN_BURST", "join_burst", int),
+        ):
+            if env.get(var):
+                try:
+                    values[field_name] = kind(env[var])
+                except ValueError as exc:
+                    raise ConfigError(f"{var}={env[var]!r} is not a number") from exc
         if env.get("TELECATH_OPERATION_HOST"):
             values["host"] = env["TELECATH_OPERATION_HOST"]
         if env.get("TELECATH_OPERATION_PORT"):

@@ -8,14 +8,25 @@ field that was wrong; callers answer with an :class:`ErrorMsg` and keep the conn
 from __future__ import annotations
 
 import json
+import re
 from typing import Annotated, Any, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+)
 
 from app.errors import ProtocolError
 
 __all__ = [
     "MAX_MESSAGE_BYTES",
+    "MAX_NESTING_DEPTH",
     "PROTOCOL_VERSION",
     "ChartMsg",
     "CommandMsg",
@@ -29,27 +40,70 @@ __all__ = [
     "LinkMsg",
     "Message",
     "PingMsg",
+    "PlainText",
     "PongMsg",
     "SessionStateMsg",
     "StatusMsg",
     "StopMsg",
     "WelcomeMsg",
+    "check_plain_text",
     "dump_message",
     "parse_message",
 ]
 
 PROTOCOL_VERSION: Final = 1  # Final: mypy reads it as Literal[1]
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a chart PNG fits; anything larger is refused before parsing
+# Nesting of arrays/objects a message may have (the deepest real one, a hello's camera model, has 3); bounded
+# before parsing, so ``"[" * 20000`` is an ``invalid`` error instead of a RecursionError that kills the socket.
+MAX_NESTING_DEPTH = 16
 
 Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
 Seq = Annotated[int, Field(ge=0, le=2**32 - 1)]
 # Structural bounds only: the manipulator's own limits (ManipulatorLimits) are checked at the surgery site.
 Speed = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]
 
+# Control characters (C0, DEL, C1) and the Unicode line/paragraph separators: a name or reason holding them
+# could forge a log line or a line of the page (issue 15, item 7). Refused at the boundary.
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def check_plain_text(value: str) -> str:
+    """Return ``value`` unless it holds a control character (newline, tab, escape...); raise ValueError naming it."""
+    m = _CONTROL.search(value)
+    if m is not None:
+        raise ValueError(
+            f"control character U+{ord(m.group()):04X} at position {m.start()} is not allowed; send one line of text"
+        )
+    return value
+
+
+PlainText = Annotated[str, AfterValidator(check_plain_text)]
+
+STOP_REASON_MAX = 200
+
+
+def one_line_reason(value: object) -> object:
+    """A stop's reason as one line: control characters escaped (``\\n``), cut to :data:`STOP_REASON_MAX`.
+    Stopping always wins: a stop is never refused for its text, where a name is (:func:`check_plain_text`)."""
+    if isinstance(value, str):
+        value = _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), value)[:STOP_REASON_MAX]
+    return value
+
+
+StopReason = Annotated[str, BeforeValidator(one_line_reason)]
+
 
 class _Msg(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
     v: Literal[1] = PROTOCOL_VERSION
+
+    @field_validator("v", mode="before")
+    @classmethod
+    def _version_is_an_integer(cls, v: object) -> object:
+        # Literal[1] compares by equality, and True == 1: strict mode alone lets {"v": true} through.
+        if type(v) is not int:
+            raise ValueError(f"the protocol version must be the integer {PROTOCOL_VERSION}, got {v!r}")
+        return v
 
 
 class CommandMsg(_Msg):
@@ -61,7 +115,10 @@ class CommandMsg(_Msg):
     rotate_deg_s: Speed
     t_client_ns: Int64
     t_relayed_ns: Int64 | None = None  # set by the operation site when it forwards the command
-    source: str = Field(default="keyboard", max_length=32)
+    # Set by the operation site when it forwards the command: that moment on the *surgery site's* clock (its
+    # synced estimate), None until its clock is synced. The surgery site drops late moving commands by it.
+    t_forwarded_ns: Int64 | None = None
+    source: PlainText = Field(default="keyboard", max_length=32)
     # Dead-man: True only while the operator's input is held (key down, Wiimote B). False -> zero speed.
     deadman: bool = True
 
@@ -71,7 +128,7 @@ class StopMsg(_Msg):
 
     type: Literal["stop"] = "stop"
     seq: Seq
-    reason: str = Field(default="operator stop", max_length=200)
+    reason: StopReason = Field(default="operator stop", max_length=STOP_REASON_MAX)  # escaped, never refused
     t_client_ns: Int64 = 0
 
 
@@ -177,7 +234,7 @@ class JoinMsg(_Msg):
 
     type: Literal["join"] = "join"
     token: str = Field(min_length=16, max_length=256)
-    name: str = Field(default="", max_length=40)
+    name: PlainText = Field(default="", max_length=40)
 
 
 class WelcomeMsg(_Msg):
@@ -194,7 +251,10 @@ class ControlMsg(_Msg):
 
     type: Literal["control"] = "control"
     action: Literal["grant", "revoke", "take", "arm", "emergency_stop"]
-    target: str | None = Field(default=None, max_length=64)  # participant id, for grant
+    target: PlainText | None = Field(default=None, max_length=64)  # participant id, for grant
+    # Who acts, set by the operation site when it forwards arm / emergency_stop (the surgery site logs it); what a
+    # browser puts here is overwritten.
+    by: str | None = Field(default=None, max_length=160)
 
 
 class SessionStateMsg(_Msg):
@@ -253,25 +313,51 @@ _TYPES = (
 )
 
 
+_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"')  # a JSON string literal (unrolled: linear time)
+_BRACKET = re.compile(r"[\[\]{}]")
+
+
+def _check_nesting(text: str) -> None:
+    """Raise ``invalid`` when arrays/objects nest deeper than :data:`MAX_NESTING_DEPTH` (strings skipped).
+    Hand-written: the standard ``json`` module has no depth limit short of the interpreter's recursion limit."""
+    depth = 0
+    for m in _BRACKET.finditer(_STRING.sub("", text)):
+        if m.group() in "[{":
+            depth += 1
+            if depth > MAX_NESTING_DEPTH:
+                raise ProtocolError(
+                    f"arrays/objects nested deeper than {MAX_NESTING_DEPTH} levels; no message needs that", "invalid"
+                )
+        else:
+            depth -= 1
+
+
 def parse_message(text: str | bytes, allowed: tuple[type[BaseModel], ...] | None = None) -> Message:
     """Parse and validate one JSON message.
 
     ``allowed`` restricts the accepted types (e.g. the control socket takes commands, stops and pings only).
     Raises :class:`ProtocolError` with a code (``too_large``, ``bad_json``, ``unknown_type``, ``bad_version``,
-    ``invalid``, ``not_allowed``) and a sentence naming what was wrong.
+    ``invalid``, ``not_allowed``) and a sentence naming what was wrong; never anything else, whatever the input
+    (nesting beyond :data:`MAX_NESTING_DEPTH` is ``invalid``, checked before parsing).
     """
     if len(text) > MAX_MESSAGE_BYTES:
         raise ProtocolError(f"message of {len(text)} bytes exceeds {MAX_MESSAGE_BYTES}", "too_large")
     try:
+        if isinstance(text, bytes):
+            text = text.decode("utf-8")
+        _check_nesting(text)
         raw = json.loads(text)
     except (ValueError, UnicodeDecodeError) as exc:
         raise ProtocolError(f"not JSON: {exc}", "bad_json") from exc
+    except RecursionError as exc:  # belt and braces: the depth check above should make this unreachable
+        raise ProtocolError("message nested too deeply to parse", "invalid") from exc
     if not isinstance(raw, dict):
         raise ProtocolError(f"a message must be a JSON object, got {type(raw).__name__}", "bad_json")
     kind = raw.get("type")
     if kind not in _TYPES:
         raise ProtocolError(f"unknown message type {kind!r}; expected one of {', '.join(_TYPES)}", "unknown_type")
-    if raw.get("v", PROTOCOL_VERSION) != PROTOCOL_VERSION:
+    version = raw.get("v", PROTOCOL_VERSION)
+    if type(version) is not int or version != PROTOCOL_VERSION:  # True == 1 in Python: booleans are refused
         raise ProtocolError(
             f"protocol version {raw.get('v')!r} is not supported (this build speaks {PROTOCOL_VERSION})", "bad_version"
         )
@@ -281,6 +367,8 @@ def parse_message(text: str | bytes, allowed: tuple[type[BaseModel], ...] | None
         raw["cameras"] = tuple(raw["cameras"])
     try:
         msg = _ADAPTER.validate_python(raw)
+    except RecursionError as exc:
+        raise ProtocolError(f"{kind}: nested too deeply to validate", "invalid") from exc
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"][1:]) or "message"

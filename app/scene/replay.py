@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import secrets
 import threading
 import time
 from collections import deque
@@ -38,6 +39,7 @@ from app.protocol.telemetry import Telemetry, decode_telemetry
 from app.scene.mapping import TelemetryMapper, camera_infos
 from app.scene.replay_clock import SPEEDS, ReplayClock, frames_due
 from app.scene.scene import SceneServer, SceneSettings
+from app.scene.text import markdown_literal
 
 __all__ = ["NoSceneData", "RecordedSession", "ReplayRegistry", "ReplaySettings", "SceneReplay", "load_recording"]
 
@@ -162,6 +164,7 @@ class SceneReplay:
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.recording = recording
+        self.replay_id = secrets.token_urlsafe(9)  # its path on the operation site: /3d/replay/<id>/
         self.settings = settings or ReplaySettings()
         self._now = clock_ns
         self.clock = ReplayClock(recording.duration_ns)
@@ -295,7 +298,8 @@ class SceneReplay:
         rec = self.recording
         duration_s = rec.duration_ns / 1e9
         with server.gui.add_folder("Replay", order=-100):
-            server.gui.add_markdown(f"**{rec.name}** · {len(rec.frames)} frames · {duration_s:.1f} s")
+            # The name is the instructor's text: escaped, since viser's Markdown renders raw HTML (item 6).
+            server.gui.add_markdown(f"**{markdown_literal(rec.name)}** · {len(rec.frames)} frames · {duration_s:.1f} s")
             play = server.gui.add_button("Play")
             speed = server.gui.add_dropdown("Speed", options=_SPEED_LABELS, initial_value="1x")
             slider = server.gui.add_slider("Time (s)", min=0.0, max=max(duration_s, 0.01), step=0.05, initial_value=0.0)
@@ -439,6 +443,10 @@ class ReplayRegistry:
         with self._lock:
             self._alive = [r for r in self._alive if not r.stopped.is_set()]
             return tuple(self._alive)
+
+    def get(self, replay_id: str) -> SceneReplay | None:
+        """The live replay with this id, or None (unknown or stopped)."""
+        return next((r for r in self.alive if r.replay_id == replay_id), None)
 
     def open(self, path: str | Path, session_id: str) -> SceneReplay:
         """Load and start a replay (blocking, ~1 s for the phantom mesh). Raises like :func:`load_recording`."""

@@ -30,7 +30,7 @@ from app.protocol.messages import (
 from app.protocol.telemetry import Telemetry
 from app.sessions.guards import CommandRateLimit, SequenceGuard
 from app.sessions.recorder import Recorder
-from app.sessions.registry import ControlChange, Participant, Session, SessionRegistry
+from app.sessions.registry import ControlChange, Invitation, Participant, Session, SessionRegistry
 from app.sessions.roles import Action, PermissionDenied, Role
 from app.sessions.targets import branch_targets_px
 
@@ -72,15 +72,65 @@ class SessionService:
         self.hello: HelloMsg | None = None
 
     # -- sessions -------------------------------------------------------------------------------------------
-    def create(self, name: str, now_ns: int, session_id: str | None = None) -> tuple[Session, dict[str, str]]:
+    def create(
+        self, name: str, now_ns: int, session_id: str | None = None, *, base_url: str | None = None
+    ) -> tuple[Session, dict[str, str]]:
         """A new session and its invitation links (token in the fragment: never sent to a server log)."""
         session, tokens = self.registry.create(name, now_ns, session_id)
         if self.recorder is not None:
             self.recorder.start_session(session.session_id, name, now_ns)
+            self._record_invitations(session)
             if self.chart is not None:
                 self._record_chart(session.session_id, now_ns, self.chart)
             self._record_hello(session.session_id, now_ns)
-        return session, {role.value: f"{self.base_url}/#join={tok}" for role, tok in tokens.items()}
+        return session, {role.value: self.link(tok, base_url) for role, tok in tokens.items()}
+
+    def link(self, token: str, base_url: str | None = None) -> str:
+        """The invitation link of ``token`` (the token in the fragment) on ``base_url`` (default: the site's)."""
+        return f"{(base_url or self.base_url).rstrip('/')}/#join={token}"
+
+    # -- invitations: expiry, revocation, ending (issue 15, item 9) ------------------------------------------
+    def _record_invitations(self, session: Session) -> None:
+        if self.recorder is None:
+            return
+        for role, inv in session.invitations().items():
+            self.recorder.invitation(session.session_id, role.value, inv.digest, inv.expires_unix_ns)
+
+    def restore(self) -> int:
+        """Read the invitations kept in the recording back (after a restart); returns how many sessions."""
+        if self.recorder is None:
+            return 0
+        found: dict[str, tuple[str, int, bool, dict[Role, Invitation]]] = {}
+        for sid, name, created, ended, role, digest, expires in self.recorder.live_invitations(self.registry.wall_ns()):
+            found.setdefault(sid, (name, created, ended, {}))[3][Role(role)] = Invitation(digest, expires)
+        for sid, (name, created, ended, invitations) in found.items():
+            self.registry.restore(sid, name, created, invitations, ended)
+        return len(found)
+
+    def revoke_invitations(self, session_id: str, roles: set[Role], now_ns: int) -> list[Participant]:
+        """Revoke the invitations of ``roles``; returns the participants to disconnect."""
+        gone = self.registry.revoke_invitations(session_id, roles)
+        if self.recorder is not None:
+            for r in roles:
+                self.recorder.revoke_invitation(session_id, r.value)
+        self._event(session_id, now_ns, "invitations_revoked", {"roles": sorted(r.value for r in roles)})
+        return gone
+
+    def reissue(self, session_id: str, role: Role, now_ns: int, *, base_url: str | None = None) -> str:
+        """A new invitation link for ``role`` (the old one stops working)."""
+        token = self.registry.reissue(session_id, role)
+        self._record_invitations(self.registry.get(session_id))
+        self._event(session_id, now_ns, "invitation_reissued", {"role": role.value})
+        return self.link(token, base_url)
+
+    def end(self, session_id: str, now_ns: int) -> list[Participant]:
+        """End a session; returns the participants to disconnect (their leaving stops the rig if one of them
+        held control)."""
+        gone = self.registry.end(session_id)
+        if self.recorder is not None:
+            self.recorder.end_session(session_id, now_ns)
+        self._event(session_id, now_ns, "session_ended", {})
+        return gone
 
     def state(self, session: Session) -> SessionStateMsg:
         holder = self._controller()
@@ -131,10 +181,11 @@ class SessionService:
     # -- commands -------------------------------------------------------------------------------------------
     def command(self, p: Participant, msg: CommandMsg | StopMsg, now_ns: int) -> CommandMsg | StopMsg:
         """Check a browser's command; return what to forward, or raise a :class:`SafetyError` to answer."""
-        action = Action.COMMAND if isinstance(msg, CommandMsg) else Action.STOP
+        if isinstance(msg, StopMsg):
+            return self._stop(p, msg, now_ns)
         g = self._guards.setdefault(p.participant_id, _Guards())
         try:
-            self.registry.check(p, action)
+            self.registry.check(p, Action.COMMAND)
             g.rate.take(now_ns)
             g.seq.accept(msg.seq)
             if isinstance(msg, CommandMsg):
@@ -145,13 +196,40 @@ class SessionService:
         self._record_command(p, msg, now_ns, accepted=True)
         return msg
 
+    def _stop(self, p: Participant, msg: StopMsg, now_ns: int) -> StopMsg:
+        """A stop from anyone allowed to stop (docs/sessions.md) is applied whatever its ``seq`` and whatever the
+        rate: it is neither rate-limited nor sequence-checked, uses up no rate token and does not move the
+        sequence guard (so it cannot block the commands after it). Only the role is checked."""
+        try:
+            self.registry.check(p, Action.STOP)
+        except SafetyError as exc:
+            self._record_command(p, msg, now_ns, accepted=False, reason=str(exc))
+            raise
+        self._record_command(p, msg, now_ns, accepted=True)
+        return msg
+
+    def superseded(self, p: Participant, msgs: list[CommandMsg | ControlMsg], now_ns: int) -> None:
+        """Commands (and an ``arm`` before an emergency stop) that a later stop of the same browser overtook
+        before they were handled (app/inbound.py): never applied; commands recorded as refused, the arm as an
+        event."""
+        for msg in msgs:
+            if isinstance(msg, CommandMsg):
+                self._record_command(p, msg, now_ns, accepted=False, reason="superseded by a stop sent after it")
+            else:
+                self._event(
+                    p.session_id, now_ns, "control.arm.superseded", {"by": p.participant_id, "reason": "emergency stop"}
+                )
+
     def local_master(self, origin: str, msg: CommandMsg | StopMsg, now_ns: int) -> CommandMsg | StopMsg:
         """Check a command from a master attached to the operation site itself (Wiimote handle, OpenIGTLink
         tool). It acts for the current control holder: refused while nobody holds control; the same range and
-        rate limits as a browser. Stops are always allowed."""
-        if isinstance(msg, StopMsg):
-            return msg
+        rate limits as a browser. Stops are always allowed, and recorded accepted in the holder's session when
+        someone holds control."""
         holder = self._controller()
+        if isinstance(msg, StopMsg):
+            if holder is not None:
+                self._record_command(holder, msg, now_ns, accepted=True, reason=f"via {origin}: {msg.reason}")
+            return msg
         if holder is None:
             raise PermissionDenied(f"nobody holds control, so the {origin} handle may not move the catheter")
         self._guards.setdefault(f"local:{origin}", _Guards()).rate.take(now_ns)
@@ -215,12 +293,26 @@ class SessionService:
             to_surgery.append(StopMsg(seq=0, reason="control revoked", t_client_ns=now_ns))
         elif msg.action == "arm":
             self.registry.check(p, Action.ARM)
-            to_surgery.append(msg)
+            holder = self._controller()
+            if holder is None or holder.session_id != p.session_id:
+                # The rig is shared: only the session whose participant moves it may re-arm it (an instructor
+                # of another session re-arming after A's emergency stop would let A's trainee move again).
+                raise PermissionDenied(
+                    "the manipulator is controlled from another session; only that session may arm it"
+                    if holder is not None
+                    else "nobody holds control; take control first, then arm"
+                )
+            to_surgery.append(msg.model_copy(update={"by": self._who(p)}))
         elif msg.action == "emergency_stop":
-            self.registry.check(p, Action.EMERGENCY_STOP)
-            to_surgery.append(msg)
+            self.registry.check(p, Action.EMERGENCY_STOP)  # any instructor, or whoever holds control
+            to_surgery.append(msg.model_copy(update={"by": self._who(p)}))
         self._event(p.session_id, now_ns, f"control.{msg.action}", {"by": p.participant_id, "target": msg.target})
         return [Outbound(s.session_id, self.state(s))], to_surgery
+
+    def _who(self, p: Participant) -> str:
+        """How the surgery site's log names a participant: name, role, id and session."""
+        s = self.registry.get(p.session_id)
+        return f"{p.name} ({p.role.value} {p.participant_id}, session {s.session_id} {s.name!r})"[:160]
 
     def surgery_event(self, msg: EventMsg) -> None:
         """An event from the surgery site (stop, arm, force limit): recorded in every session. The site has
@@ -300,3 +392,7 @@ class SessionService:
 
     def role_of(self, p: Participant) -> Role:
         return p.role
+
+    def rig_holder(self) -> Participant | None:
+        """Who holds control of the rig (in any session), or None."""
+        return self._controller()

@@ -32,7 +32,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from fastapi import FastAPI, WebSocket
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.websockets import WebSocketDisconnect
@@ -56,7 +56,7 @@ from app.protocol.messages import (
     dump_message,
 )
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
-from app.serving import site_lifespan, tune_for_latency
+from app.serving import api_docs_options, site_lifespan, tune_for_latency
 from app.surgery_site.capture_loop import CaptureLoop
 from app.surgery_site.control import CommandGate, GateEvent
 from app.surgery_site.pipeline import CommandRecord, Pipeline
@@ -83,11 +83,18 @@ class Processed:
     images: tuple[bytes, ...] = ()
 
 
+def bearer_ok(authorization: str, token: str) -> bool:
+    """Does an ``Authorization`` header carry ``token`` as a bearer (compared in constant time)?"""
+    scheme, _, given = authorization.partition(" ")
+    return scheme.lower() == "bearer" and bool(given) and hmac.compare_digest(given.encode(), token.encode())
+
+
 async def authorize(ws: WebSocket, token: str) -> bool:
     """Accept ``ws`` and check its bearer token; on a mismatch close it with 1008 and a reason, return False."""
-    scheme, _, given = ws.headers.get("authorization", "").partition(" ")
+    auth = ws.headers.get("authorization", "")
+    given = auth.partition(" ")[2]
     await ws.accept()
-    if scheme.lower() == "bearer" and given and hmac.compare_digest(given.encode(), token.encode()):
+    if bearer_ok(auth, token):
         return True
     reason = "wrong link token" if given else "missing link token: send 'Authorization: Bearer <token>'"
     log.warning("refused %s from %s: %s", ws.url.path, ws.client, reason)
@@ -144,6 +151,10 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _ms_or_none(ns: int | None) -> float | None:
+    return round(ns / 1e6, 1) if ns is not None else None
+
+
 class SurgerySite:
     """The surgery site's state and loops; one per app. ``world`` is a FrameSource and a Manipulator.
     ``reconstructor`` is the stereo shape reconstructor, or ``None`` (2D only)."""
@@ -168,7 +179,12 @@ class SurgerySite:
         )
         self.fanout = Fanout(prepare=lambda raw: stamp_sent(raw, self.clock_ns()))
         self.watchdog = Watchdog(settings.watchdog_ms)
-        self.supervisor = SafetySupervisor(self.watchdog, settings.force_limit_n, start_armed=settings.start_armed)
+        self.supervisor = SafetySupervisor(
+            self.watchdog,
+            settings.force_limit_n,
+            start_armed=settings.start_armed,
+            hold_limit_ms=settings.hold_limit_ms,
+        )
         self.gate = CommandGate(world, self.supervisor)
         self.last_command = CommandRecord()
         self.latest: Telemetry | None = None
@@ -177,6 +193,7 @@ class SurgerySite:
         self.images_sent = 0
         self.bad_messages = 0
         self.control_clients = 0
+        self.superseded = 0  # commands a later stop overtook before they were applied (app/inbound.py)
         self.telemetry_clients = 0  # read by the capture thread (an int: no locking needed)
         self.capture_error: str | None = None
         self.stops: list[GateEvent] = []  # every stop and safety event, for /api/status and the tests
@@ -271,7 +288,8 @@ class SurgerySite:
         self.broadcast(EventMsg(kind="source_failed", detail=self.capture_error[:500], t_ns=self.clock_ns()))
 
     def broadcast(self, msg: EventMsg | StatusMsg) -> None:
-        self.fanout.publish_json(dump_message(msg))
+        # A status is a snapshot: a newer one replaces one still queued for a slow subscriber (app/fanout.py).
+        self.fanout.publish_json(dump_message(msg), "status" if isinstance(msg, StatusMsg) else None)
 
     def announce(self, ev: GateEvent) -> None:
         """Log a safety event with its reason and show it to everyone (telemetry subscribers)."""
@@ -279,7 +297,7 @@ class SurgerySite:
         if len(self.stops) < 10_000:
             self.stops.append(ev)
         self.broadcast(EventMsg(kind=ev.kind, detail=ev.reason[:500], t_ns=ev.t_ns))
-        if ev.disarmed or ev.kind == "arm":  # arming changed: the status says so at once, not at the next tick
+        if ev.disarmed or ev.kind in ("arm", "hold", "resume"):  # the status says so at once, not at the next tick
             self.broadcast(StatusMsg(t_ns=ev.t_ns, state=_jsonable(self.status())))
 
     async def _supervise(self) -> None:
@@ -322,9 +340,20 @@ class SurgerySite:
             "control_clients": self.control_clients,
             "commands": self.gate.commands,
             "refused_commands": self.gate.refused,
+            "superseded_commands": self.superseded,
             "bad_messages": self.bad_messages,
             "watchdog_fired": self.watchdog.fired_count,
             "watchdog_ms": self.settings.watchdog_ms,
+            "holding": self.supervisor.holding,
+            "hold_ms": round(self.supervisor.hold_ms(s.t_ns), 1),
+            "holds": self.supervisor.holds,
+            "holds_last_minute": self.supervisor.holds_per_minute(s.t_ns),
+            "hold_limit_ms": self.settings.hold_limit_ms,
+            "late_commands": self.gate.late,
+            "late_dropped": self.supervisor.late_dropped,
+            "last_command_age_ms": _ms_or_none(self.gate.last_age_ns),
+            "last_command_late_ms": _ms_or_none(self.supervisor.last_late_by_ns),
+            "usual_command_age_ms": _ms_or_none(self.supervisor.lateness.usual_ns),
             "last_command_seq": self.gate.last_command_seq,
             "capture_error": self.capture_error,
         }
@@ -344,16 +373,26 @@ class SurgerySite:
                 self.broadcast(EventMsg(kind="feedback_mode", detail=msg.mode, t_ns=now_ns))
             return
         if isinstance(msg, ControlMsg):
-            self.announce(self.gate.control(msg, now_ns))
+            self.announce(self.gate.control(msg, now_ns, by=msg.by or "the operation site"))
             return
+        late = self.gate.late
         if isinstance(msg, StopMsg):
             self.announce(self.gate.stop(msg, now_ns))
         else:
             ev = self.gate.command(msg, now_ns)
             if ev is not None:
                 self.announce(ev)
-        if msg.seq > 0:  # the operation site's seq-0 safe stops are not commands of the operator
+        # The operation site's seq-0 safe stops are not commands of the operator; a late command was not applied.
+        if msg.seq > 0 and self.gate.late == late:
             self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns())
+
+    def overtaken(self, msgs: list[CommandMsg | ControlMsg]) -> None:
+        """Messages a later stop overtook before they were applied (app/inbound.py): never applied; counted."""
+        for msg in msgs:
+            if isinstance(msg, CommandMsg):
+                self.superseded += 1
+            else:
+                log.warning("an arm sent before an emergency stop was dropped (%s)", msg.by or "the operation site")
 
     def control_lost(self, detail: str) -> None:
         """A control connection closed: stop and disarm (motion only after an explicit re-arm)."""
@@ -423,6 +462,8 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
             reply=ws.send_text,
             clock_ns=site.clock_ns,
             on_refused=refused,
+            stops_first=True,  # a stop behind queued commands is applied first; those commands are moot
+            on_superseded=lambda msgs, t: site.overtaken(msgs),
         )
     except WebSocketDisconnect as exc:
         detail = f"control connection closed (code {exc.code})"
@@ -448,8 +489,13 @@ def create_app(
         reconstructor = make_reconstructor(settings, world)
     site = SurgerySite(settings, world, tracker, reconstructor, clock_ns)
 
-    app = FastAPI(title="telecath surgery site", lifespan=site_lifespan(site))
+    app = FastAPI(title="telecath surgery site", lifespan=site_lifespan(site), **api_docs_options(settings.api_docs))
     app.state.site = site
+
+    def require_link_token(request: Request) -> None:
+        """Everything but /healthz needs the link token: ground truth and counters are not for the network."""
+        if not bearer_ok(request.headers.get("authorization", ""), settings.link_token):
+            raise HTTPException(401, "send 'Authorization: Bearer <link token>' (TELECATH_LINK_TOKEN)")
 
     @app.websocket("/ws/telemetry")
     async def telemetry(ws: WebSocket) -> None:
@@ -459,13 +505,13 @@ def create_app(
     async def control(ws: WebSocket) -> None:
         await _serve_control(site, ws)
 
-    @app.get("/api/truth")
+    @app.get("/api/truth", dependencies=[Depends(require_link_token)])
     async def truth() -> JSONResponse:
         if not hasattr(site.world, "truth"):
             return JSONResponse({"error": "this source has no ground truth"}, status_code=404)
         return JSONResponse(_jsonable(site.world.truth()))
 
-    @app.get("/api/status")
+    @app.get("/api/status", dependencies=[Depends(require_link_token)])
     async def status() -> JSONResponse:
         return JSONResponse(_jsonable(site.status()))
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,7 @@ def test_replay_reproduces_the_recorded_path(
     ctx.close()
 
 
+@pytest.mark.timeout(240)  # two viser pages rendered on the CPU
 def test_replay_page_opens_the_session_in_3d(
     surgery: Any, operation: Any, browser: Any, tmp_path: Path, tmo: Callable[[float], float], wait: Any
 ) -> None:
@@ -79,15 +81,19 @@ def test_replay_page_opens_the_session_in_3d(
     popup = popup_info.value
     page.wait_for_function("() => replay.scene3d && replay.scene3d.url", timeout=t)
     url = page.evaluate("() => replay.scene3d.url")
-    assert url.startswith("http://127.0.0.1:")
-    popup.wait_for_url(url, timeout=t)
+    # Through the operation site's own origin: the ticket is redeemed and leaves the address bar.
+    assert url.startswith("/3d/replay/") and "?ticket=" in url
+    popup.wait_for_url(o.base_url + url.split("?", 1)[0], timeout=t)
     x, y = tips[0][:2]  # paused at the start: the first recorded tip
     popup.wait_for_function(
         f"""() => {{ const m = window.__viserMutable; const o = m && m.nodeRefFromName['/catheter/tip'];
                 return o && o.visible && Math.abs(o.position.x - {x}) < 0.01
                        && Math.abs(o.position.y - {y}) < 0.01; }}""",
-        timeout=t,
+        timeout=int(tmo(60) * 1000),  # viser's client loads and renders on the CPU (SwiftShader): slow when busy
     )
+    # The popup is same-origin now (its opener's event loop): SwiftShader rendering it on the CPU would
+    # starve the reload below on a loaded machine. Done with it.
+    popup.close()
     # The live session of the simple 2D world has no 3D model: the page shows the server's reason.
     live = o.site.sessions.registry.sessions()[0].session_id
     page.goto(f"{o.base_url}/replay.html#join={o.tokens['observer']}&session={live}")
@@ -97,3 +103,42 @@ def test_replay_page_opens_the_session_in_3d(
     page.wait_for_function("() => replay.scene3d && replay.scene3d.error", timeout=t)
     assert "recording has no 3D data" in page.text_content("#open-3d-status")
     ctx.close()
+
+
+HOSTILE_NAME = (
+    '<iframe srcdoc="<script>parent.__pwned=1;alert(document.domain)</script>"></iframe>'
+    '<img src=x onerror="window.__pwned=2;alert(2)">[link](javascript:alert(3))'
+)
+
+
+def test_a_hostile_session_name_runs_no_script_in_the_3d_replay(
+    browser: Any, tmp_path: Path, tmo: Callable[[float], float]
+) -> None:
+    """Stored script injection (issue 15, item 6): viser's Markdown renders raw HTML, so the replay's title must
+    show a hostile session name as text. No dialog fires, no element of the name exists, the text is shown."""
+    from app.scene.replay import ReplayRegistry
+    from tests.scene.recordings import record_3d_session
+
+    t = int(tmo(20) * 1000)
+    db = tmp_path / "rec.sqlite"
+    record_3d_session(db, n=5, sid="evil", name=HOSTILE_NAME)
+    registry = ReplayRegistry()
+    # The replay starts its own asyncio loop; Playwright's sync API runs one in this thread: start it elsewhere.
+    pool = ThreadPoolExecutor(1)
+    replay = pool.submit(registry.open, db, "evil").result()
+    ctx = browser.new_context()
+    try:
+        page = ctx.new_page()
+        dialogs: list[str] = []
+        page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        page.goto(replay.url)
+        page.wait_for_function("() => document.body.innerText.includes('frames · ')", timeout=t)
+        assert page.evaluate("() => document.querySelectorAll('iframe[srcdoc], img[src=\"x\"]').length") == 0
+        assert page.evaluate("() => document.querySelectorAll('a[href^=\"javascript\"]').length") == 0
+        assert "<iframe srcdoc=" in page.inner_text("body")  # shown as the characters it is made of
+        assert page.evaluate("() => window.__pwned") is None
+        assert dialogs == []
+    finally:
+        ctx.close()
+        pool.submit(registry.stop_all).result()
+        pool.shutdown()

@@ -6,7 +6,6 @@ import asyncio
 import dataclasses
 import socket
 import struct
-import time
 from collections.abc import Awaitable, Callable
 
 import numpy as np
@@ -18,11 +17,12 @@ from app.igtl.bridge import (
     DEVICE_TDATA,
     DEVICE_TIP,
     DEVICE_TRACKING,
+    TRACKING_LOST_S,
     IgtlBridge,
     timing_metadata,
 )
 from app.igtl.handle import HandleMapping
-from app.igtl.header import Header, pack_header, pack_message, unix_ns_from_timestamp
+from app.igtl.header import Header, pack_header, pack_message, unix_ns_from_timestamp, unpack_header
 from app.igtl.messages import (
     PolyData,
     Status,
@@ -34,7 +34,7 @@ from app.igtl.messages import (
 )
 from app.igtl.server import REPLY_DEVICE
 from app.protocol.messages import CommandMsg, EventMsg, LinkMsg
-from app.protocol.telemetry import Relay, Stages
+from app.protocol.telemetry import Relay, Stages, Telemetry
 
 from .fakes import FakeSite, RawClient, shape_points, telemetry, timeout
 
@@ -62,7 +62,8 @@ async def connected(bridge: IgtlBridge, **kw: object) -> RawClient:
 def test_frame_messages_reach_a_client_with_capture_timestamps() -> None:
     async def main() -> None:
         site = FakeSite()
-        bridge = await started(site, mono_ns=lambda: 5_000, wall_ns=lambda: 5_000 + WALL_MINUS_MONO)
+        now = [5_000]
+        bridge = await started(site, mono_ns=lambda: now[0], wall_ns=lambda: now[0] + WALL_MINUS_MONO)
         c = await connected(bridge)
         pts = shape_points(90)
         site.push(telemetry(7, tip_mm=tuple(pts[-1]), shape=pts, t_capture_ns=10**9, offset_ns=2 * 10**9))
@@ -81,7 +82,8 @@ def test_frame_messages_reach_a_client_with_capture_timestamps() -> None:
             assert r.header.timestamp == raw.header.timestamp  # one timestamp per frame
         assert devices == [DEVICE_TIP, "CatheterTipPoint", "CatheterTipPosition", DEVICE_SHAPE]
         assert isinstance(m, PolyData) and len(m.points_mm) == 90
-        # 2D-only frame: no 3D messages, the tracking status turns NOT_FOUND
+        # 2D-only frames for TRACKING_LOST_S: no 3D messages, the tracking status turns NOT_FOUND
+        now[0] += int(TRACKING_LOST_S * 1e9)
         site.push(telemetry(8))
         raw, st = await c.recv()
         assert raw.header.device_name == DEVICE_TRACKING
@@ -94,6 +96,35 @@ def test_frame_messages_reach_a_client_with_capture_timestamps() -> None:
         await bridge.stop()
 
     run(main)
+
+
+def test_tracking_status_is_sent_on_change_only() -> None:
+    """docs/openigtlink.md: ``TelecathTracking`` is sent when 3D availability changes. With the stereo step on
+    every other frame (the default ``stereo_every=2``) 3D and 2D-only frames alternate: one OK, not 30 a second;
+    NOT_FOUND once 3D has been missing for TRACKING_LOST_S, OK again with the next 3D frame."""
+    bridge = IgtlBridge(0)
+    statuses: list[str] = []
+    publish = bridge.server.publish
+
+    def spy(key: object, data: bytes, *, sticky: bool = False) -> None:
+        if key == ("STATUS", DEVICE_TRACKING):
+            statuses.append(unpack_header(data).device_name)
+        publish(key, data, sticky=sticky)  # type: ignore[arg-type]
+
+    bridge.server.publish = spy  # type: ignore[method-assign]
+    pts = shape_points(20)
+    t = 0
+    for k in range(90):  # 3 s at 30 fps, 3D on every other frame
+        f = telemetry(k, tip_mm=tuple(pts[-1]), shape=pts) if k % 2 == 0 else telemetry(k)
+        bridge._send_frame(f, t)
+        t += 33_000_000
+    assert len(statuses) == 1 and bridge._has_3d is True
+    for k in range(90, 120):  # 1 s of 2D only
+        bridge._send_frame(telemetry(k), t)
+        t += 33_000_000
+    assert len(statuses) == 2 and bridge._has_3d is False
+    bridge._send_frame(telemetry(120, tip_mm=tuple(pts[-1]), shape=pts), t)
+    assert len(statuses) == 3 and bridge._has_3d is True
 
 
 def test_v3_every_message_carries_timing_metadata() -> None:
@@ -290,16 +321,18 @@ def test_other_transforms_reach_the_pose_hook_in_world_frame() -> None:
 
 
 def test_client_that_stops_reading_delays_nobody() -> None:
-    """A stalled client: publishing stays O(µs), a reading client gets every frame at once, the stalled
-    client's buffer stays bounded and, when it reads again, it gets the newest frame, not a backlog."""
+    """A stalled client: every frame still reaches, in order, the subscriber called right after the bridge (during
+    the same push) and a reading client (before the next frame is pushed); the stalled client's buffer stays
+    bounded and, when it reads again, it gets the newest frame, not a backlog. What happened is checked (frames,
+    order, counts), not how long a push took: timings are in bench/igtl.py."""
 
     async def main() -> None:
         site = FakeSite()
         arrivals: list[int] = []
 
-        class Browser:  # the browsers' stand-in: another subscriber on the same loop
-            def on_telemetry(self, frame: object, raw: bytes) -> None:
-                arrivals.append(time.perf_counter_ns())
+        class Browser:  # the browsers' stand-in: another subscriber on the same loop, called after the bridge
+            def on_telemetry(self, frame: Telemetry, raw: bytes) -> None:
+                arrivals.append(frame.frame_id)
 
             def on_message(self, msg: object) -> None:
                 pass
@@ -314,17 +347,14 @@ def test_client_that_stops_reading_delays_nobody() -> None:
         fast = await connected(bridge)
         pts = shape_points(90)
         n_frames = 400
-        push_ns = []
         for i in range(1, n_frames + 1):
-            t0 = time.perf_counter_ns()
             site.push(telemetry(i, tip_mm=(float(i), 0.0, 100.0), shape=pts))
-            push_ns.append(time.perf_counter_ns() - t0)
+            # the bridge's handler returned without waiting for the stalled socket: the next subscriber already
+            # has frame i, before this loop ran anything else
+            assert arrivals[-1] == i
             raw, tip = await fast.recv_until(DEVICE_TIP, seconds=2)
-            assert isinstance(tip, Transform) and tip.matrix[0, 3] == -float(i)
-        assert len(arrivals) == n_frames
-        # on_telemetry returns at once: the browser stand-in, called right after it, is not held up
-        assert sorted(push_ns)[len(push_ns) // 2] < 1_000_000 * timeout(1)
-        assert max(push_ns) < 20_000_000 * timeout(1)
+            assert isinstance(tip, Transform) and tip.matrix[0, 3] == -float(i)  # the reading client: every frame
+        assert arrivals == list(range(1, n_frames + 1))
         stats = {s["peer"]: s for s in bridge.server.stats()}
         slow = next(s for p, s in stats.items() if p.endswith(f":{stalled.getsockname()[1]}"))
         assert int(slow["overwritten"]) > 0  # stale frames were replaced, not queued

@@ -115,7 +115,9 @@ def test_stereo_telemetry_carries_shape_and_tip_near_the_truth(
                 m = tel.recv(timeout=tmo(5))
                 raw = m if isinstance(m, bytes) else None
             frames.append((decode_telemetry(raw), len(raw)))
-    truth = httpx.get(s.base_url + "/api/truth", timeout=tmo(5)).json()  # the catheter has not moved
+    truth = httpx.get(
+        s.base_url + "/api/truth", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=tmo(5)
+    ).json()  # the catheter has not moved
     tip_true = np.asarray(truth["tip_mm"])
     shape_true = np.asarray(truth["shape_mm"])
     assert s.site.settings.stereo_every == 2
@@ -244,7 +246,7 @@ def test_force_limit_stops_insertion_but_allows_retraction(
             assert s.site.supervisor.armed  # the force limit does not disarm
 
 
-def test_watchdog_stops_within_150_ms_of_the_last_command_when_the_link_is_cut(
+def test_watchdog_holds_within_150_ms_of_the_last_command_when_the_link_is_cut(
     surgery: Callable[..., Any], tmo: Callable[[float], float]
 ) -> None:
     from app.surgery_site.settings import DEFAULT_WATCHDOG_MS
@@ -259,13 +261,16 @@ def test_watchdog_stops_within_150_ms_of_the_last_command_when_the_link_is_cut(
                 recv_frame(tel, tmo(5), skip_images=True)
             # The link is cut: nothing more arrives (the socket stays open, so only the watchdog can notice).
             ev = recv_json(tel, lambda d: d["type"] == "event", tmo(5))
-            assert ev["kind"] == "watchdog_stop"
+            assert ev["kind"] == "hold"
             quiet_ms = (ev["t_ns"] - s.site.last_command.t_applied_ns) / 1e6
-            assert 95 <= quiet_ms <= 150 * tmo(1), f"watchdog stop {quiet_ms:.0f} ms after the last command"
-            st = recv_json(tel, lambda d: d["type"] == "status" and d["state"]["armed"] is False, tmo(5))
-            assert "watchdog" in st["state"]["disarm_reason"]
+            assert 95 <= quiet_ms <= 150 * tmo(1), f"hold {quiet_ms:.0f} ms after the last command"
+            st = recv_json(tel, lambda d: d["type"] == "status" and d["state"]["holding"], tmo(5))
+            assert st["state"]["armed"] and "link stalled" in s.site.world.update(time.monotonic_ns()).stopped_reason
+            # The link is back: the next fresh command resumes without a re-arm (the hold limit is 3 s).
             ctl.send(command(16, 10.0))
-            assert recv_json(ctl, lambda d: d["type"] == "error", tmo(5))["code"] == "not_armed"
+            ev = recv_json(tel, lambda d: d["type"] == "event", tmo(5))
+            assert ev["kind"] == "resume" and "resumed after the link stalled" in ev["detail"]
+            assert s.site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 10.0
 
 
 def test_feedback_mode_images_then_back_to_coordinates(
@@ -340,7 +345,10 @@ def test_video_source_serves_recorded_frames_with_the_stand_in_manipulator(
             ctl.send(command(1, 10.0))
             assert not sync(ctl, tmo(5))  # the stand-in manipulator takes the command (it moves no robot)
             assert s.site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 10.0
-    assert httpx.get(s.base_url + "/api/truth", timeout=tmo(5)).status_code == 404  # real frames: no truth
+    assert (
+        httpx.get(s.base_url + "/api/truth", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=tmo(5)).status_code
+        == 404
+    )  # real frames: no truth
 
 
 def test_bad_sources_get_a_clear_error() -> None:

@@ -3,9 +3,14 @@ the watchdog."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import struct
+import termios
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import httpx
@@ -13,8 +18,8 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection
 
-from app.protocol.messages import PingMsg, StopMsg, dump_message
-from tests.wsutil import bearer_ws, command, drive_until_tip_moves, recv_frame, recv_type
+from app.protocol.messages import ControlMsg, PingMsg, StopMsg, dump_message
+from tests.wsutil import bearer_ws, command, drive_until_tip_moves, recv_frame, recv_json, recv_type
 
 TOKEN = "test-link-token-0123456789"
 
@@ -46,7 +51,8 @@ def test_hello_chart_then_telemetry_at_frame_rate(surgery: Callable[..., Any], t
     ids = [f.frame_id for f in frames]
     assert ids == sorted(ids)
     span_s = (frames[-1].t_capture_ns - frames[0].t_capture_ns) / 1e9
-    assert 0.8 < span_s < 1.5, f"30 frame intervals took {span_s:.2f} s, expected ~1 s at 30 fps"
+    # never faster than 30 fps (a busy machine can only make it slower: the rate itself is bench/surgery_site.py's)
+    assert span_s > 0.8 * (ids[-1] - ids[0]) / 30, f"{ids[-1] - ids[0]} frame intervals took {span_s:.2f} s"
     f = frames[-1]
     assert f.tip_px is not None and f.manip is not None and f.stages is not None and f.force_n is not None
     assert f.t_capture_ns <= f.t_processed_ns <= f.t_sent_ns
@@ -100,19 +106,23 @@ def test_malformed_control_messages_are_answered_and_link_survives(
     assert s.site.bad_messages == 2
 
 
-def test_watchdog_stops_a_moving_catheter(surgery: Callable[..., Any], tmo: Callable[[float], float]) -> None:
+def test_watchdog_holds_a_moving_catheter(surgery: Callable[..., Any], tmo: Callable[[float], float]) -> None:
     s = surgery(watchdog_ms=150)
     with ws(s.ws_url + "/ws/telemetry") as tel, ws(s.ws_url + "/ws/control") as ctl:
         ctl.send(command(1, 10.0))
         t_sent = time.monotonic()
         ev = recv_type(tel, "event", tmo(5))
         quiet = time.monotonic() - t_sent
-        assert ev["kind"] == "watchdog_stop" and "no command" in ev["detail"]
+        assert ev["kind"] == "hold" and "holding: link stalled" in ev["detail"]
         assert quiet >= 0.14
+        st = recv_json(tel, lambda d: d["type"] == "status" and d["state"]["holding"], tmo(5))["state"]
+        assert st["armed"] and st["holds"] == 1 and st["holds_last_minute"] == 1 and st["hold_ms"] >= 140
         state = s.site.world.update(time.monotonic_ns())
         assert state.commanded_insert_mm_s == 0 and "watchdog" in state.stopped_reason
-        # Re-armed by the next command; idle at zero speed it does not fire again.
+        # The next fresh command ends the hold (a release here: no motion); idle at zero it does not fire again.
         ctl.send(command(2, 0.0))
+        ev = recv_type(tel, "event", tmo(5))
+        assert ev["kind"] == "resume" and "hold ended" in ev["detail"] and s.site.supervisor.armed
         deadline = time.monotonic() + 0.5
         while time.monotonic() < deadline:
             m = tel.recv(timeout=1)
@@ -123,7 +133,92 @@ def test_watchdog_stops_a_moving_catheter(surgery: Callable[..., Any], tmo: Call
 def test_truth_and_health_endpoints(surgery: Callable[..., Any], wait: Callable[..., Any]) -> None:
     s = surgery()
     wait(lambda: s.site.frames > 0, 5, "a first frame")
-    truth = httpx.get(s.base_url + "/api/truth", timeout=5).json()
+    truth = httpx.get(s.base_url + "/api/truth", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=5).json()
     assert len(truth["tip_px"]) == 2 and truth["depth_mm"] > 0
     health = httpx.get(s.base_url + "/healthz", timeout=5)
     assert health.status_code == 200 and health.json()["ok"] is True
+
+
+def test_a_stop_with_a_forged_log_line_in_its_reason_stops_and_logs_one_line(
+    surgery: Callable[..., Any], caplog: pytest.LogCaptureFixture, tmo: Callable[[float], float]
+) -> None:
+    """Issue 15, item 7: the reason used to be able to forge a "safety emergency_stop … (disarmed)" line; the stop
+    must still be applied (stopping always wins), its reason on one line."""
+    import logging
+
+    caplog.set_level(logging.INFO)
+    s = surgery()
+    forged = "ok\n2026-12-17 10:00:00,000 W app.surgery_site.server: safety emergency_stop: forged (disarmed)"
+    with ws(s.ws_url + "/ws/telemetry") as tel, ws(s.ws_url + "/ws/control") as ctl:
+        recv_frame(tel, tmo(5))
+        ctl.send(json.dumps({"v": 1, "type": "stop", "seq": 0, "reason": forged}))
+        ev = recv_type(tel, "event", tmo(5))
+    assert ev["kind"] == "stop" and "\n" not in ev["detail"]
+    assert not [line for line in caplog.text.splitlines() if line.startswith("2026-12-17 10:00:00")]
+    assert not [r for r in caplog.records if "\n" in r.getMessage()]
+
+
+def unacked_bytes(conn: ClientConnection) -> int:
+    """Bytes this connection sent that the peer's kernel has not acknowledged yet (Linux ``TIOCOUTQ``): 0 once
+    everything sent sits in the server's receive buffer."""
+    out = fcntl.ioctl(conn.socket.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
+    return int(struct.unpack("i", out)[0])
+
+
+@contextlib.contextmanager
+def loop_held(site: Any, timeout: float) -> Iterator[None]:
+    """Hold the surgery site's event loop (a callback blocks it on an event) so that what the test sends meanwhile
+    waits unread in the socket, as behind a busy loop; released on exit. Synchronised by events, not sleeps."""
+    loop = site._capture.loop
+    entered, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        entered.set()
+        release.wait(timeout)
+
+    loop.call_soon_threadsafe(hold)
+    assert entered.wait(timeout), "the surgery site's loop did not take the hold"
+    try:
+        yield
+    finally:
+        release.set()
+
+
+@pytest.mark.parametrize("urgent", ["stop", "emergency_stop"])
+def test_a_stop_behind_queued_commands_is_applied_first(
+    surgery: Callable[..., Any], tmo: Callable[[float], float], wait: Callable[..., Any], urgent: str
+) -> None:
+    """Issue 15, item 1 (the surgery site's side): a stop, or an emergency stop, that arrives behind a backlog of
+    commands (the site's loop was busy) is applied before them; the commands ahead of it are moot and never
+    applied (applied after the stop they would restart motion), and an ``arm`` ahead of an emergency stop must
+    not re-arm the rig after it (ahead of a plain stop it is kept, after the stop: armed and at rest, as sent).
+    The backlog reaches the server's socket while its loop is held, so it is read at once: without stops first
+    all 100 commands would be applied before the stop."""
+    s = surgery()
+    site = s.site
+    with ws(s.ws_url + "/ws/control") as ctl:
+        assert json.loads(ctl.recv(timeout=tmo(5)))["type"] == "status"
+        applied0, events0 = site.gate.commands, len(site.stops)
+        with loop_held(site, tmo(10)):
+            for seq in range(1, 51):
+                ctl.send(command(seq, 5.0))
+            ctl.send(dump_message(ControlMsg(action="arm")))
+            for seq in range(51, 101):
+                ctl.send(command(seq, 5.0))
+            ctl.send(
+                dump_message(StopMsg(seq=0, reason="backlog stop"))
+                if urgent == "stop"
+                else dump_message(ControlMsg(action="emergency_stop", by="test"))
+            )
+            ctl.send(dump_message(PingMsg(id=9, t0_ns=0)))
+            wait(lambda: unacked_bytes(ctl) == 0, 5, "the backlog in the server's receive buffer")
+        while (m := json.loads(ctl.recv(timeout=tmo(5))))["type"] != "pong":  # everything sent has been handled
+            assert m["type"] != "error", m
+        applied = site.gate.commands - applied0
+        kinds = [e.kind for e in site.stops[events0:]]
+        print(f"\n{urgent} behind 100 commands and an arm: {site.superseded} overtaken, {applied} applied, {kinds}")
+        assert (site.superseded, applied) == (100, 0)
+        assert kinds == (["stop", "arm"] if urgent == "stop" else ["emergency_stop"]), kinds
+        assert site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 0.0
+        assert site.supervisor.armed is (urgent == "stop")  # the arm before an emergency stop did not re-arm
+        assert site.status()["superseded_commands"] == 100
