@@ -48,3 +48,35 @@ def test_whoever_may_move_may_stop_and_emergency_stop(role: Role) -> None:
             assert is_allowed(role, Action.EMERGENCY_STOP, has_control)
     # An instructor may always stop, holding control or not.
     assert is_allowed(Role.INSTRUCTOR, Action.STOP, False) and is_allowed(Role.INSTRUCTOR, Action.EMERGENCY_STOP, False)
+
+
+def test_each_refusal_has_its_code_and_whole_reason() -> None:
+    cases = [
+        (Role.OBSERVER, Action.STOP, True, "observers cannot move the catheter; ask the instructor for a trainee link"),
+        (
+            Role.OBSERVER,
+            Action.COMMAND,
+            False,
+            "observers cannot move the catheter; ask the instructor for a trainee link",
+        ),
+        (
+            Role.TRAINEE,
+            Action.COMMAND,
+            False,
+            "command needs control, which you do not hold; ask the instructor for it",
+        ),
+        (
+            Role.INSTRUCTOR,
+            Action.COMMAND,
+            False,
+            "command needs control, which you do not hold; ask the instructor for it",
+        ),
+        (Role.TRAINEE, Action.SET_LINK, True, "trainees may not set link; only instructors may"),
+        (Role.TRAINEE, Action.EMERGENCY_STOP, False, "trainees may not emergency stop; only instructors may"),
+        (Role.OBSERVER, Action.EXPORT, False, "observers may not export; only instructors may"),
+    ]
+    for role, action, has_control, reason in cases:
+        with pytest.raises(PermissionDenied) as err:
+            check(role, action, has_control)
+        assert str(err.value) == reason and err.value.code == "forbidden", (role, action, has_control)
+    assert not is_allowed(Role.OBSERVER, Action.STOP, True)  # an observer never holds control's rights
