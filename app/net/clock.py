@@ -110,9 +110,7 @@ class ClockSync:
             return
         delays = sorted(x.delay_ns for x in s)
         cut = delays[len(delays) // 2]
-        pts = [x for x in s if x.delay_ns <= cut]
-        if len(pts) < 4:
-            return
+        pts = [x for x in s if x.delay_ns <= cut]  # at least len(s) // 2 + 1 >= 5 of the >= 8 samples
         t_ref = pts[0].t_local_ns
         # weight 1/bound^2: a sample's offset is known within delay/2
         w = [1.0 / max(x.delay_ns / 2, 1000.0) ** 2 for x in pts]
@@ -126,7 +124,7 @@ class ClockSync:
             return
         slope = sum(wi * (xi - mx) * (yi - my) for wi, xi, yi in zip(w, xs, ys, strict=True)) / sxx  # ns/s
         resid = sum(wi * (yi - my - slope * (xi - mx)) ** 2 for wi, xi, yi in zip(w, xs, ys, strict=True))
-        dof = max(1, len(pts) - 2)
+        dof = len(pts) - 2  # >= 3 (see pts)
         se = math.sqrt(resid / dof / sxx)  # ns/s
         self._skew = slope * 1e-9
         self._skew_err = se * 1e-9
