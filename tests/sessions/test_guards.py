@@ -171,3 +171,28 @@ def test_slowing_down_below_one_unit_is_allowed_at_once() -> None:
     sl.check(0.125, 0)  # a step of -0.5, more than max_step, but slowing down
     with pytest.raises(SafetyError):
         sl.check(0.375, 0)  # measured from 0.125
+
+
+def test_keyed_rate_limit_forgets_a_bucket_only_once_it_has_refilled() -> None:
+    from app.sessions.guards import KeyedRateLimit
+
+    t0 = 100 * 1_000_000_000
+    lim = KeyedRateLimit(rate_hz=2.0, burst=3, what="join", max_keys=1)
+    for _ in range(3):
+        lim.take("a", t0)
+    with pytest.raises(RateLimited, match="too many joins from too many places at once"):
+        lim.take("b", t0 + 1_400_000_000)  # "a" has 2.8 of 3 tokens back: still in use, kept
+    assert len(lim) == 1
+    lim.take("b", t0 + 1_600_000_000)  # "a" is full again (idle): forgotten, room for "b"
+    assert len(lim) == 1 and lim.refused == 1
+
+
+def test_keyed_rate_limit_keeps_ten_thousand_keys_by_default() -> None:
+    from app.sessions.guards import KeyedRateLimit
+
+    lim = KeyedRateLimit(rate_hz=1.0, burst=1, what="join")
+    for k in range(10_000):
+        lim.take(f"k{k}", 0)
+    with pytest.raises(RateLimited, match="too many joins"):
+        lim.take("one more", 0)
+    assert len(lim) == 10_000

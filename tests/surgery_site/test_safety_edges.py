@@ -231,3 +231,63 @@ def test_watchdog_limits_and_reasons() -> None:
     idle.feed(0)
     assert idle.check(10 * S, moving=False) is None and idle.fired_count == 0
     assert idle.check(10 * S, moving=True) is not None and idle.fired_count == 1
+
+
+# ---- what the status reports, and long stalls to the millisecond --------------------------------------------
+
+
+def test_status_fields_stay_booleans_and_an_arm_clears_the_reason() -> None:
+    """``holding``, ``force_limited`` and ``disarm_reason`` go out in the surgery site's status as they are."""
+    s = SafetySupervisor(Watchdog(100), force_limit_n=1.0)
+    assert s.force_limited is False and s.holding is False
+    s.arm(0, "dr. i")
+    assert s.disarm_reason == "" and s.armed is True
+    s.filter_command(10.0, 0.0, True, 1.0, 1)
+    assert s.force_limited is True
+    s.filter_command(10.0, 0.0, True, 0.1, 2)
+    assert s.force_limited is False
+    s.tick(200 * MS, moving=True, inserting=True, force_n=None)
+    assert s.holding is True
+    s.filter_command(10.0, 0.0, True, None, 210 * MS)
+    assert s.holding is False
+
+
+def test_a_slow_insertion_is_stopped_at_the_limit_too() -> None:
+    assert sup().filter_command(0.5, 0.0, True, 1.0, 0)[0] == 0.0
+
+
+def test_each_hold_is_counted() -> None:
+    s = sup()
+    for k in range(3):
+        s.filter_command(10.0, 0.0, True, None, k * S)
+        assert s.tick(k * S + 100 * MS, moving=True, inserting=True, force_n=None) is not None
+    assert s.holds == 3 and s.holds_per_minute(3 * S) == 3
+
+
+def test_long_stalls_are_reported_to_the_millisecond() -> None:
+    """Stalls, windows and limits of a thousand seconds keep every millisecond in what they say."""
+    base = 5_000 * S
+    s = SafetySupervisor(Watchdog(1_000_000), force_limit_n=1.0, start_armed=True, hold_limit_ms=2_000_000)
+    s.filter_command(10.0, 0.0, True, None, base)
+    hold = s.tick(base + 1_000_000 * MS, moving=True, inserting=True, force_n=None)
+    assert (
+        hold is not None and "link stalled 1000000 ms (no fresh command within the 1000000 ms watchdog" in hold.reason
+    )
+    _, _, resumed = s.filter_command(10.0, 0.0, True, None, base + 1_500_000 * MS)
+    assert resumed is not None and resumed.reason == "resumed after the link stalled 1500000 ms"
+    assert s.tick(base + 1_500_001 * MS, moving=True, inserting=True, force_n=None) is None  # fed: no hold
+    s.tick(base + 2_500_001 * MS, moving=True, inserting=True, force_n=None)  # quiet 1000000 ms: hold again
+    assert s.holding and s.hold_ms(base + 2_500_001 * MS) == 1_000_001.0  # since the last fresh command
+    assert s.tick(base + 3_500_000 * MS, moving=False, inserting=False, force_n=None) is None  # at the limit
+    end = s.tick(base + 3_500_001 * MS + 1, moving=False, inserting=False, force_n=None)
+    assert end == SafetyEvent(
+        "hold_timeout",
+        "holding for 2000001 ms, longer than the hold limit of 2000000 ms: disarmed; re-arm to move",
+        base + 3_500_001 * MS + 1,
+        disarmed=True,
+    )
+    w = Watchdog(1_000_000)
+    w.feed(base)
+    assert w.check(base + 1_000_001 * MS, moving=True) == (
+        "watchdog: no command for 1000001 ms while moving (limit 1000000 ms)"
+    )
