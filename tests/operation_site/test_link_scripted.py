@@ -82,12 +82,14 @@ class Watch:
 
     def __init__(self) -> None:
         self.frames: list[bytes] = []
+        self.received: list[int] = []
         self.messages: list[BaseModel] = []
         self.states: list[LinkMsg] = []
         self.changed = asyncio.Event()
 
     def on_frame(self, raw: bytes, t_received_ns: int) -> None:
         self.frames.append(raw)
+        self.received.append(t_received_ns)
         self.changed.set()
 
     def on_message(self, msg: BaseModel) -> None:
@@ -116,11 +118,24 @@ def settings(url: str, **kw: Any) -> OperationSettings:
     return OperationSettings(link_token=TEST_TOKEN, surgery_url=url, **kw)
 
 
+class Ticks:
+    """The link's clock: a counter, so a test can tell which reading stamped what."""
+
+    def __init__(self) -> None:
+        self.now = 10**12
+
+    def __call__(self) -> int:
+        self.now += 1000
+        return self.now
+
+
 def run(body: Callable[[Peer, SurgeryLink, Watch], Awaitable[None]], **kw: Any) -> None:
     async def main() -> None:
         async with peer() as p:
             watch = Watch()
-            link = SurgeryLink(settings(p.url, **kw), watch.on_frame, watch.on_message, watch.on_state)
+            link = SurgeryLink(
+                settings(p.url, **kw), watch.on_frame, watch.on_message, watch.on_state, clock_ns=Ticks()
+            )
             link.start()
             try:
                 await asyncio.wait_for(body(p, link, watch), scaled(30))
@@ -149,6 +164,9 @@ def test_nothing_is_sent_or_relayed_before_the_hello() -> None:
         await tws.send(b"\x02" * 44)
         await watch.until(lambda: watch.frames, "a frame")
         assert watch.frames == [b"\x02" * 44]
+        clock = link.clock_ns
+        assert isinstance(clock, Ticks) and 10**12 < watch.received[0] <= clock.now  # stamped by the link's clock
+        assert watch.received[0] % 1000 == 0
         await link.send(StopMsg(seq=2))
         while not p.commands:
             await get(p.pings)  # the stop arrives on the control socket, among the pings
@@ -240,10 +258,18 @@ def test_refusals_bad_messages_and_events_from_the_surgery_site(caplog: pytest.L
         assert link.bad_messages == 2 and link.up  # the link survives what it cannot parse
         errors = [m for m in watch.messages if isinstance(m, ErrorMsg)]
         assert [e.code for e in errors] == ["not_armed"] * 3
-        levels = [r.levelno for r in caplog.records if "refused a message (not_armed" in r.getMessage()]
-        assert levels == [logging.WARNING, logging.DEBUG, logging.DEBUG]  # one warning, then quiet
-        assert "1 so far on this link" in caplog.text and "3 so far on this link" in caplog.text
-        assert sum("bad message from the surgery site" in r.getMessage() for r in caplog.records) == 2
+        refusals = [(r.levelno, r.getMessage()) for r in caplog.records if "refused a message" in r.getMessage()]
+        assert refusals == [  # one warning, then quiet
+            (logging.WARNING, "surgery site refused a message (not_armed, 1 so far on this link): disarmed"),
+            (logging.DEBUG, "surgery site refused a message (not_armed, 2 so far on this link): disarmed"),
+            (logging.DEBUG, "surgery site refused a message (not_armed, 3 so far on this link): disarmed"),
+        ]
+        bad = [r.getMessage() for r in caplog.records if "bad message" in r.getMessage()]
+        assert bad == [
+            "bad message from the surgery site (bad_json): not JSON: Expecting property name enclosed in double "
+            "quotes: line 1 column 2 (char 1)",
+            "bad message from the surgery site (bad_json): a message must be a JSON object, got list",
+        ]
 
     run(body)
 
