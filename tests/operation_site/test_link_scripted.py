@@ -8,7 +8,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import ssl
 from collections.abc import AsyncIterator, Awaitable, Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -43,12 +45,14 @@ class Peer:
         self.pings: asyncio.Queue[PingMsg] = asyncio.Queue()
         self.commands: list[BaseModel] = []
         self.auth: list[str | None] = []
+        self.extensions: list[str | None] = []
         self.refuse = False  # answer the handshake with 403
         self.url = ""
 
     async def handler(self, ws: ServerConnection) -> None:
         assert ws.request is not None
         self.auth.append(ws.request.headers.get("Authorization"))
+        self.extensions.append(ws.request.headers.get("Sec-WebSocket-Extensions"))
         if ws.request.path == "/ws/telemetry":
             await self.telemetry.put(ws)
             await ws.wait_closed()
@@ -69,11 +73,13 @@ class Peer:
 
 
 @contextlib.asynccontextmanager
-async def peer() -> AsyncIterator[Peer]:
+async def peer(tls: ssl.SSLContext | None = None) -> AsyncIterator[Peer]:
     p = Peer()
-    async with serve(p.handler, "127.0.0.1", 0, process_request=p.process_request, compression=None) as server:
+    async with serve(
+        p.handler, "127.0.0.1", 0, process_request=p.process_request, compression=None, ssl=tls, max_size=None
+    ) as server:
         port = server.sockets[0].getsockname()[1]  # type: ignore[index]
-        p.url = f"ws://127.0.0.1:{port}"
+        p.url = f"{'wss' if tls else 'ws'}://127.0.0.1:{port}"
         yield p
 
 
@@ -129,9 +135,11 @@ class Ticks:
         return self.now
 
 
-def run(body: Callable[[Peer, SurgeryLink, Watch], Awaitable[None]], **kw: Any) -> None:
+def run(
+    body: Callable[[Peer, SurgeryLink, Watch], Awaitable[None]], tls: ssl.SSLContext | None = None, **kw: Any
+) -> None:
     async def main() -> None:
-        async with peer() as p:
+        async with peer(tls) as p:
             watch = Watch()
             link = SurgeryLink(
                 settings(p.url, **kw), watch.on_frame, watch.on_message, watch.on_state, clock_ns=Ticks()
@@ -172,6 +180,7 @@ def test_nothing_is_sent_or_relayed_before_the_hello() -> None:
             await get(p.pings)  # the stop arrives on the control socket, among the pings
         assert p.commands == [StopMsg(seq=2)]
         assert p.auth == [f"Bearer {TEST_TOKEN}", f"Bearer {TEST_TOKEN}"]
+        assert p.extensions == [None, None]  # no permessage-deflate offered: it costs CPU and delay
 
     run(body)
 
@@ -305,3 +314,55 @@ def test_back_off_doubles_while_refused_and_restarts_once_the_link_was_up() -> N
         assert link.retry_delay_s == 0.01 and link.attempts == 0
 
     run(body, backoff_initial_s=0.01, backoff_max_s=0.04)
+
+
+def test_messages_up_to_the_size_limit_pass_and_a_larger_one_drops_the_link() -> None:
+    """Up to MAX_MESSAGE_BYTES + 1024 (a chart PNG and its JSON) arrives; one byte more closes the link (1009)."""
+    from app.protocol.messages import MAX_MESSAGE_BYTES
+
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, _ = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up, "the link to come up")
+        biggest = b"\x01" * (MAX_MESSAGE_BYTES + 1024)
+        await tws.send(biggest)
+        await watch.until(lambda: watch.frames, "the biggest frame")
+        assert watch.frames == [biggest] and link.up
+        await tws.send(biggest + b"\x01")
+        await watch.until(lambda: not link.up, "the link to drop")
+        assert link.state.state == "down" and "1009" in link.state.detail
+        assert len(watch.frames) == 1
+
+    run(body)
+
+
+def test_a_wss_link_checks_the_surgery_sites_certificate_against_the_given_ca(tmp_path: Path) -> None:
+    import trustme
+
+    ca = trustme.CA()
+    ca.cert_pem.write_to_path(tmp_path / "ca.pem")
+    server_tls = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    ca.issue_cert("127.0.0.1").configure_cert(server_tls)
+
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, _ = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up, "the link to come up over TLS")
+        assert p.url.startswith("wss://")
+
+    run(body, tls=server_tls, surgery_ca=tmp_path / "ca.pem")
+
+    async def untrusted() -> None:  # without the CA the certificate is refused: the link never comes up
+        async with peer(server_tls) as p:
+            watch = Watch()
+            link = SurgeryLink(settings(p.url), watch.on_frame, watch.on_message, watch.on_state)
+            link.start()
+            try:
+                down = await watch.until(
+                    lambda: next((st for st in watch.states if st.state == "down"), None), "the refusal"
+                )
+                assert "CERTIFICATE_VERIFY_FAILED" in down.detail and p.telemetry.empty()
+            finally:
+                await link.stop()
+
+    asyncio.run(untrusted())
