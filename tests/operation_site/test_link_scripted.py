@@ -366,3 +366,58 @@ def test_a_wss_link_checks_the_surgery_sites_certificate_against_the_given_ca(tm
                 await link.stop()
 
     asyncio.run(untrusted())
+
+
+def test_the_link_runs_as_one_named_task_until_stopped(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="app.operation_site.link")
+
+    async def main() -> None:
+        async with peer() as p:
+            watch = Watch()
+            link = SurgeryLink(settings(p.url), watch.on_frame, watch.on_message, watch.on_state)
+            await link.stop()  # stopping a link that never started is fine
+            link.start()
+            try:
+                tws, _ = await get(p.telemetry), await get(p.control)
+                await tws.send(HELLO)
+                await watch.until(lambda: link.up, "the link to come up")
+                assert [t.get_name() for t in asyncio.all_tasks()].count("surgery-link") == 1
+                assert watch.states[-1] == LinkMsg(state="up", detail=f"connected to {p.url}", surgery=p.url)
+                assert f"link up connected to {p.url}" in [r.getMessage() for r in caplog.records]
+            finally:
+                await link.stop()
+            assert "surgery-link" not in [t.get_name() for t in asyncio.all_tasks()]
+
+    asyncio.run(main())
+
+
+def test_a_lost_connection_and_an_unreachable_address_say_which() -> None:
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, _ = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up, "the link to come up")
+        tws.transport.abort()  # no closing handshake: the TCP connection just ends
+        down = await watch.until(lambda: next((s for s in watch.states if s.state == "down"), None), "down")
+        assert down.detail.startswith("connection lost (") and down.detail.endswith("; retrying in 0.01 s")
+
+    run(body, backoff_initial_s=0.01)
+
+    import socket
+
+    with socket.socket() as probe:  # a port nobody listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+
+    async def unreachable() -> None:
+        watch = Watch()
+        url = f"ws://127.0.0.1:{port}"
+        link = SurgeryLink(settings(url), watch.on_frame, watch.on_message, watch.on_state)
+        link.start()
+        try:
+            down = await watch.until(lambda: next((s for s in watch.states if s.state == "down"), None), "down")
+        finally:
+            await link.stop()
+        assert down.detail.startswith(f"cannot reach {url}: ConnectionRefusedError: ")
+        assert f"; is `telecath surgery-site` running at {url}? check --surgery; retrying in 0.1 s" in down.detail
+
+    asyncio.run(unreachable())
