@@ -123,6 +123,9 @@ def test_the_drift_fit_needs_eight_exchanges_over_the_minimum_span() -> None:
     short = ClockSync()
     drifting(short, [*times[:7], 5 * S - 1], 50e-6)
     assert short.skew_ppm == 0.0  # a nanosecond short does not
+    late = ClockSync()  # the span is the time between the first and the last, wherever they lie
+    drifting(late, [1000 * S + t for t in [*times[:7], 5 * S - 1]], 50e-6)
+    assert late.skew_ppm == 0.0
     quick = ClockSync(drift_min_span_ns=7 * S // 10)
     drifting(quick, [k * S // 10 for k in range(8)], -20e-6)
     assert quick.skew_ppm == pytest.approx(-20.0, abs=0.05)
