@@ -55,6 +55,13 @@ TEST_TOKEN = "test-link-token-0123456789"
 # Timings belong in bench/; a test decides on what happened.
 settings.register_profile("telecath", deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("telecath")
+# scripts/mutation runs pytest with --hypothesis-profile=mutation: the same examples for every mutant (derandomized,
+# so a mutant's verdict does not depend on a random seed), fewer of them (each mutant reruns its tests; the
+# deterministic edge tests carry the boundaries), and no example database (a failure found against one mutant must
+# not leak into the next one's run).
+settings.register_profile(
+    "mutation", settings.get_profile("telecath"), derandomize=True, max_examples=25, database=None
+)
 
 
 def wait_until(predicate: Callable[[], Any], seconds: float, what: str, interval_s: float = 0.005) -> Any:
