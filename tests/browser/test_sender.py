@@ -51,7 +51,9 @@ def test_worker_sender_measures_its_interval_and_blur_releases_the_deadman(
         wait(lambda: site.world.truth()["depth_mm"] > depth0 + 1, 10, "the held key to insert")
         page.wait_for_function("() => telecath.sender.intervals.length >= 10", timeout=t)
         page.wait_for_function("() => /^every \\d+ ms \\(p99 \\d+, max \\d+\\)$/.test(telecath.sender.text)", timeout=t)
-        assert page.inner_text("#sender") == page.evaluate("() => telecath.sender.text")
+        # both read in one task: the Worker's next tick cannot update the readout between them
+        shown, text = page.evaluate("() => [document.querySelector('#sender').innerText, telecath.sender.text]")
+        assert shown == text
 
         # Focus lost while the key is still down: an explicit stop, and no moving command after it.
         stops = len(site.stops)

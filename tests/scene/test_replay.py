@@ -213,8 +213,11 @@ def test_replay_controls_from_a_viewer_gui(
                 await v._ws.send(msgspec.msgpack.encode(msg))
 
             # Bad values from a client are refused; the replay keeps serving.
+            # (each refusal is awaited before the next update: viser may coalesce two updates of one widget)
             await send("speed", "9x")
+            await asyncio.to_thread(wait_for, lambda: "speed '9x' refused" in caplog.text, 5, "the 9x refusal")
             await send("slider", float("nan"))
+            await asyncio.to_thread(wait_for, lambda: "seek to nan refused" in caplog.text, 5, "the nan refusal")
             await send("speed", "0.5x")
             await asyncio.to_thread(wait_for, lambda: replay.clock.speed == 0.5, 5, "speed 0.5x")
             assert not replay.stopped.is_set() and replay.seeks_done == seeks

@@ -119,8 +119,8 @@ def test_a_hold_says_how_long_since_the_last_fresh_command_and_the_window() -> N
     ev = s.tick(130 * MS, moving=True, inserting=True, force_n=None)
     assert ev == SafetyEvent(
         "hold",
-        "holding: link stalled 110 ms (no fresh command within the 100 ms watchdog window); decelerating to a "
-        "standstill, still armed: the next fresh command resumes",
+        "holding: link stalled 110 ms (no fresh command within the 100 ms watchdog window); stopping, still "
+        "armed: the next fresh command resumes",
         130 * MS,
         disarmed=False,
     )
