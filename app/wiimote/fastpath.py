@@ -1,10 +1,11 @@
-"""Compiled (numba) kernels for the per-frame hot path: assignment, Gauss-Newton pose, covariance, Kalman step.
+"""Compiled (numba) kernels for the per-frame hot path: assignment, Gauss-Newton pose, covariance, Kalman step,
+the two-model filter's mixing.
 
 At 4 points, 6x6 and 12x12 matrices, numpy's per-call overhead (about 1 µs a call, some 150 calls a frame)
 is what a frame costs in Python; these kernels do the same arithmetic in one compiled call each. They mirror the
 numpy reference code line by line (``pose_calibrated.gauss_newton``, ``kalman.PoseKalman``,
-``correspondence.CorrespondenceTracker.assign``, ``kalman.cov_beacon_cam_from_information``), which stays the
-specification and the fallback: ``tests/wiimote/test_fastpath.py`` checks both give the same numbers.
+``correspondence.CorrespondenceTracker.assign``, ``kalman.cov_beacon_cam_from_information``, ``imm.PoseIMM``),
+which stays the specification and the fallback: ``tests/wiimote/test_fastpath.py`` checks both give the same numbers.
 
 The kernels are used only after :func:`warm_up` compiled them (or loaded them from numba's on-disk cache):
 a cold compile takes seconds, so nothing compiles behind a caller's back; ``bench/pose.py`` warms up, a
@@ -63,6 +64,10 @@ def warm_up() -> float:
         200.0,
     )
     predicted(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), t, t, 0.01)
+    two = np.zeros((2, 3))
+    quats = np.array([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    imm_mix(two, two, quats, two, np.stack([np.eye(12), np.eye(12)]), np.full((2, 2), 0.5))
+    combine_poses(R, t, R, t, 0.5)
     _ready = True
     return time.perf_counter() - t0
 
@@ -205,6 +210,27 @@ def _chol_solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
             s -= L[k, i] * x[k]
         x[i] = s / L[i, i]
     return x, True
+
+
+@njit(cache=True)
+def _chol_logdet(A: np.ndarray) -> float:
+    """log det of a symmetric positive definite A (its Cholesky factor's diagonal); inf if not positive."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    out = 0.0
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if s <= 0.0:
+                    return np.inf
+                L[i, i] = math.sqrt(s)
+                out += 2.0 * math.log(L[i, i])
+            else:
+                L[i, j] = s / L[j, j]
+    return out
 
 
 @njit(cache=True)
@@ -376,8 +402,9 @@ def kalman_step(
     cov: np.ndarray,
     gate: float,
 ) -> Any:
-    """Mirror of ``PoseKalman._predict`` + the update of ``PoseKalman.update``:
-    (p, v, q, w, P, chi2, status) with status 0 = fused, 1 = beyond the gate, 2 = singular innovation."""
+    """Mirror of ``PoseKalman._predict`` + the update of ``PoseKalman.update``: (p, v, q, w, P, chi2, logdet,
+    status) with status 0 = fused, 1 = beyond the gate, 2 = singular innovation; ``logdet`` is log det of the
+    innovation covariance (for a model's likelihood, :mod:`app.wiimote.imm`)."""
     p = p.copy()
     v = v.copy()
     q = q.copy()
@@ -416,13 +443,14 @@ def kalman_step(
             S[a, b] = P[idx[a], idx[b]] + cov[a, b]
     Si, ok = _chol_inv(S)
     if not ok:
-        return p, v, q, w, P, np.inf, 2
+        return p, v, q, w, P, np.inf, np.inf, 2
     chi2 = 0.0
     for a in range(6):
         for b in range(6):
             chi2 += y[a] * Si[a, b] * y[b]
+    logdet = _chol_logdet(S)
     if chi2 > gate:
-        return p, v, q, w, P, chi2, 1
+        return p, v, q, w, P, chi2, logdet, 1
     K = _mm(PH, Si)
     dx = np.zeros(12)
     for a in range(12):
@@ -438,7 +466,7 @@ def kalman_step(
     for a in range(12):
         for b in range(12):
             Pn[a, b] = 0.5 * ((P[a, b] - KHP[a, b]) + (P[b, a] - KHP[b, a]))
-    return p, v, q, w, Pn, chi2, 0
+    return p, v, q, w, Pn, chi2, logdet, 0
 
 
 @njit(cache=True)
@@ -449,3 +477,54 @@ def predicted(q: np.ndarray, w: np.ndarray, p: np.ndarray, v: np.ndarray, dt: fl
     for i in range(3):
         pn[i] = p[i] + v[i] * dt
     return R, pn
+
+
+@njit(cache=True)
+def imm_mix(p: np.ndarray, v: np.ndarray, q: np.ndarray, w: np.ndarray, P: np.ndarray, wts: np.ndarray) -> Any:
+    """Mirror of ``PoseIMM._mix`` for two models: ``p, v, w`` (2, 3), ``q`` (2, 4), ``P`` (2, 12, 12) and
+    ``wts[i, j]`` = μ_i|j; returns the mixed (p, v, q, w, P), model j's mixture in its own tangent space."""
+    R = np.empty((2, 3, 3))
+    R[0] = quat_to_mat(q[0])
+    R[1] = quat_to_mat(q[1])
+    po, vo, qo, wo, Po = np.empty((2, 3)), np.empty((2, 3)), np.empty((2, 4)), np.empty((2, 3)), np.empty((2, 12, 12))
+    for j in range(2):
+        ds = np.zeros((2, 12))
+        for i in range(2):
+            if i == j:
+                continue
+            th = log_so3(_tmm(R[j], R[i]))
+            for a in range(3):
+                ds[i, a] = p[i, a] - p[j, a]
+                ds[i, 3 + a] = v[i, a] - v[j, a]
+                ds[i, 6 + a] = th[a]
+                ds[i, 9 + a] = w[i, a] - w[j, a]
+        mean = np.zeros(12)
+        for i in range(2):
+            for a in range(12):
+                mean[a] += wts[i, j] * ds[i, a]
+        Pn = np.zeros((12, 12))
+        for i in range(2):
+            for a in range(12):
+                ea = ds[i, a] - mean[a]
+                for b in range(12):
+                    Pn[a, b] += wts[i, j] * (P[i, a, b] + ea * (ds[i, b] - mean[b]))
+        for a in range(12):
+            for b in range(12):
+                Po[j, a, b] = 0.5 * (Pn[a, b] + Pn[b, a])
+        for a in range(3):
+            po[j, a] = p[j, a] + mean[a]
+            vo[j, a] = v[j, a] + mean[3 + a]
+            wo[j, a] = w[j, a] + mean[9 + a]
+        qo[j] = mat_to_quat(_mm(R[j], exp_so3(mean[6], mean[7], mean[8])))
+    return po, vo, qo, wo, Po
+
+
+@njit(cache=True)
+def combine_poses(Ra: np.ndarray, ta: np.ndarray, Rb: np.ndarray, tb: np.ndarray, wb: float) -> Any:
+    """Mirror of ``imm._combine``: the pose ``wb`` of the way from a to b (a's tangent space)."""
+    th = log_so3(_tmm(Ra, Rb))
+    R = _mm(Ra, exp_so3(wb * th[0], wb * th[1], wb * th[2]))
+    t = np.empty(3)
+    for i in range(3):
+        t[i] = ta[i] + wb * (tb[i] - ta[i])
+    return R, t

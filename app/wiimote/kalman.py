@@ -169,7 +169,10 @@ class PoseKalman:
         self.resets = 0  # re-initialisations (gap, gate or singular innovation), for diagnostics
         self.gated = 0  # updates whose innovation was beyond the gate (bounded by inflating their covariance)
         self.partial_updates = 0  # reprojection updates from fewer than 4 LEDs
-        self.last_chi2 = float("nan")
+        self.point_updates = 0  # reprojection updates of any size (a planar beacon's 4-LED frames too)
+        self.last_chi2 = float("nan")  # the last update's innovation χ² (before any inflation)
+        self.last_logdet = float("nan")  # and log det of its innovation covariance (a model likelihood, imm.py)
+        self.last_gated = False  # whether the last update was beyond the gate
         self._gated_run = 0
 
     @property
@@ -270,6 +273,8 @@ class PoseKalman:
         except np.linalg.LinAlgError:
             return self._init(t_ns, meas, cov)
         self.last_chi2 = chi2
+        self.last_logdet = float(np.linalg.slogdet(Pm[np.ix_(idx, idx)] + cov)[1])
+        self.last_gated = alpha > 1.0
         if alpha > 1.0:
             self.gated += 1
             self._gated_run += 1
@@ -335,6 +340,7 @@ class PoseKalman:
                     alpha, _, self.last_chi2 = _inflation(A, Rm, r, gate)
                 except np.linalg.LinAlgError:
                     return self.pose()
+                self.last_logdet = float(np.linalg.slogdet(A + Rm)[1])
             try:
                 Si = np.linalg.inv(A + alpha * Rm)
             except np.linalg.LinAlgError:
@@ -345,8 +351,10 @@ class PoseKalman:
             delta = dx[idx]
             if np.abs(step[:3]).max() < 1e-4 and np.abs(step[3:]).max() < 1e-8:
                 break
-        self.partial_updates += 1
-        if alpha is not None and alpha > 1.0:
+        self.partial_updates += k < 4
+        self.point_updates += 1
+        self.last_gated = alpha is not None and alpha > 1.0
+        if self.last_gated:
             self.gated += 1
         self._apply(dx, Rn)
         P = Pm - K @ H @ Pm[idx, :]
@@ -363,7 +371,7 @@ class PoseKalman:
             F0[6:9, 9:12] = np.eye(3) * dt
             self._f_cache = (dt, F0)
         assert self._q_cache is not None
-        p, v, q, w, P, chi2, status = fastpath.kalman_step(
+        p, v, q, w, P, chi2, logdet, status = fastpath.kalman_step(
             self.p,
             self.v,
             self.q,
@@ -378,11 +386,13 @@ class PoseKalman:
             self.settings.gate_chi2,
         )
         self.last_chi2 = float(chi2)
+        self.last_logdet = float(logdet)
         if status == 1:
             return None  # beyond the gate: the reference path bounds the update (rare, so numpy is fine)
         if status != 0:
             return self._init(t_ns, meas, cov)
         self._gated_run = 0
+        self.last_gated = False
         self.t_ns = t_ns
         self.p, self.v, self.q, self.w, self.P = p, v, q, w, P
         return Pose(quat_to_matrix(q), p.copy())
@@ -390,6 +400,7 @@ class PoseKalman:
     def _init(self, t_ns: int, meas: Pose, cov: F64) -> Pose:
         self.t_ns = t_ns
         self._gated_run = 0
+        self.last_chi2, self.last_logdet, self.last_gated = float("nan"), float("nan"), False
         self.p = meas.t.copy()
         self.v = np.zeros(3)
         self.q = matrix_to_quat(meas.R)

@@ -72,6 +72,7 @@ class PosePipeline:
         max_reproj_px: float = 5.0,
         hold_s: float = 0.5,
         lost_after: int = 3,
+        point_updates: bool | None = None,
     ) -> None:
         self.beacon = beacon
         self.leds = beacon.points
@@ -85,6 +86,9 @@ class PosePipeline:
         self._last: tuple[int, Pose] | None = None
         self.lost_after = lost_after
         self._bad_run = 0
+        # a planar beacon's 4-LED pose is two-fold ambiguous: fuse its tracked frames through their reprojection
+        # from the prediction (the branch the prediction is on) instead of a per-frame pose that must pick one
+        self.point_updates = beacon.planar if point_updates is None else point_updates
 
     def reset(self) -> None:
         self._last = None
@@ -108,7 +112,8 @@ class PosePipeline:
             return FrameResult(t_ns, None, None, n)
         obj = self.leds[a.led_index]
         leds_seen = tuple(int(i) for i in a.led_index)
-        if len(obj) == 3 and self.kalman is not None:
+        partial = len(obj) == 3 or (self.point_updates and a.mode == "tracked")
+        if partial and self.kalman is not None:
             if predicted is None:  # no state to take the partial frame from: never start on 3 points
                 return FrameResult(t_ns, None, None, n, a.mode)
             out = self.kalman.update_points(t_ns, a.image_px, obj, self.camera, self.sigma_px)
