@@ -4,14 +4,16 @@ the simulated Wiimote (simulation: not like for like with the paper's real Wiimo
 Variation matrix (:data:`VARIATIONS`): beacon shapes, LED dropouts, faster motion, noise, distance, with the
 estimator on a mis-specified rig (wrong intrinsics and σ) and every frame scored (held and moving; a frame
 without a pose counts as the last one shown); per axis median, p99 and max of |error|, the frames with fewer
-than 4 LEDs, per seed and the worst seed, against per-frame PnP on the same frames and the baseline row of the
-same run. The Kalman noise is tuned with ``--tune`` on :data:`TUNING_SEEDS` only; figures come from
+than 4 LEDs, per seed and the worst seed, for the two-model (still/moving IMM) filter against per-frame PnP and
+the one-model Kalman filter on the same frames, and the baseline row of the same run; per row also what an
+unbiased estimator at the one-frame Cramér-Rao bound would score on the ratio targets
+(:func:`unbiased_floor`). The filter is tuned with ``--tune`` on :data:`TUNING_SEEDS` only; figures come from
 :data:`EVAL_SEEDS`.
 
 A robot-arm-like sweep (:func:`app.wiimote.simulated.robot_sweep`: 12 known stations 1-2 m from the beacon,
 held 1.2 s, smooth 0.8 s moves) is rendered by the simulator into byte-exact HID reports at 100 Hz with
 0.5 px Gaussian noise and integer quantisation; the real decoder, correspondence tracker, every pose method and
-the Kalman filter run on them in the same run. Errors are measured while a station is held (from 0.3 s after
+the filters run on them in the same run. Errors are measured while a station is held (from 0.3 s after
 arrival, as a robot measurement would be), against the simulator's ground truth, for the beacon in the camera
 frame (``T_cam_beacon``, OpenCV axes: x right, y down, z depth), as in Table 1: mean |error| and standard
 deviation per axis, translation in cm, rotation (about the camera's x, y, z axes) in degrees.
@@ -27,6 +29,7 @@ Usage: ``.venv/bin/python bench/pose.py [--quick] [--tune] [--matrix-only]``; wr
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 import time
@@ -42,6 +45,7 @@ from results_io import write_results
 from app.wiimote import reports as rp
 from app.wiimote.beacon import DEFAULT_BEACON, PLANAR_BEACON, Beacon
 from app.wiimote.camera import PAPER_CAMERA, IRCamera
+from app.wiimote.imm import IMMSettings, PoseIMM
 from app.wiimote.kalman import KalmanSettings, PoseKalman, measurement_cov
 from app.wiimote.pipeline import PosePipeline, make_solver
 from app.wiimote.pose import Pose, pose_covariance
@@ -58,6 +62,7 @@ TARGET_T_CM = (0.04, 0.04, 0.5)
 TARGET_ROT_DEG = 0.05
 
 
+@functools.lru_cache(maxsize=48)  # the tuning grid scores the same frames many times
 def render(
     beacon: Beacon,
     seconds: float,
@@ -107,13 +112,15 @@ def effective_averaging(
     frames: int = 600,
     seed: int = 1,
     settings: KalmanSettings | None = None,
+    imm: IMMSettings | None = None,
 ) -> np.ndarray:
-    """Per-axis variance reduction of the Kalman filter on camera-frame translation, static pose, CRLB noise."""
+    """Per-axis variance reduction of the filter (``imm`` given: the two-model one) on camera-frame
+    translation, static pose, CRLB noise."""
     rng = np.random.default_rng(seed)
     T = pose_cb.inverse()
     cov = measurement_cov(T, beacon.points, PAPER_CAMERA, sigma)
     L = np.linalg.cholesky(cov + 1e-15 * np.eye(6))
-    kf = PoseKalman(settings)
+    kf: PoseKalman | PoseIMM = PoseIMM(imm) if imm is not None else PoseKalman(settings)
     raw, filt = [], []
     for k in range(frames):
         d = L @ rng.standard_normal(6)
@@ -139,6 +146,7 @@ def run(
     crlb = np.array([np.sqrt(np.diag(pose_covariance(f[2], beacon.points, PAPER_CAMERA, sigma))[3:]) for f in hold])
     crlb_t = np.sqrt(np.mean(crlb**2, axis=0))
     n_eff = effective_averaging(beacon, sigma, hold[len(hold) // 2][2], settings=settings)
+    n_eff_imm = effective_averaging(beacon, sigma, hold[len(hold) // 2][2], imm=IMMSettings())
     out: dict = {
         "beacon": [list(p) for p in beacon.leds_mm],
         "planar": beacon.planar,
@@ -149,13 +157,14 @@ def run(
         "crlb_t_cm": (crlb_t / 10).tolist(),
         "kalman_effective_averaging": n_eff.tolist(),
         "crlb_t_filtered_cm": (crlb_t / np.sqrt(n_eff) / 10).tolist(),
+        "imm_effective_averaging": n_eff_imm.tolist(),
+        "crlb_t_imm_cm": (crlb_t / np.sqrt(n_eff_imm) / 10).tolist(),
         "methods": {},
     }
     for m in methods:
-        for filt in ("none", "kalman"):
-            pipe = PosePipeline(
-                beacon, make_solver(m), PoseKalman(settings) if filt == "kalman" else None, sigma_px=sigma
-            )
+        for filt in ("none", "kalman", "imm"):
+            kf = {"none": None, "kalman": PoseKalman(settings), "imm": PoseIMM()}[filt]
+            pipe = PosePipeline(beacon, make_solver(m), kf, sigma_px=sigma)
             dts, drs, times, cpu, missing, mv_t, mv_r = [], [], [], [], 0, [], []
             for t_ns, pts, truth, in_hold in frames:
                 t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
@@ -189,7 +198,9 @@ def run(
                 "missing_hold_frames": missing,
                 "moving_t_rms_cm": (np.sqrt(np.mean(np.square(mv_t), axis=0)) / 10).tolist(),
                 "moving_rot_rms_deg": np.sqrt(np.mean(np.square(mv_r), axis=0)).tolist(),
-                "rms_over_bound": (rms_t / (crlb_t / (np.sqrt(n_eff) if filt == "kalman" else 1.0))).tolist(),
+                "rms_over_bound": (
+                    rms_t / (crlb_t / np.sqrt({"none": 1.0, "kalman": n_eff, "imm": n_eff_imm}[filt]))
+                ).tolist(),
             }
     return out
 
@@ -225,6 +236,11 @@ def table(name: str, res: dict) -> str:
     lines.append(
         f"{'CRLB / Kalman averaging':26s} {'':23s} {cf[0]:7.3f} {cf[1]:7.3f} {cf[2]:7.3f}   "
         f"(N_eff {ne[0]:.1f}, {ne[1]:.1f}, {ne[2]:.1f})"
+    )
+    ci, ni = res["crlb_t_imm_cm"], res["imm_effective_averaging"]
+    lines.append(
+        f"{'CRLB / IMM averaging':26s} {'':23s} {ci[0]:7.3f} {ci[1]:7.3f} {ci[2]:7.3f}   "
+        f"(N_eff {ni[0]:.1f}, {ni[1]:.1f}, {ni[2]:.1f})"
     )
     return "\n".join(lines)
 
@@ -270,12 +286,16 @@ VARIATIONS: dict[str, Variation] = {
         camera=PAPER_CAMERA, sigma_px=math.sqrt(0.6**2 + 1.0 / 12.0), note="reference: what mis-specification costs"
     ),
 }
-ESTIMATORS = ("calibrated + Kalman", "per-frame PnP (SQPnP)")
+# [0] is scored against the targets and [1] (no filter) is the same-run baseline; [2] is the one-model
+# constant-velocity filter this replaced (process noise 2000 mm/s², 0.5 rad/s²), for the before/after.
+ESTIMATORS = ("calibrated + IMM", "per-frame PnP (SQPnP)", "calibrated + one-model Kalman")
 
 
-def _estimator(name: str, v: Variation, settings: KalmanSettings | None) -> PosePipeline:
-    if name == "calibrated + Kalman":
-        return PosePipeline(v.beacon, make_solver("calibrated"), PoseKalman(settings), sigma_px=v.sigma_px)
+def _estimator(name: str, v: Variation, settings: IMMSettings | None) -> PosePipeline:
+    if name == ESTIMATORS[0]:
+        return PosePipeline(v.beacon, make_solver("calibrated"), PoseIMM(settings), sigma_px=v.sigma_px)
+    if name == ESTIMATORS[2]:
+        return PosePipeline(v.beacon, make_solver("calibrated"), PoseKalman(), sigma_px=v.sigma_px)
     return PosePipeline(v.beacon, make_solver("sqpnp"), None, sigma_px=v.sigma_px)
 
 
@@ -313,6 +333,7 @@ def score(frames: list, pipe: PosePipeline) -> dict:
         "rot_max_deg": np.max(er_a, axis=0).tolist(),
         "gated_updates": None if kf is None else kf.gated,
         "partial_updates": None if kf is None else kf.partial_updates,
+        "point_updates": None if kf is None else kf.point_updates,
         "filter_resets": None if kf is None else kf.resets,
     }
 
@@ -332,6 +353,30 @@ def _worst(per_seed: dict[str, dict]) -> dict:
     return out
 
 
+def unbiased_floor(frames: list, beacon: Beacon, sigma_px: float, draws: int = 20, seed: int = 0) -> dict:
+    """What the targets' ratios are for an unbiased estimator at the one-frame Cramér-Rao bound on these
+    frames: each frame's error drawn from N(0, σ_i²) per axis, σ_i from that frame's true pose (4 LEDs; the
+    frames with fewer use their 4-LED bound, which flatters them). Median over ``draws`` Monte-Carlo runs.
+
+    A single Gaussian has p99/median = 2.576/0.674 = 3.82 whatever its σ; the frames' σ_i differ (1-2 m,
+    tilts), a scale mixture, which only raises it. So below 3 the target is out of reach for any unbiased
+    estimator that does not beat the bound; a filter beats it by averaging, more on held frames than on moves,
+    which widens the mixture again."""
+    sig = np.array([np.sqrt(np.diag(pose_covariance(f[2], beacon.points, PAPER_CAMERA, sigma_px))[3:]) for f in frames])
+    rng = np.random.default_rng(seed)
+    p99, mx = [], []
+    for _ in range(draws):
+        e = np.abs(rng.standard_normal(sig.shape)) * sig
+        med = np.median(e, axis=0)
+        p99.append(np.percentile(e, 99, axis=0) / med)
+        mx.append(e.max(axis=0) / med)
+    return {
+        "p99_over_median": np.median(p99, axis=0).tolist(),
+        "max_over_median": np.median(mx, axis=0).tolist(),
+        "gaussian_p99_over_median": 2.5758 / 0.6745,
+    }
+
+
 def _ratios(r: dict) -> dict:
     med = np.array(r["t_median_mm"])
     return {
@@ -343,7 +388,7 @@ def _ratios(r: dict) -> dict:
 def matrix(
     seconds: float,
     seeds: tuple[int, ...],
-    settings: KalmanSettings | None = None,
+    settings: IMMSettings | None = None,
     rows: tuple[str, ...] | None = None,
     estimators: tuple[str, ...] = ESTIMATORS,
 ) -> dict:
@@ -352,7 +397,7 @@ def matrix(
     for name, v in VARIATIONS.items():
         if rows is not None and name not in rows:
             continue
-        per: dict[str, dict[str, dict]] = {e: {} for e in ESTIMATORS}
+        per: dict[str, dict[str, dict]] = {e: {} for e in estimators}
         checks: dict[str, dict] = {}
         for seed in seeds:
             frames = render(
@@ -372,8 +417,14 @@ def matrix(
                 "p99_le_pnp_p99": bool(all(a <= c for a, c in zip(k["t_p99_mm"], b["t_p99_mm"], strict=True))),
                 "max_le_pnp_max": bool(all(a <= c for a, c in zip(k["t_max_mm"], b["t_max_mm"], strict=True))),
             }
+        floor = unbiased_floor(
+            render(v.beacon, seconds, v.noise_px, seeds[0], camera=v.camera, dropout=v.dropout, speed=v.speed,
+                   depth_mm=v.depth_mm),
+            v.beacon, math.sqrt(v.noise_px**2 + 1.0 / 12.0),
+        ) if len(estimators) > 1 else None  # fmt: skip
         out[name] = {
             "note": v.note,
+            "unbiased_one_frame_floor": floor,
             "per_seed": per,
             "worst_seed": {e: _worst(per[e]) for e in estimators},
             "targets_per_seed": checks,
@@ -391,9 +442,10 @@ def matrix(
 def matrix_table(mx: dict) -> str:
     e0 = ESTIMATORS[0]
     lines = [
-        "\n== variation matrix: calibrated + Kalman, worst evaluation seed, every frame (mm, |error| per axis) ==",
+        f"\n== variation matrix: {e0}, worst evaluation seed, every frame (mm, |error| per axis) ==",
         f"{'variation':36s} {'<4 LED':>6s} {'median x,y,z':>17s} {'p99 x,y,z':>17s} {'max x,y,z':>18s}"
-        f" {'p99/med':>5s} {'max/med':>6s} {'PnP max x,y,z':>18s} {'p99 vs base':>11s}",
+        f" {'p99/med':>5s} {'max/med':>6s} {'PnP p99 x,y,z':>17s} {'PnP max x,y,z':>18s} {'1-model p99':>17s}"
+        f" {'1-model max':>17s} {'floor p99/med':>13s} {'p99 vs base':>11s}",
     ]
 
     def f3(a: list, w: int = 5, d: int = 1) -> str:
@@ -401,29 +453,60 @@ def matrix_table(mx: dict) -> str:
 
     for name, row in mx.items():
         k, b = row["worst_seed"][e0], row["worst_seed"][ESTIMATORS[1]]
+        o = row["worst_seed"].get(ESTIMATORS[2], {"t_p99_mm": [math.nan] * 3, "t_max_mm": [math.nan] * 3})
+        fl = (row.get("unbiased_one_frame_floor") or {}).get("p99_over_median", [math.nan])
         lines.append(
             f"{name:36s} {k['frames_lt4_leds']:6.0f} {f3(k['t_median_mm'])} {f3(k['t_p99_mm'])} "
-            f"{f3(k['t_max_mm'], 5, 1)} {max(k['p99_over_median']):5.1f} {max(k['max_over_median']):6.1f} "
-            f"{f3(b['t_max_mm'], 5, 1)} {max(row.get('p99_vs_baseline', [float('nan')])):11.2f}"
+            f"{f3(k['t_max_mm'], 5, 1)} {max(k['p99_over_median']):5.2f} {max(k['max_over_median']):6.2f} "
+            f"{f3(b['t_p99_mm'])} {f3(b['t_max_mm'], 5, 1)} {f3(o['t_p99_mm'])} {f3(o['t_max_mm'])} {min(fl):13.2f}"
+            f" {max(row.get('p99_vs_baseline', [float('nan')])):11.2f}"
         )
     return "\n".join(lines)
 
 
+def still_rotation_deg(seconds: float, seed: int, settings: IMMSettings | None) -> float:
+    """Table-1 style: worst-axis mean |rotation error| (deg) of calibrated + IMM on held 4-LED frames of the
+    exact model at 0.5 px (what :func:`run` reports), on ``seed``."""
+    frames = render(DEFAULT_BEACON, seconds, 0.5, seed)
+    pipe = PosePipeline(DEFAULT_BEACON, make_solver("calibrated"), PoseIMM(settings), sigma_px=math.sqrt(0.25 + 1 / 12))
+    drs = []
+    for t_ns, pts, truth, in_hold in frames:
+        res = pipe.process(t_ns, pts)
+        if in_hold and len(pts) == 4 and res.filtered is not None:
+            drs.append(np.abs(errors(res.filtered, truth)[1]))
+    return float(np.mean(drs, axis=0).max())
+
+
+TUNE_ROWS = ("baseline", "dropout 3 %", "faster motion 2.5x")
+
+
 def tune(seconds: float) -> dict:
-    """Grid over the Kalman process noise on the tuning seeds only; objective: the worst row's worst-axis p99
-    over baseline, dropout and fast motion (every frame counted). Prints the grid; returns the best settings."""
-    rows = ("baseline", "dropout 3 %", "faster motion 2.5x")
+    """Grid over the two-model filter (still and moving process noise, switching rate) on the tuning seeds only.
+
+    Objective: the worst row's worst-axis p99 (z divided by 10, as depth is 10x less certain) over
+    :data:`TUNE_ROWS`, every frame counted; constraint: Table-1 still rotation ≤ the 0.05° target on the
+    first tuning seed. Prints the grid; returns it and the best settings."""
     grid = []
-    for acc in (100.0, 500.0, 2000.0):
-        for ang in (0.1, 0.5, 2.0):
-            st = KalmanSettings(accel_mm_s2=acc, ang_accel_rad_s2=ang)
-            mx = matrix(seconds, TUNING_SEEDS, st, rows, ESTIMATORS[:1])
-            obj = max(max(np.array(r["worst_seed"][ESTIMATORS[0]]["t_p99_mm"]) / [1, 1, 10]) for r in mx.values())
-            grid.append({"accel_mm_s2": acc, "ang_accel_rad_s2": ang, "objective": float(obj)})
-            print(f"accel {acc:6.0f} ang {ang:4.1f}: worst p99 (z/10) {obj:.3f} mm")
-    best = min(grid, key=lambda g: g["objective"])
+    for still in ((5.0, 0.003), (20.0, 0.01), (80.0, 0.03)):
+        for moving in ((2000.0, 0.5), (4000.0, 1.0)):
+            for rate in (1.0, 4.0):
+                st = IMMSettings(
+                    still=KalmanSettings(accel_mm_s2=still[0], ang_accel_rad_s2=still[1]),
+                    moving=KalmanSettings(accel_mm_s2=moving[0], ang_accel_rad_s2=moving[1]),
+                    to_moving_hz=rate,
+                    to_still_hz=rate,
+                )
+                mx = matrix(seconds, TUNING_SEEDS, st, TUNE_ROWS, ESTIMATORS[:1])
+                obj = max(max(np.array(r["worst_seed"][ESTIMATORS[0]]["t_p99_mm"]) / [1, 1, 10]) for r in mx.values())
+                rot = still_rotation_deg(seconds, TUNING_SEEDS[0], st)
+                g = {"still": still, "moving": moving, "switch_hz": rate, "objective": float(obj), "still_rot_deg": rot}
+                grid.append(g)
+                print(f"still {still} moving {moving} switch {rate:3.1f} Hz: worst p99 (z/10) {obj:.3f} mm, "
+                      f"still rotation {rot:.3f}°", flush=True)  # fmt: skip
+    ok = [g for g in grid if g["still_rot_deg"] <= TARGET_ROT_DEG] or grid
+    best = min(ok, key=lambda g: g["objective"])
     print("best:", best)
-    return {"seeds": TUNING_SEEDS, "rows": rows, "grid": grid, "best": best}
+    return {"seeds": TUNING_SEEDS, "rows": TUNE_ROWS, "grid": grid, "best": best, "filter": "IMMSettings"}
 
 
 def main() -> int:
@@ -462,13 +545,13 @@ def main() -> int:
     }
     for name, res in results.items():
         print(table(name, res))
-    k = results["default (non-coplanar)"]["methods"]["calibrated/kalman"]
+    k = results["default (non-coplanar)"]["methods"]["calibrated/imm"]
     ok_t = all(a <= b for a, b in zip(k["t_mean_cm"], TARGET_T_CM, strict=True))
     ok_r = max(k["rot_mean_deg"]) <= TARGET_ROT_DEG
     ok_b = max(k["rms_over_bound"]) <= 1.5
     ok_us = k["cpu_us_median"] <= 100.0
     verdict = {"translation_target": ok_t, "rotation_target": ok_r, "within_1.5x_bound": ok_b, "le_100us": ok_us}
-    print("\ncalibrated + Kalman vs targets:", verdict)
+    print("\ncalibrated + IMM vs targets:", verdict)
     try:
         import os
 
@@ -486,8 +569,9 @@ def main() -> int:
                 "tuning": list(TUNING_SEEDS),
                 "evaluation": list(seeds),
                 "table1": args.seed,
-                "note": "KalmanSettings were tuned on the tuning seeds (bench/pose.py --tune); every figure"
-                " here is from evaluation seeds",
+                "note": "IMMSettings (the two-model filter) were tuned on the tuning seeds (bench/pose.py"
+                " --tune, bench/results/pose_tuning.json); the one-model KalmanSettings by the previous --tune on"
+                " the same seeds; every figure here is from evaluation seeds",
             },
             "rig": {
                 "true_camera": {"fx": RIG_CAMERA.fx, "fy": RIG_CAMERA.fy, "cx": RIG_CAMERA.cx, "cy": RIG_CAMERA.cy},
@@ -499,7 +583,9 @@ def main() -> int:
             "matrix": mx,
             "matrix_worst_row": worst_name,
             "matrix_targets": {
-                "p99_le_3x_median": "p99 |error| <= 3x median, every axis (a Gaussian error has 3.82x)",
+                "p99_le_3x_median": "p99 |error| <= 3x median, every axis (a Gaussian error has 3.82x; see"
+                " unbiased_one_frame_floor per row: met only where a systematic error, here the rig's wrong"
+                " intrinsics, dominates the median)",
                 "max_le_6x_median": "max |error| <= 6x median, every axis",
                 "p99_le_pnp_p99/max_le_pnp_max": "no worse than per-frame PnP of the same points",
             },

@@ -193,23 +193,29 @@ def _stereo_matrix() -> Row:
 
 def _pose() -> Row:
     d = _load("pose.json")
-    m = d["results"]["default (non-coplanar)"]["methods"]["calibrated/kalman"]
+    m = d["results"]["default (non-coplanar)"]["methods"]["calibrated/imm"]
     t_mm = ", ".join(f"{10 * x:.2g}" for x in m["t_mean_cm"])
     paper = ", ".join(f"{10 * x:.3g}" for x in d["paper"]["t_mean_cm"])
 
-    def worst(row: str) -> tuple[str, str]:
-        w = d["matrix"][row]["worst_seed"]["calibrated + Kalman"]
-        return (", ".join(f"{x:.2g}" for x in w["t_p99_mm"]), ", ".join(f"{x:.3g}" for x in w["t_max_mm"]))
+    def worst(row: str) -> tuple[str, str, float, float]:
+        w = d["matrix"][row]["worst_seed"]["calibrated + IMM"]
+        return (
+            ", ".join(f"{x:.2g}" for x in w["t_p99_mm"]),
+            ", ".join(f"{x:.3g}" for x in w["t_max_mm"]),
+            max(w["p99_over_median"]),
+            max(w["max_over_median"]),
+        )
 
     worst_name = d["matrix_worst_row"]
-    wp99, wmax = worst(worst_name)
-    dp99, dmax = worst("dropout 3 %")
+    wp99, wmax, wr99, wrmax = worst(worst_name)
+    dp99, dmax, dr99, drmax = worst("dropout 3 %")
     return (
         "Wiimote pose (Table 1 of paper 001; simulation, the paper is real hardware)",
-        f"still frames, exact model: Kalman-filtered error ({t_mm}) mm and ≤ {max(m['rot_mean_deg']):.3f}° vs the "
-        f"paper's ({paper}) mm; variation matrix, every frame, mis-specified rig, worst of "
-        f"{len(d['seeds']['evaluation'])} held-out seeds: worst row {worst_name} p99 ({wp99}) mm, max ({wmax}) mm; "
-        f"3 % LED dropouts p99 ({dp99}) mm, max ({dmax}) mm; {m['cpu_us_median']:.0f} µs CPU per frame",
+        f"still frames, exact model: two-model (IMM) filtered error ({t_mm}) mm and ≤ {max(m['rot_mean_deg']):.3f}° "
+        f"vs the paper's ({paper}) mm; variation matrix, every frame, mis-specified rig, worst of "
+        f"{len(d['seeds']['evaluation'])} held-out seeds: worst row {worst_name} p99 ({wp99}) mm, max ({wmax}) mm "
+        f"(p99/median {wr99:.2f}, max/median {wrmax:.2f}); 3 % LED dropouts p99 ({dp99}) mm, max ({dmax}) mm "
+        f"(p99/median {dr99:.2f}, max/median {drmax:.2f}); {m['cpu_us_median']:.0f} µs CPU per frame",
         "`bench/pose.py`",
         ["pose.json", "pose_tuning.json"],
     )

@@ -87,7 +87,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default="calibrated",
         help="pose solver (default calibrated)",
     )
-    p.add_argument("--filter", choices=["kalman", "none"], default="kalman", help="smoothing (default kalman)")
+    p.add_argument(
+        "--filter",
+        choices=["imm", "kalman", "none"],
+        default="imm",
+        help="smoothing: imm = two-model still/moving filter, kalman = one constant-velocity model (default imm)",
+    )
     p.add_argument("--sigma-px", type=float, default=0.58, help="pixel noise the Kalman filter assumes (default 0.58)")
     p.add_argument("--out", required=True, help="poses CSV: t,tx_mm,ty_mm,tz_mm,rx_deg,ry_deg,rz_deg")
     p.set_defaults(func=_cmd_pose)
@@ -294,15 +299,15 @@ def iter_ir_frames(lines: TextIO) -> Iterator[tuple[int, float, np.ndarray] | tu
 
 def _cmd_pose(args: argparse.Namespace) -> int:
     from app.wiimote.beacon import load_beacon
+    from app.wiimote.imm import PoseIMM
     from app.wiimote.kalman import PoseKalman
     from app.wiimote.pipeline import PosePipeline, make_solver
 
     beacon = load_beacon(args.beacon)
     if args.method == "ippe" and not beacon.planar:
         raise ConfigError("--method ippe needs a planar beacon (all 4 LEDs in one plane); use sqpnp or calibrated")
-    pipe = PosePipeline(
-        beacon, make_solver(args.method), PoseKalman() if args.filter == "kalman" else None, sigma_px=args.sigma_px
-    )
+    kf = {"imm": PoseIMM, "kalman": PoseKalman}.get(args.filter)
+    pipe = PosePipeline(beacon, make_solver(args.method), kf() if kf else None, sigma_px=args.sigma_px)
     try:
         src = open(args.ir)  # noqa: SIM115 - closed below
     except OSError as exc:

@@ -52,10 +52,10 @@ class IMMSettings:
     two). Values: ``bench/pose.py --tune`` on its tuning seeds (``bench/results/pose_tuning.json``).
     """
 
-    still: KalmanSettings = field(default_factory=lambda: KalmanSettings(accel_mm_s2=20.0, ang_accel_rad_s2=0.01))
-    moving: KalmanSettings = field(default_factory=lambda: KalmanSettings(accel_mm_s2=2000.0, ang_accel_rad_s2=0.5))
-    to_moving_hz: float = 2.0
-    to_still_hz: float = 2.0
+    still: KalmanSettings = field(default_factory=lambda: KalmanSettings(accel_mm_s2=5.0, ang_accel_rad_s2=0.003))
+    moving: KalmanSettings = field(default_factory=lambda: KalmanSettings(accel_mm_s2=4000.0, ang_accel_rad_s2=1.0))
+    to_moving_hz: float = 1.0
+    to_still_hz: float = 1.0
     min_weight: float = 1e-3
     reinit_after: int = 8  # consecutive moving-model fixes beyond its gate that re-initialise (80 ms)
 
@@ -112,9 +112,10 @@ class PoseIMM:
 
     def prior(self, t_ns: int) -> tuple[Pose, F64] | None:
         """The μ-weighted prediction and its 12x12 covariance (spread of the two means included)."""
-        pr = [m.prior(t_ns) for m in self.models]
-        if pr[0] is None or pr[1] is None:
+        p0, p1 = (m.prior(t_ns) for m in self.models)
+        if p0 is None or p1 is None:
             return None
+        pr = (p0, p1)
         j = int(np.argmax(self.mu))
         ref = pr[j][0]
         ds = [_delta_pose(ref, p[0], self.models[i]) for i, p in enumerate(pr)]

@@ -15,6 +15,7 @@ import numpy.typing as npt
 from app.wiimote.beacon import Beacon
 from app.wiimote.camera import PAPER_CAMERA, IRCamera
 from app.wiimote.correspondence import CorrespondenceTracker
+from app.wiimote.imm import PoseIMM
 from app.wiimote.kalman import PoseKalman, cov_beacon_cam_from_information, measurement_cov
 from app.wiimote.pose import Pose, PoseSolver, reprojection_error
 from app.wiimote.pose_calibrated import CalibratedSolver
@@ -66,7 +67,7 @@ class PosePipeline:
         self,
         beacon: Beacon,
         solver: PoseSolver,
-        kalman: PoseKalman | None = None,
+        kalman: PoseKalman | PoseIMM | None = None,
         camera: IRCamera = PAPER_CAMERA,
         sigma_px: float = 0.58,
         max_reproj_px: float = 5.0,

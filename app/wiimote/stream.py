@@ -13,7 +13,7 @@ neutral pose before the first), and ``buttons`` stay live.
 Usage (the scene helper)::
 
     sim = SimulatedWiimote()                       # or: WiimoteReader(hid_opener())
-    stream = WiimotePoseStream(sim)                # default beacon, calibrated solver, Kalman filter
+    stream = WiimotePoseStream(sim)                # default beacon, calibrated solver, two-model (IMM) filter
     stream.start(asyncio.get_running_loop(), on_sample)   # on_sample(PoseSample) runs on the loop
     sim.nudge(dz=10)                               # 10 mm toward the beacon; thread-safe
     stream.latest()                                # newest PoseSample or None
@@ -39,6 +39,7 @@ from app.wiimote import reports as rp
 from app.wiimote.beacon import DEFAULT_BEACON, Beacon
 from app.wiimote.camera import PAPER_CAMERA, IRCamera
 from app.wiimote.device import WiimoteReader
+from app.wiimote.imm import PoseIMM
 from app.wiimote.kalman import PoseKalman
 from app.wiimote.pipeline import PosePipeline
 from app.wiimote.pose import Pose, PoseSolver
@@ -91,7 +92,7 @@ class WiimotePoseStream:
         device: WiimoteReader | SimulatedWiimote,
         beacon: Beacon | None = None,
         solver: PoseSolver | None = None,
-        filter: PoseKalman | str | None = "kalman",
+        filter: PoseKalman | PoseIMM | str | None = "imm",
         camera: IRCamera = PAPER_CAMERA,
         sigma_px: float = 0.58,
     ) -> None:
@@ -103,7 +104,11 @@ class WiimotePoseStream:
             self.simulator = None
         self.reader = device
         self.beacon = beacon or DEFAULT_BEACON
-        kalman = PoseKalman() if filter == "kalman" else (filter if isinstance(filter, PoseKalman) else None)
+        kalman: PoseKalman | PoseIMM | None
+        if isinstance(filter, (PoseKalman, PoseIMM)):
+            kalman = filter
+        else:
+            kalman = {"imm": PoseIMM, "kalman": PoseKalman}[filter]() if filter else None
         self.pipeline = PosePipeline(self.beacon, solver or CalibratedSolver(), kalman, camera, sigma_px)
         self._lock = threading.Lock()
         self._latest: PoseSample | None = None
