@@ -57,9 +57,9 @@ def _jump_bound_mm(f: PoseIMM, t_ns: int) -> float:
 @settings(max_examples=30, deadline=None)
 @given(h=hand, seed=st.integers(0, 2**16), drop=st.integers(0, 3), noise=st.floats(0.0, 1.0))
 def test_a_3_led_frame_moves_the_output_no_further_than_the_gate_allows(h, seed, drop, noise):
-    """The frame after a dropout: three true LEDs (with noise) never make the output jump (issue 17: 30-77 mm
-    spikes after 3-LED frames came from an ambiguous 3-point solve); the jump is bounded by the gate and, for
-    a settled filter, is a few mm at most, never a re-initialisation."""
+    """The frame after a dropout: three true LEDs (with noise up to 1 px) never make the output jump (issue 17:
+    30-77 mm spikes after 3-LED frames came from an ambiguous 3-point solve); the jump is within the gate's
+    bound and under 5 mm, never a re-initialisation."""
     truth = h.pose()
     f = _settled(truth, seed)
     t = 60 * 10_000_000
@@ -73,7 +73,7 @@ def test_a_3_led_frame_moves_the_output_no_further_than_the_gate_allows(h, seed,
     assert out is not None and f.resets == 0 and f.partial_updates == 1
     jump = float(np.linalg.norm(out.t - before.t))
     assert jump <= bound
-    assert bound < 30.0  # a settled filter's gate is tight: mm, not the tens of mm of a wrong 3-point pose
+    assert jump < 5.0  # true LEDs move a settled filter by mm at most, not the tens of mm of a wrong 3-point pose
 
 
 @settings(max_examples=30, deadline=None)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.wiimote.beacon import DEFAULT_BEACON
 from app.wiimote.camera import PAPER_CAMERA as CAM
 from app.wiimote.correspondence import CorrespondenceTracker
+from app.wiimote.imm import PoseIMM
 from app.wiimote.kalman import KalmanSettings, PoseKalman, measurement_cov
 from app.wiimote.pipeline import PosePipeline, make_solver
 from app.wiimote.pose import Pose
@@ -179,10 +181,11 @@ def _sweep(pipe: PosePipeline, seed: int, dropout: float, seconds: float) -> tup
     return np.array(errs), three
 
 
-def test_dropouts_on_the_sweep_give_no_spike_worse_than_per_frame_pnp():
+@pytest.mark.parametrize("make_filter", [PoseKalman, PoseIMM], ids=["one-model", "imm"])
+def test_dropouts_on_the_sweep_give_no_spike_worse_than_per_frame_pnp(make_filter):
     """3 % of frames with one LED missing: every 3-LED frame is a partial update (no 3-point jump, no reset),
     correspondence is kept (no re-acquisition), and the filter's worst frame beats per-frame PnP's."""
-    kf = PoseKalman()
+    kf = make_filter()
     pipe = PosePipeline(DEFAULT_BEACON, make_solver("calibrated"), kf, sigma_px=0.68)
     filt, three = _sweep(pipe, seed=5, dropout=0.03, seconds=8.0)
     raw, _ = _sweep(PosePipeline(DEFAULT_BEACON, make_solver("sqpnp"), None), seed=5, dropout=0.03, seconds=8.0)
