@@ -215,7 +215,8 @@ def _pose() -> Row:
         f"vs the paper's ({paper}) mm; variation matrix, every frame, mis-specified rig, worst of "
         f"{len(d['seeds']['evaluation'])} held-out seeds: worst row {worst_name} p99 ({wp99}) mm, max ({wmax}) mm "
         f"(p99/median {wr99:.2f}, max/median {wrmax:.2f}); 3 % LED dropouts p99 ({dp99}) mm, max ({dmax}) mm "
-        f"(p99/median {dr99:.2f}, max/median {drmax:.2f}); {m['cpu_us_median']:.0f} µs CPU per frame",
+        f"(p99/median {dr99:.2f}, max/median {drmax:.2f}); {m['cpu_us_median']:.0f} µs CPU per frame at load "
+        f"{d['load_average'][0]:.0f} on {d.get('run', {}).get('cpus', '?')} cores",
         "`bench/pose.py`",
         ["pose.json", "pose_tuning.json"],
     )
