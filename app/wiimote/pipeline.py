@@ -61,6 +61,10 @@ class PosePipeline:
     solved, so ``raw`` is ``None`` and ``mode`` is ``"partial"``. A frame whose 4-LED fix does not fit
     (reprojection above ``max_reproj_px``) is skipped; only ``lost_after`` such frames in a row reset the
     tracking. Without a filter, three LEDs are solved from the previous pose as before.
+
+    ``point_updates`` (default: on for a planar beacon) fuses tracked 4-LED frames the same way, through their
+    reprojection from the prediction: a planar beacon's 4-point pose is two-fold ambiguous, and the update from
+    the prediction stays on the prediction's branch (``tests/wiimote/test_imm.py``).
     """
 
     def __init__(
