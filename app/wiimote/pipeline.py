@@ -15,6 +15,7 @@ import numpy.typing as npt
 from app.wiimote.beacon import Beacon
 from app.wiimote.camera import PAPER_CAMERA, IRCamera
 from app.wiimote.correspondence import CorrespondenceTracker
+from app.wiimote.imm import PoseIMM
 from app.wiimote.kalman import PoseKalman, cov_beacon_cam_from_information, measurement_cov
 from app.wiimote.pose import Pose, PoseSolver, reprojection_error
 from app.wiimote.pose_calibrated import CalibratedSolver
@@ -60,18 +61,23 @@ class PosePipeline:
     solved, so ``raw`` is ``None`` and ``mode`` is ``"partial"``. A frame whose 4-LED fix does not fit
     (reprojection above ``max_reproj_px``) is skipped; only ``lost_after`` such frames in a row reset the
     tracking. Without a filter, three LEDs are solved from the previous pose as before.
+
+    ``point_updates`` (default: on for a planar beacon) fuses tracked 4-LED frames the same way, through their
+    reprojection from the prediction: a planar beacon's 4-point pose is two-fold ambiguous, and the update from
+    the prediction stays on the prediction's branch (``tests/wiimote/test_imm.py``).
     """
 
     def __init__(
         self,
         beacon: Beacon,
         solver: PoseSolver,
-        kalman: PoseKalman | None = None,
+        kalman: PoseKalman | PoseIMM | None = None,
         camera: IRCamera = PAPER_CAMERA,
         sigma_px: float = 0.58,
         max_reproj_px: float = 5.0,
         hold_s: float = 0.5,
         lost_after: int = 3,
+        point_updates: bool | None = None,
     ) -> None:
         self.beacon = beacon
         self.leds = beacon.points
@@ -85,6 +91,9 @@ class PosePipeline:
         self._last: tuple[int, Pose] | None = None
         self.lost_after = lost_after
         self._bad_run = 0
+        # a planar beacon's 4-LED pose is two-fold ambiguous: fuse its tracked frames through their reprojection
+        # from the prediction (the branch the prediction is on) instead of a per-frame pose that must pick one
+        self.point_updates = beacon.planar if point_updates is None else point_updates
 
     def reset(self) -> None:
         self._last = None
@@ -108,7 +117,8 @@ class PosePipeline:
             return FrameResult(t_ns, None, None, n)
         obj = self.leds[a.led_index]
         leds_seen = tuple(int(i) for i in a.led_index)
-        if len(obj) == 3 and self.kalman is not None:
+        partial = len(obj) == 3 or (self.point_updates and a.mode == "tracked")
+        if partial and self.kalman is not None:
             if predicted is None:  # no state to take the partial frame from: never start on 3 points
                 return FrameResult(t_ns, None, None, n, a.mode)
             out = self.kalman.update_points(t_ns, a.image_px, obj, self.camera, self.sigma_px)
