@@ -133,7 +133,10 @@ class ManipulatorLimits:
 
 @dataclass(frozen=True, slots=True)
 class ManipulatorState:
-    """The manipulator as it is at ``t_ns``: commanded vs actual motion, and the load cell."""
+    """The manipulator as it is at ``t_ns``: commanded vs actual motion, and the load cell.
+
+    ``commanded_*``: the setpoint last given; from ``command_expires_ns`` on (the drive's own command timeout,
+    :mod:`app.command_timeout`) it no longer drives and the axes brake to rest."""
 
     t_ns: int
     depth_mm: float
@@ -145,6 +148,7 @@ class ManipulatorState:
     force_n: float | None = None
     stopped_reason: str | None = None
     extra: Mapping[str, object] = field(default_factory=dict)
+    command_expires_ns: int | None = None
 
 
 @runtime_checkable
@@ -154,8 +158,13 @@ class Manipulator(Protocol):
     @property
     def limits(self) -> ManipulatorLimits: ...
 
-    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int) -> None:
-        """Set target speeds. Raises :class:`app.errors.SafetyError` when beyond :attr:`limits`."""
+    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int, expires_ns: int | None = None) -> None:
+        """Set target speeds. Raises :class:`app.errors.SafetyError` when beyond :attr:`limits`.
+
+        ``expires_ns``: the drive's own command timeout (:mod:`app.command_timeout`): from then on, unless a
+        newer command came, the drive brakes to rest at its stopping deceleration by itself, computed from the
+        timestamps (a late :meth:`update` applies it after the fact), so no stall of the host can make it coast
+        further. A driver for a real robot hands it to the drive's firmware watchdog. ``None``: no expiry."""
         ...
 
     def stop(self, reason: str, now_ns: int) -> None:

@@ -32,10 +32,10 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.command_timeout import EXPIRED_REASON, Setpoint, advance
 from app.errors import PhantomError, SafetyError
 from app.interfaces import ManipulatorLimits, ManipulatorState
 from app.sim.phantom import Branch, VesselTree
-from app.speed_ramp import ramp
 
 __all__ = [
     "Catheter",
@@ -361,6 +361,7 @@ class SimManipulator:
         self._tip_speed = 0.0
         self._force = 0.0
         self._stopped: str | None = None
+        self._expires_ns: int | None = None  # the setpoint's expiry (app/command_timeout.py)
 
     @property
     def limits(self) -> ManipulatorLimits:
@@ -375,7 +376,8 @@ class SimManipulator:
     def tip_speed_mm_s(self) -> float:
         return self._tip_speed
 
-    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int) -> None:
+    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int, expires_ns: int | None = None) -> None:
+        """Set the target speeds; ``expires_ns``: the drive's own command timeout (:mod:`app.command_timeout`)."""
         lim = self._limits
         if not (math.isfinite(insert_mm_s) and math.isfinite(rotate_deg_s)):
             raise SafetyError(f"command speeds must be finite numbers, got ({insert_mm_s}, {rotate_deg_s})")
@@ -391,21 +393,27 @@ class SimManipulator:
             )
         self.update(now_ns)
         self._v_cmd, self._w_cmd = float(insert_mm_s), float(rotate_deg_s)
+        self._expires_ns = expires_ns
         if insert_mm_s != 0.0 or rotate_deg_s != 0.0:
             self._stopped = None
 
     def stop(self, reason: str, now_ns: int) -> None:
         self.update(now_ns)
         self._v_cmd = self._w_cmd = 0.0
+        self._expires_ns = None
         self._stopped = reason
 
-    def _step(self, dt: float) -> None:
+    def _step(self, t0_ns: int, t1_ns: int) -> None:
         lim, cath, sp = self._limits, self.catheter, self.catheter.spec
-        # Speed up at the acceleration limit, slow down at the stopping deceleration (app/speed_ramp.py).
-        self._v = ramp(self._v, self._v_cmd, lim.max_insert_accel_mm_s2, lim.max_stop_decel_mm_s2, dt)[0]
-        self._w = ramp(self._w, self._w_cmd, lim.max_rotate_accel_deg_s2, lim.max_stop_decel_deg_s2, dt)[0]
-        cath.rotation_deg += self._w * dt
-        dz = self._v * dt
+        dt = (t1_ns - t0_ns) * 1e-9
+        # Speed up at the acceleration limit, slow down at the stopping deceleration (app/speed_ramp.py), and
+        # brake to rest once the setpoint expires (app/command_timeout.py); distances exact, whatever the step.
+        ins, rot = Setpoint(self._v_cmd, self._expires_ns), Setpoint(self._w_cmd, self._expires_ns)
+        self._v, dz = advance(self._v, ins, lim.max_insert_accel_mm_s2, lim.max_stop_decel_mm_s2, t0_ns, t1_ns)
+        self._w, turn = advance(self._w, rot, lim.max_rotate_accel_deg_s2, lim.max_stop_decel_deg_s2, t0_ns, t1_ns)
+        if self._stopped is None and (ins.expired(t1_ns) or rot.expired(t1_ns)):
+            self._stopped = EXPIRED_REASON
+        cath.rotation_deg += turn
         axis = self.depth_mm
         if axis + dz > lim.max_depth_mm:
             dz = max(0.0, lim.max_depth_mm - axis)
@@ -437,7 +445,7 @@ class SimManipulator:
             self._t_ns = now_ns
         while self._t_ns < now_ns:
             step = min(self.max_step_ns, now_ns - self._t_ns)
-            self._step(step * 1e-9)
+            self._step(self._t_ns, self._t_ns + step)
             self._t_ns += step
         return self.state()
 
@@ -453,6 +461,7 @@ class SimManipulator:
             commanded_rotate_deg_s=self._w_cmd,
             force_n=self._force,
             stopped_reason=self._stopped,
+            command_expires_ns=self._expires_ns,
             extra={
                 "tip_depth_mm": cath.depth_mm,
                 "tip_speed_mm_s": self._tip_speed,

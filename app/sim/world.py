@@ -175,10 +175,10 @@ class SimWorld:
     def limits(self) -> ManipulatorLimits:
         return self.manipulator.limits
 
-    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int) -> None:
+    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int, expires_ns: int | None = None) -> None:
         with self._lock:
             self._start(now_ns)
-            self.manipulator.command(insert_mm_s, rotate_deg_s, now_ns)
+            self.manipulator.command(insert_mm_s, rotate_deg_s, now_ns, expires_ns)
 
     def stop(self, reason: str, now_ns: int) -> None:
         with self._lock:

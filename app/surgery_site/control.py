@@ -6,8 +6,10 @@ reconnects; each new control connection is told ``last_command_seq`` and continu
 command: sequence (a replay must not even feed the watchdog), then freshness (a command whose age on arrival, by
 ``t_forwarded_ns``, exceeds the link's usual age by more than the window is late: dropped if it moves, applied as
 zero if it does not; it feeds nothing), then the :class:`SafetySupervisor` (dead-man, armed, force limit; it feeds
-the watchdog and ends a hold), then the manipulator's own limits. Seq 0 is never a valid command: it is reserved
-for the operation site's own safe stops.
+the watchdog and ends a hold), then the manipulator's own limits. A moving command reaches the manipulator with
+an expiry, the watchdog's window from its arrival (:meth:`CommandGate.expiry_ns`): the drive brakes by itself
+when it runs out (:mod:`app.command_timeout`), so a stall of this process cannot delay the stop. Seq 0 is never a
+valid command: it is reserved for the operation site's own safe stops.
 
 Pure given the world (time passed in); the server logs and broadcasts the :class:`GateEvent` s it returns.
 """
@@ -79,9 +81,11 @@ class CommandGate:
                 else:  # a late release is still a release: zero speed, as a stop always applies
                     self.world.command(0.0, 0.0, now_ns)
                 return None
-            force = self.world.update(now_ns).force_n
-            ins, rot, ev = self.supervisor.filter_command(msg.insert_mm_s, msg.rotate_deg_s, msg.deadman, force, now_ns)
-            self.world.command(ins, rot, now_ns)
+            state = self.world.update(now_ns)
+            ins, rot, ev = self.supervisor.filter_command(
+                msg.insert_mm_s, msg.rotate_deg_s, msg.deadman, state.force_n, now_ns
+            )
+            self.world.command(ins, rot, now_ns, self.expiry_ns(ins, rot, state, now_ns))
         except SafetyError:
             self.refused += 1
             if self.guard.last_seq != before:
@@ -89,6 +93,14 @@ class CommandGate:
             raise
         self.commands += 1
         return _event(ev) if ev is not None else None
+
+    def expiry_ns(self, insert_mm_s: float, rotate_deg_s: float, state: ManipulatorState, now_ns: int) -> int | None:
+        """When a fresh command applied at ``now_ns`` runs out in the drive (:mod:`app.command_timeout`): the
+        watchdog's window at the faster of the new and the current speed, i.e. the moment the supervisor would
+        hold if nothing fresh came; ``None`` for a zero command (nothing to run out)."""
+        if insert_mm_s == 0.0 and rotate_deg_s == 0.0:
+            return None
+        return now_ns + self.supervisor.watchdog.window_ns(max(abs(insert_mm_s), abs(state.insert_mm_s)))
 
     def stop(self, msg: StopMsg, now_ns: int) -> GateEvent:
         """Stop both axes. Stops are never sequence-checked and never refused: stopping is always safe, so a
@@ -137,5 +149,5 @@ class CommandGate:
             self.world.stop(ev.reason, now_ns)
             return self.world.update(now_ns), _event(ev)
         # The force limit stops insertion only; rotation and retraction stay so the operator can back off.
-        self.world.command(0.0, state.commanded_rotate_deg_s, now_ns)
+        self.world.command(0.0, state.commanded_rotate_deg_s, now_ns, state.command_expires_ns)
         return self.world.update(now_ns), _event(ev)

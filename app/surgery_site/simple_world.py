@@ -4,7 +4,7 @@ Stands in for the camera + EVE phantom + slave manipulator of the paper (section
 simulator (:mod:`app.sim`) is used. It is both a :class:`~app.interfaces.FrameSource` (640x480 grey frames,
 camera ``"front"``) and a :class:`~app.interfaces.Manipulator` (insert along the path, rotate about the axis),
 with the speed, acceleration and stopping-deceleration limits of :class:`~app.interfaces.ManipulatorLimits`
-(:func:`app.speed_ramp.ramp`).
+(:func:`app.speed_ramp.ramp`) and the drive's own command timeout (:mod:`app.command_timeout`).
 
 Rendering (chosen to look like the paper's camera images: a light vessel lumen on a mid-grey phantom, a dark
 catheter whose radiopaque tip is darkest): background 150, lumen 205 with walls 110, shaft 70, tip disc 15.
@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.command_timeout import EXPIRED_REASON, Setpoint, advance
 from app.errors import DeviceError, SafetyError
 from app.interfaces import Frame, ManipulatorLimits, ManipulatorState
-from app.speed_ramp import ramp
 
 __all__ = ["PATH_CONTROL_PX", "SimpleWorld", "vessel_path_px"]
 
@@ -105,6 +105,7 @@ class SimpleWorld:
         self._v_rot = 0.0
         self._cmd_ins = 0.0
         self._cmd_rot = 0.0
+        self._expires_ns: int | None = None  # the setpoint's expiry (app/command_timeout.py)
         self._stopped_reason: str | None = None
         self._frame_id = 0
         self._closed = False
@@ -177,7 +178,7 @@ class SimpleWorld:
     def limits(self) -> ManipulatorLimits:
         return self._limits
 
-    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int) -> None:
+    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int, expires_ns: int | None = None) -> None:
         lim = self._limits
         if not (math.isfinite(insert_mm_s) and math.isfinite(rotate_deg_s)):
             raise SafetyError(f"command speeds must be finite, got insert={insert_mm_s} rotate={rotate_deg_s}")
@@ -193,12 +194,14 @@ class SimpleWorld:
         with self._lock:
             self._advance(now_ns)
             self._cmd_ins, self._cmd_rot = float(insert_mm_s), float(rotate_deg_s)
+            self._expires_ns = expires_ns
             self._stopped_reason = None
 
     def stop(self, reason: str, now_ns: int) -> None:
         with self._lock:
             self._advance(now_ns)
             self._cmd_ins = self._cmd_rot = 0.0
+            self._expires_ns = None
             self._stopped_reason = reason
 
     def update(self, now_ns: int) -> ManipulatorState:
@@ -208,21 +211,24 @@ class SimpleWorld:
     # ---- internals (lock held) --------------------------------------------------------------------------------
     def _advance(self, now_ns: int) -> ManipulatorState:
         lim = self._limits
-        dt = max(0, now_ns - self._t_ns) / 1e9  # calls from two threads may arrive slightly out of order
-        self._t_ns = max(self._t_ns, now_ns)
-        if dt > 0:
-            self._v_ins, dist = ramp(
-                self._v_ins, self._cmd_ins, lim.max_insert_accel_mm_s2, lim.max_stop_decel_mm_s2, dt
+        t0 = self._t_ns
+        self._t_ns = max(self._t_ns, now_ns)  # calls from two threads may arrive slightly out of order
+        if self._t_ns > t0:
+            ins, rot = Setpoint(self._cmd_ins, self._expires_ns), Setpoint(self._cmd_rot, self._expires_ns)
+            self._v_ins, dist = advance(
+                self._v_ins, ins, lim.max_insert_accel_mm_s2, lim.max_stop_decel_mm_s2, t0, self._t_ns
             )
             depth = self._depth + dist
             if depth <= lim.min_depth_mm or depth >= lim.max_depth_mm:
                 depth = min(max(depth, lim.min_depth_mm), lim.max_depth_mm)
                 self._v_ins = 0.0
             self._depth = depth
-            self._v_rot, turn = ramp(
-                self._v_rot, self._cmd_rot, lim.max_rotate_accel_deg_s2, lim.max_stop_decel_deg_s2, dt
+            self._v_rot, turn = advance(
+                self._v_rot, rot, lim.max_rotate_accel_deg_s2, lim.max_stop_decel_deg_s2, t0, self._t_ns
             )
             self._rot = (self._rot + turn + 180.0) % 360.0 - 180.0
+            if self._stopped_reason is None and (ins.expired(self._t_ns) or rot.expired(self._t_ns)):
+                self._stopped_reason = EXPIRED_REASON
         at_end = self._depth >= lim.max_depth_mm and self._cmd_ins > 0
         # A toy load cell: viscous friction plus a push against the end of the vessel.
         force = 0.02 * abs(self._v_ins) + (0.5 if at_end else 0.0)
@@ -236,6 +242,7 @@ class SimpleWorld:
             commanded_rotate_deg_s=self._cmd_rot,
             force_n=force,
             stopped_reason=self._stopped_reason,
+            command_expires_ns=self._expires_ns,
         )
 
     def _shaft_px(self, depth_mm: float) -> npt.NDArray[np.float64]:

@@ -92,8 +92,8 @@ class SiteSimWorld:
     def limits(self) -> ManipulatorLimits:
         return self.sim.limits  # type: ignore[no-any-return]
 
-    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int) -> None:
-        self.sim.command(insert_mm_s, rotate_deg_s, now_ns)
+    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int, expires_ns: int | None = None) -> None:
+        self.sim.command(insert_mm_s, rotate_deg_s, now_ns, expires_ns)
 
     def stop(self, reason: str, now_ns: int) -> None:
         self.sim.stop(reason, now_ns)
@@ -146,8 +146,8 @@ class CameraWorld:
     def limits(self) -> ManipulatorLimits:
         return self.manipulator.limits
 
-    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int) -> None:
-        self.manipulator.command(insert_mm_s, rotate_deg_s, now_ns)
+    def command(self, insert_mm_s: float, rotate_deg_s: float, now_ns: int, expires_ns: int | None = None) -> None:
+        self.manipulator.command(insert_mm_s, rotate_deg_s, now_ns, expires_ns)
 
     def stop(self, reason: str, now_ns: int) -> None:
         self.manipulator.stop(reason, now_ns)

@@ -73,9 +73,10 @@ def test_watchdog_watches_commanded_motion_and_holds_armed() -> None:
     state, ev = g.tick(501 * MS)
     assert ev is not None and ev.kind == "hold" and not ev.disarmed and "link stalled 101 ms" in ev.reason
     assert state.commanded_insert_mm_s == 0 and g.supervisor.armed
-    # Braking at the stopping deceleration (1000 mm/s^2): at a standstill 10 ms later, 111 ms after the last
-    # command (this gate has the plain 100 ms window, checked here 1 ms late).
-    assert g.world.update(510 * MS).insert_mm_s > 0 and g.world.update(511 * MS).insert_mm_s == 0
+    # Braking at the stopping deceleration (1000 mm/s^2) from the window's end: the drive's own timeout braked
+    # at 500 ms (app/command_timeout.py), not at the check 1 ms later: at a standstill 110 ms after the last
+    # command (this gate has the plain 100 ms window).
+    assert g.world.update(509 * MS).insert_mm_s > 0 and g.world.update(510 * MS).insert_mm_s == 0
     assert g.tick(620 * MS)[1] is None  # one hold per stall
     ev2 = g.command(cmd(4, 10.0), 650 * MS)  # the next fresh command resumes: no re-arm
     assert ev2 is not None and ev2.kind == "resume" and "250 ms" in ev2.reason
@@ -280,6 +281,37 @@ def test_coasting_after_the_last_command_at_10_mm_s_with_the_production_window()
         assert g.world.update(rest).insert_mm_s == 0
         coast = g.world.update(last + 300 * MS).depth_mm - depth0
         assert 0.8 <= coast <= 0.86, coast
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-20.0, 20.0).filter(lambda v: abs(v) >= 0.5), st.integers(0, 600))
+def test_a_stalled_surgery_site_cannot_make_the_catheter_coast_further(speed: float, stall_ms: int) -> None:
+    """The drive's own command timeout through the gate (app/command_timeout.py): after the last command the
+    surgery site's process is not scheduled for ``stall_ms`` (its supervisor does not run); when it runs again
+    the hold comes late, but the catheter has covered at most the budget plus the stopping distance, and it is
+    at rest from the window + v/decel after the last command on: no ``v x lag`` term any more."""
+    g = production_gate()
+    lim = g.world.limits
+    t, seq = 0, 1
+    while t < 300 * MS:  # up to speed (100 mm/s^2)
+        g.command(cmd(seq, speed), t)
+        seq, t = seq + 1, t + 33 * MS
+    last = t - 33 * MS
+    state = g.world.update(last)
+    window = g.supervisor.watchdog.window_ns(max(abs(speed), abs(state.insert_mm_s)))
+    assert state.command_expires_ns == last + window
+    depth0 = state.depth_mm
+    state, ev = g.tick(last + stall_ms * MS)  # the first tick after the stall
+    coast = abs(state.depth_mm - depth0)
+    assert coast <= DEFAULT_COAST_BUDGET_MM + speed**2 / (2 * lim.max_stop_decel_mm_s2) + 1e-9, coast
+    rest_ns = window + int(abs(speed) / lim.max_stop_decel_mm_s2 * 1e9) + 1
+    if stall_ms * MS >= rest_ns:
+        assert state.insert_mm_s == 0.0 and rest_ns <= 110 * MS  # the target: 150 ms
+    if stall_ms * MS >= window:  # the supervisor still records the hold, when it runs
+        assert ev is not None and ev.kind == "hold" and f"link stalled {stall_ms} ms" in ev.reason
+        assert g.supervisor.armed and g.supervisor.holding
+    else:
+        assert ev is None
 
 
 def test_a_stop_behind_a_burst_is_applied_disarmed_or_not() -> None:
