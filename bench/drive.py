@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -48,7 +49,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from cli_common import add_nice_argument, apply_nice, nice_descendant_autogroups  # noqa: E402  (bench/cli_common.py)
 from delay import CHROMIUM_ARGS, TOKEN, Served, q, wait_for  # noqa: E402
+from drive_trace import HopTimes, attribute_holds, gap_stats  # noqa: E402  (bench/drive_trace.py)
 from results_io import write_results  # noqa: E402  (bench/results_io.py)
 
 from app.interfaces import ManipulatorLimits  # noqa: E402
@@ -58,7 +61,7 @@ from app.net.link_settings import LinkSettings  # noqa: E402
 from app.net.presets import PRESETS, preset  # noqa: E402
 from app.operation_site.server import create_app as create_operation_app  # noqa: E402
 from app.operation_site.settings import OperationSettings  # noqa: E402
-from app.protocol.messages import StatusMsg  # noqa: E402
+from app.protocol.messages import CommandMsg, StatusMsg  # noqa: E402
 from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.surgery_site.server import create_app as create_surgery_app  # noqa: E402
 from app.surgery_site.settings import SurgerySettings  # noqa: E402
@@ -78,6 +81,7 @@ KEY_TIMES_JS = """() => {
 KERNEL_DELAY_PRESET = "china-japan"
 LOAD_START = os.getloadavg()  # when the bench started (the machine is shared; figures depend on it)
 TARGETS = {"china-japan": 0.98, "poor-link": 0.85, "kernel-loss-1%": 0.85}
+NICE = [0]  # --nice, for the autogroups of the processes Chromium starts in sessions of their own
 
 
 # ---- the surgery site (its own process; inside a namespace for the kernel rows) ----------------------------------
@@ -102,8 +106,25 @@ def serve_surgery(host: str) -> int:
         if not thread.is_alive():
             return 1
         time.sleep(0.01)
+    site = app.state.site
+    trace: list[list[Any]] = []  # per command: seq, arrived (t1), handled, t_forwarded, moving, late
+    apply = site.apply
+
+    def traced(msg: Any, now_ns: int) -> None:
+        late0 = site.gate.late
+        try:
+            apply(msg, now_ns)
+        finally:
+            if isinstance(msg, CommandMsg):
+                moving = msg.deadman and (msg.insert_mm_s != 0.0 or msg.rotate_deg_s != 0.0)
+                trace.append([msg.seq, now_ns, time.monotonic_ns(), moving, site.gate.late != late0])
+
+    site.apply = traced  # bench instrumentation: where each command was when (bench/drive_trace.py)
     print(f"PORT {bound_port(server)}", flush=True)
-    sys.stdin.read()
+    for line in sys.stdin:  # "trace": the commands and hold events so far, as one JSON line; EOF: stop
+        if line.strip() == "trace":
+            events = [[e.kind, e.t_ns] for e in site.stops if e.kind in ("hold", "resume", "hold_timeout")]
+            print("TRACE " + json.dumps({"commands": trace, "events": events}), flush=True)
     server.should_exit = True
     thread.join(10)
     return 0
@@ -119,6 +140,19 @@ class SurgeryProcess:
         if not line.startswith("PORT "):
             raise RuntimeError(f"surgery site did not start: {line!r}")
         self.port = int(line.split()[1])
+
+    def trace(self) -> dict[str, Any]:
+        """The surgery site's command trace and hold events so far (see :func:`serve_surgery`)."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write("trace\n")
+        self.proc.stdin.flush()
+        while True:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError("the surgery site's process ended before it sent its trace")
+            if line.startswith("TRACE "):
+                out: dict[str, Any] = json.loads(line[6:])
+                return out
 
     def stop(self) -> None:
         assert self.proc.stdin is not None
@@ -220,8 +254,66 @@ class StatusTap:
         return float(self.state["depth_mm"])
 
 
+def trace_forwarding(site: Any) -> list[tuple[int, int, int]]:
+    """Bench instrumentation of the operation site: (site-link seq, the page's stamp, received) of every moving
+    command it forwards (the seq is the one :meth:`OperationSite.forward` gives it)."""
+    out: list[tuple[int, int, int]] = []
+    forward = site.forward
+
+    async def traced(msg: Any, *, origin: str) -> None:
+        seq, t = site._next_seq, site.clock_ns()
+        await forward(msg, origin=origin)
+        if isinstance(msg, CommandMsg) and msg.deadman and (msg.insert_mm_s != 0.0 or msg.rotate_deg_s != 0.0):
+            out.append((seq, msg.t_client_ns, t))
+
+    site.forward = traced
+    return out
+
+
+def where_lost(forwarded: list[tuple[int, int, int]], surgery: dict[str, Any], t0: int, t1: int) -> dict[str, Any]:
+    """Each hop's intervals and each hold's hop (bench/drive_trace.py) for the commands forwarded in [t0, t1]."""
+    window_ms = 100.0
+    at_site = {c[0]: c for c in surgery["commands"]}
+    cmds = []
+    for seq, t_client, op_ns in forwarded:
+        if not t0 <= op_ns <= t1:
+            continue
+        c = at_site.get(seq)
+        cmds.append(HopTimes(seq, t_client, op_ns, c[1] if c else None, c[2] if c else None, bool(c and c[4])))
+    holds: list[tuple[int, int | None]] = []
+    for kind, t in surgery["events"]:
+        if kind == "hold" and t0 <= t <= t1:
+            holds.append((t, None))
+        elif kind in ("resume", "hold_timeout") and holds and holds[-1][1] is None:
+            holds[-1] = (holds[-1][0], t)
+    by_hop, records = attribute_holds(cmds, holds, window_ms)
+    held = sorted(r["held_ms"] for r in records if r["held_ms"] is not None)
+    fresh = [c.handled_ns for c in cmds if c.handled_ns is not None and not c.late]
+    return {
+        "commands": len(cmds),
+        "intervals_ms": {
+            "page": gap_stats([c.t_client_ns for c in cmds], window_ms),
+            "received_by_operation_site": gap_stats([c.op_ns for c in cmds], window_ms),
+            "received_by_surgery_site": gap_stats([c.arrived_ns for c in cmds if c.arrived_ns is not None], window_ms),
+            "applied_fresh": gap_stats([t for t in fresh if t is not None], window_ms),
+        },
+        "holds_by_hop": by_hop,
+        "time_holding_ms": round(sum(held), 1),
+        "hold_ms_p50_max": [held[len(held) // 2], held[-1]] if held else None,
+        "holds": records,
+    }
+
+
 def drive_once(
-    op: Served, monitor: DelayMonitor, tap: StatusTap, trainee: Any, inst: Any, mode: str, seconds: float
+    op: Served,
+    monitor: DelayMonitor,
+    tap: StatusTap,
+    trainee: Any,
+    inst: Any,
+    mode: str,
+    seconds: float,
+    surgery: SurgeryProcess,
+    forwarded: list[tuple[int, int, int]],
 ) -> dict[str, Any]:
     site = op.app.state.site
     ctl = monitor.control
@@ -242,6 +334,7 @@ def drive_once(
     frames0 = site.frames_relayed if mode == "coordinates" else site.images_relayed
     # How long the key was held as the page saw it (its own keydown / keyup), not as this process sent them.
     trainee.evaluate(KEY_TIMES_JS)
+    t_start = time.monotonic_ns()
     trainee.keyboard.down("ArrowUp")
     time.sleep(seconds)  # the trainee holds the key: the measuring window, not synchronisation
     trainee.keyboard.up("ArrowUp")
@@ -249,6 +342,7 @@ def drive_once(
     held_s = trainee.evaluate("() => (window.__drive.up - window.__drive.down) / 1000")
     time.sleep(1.0)  # commands in flight arrive, the catheter comes to rest
     depth1 = tap.depth_after(tap.received)
+    lost = where_lost(forwarded, surgery.trace(), t_start, time.monotonic_ns())
     frames_relayed = (site.frames_relayed if mode == "coordinates" else site.images_relayed) - frames0
     speed = trainee.evaluate("() => (telecath.hello.limits.max_insert_mm_s || 0) * 0.5")
     rows = list(monitor.tracker.log)[n_log0:]
@@ -282,11 +376,12 @@ def drive_once(
             "p99": _pct(intervals, 99),
             "max": round(max(intervals), 1) if intervals else None,
         },
+        "where_lost": lost,
     }
 
 
 def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[str, Any]:
-    with surgery_behind(row) as (_surgery, target, netns):
+    with surgery_behind(row) as (surgery, target, netns):
         host, port = target.rsplit(":", 1)
         proxy = ImpairmentProxy(host, int(port), row.link, seed=1)
         op_box: list[Served] = []
@@ -306,6 +401,7 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
         pages: list[Any] = []
         try:
             site = op.app.state.site
+            fwd = trace_forwarding(site)
             wait_for(lambda: site.link.up and site.latest is not None, 30, "the link")
             _, links = site.sessions.create("drive bench", time.monotonic_ns())
             base = f"http://127.0.0.1:{op.port}"
@@ -316,6 +412,7 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
             trainee = _open(browser, url["trainee"] + f"&name={TRAINEE}")
             pages.append(trainee)
             trainee.wait_for_function("() => telecath.role === 'trainee' && telecath.framesReceived > 5", timeout=30000)
+            autogroups = nice_descendant_autogroups(NICE[0])  # the pages' renderers are in Chromium's session
             inst.click(f"button[data-grant='{trainee.evaluate('() => telecath.participantId')}']")
             trainee.wait_for_function("() => telecath.hasControl === true", timeout=30000)
             trainee.click("#arm")  # the control holder arms (production sites start disarmed)
@@ -326,7 +423,8 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
                 "row": row.name,
                 "link": row.link.to_dict(),
                 "kernel_loss_pct": row.kernel_loss_pct,
-                "modes": [drive_once(op, monitor, tap, trainee, inst, m, seconds) for m in modes],
+                "chromium_autogroups": autogroups,
+                "modes": [drive_once(op, monitor, tap, trainee, inst, m, seconds, surgery, fwd) for m in modes],
             }
             if netns is not None and drops0 is not None:
                 d = netns.dropped()
@@ -375,14 +473,17 @@ def check_targets(results: list[dict[str, Any]]) -> list[str]:
     return missed
 
 
-def write(path: str, seconds: float, results: list[dict[str, Any]], partial: bool, nice: int) -> dict[str, Any]:
+def write(
+    path: str, seconds: float, results: list[dict[str, Any]], partial: bool, nice: dict[str, Any]
+) -> dict[str, Any]:
     out = {
         "seconds": seconds,
         "speed_mm_s": SPEED_MM_S,
         "load_average_start": LOAD_START,
         "load_average": os.getloadavg(),  # at the time of writing (the end of the run)
         "cpus": os.cpu_count(),
-        "nice": nice,
+        "nice": nice["nice"],
+        "autogroup": nice["autogroup"],
         "partial": partial,
         "results": results,
         "targets_missed": check_targets(results),
@@ -406,18 +507,12 @@ def main() -> int:
     )
     ap.add_argument("--no-kernel-loss", action="store_true", help="skip the kernel-loss rows")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "drive.json"))
-    ap.add_argument(
-        "--nice",
-        type=int,
-        default=0,
-        help="run the bench and every process it starts (sites, Chromium) at this nice value (e.g. -10, needs "
-        "root), as bench/load.py does: on a shared machine it measures the software rather than its neighbours",
-    )
+    add_nice_argument(ap)
     args = ap.parse_args()
     if args.role == "surgery":
         return serve_surgery(args.host)
-    if args.nice:
-        os.nice(args.nice)  # inherited by the surgery site's process and Chromium
+    niced = apply_nice(args.nice)  # inherited by the surgery site's process and Chromium
+    NICE[0] = args.nice
     seconds = args.seconds or (5.0 if args.quick else 10.0)
     modes = (args.modes or ("coordinates" if args.quick else "coordinates,images")).split(",")
     rows = [Row(name, preset(name)) for name in args.presets.split(",") if name]
@@ -442,10 +537,10 @@ def main() -> int:
                 except Exception as exc:  # a row that could not run (e.g. a page timing out) is reported
                     results.append({"row": row.name, "skipped": f"{type(exc).__name__}: {exc}"[:500]})
                 # a long run keeps what it measured so far
-                write(args.out, seconds, results, partial=True, nice=args.nice)
+                write(args.out, seconds, results, partial=True, nice=niced)
         finally:
             browser.close()
-    out = write(args.out, seconds, results, partial=False, nice=args.nice)
+    out = write(args.out, seconds, results, partial=False, nice=niced)
     missed = out["targets_missed"]
     print(table(results))
     print(f"load average {out['load_average'][0]:.1f} on {out['cpus']} CPUs; wrote {args.out}")

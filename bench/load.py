@@ -58,10 +58,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cli_common import add_nice_argument, apply_nice
+from driver import Driver
 from results_io import write_results
 from websockets.asyncio.client import connect
 
-from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, dump_message
+from app.protocol.messages import JoinMsg, dump_message
 from app.protocol.telemetry import TAG_RELAY, decode_telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -262,68 +264,6 @@ def _observer_proc(url: str, token: str, n: int, window: Any, q: Any, nice: int)
 
 
 # ---- the controller and the surgery-site watcher (main process) ------------------------------------------------
-class Controller:
-    """The instructor's browser stand-in: arms, then commands at 30 Hz (insert back and forth, rotate); re-arms
-    (at most twice a second) when its commands are refused as not armed, as an operator would after a stop;
-    counts the errors and safety stops it is shown; ``sent`` holds every command's send time (monotonic ns)."""
-
-    def __init__(self, url: str, token: str, speed_mm_s: float = 5.0) -> None:
-        self.url, self.token, self.speed = url, token, speed_mm_s
-        self.sent: list[int] = []
-        self.errors: dict[str, int] = {}
-        self.stops: dict[str, int] = {}  # safety events shown to the browser, by kind
-        self.rearm = True
-        self._last_arm = 0.0
-        self.joined = asyncio.Event()
-        self.stop = asyncio.Event()
-        self.arm_now = asyncio.Event()
-        self.arm_now.set()
-        self.task = asyncio.create_task(self._run())
-
-    async def _read(self, ws: Any) -> None:
-        async for m in ws:
-            if isinstance(m, str):
-                d = json.loads(m)
-                if d["type"] == "welcome":
-                    self.joined.set()
-                elif d["type"] == "error":
-                    self.errors[d["code"]] = self.errors.get(d["code"], 0) + 1
-                    if d["code"] == "not_armed" and self.rearm and time.monotonic() > self._last_arm + 0.5:
-                        self.arm_now.set()
-                elif d["type"] == "event" and d["kind"].endswith("stop"):
-                    self.stops[d["kind"]] = self.stops.get(d["kind"], 0) + 1
-
-    async def _run(self) -> None:
-        async with connect(self.url, compression=None, max_size=None, open_timeout=30) as ws:
-            reader = asyncio.create_task(self._read(ws))
-            await ws.send(dump_message(JoinMsg(token=self.token, name="controller")))
-            await asyncio.wait_for(self.joined.wait(), 30)
-            seq, sign, t_flip = 0, 1.0, time.monotonic() + 2
-            t_next = time.monotonic()
-            try:
-                while not self.stop.is_set():
-                    if self.arm_now.is_set():
-                        self.arm_now.clear()
-                        self._last_arm = time.monotonic()
-                        await ws.send(dump_message(ControlMsg(action="arm")))
-                    seq += 1
-                    if time.monotonic() > t_flip:
-                        sign, t_flip = -sign, time.monotonic() + 2
-                    t = time.monotonic_ns()
-                    cmd = CommandMsg(seq=seq, insert_mm_s=sign * self.speed, rotate_deg_s=10.0, t_client_ns=t)
-                    await ws.send(dump_message(cmd))
-                    self.sent.append(t)
-                    t_next += 1 / 30
-                    await asyncio.sleep(max(0.0, t_next - time.monotonic()))
-            finally:
-                reader.cancel()
-
-    async def close(self) -> None:
-        self.stop.set()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.task, 10)
-
-
 class SurgeryWatcher:
     """A second subscriber of the surgery site's telemetry: its safety events and the last applied command."""
 
@@ -407,7 +347,9 @@ async def load_phase(sites: Sites, n: int, seconds: float, procs: int, memory: b
     ]
     for w in workers:
         w.start()
-    ctl = Controller(sites.url, sites.tokens["instructor"])
+    # The instructor's browser stand-in: arms, commands at 30 Hz (insert back and forth, rotate), re-arms when
+    # refused as not armed, as an operator would after a stop (bench/driver.py).
+    ctl = Driver(sites.url, sites.tokens["instructor"], 5.0, 10.0, flip_every_s=2.0, name="controller")
     ready = 0
     for _ in workers:
         kind, value = await asyncio.to_thread(q.get, True, 120)
@@ -479,8 +421,8 @@ async def link_cut(sites: Sites) -> dict[str, Any]:
     pid = sites.operation.pid
     watcher = SurgeryWatcher(sites)
     await watcher.start()
-    ctl = Controller(sites.url, sites.tokens["instructor"], speed_mm_s=8.0)
-    ctl.rearm = False  # re-arming is done here, explicitly
+    ctl = Driver(sites.url, sites.tokens["instructor"], 8.0, 10.0, flip_every_s=2.0, rearm=False, name="controller")
+    # re-arming is done here, explicitly
     out: dict[str, Any] = {}
     try:
         await asyncio.wait_for(ctl.joined.wait(), 30)
@@ -517,7 +459,7 @@ async def link_cut(sites: Sites) -> dict[str, Any]:
                 ctl.arm_now.set()  # a hold resumes by itself; this re-arms should the hold have timed out
         out["controller_errors"] = ctl.errors
     finally:
-        ctl.stop.set()
+        ctl.halt.set()
         ctl.task.cancel()
         with contextlib.suppress(BaseException):
             await ctl.task
@@ -535,7 +477,8 @@ def recorded_ids(db: Path, session_id: str) -> set[int]:
 
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
-        sites = Sites(Path(tmp), args.nice, Path(args.log_dir) if args.log_dir else None)
+        # nice 0 here: the sites inherit this process's nice value and autogroup (bench/cli_common.py)
+        sites = Sites(Path(tmp), 0, Path(args.log_dir) if args.log_dir else None)
         try:
             sites.start_operation(components=False)
             base = await load_phase(sites, 1, args.measure_s, 1)
@@ -611,13 +554,7 @@ def main() -> int:
     ap.add_argument("--measure-s", type=float, default=None)
     ap.add_argument("--soak-s", type=float, default=None)
     ap.add_argument("--soak-minutes", type=float, default=None, help="soak length (default 10; --quick 20 s)")
-    ap.add_argument(
-        "--nice",
-        type=int,
-        default=0,
-        help="run the sites, observers and controller at this nice value (e.g. -10, needs root) to measure the "
-        "software rather than the other jobs sharing the machine; reported in the results",
-    )
+    add_nice_argument(ap, "the sites, observers and controller")
     ap.add_argument("--log-dir", default=None, help="keep the sites' output in this folder (default: discarded)")
     ap.add_argument("--skip-components", action="store_true", help="skip the 3D view + simulated Wiimote phase")
     args = ap.parse_args()
@@ -627,13 +564,13 @@ def main() -> int:
         args.soak_s = args.soak_minutes * 60.0
     args.soak_s = args.soak_s or (20.0 if args.quick else 600.0)
     t0, load_start = time.monotonic(), os.getloadavg()
-    if args.nice:
-        os.nice(args.nice)
+    niced = apply_nice(args.nice)  # inherited by the sites, the observers' processes and the controller
     r = asyncio.run(run(args))
     r["args"] = vars(args) | {
         "wall_s": time.monotonic() - t0,
         "load_average_start": load_start,
         "load_average_end": os.getloadavg(),
+        "autogroup": niced["autogroup"],
     }
     out = RESULTS if not args.nice else RESULTS.with_name(f"load_nice{args.nice}.json")
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -47,70 +47,16 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from cli_common import add_nice_argument, apply_nice  # noqa: E402  (bench/cli_common.py)
+from driver import Driver  # noqa: E402  (bench/driver.py)
 from load import Sites  # noqa: E402
 from results_io import write_results  # noqa: E402  (bench/results_io.py)
 from websockets.asyncio.client import connect  # noqa: E402
 
-from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, dump_message  # noqa: E402
 from app.protocol.telemetry import decode_telemetry  # noqa: E402
 
 TARGET_REST_MS = 150.0
 TARGET_COAST_MM = 1.0
-
-
-class Driver:
-    """Arms, then sends a dead-man insert at ``speed`` every 1/30 s; ``sent`` holds the send times."""
-
-    def __init__(self, url: str, token: str, speed: float) -> None:
-        self.url, self.token, self.speed = url, token, speed
-        self.sent: list[int] = []
-        self.errors: dict[str, int] = {}
-        self.joined = asyncio.Event()
-        self.halt = asyncio.Event()
-        self.arm_now = asyncio.Event()
-        self.arm_now.set()
-        self.task = asyncio.create_task(self._run())
-
-    async def _read(self, ws: Any) -> None:
-        async for m in ws:
-            if isinstance(m, str):
-                d = json.loads(m)
-                if d["type"] == "welcome":
-                    self.joined.set()
-                elif d["type"] == "error":
-                    self.errors[d["code"]] = self.errors.get(d["code"], 0) + 1
-                    if d["code"] == "not_armed":
-                        self.arm_now.set()  # an arm sent before the site link was up: arm again
-
-    async def _run(self) -> None:
-        async with connect(self.url, compression=None, max_size=None, open_timeout=30) as ws:
-            reader = asyncio.create_task(self._read(ws))
-            try:
-                await ws.send(dump_message(JoinMsg(token=self.token, name="driver")))
-                await asyncio.wait_for(self.joined.wait(), 90)
-                seq, t_next, t_arm = 0, time.monotonic(), 0.0
-                while not self.halt.is_set():
-                    if self.arm_now.is_set() and time.monotonic() > t_arm + 0.5:
-                        self.arm_now.clear()
-                        t_arm = time.monotonic()
-                        await ws.send(dump_message(ControlMsg(action="arm")))
-                    seq += 1
-                    t = time.monotonic_ns()
-                    cmd = CommandMsg(seq=seq, insert_mm_s=self.speed, rotate_deg_s=0.0, t_client_ns=t)
-                    await ws.send(dump_message(cmd))
-                    self.sent.append(t)
-                    t_next += 1 / 30
-                    await asyncio.sleep(max(0.0, t_next - time.monotonic()))
-            finally:
-                reader.cancel()
-
-    async def close(self) -> None:
-        self.halt.set()
-        with contextlib.suppress(BaseException):
-            await asyncio.wait_for(self.task, 5)
-        self.task.cancel()
-        with contextlib.suppress(BaseException):
-            await self.task
 
 
 class Watcher:
@@ -196,7 +142,7 @@ def analyse(frames: list[tuple[int, float, int]], ev: dict[str, Any], t_sig: int
 
 
 async def trial(sites: Sites, watcher: Watcher, sig: int, speed: float) -> tuple[dict[str, Any], dict[str, int]]:
-    driver = Driver(sites.url, sites.tokens["instructor"], speed)
+    driver = Driver(sites.url, sites.tokens["instructor"], speed)  # re-arms when refused as not armed
     t0 = time.monotonic_ns()
     try:
         await asyncio.wait_for(driver.joined.wait(), 90)
@@ -304,20 +250,13 @@ def main() -> int:
     ap.add_argument("--speed", type=float, default=10.0, help="insert speed, mm/s (default 10)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "stop.json"))
     ap.add_argument("--log-dir", default=None, help="keep the sites' output in this folder (default: discarded)")
-    ap.add_argument(
-        "--nice",
-        type=int,
-        default=0,
-        help="run the bench and every process it starts (sites, Chromium) at this nice value (e.g. -10, needs "
-        "root), as bench/load.py does: on a shared machine it measures the software rather than its neighbours",
-    )
+    add_nice_argument(ap)
     args = ap.parse_args()
     args.trials = args.trials or (2 if args.quick else 5)
-    if args.nice:
-        os.nice(args.nice)  # inherited by the sites
+    niced = apply_nice(args.nice)  # inherited by the sites
     load0 = os.getloadavg()
     r = asyncio.run(run(args))
-    r |= {"nice": args.nice, "load_average_start": load0, "load_average_end": os.getloadavg(), "cpus": os.cpu_count()}
+    r |= {**niced, "load_average_start": load0, "load_average_end": os.getloadavg(), "cpus": os.cpu_count()}
     write_results(args.out, r, quick=args.quick)
     print(f"{'case':<28} {'stop ms':>8} {'at rest ms':>10} {'coasting mm':>11}   (worst trial; after the last command)")
     for case, w in r["worst"].items():
