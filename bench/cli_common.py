@@ -38,6 +38,12 @@ def add_nice_argument(ap: argparse.ArgumentParser, what: str = "the bench and ev
         help=f"run {what} at this nice value (e.g. -10, needs root), in an autogroup of its own at that nice "
         "value too (bench/cli_common.py): on a shared machine it measures the software rather than its neighbours",
     )
+    ap.add_argument(
+        "--nice-process-only",
+        action="store_true",
+        help="apply --nice to the processes only, not to their autogroups, as the benches did before 2026-12-17 "
+        "(the baseline docs/delay.md compares with)",
+    )
 
 
 def _autogroup_enabled() -> bool:
@@ -65,12 +71,16 @@ def _own_session() -> bool:
     os.execvp("setsid", ["setsid", "--wait", sys.executable, *sys.argv])
 
 
-def apply_nice(nice: int) -> dict[str, Any]:
+def apply_nice(nice: int, process_only: bool = False) -> dict[str, Any]:
     """Apply ``--nice`` to this process (inherited by everything it starts afterwards) and report what was
     applied, for the results file: ``nice``, ``autogroup`` (its nice value, or why it was not set). Call it
     before anything else happens: it may re-execute the bench in a session of its own."""
     out: dict[str, Any] = {"nice": nice, "autogroup": None}
     if not nice:
+        return out
+    if process_only:
+        os.nice(nice)
+        out["autogroup"] = "not set (--nice-process-only): " + AUTOGROUP.read_text().strip()
         return out
     if not _autogroup_enabled():
         os.nice(nice)

@@ -33,8 +33,10 @@ Writes bench/results/drive.json and prints the table (docs/delay.md, "Driving ov
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import dataclasses
+import gc
 import json
 import os
 import subprocess
@@ -85,6 +87,50 @@ NICE = [0]  # --nice, for the autogroups of the processes Chromium starts in ses
 
 
 # ---- the surgery site (its own process; inside a namespace for the kernel rows) ----------------------------------
+class Probe:
+    """Bench instrumentation of one process: how late its event loop wakes from a 10 ms sleep, and how long its
+    garbage collections take (``gc.callbacks``): a loop that does not run cannot read a command."""
+
+    def __init__(self) -> None:
+        self.lag: list[tuple[int, float]] = []  # (when, ms late)
+        self.gc: list[tuple[int, float, int]] = []  # (when, ms, generation)
+        self._gc_start = 0
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
+        now = time.monotonic_ns()
+        if phase == "start":
+            self._gc_start = now
+        elif self._gc_start:
+            self.gc.append((now, (now - self._gc_start) / 1e6, int(info.get("generation", -1))))
+
+    async def run(self) -> None:
+        while True:
+            t = time.monotonic_ns()
+            await asyncio.sleep(0.01)
+            now = time.monotonic_ns()
+            self.lag.append((now, (now - t) / 1e6 - 10.0))
+
+    def summary(self, t0: int, t1: int) -> dict[str, Any]:
+        lag = sorted(x for t, x in self.lag if t0 <= t <= t1)
+        gcs = [(ms, g) for t, ms, g in self.gc if t0 <= t <= t1]
+        return {
+            "loop_lag_ms": {
+                "n": len(lag),
+                "p50": round(lag[len(lag) // 2], 1) if lag else None,
+                "p99": round(lag[min(len(lag) - 1, int(len(lag) * 0.99))], 1) if lag else None,
+                "max": round(lag[-1], 1) if lag else None,
+                "over_50ms": sum(x > 50 for x in lag),
+            },
+            "gc": {
+                "n": len(gcs),
+                "total_ms": round(sum(ms for ms, _ in gcs), 1),
+                "max_ms": round(max((ms for ms, _ in gcs), default=0.0), 1),
+                "gen2": sum(g == 2 for _, g in gcs),
+            },
+        }
+
+
 def serve_surgery(host: str) -> int:
     """Production safety, the speed limit at 2 x 3 mm/s; prints ``PORT n`` and runs until stdin closes."""
     settings = SurgerySettings(
@@ -99,6 +145,15 @@ def serve_surgery(host: str) -> int:
     )
     world = make_world(settings)
     app = create_surgery_app(settings, world, make_tracker(settings, world), reconstructor=None)
+    site = app.state.site
+    probe = Probe()
+    start = site.start
+
+    async def start_probed() -> None:
+        await start()
+        site._tasks.append(asyncio.get_running_loop().create_task(probe.run()))
+
+    site.start = start_probed  # bench instrumentation: the site's loop lag and GC pauses
     server = QuietServer(make_config(app, host, 0))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -106,7 +161,6 @@ def serve_surgery(host: str) -> int:
         if not thread.is_alive():
             return 1
         time.sleep(0.01)
-    site = app.state.site
     trace: list[list[Any]] = []  # per command: seq, arrived (t1), handled, t_forwarded, moving, late
     apply = site.apply
 
@@ -121,10 +175,12 @@ def serve_surgery(host: str) -> int:
 
     site.apply = traced  # bench instrumentation: where each command was when (bench/drive_trace.py)
     print(f"PORT {bound_port(server)}", flush=True)
-    for line in sys.stdin:  # "trace": the commands and hold events so far, as one JSON line; EOF: stop
-        if line.strip() == "trace":
+    for line in sys.stdin:  # "trace T0": the commands, hold events, loop lag since T0, as one JSON line; EOF: stop
+        if line.startswith("trace "):
             events = [[e.kind, e.t_ns] for e in site.stops if e.kind in ("hold", "resume", "hold_timeout")]
-            print("TRACE " + json.dumps({"commands": trace, "events": events}), flush=True)
+            since = int(line.split()[1])
+            out = {"commands": trace, "events": events, "process": probe.summary(since, time.monotonic_ns())}
+            print("TRACE " + json.dumps(out), flush=True)
     server.should_exit = True
     thread.join(10)
     return 0
@@ -141,10 +197,11 @@ class SurgeryProcess:
             raise RuntimeError(f"surgery site did not start: {line!r}")
         self.port = int(line.split()[1])
 
-    def trace(self) -> dict[str, Any]:
-        """The surgery site's command trace and hold events so far (see :func:`serve_surgery`)."""
+    def trace(self, since_ns: int) -> dict[str, Any]:
+        """The surgery site's command trace and hold events so far, its loop lag and GC pauses since
+        ``since_ns`` (see :func:`serve_surgery`)."""
         assert self.proc.stdin is not None and self.proc.stdout is not None
-        self.proc.stdin.write("trace\n")
+        self.proc.stdin.write(f"trace {since_ns}\n")
         self.proc.stdin.flush()
         while True:
             line = self.proc.stdout.readline()
@@ -234,12 +291,18 @@ class StatusTap:
     def __init__(self) -> None:
         self.state: dict[str, Any] = {}
         self.received = 0
+        self.probe = Probe()  # the operation site's loop (this process)
+        self._probe_task: asyncio.Task[None] | None = None
 
     async def start(self, ctx: Any) -> None:
         ctx.subscribe(self)
+        self._probe_task = asyncio.get_running_loop().create_task(self.probe.run())
 
     async def stop(self) -> None:
-        pass
+        if self._probe_task is not None:
+            self._probe_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._probe_task
 
     def on_telemetry(self, frame: Any, raw: bytes) -> None:
         pass
@@ -342,7 +405,11 @@ def drive_once(
     held_s = trainee.evaluate("() => (window.__drive.up - window.__drive.down) / 1000")
     time.sleep(1.0)  # commands in flight arrive, the catheter comes to rest
     depth1 = tap.depth_after(tap.received)
-    lost = where_lost(forwarded, surgery.trace(), t_start, time.monotonic_ns())
+    t_end = time.monotonic_ns()
+    at_site = surgery.trace(t_start)
+    lost = where_lost(forwarded, at_site, t_start, t_end)
+    lost["surgery_process"] = at_site["process"]
+    lost["operation_process"] = tap.probe.summary(t_start, t_end)
     frames_relayed = (site.frames_relayed if mode == "coordinates" else site.images_relayed) - frames0
     speed = trainee.evaluate("() => (telecath.hello.limits.max_insert_mm_s || 0) * 0.5")
     rows = list(monitor.tracker.log)[n_log0:]
@@ -511,8 +578,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.role == "surgery":
         return serve_surgery(args.host)
-    niced = apply_nice(args.nice)  # inherited by the surgery site's process and Chromium
-    NICE[0] = args.nice
+    niced = apply_nice(args.nice, args.nice_process_only)  # inherited by the surgery site's process and Chromium
+    NICE[0] = 0 if args.nice_process_only else args.nice
     seconds = args.seconds or (5.0 if args.quick else 10.0)
     modes = (args.modes or ("coordinates" if args.quick else "coordinates,images")).split(",")
     rows = [Row(name, preset(name)) for name in args.presets.split(",") if name]

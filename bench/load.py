@@ -564,7 +564,7 @@ def main() -> int:
         args.soak_s = args.soak_minutes * 60.0
     args.soak_s = args.soak_s or (20.0 if args.quick else 600.0)
     t0, load_start = time.monotonic(), os.getloadavg()
-    niced = apply_nice(args.nice)  # inherited by the sites, the observers' processes and the controller
+    niced = apply_nice(args.nice, args.nice_process_only)  # inherited by the sites, observers and controller
     r = asyncio.run(run(args))
     r["args"] = vars(args) | {
         "wall_s": time.monotonic() - t0,

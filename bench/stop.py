@@ -253,7 +253,7 @@ def main() -> int:
     add_nice_argument(ap)
     args = ap.parse_args()
     args.trials = args.trials or (2 if args.quick else 5)
-    niced = apply_nice(args.nice)  # inherited by the sites
+    niced = apply_nice(args.nice, args.nice_process_only)  # inherited by the sites
     load0 = os.getloadavg()
     r = asyncio.run(run(args))
     r |= {**niced, "load_average_start": load0, "load_average_end": os.getloadavg(), "cpus": os.cpu_count()}
