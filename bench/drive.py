@@ -313,7 +313,8 @@ class StatusTap:
 
     def depth_after(self, n: int) -> float:
         """The depth from a status sent after the ``n``-th one (waits for it)."""
-        wait_for(lambda: self.received > n, 10, "a status from the surgery site")
+        # 30 s: images through a 2 Mbit/s link (poor-link) queue the status behind them for seconds
+        wait_for(lambda: self.received > n, 30, "a status from the surgery site")
         return float(self.state["depth_mm"])
 
 
@@ -447,10 +448,46 @@ def drive_once(
     }
 
 
-def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[str, Any]:
+class LinkThread:
+    """The impairment proxy on an event loop of its own, in its own thread: the link's delay and jitter do not
+    wait for the operation site's loop (a network does not share the operation site's CPU). The operation
+    site's dashboard still reads its settings and counters."""
+
+    def __init__(self, proxy: ImpairmentProxy) -> None:
+        self.proxy = proxy
+        self._loop = asyncio.new_event_loop()
+        self._done: asyncio.Event | None = None
+        started = threading.Event()
+
+        def run() -> None:
+            asyncio.set_event_loop(self._loop)
+
+            async def main() -> None:
+                self._done = asyncio.Event()
+                await proxy.start()
+                started.set()
+                await self._done.wait()
+                await proxy.stop()
+
+            self._loop.run_until_complete(main())
+            self._loop.close()
+
+        self.thread = threading.Thread(target=run, name="link-proxy", daemon=True)
+        self.thread.start()
+        if not started.wait(30):
+            raise RuntimeError("the link proxy did not start")
+
+    def stop(self) -> None:
+        if self._done is not None:
+            self._loop.call_soon_threadsafe(self._done.set)
+        self.thread.join(10)
+
+
+def run_row(row: Row, modes: list[str], seconds: float, browser: Any, link_in_operation_site: bool) -> dict[str, Any]:
     with surgery_behind(row) as (surgery, target, netns):
         host, port = target.rsplit(":", 1)
         proxy = ImpairmentProxy(host, int(port), row.link, seed=1)
+        link = None if link_in_operation_site else LinkThread(proxy)
         op_box: list[Served] = []
 
         async def send_mode(msg: Any) -> None:  # the dashboard's mode switch reaches the surgery site (assemble.py)
@@ -461,7 +498,7 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
         op = Served(
             create_operation_app(
                 OperationSettings(link_token=TOKEN, surgery_url=f"ws://{proxy.url_host_port}", port=0),
-                (ImpairmentComponent(proxy), monitor, tap),
+                ((ImpairmentComponent(proxy),) if link is None else ()) + (monitor, tap),
             )
         )
         op_box.append(op)
@@ -491,8 +528,14 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
                 "link": row.link.to_dict(),
                 "kernel_loss_pct": row.kernel_loss_pct,
                 "chromium_autogroups": autogroups,
-                "modes": [drive_once(op, monitor, tap, trainee, inst, m, seconds, surgery, fwd) for m in modes],
+                "link_in": "the operation site's event loop" if link is None else "a thread of its own",
+                "modes": [],
             }
+            for m in modes:  # a mode that cannot run (e.g. images through 2 Mbit/s) keeps the others' figures
+                try:
+                    out["modes"].append(drive_once(op, monitor, tap, trainee, inst, m, seconds, surgery, fwd))
+                except Exception as exc:
+                    out.setdefault("modes_skipped", {})[m] = f"{type(exc).__name__}: {exc}"[:500]
             if netns is not None and drops0 is not None:
                 d = netns.dropped()
                 out["kernel_dropped_packets"] = {k: d[k] - drops0[k] for k in d}
@@ -503,6 +546,8 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
                 with contextlib.suppress(Exception):
                     p.context.close()
             op.stop()
+            if link is not None:
+                link.stop()
 
 
 # ---- table ------------------------------------------------------------------------------------------------------
@@ -516,6 +561,8 @@ def table(results: list[dict[str, Any]]) -> str:
         if "skipped" in r:
             lines.append(f"| {r['row']} | — | skipped: {r['skipped']} | | | | | | |")
             continue
+        for mode, why in r.get("modes_skipped", {}).items():
+            lines.append(f"| {r['row']} | {mode} | skipped: {why} | | | | | | |")
         for m in r["modes"]:
             c, f, s = m["command_applied_ms"], m["capture_drawn_ms"], m["send_interval_ms"]
             ratio = f"{100 * m['travel_ratio']:.1f} %" if m["travel_ratio"] is not None else "—"
@@ -531,6 +578,8 @@ def check_targets(results: list[dict[str, Any]]) -> list[str]:
     """What missed a target (empty: all met)."""
     missed = []
     for r in results:
+        if r["row"] in TARGETS and ("skipped" in r or "coordinates" in r.get("modes_skipped", {})):
+            missed.append(f"{r['row']}: not measured")
         for m in r.get("modes", []):
             if m["disarms"]:
                 missed.append(f"{r['row']} ({m['mode']}): {m['disarms']} disarms")
@@ -573,6 +622,12 @@ def main() -> int:
         help=f"comma-separated kernel loss percentages under the {KERNEL_DELAY_PRESET} delay (default 1,3)",
     )
     ap.add_argument("--no-kernel-loss", action="store_true", help="skip the kernel-loss rows")
+    ap.add_argument(
+        "--link-in-operation-site",
+        action="store_true",
+        help="run the impairment proxy on the operation site's event loop (as before 2026-12-17) instead of a "
+        "thread of its own",
+    )
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "drive.json"))
     add_nice_argument(ap)
     args = ap.parse_args()
@@ -600,7 +655,7 @@ def main() -> int:
                     continue
                 print(f"driving over {row.name} ...", flush=True)
                 try:
-                    results.append(run_row(row, modes, seconds, browser))
+                    results.append(run_row(row, modes, seconds, browser, args.link_in_operation_site))
                 except Exception as exc:  # a row that could not run (e.g. a page timing out) is reported
                     results.append({"row": row.name, "skipped": f"{type(exc).__name__}: {exc}"[:500]})
                 # a long run keeps what it measured so far

@@ -359,45 +359,63 @@ def _load_row() -> Row:
     )
 
 
-def _drive() -> Row:
-    d = _load("drive.json")
-    coords = {r["row"]: m for r in d["results"] for m in r["modes"] if m["mode"] == "coordinates"}
-    ratios = [m["travel_ratio"] for m in coords.values()]
-    disarms = sum(m["disarms"] for r in d["results"] for m in r["modes"])
-    rows_with_disarms = sum(1 for r in d["results"] for m in r["modes"] if m["disarms"])
-    n_rows = sum(len(r["modes"]) for r in d["results"])
-    pick = ", ".join(
+def _drive_coords(d: Data) -> dict[str, Any]:
+    return {r["row"]: m for r in d["results"] if "modes" in r for m in r["modes"] if m["mode"] == "coordinates"}
+
+
+def _drive_pick(coords: dict[str, Any]) -> str:
+    return ", ".join(
         f"{name} {100 * coords[name]['travel_ratio']:.0f} %"
         for name in ("china-japan", "poor-link", "kernel-loss-1%", "transparent")
         if name in coords
     )
+
+
+def _drive() -> Row:
+    d, base = _load("drive.json"), _load("drive_nice_process_only.json")
+    coords, before = _drive_coords(d), _drive_pick(_drive_coords(base))
+    in_op = _drive_pick(_drive_coords(_load("drive_link_in_operation_site.json")))
+    ratios = [m["travel_ratio"] for m in coords.values()]
+    modes = [m for r in d["results"] if "modes" in r for m in r["modes"]]
+    disarms = sum(m["disarms"] for m in modes)
+    rows_with_disarms = sum(1 for m in modes if m["disarms"])
+    missed = d["targets_missed"]
+    verdict = "all targets met" if not missed else f"{len(missed)} targets missed ({'; '.join(missed)})"
     return (
         "a trainee driving 10 s at 3 mm/s in Chromium, every preset + 1 % / 3 % real packet loss (kernel)",
-        f"coordinates feedback: {100 * min(ratios):.0f}–{100 * max(ratios):.0f} % of the commanded travel ({pick}); "
-        f"{disarms} disarms in {rows_with_disarms} of {n_rows} rows; {len(d['targets_missed'])} targets missed "
-        "(≥ 98 % china-japan, ≥ 85 % poor-link and 1 % kernel loss, 0 disarms): the machine's load, not the link, "
-        'dominates this run (docs/delay.md "Driving over the link")',
+        f"coordinates feedback: {100 * min(ratios):.0f}–{100 * max(ratios):.0f} % of the commanded travel "
+        f"({_drive_pick(coords)}); {disarms} disarms in {rows_with_disarms} of {len(modes)} rows; {verdict} "
+        "(≥ 98 % china-japan, ≥ 85 % poor-link and 1 % kernel loss, 0 disarms); `--nice -10` with the bench's "
+        f"own autogroups, the link proxy in a thread of its own; the same period with the proxy on the operation "
+        f"site's loop: {in_op}; with nice on the processes only, as before: {before} "
+        '(docs/delay.md "Driving over the link")',
         "`bench/drive.py`",
-        ["drive.json", "drive_coordinates_2.json"],
+        ["drive.json", "drive_link_in_operation_site.json", "drive_nice_process_only.json"],
     )
 
 
-def _stop() -> Row:
-    d = _load("stop.json")
+def _stop_figures(d: Data) -> str:
     w = d["worst"]
     fr = w["freeze (SIGSTOP): hold"]
     ki = w["kill (SIGKILL): link drop"]
-    met = d["targets_met"]
-    verdict = "met" if all(met.values()) else "not met"
+    verdict = "met" if all(d["targets_met"].values()) else "not met"
     return (
-        "stopping from 10 mm/s when the operation site freezes (SIGSTOP) or dies (SIGKILL), worst trial",
         f"frozen: hold {fr['stop_after_last_applied_ms']:.0f} ms after the last command, at rest by "
         f"{fr['at_rest_after_last_applied_ms']:.0f} ms, coasting {fr['coasting_mm']:.2f} mm; killed "
         f"({ki['stopped']} of {ki['trials']} trials ran): {ki['stop_after_last_applied_ms']:.0f} ms, at rest by "
         f"{ki['at_rest_after_last_applied_ms']:.0f} ms, {ki['coasting_mm']:.2f} mm; targets (at rest ≤ 150 ms, "
-        f'≤ 1 mm) {verdict} (docs/security.md "Hold or disarm")',
+        f"≤ 1 mm) {verdict}"
+    )
+
+
+def _stop() -> Row:
+    d, starved = _load("stop.json"), _load("stop_nice_process_only.json")
+    return (
+        "stopping from 10 mm/s when the operation site freezes (SIGSTOP) or dies (SIGKILL), worst trial",
+        f"{_stop_figures(d)}; with nice on the processes only (the sites starved of CPU): {_stop_figures(starved)} "
+        '(docs/security.md "Hold or disarm")',
         "`bench/stop.py`",
-        ["stop.json"],
+        ["stop.json", "stop_nice_process_only.json"],
     )
 
 
