@@ -1,12 +1,15 @@
 """Drive benchmark (issue 16): a trainee drives 10 s at 3 mm/s in headless Chromium over each impaired link.
 
     .venv/bin/python bench/drive.py [--quick] [--seconds S] [--presets a,b] [--modes coordinates,images]
-                                    [--kernel-loss 1,3 | --no-kernel-loss] [--nice N]
+                                    [--kernel-loss 1,3 | --no-kernel-loss] [--nice N] [--nice-process-only]
+                                    [--link-in-operation-site]
 
 For each row: a fresh surgery site in its own process (the 2D simple world with the paper's tracker, as
 bench/delay.py; production safety: disarmed at start, 100 ms watchdog, 3 s hold limit; its speed limit set to
 6 mm/s so that the page's key speed, half the limit, is 3 mm/s), the operation site in this process dialling it
-through the link, and two Chromium pages on the real page: the instructor hands control to the trainee, the
+through the link (the impairment proxy on an event loop of its own, in its own thread, as a network is not
+the operation site's CPU; ``--link-in-operation-site``: on the operation site's loop, as before 2026-12-17),
+and two Chromium pages on the real page: the instructor hands control to the trainee, the
 trainee presses Arm and holds ↑ for ``--seconds``. Measured per row and feedback mode:
 
 - travel achieved / commanded: the manipulator's depth change (the surgery site's status, before the key is
@@ -17,7 +20,14 @@ trainee presses Arm and holds ↑ for ``--seconds``. Measured per row and feedba
   frames' MANIP section, so coordinates mode only) and
   capture -> drawn p50/p99 (every frame the trainee's page drew; frames it never drew have no figure, and the
   count of frames drawn is given);
-- the page's send interval p50/p99/max.
+- the page's send interval p50/p99/max;
+- where the travel went (``where_lost``, bench/drive_trace.py): each hop's command intervals, each hold
+  attributed to the hop that held its commands back, the time spent holding, and each process's event-loop lag
+  and GC pauses.
+
+``--nice N`` puts the bench and Chromium's processes in autogroups of their own at nice N (bench/cli_common.py:
+on this kernel nice alone only ranks processes within one session); ``--nice-process-only`` is the old
+behaviour, for a baseline.
 
 Links: every preset of app/net/presets.py through the in-project proxy (app/net/impairment.py: loss modelled as
 stalls), and ``--kernel-loss`` rows: the surgery site inside a network namespace behind a veth pair whose
