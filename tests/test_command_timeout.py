@@ -38,7 +38,7 @@ def _run(
     sp = Setpoint()
     times = []
     at = 0
-    for gap, speed, _window in cmds:
+    for gap, _speed, _window in cmds:
         at += gap * MS
         times.append(at)
     last_t = times[-1]
