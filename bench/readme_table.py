@@ -375,7 +375,7 @@ def _drive() -> Row:
     d, base = _load("drive.json"), _load("drive_nice_process_only.json")
     coords, before = _drive_coords(d), _drive_pick(_drive_coords(base))
     in_op = _drive_pick(_drive_coords(_load("drive_link_in_operation_site.json")))
-    rep = _load("drive_repeat.json")
+    rep, quiet = _load("drive_repeat.json"), _load("drive_quiet.json")
     rep_verdict = "all met" if not rep["targets_missed"] else f"{len(rep['targets_missed'])} missed"
     ratios = [m["travel_ratio"] for m in coords.values()]
     modes = [m for r in d["results"] if "modes" in r for m in r["modes"]]
@@ -388,12 +388,19 @@ def _drive() -> Row:
         f"coordinates feedback: {100 * min(ratios):.0f}–{100 * max(ratios):.0f} % of the commanded travel "
         f"({_drive_pick(coords)}); {disarms} disarms in {rows_with_disarms} of {len(modes)} rows; {verdict} "
         "(≥ 98 % china-japan, ≥ 85 % poor-link and 1 % kernel loss, 0 disarms); a repeat of the target rows "
-        f"right after: {_drive_pick(_drive_coords(rep))}, targets {rep_verdict}; `--nice -10` with the bench's "
+        f"right after: {_drive_pick(_drive_coords(rep))}, targets {rep_verdict}; on a quieter machine: "
+        f"{_drive_pick(_drive_coords(quiet))}; `--nice -10` with the bench's "
         f"own autogroups, the link proxy in a thread of its own; the same period with the proxy on the operation "
         f"site's loop: {in_op}; with nice on the processes only, as before: {before} "
         '(docs/delay.md "Driving over the link")',
         "`bench/drive.py`",
-        ["drive.json", "drive_repeat.json", "drive_link_in_operation_site.json", "drive_nice_process_only.json"],
+        [
+            "drive.json",
+            "drive_repeat.json",
+            "drive_quiet.json",
+            "drive_link_in_operation_site.json",
+            "drive_nice_process_only.json",
+        ],
     )
 
 
