@@ -1,12 +1,15 @@
 """Drive benchmark (issue 16): a trainee drives 10 s at 3 mm/s in headless Chromium over each impaired link.
 
     .venv/bin/python bench/drive.py [--quick] [--seconds S] [--presets a,b] [--modes coordinates,images]
-                                    [--kernel-loss 1,3 | --no-kernel-loss] [--nice N]
+                                    [--kernel-loss 1,3 | --no-kernel-loss] [--nice N] [--nice-process-only]
+                                    [--link-in-operation-site]
 
 For each row: a fresh surgery site in its own process (the 2D simple world with the paper's tracker, as
 bench/delay.py; production safety: disarmed at start, 100 ms watchdog, 3 s hold limit; its speed limit set to
 6 mm/s so that the page's key speed, half the limit, is 3 mm/s), the operation site in this process dialling it
-through the link, and two Chromium pages on the real page: the instructor hands control to the trainee, the
+through the link (the impairment proxy on an event loop of its own, in its own thread, as a network is not
+the operation site's CPU; ``--link-in-operation-site``: on the operation site's loop, as before 2026-12-17),
+and two Chromium pages on the real page: the instructor hands control to the trainee, the
 trainee presses Arm and holds ↑ for ``--seconds``. Measured per row and feedback mode:
 
 - travel achieved / commanded: the manipulator's depth change (the surgery site's status, before the key is
@@ -17,7 +20,14 @@ trainee presses Arm and holds ↑ for ``--seconds``. Measured per row and feedba
   frames' MANIP section, so coordinates mode only) and
   capture -> drawn p50/p99 (every frame the trainee's page drew; frames it never drew have no figure, and the
   count of frames drawn is given);
-- the page's send interval p50/p99/max.
+- the page's send interval p50/p99/max;
+- where the travel went (``where_lost``, bench/drive_trace.py): each hop's command intervals, each hold
+  attributed to the hop that held its commands back, the time spent holding, and each process's event-loop lag
+  and GC pauses.
+
+``--nice N`` puts the bench and Chromium's processes in autogroups of their own at nice N (bench/cli_common.py:
+on this kernel nice alone only ranks processes within one session); ``--nice-process-only`` is the old
+behaviour, for a baseline.
 
 Links: every preset of app/net/presets.py through the in-project proxy (app/net/impairment.py: loss modelled as
 stalls), and ``--kernel-loss`` rows: the surgery site inside a network namespace behind a veth pair whose
@@ -33,8 +43,11 @@ Writes bench/results/drive.json and prints the table (docs/delay.md, "Driving ov
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import dataclasses
+import gc
+import json
 import os
 import subprocess
 import sys
@@ -48,7 +61,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from cli_common import add_nice_argument, apply_nice, nice_descendant_autogroups  # noqa: E402  (bench/cli_common.py)
 from delay import CHROMIUM_ARGS, TOKEN, Served, q, wait_for  # noqa: E402
+from drive_trace import HopTimes, attribute_holds, gap_stats  # noqa: E402  (bench/drive_trace.py)
 from results_io import write_results  # noqa: E402  (bench/results_io.py)
 
 from app.interfaces import ManipulatorLimits  # noqa: E402
@@ -58,7 +73,7 @@ from app.net.link_settings import LinkSettings  # noqa: E402
 from app.net.presets import PRESETS, preset  # noqa: E402
 from app.operation_site.server import create_app as create_operation_app  # noqa: E402
 from app.operation_site.settings import OperationSettings  # noqa: E402
-from app.protocol.messages import StatusMsg  # noqa: E402
+from app.protocol.messages import CommandMsg, StatusMsg  # noqa: E402
 from app.serving import QuietServer, bound_port, make_config  # noqa: E402
 from app.surgery_site.server import create_app as create_surgery_app  # noqa: E402
 from app.surgery_site.settings import SurgerySettings  # noqa: E402
@@ -78,9 +93,54 @@ KEY_TIMES_JS = """() => {
 KERNEL_DELAY_PRESET = "china-japan"
 LOAD_START = os.getloadavg()  # when the bench started (the machine is shared; figures depend on it)
 TARGETS = {"china-japan": 0.98, "poor-link": 0.85, "kernel-loss-1%": 0.85}
+NICE = [0]  # --nice, for the autogroups of the processes Chromium starts in sessions of their own
 
 
 # ---- the surgery site (its own process; inside a namespace for the kernel rows) ----------------------------------
+class Probe:
+    """Bench instrumentation of one process: how late its event loop wakes from a 10 ms sleep, and how long its
+    garbage collections take (``gc.callbacks``): a loop that does not run cannot read a command."""
+
+    def __init__(self) -> None:
+        self.lag: list[tuple[int, float]] = []  # (when, ms late)
+        self.gc: list[tuple[int, float, int]] = []  # (when, ms, generation)
+        self._gc_start = 0
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
+        now = time.monotonic_ns()
+        if phase == "start":
+            self._gc_start = now
+        elif self._gc_start:
+            self.gc.append((now, (now - self._gc_start) / 1e6, int(info.get("generation", -1))))
+
+    async def run(self) -> None:
+        while True:
+            t = time.monotonic_ns()
+            await asyncio.sleep(0.01)
+            now = time.monotonic_ns()
+            self.lag.append((now, (now - t) / 1e6 - 10.0))
+
+    def summary(self, t0: int, t1: int) -> dict[str, Any]:
+        lag = sorted(x for t, x in self.lag if t0 <= t <= t1)
+        gcs = [(ms, g) for t, ms, g in self.gc if t0 <= t <= t1]
+        return {
+            "loop_lag_ms": {
+                "n": len(lag),
+                "p50": round(lag[len(lag) // 2], 1) if lag else None,
+                "p99": round(lag[min(len(lag) - 1, int(len(lag) * 0.99))], 1) if lag else None,
+                "max": round(lag[-1], 1) if lag else None,
+                "over_50ms": sum(x > 50 for x in lag),
+            },
+            "gc": {
+                "n": len(gcs),
+                "total_ms": round(sum(ms for ms, _ in gcs), 1),
+                "max_ms": round(max((ms for ms, _ in gcs), default=0.0), 1),
+                "gen2": sum(g == 2 for _, g in gcs),
+            },
+        }
+
+
 def serve_surgery(host: str) -> int:
     """Production safety, the speed limit at 2 x 3 mm/s; prints ``PORT n`` and runs until stdin closes."""
     settings = SurgerySettings(
@@ -95,6 +155,15 @@ def serve_surgery(host: str) -> int:
     )
     world = make_world(settings)
     app = create_surgery_app(settings, world, make_tracker(settings, world), reconstructor=None)
+    site = app.state.site
+    probe = Probe()
+    start = site.start
+
+    async def start_probed() -> None:
+        await start()
+        site._tasks.append(asyncio.get_running_loop().create_task(probe.run()))
+
+    site.start = start_probed  # bench instrumentation: the site's loop lag and GC pauses
     server = QuietServer(make_config(app, host, 0))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -102,8 +171,26 @@ def serve_surgery(host: str) -> int:
         if not thread.is_alive():
             return 1
         time.sleep(0.01)
+    trace: list[list[Any]] = []  # per command: seq, arrived (t1), handled, t_forwarded, moving, late
+    apply = site.apply
+
+    def traced(msg: Any, now_ns: int) -> None:
+        late0 = site.gate.late
+        try:
+            apply(msg, now_ns)
+        finally:
+            if isinstance(msg, CommandMsg):
+                moving = msg.deadman and (msg.insert_mm_s != 0.0 or msg.rotate_deg_s != 0.0)
+                trace.append([msg.seq, now_ns, time.monotonic_ns(), moving, site.gate.late != late0])
+
+    site.apply = traced  # bench instrumentation: where each command was when (bench/drive_trace.py)
     print(f"PORT {bound_port(server)}", flush=True)
-    sys.stdin.read()
+    for line in sys.stdin:  # "trace T0": the commands, hold events, loop lag since T0, as one JSON line; EOF: stop
+        if line.startswith("trace "):
+            events = [[e.kind, e.t_ns] for e in site.stops if e.kind in ("hold", "resume", "hold_timeout")]
+            since = int(line.split()[1])
+            out = {"commands": trace, "events": events, "process": probe.summary(since, time.monotonic_ns())}
+            print("TRACE " + json.dumps(out), flush=True)
     server.should_exit = True
     thread.join(10)
     return 0
@@ -119,6 +206,20 @@ class SurgeryProcess:
         if not line.startswith("PORT "):
             raise RuntimeError(f"surgery site did not start: {line!r}")
         self.port = int(line.split()[1])
+
+    def trace(self, since_ns: int) -> dict[str, Any]:
+        """The surgery site's command trace and hold events so far, its loop lag and GC pauses since
+        ``since_ns`` (see :func:`serve_surgery`)."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(f"trace {since_ns}\n")
+        self.proc.stdin.flush()
+        while True:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError("the surgery site's process ended before it sent its trace")
+            if line.startswith("TRACE "):
+                out: dict[str, Any] = json.loads(line[6:])
+                return out
 
     def stop(self) -> None:
         assert self.proc.stdin is not None
@@ -200,12 +301,18 @@ class StatusTap:
     def __init__(self) -> None:
         self.state: dict[str, Any] = {}
         self.received = 0
+        self.probe = Probe()  # the operation site's loop (this process)
+        self._probe_task: asyncio.Task[None] | None = None
 
     async def start(self, ctx: Any) -> None:
         ctx.subscribe(self)
+        self._probe_task = asyncio.get_running_loop().create_task(self.probe.run())
 
     async def stop(self) -> None:
-        pass
+        if self._probe_task is not None:
+            self._probe_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._probe_task
 
     def on_telemetry(self, frame: Any, raw: bytes) -> None:
         pass
@@ -216,12 +323,71 @@ class StatusTap:
 
     def depth_after(self, n: int) -> float:
         """The depth from a status sent after the ``n``-th one (waits for it)."""
-        wait_for(lambda: self.received > n, 10, "a status from the surgery site")
+        # 30 s: images through a 2 Mbit/s link (poor-link) queue the status behind them for seconds
+        wait_for(lambda: self.received > n, 30, "a status from the surgery site")
         return float(self.state["depth_mm"])
 
 
+def trace_forwarding(site: Any) -> list[tuple[int, int, int]]:
+    """Bench instrumentation of the operation site: (site-link seq, the page's stamp, received) of every moving
+    command it forwards (the seq is the one :meth:`OperationSite.forward` gives it)."""
+    out: list[tuple[int, int, int]] = []
+    forward = site.forward
+
+    async def traced(msg: Any, *, origin: str) -> None:
+        seq, t = site._next_seq, site.clock_ns()
+        await forward(msg, origin=origin)
+        if isinstance(msg, CommandMsg) and msg.deadman and (msg.insert_mm_s != 0.0 or msg.rotate_deg_s != 0.0):
+            out.append((seq, msg.t_client_ns, t))
+
+    site.forward = traced
+    return out
+
+
+def where_lost(forwarded: list[tuple[int, int, int]], surgery: dict[str, Any], t0: int, t1: int) -> dict[str, Any]:
+    """Each hop's intervals and each hold's hop (bench/drive_trace.py) for the commands forwarded in [t0, t1]."""
+    window_ms = 100.0
+    at_site = {c[0]: c for c in surgery["commands"]}
+    cmds = []
+    for seq, t_client, op_ns in forwarded:
+        if not t0 <= op_ns <= t1:
+            continue
+        c = at_site.get(seq)
+        cmds.append(HopTimes(seq, t_client, op_ns, c[1] if c else None, c[2] if c else None, bool(c and c[4])))
+    holds: list[tuple[int, int | None]] = []
+    for kind, t in surgery["events"]:
+        if kind == "hold" and t0 <= t <= t1:
+            holds.append((t, None))
+        elif kind in ("resume", "hold_timeout") and holds and holds[-1][1] is None:
+            holds[-1] = (holds[-1][0], t)
+    by_hop, records = attribute_holds(cmds, holds, window_ms)
+    held = sorted(r["held_ms"] for r in records if r["held_ms"] is not None)
+    fresh = [c.handled_ns for c in cmds if c.handled_ns is not None and not c.late]
+    return {
+        "commands": len(cmds),
+        "intervals_ms": {
+            "page": gap_stats([c.t_client_ns for c in cmds], window_ms),
+            "received_by_operation_site": gap_stats([c.op_ns for c in cmds], window_ms),
+            "received_by_surgery_site": gap_stats([c.arrived_ns for c in cmds if c.arrived_ns is not None], window_ms),
+            "applied_fresh": gap_stats([t for t in fresh if t is not None], window_ms),
+        },
+        "holds_by_hop": by_hop,
+        "time_holding_ms": round(sum(held), 1),
+        "hold_ms_p50_max": [held[len(held) // 2], held[-1]] if held else None,
+        "holds": records,
+    }
+
+
 def drive_once(
-    op: Served, monitor: DelayMonitor, tap: StatusTap, trainee: Any, inst: Any, mode: str, seconds: float
+    op: Served,
+    monitor: DelayMonitor,
+    tap: StatusTap,
+    trainee: Any,
+    inst: Any,
+    mode: str,
+    seconds: float,
+    surgery: SurgeryProcess,
+    forwarded: list[tuple[int, int, int]],
 ) -> dict[str, Any]:
     site = op.app.state.site
     ctl = monitor.control
@@ -242,6 +408,7 @@ def drive_once(
     frames0 = site.frames_relayed if mode == "coordinates" else site.images_relayed
     # How long the key was held as the page saw it (its own keydown / keyup), not as this process sent them.
     trainee.evaluate(KEY_TIMES_JS)
+    t_start = time.monotonic_ns()
     trainee.keyboard.down("ArrowUp")
     time.sleep(seconds)  # the trainee holds the key: the measuring window, not synchronisation
     trainee.keyboard.up("ArrowUp")
@@ -249,6 +416,11 @@ def drive_once(
     held_s = trainee.evaluate("() => (window.__drive.up - window.__drive.down) / 1000")
     time.sleep(1.0)  # commands in flight arrive, the catheter comes to rest
     depth1 = tap.depth_after(tap.received)
+    t_end = time.monotonic_ns()
+    at_site = surgery.trace(t_start)
+    lost = where_lost(forwarded, at_site, t_start, t_end)
+    lost["surgery_process"] = at_site["process"]
+    lost["operation_process"] = tap.probe.summary(t_start, t_end)
     frames_relayed = (site.frames_relayed if mode == "coordinates" else site.images_relayed) - frames0
     speed = trainee.evaluate("() => (telecath.hello.limits.max_insert_mm_s || 0) * 0.5")
     rows = list(monitor.tracker.log)[n_log0:]
@@ -282,13 +454,50 @@ def drive_once(
             "p99": _pct(intervals, 99),
             "max": round(max(intervals), 1) if intervals else None,
         },
+        "where_lost": lost,
     }
 
 
-def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[str, Any]:
-    with surgery_behind(row) as (_surgery, target, netns):
+class LinkThread:
+    """The impairment proxy on an event loop of its own, in its own thread: the link's delay and jitter do not
+    wait for the operation site's loop (a network does not share the operation site's CPU). The operation
+    site's dashboard still reads its settings and counters."""
+
+    def __init__(self, proxy: ImpairmentProxy) -> None:
+        self.proxy = proxy
+        self._loop = asyncio.new_event_loop()
+        self._done: asyncio.Event | None = None
+        started = threading.Event()
+
+        def run() -> None:
+            asyncio.set_event_loop(self._loop)
+
+            async def main() -> None:
+                self._done = asyncio.Event()
+                await proxy.start()
+                started.set()
+                await self._done.wait()
+                await proxy.stop()
+
+            self._loop.run_until_complete(main())
+            self._loop.close()
+
+        self.thread = threading.Thread(target=run, name="link-proxy", daemon=True)
+        self.thread.start()
+        if not started.wait(30):
+            raise RuntimeError("the link proxy did not start")
+
+    def stop(self) -> None:
+        if self._done is not None:
+            self._loop.call_soon_threadsafe(self._done.set)
+        self.thread.join(10)
+
+
+def run_row(row: Row, modes: list[str], seconds: float, browser: Any, link_in_operation_site: bool) -> dict[str, Any]:
+    with surgery_behind(row) as (surgery, target, netns):
         host, port = target.rsplit(":", 1)
         proxy = ImpairmentProxy(host, int(port), row.link, seed=1)
+        link = None if link_in_operation_site else LinkThread(proxy)
         op_box: list[Served] = []
 
         async def send_mode(msg: Any) -> None:  # the dashboard's mode switch reaches the surgery site (assemble.py)
@@ -299,13 +508,14 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
         op = Served(
             create_operation_app(
                 OperationSettings(link_token=TOKEN, surgery_url=f"ws://{proxy.url_host_port}", port=0),
-                (ImpairmentComponent(proxy), monitor, tap),
+                ((ImpairmentComponent(proxy),) if link is None else ()) + (monitor, tap),
             )
         )
         op_box.append(op)
         pages: list[Any] = []
         try:
             site = op.app.state.site
+            fwd = trace_forwarding(site)
             wait_for(lambda: site.link.up and site.latest is not None, 30, "the link")
             _, links = site.sessions.create("drive bench", time.monotonic_ns())
             base = f"http://127.0.0.1:{op.port}"
@@ -316,6 +526,7 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
             trainee = _open(browser, url["trainee"] + f"&name={TRAINEE}")
             pages.append(trainee)
             trainee.wait_for_function("() => telecath.role === 'trainee' && telecath.framesReceived > 5", timeout=30000)
+            autogroups = nice_descendant_autogroups(NICE[0])  # the pages' renderers are in Chromium's session
             inst.click(f"button[data-grant='{trainee.evaluate('() => telecath.participantId')}']")
             trainee.wait_for_function("() => telecath.hasControl === true", timeout=30000)
             trainee.click("#arm")  # the control holder arms (production sites start disarmed)
@@ -326,8 +537,15 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
                 "row": row.name,
                 "link": row.link.to_dict(),
                 "kernel_loss_pct": row.kernel_loss_pct,
-                "modes": [drive_once(op, monitor, tap, trainee, inst, m, seconds) for m in modes],
+                "chromium_autogroups": autogroups,
+                "link_in": "the operation site's event loop" if link is None else "a thread of its own",
+                "modes": [],
             }
+            for m in modes:  # a mode that cannot run (e.g. images through 2 Mbit/s) keeps the others' figures
+                try:
+                    out["modes"].append(drive_once(op, monitor, tap, trainee, inst, m, seconds, surgery, fwd))
+                except Exception as exc:
+                    out.setdefault("modes_skipped", {})[m] = f"{type(exc).__name__}: {exc}"[:500]
             if netns is not None and drops0 is not None:
                 d = netns.dropped()
                 out["kernel_dropped_packets"] = {k: d[k] - drops0[k] for k in d}
@@ -338,6 +556,8 @@ def run_row(row: Row, modes: list[str], seconds: float, browser: Any) -> dict[st
                 with contextlib.suppress(Exception):
                     p.context.close()
             op.stop()
+            if link is not None:
+                link.stop()
 
 
 # ---- table ------------------------------------------------------------------------------------------------------
@@ -351,6 +571,8 @@ def table(results: list[dict[str, Any]]) -> str:
         if "skipped" in r:
             lines.append(f"| {r['row']} | — | skipped: {r['skipped']} | | | | | | |")
             continue
+        for mode, why in r.get("modes_skipped", {}).items():
+            lines.append(f"| {r['row']} | {mode} | skipped: {why} | | | | | | |")
         for m in r["modes"]:
             c, f, s = m["command_applied_ms"], m["capture_drawn_ms"], m["send_interval_ms"]
             ratio = f"{100 * m['travel_ratio']:.1f} %" if m["travel_ratio"] is not None else "—"
@@ -366,6 +588,8 @@ def check_targets(results: list[dict[str, Any]]) -> list[str]:
     """What missed a target (empty: all met)."""
     missed = []
     for r in results:
+        if r["row"] in TARGETS and ("skipped" in r or "coordinates" in r.get("modes_skipped", {})):
+            missed.append(f"{r['row']}: not measured")
         for m in r.get("modes", []):
             if m["disarms"]:
                 missed.append(f"{r['row']} ({m['mode']}): {m['disarms']} disarms")
@@ -375,14 +599,17 @@ def check_targets(results: list[dict[str, Any]]) -> list[str]:
     return missed
 
 
-def write(path: str, seconds: float, results: list[dict[str, Any]], partial: bool, nice: int) -> dict[str, Any]:
+def write(
+    path: str, seconds: float, results: list[dict[str, Any]], partial: bool, nice: dict[str, Any]
+) -> dict[str, Any]:
     out = {
         "seconds": seconds,
         "speed_mm_s": SPEED_MM_S,
         "load_average_start": LOAD_START,
         "load_average": os.getloadavg(),  # at the time of writing (the end of the run)
         "cpus": os.cpu_count(),
-        "nice": nice,
+        "nice": nice["nice"],
+        "autogroup": nice["autogroup"],
         "partial": partial,
         "results": results,
         "targets_missed": check_targets(results),
@@ -405,19 +632,19 @@ def main() -> int:
         help=f"comma-separated kernel loss percentages under the {KERNEL_DELAY_PRESET} delay (default 1,3)",
     )
     ap.add_argument("--no-kernel-loss", action="store_true", help="skip the kernel-loss rows")
-    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "drive.json"))
     ap.add_argument(
-        "--nice",
-        type=int,
-        default=0,
-        help="run the bench and every process it starts (sites, Chromium) at this nice value (e.g. -10, needs "
-        "root), as bench/load.py does: on a shared machine it measures the software rather than its neighbours",
+        "--link-in-operation-site",
+        action="store_true",
+        help="run the impairment proxy on the operation site's event loop (as before 2026-12-17) instead of a "
+        "thread of its own",
     )
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "drive.json"))
+    add_nice_argument(ap)
     args = ap.parse_args()
     if args.role == "surgery":
         return serve_surgery(args.host)
-    if args.nice:
-        os.nice(args.nice)  # inherited by the surgery site's process and Chromium
+    niced = apply_nice(args.nice, args.nice_process_only)  # inherited by the surgery site's process and Chromium
+    NICE[0] = 0 if args.nice_process_only else args.nice
     seconds = args.seconds or (5.0 if args.quick else 10.0)
     modes = (args.modes or ("coordinates" if args.quick else "coordinates,images")).split(",")
     rows = [Row(name, preset(name)) for name in args.presets.split(",") if name]
@@ -438,14 +665,14 @@ def main() -> int:
                     continue
                 print(f"driving over {row.name} ...", flush=True)
                 try:
-                    results.append(run_row(row, modes, seconds, browser))
+                    results.append(run_row(row, modes, seconds, browser, args.link_in_operation_site))
                 except Exception as exc:  # a row that could not run (e.g. a page timing out) is reported
                     results.append({"row": row.name, "skipped": f"{type(exc).__name__}: {exc}"[:500]})
                 # a long run keeps what it measured so far
-                write(args.out, seconds, results, partial=True, nice=args.nice)
+                write(args.out, seconds, results, partial=True, nice=niced)
         finally:
             browser.close()
-    out = write(args.out, seconds, results, partial=False, nice=args.nice)
+    out = write(args.out, seconds, results, partial=False, nice=niced)
     missed = out["targets_missed"]
     print(table(results))
     print(f"load average {out['load_average'][0]:.1f} on {out['cpus']} CPUs; wrote {args.out}")
