@@ -29,8 +29,8 @@ COMMAND_MODULES = (
     "app.vision.cli",  # track
     "app.stereo.cli",  # calibrate, calibrate-stereo, reconstruct
     "app.wiimote.cli",  # wiimote list|watch|decode, pose
-    "app.net.cli",  # experiment transmission
-    "app.sessions.cli",  # sessions create|list|export
+    "app.netlab.cli",  # experiment transmission
+    "app.recording.cli",  # sessions create|list|export
 )
 
 
@@ -47,9 +47,9 @@ COMMAND_OWNERS = {
     "reconstruct": "app.stereo.cli",
     "wiimote": "app.wiimote.cli",
     "pose": "app.wiimote.cli",
-    "experiment": "app.net.cli",
-    "link": "app.net.cli",
-    "sessions": "app.sessions.cli",
+    "experiment": "app.netlab.cli",
+    "link": "app.netlab.cli",
+    "sessions": "app.recording.cli",
 }
 
 

@@ -60,11 +60,11 @@ from results_io import write_results  # noqa: E402  (bench/results_io.py; this f
 from websockets.asyncio.client import connect  # noqa: E402
 
 from app.net.clock import ClockSync  # noqa: E402
-from app.net.dashboard import DelayMonitor, ImpairmentComponent  # noqa: E402
 from app.net.delay_stats import ages_at_display, capture_window_ids  # noqa: E402
-from app.net.impairment import ImpairmentProxy  # noqa: E402
 from app.net.jpeg_feedback import image_frames_for_capture  # noqa: E402
 from app.net.presets import preset  # noqa: E402
+from app.netlab.dashboard import DelayMonitor, ImpairmentComponent  # noqa: E402
+from app.netlab.impairment import ImpairmentProxy  # noqa: E402
 from app.operation_site.server import create_app as create_operation_app  # noqa: E402
 from app.operation_site.settings import OperationSettings  # noqa: E402
 from app.protocol.image_frame import KIND_IMAGE, decode_image_frame  # noqa: E402
@@ -452,8 +452,8 @@ def image_bytes_per_frame(n: int = 10) -> float:
             sizes += [len(b) for b in image_frames_for_capture(world.grab(t), clock_ns=time.monotonic_ns)]
         return statistics.fmean(sizes)
     except ImportError:
-        from app.net.experiment import synthetic_frames
         from app.net.jpeg_feedback import encode_jpeg
+        from app.netlab.experiment import synthetic_frames
 
         return statistics.fmean(len(encode_jpeg(f.image)) + 48 for f in synthetic_frames(n))
 

@@ -19,11 +19,11 @@ trainee presses Arm and holds ↑ for ``--seconds``. Measured per row and feedba
   count of frames drawn is given);
 - the page's send interval p50/p99/max.
 
-Links: every preset of app/net/presets.py through the in-project proxy (app/net/impairment.py: loss modelled as
+Links: every preset of app/net/presets.py through the in-project proxy (app/netlab/impairment.py: loss modelled as
 stalls), and ``--kernel-loss`` rows: the surgery site inside a network namespace behind a veth pair whose
-receiving side drops N % of packets with nftables (app/net/netns.py), with the china-japan delay and jitter of
+receiving side drops N % of packets with nftables (app/netlab/netns.py), with the china-japan delay and jitter of
 the proxy stacked on top (loss 0 in the proxy: the kernel's TCP recovers real lost packets). Those rows need
-root, ``ip``/``tc``/``nft`` and app/net/netns.py; otherwise they are reported as skipped with the reason.
+root, ``ip``/``tc``/``nft`` and app/netlab/netns.py; otherwise they are reported as skipped with the reason.
 
 Targets: >= 98 % of the commanded travel on china-japan, >= 85 % on poor-link and at 1 % kernel loss, 0 disarms
 on every row. Timing figures depend on the machine's load (the load average is written with them).
@@ -52,10 +52,10 @@ from delay import CHROMIUM_ARGS, TOKEN, Served, q, wait_for  # noqa: E402
 from results_io import write_results  # noqa: E402  (bench/results_io.py)
 
 from app.interfaces import ManipulatorLimits  # noqa: E402
-from app.net.dashboard import DelayMonitor, ImpairmentComponent  # noqa: E402
-from app.net.impairment import ImpairmentProxy  # noqa: E402
 from app.net.link_settings import LinkSettings  # noqa: E402
 from app.net.presets import PRESETS, preset  # noqa: E402
+from app.netlab.dashboard import DelayMonitor, ImpairmentComponent  # noqa: E402
+from app.netlab.impairment import ImpairmentProxy  # noqa: E402
 from app.operation_site.server import create_app as create_operation_app  # noqa: E402
 from app.operation_site.settings import OperationSettings  # noqa: E402
 from app.protocol.messages import StatusMsg  # noqa: E402
@@ -151,9 +151,9 @@ def without_loss(link: LinkSettings) -> LinkSettings:
 
 def kernel_unavailable() -> str | None:
     try:
-        from app.net import netns
+        from app.netlab import netns
     except ImportError:
-        return "app/net/netns.py (the kernel link helper) is not on this branch yet"
+        return "app/netlab/netns.py (the kernel link helper) is not on this branch yet"
     why: str | None = netns.unavailable_reason()
     return why
 
@@ -168,7 +168,7 @@ def surgery_behind(row: Row) -> Iterator[tuple[SurgeryProcess, str, Any]]:
         finally:
             s.stop()
         return
-    from app.net.netns import kernel_link
+    from app.netlab.netns import kernel_link
 
     # Loss into both namespaces: A (the surgery site: commands arrive there) and B (telemetry arrives there).
     with kernel_link(loss_pct=row.kernel_loss_pct) as link:

@@ -7,7 +7,7 @@ of the telemetry frame itself for comparison.
 
 Delay: this process plays the operation site's relay step. Per frame it takes ``t0 = monotonic_ns()``, offers
 the raw telemetry to the real browser fan-out (:class:`app.fanout.Fanout`, newest-wins, over a
-WebSocket - the browser-path stand-in) and hands the decoded frame to :class:`app.igtl.bridge.IgtlBridge`
+WebSocket - the browser-path stand-in) and hands the decoded frame to :class:`app.igtl_server.bridge.IgtlBridge`
 (``on_telemetry``), exactly the order of ``OperationSite._on_frame``. A child process holds one WebSocket
 client and one raw OpenIGTLink TCP client on 127.0.0.1 and stamps ``monotonic_ns()`` (CLOCK_MONOTONIC, the
 same clock across processes) when each frame is complete: the telemetry message for the WebSocket, the
@@ -42,7 +42,11 @@ sys.path.insert(0, str(ROOT))
 from results_io import write_results  # noqa: E402  (bench/results_io.py; this folder is on sys.path)
 
 import app.igtl.header as igtl_header  # noqa: E402
-from app.igtl.bridge import (  # noqa: E402
+from app.igtl.crc64 import crc64, crc64_pure  # noqa: E402
+from app.igtl.frames import RAS_FROM_LPS  # noqa: E402
+from app.igtl.header import RawMessage, StreamReader, timestamp_from_unix_ns  # noqa: E402
+from app.igtl.messages import Status, StatusCode, Transform, decode, encode_message  # noqa: E402
+from app.igtl_server.bridge import (  # noqa: E402
     DEVICE_SHAPE,
     DEVICE_TDATA,
     DEVICE_TIP,
@@ -50,10 +54,6 @@ from app.igtl.bridge import (  # noqa: E402
     frame_messages,
     timing_metadata,
 )
-from app.igtl.crc64 import crc64, crc64_pure  # noqa: E402
-from app.igtl.frames import RAS_FROM_LPS  # noqa: E402
-from app.igtl.header import RawMessage, StreamReader, timestamp_from_unix_ns  # noqa: E402
-from app.igtl.messages import Status, StatusCode, Transform, decode, encode_message  # noqa: E402
 from app.protocol.telemetry import Relay, Telemetry, decode_telemetry, encode_telemetry, quantise_shape  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "igtl.json"

@@ -1,7 +1,7 @@
 """Benchmark of the 3D scene (docs/scene.md): cost per telemetry frame, added delay, fly-through delivery.
 
 Setup, all on loopback, in one run:
-- the real :class:`app.scene.scene.SceneServer` (real viser 1.1.1, its own thread and port) fed telemetry at
+- the real :class:`app.viewer.scene.SceneServer` (real viser 1.1.1, its own thread and port) fed telemetry at
   ``--hz`` from this process's asyncio loop, exactly as the operation site calls ``on_telemetry``;
 - in the same loop and at the same instant, the 2D canvas path: the operation site's own
   :class:`app.fanout.Fanout` sending the binary frame over plain WebSockets (websockets 16);
@@ -196,8 +196,8 @@ async def run_config(
     from app.fanout import Fanout
     from app.protocol.messages import HelloMsg
     from app.scene.flythrough import FlyThroughConfig
-    from app.scene.scene import SceneServer, SceneSettings
     from app.scene.vessels import tube_mesh
+    from app.viewer.scene import SceneServer, SceneSettings
 
     eye = [float(v) for v in np.eye(4).reshape(-1)]
     hello = HelloMsg(

@@ -344,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         "baseline: whole-frame dark blob": DarkBlobTracker,
     }
     try:  # the simple detector the surgery site started with, when present
-        from app.surgery_site.detector import DarkTipDetector
+        from app.vision.dark_tip import DarkTipDetector
 
         trackers["baseline: surgery-site DarkTipDetector"] = DarkTipDetector
     except ImportError:

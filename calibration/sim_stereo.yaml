@@ -1,6 +1,6 @@
 %YAML 1.2
 ---
-# simulator stereo pair (app.sim.cameras.paper_stereo_pair), calibrated from 40 rendered chessboard views (seed 0); regenerate: python -m app.stereo.simcal --out calibration/sim_stereo.yaml
+# simulator stereo pair (app.sim.cameras.paper_stereo_pair), calibrated from 40 rendered chessboard views (seed 0); regenerate: python -m app.sim.simcal --out calibration/sim_stereo.yaml
 image_width: 640
 image_height: 480
 rms: 0.084337428930163841

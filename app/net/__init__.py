@@ -1,7 +1,4 @@
-"""Delay: clock sync, the impairment link, delay statistics, image feedback, the dashboard (docs/delay.md).
-
-Pure cores: :mod:`clock`, :mod:`link_settings`, :mod:`presets`, :mod:`shaper`, :mod:`rolling`,
-:mod:`delay_stats`, :mod:`metrics`, :mod:`jpeg_feedback`. Adapters: :mod:`impairment` (asyncio TCP proxy),
-:mod:`dashboard` (FastAPI routes + the DelayMonitor component), :mod:`experiment` and :mod:`cli`
-(``telecath experiment transmission``, ``telecath link``), :mod:`fake_site` (a stand-in site for previews/tests).
+"""Delay, the pure part (docs/delay.md): clock sync, link settings and presets, the shaper, delay statistics,
+rolling windows, the Prometheus exposition, image-feedback encoding. No sockets, servers or FastAPI: the
+adapters that use these (impairment proxy, dashboard, experiments) are in :mod:`app.netlab`.
 """

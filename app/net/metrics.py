@@ -1,6 +1,6 @@
 """Prometheus exposition of the delay tracker's snapshot and the link, through ``prometheus-client``.
 
-Exposed at ``/metrics`` by :mod:`app.net.dashboard`. Delays are summaries in milliseconds with the window's
+Exposed at ``/metrics`` by :mod:`app.netlab.dashboard`. Delays are summaries in milliseconds with the window's
 0.5 and 0.99 quantiles (``telecath_delay_ms{scope, trainee, stage, quantile}``), rates and counters per
 feedback mode, jitter, clock-offset error bounds and the impairment link's counters.
 

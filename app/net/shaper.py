@@ -11,7 +11,7 @@ A chunk of ``n`` bytes that arrives at ``now_ns`` is:
    ``1 - (1 - loss)^segments``; since order is kept, every later chunk waits behind the hole, as behind a
    TCP retransmission.
 
-The adapter (:mod:`app.net.impairment`) reads the clock, asks :meth:`Shaper.schedule`, and writes the chunk
+The adapter (:mod:`app.netlab.impairment`) reads the clock, asks :meth:`Shaper.schedule`, and writes the chunk
 at the returned time.
 """
 

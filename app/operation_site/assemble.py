@@ -15,13 +15,13 @@ from typing import Any
 from fastapi import Depends, FastAPI, HTTPException, Request
 
 from app.errors import ConfigError
-from app.igtl.cli import add_igtl_arguments, igtl_components
-from app.net.dashboard import DelayMonitor, ImpairmentComponent, install_dashboard
-from app.net.impairment import ImpairmentProxy
+from app.igtl_server.cli import add_igtl_arguments, igtl_components
 from app.net.presets import PRESETS, preset
-from app.operation_site.components import Component
+from app.netlab.dashboard import DelayMonitor, ImpairmentComponent, install_dashboard
+from app.netlab.impairment import ImpairmentProxy
 from app.operation_site.server import create_app
 from app.operation_site.settings import OperationSettings
+from app.ports import Component
 from app.protocol.messages import FeedbackModeMsg
 from app.sessions.registry import Unauthorized
 from app.sessions.roles import Role
@@ -130,7 +130,7 @@ def build_operation_app(settings: OperationSettings, args: argparse.Namespace) -
     monitor = DelayMonitor(proxy=proxy, send_feedback_mode=send_mode)
     components.append(monitor)
     if not getattr(args, "no_3d", False):
-        from app.scene.scene import SceneServer, SceneSettings
+        from app.viewer.scene import SceneServer, SceneSettings
 
         port = getattr(args, "scene_port", 0) or 0
         if not 0 <= port <= 65535:

@@ -5,7 +5,7 @@ reach that port. This thin adapter puts it behind the operation site's port, so 
 session's invitation) and, with ``--tls-cert``, one certificate cover the chart and the 3D view:
 
 - ``POST /api/3d/ticket`` (``Authorization: Bearer <invitation or instructor key>``) → ``{"url":
-  "/3d/?ticket=..."}``: a single-use ticket of a minute (:mod:`app.operation_site.scene_gate`);
+  "/3d/?ticket=..."}``: a single-use ticket of a minute (:mod:`app.sessions.scene_gate`);
 - ``GET /3d/?ticket=T`` redeems it: an HttpOnly, SameSite=Strict grant cookie on the view's path, then a
   303 to the clean ``/3d/`` (no secret stays in the address bar);
 - ``GET /3d/...`` with the grant: viser's client page, fetched from viser with **httpx** (bytes passed as
@@ -36,8 +36,8 @@ from starlette.websockets import WebSocketDisconnect
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
-from app.operation_site.scene_gate import LIVE, SceneAccessDenied, SceneGate, replay_scope
 from app.sessions.registry import SessionRegistry, Unauthorized
+from app.sessions.scene_gate import LIVE, SceneAccessDenied, SceneGate, replay_scope
 
 __all__ = ["cookie_name", "scene_router"]
 

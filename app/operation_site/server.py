@@ -33,11 +33,11 @@ from app.fanout import Client, Fanout, close_when_dropped
 from app.inbound import pong, serve_inbound
 from app.interfaces import ManipulatorLimits
 from app.net.jpeg_feedback import relay_image_frame
-from app.operation_site.components import Component, TelemetrySubscriber
 from app.operation_site.link import SurgeryLink
-from app.operation_site.scene_gate import LIVE, SceneGate
 from app.operation_site.scene_proxy import scene_router
+from app.operation_site.sessions_api import make_router
 from app.operation_site.settings import OperationSettings
+from app.ports import Component, TelemetrySubscriber
 from app.protocol.image_frame import KIND_IMAGE, ImageFrame, peek_kind
 from app.protocol.messages import (
     ChartMsg,
@@ -58,12 +58,12 @@ from app.protocol.messages import (
     parse_message,
 )
 from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
+from app.recording.recorder import Recorder
+from app.safety.guards import KeyedRateLimit, RateLimited
 from app.serving import api_docs_options, site_lifespan, tune_for_latency
-from app.sessions.api import make_router
-from app.sessions.guards import KeyedRateLimit, RateLimited
-from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry, cli_safe_token
 from app.sessions.roles import Action, PermissionDenied, Role
+from app.sessions.scene_gate import LIVE, SceneGate
 from app.sessions.service import Outbound, SessionService
 
 __all__ = ["OperationSite", "create_app"]
@@ -76,7 +76,7 @@ CLOSE_TRY_LATER = 1013
 
 
 class OperationSite:
-    """Implements :class:`app.operation_site.components.SiteContext`; one per app."""
+    """Implements :class:`app.ports.SiteContext`; one per app."""
 
     def __init__(
         self,
@@ -198,7 +198,7 @@ class OperationSite:
         relay = self._relay(t_received_ns)
         out = append_relay(raw, relay)
         frame = dataclasses.replace(frame, relay=relay)
-        # Recorded before it is fanned out: whatever a browser saw is on disk (app/sessions/recorder.py).
+        # Recorded before it is fanned out: whatever a browser saw is on disk (app/recording/recorder.py).
         delay_ms = None
         if relay.offset_error_ns >= 0:
             delay_ms = (t_received_ns - (frame.t_capture_ns + relay.offset_ns)) / 1e6
@@ -574,7 +574,7 @@ def create_app(
     async def healthz() -> JSONResponse:
         return JSONResponse({"ok": True, "site": "operation", "link": site.link.state.state})
 
-    from app.scene.replay import ReplayRegistry  # viser: the sessions' routes import it anyway
+    from app.recording.replay import ReplayRegistry  # viser: the sessions' routes import it anyway
 
     replays = ReplayRegistry()
     app.state.replays = replays

@@ -1,5 +1,6 @@
-"""Training sessions: roles and control hand-off, command guards, recording, replay and trainee metrics.
-
-Pure cores (:mod:`roles`, :mod:`registry`, :mod:`guards`, :mod:`trainee_metrics`) and one adapter
-(:mod:`recorder`, SQLite). The operation site wires them to its WebSockets and pages.
+"""Training sessions, the pure rules: roles and control hand-off (:mod:`.roles`), sessions and invitations
+(:mod:`.registry`, :mod:`.service`), who may open a 3D view (:mod:`.scene_gate`), targets
+(:mod:`.targets`), trainee metrics (:mod:`.trainee_metrics`) and the MCAP export format (:mod:`.mcap_export`,
+:mod:`.mcap_schemas`, :mod:`.mcap_writer`). No SQLite, FastAPI or viser: the recorder, export and replay are
+in :mod:`app.recording`, the HTTP routes in :mod:`app.operation_site.sessions_api`.
 """

@@ -1,5 +1,5 @@
 """A recorded session as typed MCAP channels for Foxglove (docs/foxglove.md): the pure mapping of recording rows
-to protobuf messages. :mod:`app.sessions.mcap_writer` writes them; :func:`app.sessions.export.session_rows`
+to protobuf messages. :mod:`app.sessions.mcap_writer` writes them; :func:`app.recording.export.session_rows`
 reads the rows from SQLite (which stays the crash-safe store: MCAP is an export, never the recording).
 
 Channels (topic: schema; one message per ...):

@@ -28,8 +28,8 @@ from app.protocol.messages import (
     WelcomeMsg,
 )
 from app.protocol.telemetry import Telemetry
-from app.sessions.guards import CommandRateLimit, SequenceGuard
-from app.sessions.recorder import Recorder
+from app.recording.recorder import Recorder
+from app.safety.guards import CommandRateLimit, SequenceGuard
 from app.sessions.registry import ControlChange, Invitation, Participant, Session, SessionRegistry
 from app.sessions.roles import Action, PermissionDenied, Role
 from app.sessions.targets import branch_targets_px

@@ -35,7 +35,7 @@ from app.stereo.stereo_calibration import rectify_maps
 __all__ = ["METHODS", "SIM_STEREO_YAML", "StereoReconstructor", "check_pair", "sim_reconstructor", "to_world"]
 
 METHODS = ("sparse", "bm")
-#: The simulator's stereo pair, calibrated from its rendered chessboard views (``python -m app.stereo.simcal``).
+#: The simulator's stereo pair, calibrated from its rendered chessboard views (``python -m app.sim.simcal``).
 SIM_STEREO_YAML = Path(__file__).resolve().parents[2] / "calibration" / "sim_stereo.yaml"
 U8 = npt.NDArray[np.uint8]
 

@@ -1,7 +1,7 @@
 """The command gate: every command, stop and safety action reaching the manipulator passes here.
 
 One :class:`CommandGate` lives as long as the surgery site (across control connections), so its
-:class:`~app.sessions.guards.SequenceGuard` refuses a replayed or reordered command even after the operation site
+:class:`~app.safety.guards.SequenceGuard` refuses a replayed or reordered command even after the operation site
 reconnects; each new control connection is told ``last_command_seq`` and continues above it. Order of checks for a
 command: sequence (a replay must not even feed the watchdog), then freshness (a command whose age on arrival, by
 ``t_forwarded_ns``, exceeds the link's usual age by more than the window is late: dropped if it moves, applied as
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from app.errors import ProtocolError, SafetyError
 from app.interfaces import Manipulator, ManipulatorState
 from app.protocol.messages import CommandMsg, ControlMsg, StopMsg
-from app.sessions.guards import ReplayRefused, SequenceGuard
-from app.surgery_site.safety import SafetyEvent, SafetySupervisor
+from app.safety.guards import ReplayRefused, SequenceGuard
+from app.safety.supervisor import SafetyEvent, SafetySupervisor
 
 __all__ = ["CommandGate", "GateEvent", "ReplayRefused"]
 

@@ -56,13 +56,13 @@ from app.protocol.messages import (
     dump_message,
 )
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
+from app.safety.supervisor import SafetySupervisor
+from app.safety.watchdog import Watchdog
 from app.serving import api_docs_options, site_lifespan, tune_for_latency
 from app.surgery_site.capture_loop import CaptureLoop
 from app.surgery_site.control import CommandGate, GateEvent
 from app.surgery_site.pipeline import CommandRecord, Pipeline
-from app.surgery_site.safety import SafetySupervisor
 from app.surgery_site.settings import SurgerySettings
-from app.surgery_site.watchdog import Watchdog
 from app.surgery_site.world import make_reconstructor
 
 __all__ = ["SurgerySite", "authorize", "chart_message", "create_app"]

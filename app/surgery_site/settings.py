@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 from app.errors import ConfigError
 from app.interfaces import ManipulatorLimits
-from app.surgery_site.safety import DEFAULT_HOLD_LIMIT_MS
+from app.safety.supervisor import DEFAULT_HOLD_LIMIT_MS
 
 __all__ = [
     "DEFAULT_HOLD_LIMIT_MS",

@@ -30,9 +30,9 @@ import numpy.typing as npt
 
 from app.errors import ConfigError
 from app.interfaces import Frame, ManipulatorLimits, ManipulatorState, Shape3D, ShapeReconstructor, Tracker
-from app.surgery_site.detector import DarkTipDetector
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
+from app.vision.dark_tip import DarkTipDetector
 
 __all__ = [
     "SIM_STEREO_CALIBRATION",

@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
-from app.net.dashboard import DelayMonitor, ImpairmentComponent, install_dashboard
-from app.net.impairment import ImpairmentProxy
+from app.netlab.dashboard import DelayMonitor, ImpairmentComponent, install_dashboard
+from app.netlab.impairment import ImpairmentProxy
 from app.protocol.messages import FeedbackModeMsg
 
 pytestmark = pytest.mark.browser

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from app.sessions.recorder import iter_telemetry, open_recording
+from app.recording.recorder import iter_telemetry, open_recording
 
 pytestmark = pytest.mark.browser
 
@@ -116,7 +116,7 @@ def test_a_hostile_session_name_runs_no_script_in_the_3d_replay(
 ) -> None:
     """Stored script injection (issue 15, item 6): viser's Markdown renders raw HTML, so the replay's title must
     show a hostile session name as text. No dialog fires, no element of the name exists, the text is shown."""
-    from app.scene.replay import ReplayRegistry
+    from app.recording.replay import ReplayRegistry
     from tests.scene.recordings import record_3d_session
 
     t = int(tmo(20) * 1000)

@@ -17,8 +17,8 @@ import pytest
 from app.protocol.messages import HelloMsg, LinkMsg
 from app.protocol.telemetry import Relay, Telemetry, quantise_shape
 from app.scene.manual_wiimote import ManualWiimote
-from app.scene.scene import SceneServer, SceneSettings
-from app.scene.scene_gui import NODE_NAMES
+from app.viewer.scene import SceneServer, SceneSettings
+from app.viewer.scene_gui import NODE_NAMES
 
 pytestmark = pytest.mark.browser
 DOCS_IMG = Path(__file__).resolve().parents[2] / "docs" / "img"

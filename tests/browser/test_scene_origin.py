@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
-from app.scene.scene import SceneServer, SceneSettings
-from app.scene.scene_gui import NODE_NAMES
+from app.viewer.scene import SceneServer, SceneSettings
+from app.viewer.scene_gui import NODE_NAMES
 
 pytestmark = pytest.mark.browser
 

@@ -11,7 +11,7 @@ from pydantic import BaseModel
 from app.errors import SafetyError
 from app.igtl.header import HEADER_SIZE, RawMessage, split_body, unpack_header
 from app.igtl.messages import IgtlMessage, decode
-from app.operation_site.components import TelemetrySubscriber
+from app.ports import TelemetrySubscriber
 from app.protocol.messages import CommandMsg, StopMsg
 from app.protocol.telemetry import Relay, Telemetry, encode_telemetry, quantise_shape
 from tests.timeouts import scaled as timeout  # load-aware: see tests/timeouts.py

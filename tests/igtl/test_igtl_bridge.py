@@ -11,16 +11,6 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 import pytest
 
-from app.igtl.bridge import (
-    DEVICE_LINK,
-    DEVICE_SHAPE,
-    DEVICE_TDATA,
-    DEVICE_TIP,
-    DEVICE_TRACKING,
-    TRACKING_LOST_S,
-    IgtlBridge,
-    timing_metadata,
-)
 from app.igtl.handle import HandleMapping
 from app.igtl.header import Header, pack_header, pack_message, unix_ns_from_timestamp, unpack_header
 from app.igtl.messages import (
@@ -32,7 +22,17 @@ from app.igtl.messages import (
     Transform,
     encode_message,
 )
-from app.igtl.server import REPLY_DEVICE
+from app.igtl_server.bridge import (
+    DEVICE_LINK,
+    DEVICE_SHAPE,
+    DEVICE_TDATA,
+    DEVICE_TIP,
+    DEVICE_TRACKING,
+    TRACKING_LOST_S,
+    IgtlBridge,
+    timing_metadata,
+)
+from app.igtl_server.server import REPLY_DEVICE
 from app.protocol.messages import CommandMsg, EventMsg, LinkMsg
 from app.protocol.telemetry import Relay, Stages, Telemetry
 

@@ -7,8 +7,8 @@ import argparse
 import pytest
 
 from app.errors import ConfigError
-from app.igtl.bridge import IgtlBridge
-from app.igtl.cli import add_igtl_arguments, igtl_components
+from app.igtl_server.bridge import IgtlBridge
+from app.igtl_server.cli import add_igtl_arguments, igtl_components
 
 
 def _parse(*argv: str) -> argparse.Namespace:

@@ -11,7 +11,9 @@ from hypothesis import strategies as st
 
 from app.errors import ProtocolError
 from app.igtl import frames
-from app.igtl.bridge import (
+from app.igtl.handle import HandleMapper, HandleMapping
+from app.igtl.messages import Points, PolyData, Position, Transform
+from app.igtl_server.bridge import (
     DEVICE_POINT,
     DEVICE_POSITION,
     DEVICE_SHAPE,
@@ -20,8 +22,6 @@ from app.igtl.bridge import (
     event_code,
     frame_messages,
 )
-from app.igtl.handle import HandleMapper, HandleMapping
-from app.igtl.messages import Points, PolyData, Position, Transform
 
 from .fakes import shape_points, telemetry
 

@@ -9,10 +9,10 @@ from typing import Any
 import numpy as np
 from websockets.sync.client import connect
 
-from app.igtl.bridge import DEVICE_LINK, DEVICE_TIP, DEVICE_TRACKING, IgtlBridge
 from app.igtl.handle import HandleMapping
 from app.igtl.header import HEADER_SIZE, RawMessage, split_body, unpack_header
 from app.igtl.messages import IgtlMessage, Status, StatusCode, Transform, decode, encode_message
+from app.igtl_server.bridge import DEVICE_LINK, DEVICE_TIP, DEVICE_TRACKING, IgtlBridge
 from app.protocol.messages import JoinMsg, dump_message
 
 

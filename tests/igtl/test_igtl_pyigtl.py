@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pyigtl
 
-from app.igtl.bridge import DEVICE_POINT, DEVICE_SHAPE, DEVICE_TIP, IgtlBridge
 from app.igtl.handle import HandleMapping
 from app.igtl.header import HEADER_SIZE
+from app.igtl_server.bridge import DEVICE_POINT, DEVICE_SHAPE, DEVICE_TIP, IgtlBridge
 from app.protocol.messages import CommandMsg
 
 from .fakes import FakeSite, RawClient, shape_points, telemetry, timeout

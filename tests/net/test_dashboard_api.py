@@ -14,10 +14,10 @@ import pytest
 from fastapi import FastAPI
 from prometheus_client.parser import text_string_to_metric_families
 
-from app.net.dashboard import DelayMonitor, ImpairmentComponent, dashboard_router
-from app.net.fake_site import FakeSite
-from app.net.impairment import ImpairmentProxy
 from app.net.presets import preset
+from app.netlab.dashboard import DelayMonitor, ImpairmentComponent, dashboard_router
+from app.netlab.fake_site import FakeSite
+from app.netlab.impairment import ImpairmentProxy
 from app.protocol.messages import EventMsg, FeedbackModeMsg, StatusMsg
 
 
@@ -174,7 +174,7 @@ def test_monitor_handles_site_messages_without_client_names(arun: Callable[..., 
 def test_routes_can_be_guarded(serve: Callable[..., Any]) -> None:
     from fastapi import Depends, Header, HTTPException
 
-    from app.net.dashboard import install_dashboard
+    from app.netlab.dashboard import install_dashboard
 
     def instructor(x_key: str = Header(default="")) -> None:
         if x_key != "sesame":

@@ -12,9 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.net.dashboard import DelayMonitor
 from app.net.delay_stats import FRAME_METRICS, DelayTracker, rows_to_csv, telemetry_inputs
 from app.net.rolling import RateMeter, RfcJitter, RollingWindow, percentile
+from app.netlab.dashboard import DelayMonitor
 from app.protocol.messages import EventMsg
 from app.protocol.telemetry import Manip, Relay, Stages, Telemetry, decode_telemetry, encode_telemetry
 

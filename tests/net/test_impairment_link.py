@@ -16,10 +16,10 @@ from typing import Any
 import pytest
 
 from app.errors import ConfigError
-from app.net.impairment import CHUNK_BYTES, ImpairmentProxy
 from app.net.link_settings import DirectionSettings, LinkSettings
 from app.net.presets import PRESETS, preset
 from app.net.shaper import Shaper
+from app.netlab.impairment import CHUNK_BYTES, ImpairmentProxy
 
 
 async def _echo(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

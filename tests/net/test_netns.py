@@ -1,4 +1,4 @@
-"""The kernel link (app/net/netns.py): two namespaces, a veth pair, nftables loss on input, tbf.
+"""The kernel link (app/netlab/netns.py): two namespaces, a veth pair, nftables loss on input, tbf.
 
 Pure tests check the command lines; the others need root, ``ip``/``tc``/``nft`` and skip with the reason
 elsewhere. Every kernel test makes its own namespaces (random names) and removes them; traffic stays inside.
@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 
 from app.errors import ConfigError
-from app.net.netns import (
+from app.netlab.netns import (
     KernelLink,
     KernelLinkPlan,
     kernel_link,
@@ -285,7 +285,7 @@ def test_tbf_shapes_each_direction_and_every_byte_arrives(tmo: Callable[[float],
 def test_root_without_the_capability_gets_a_reason_not_a_failure() -> None:
     """Root in a container without CAP_SYS_ADMIN cannot make namespaces: the kernel tests then skip with the
     reason (a throwaway namespace is probed) instead of failing in the middle of the setup."""
-    code = "from app.net.netns import unavailable_reason; print(unavailable_reason())"
+    code = "from app.netlab.netns import unavailable_reason; print(unavailable_reason())"
     res = subprocess.run(
         ["setpriv", "--bounding-set", "-sys_admin", sys.executable, "-c", code],
         capture_output=True,

@@ -10,7 +10,7 @@ from typing import Any
 
 from websockets.sync.client import connect
 
-from app.net.dashboard import DelayMonitor
+from app.netlab.dashboard import DelayMonitor
 from app.protocol.messages import DrawnMsg, JoinMsg, dump_message
 from app.protocol.telemetry import decode_telemetry
 

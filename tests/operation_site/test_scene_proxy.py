@@ -20,9 +20,9 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from app.operation_site.assemble import build_operation_app
-from app.operation_site.scene_gate import LIVE, SceneAccessDenied, SceneGate
 from app.operation_site.settings import OperationSettings
-from app.scene.scene import SceneServer, SceneSettings
+from app.sessions.scene_gate import LIVE, SceneAccessDenied, SceneGate
+from app.viewer.scene import SceneServer, SceneSettings
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
 

@@ -18,7 +18,7 @@ from pydantic import BaseModel
 from app.interfaces import ManipulatorLimits
 from app.protocol import messages as m
 from app.protocol import telemetry
-from app.sessions.guards import CommandRateLimit
+from app.safety.guards import CommandRateLimit
 from app.sessions.registry import SessionRegistry
 from app.sessions.roles import Action, Role, is_allowed
 from app.sessions.service import SessionService

@@ -8,8 +8,8 @@ import numpy as np
 
 from app.protocol.messages import HelloMsg
 from app.protocol.telemetry import Telemetry, encode_telemetry, quantise_shape
+from app.recording.recorder import Recorder
 from app.scene.frames import T_from_row_major
-from app.sessions.recorder import Recorder
 
 __all__ = ["S", "record_3d_session", "sim_hello"]
 

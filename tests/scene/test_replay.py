@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from app.errors import ConfigError, InputFileError
-from app.scene.replay import NoSceneData, ReplayRegistry, ReplaySettings, SceneReplay, load_recording
+from app.recording.recorder import Recorder
+from app.recording.replay import NoSceneData, ReplayRegistry, ReplaySettings, SceneReplay, load_recording
 from app.scene.replay_clock import SPEEDS, ReplayClock, frames_due
-from app.sessions.recorder import Recorder
 from tests.scene.recordings import record_3d_session
 from tests.scene.scene_fakes import Viewer, await_for, wait_for
 from tests.timeouts import scaled

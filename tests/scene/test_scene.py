@@ -11,9 +11,9 @@ import pytest
 from app.protocol.messages import HelloMsg, LinkMsg
 from app.scene.frames import matrix_from_quat
 from app.scene.manual_wiimote import ManualWiimote
-from app.scene.scene import SceneServer, SceneSettings
-from app.scene.scene_gui import NODE_NAMES
 from app.scene.vessels import demo_tree, tube_mesh
+from app.viewer.scene import SceneServer, SceneSettings
+from app.viewer.scene_gui import NODE_NAMES
 from tests.scene.scene_fakes import FakeSite, Viewer, await_for, identity_hello, telemetry
 
 

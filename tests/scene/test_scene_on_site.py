@@ -12,8 +12,8 @@ from websockets.sync.client import connect
 
 from app.protocol.messages import JoinMsg, dump_message
 from app.scene.manual_wiimote import ManualWiimote
-from app.scene.scene import SceneServer, SceneSettings
 from app.scene.vessels import demo_tree, tube_mesh
+from app.viewer.scene import SceneServer, SceneSettings
 
 
 def test_wiimote_handle_drives_the_real_surgery_site_for_the_control_holder(

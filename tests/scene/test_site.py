@@ -8,7 +8,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from app.scene.scene import SceneServer, SceneSettings
+from app.viewer.scene import SceneServer, SceneSettings
 
 
 def test_scene_starts_and_stops_with_the_operation_site_and_maps_live_telemetry(

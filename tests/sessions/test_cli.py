@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
-from app.sessions.recorder import Recorder
+from app.recording.recorder import Recorder
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from app.errors import SafetyError
-from app.sessions.guards import CommandRateLimit, RateLimited, ReplayRefused, SequenceGuard, SlewLimit
+from app.safety.guards import CommandRateLimit, RateLimited, ReplayRefused, SequenceGuard, SlewLimit
 
 
 @given(st.lists(st.integers(0, 2**32 - 1), max_size=60))
@@ -55,7 +55,7 @@ def test_slew_limit() -> None:
 def test_keyed_rate_limit_per_key_and_bounded_memory() -> None:
     """Joins per invitation and per address (issue 15, item 4): ``burst`` at once per key, then ``rate_hz``; a
     refused attempt uses up no token; the buckets kept are bounded."""
-    from app.sessions.guards import KeyedRateLimit, RateLimited
+    from app.safety.guards import KeyedRateLimit, RateLimited
 
     lim = KeyedRateLimit(rate_hz=1.0, burst=3, what="join", max_keys=4)
     for _ in range(3):
@@ -174,7 +174,7 @@ def test_slowing_down_below_one_unit_is_allowed_at_once() -> None:
 
 
 def test_keyed_rate_limit_forgets_a_bucket_only_once_it_has_refilled() -> None:
-    from app.sessions.guards import KeyedRateLimit
+    from app.safety.guards import KeyedRateLimit
 
     t0 = 100 * 1_000_000_000
     lim = KeyedRateLimit(rate_hz=2.0, burst=3, what="join", max_keys=1)
@@ -188,7 +188,7 @@ def test_keyed_rate_limit_forgets_a_bucket_only_once_it_has_refilled() -> None:
 
 
 def test_keyed_rate_limit_keeps_ten_thousand_keys_by_default() -> None:
-    from app.sessions.guards import KeyedRateLimit
+    from app.safety.guards import KeyedRateLimit
 
     lim = KeyedRateLimit(rate_hz=1.0, burst=1, what="join")
     for k in range(10_000):

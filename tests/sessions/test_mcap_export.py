@@ -18,9 +18,9 @@ from mcap_protobuf.decoder import DecoderFactory
 from app.cli import main
 from app.protocol.messages import HelloMsg
 from app.protocol.telemetry import Manip, Relay, Stages, Telemetry, decode_telemetry, encode_telemetry, quantise_shape
-from app.sessions.export import export_mcap, session_metrics, session_rows
+from app.recording.export import export_mcap, session_metrics, session_rows
+from app.recording.recorder import Recorder, open_recording
 from app.sessions.mcap_export import TOPICS, map_session
-from app.sessions.recorder import Recorder, open_recording
 
 S = 1_000_000_000
 MS = 1_000_000

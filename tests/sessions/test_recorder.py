@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 
 from app.errors import InputFileError
-from app.sessions.recorder import Recorder, iter_telemetry, list_sessions, open_recording
+from app.recording.recorder import Recorder, iter_telemetry, list_sessions, open_recording
 
 WRITER = r"""
 import sys
-from app.sessions.recorder import Recorder
+from app.recording.recorder import Recorder
 rec = Recorder(sys.argv[1])
 rec.start_session("s1", "kill test", 0)
 i = 0

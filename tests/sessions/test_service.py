@@ -11,8 +11,8 @@ import pytest
 from app.errors import SafetyError
 from app.interfaces import ManipulatorLimits
 from app.protocol.messages import CommandMsg, ControlMsg, JoinMsg, StatusMsg, StopMsg
-from app.sessions.guards import ReplayRefused
-from app.sessions.recorder import Recorder, iter_telemetry, list_sessions, open_recording
+from app.recording.recorder import Recorder, iter_telemetry, list_sessions, open_recording
+from app.safety.guards import ReplayRefused
 from app.sessions.registry import SessionRegistry, Unauthorized
 from app.sessions.roles import PermissionDenied
 from app.sessions.service import SessionService

@@ -8,8 +8,8 @@ import numpy as np
 
 from app.interfaces import ManipulatorLimits
 from app.protocol.messages import HelloMsg
-from app.sessions.export import session_metrics, session_targets
-from app.sessions.recorder import Recorder, open_recording
+from app.recording.export import session_metrics, session_targets
+from app.recording.recorder import Recorder, open_recording
 from app.sessions.registry import SessionRegistry
 from app.sessions.service import SessionService
 from app.sessions.targets import branch_targets_px

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from app.sim.simcal import INNER, SQUARE_MM, sim_detections, true_extrinsics
 from app.stereo.calibration import Detection
-from app.stereo.simcal import INNER, SQUARE_MM, sim_detections, true_extrinsics
 from app.stereo.stereo_calibration import StereoResult, calibrate_stereo
 
 N_VIEWS = 16

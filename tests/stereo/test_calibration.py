@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from app.errors import CalibrationError
+from app.sim.simcal import INNER, SQUARE_MM
 from app.stereo.calibration import Detection, board_points, calibrate_camera, detect_corners, parse_inner
-from app.stereo.simcal import INNER, SQUARE_MM
 
 
 def test_calibration_recovers_the_simulators_intrinsics(sim_cal, sim_cameras) -> None:

@@ -12,13 +12,13 @@ from hypothesis import strategies as st
 
 from app.errors import ProtocolError, SafetyError
 from app.protocol.messages import CommandMsg, ControlMsg, StopMsg
-from app.sessions.guards import ReplayRefused
+from app.safety.guards import ReplayRefused
+from app.safety.supervisor import NotArmed, SafetySupervisor
+from app.safety.watchdog import Watchdog
 from app.surgery_site.control import CommandGate
-from app.surgery_site.safety import NotArmed, SafetySupervisor
 from app.surgery_site.server import WATCHDOG_TICK_S
 from app.surgery_site.settings import DEFAULT_COAST_BUDGET_MM, DEFAULT_WATCHDOG_MS
 from app.surgery_site.simple_world import SimpleWorld
-from app.surgery_site.watchdog import Watchdog
 
 MS = 1_000_000
 

@@ -14,14 +14,14 @@ from hypothesis import strategies as st
 
 from app.errors import ConfigError, DeviceError, SafetyError, TrackingError
 from app.interfaces import Frame, FrameSource, Manipulator, ManipulatorLimits, Shape3D, TipObservation, Tracker
+from app.safety.watchdog import Watchdog
 from app.speed_ramp import ramp
 from app.surgery_site.capture_loop import CaptureLoop
-from app.surgery_site.detector import DarkTipDetector
 from app.surgery_site.pipeline import CommandRecord, Pipeline
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
-from app.surgery_site.watchdog import Watchdog
 from app.surgery_site.world import make_world
+from app.vision.dark_tip import DarkTipDetector
 
 MS = 1_000_000
 S = 1_000_000_000

@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from app.surgery_site.safety import Lateness, NotArmed, SafetySupervisor
-from app.surgery_site.watchdog import Watchdog
+from app.safety.supervisor import Lateness, NotArmed, SafetySupervisor
+from app.safety.watchdog import Watchdog
 
 MS = 1_000_000
 

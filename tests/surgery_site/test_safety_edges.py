@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from app.surgery_site.safety import DEFAULT_HOLD_LIMIT_MS, Lateness, NotArmed, SafetyEvent, SafetySupervisor
-from app.surgery_site.watchdog import Watchdog
+from app.safety.supervisor import DEFAULT_HOLD_LIMIT_MS, Lateness, NotArmed, SafetyEvent, SafetySupervisor
+from app.safety.watchdog import Watchdog
 
 MS = 1_000_000
 S = 1_000_000_000

@@ -1,4 +1,4 @@
-"""Scene nodes and GUI panels of :class:`app.scene.scene.SceneServer` (viser calls only; state lives there).
+"""Scene nodes and GUI panels of :class:`app.viewer.scene.SceneServer` (viser calls only; state lives there).
 
 Node names (what the browser test and the benchmark look for):
 ``/phantom`` (mesh), ``/catheter/shape`` (spline), ``/catheter/tip``, ``/catheter/ghost``, ``/catheter/path``.
@@ -13,14 +13,14 @@ import numpy.typing as npt
 import viser
 
 from app.protocol.telemetry import Telemetry
-from app.scene.camera_sync import CameraSender, follow_js, run_js, unfollow_js
 from app.scene.flythrough import CameraPose
 from app.scene.frames import look_rotation, quat_from_matrix
 from app.scene.manual_wiimote import ManualWiimote
 from app.scene.prediction import frame_delay
+from app.viewer.camera_sync import CameraSender, follow_js, run_js, unfollow_js
 
 if TYPE_CHECKING:
-    from app.scene.scene import SceneServer, _ClientView
+    from app.viewer.scene import SceneServer, _ClientView
 
 __all__ = ["NODE_NAMES", "build_gui", "build_scene", "on_client", "overview_pose", "update_catheter", "update_panels"]
 
@@ -297,7 +297,7 @@ def _set_camera(client: viser.ClientHandle, pose: CameraPose) -> None:
 
 def on_client(sc: SceneServer, client: viser.ClientHandle) -> None:
     """Per-client state and GUI: view mode, steering source, mouse look sliders, camera reset."""
-    from app.scene.scene import _ClientView
+    from app.viewer.scene import _ClientView
 
     cv: _ClientView = _ClientView(sender=CameraSender(client, sc.settings.camera_path))
     # viser runs connect callbacks concurrently in its thread pool; a folder context admits one at a time.

@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from app.errors import ConfigError, InputFileError
+from app.recording.recorder import iter_telemetry, list_sessions
 from app.sessions.mcap_export import CommandRow, EventRow, McapExport, SessionRows, TelemetryRow, map_session
-from app.sessions.recorder import iter_telemetry, list_sessions
 from app.sessions.trainee_metrics import TraineeMetrics, compute_metrics
 
 __all__ = [

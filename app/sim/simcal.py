@@ -3,7 +3,7 @@ is made), and the true extrinsics to compare with.
 
 Regenerate the file (about 20 s)::
 
-    .venv/bin/python -m app.stereo.simcal --views 40 --seed 0 --out calibration/sim_stereo.yaml
+    .venv/bin/python -m app.sim.simcal --views 40 --seed 0 --out calibration/sim_stereo.yaml
 
 which is the same as rendering the views to disk and calibrating them as a user would::
 
@@ -79,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         st,
         comment=(
             f"simulator stereo pair (app.sim.cameras.paper_stereo_pair), calibrated from {len(res.used)} rendered "
-            f"chessboard views (seed {args.seed}); regenerate: python -m app.stereo.simcal --out {args.out}"
+            f"chessboard views (seed {args.seed}); regenerate: python -m app.sim.simcal --out {args.out}"
         ),
     )
     print(

@@ -1,6 +1,6 @@
 """The kernel's own network stack between two network namespaces, with real packet loss (needs root).
 
-Beside the in-project proxy (:mod:`app.net.impairment`, which models loss as stalls), this runs a link through
+Beside the in-project proxy (:mod:`app.netlab.impairment`, which models loss as stalls), this runs a link through
 the kernel so that TCP's own retransmission and congestion control act on real lost packets::
 
     namespace A  ──veth──  namespace B
@@ -12,7 +12,7 @@ the kernel so that TCP's own retransmission and congestion control act on real l
 - bandwidth: ``tbf`` on each veth end (optional);
 - segments: the veth's GSO is limited to one MTU-sized segment, so each dropped packet is one wire packet
   (not a 64 KiB TSO super-packet);
-- delay and jitter: not here (this kernel has no netem); stack :class:`~app.net.impairment.ImpairmentProxy`
+- delay and jitter: not here (this kernel has no netem); stack :class:`~app.netlab.impairment.ImpairmentProxy`
   on top for them.
 
 The pure part (:class:`KernelLinkPlan`, :func:`setup_commands`, :func:`loss_ruleset`, :func:`teardown_commands`)
@@ -23,7 +23,7 @@ namespace in-process uses ``setns(2)`` through ctypes on a thread of its own (Py
 
 Use from a test or a bench::
 
-    from app.net.netns import kernel_link, unavailable_reason
+    from app.netlab.netns import kernel_link, unavailable_reason
 
     if (why := unavailable_reason()) is not None:
         pytest.skip(why)

@@ -1,9 +1,9 @@
 """A recorded session played back in the 3D view (issue 9, "Recording and replay": the chart AND the 3D view at
 0.25x-4x with a timeline).
 
-:class:`SceneReplay` loads one session of a recording (``app/sessions/recorder.py``: the ``hello`` event with
+:class:`SceneReplay` loads one session of a recording (``app/recording/recorder.py``: the ``hello`` event with
 the camera models and the phantom name, and every relayed telemetry frame with its operation-site time), starts
-its OWN :class:`~app.scene.scene.SceneServer` (own viser port on 127.0.0.1, no Wiimote, no prediction: the ghost
+its OWN :class:`~app.viewer.scene.SceneServer` (own viser port on 127.0.0.1, no Wiimote, no prediction: the ghost
 extrapolates by a frame's age, meaningless for old frames) fed through a minimal site context, and a worker
 thread hands it the recorded frames at the recorded pace times the chosen speed (:mod:`app.scene.replay_clock`).
 The viser page gets a "Replay" panel: play/pause, speed, a time slider (seek) and the current time.
@@ -38,8 +38,8 @@ from app.protocol.messages import CommandMsg, HelloMsg, StopMsg
 from app.protocol.telemetry import Telemetry, decode_telemetry
 from app.scene.mapping import TelemetryMapper, camera_infos
 from app.scene.replay_clock import SPEEDS, ReplayClock, frames_due
-from app.scene.scene import SceneServer, SceneSettings
 from app.scene.text import markdown_literal
+from app.viewer.scene import SceneServer, SceneSettings
 
 __all__ = ["NoSceneData", "RecordedSession", "ReplayRegistry", "ReplaySettings", "SceneReplay", "load_recording"]
 
@@ -71,7 +71,7 @@ class RecordedSession:
 def load_recording(path: str | Path, session_id: str) -> RecordedSession:
     """Read a session for replay. Raises :class:`InputFileError` (no recording / no such session) or
     :class:`NoSceneData` (no usable hello)."""
-    from app.sessions.recorder import open_recording
+    from app.recording.recorder import open_recording
 
     db = open_recording(path)
     try:

@@ -2,7 +2,7 @@
 
 - **Dead-man**: a command moves the catheter only while its ``deadman`` flag says the operator's input is
   held (a key down, the Wiimote's B button); otherwise it is applied as zero speed.
-- **Hold** (:class:`~app.surgery_site.watchdog.Watchdog`): no *fresh* command for the watchdog window while
+- **Hold** (:class:`~app.safety.watchdog.Watchdog`): no *fresh* command for the watchdog window while
   a motion is commanded and the link is open -> decelerate to standstill and *hold*: stay armed, resume with
   the next fresh dead-man command. A hold longer than ``hold_limit_ms`` disarms.
 - **Freshness** (:class:`Lateness`): a command is late when its age on arrival (by the synced clocks: the
@@ -27,7 +27,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from app.errors import SafetyError
-from app.surgery_site.watchdog import Watchdog
+from app.safety.watchdog import Watchdog
 
 __all__ = ["DEFAULT_HOLD_LIMIT_MS", "Lateness", "NotArmed", "SafetyEvent", "SafetySupervisor"]
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 
 from app.errors import ConfigError
-from app.igtl.bridge import IgtlBridge
-from app.operation_site.components import Component
+from app.igtl_server.bridge import IgtlBridge
+from app.ports import Component
 
 __all__ = ["add_igtl_arguments", "igtl_components"]
 

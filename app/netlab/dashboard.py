@@ -28,11 +28,11 @@ from pydantic import BaseModel
 
 from app.errors import ConfigError
 from app.net.delay_stats import DelayTracker, image_inputs, rows_to_csv, telemetry_inputs
-from app.net.impairment import ImpairmentProxy
 from app.net.link_settings import link_settings_from_dict
 from app.net.metrics import CONTENT_TYPE, render_metrics
 from app.net.presets import PRESETS, preset
-from app.operation_site.components import SiteContext
+from app.netlab.impairment import ImpairmentProxy
+from app.ports import SiteContext
 from app.protocol.image_frame import ImageFrame
 from app.protocol.messages import CommandMsg, DrawnMsg, EventMsg, FeedbackModeMsg, StatusMsg
 from app.protocol.telemetry import Telemetry

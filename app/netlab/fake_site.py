@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 from pydantic import BaseModel
 
-from app.operation_site.components import TelemetrySubscriber
+from app.ports import TelemetrySubscriber
 from app.protocol.messages import CommandMsg, DrawnMsg, StopMsg
 from app.protocol.telemetry import Manip, Relay, Stages, Telemetry, encode_telemetry
 

@@ -3,7 +3,7 @@
 A moving catheter whose operator link has gone quiet is the dangerous case of tele-operation (the paper's
 time-delay discussion, section I): the master may be frozen while the slave keeps its last speed. The watchdog
 fires once per quiet spell and re-arms on the next command; what firing means (hold, not disarm) is
-:class:`~app.surgery_site.safety.SafetySupervisor`'s rule. Time is passed in.
+:class:`~app.safety.supervisor.SafetySupervisor`'s rule. Time is passed in.
 
 With a ``coast_budget_mm`` the window shrinks with the insertion speed so the distance covered on the last
 command stays within the budget: the window at ``speed`` mm/s is ``min(timeout, coast_budget_mm / |speed|)``

@@ -71,9 +71,9 @@ from app.igtl.messages import (
     Transform,
     encode_message,
 )
-from app.igtl.server import ClientInfo, IgtlServer
+from app.igtl_server.server import ClientInfo, IgtlServer
 from app.net.delay_stats import telemetry_stage_delays_ms
-from app.operation_site.components import SiteContext
+from app.ports import SiteContext
 from app.protocol.messages import CommandMsg, EventMsg, HelloMsg, LinkMsg
 from app.protocol.telemetry import Telemetry
 

@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from app.errors import ConfigError, DeviceError
-from app.sessions.export import export_csv, export_json, export_mcap, export_parquet
-from app.sessions.recorder import list_sessions, open_recording
+from app.recording.export import export_csv, export_json, export_mcap, export_parquet
+from app.recording.recorder import list_sessions, open_recording
 
 __all__ = ["register"]
 

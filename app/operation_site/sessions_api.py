@@ -16,7 +16,7 @@
   ``export.parquet`` and ``export.mcap`` (for Foxglove, docs/foxglove.md; ``?mesh=false`` leaves the phantom
   mesh out), built in a temporary file and sent as a download.
 - ``POST /api/recordings/{session_id}/replay3d`` (any invitation token of that session, or the key) — starts a
-  3D replay of the recording on its own loopback viser port (:mod:`app.scene.replay`) and returns ``{"url": ...}``:
+  3D replay of the recording on its own loopback viser port (:mod:`app.recording.replay`) and returns ``{"url": ...}``:
   with a ``scene_gate``, ``/3d/replay/<id>/?ticket=...`` on the operation site's own origin
   (:mod:`app.operation_site.scene_proxy`), else viser's own URL.
   At most ``replays.max_alive`` replays live at once (newest wins); they stop when idle and all stop with the
@@ -44,15 +44,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.errors import InputFileError, PhantomError
 from app.protocol.messages import PlainText
-from app.sessions.export import export_csv, export_json, export_mcap, export_parquet
-from app.sessions.recorder import open_recording
+from app.recording.export import export_csv, export_json, export_mcap, export_parquet
+from app.recording.recorder import open_recording
 from app.sessions.registry import Participant, Unauthorized
 from app.sessions.roles import Role
 from app.sessions.service import SessionService
 
 if TYPE_CHECKING:
-    from app.operation_site.scene_gate import SceneGate
-    from app.scene.replay import ReplayRegistry
+    from app.recording.replay import ReplayRegistry
+    from app.sessions.scene_gate import SceneGate
 
 __all__ = ["make_router"]
 
@@ -99,7 +99,7 @@ def make_router(
     ``disconnect(participants, reason)`` closes the sockets of revoked or ended participants. Links are on
     ``public_url``, or else on the address the request came to (its Host, which TrustedHostMiddleware checked):
     a site started on port 0 would otherwise hand out ``http://HOST:0/`` links."""
-    from app.scene.replay import NoSceneData, ReplayRegistry  # viser: only for the sites that serve this
+    from app.recording.replay import NoSceneData, ReplayRegistry  # viser: only for the sites that serve this
 
     registry = replays if replays is not None else ReplayRegistry()
 
@@ -166,7 +166,7 @@ def make_router(
         _session(session_id)
         roles = set(body.roles)
         gone = service.revoke_invitations(session_id, roles, clock_ns())
-        if scene_gate is not None:  # their 3D view too (app/operation_site/scene_gate.py)
+        if scene_gate is not None:  # their 3D view too (app/sessions/scene_gate.py)
             scene_gate.revoke_session(session_id, {r.value for r in roles})
         n = await _disconnect(gone, "your invitation was revoked by the instructor")
         return {"session_id": session_id, "revoked": sorted(r.value for r in roles), "disconnected": n}
@@ -276,7 +276,7 @@ def make_router(
         rec = replay.recording
         url = replay.url
         if scene_gate is not None:
-            from app.operation_site.scene_gate import replay_scope
+            from app.sessions.scene_gate import replay_scope
 
             ticket = scene_gate.issue_ticket(replay_scope(replay.replay_id), session_id)
             url = f"/3d/replay/{replay.replay_id}/?ticket={ticket}"

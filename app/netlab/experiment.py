@@ -10,7 +10,7 @@ extraction and coordinate transmission. Here, per run:
   shape is packed as a telemetry frame (the shape comes from the simulator's ground truth in place of the
   stereo reconstruction: same size on the wire; its compute time is not counted) and sent.
 
-Every message crosses a real TCP connection through :class:`~app.net.impairment.ImpairmentProxy` on loopback,
+Every message crosses a real TCP connection through :class:`~app.netlab.impairment.ImpairmentProxy` on loopback,
 one at a time (stop-and-wait, as files are sent one after another); a frame's transmission time is from the
 first byte written to the last byte read by the receiver (one process: one clock). The pure parts
 (:func:`summarise`, :func:`format_table`, :func:`bar_chart`) are separate from the asyncio runner.
@@ -35,9 +35,9 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import ConfigError
-from app.net.impairment import ImpairmentProxy
 from app.net.jpeg_feedback import DEFAULT_QUALITY, encode_jpeg
 from app.net.link_settings import LinkSettings
+from app.netlab.impairment import ImpairmentProxy
 from app.protocol.telemetry import Telemetry, encode_telemetry, quantise_shape
 
 __all__ = [
@@ -123,7 +123,7 @@ def _tracker() -> Callable[[Image, int], Any]:
 
         return PaperTracker().track
     except ImportError:  # pragma: no cover - the vision helper's tracker is part of the repo
-        from app.surgery_site.detector import DarkTipDetector
+        from app.vision.dark_tip import DarkTipDetector
 
         return DarkTipDetector().track
 

@@ -1,8 +1,8 @@
 """The operation site's 3D view (paper 000, Fig. 2 and III.C: the catheter rebuilt from coordinates in a virtual
 environment; paper 001, section 4: a fly-through camera at the tip, steered by the Wiimote).
 
-:class:`SceneServer` is an operation-site :class:`~app.operation_site.components.Component` and
-:class:`~app.operation_site.components.TelemetrySubscriber`. It owns a ``viser.ViserServer`` on its own
+:class:`SceneServer` is an operation-site :class:`~app.ports.Component` and
+:class:`~app.ports.TelemetrySubscriber`. It owns a ``viser.ViserServer`` on its own
 loopback port (its own thread and loop, started and stopped with the site) showing, in the surgery site's world
 frame (mm, y down):
 
@@ -15,7 +15,7 @@ frame (mm, y down):
 
 Threads: ``on_telemetry`` (operation-site loop) only stores the frame in a one-slot mailbox and wakes the
 scene worker thread; the worker maps, predicts and sends one batched scene update per frame (``atomic()`` +
-``flush()``), then the fly-through cameras (:mod:`app.scene.camera_sync`). Newest frame wins.
+``flush()``), then the fly-through cameras (:mod:`app.viewer.camera_sync`). Newest frame wins.
 """
 
 from __future__ import annotations
@@ -38,12 +38,12 @@ from app.errors import CalibrationError, ConfigError, PhantomError, SafetyError
 from app.interfaces import ManipulatorLimits
 from app.protocol.messages import CommandMsg, HelloMsg, LinkMsg, StatusMsg
 from app.protocol.telemetry import Telemetry
-from app.scene.camera_sync import CameraPath
 from app.scene.flythrough import FlyThroughCamera, FlyThroughConfig, WiimoteSteering
 from app.scene.handle import HandleConfig, PoseLike, WiimoteHandle, button_pressed
 from app.scene.mapping import CatheterView, TelemetryMapper, camera_infos
 from app.scene.prediction import DEFAULT_MAX_HORIZON_S, VelocityEstimator, frame_delay, predict_tip
 from app.scene.vessels import VesselTree, tree_from_phantom, tube_mesh
+from app.viewer.camera_sync import CameraPath
 
 __all__ = ["SceneServer", "SceneSettings", "SceneStats"]
 
@@ -65,7 +65,7 @@ class SceneSettings:
     mesh_opacity: float = 0.3
     mesh_voxel_mm: float = 1.5  # marching-cubes grid of the phantom's display mesh (1.5 mm: ~38k triangles)
     max_update_hz: float = 60.0  # scene ticks at most this often (telemetry is 30-60 Hz)
-    camera_path: CameraPath = "follow"  # see app/scene/camera_sync.py and docs/scene.md
+    camera_path: CameraPath = "follow"  # see app/viewer/camera_sync.py and docs/scene.md
     camera_hz: float = 60.0  # fly-through camera pushes per client at most this often
     predict: bool = True
     max_horizon_s: float = DEFAULT_MAX_HORIZON_S
@@ -214,7 +214,7 @@ class SceneServer:
         server.gui.configure_theme(show_share_button=False, dark_mode=True)
         server.scene.set_up_direction("-y")
         self._mapper = TelemetryMapper({}, self.tree)
-        from app.scene import scene_gui
+        from app.viewer import scene_gui
 
         scene_gui.build_scene(self, mesh)
         scene_gui.build_gui(self)
@@ -421,7 +421,7 @@ class SceneServer:
         if hello is not None:
             self._apply_hello(hello)
         now = self._clock() if now_ns is None else now_ns
-        from app.scene import scene_gui
+        from app.viewer import scene_gui
 
         if slot is not None:
             frame, t_arr = slot

@@ -15,7 +15,7 @@ __all__ = ["register"]
 
 
 def _experiment(args: argparse.Namespace) -> int:
-    from app.net.experiment import ExperimentConfig, format_table, run_experiment, write_outputs
+    from app.netlab.experiment import ExperimentConfig, format_table, run_experiment, write_outputs
 
     cfg = ExperimentConfig(
         frames=args.frames,
@@ -34,7 +34,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
 
 def _link(args: argparse.Namespace) -> int:
-    from app.net.impairment import ImpairmentProxy
+    from app.netlab.impairment import ImpairmentProxy
 
     async def run() -> None:
         async with ImpairmentProxy(
