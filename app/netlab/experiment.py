@@ -118,14 +118,9 @@ def sim_frames(n: int, seed: int = 0) -> Iterator[_Frame]:
 
 
 def _tracker() -> Callable[[Image, int], Any]:
-    try:
-        from app.vision.tracker import PaperTracker
+    from app.vision.tracker import PaperTracker  # lazy: numba compiles its kernels on first use
 
-        return PaperTracker().track
-    except ImportError:  # pragma: no cover - the vision helper's tracker is part of the repo
-        from app.vision.dark_tip import DarkTipDetector
-
-        return DarkTipDetector().track
+    return PaperTracker().track
 
 
 def coordinates_payload(obs: Any, frame_id: int, f: _Frame) -> bytes:

@@ -12,7 +12,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from app.errors import ConfigError
-from app.surgery_site.settings import check_token
+from app.link_token import check_token
 
 __all__ = ["DEFAULT_OPERATION_PORT", "STATIC_DIR", "OperationSettings"]
 

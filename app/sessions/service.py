@@ -15,6 +15,7 @@ from pydantic import BaseModel
 
 from app.errors import SafetyError
 from app.interfaces import ManipulatorLimits
+from app.ports import SessionRecorder
 from app.protocol.messages import (
     ChartMsg,
     CommandMsg,
@@ -28,7 +29,6 @@ from app.protocol.messages import (
     WelcomeMsg,
 )
 from app.protocol.telemetry import Telemetry
-from app.recording.recorder import Recorder
 from app.safety.guards import CommandRateLimit, SequenceGuard
 from app.sessions.registry import ControlChange, Invitation, Participant, Session, SessionRegistry
 from app.sessions.roles import Action, PermissionDenied, Role
@@ -58,7 +58,7 @@ class SessionService:
         registry: SessionRegistry,
         limits: ManipulatorLimits,
         base_url: str,
-        recorder: Recorder | None = None,
+        recorder: SessionRecorder | None = None,
     ) -> None:
         self.registry = registry
         self.limits = limits
@@ -388,7 +388,7 @@ class SessionService:
 
     def _event(self, session_id: str, t_ns: int, kind: str, detail: dict[str, object] | str) -> None:
         if self.recorder is not None:
-            self.recorder.event(session_id, t_ns, kind, detail)  # type: ignore[arg-type]
+            self.recorder.event(session_id, t_ns, kind, detail)
 
     def role_of(self, p: Participant) -> Role:
         return p.role

@@ -8,15 +8,16 @@ branch ends are capped. Results are cached per (tree digest, voxel size).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from app.errors import PhantomError
-from app.sim.phantom import VesselTree
+from app.sim.phantom import VesselTree, tree_to_dict
 
-__all__ = ["export_mesh", "phantom_mesh"]
+__all__ = ["export_mesh", "phantom_mesh", "save_phantom"]
 
 Mesh = tuple[npt.NDArray[np.float32], npt.NDArray[np.int32]]
 _CACHE: dict[tuple[str, float], Mesh] = {}
@@ -102,3 +103,14 @@ def export_mesh(mesh: Mesh, path: str | Path) -> None:
     import trimesh
 
     trimesh.Trimesh(vertices=mesh[0], faces=mesh[1], process=False).export(p)
+
+
+def save_phantom(tree: VesselTree, path: str | Path) -> None:
+    """Write ``tree`` as JSON (centerlines) or, for ``.stl``/``.obj``, as its surface mesh."""
+    p = Path(path)
+    if p.suffix.lower() == ".json":
+        if not tree.branches:
+            raise PhantomError(f"phantom {tree.name!r} is mesh-only; save it as .stl or .obj")
+        p.write_text(json.dumps(tree_to_dict(tree)), encoding="utf-8")
+        return
+    export_mesh(phantom_mesh(tree), p)

@@ -8,7 +8,7 @@ A :class:`VesselTree` is a tuple of :class:`Branch` es. The root branch starts a
 distal end of the descending aorta, so the catheter enters from the femoral side); every other branch starts
 at the centerline point ``parent_index`` of its ``parent``. Centerlines are sampled at about 1 mm.
 
-Files: :func:`load_phantom` reads the JSON written by :func:`save_phantom`::
+Files: :func:`load_phantom` reads the JSON written by :func:`app.sim.mesh.save_phantom`::
 
     {"name": "...", "branches": [{"name": "...", "points_mm": [[x, y, z], ...], "radii_mm": [...],
                                   "parent": null | "name", "parent_index": 0}, ...]}
@@ -36,7 +36,6 @@ __all__ = [
     "default_phantom",
     "load_phantom",
     "phantom_by_name",
-    "save_phantom",
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -339,19 +338,6 @@ def load_phantom(path: str | Path) -> VesselTree:
         faces = np.asarray(mesh.faces, dtype=np.int32)
         return VesselTree(p.stem, (), (verts, faces))
     raise PhantomError(f"{p}: unknown phantom format {suffix!r}; use .json, .stl, .obj or .ply")
-
-
-def save_phantom(tree: VesselTree, path: str | Path) -> None:
-    """Write ``tree`` as JSON (centerlines) or, for ``.stl``/``.obj``, as its surface mesh."""
-    p = Path(path)
-    if p.suffix.lower() == ".json":
-        if not tree.branches:
-            raise PhantomError(f"phantom {tree.name!r} is mesh-only; save it as .stl or .obj")
-        p.write_text(json.dumps(tree_to_dict(tree)), encoding="utf-8")
-        return
-    from app.sim.mesh import export_mesh, phantom_mesh
-
-    export_mesh(phantom_mesh(tree), p)
 
 
 DEFAULT_PHANTOM_NAME = "eve_arch"

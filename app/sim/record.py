@@ -32,8 +32,8 @@ from app.interfaces import ManipulatorLimits
 from app.sim.cameras import CameraModel
 from app.sim.catheter import rotation_for_branch
 from app.sim.chessboard import chessboard_views
-from app.sim.mesh import export_mesh, phantom_mesh
-from app.sim.phantom import VesselTree, save_phantom
+from app.sim.mesh import export_mesh, phantom_mesh, save_phantom
+from app.sim.phantom import VesselTree
 from app.sim.render import HardCases, RenderSettings
 from app.sim.truth import truth_to_json
 from app.sim.world import SimWorld

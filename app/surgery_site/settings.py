@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from app.errors import ConfigError
 from app.interfaces import ManipulatorLimits
+from app.link_token import check_token
 from app.safety.supervisor import DEFAULT_HOLD_LIMIT_MS
 
 __all__ = [
@@ -18,16 +19,13 @@ __all__ = [
     "DEFAULT_SURGERY_PORT",
     "DEFAULT_WATCHDOG_MS",
     "FEEDBACK_MODES",
-    "MIN_TOKEN_LENGTH",
     "SOURCES",
     "TRACKERS",
     "SurgerySettings",
     "check_source",
-    "check_token",
 ]
 
 DEFAULT_SURGERY_PORT = 8700
-MIN_TOKEN_LENGTH = 8
 #: Named sources; real cameras are ``camera:INDEX`` or ``video:PATH`` (see :func:`check_source`).
 SOURCES = ("sim", "simple")
 SOURCE_PREFIXES = ("camera:", "video:")
@@ -51,18 +49,6 @@ def check_source(source: str) -> str:
     if source.startswith("video:") and source[6:]:
         return source
     raise ConfigError(f"--source {source!r} is unknown; choose sim, simple, camera:INDEX (e.g. camera:0) or video:PATH")
-
-
-def check_token(token: str, where: str = "TELECATH_LINK_TOKEN") -> str:
-    """Return ``token`` if it is usable as a link token, else raise :class:`ConfigError` saying what to do."""
-    if not token:
-        raise ConfigError(
-            f"{where} is not set: both sites need the same link token, e.g. "
-            f"export {where}=$(python -c 'import secrets; print(secrets.token_urlsafe(24))')"
-        )
-    if len(token) < MIN_TOKEN_LENGTH or any(c.isspace() for c in token):
-        raise ConfigError(f"{where} must be at least {MIN_TOKEN_LENGTH} characters without spaces")
-    return token
 
 
 @dataclass(frozen=True, slots=True)

@@ -28,7 +28,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -44,6 +44,7 @@ from app.scene.mapping import CatheterView, TelemetryMapper, camera_infos
 from app.scene.prediction import DEFAULT_MAX_HORIZON_S, VelocityEstimator, frame_delay, predict_tip
 from app.scene.vessels import VesselTree, tree_from_phantom, tube_mesh
 from app.viewer.camera_sync import CameraPath
+from app.viewer.client_view import ClientView, ViewMode
 
 __all__ = ["SceneServer", "SceneSettings", "SceneStats"]
 
@@ -52,7 +53,6 @@ __all__ = ["SceneServer", "SceneSettings", "SceneStats"]
 log = logging.getLogger("telecath.scene")
 F64 = npt.NDArray[np.float64]
 Mesh = tuple[npt.NDArray[np.float32], npt.NDArray[Any]]
-ViewMode = Literal["overview", "fly-through"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,17 +95,6 @@ class SceneStats:
     sent: deque[tuple[int, int, int]] = field(default_factory=lambda: deque(maxlen=20000))
     last_source: str = "none"
     commands: int = 0
-
-
-@dataclass
-class _ClientView:
-    mode: ViewMode = "overview"
-    steer: Literal["wiimote", "mouse"] = "wiimote"
-    yaw_deg: float = 0.0
-    pitch_deg: float = 0.0
-    sender: Any = None  # CameraSender, created lazily (needs viser)
-    last_push_ns: int = 0
-    apply_mode: Callable[[str], None] | None = None  # what the client's "View mode" dropdown does
 
 
 class SceneServer:
@@ -157,7 +146,7 @@ class SceneServer:
         self._path_dirty = False
         self._view: CatheterView | None = None
         self._last_frame: Telemetry | None = None
-        self._clients: dict[int, _ClientView] = {}
+        self._clients: dict[int, ClientView] = {}
         self._fly: dict[tuple[str, float, float], FlyThroughCamera] = {}
         self._follow_sent: dict[str, Any] = {}
         self._stereo_at = 0

@@ -18,9 +18,10 @@ from app.scene.frames import look_rotation, quat_from_matrix
 from app.scene.manual_wiimote import ManualWiimote
 from app.scene.prediction import frame_delay
 from app.viewer.camera_sync import CameraSender, follow_js, run_js, unfollow_js
+from app.viewer.client_view import ClientView
 
 if TYPE_CHECKING:
-    from app.viewer.scene import SceneServer, _ClientView
+    from app.viewer.scene import SceneServer
 
 __all__ = ["NODE_NAMES", "build_gui", "build_scene", "on_client", "overview_pose", "update_catheter", "update_panels"]
 
@@ -297,9 +298,7 @@ def _set_camera(client: viser.ClientHandle, pose: CameraPose) -> None:
 
 def on_client(sc: SceneServer, client: viser.ClientHandle) -> None:
     """Per-client state and GUI: view mode, steering source, mouse look sliders, camera reset."""
-    from app.viewer.scene import _ClientView
-
-    cv: _ClientView = _ClientView(sender=CameraSender(client, sc.settings.camera_path))
+    cv: ClientView = ClientView(sender=CameraSender(client, sc.settings.camera_path))
     # viser runs connect callbacks concurrently in its thread pool; a folder context admits one at a time.
     with sc._gui_lock, sc.gui["view_folder"]:
         mode = client.gui.add_dropdown("View mode", ("overview", "fly-through"), initial_value="overview")

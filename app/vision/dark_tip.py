@@ -1,4 +1,5 @@
-"""A simple dark-tip detector (the placeholder 2D tracker until :mod:`app.vision` provides the paper's).
+"""A simple dark-tip detector: ``--tracker simple`` (exact for ``--source simple``'s synthetic look; the paper's
+tracker is :class:`app.vision.tracker.PaperTracker`).
 
 The catheter's radiopaque tip is the darkest blob in the image: threshold, take the largest dark component's
 centroid. The catheter axis near the tip is the direction from the centroid of the darker-than-phantom shaft

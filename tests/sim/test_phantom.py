@@ -10,8 +10,8 @@ import pytest
 import trimesh
 
 from app.errors import PhantomError
-from app.sim.mesh import export_mesh, phantom_mesh
-from app.sim.phantom import VesselTree, load_phantom, phantom_by_name, save_phantom, tree_to_dict
+from app.sim.mesh import export_mesh, phantom_mesh, save_phantom
+from app.sim.phantom import VesselTree, load_phantom, phantom_by_name, tree_to_dict
 
 
 def test_default_phantom_has_realistic_anatomy(tree: VesselTree) -> None:
