@@ -27,10 +27,13 @@ __all__ = [
     "Manipulator",
     "ManipulatorLimits",
     "ManipulatorState",
+    "NoExtras",
     "Shape3D",
     "ShapeReconstructor",
+    "SurgeryWorld",
     "TipObservation",
     "Tracker",
+    "WorldExtras",
 ]
 
 Image = npt.NDArray[np.uint8]
@@ -165,3 +168,51 @@ class Manipulator(Protocol):
     def update(self, now_ns: int) -> ManipulatorState:
         """Advance the axes to ``now_ns`` and return the state."""
         ...
+
+
+class WorldExtras(Protocol):
+    """What a world may tell the surgery site beyond frames and motion. Each member answers "not known" with
+    ``""``, ``None`` or ``{}``; :class:`NoExtras` answers so for all of them (a real camera, a robot driver)."""
+
+    @property
+    def phantom(self) -> str:
+        """The phantom's name or file for the operation site (``HelloMsg.phantom``); ``""``: the settings' one."""
+        ...
+
+    @property
+    def mm_per_px(self) -> float | None:
+        """Image scale at the phantom, for speeds in mm/s; None if not known."""
+        ...
+
+    def reference_image(self, camera: str) -> Image | None:
+        """The phantom without the catheter (the navigation chart is made from it); None: use a grabbed frame."""
+        ...
+
+    def hello_camera_models(self) -> Mapping[str, Mapping[str, object]]:
+        """Per camera ``HelloMsg.camera_models`` entries (K, dist, size, T_world_camera); ``{}`` if not known."""
+        ...
+
+    def truth(self) -> Mapping[str, object] | None:
+        """Ground truth now (the simulators); None for a real source."""
+        ...
+
+
+class NoExtras:
+    """The "not known" answers of :class:`WorldExtras`, to inherit by worlds that know none of them."""
+
+    phantom = ""
+    mm_per_px: float | None = None
+
+    def reference_image(self, camera: str) -> Image | None:
+        return None
+
+    def hello_camera_models(self) -> Mapping[str, Mapping[str, object]]:
+        return {}
+
+    def truth(self) -> Mapping[str, object] | None:
+        return None
+
+
+class SurgeryWorld(FrameSource, Manipulator, WorldExtras, Protocol):
+    """What the surgery site drives: a :class:`FrameSource` and a :class:`Manipulator` in one object, with the
+    :class:`WorldExtras` (the simulators, the simple world, a camera with the stand-in manipulator)."""

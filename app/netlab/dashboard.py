@@ -34,7 +34,7 @@ from app.net.presets import PRESETS, preset
 from app.netlab.impairment import ImpairmentProxy
 from app.ports import SiteContext
 from app.protocol.image_frame import ImageFrame
-from app.protocol.messages import CommandMsg, DrawnMsg, EventMsg, FeedbackModeMsg, StatusMsg
+from app.protocol.messages import CommandMsg, DrawnMsg, EventMsg, FeedbackModeMsg, StatusMsg, SurgeryStatus
 from app.protocol.telemetry import Telemetry
 
 __all__ = [
@@ -73,17 +73,16 @@ class ControlState:
         elif msg.kind in ("resume", "hold_timeout", "link_stop", "emergency_stop"):
             self.holding, self.last = False, msg.detail
 
-    def on_status(self, state: dict[str, Any]) -> None:
-        armed = state.get("armed")
-        if isinstance(armed, bool):
-            if self.armed and not armed:
-                self.disarms += 1
-            self.armed = armed
-        if isinstance(state.get("holding"), bool):
-            self.holding = state["holding"]
-        for key in ("hold_ms", "holds_last_minute", "late_dropped"):
-            if isinstance(state.get(key), int | float):
-                setattr(self, key, state[key])
+    def on_status(self, state: SurgeryStatus) -> None:
+        if self.armed and not state.armed:
+            self.disarms += 1
+        self.armed = state.armed
+        self.holding = state.holding
+        self.hold_ms, self.holds_last_minute, self.late_dropped = (
+            state.hold_ms,
+            state.holds_last_minute,
+            state.late_dropped,
+        )
 
     def snapshot(self) -> dict[str, Any]:
         return {

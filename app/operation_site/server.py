@@ -277,9 +277,8 @@ class OperationSite:
             self._chart = msg
             self.sessions.on_chart(msg, self.clock_ns())
         elif isinstance(msg, StatusMsg):
-            last = msg.state.get("last_command_seq")
-            if isinstance(last, int) and last >= self._next_seq:
-                self._next_seq = last + 1
+            if msg.state.last_command_seq >= self._next_seq:
+                self._next_seq = msg.state.last_command_seq + 1
             self.deliver(self.sessions.surgery_status(msg))
         elif isinstance(msg, EventMsg):
             self.sessions.surgery_event(msg)

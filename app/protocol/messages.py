@@ -45,6 +45,7 @@ __all__ = [
     "SessionStateMsg",
     "StatusMsg",
     "StopMsg",
+    "SurgeryStatus",
     "WelcomeMsg",
     "check_plain_text",
     "dump_message",
@@ -177,12 +178,63 @@ class ChartMsg(_Msg):
     camera: str = "front"
 
 
+class SurgeryStatus(BaseModel):
+    """The surgery site's slow-rate state (``StatusMsg.state``), mirrored as ``STATUS_FIELDS`` in
+    ``app/static/protocol.js`` (tests/protocol/test_js_mirror.py). A field a sender leaves out reads as its
+    default; a field of the wrong type or an unknown one is refused."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    # the manipulator (app.interfaces.ManipulatorState)
+    depth_mm: float = 0.0
+    rotation_deg: float = 0.0
+    insert_mm_s: float = 0.0
+    rotate_deg_s: float = 0.0
+    commanded_insert_mm_s: float = 0.0
+    commanded_rotate_deg_s: float = 0.0
+    stopped_reason: str | None = None
+    force_n: float | None = None
+    # arming and the force limit (app.safety.supervisor)
+    armed: bool = False
+    disarm_reason: str = ""
+    force_limited: bool = False
+    force_limit_n: float = 0.0
+    feedback_mode: str = "coordinates"
+    # counters
+    frames: int = 0
+    images_sent: int = 0
+    stereo: bool = False
+    stereo_every: int = 1
+    stereo_failures: int = 0
+    subscribers: int = 0
+    control_clients: int = 0
+    commands: int = 0
+    refused_commands: int = 0
+    superseded_commands: int = 0
+    bad_messages: int = 0
+    # the watchdog and holds (docs/security.md, "Hold or disarm")
+    watchdog_fired: int = 0
+    watchdog_ms: int = 0
+    holding: bool = False
+    hold_ms: float = 0.0
+    holds: int = 0
+    holds_last_minute: int = 0
+    hold_limit_ms: int = 0
+    late_commands: int = 0
+    late_dropped: int = 0
+    last_command_age_ms: float | None = None
+    last_command_late_ms: float | None = None
+    usual_command_age_ms: float | None = None
+    last_command_seq: int = 0
+    capture_error: str | None = None
+
+
 class StatusMsg(_Msg):
     """Slow-rate state: manipulator, watchdog, counters (about 2 Hz)."""
 
     type: Literal["status"] = "status"
     t_ns: Int64
-    state: dict[str, Any] = Field(default_factory=dict)
+    state: SurgeryStatus
 
 
 class EventMsg(_Msg):

@@ -350,10 +350,10 @@ class SessionService:
 
     def surgery_status(self, msg: StatusMsg) -> list[Outbound]:
         """The surgery site's status is the authority on arming; tell the sessions when it changes."""
-        armed = msg.state.get("armed")
-        if not isinstance(armed, bool) or armed == self.armed:
+        armed = msg.state.armed
+        if armed == self.armed:
             return []
-        self.armed, self.disarm_reason = armed, str(msg.state.get("disarm_reason", ""))
+        self.armed, self.disarm_reason = armed, msg.state.disarm_reason
         return [Outbound(s.session_id, self.state(s)) for s in self.registry.sessions()]
 
     # -- recording ------------------------------------------------------------------------------------------

@@ -33,7 +33,7 @@
     pong: ["id", "t0_ns", "t1_ns", "t2_ns"],
     hello: ["site", "image_size", "fps"],
     chart: ["width", "height", "png_b64"],
-    status: ["t_ns"],
+    status: ["t_ns", "state"],
     event: ["kind"],
     error: ["code", "detail", "count"],
     link: ["state"],
@@ -43,6 +43,21 @@
     welcome: ["participant_id", "role", "session"],
     control: ["action"],
     session: ["state"],
+  };
+
+  // StatusMsg.state (app.protocol.messages.SurgeryStatus): every field and its JSON type; a sender may leave
+  // fields out (they read as the Python defaults). tests/protocol/test_js_mirror.py keeps this in step.
+  const STATUS_FIELDS = {
+    depth_mm: "number", rotation_deg: "number", insert_mm_s: "number", rotate_deg_s: "number",
+    commanded_insert_mm_s: "number", commanded_rotate_deg_s: "number", stopped_reason: "string|null",
+    force_n: "number|null", armed: "boolean", disarm_reason: "string", force_limited: "boolean",
+    force_limit_n: "number", feedback_mode: "string", frames: "number", images_sent: "number", stereo: "boolean",
+    stereo_every: "number", stereo_failures: "number", subscribers: "number", control_clients: "number",
+    commands: "number", refused_commands: "number", superseded_commands: "number", bad_messages: "number",
+    watchdog_fired: "number", watchdog_ms: "number", holding: "boolean", hold_ms: "number", holds: "number",
+    holds_last_minute: "number", hold_limit_ms: "number", late_commands: "number", late_dropped: "number",
+    last_command_age_ms: "number|null", last_command_late_ms: "number|null", usual_command_age_ms: "number|null",
+    last_command_seq: "number", capture_error: "string|null",
   };
 
   class ProtocolError extends Error {
@@ -308,7 +323,7 @@
 
   return {
     PROTOCOL_VERSION, TELEMETRY_VERSION, KIND_TELEMETRY, KIND_IMAGE, HEAD_SIZE, IMAGE_HEAD_SIZE, FLAG_MOVING, FLAG_TIP_VALID,
-    TAG, MESSAGE_TYPES, REQUIRED, ProtocolError, decodeTelemetry, decodeImageFrame, decodeBinary, peekKind, encodeTelemetry,
+    TAG, MESSAGE_TYPES, REQUIRED, STATUS_FIELDS, ProtocolError, decodeTelemetry, decodeImageFrame, decodeBinary, peekKind, encodeTelemetry,
     parseMessage, makeCommand, makeStop, makePing, makeDrawn, makeFeedbackMode, makeJoin, makeControl,
   };
 });

@@ -24,13 +24,11 @@ import base64
 import contextlib
 import dataclasses
 import hmac
-import importlib
 import logging
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
-import cv2
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import JSONResponse
@@ -40,7 +38,7 @@ from starlette.websockets import WebSocketDisconnect
 from app.errors import ProtocolError, SafetyError, TelecathError
 from app.fanout import Fanout, close_when_dropped
 from app.inbound import pong, serve_inbound
-from app.interfaces import Frame, ManipulatorState, ShapeReconstructor, Tracker
+from app.interfaces import Frame, ManipulatorState, ShapeReconstructor, SurgeryWorld, Tracker
 from app.net.jpeg_feedback import image_frames_for_capture, wants_images
 from app.protocol.image_frame import KIND_IMAGE
 from app.protocol.messages import (
@@ -53,6 +51,7 @@ from app.protocol.messages import (
     PingMsg,
     StatusMsg,
     StopMsg,
+    SurgeryStatus,
     dump_message,
 )
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
@@ -64,6 +63,7 @@ from app.surgery_site.control import CommandGate, GateEvent
 from app.surgery_site.pipeline import CommandRecord, Pipeline
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.world import make_reconstructor
+from app.vision.chart import reference_chart_png
 
 __all__ = ["SurgerySite", "authorize", "chart_message", "create_app"]
 
@@ -104,39 +104,11 @@ async def authorize(ws: WebSocket, token: str) -> bool:
     return False
 
 
-def _stretch(grey: np.ndarray) -> np.ndarray:
-    """Stretch the 0.5..99.5 percentile range to 0..255: Canny's fixed thresholds then see the phantom's walls
-    whatever the exposure (a low-contrast, X-ray-like reference has a gradient too weak for them otherwise)."""
-    lo, hi = np.percentile(grey, [0.5, 99.5])
-    if hi - lo < 1:
-        return grey
-    return np.clip((grey.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
-
-
-def _edges_png(image: np.ndarray) -> bytes:
-    """The navigation chart: Canny edges of the (contrast-stretched) reference image (paper II.A, master side);
-    :func:`app.vision.chart.navigation_chart` when the vision package provides it."""
-    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    grey = _stretch(np.asarray(grey, dtype=np.uint8))
-    chart: Any = None
-    try:
-        chart_mod = importlib.import_module("app.vision.chart")
-        chart = chart_mod.navigation_chart(grey)
-    except ImportError:
-        pass
-    if isinstance(chart, bytes | bytearray):
-        return bytes(chart)
-    if chart is None:
-        chart = cv2.Canny(cv2.GaussianBlur(grey, (5, 5), 1.4), 40, 120)
-    ok, png = cv2.imencode(".png", np.asarray(chart, dtype=np.uint8))
-    if not ok:
-        raise TelecathError("could not encode the navigation chart as PNG")
-    return png.tobytes()
-
-
 def chart_message(image: np.ndarray, camera: str = "front") -> ChartMsg:
     h, w = image.shape[:2]
-    return ChartMsg(width=w, height=h, png_b64=base64.b64encode(_edges_png(image)).decode("ascii"), camera=camera)
+    return ChartMsg(
+        width=w, height=h, png_b64=base64.b64encode(reference_chart_png(image)).decode("ascii"), camera=camera
+    )
 
 
 def _jsonable(value: Any) -> Any:
@@ -164,7 +136,7 @@ class SurgerySite:
     def __init__(
         self,
         settings: SurgerySettings,
-        world: Any,
+        world: SurgeryWorld,
         tracker: Tracker,
         reconstructor: ShapeReconstructor | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
@@ -176,7 +148,7 @@ class SurgerySite:
             tracker,
             reconstructor if settings.use_stereo else None,
             clock_ns=clock_ns,
-            mm_per_px=getattr(world, "mm_per_px", None),
+            mm_per_px=world.mm_per_px,
             stereo_every=settings.stereo_every,
         )
         self.fanout = Fanout(prepare=lambda raw: stamp_sent(raw, self.clock_ns()))
@@ -206,21 +178,16 @@ class SurgerySite:
 
     # ---- set-up -----------------------------------------------------------------------------------------------
     def _reference(self) -> np.ndarray:
-        if hasattr(self.world, "reference_image"):
-            return np.asarray(self.world.reference_image("front"))
+        ref = self.world.reference_image("front")
+        if ref is not None:
+            return np.asarray(ref)
         return np.asarray(self.world.grab(self.clock_ns()).images["front"])
 
     def _make_hello(self) -> HelloMsg:
         ref = self._reference()
         # Per camera K, dist, size and T_world_camera: "left" lets the operation site place the stereo shape
         # (left-camera frame) in the phantom's world frame.
-        models: Any = {}
-        if hasattr(self.world, "hello_camera_models"):  # the simulator's ready-made HelloMsg form
-            models = self.world.hello_camera_models()
-        elif hasattr(self.world, "camera_models"):
-            models = {
-                name: m.to_hello() if hasattr(m, "to_hello") else m for name, m in self.world.camera_models().items()
-            }
+        models = self.world.hello_camera_models()
         return HelloMsg(
             site="surgery",
             image_size=(int(ref.shape[1]), int(ref.shape[0])),
@@ -228,7 +195,7 @@ class SurgerySite:
             cameras=tuple(self.world.camera_names),
             limits={k: float(v) for k, v in dataclasses.asdict(self.world.limits).items()},
             camera_models=_jsonable(models),
-            phantom=str(getattr(self.world, "phantom", "") or self.settings.phantom),
+            phantom=self.world.phantom or self.settings.phantom,
         )
 
     async def start(self) -> None:
@@ -300,7 +267,7 @@ class SurgerySite:
             self.stops.append(ev)
         self.broadcast(EventMsg(kind=ev.kind, detail=ev.reason[:500], t_ns=ev.t_ns))
         if ev.disarmed or ev.kind in ("arm", "hold", "resume"):  # the status says so at once, not at the next tick
-            self.broadcast(StatusMsg(t_ns=ev.t_ns, state=_jsonable(self.status())))
+            self.broadcast(StatusMsg(t_ns=ev.t_ns, state=self.status()))
 
     async def _supervise(self) -> None:
         """Watchdog and force limit (every 10 ms, and at the watchdog's deadline) and status (at ``status_hz``)."""
@@ -319,51 +286,52 @@ class SurgerySite:
                 self.announce(ev)
             if now >= next_status:
                 next_status = now + status_every_ns
-                self.broadcast(StatusMsg(t_ns=now, state=_jsonable(self.status(state))))
+                self.broadcast(StatusMsg(t_ns=now, state=self.status(state)))
 
-    def status(self, state: ManipulatorState | None = None) -> dict[str, Any]:
-        """The slow-rate state (also the first message on every control connection)."""
+    def status(self, state: ManipulatorState | None = None) -> SurgeryStatus:
+        """The slow-rate state (also the first message on every control connection). Numbers are made plain
+        floats here: the typed status refuses numpy scalars, and this runs in the watchdog's task."""
         s = state or self.world.update(self.clock_ns())
-        return {
-            "depth_mm": s.depth_mm,
-            "rotation_deg": s.rotation_deg,
-            "insert_mm_s": s.insert_mm_s,
-            "rotate_deg_s": s.rotate_deg_s,
-            "commanded_insert_mm_s": s.commanded_insert_mm_s,
-            "commanded_rotate_deg_s": s.commanded_rotate_deg_s,
-            "stopped_reason": s.stopped_reason,
-            "force_n": s.force_n,
-            "armed": self.supervisor.armed,
-            "disarm_reason": self.supervisor.disarm_reason,
-            "force_limited": self.supervisor.force_limited,
-            "force_limit_n": self.settings.force_limit_n,
-            "feedback_mode": self.feedback_mode,
-            "frames": self.frames,
-            "images_sent": self.images_sent,
-            "stereo": self.pipeline.reconstructor is not None,
-            "stereo_every": self.settings.stereo_every,
-            "stereo_failures": self.pipeline.errors,
-            "subscribers": len(self.fanout.clients),
-            "control_clients": self.control_clients,
-            "commands": self.gate.commands,
-            "refused_commands": self.gate.refused,
-            "superseded_commands": self.superseded,
-            "bad_messages": self.bad_messages,
-            "watchdog_fired": self.watchdog.fired_count,
-            "watchdog_ms": self.settings.watchdog_ms,
-            "holding": self.supervisor.holding,
-            "hold_ms": round(self.supervisor.hold_ms(s.t_ns), 1),
-            "holds": self.supervisor.holds,
-            "holds_last_minute": self.supervisor.holds_per_minute(s.t_ns),
-            "hold_limit_ms": self.settings.hold_limit_ms,
-            "late_commands": self.gate.late,
-            "late_dropped": self.supervisor.late_dropped,
-            "last_command_age_ms": _ms_or_none(self.gate.last_age_ns),
-            "last_command_late_ms": _ms_or_none(self.supervisor.last_late_by_ns),
-            "usual_command_age_ms": _ms_or_none(self.supervisor.lateness.usual_ns),
-            "last_command_seq": self.gate.last_command_seq,
-            "capture_error": self.capture_error,
-        }
+        return SurgeryStatus(
+            depth_mm=float(s.depth_mm),
+            rotation_deg=float(s.rotation_deg),
+            insert_mm_s=float(s.insert_mm_s),
+            rotate_deg_s=float(s.rotate_deg_s),
+            commanded_insert_mm_s=float(s.commanded_insert_mm_s),
+            commanded_rotate_deg_s=float(s.commanded_rotate_deg_s),
+            stopped_reason=s.stopped_reason,
+            force_n=None if s.force_n is None else float(s.force_n),
+            armed=self.supervisor.armed,
+            disarm_reason=self.supervisor.disarm_reason,
+            force_limited=self.supervisor.force_limited,
+            force_limit_n=self.settings.force_limit_n,
+            feedback_mode=self.feedback_mode,
+            frames=self.frames,
+            images_sent=self.images_sent,
+            stereo=self.pipeline.reconstructor is not None,
+            stereo_every=self.settings.stereo_every,
+            stereo_failures=self.pipeline.errors,
+            subscribers=len(self.fanout.clients),
+            control_clients=self.control_clients,
+            commands=self.gate.commands,
+            refused_commands=self.gate.refused,
+            superseded_commands=self.superseded,
+            bad_messages=self.bad_messages,
+            watchdog_fired=self.watchdog.fired_count,
+            watchdog_ms=self.settings.watchdog_ms,
+            holding=self.supervisor.holding,
+            hold_ms=round(self.supervisor.hold_ms(s.t_ns), 1),
+            holds=self.supervisor.holds,
+            holds_last_minute=self.supervisor.holds_per_minute(s.t_ns),
+            hold_limit_ms=self.settings.hold_limit_ms,
+            late_commands=self.gate.late,
+            late_dropped=self.supervisor.late_dropped,
+            last_command_age_ms=_ms_or_none(self.gate.last_age_ns),
+            last_command_late_ms=_ms_or_none(self.supervisor.last_late_by_ns),
+            usual_command_age_ms=_ms_or_none(self.supervisor.lateness.usual_ns),
+            last_command_seq=self.gate.last_command_seq,
+            capture_error=self.capture_error,
+        )
 
     @property
     def commands(self) -> int:
@@ -460,7 +428,7 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
         # First the state, so the operation site knows whether it is armed and continues its sequence numbers
         # above last_command_seq (the guard outlives connections; a restarted operation site would otherwise
         # have every command refused as a replay).
-        await ws.send_text(dump_message(StatusMsg(t_ns=site.clock_ns(), state=_jsonable(site.status()))))
+        await ws.send_text(dump_message(StatusMsg(t_ns=site.clock_ns(), state=site.status())))
         await serve_inbound(
             ws,
             where="/ws/control",
@@ -483,7 +451,7 @@ async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
 
 def create_app(
     settings: SurgerySettings,
-    world: Any,
+    world: SurgeryWorld,
     tracker: Tracker,
     reconstructor: ShapeReconstructor | str | None = "auto",
     clock_ns: Callable[[], int] = time.monotonic_ns,
@@ -514,13 +482,14 @@ def create_app(
 
     @app.get("/api/truth", dependencies=[Depends(require_link_token)])
     async def truth() -> JSONResponse:
-        if not hasattr(site.world, "truth"):
+        known = site.world.truth()
+        if known is None:
             return JSONResponse({"error": "this source has no ground truth"}, status_code=404)
-        return JSONResponse(_jsonable(site.world.truth()))
+        return JSONResponse(_jsonable(known))
 
     @app.get("/api/status", dependencies=[Depends(require_link_token)])
     async def status() -> JSONResponse:
-        return JSONResponse(_jsonable(site.status()))
+        return JSONResponse(site.status().model_dump())
 
     @app.get("/healthz")
     async def healthz() -> JSONResponse:

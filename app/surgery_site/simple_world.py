@@ -162,6 +162,10 @@ class SimpleWorld:
             raise DeviceError(f"camera {camera!r} does not exist; this world has only 'front'")
         return self._reference.copy()
 
+    def hello_camera_models(self) -> dict[str, dict[str, object]]:
+        """No camera model: the simple world is a 2D stand-in."""
+        return {}
+
     def truth(self) -> dict[str, Any]:
         """Ground truth of the last grabbed frame (empty before the first)."""
         with self._lock:

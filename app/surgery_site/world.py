@@ -14,9 +14,10 @@ Sources (``--source``):
   nothing physical. Drivers for a real slave robot are out of scope for telecath: a driver implements
   :class:`app.interfaces.Manipulator` and replaces the stand-in in :class:`CameraWorld`.
 
-A world must implement :class:`~app.interfaces.FrameSource` and :class:`~app.interfaces.Manipulator`; optional
-extras the site uses when present: ``reference_image(camera)``, ``truth()``, ``hello_camera_models()`` or
-``camera_models()``, ``phantom`` (name), ``mm_per_px``.
+A world is a :class:`~app.interfaces.SurgeryWorld`: a :class:`~app.interfaces.FrameSource` and a
+:class:`~app.interfaces.Manipulator` with the :class:`~app.interfaces.WorldExtras` (``reference_image(camera)``,
+``truth()``, ``hello_camera_models()``, ``phantom``, ``mm_per_px``), each of which may answer "not known"
+(:class:`~app.interfaces.NoExtras`).
 """
 
 from __future__ import annotations
@@ -29,7 +30,16 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import ConfigError
-from app.interfaces import Frame, ManipulatorLimits, ManipulatorState, Shape3D, ShapeReconstructor, Tracker
+from app.interfaces import (
+    Frame,
+    ManipulatorLimits,
+    ManipulatorState,
+    NoExtras,
+    Shape3D,
+    ShapeReconstructor,
+    SurgeryWorld,
+    Tracker,
+)
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
 from app.vision.dark_tip import DarkTipDetector
@@ -116,10 +126,8 @@ class SiteSimWorld:
         return self.sim.truth(self._clock_ns() if now_ns is None else now_ns)  # type: ignore[no-any-return]
 
 
-class CameraWorld:
+class CameraWorld(NoExtras):
     """Real camera frames + the stand-in manipulator (see the module docstring: no robot is driven)."""
-
-    phantom = ""
 
     def __init__(self, source: Any, limits: ManipulatorLimits | None = None) -> None:
         from app.sim.catheter import Catheter, SimManipulator
@@ -179,7 +187,7 @@ def _sim_cameras(settings: SurgerySettings) -> tuple[str, ...]:
     return ("front", "left", "right") if settings.use_stereo else ("front",)
 
 
-def make_world(settings: SurgerySettings) -> Any:
+def make_world(settings: SurgerySettings) -> SurgeryWorld:
     """Build the world named by ``settings.source``. Raises :class:`ConfigError` (or :class:`DeviceError` for a
     camera that cannot be opened) if it cannot be built."""
     src = settings.source
@@ -202,11 +210,11 @@ def make_world(settings: SurgerySettings) -> Any:
     raise ConfigError(f"--source {src!r} is unknown; choose sim, simple, camera:INDEX or video:PATH")
 
 
-def make_tracker(settings: SurgerySettings, world: Any) -> Tracker:
+def make_tracker(settings: SurgerySettings, world: SurgeryWorld) -> Tracker:
     """The 2D tracker for ``world``: the paper's :class:`~app.vision.tracker.PaperTracker` (II.A), its
     compiled kernel warmed up, or the dark-tip detector for ``--tracker simple`` (and, with ``auto``, for the
     simple world it was made for)."""
-    mm_per_px = getattr(world, "mm_per_px", None)
+    mm_per_px = world.mm_per_px
     kind = settings.tracker
     if kind == "auto":
         kind = "simple" if isinstance(world, SimpleWorld) else "paper"
@@ -219,11 +227,11 @@ def make_tracker(settings: SurgerySettings, world: Any) -> Tracker:
     return PaperTracker(mm_per_px=mm_per_px)
 
 
-def make_reconstructor(settings: SurgerySettings, world: Any) -> ShapeReconstructor | None:
+def make_reconstructor(settings: SurgerySettings, world: SurgeryWorld) -> ShapeReconstructor | None:
     """The stereo reconstructor (II.B) when stereo is on and ``world`` has ``left`` and ``right`` cameras;
     otherwise ``None``. The calibration is ``settings.stereo_calibration`` or, for the simulator, the
     simulator's calibration file. Raises :class:`ConfigError` when a camera pair has no calibration."""
-    names = set(getattr(world, "camera_names", ()))
+    names = set(world.camera_names)
     if not settings.use_stereo or not {"left", "right"} <= names:
         return None
     path = settings.stereo_calibration

@@ -296,7 +296,7 @@ class SceneServer:
             elif isinstance(msg, LinkMsg):
                 self._link = msg.state
             elif isinstance(msg, StatusMsg):
-                self._status = dict(msg.state)
+                self._status = msg.state.model_dump()
         self._wake.set()
 
     # ------------------------------------------------------------------ Wiimote (site loop or device thread)

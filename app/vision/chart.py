@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from app.errors import TrackingError
 
-__all__ = ["ChartSettings", "chart_png", "navigation_chart"]
+__all__ = ["ChartSettings", "chart_png", "navigation_chart", "reference_chart_png", "stretch_contrast"]
 
 Image = npt.NDArray[np.uint8]
 
@@ -102,3 +102,18 @@ def chart_png(image: npt.NDArray[np.generic], settings: ChartSettings | None = N
     if not ok:  # pragma: no cover - imencode of a valid uint8 image does not fail
         raise TrackingError("could not encode the navigation chart as PNG")
     return bytes(buf.tobytes())
+
+
+def stretch_contrast(grey: Image) -> Image:
+    """Stretch the 0.5..99.5 percentile range to 0..255: Canny's fixed thresholds then see the phantom's walls
+    whatever the exposure (a low-contrast, X-ray-like reference has a gradient too weak for them otherwise)."""
+    lo, hi = np.percentile(grey, [0.5, 99.5])
+    if hi - lo < 1:
+        return grey
+    return np.clip((grey.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+
+
+def reference_chart_png(image: npt.NDArray[np.generic]) -> bytes:
+    """The chart the surgery site sends (``ChartMsg``): :func:`chart_png` of the contrast-stretched
+    (:func:`stretch_contrast`) grey reference image (paper II.A, master side)."""
+    return chart_png(stretch_contrast(_to_grey(image)))

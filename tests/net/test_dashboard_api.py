@@ -10,6 +10,7 @@ from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
 
 import httpx
+import pydantic
 import pytest
 from fastapi import FastAPI
 from prometheus_client.parser import text_string_to_metric_families
@@ -205,5 +206,6 @@ def test_dashboard_shows_holds_not_disarms(client: tuple[httpx.Client, DelayMoni
     monitor.on_message(StatusMsg(t_ns=5, state={"armed": False, "holding": False, "disarm_reason": "link lost"}))
     ctl = c.get("/api/delays").json()["control"]
     assert not ctl["holding"] and ctl["hold_ms"] == 0.0 and ctl["disarms"] == 1 and not ctl["armed"]
-    monitor.on_message(StatusMsg(t_ns=6, state={"armed": "yes", "holding": 3, "hold_ms": "x"}))  # junk: ignored
+    with pytest.raises(pydantic.ValidationError):  # junk never reaches the monitor: the typed status refuses it
+        StatusMsg(t_ns=6, state={"armed": "yes", "holding": 3, "hold_ms": "x"})
     assert c.get("/api/delays").json()["control"]["disarms"] == 1

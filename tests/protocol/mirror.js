@@ -15,6 +15,7 @@ const out = {
   images: input.images.map((h) => { const f = P.decodeBinary(hex(h), { bigint: true }); f.jpeg = toHex(f.jpeg); return plain(f); }),
   types: P.MESSAGE_TYPES,
   required: P.REQUIRED,
+  statusFields: P.STATUS_FIELDS,
   made: [
     P.makeCommand(7, 2.5, -30, 1234567890123, "gamepad", false),
     P.makeStop(8, "operator stop (Space)", 99),

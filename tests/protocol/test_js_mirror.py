@@ -8,6 +8,7 @@ import json
 import math
 import shutil
 import subprocess
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -132,6 +133,23 @@ def test_js_decodes_python_frames_and_reencodes_them_identically() -> None:
     img = out["images"][0]
     assert img["kind"] == 2 and img["camera"] == "front" and img["width"] == 640 and img["jpeg"] == jpeg.hex()
     assert img["relay"] == {"t_received_ns": "1", "t_relayed_ns": "2", "offset_ns": "3", "offset_error_ns": "4"}
+
+
+def _json_type(annotation: Any) -> str:
+    args = typing.get_args(annotation)
+    if args:
+        return "|".join("null" if a is type(None) else _json_type(a) for a in args)
+    return {float: "number", int: "number", bool: "boolean", str: "string"}[annotation]
+
+
+def test_js_status_fields_match_the_typed_status() -> None:
+    """The page's list of the status fields (protocol.js STATUS_FIELDS) is the typed StatusMsg.state, name for
+    name and JSON type for type; and a status the surgery site sends parses back to the same model."""
+    out = _run_node({"frames": [], "bad": [], "images": []})
+    expected = {n: _json_type(f.annotation) for n, f in m.SurgeryStatus.model_fields.items()}
+    assert out["statusFields"] == expected
+    sent = m.StatusMsg(t_ns=5, state=m.SurgeryStatus(armed=True, holding=True, hold_ms=12.5, last_command_seq=7))
+    assert m.parse_message(m.dump_message(sent)) == sent
 
 
 def test_js_messages_types_and_required_fields_match_python() -> None:

@@ -36,7 +36,13 @@ MESSAGES: dict[type[BaseModel], st.SearchStrategy[BaseModel]] = {
         camera_models=st.dictionaries(st.sampled_from(["front", "left"]), jsonish, max_size=2), phantom=text,
     ),
     m.ChartMsg: st.builds(m.ChartMsg, width=st.integers(1, 8192), height=st.integers(1, 8192), png_b64=text),
-    m.StatusMsg: st.builds(m.StatusMsg, t_ns=i64, state=jsonish),
+    m.StatusMsg: st.builds(
+        m.StatusMsg, t_ns=i64, state=st.builds(
+            m.SurgeryStatus, depth_mm=st.floats(-1e6, 1e6), force_n=st.none() | st.floats(0, 100),
+            armed=st.booleans(), disarm_reason=text, frames=st.integers(0, 2**40), holding=st.booleans(),
+            last_command_age_ms=st.none() | st.floats(0, 1e6), capture_error=st.none() | text,
+        ),
+    ),
     m.EventMsg: st.builds(m.EventMsg, kind=st.text(max_size=64), detail=st.text(max_size=500), t_ns=i64),
     m.ErrorMsg: st.builds(m.ErrorMsg, code=text, detail=text, count=st.integers(0, 10**9)),
     m.LinkMsg: st.builds(m.LinkMsg, state=st.sampled_from(["connecting", "up", "down"]), detail=text, surgery=text),
@@ -184,7 +190,8 @@ def test_deep_nesting_is_an_invalid_error(raw: str | bytes) -> None:
 
 
 def test_nesting_within_the_bound_and_brackets_in_strings_parse() -> None:
-    inner = '{"a":' * (m.MAX_NESTING_DEPTH - 2) + "1" + "}" * (m.MAX_NESTING_DEPTH - 2)
-    assert isinstance(m.parse_message('{"type":"status","v":1,"t_ns":0,"state":' + inner + "}"), m.StatusMsg)
+    inner = '{"a":' * (m.MAX_NESTING_DEPTH - 3) + "1" + "}" * (m.MAX_NESTING_DEPTH - 3)
+    hello = '{"type":"hello","v":1,"site":"surgery","image_size":[1,1],"fps":1.0,"camera_models":{"front":'
+    assert isinstance(m.parse_message(hello + inner + "}}"), m.HelloMsg)
     text = '{"type":"stop","v":1,"seq":1,"reason":"' + "[{" * 90 + '\\"[["}'
     assert m.parse_message(text).reason.startswith("[{")  # type: ignore[union-attr]

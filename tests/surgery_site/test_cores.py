@@ -265,12 +265,12 @@ def test_chart_finds_the_walls_of_a_low_contrast_reference() -> None:
     """An X-ray-like reference (grey levels 166..224) still gives a chart with the vessel's walls."""
     import cv2
 
-    from app.surgery_site.server import _edges_png
+    from app.vision.chart import reference_chart_png
 
     ref = SimpleWorld(now_ns=0).reference_image("front")
     low = (166 + (ref.astype(np.float32) - ref.min()) * (58 / max(1, int(ref.max()) - int(ref.min())))).astype(np.uint8)
     low = cv2.GaussianBlur(low, (7, 7), 2.0)
-    edges = cv2.imdecode(np.frombuffer(_edges_png(low), np.uint8), cv2.IMREAD_GRAYSCALE)
+    edges = cv2.imdecode(np.frombuffer(reference_chart_png(low), np.uint8), cv2.IMREAD_GRAYSCALE)
     assert edges.shape == (480, 640)
     assert (edges > 0).mean() > 0.005, "the chart has (almost) no edges"
 

@@ -221,4 +221,4 @@ def test_a_stop_behind_queued_commands_is_applied_first(
         assert kinds == (["stop", "arm"] if urgent == "stop" else ["emergency_stop"]), kinds
         assert site.world.update(time.monotonic_ns()).commanded_insert_mm_s == 0.0
         assert site.supervisor.armed is (urgent == "stop")  # the arm before an emergency stop did not re-arm
-        assert site.status()["superseded_commands"] == 100
+        assert site.status().superseded_commands == 100
