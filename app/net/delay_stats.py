@@ -48,7 +48,7 @@ from typing import Any
 
 from app.net.rolling import RateMeter, RfcJitter, RollingWindow, percentile
 from app.protocol.image_frame import ImageFrame
-from app.protocol.telemetry import Relay, Telemetry
+from app.protocol.telemetry import Relay, Telemetry, on_operation_clock
 
 __all__ = [
     "FRAME_METRICS",
@@ -193,7 +193,8 @@ class DelayTracker:
         ``offset_ns`` maps the first onto the second. Returns the site-side delays (ms). A frame relayed before
         the operation site had an offset (``offset_error_ns`` -1) is counted (``unsynced_frames``), not measured.
         """
-        if offset_error_ns < 0:
+        t_capture_op = on_operation_clock(t_capture_ns, offset_ns, offset_error_ns)
+        if t_capture_op is None:
             self.site.counts["unsynced_frames"] = self.site.counts.get("unsynced_frames", 0) + 1
             return {}
         v = stage_delays_ms(
@@ -210,7 +211,7 @@ class DelayTracker:
         if last_command_seq is not None and t_command_applied_ns is not None:
             self._commands_applied(last_command_seq, t_command_applied_ns + offset_ns, offset_error_ns, now_ns)
         caps = self._captures.setdefault(mode, {})
-        caps[frame_id] = t_capture_ns + offset_ns
+        caps[frame_id] = t_capture_op
         if len(caps) > self._max_pending:
             caps.pop(next(iter(caps)))
         key = (mode, frame_id)
@@ -218,7 +219,7 @@ class DelayTracker:
             mode,
             frame_id,
             nbytes,
-            t_capture_ns + offset_ns,
+            t_capture_op,
             v,
             t_relayed_ns,
             offset_error_ns,

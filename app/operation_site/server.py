@@ -57,7 +57,7 @@ from app.protocol.messages import (
     dump_message,
     parse_message,
 )
-from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
+from app.protocol.telemetry import Relay, Telemetry, append_relay, capture_on_operation_clock, decode_telemetry
 from app.recording.recorder import Recorder
 from app.safety.guards import KeyedRateLimit, RateLimited
 from app.serving import api_docs_options, site_lifespan, tune_for_latency
@@ -199,9 +199,8 @@ class OperationSite:
         out = append_relay(raw, relay)
         frame = dataclasses.replace(frame, relay=relay)
         # Recorded before it is fanned out: whatever a browser saw is on disk (app/recording/recorder.py).
-        delay_ms = None
-        if relay.offset_error_ns >= 0:
-            delay_ms = (t_received_ns - (frame.t_capture_ns + relay.offset_ns)) / 1e6
+        captured = capture_on_operation_clock(frame)
+        delay_ms = None if captured is None else (t_received_ns - captured) / 1e6
         self.sessions.record_telemetry(frame, out, t_received_ns, delay_ms)
         self.fanout.publish_frame(out)
         self.frames_relayed += 1

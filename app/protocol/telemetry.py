@@ -39,8 +39,10 @@ __all__ = [
     "Stages",
     "Telemetry",
     "append_relay",
+    "capture_on_operation_clock",
     "decode_telemetry",
     "encode_telemetry",
+    "on_operation_clock",
     "quantise_shape",
     "stamp_sent",
 ]
@@ -245,8 +247,29 @@ def encode_telemetry(t: Telemetry) -> bytes:
     return b"".join(out)
 
 
+def on_operation_clock(t_surgery_ns: int, offset_ns: int, offset_error_ns: int) -> int | None:
+    """A surgery-site time on the operation site's clock, ``t_surgery_ns + offset_ns`` (RELAY's mapping), or
+    None while the operation site's clock sync has no sample yet (``offset_error_ns`` < 0, RELAY's -1)."""
+    if offset_error_ns < 0:
+        return None
+    return t_surgery_ns + offset_ns
+
+
+def capture_on_operation_clock(frame: Telemetry) -> int | None:
+    """When ``frame`` was captured, on the operation site's clock (:func:`on_operation_clock` of its capture time
+    and RELAY section); None for a frame not relayed or relayed before the clocks were synchronised. The one
+    definition the operation site, the delay statistics, the 3D scene's prediction and the page
+    (``captureOnOperationClock`` in ``app/static/protocol.js``, tests/protocol/test_js_mirror.py) use."""
+    r = frame.relay
+    if r is None:
+        return None
+    return on_operation_clock(frame.t_capture_ns, r.offset_ns, r.offset_error_ns)
+
+
 def append_relay(frame: bytes, relay: Relay) -> bytes:
-    """Return ``frame`` with a RELAY section appended, without decoding it (the operation site's hot path)."""
+    """Return ``frame`` with a RELAY section appended to its bytes as received (no decode and re-encode here).
+    The operation site decodes each frame anyway before relaying it: to refuse a malformed one and to hand the
+    recorder and its components the parsed frame; only the relayed bytes come from this function."""
     return frame + _section(
         TAG_RELAY, _RELAY.pack(relay.t_received_ns, relay.t_relayed_ns, relay.offset_ns, relay.offset_error_ns)
     )

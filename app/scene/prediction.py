@@ -2,7 +2,8 @@
 
 The operation site sees the tip as it was at ``t_capture`` (surgery clock). With the clock offset carried in the
 RELAY section (``t_operation = t_surgery + offset_ns``) the age of the frame on the operation site's clock is
-``now - (t_capture + offset)``: the one-way delay (capture, tracking, network) plus the time the frame has spent
+``now - (t_capture + offset)`` (:func:`app.protocol.telemetry.capture_on_operation_clock`; unknown until the
+clocks are synchronised): the one-way delay (capture, tracking, network) plus the time the frame has spent
 on this site. The ghost tip is the tip extrapolated along its velocity by that age, a first-order (constant
 velocity) predictor, the simplest of the predictive displays used against teleoperation delay
 (Bejczy, Kim & Venema 1990). The horizon is capped: beyond a few hundred ms a straight-line guess is worse than
@@ -25,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from app.protocol.telemetry import Telemetry
+from app.protocol.telemetry import Telemetry, capture_on_operation_clock
 
 __all__ = ["DEFAULT_MAX_HORIZON_S", "FrameDelay", "VelocityEstimator", "frame_delay", "predict_tip"]
 
@@ -50,9 +51,9 @@ class FrameDelay:
 def frame_delay(frame: Telemetry, now_ns: int) -> FrameDelay:
     """Delays of ``frame`` at operation-site time ``now_ns`` (same clock as ``relay.t_received_ns``)."""
     r = frame.relay
-    if r is None:
+    t_capture_here = capture_on_operation_clock(frame)
+    if r is None or t_capture_here is None:
         return FrameDelay(None, None, None)
-    t_capture_here = frame.t_capture_ns + r.offset_ns
     return FrameDelay(r.t_received_ns - t_capture_here, now_ns - t_capture_here, r.offset_error_ns)
 
 

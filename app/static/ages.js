@@ -53,5 +53,24 @@
     return { ages, notShown, unbracketed };
   }
 
-  return { agesAtDisplay };
+  // The page's clock filter (docs/protocol.md, "The page's clock"): the offset of the operation site's clock
+  // from the page's, from ping/pong exchanges, by the NTP minimum-delay filter over the last `window` exchanges
+  // (the oldest of equal round trips wins). It is app/net/clock.py's ClockSync without drift tracking and
+  // without the drift allowance in the error (tests/net/test_ages_js_mirror.py runs both on the same samples).
+  // add() returns {offset, delay} of the sample in use (offset = remote minus local, error = delay / 2), or null
+  // for an impossible exchange (negative round trip or turnaround), which is ignored.
+  function clockFilter(window) {
+    const samples = [];
+    return {
+      add(t0, t1, t2, t3) {
+        const delay = (t3 - t0) - (t2 - t1);
+        if (delay < 0 || t3 < t0 || t2 < t1) return null;
+        samples.push({ offset: ((t1 - t0) + (t2 - t3)) / 2, delay });
+        if (samples.length > window) samples.shift();
+        return samples.reduce((a, b) => (b.delay < a.delay ? b : a));
+      },
+    };
+  }
+
+  return { agesAtDisplay, clockFilter };
 });

@@ -44,7 +44,7 @@
   let seq = 0;
   let pingId = 0;
   const pings = new Map();
-  const clockSamples = []; // {offset, delay} of the last 16 pings (operation clock minus browser clock)
+  const clock = A.clockFilter(16); // operation clock minus browser clock (ages.js)
   const delays = []; // {t, d} browser-clock draw time and age at display, ns (the readout's window)
   let shownUpto = null; // [id, capture ns on the operation clock] of the newest frame shown
   const drawnQueue = [];
@@ -133,12 +133,8 @@
   function onPong(m, t3) {
     if (!pings.has(m.id)) return;
     pings.delete(m.id);
-    const offset = ((m.t1_ns - m.t0_ns) + (m.t2_ns - t3)) / 2;
-    const delay = (t3 - m.t0_ns) - (m.t2_ns - m.t1_ns);
-    if (delay < 0) return;
-    clockSamples.push({ offset, delay });
-    if (clockSamples.length > 16) clockSamples.shift();
-    const best = clockSamples.reduce((a, b) => (b.delay < a.delay ? b : a));
+    const best = clock.add(m.t0_ns, m.t1_ns, m.t2_ns, t3);
+    if (!best) return;
     state.offsetNs = best.offset;
     state.offsetErrorNs = best.delay / 2;
   }
@@ -243,7 +239,7 @@
     state.tip = f.tip_px;
     // capture on the operation site's clock (surgery -> operation by the RELAY offset); the draw is mapped there
     // by our own ping/pong offset in render()
-    const cap = f.relay && f.relay.offset_error_ns >= 0 ? f.t_capture_ns + f.relay.offset_ns : null;
+    const cap = P.captureOnOperationClock(f);
     drawnQueue.push({ id: f.frame_id, t: tRecv, cap });
     dirty = true;
     renderSoon();

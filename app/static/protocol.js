@@ -306,6 +306,15 @@
     return m;
   }
 
+  // When frame f was captured, on the operation site's clock: t_capture + RELAY offset, or null for a frame not
+  // relayed or relayed before the clocks were synchronised (offset_error_ns -1). Mirrors
+  // app.protocol.telemetry.capture_on_operation_clock (tests/protocol/test_js_mirror.py); Numbers or BigInts.
+  function captureOnOperationClock(f) {
+    const r = f.relay;
+    if (!r || r.offset_error_ns < 0) return null;
+    return f.t_capture_ns + r.offset_ns;
+  }
+
   const int = (v) => Math.round(Number(v));
   const msg = (type, fields) => JSON.stringify(Object.assign({ v: PROTOCOL_VERSION, type: type }, fields));
   const makeCommand = (seq, insertMmS, rotateDegS, tClientNs, source, deadman) =>
@@ -325,5 +334,6 @@
     PROTOCOL_VERSION, TELEMETRY_VERSION, KIND_TELEMETRY, KIND_IMAGE, HEAD_SIZE, IMAGE_HEAD_SIZE, FLAG_MOVING, FLAG_TIP_VALID,
     TAG, MESSAGE_TYPES, REQUIRED, STATUS_FIELDS, ProtocolError, decodeTelemetry, decodeImageFrame, decodeBinary, peekKind, encodeTelemetry,
     parseMessage, makeCommand, makeStop, makePing, makeDrawn, makeFeedbackMode, makeJoin, makeControl,
+    captureOnOperationClock,
   };
 });

@@ -13,6 +13,8 @@ const out = {
   reencoded: input.frames.map((h) => toHex(P.encodeTelemetry(P.decodeTelemetry(hex(h), { bigint: true })))),
   badCodes: input.bad.map((h) => code(() => P.decodeTelemetry(hex(h)))),
   images: input.images.map((h) => { const f = P.decodeBinary(hex(h), { bigint: true }); f.jpeg = toHex(f.jpeg); return plain(f); }),
+  captures: input.frames.map((h) => { const c = P.captureOnOperationClock(P.decodeTelemetry(hex(h), { bigint: true })); return c === null ? null : c.toString(); }),
+  capturesNumber: input.frames.map((h) => P.captureOnOperationClock(P.decodeTelemetry(hex(h)))),
   types: P.MESSAGE_TYPES,
   required: P.REQUIRED,
   statusFields: P.STATUS_FIELDS,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import shutil
 import subprocess
 import typing
@@ -21,6 +22,7 @@ from app.protocol.telemetry import (
     Relay,
     Stages,
     Telemetry,
+    capture_on_operation_clock,
     decode_telemetry,
     encode_telemetry,
     quantise_shape,
@@ -133,6 +135,27 @@ def test_js_decodes_python_frames_and_reencodes_them_identically() -> None:
     img = out["images"][0]
     assert img["kind"] == 2 and img["camera"] == "front" and img["width"] == 640 and img["jpeg"] == jpeg.hex()
     assert img["relay"] == {"t_received_ns": "1", "t_relayed_ns": "2", "offset_ns": "3", "offset_error_ns": "4"}
+
+
+def test_js_and_python_agree_on_the_capture_time_on_the_operation_clock() -> None:
+    """``captureOnOperationClock`` (protocol.js, the page's delay readout) and ``capture_on_operation_clock``
+    (the operation site, the delay statistics, the 3D scene) give the same time, or both none, for 300 seeded
+    frames: relayed with a synchronised offset, relayed before sync (offset error -1), not relayed, extremes."""
+    rng = random.Random(18)
+    i64 = (-(2**63), 2**63 - 1)
+    frames = []
+    for k in range(300):
+        t_cap = rng.choice([rng.randint(0, 2**53), rng.randint(*i64), 0])
+        relay = None
+        if k % 3:
+            err = rng.choice([-1, 0, rng.randint(1, 10**7)])
+            relay = Relay(rng.randint(*i64), rng.randint(*i64), rng.randint(*i64), err)
+        frames.append(Telemetry(k, t_cap, 0, 0, None, 0.0, False, relay=relay))
+    out = _run_node({"frames": [encode_telemetry(f).hex() for f in frames], "bad": [], "images": []})
+    want = [capture_on_operation_clock(f) for f in frames]
+    assert out["captures"] == [None if w is None else str(w) for w in want]
+    assert [c is None for c in out["capturesNumber"]] == [w is None for w in want]
+    assert sum(w is None for w in want) > 50 and sum(w is not None for w in want) > 50
 
 
 def _json_type(annotation: Any) -> str:
