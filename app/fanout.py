@@ -6,8 +6,8 @@ a client whose control FIFO overflows (``max_control`` messages or ``max_control
 far behind to be useful and is disconnected. Snapshots (a session's state, the surgery site's status) are
 offered with a ``key``: a newer snapshot replaces the pending one in its place, so a burst of joins or a slow
 reader never piles up copies of the same state. One sender task per
-client does all the awaiting (stack.md: a plain loop of ``await send_bytes`` let one stalled client delay every
-client by seconds). Used by both sites: the surgery site's ``/ws/telemetry`` and the operation site's ``/ws``.
+client does all the awaiting (a plain loop of ``await send_bytes`` over the clients lets one stalled client delay
+every client by seconds). Used by both sites: the surgery site's ``/ws/telemetry`` and the operation site's ``/ws``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Running the sites' ASGI apps with uvicorn: one worker, per-message deflate off (stack.md), loopback default.
+"""Running the sites' ASGI apps with uvicorn: one worker, per-message deflate off (binary
+telemetry does not compress; deflate would cost CPU and delay), loopback default.
 
 :class:`QuietServer` leaves signal handling to its caller, so the demo can run two servers in one loop and stop
 both on one Ctrl-C, and tests can run servers in threads.

@@ -19,7 +19,7 @@ moment the frame reached ``on_telemetry`` / the fan-out. "Delivered" counts (cli
 Runs: N = 1, 10, 50 viewers in overview; the same in fly-through (every viewer flying) on the default ``follow``
 camera path (one shared eye node per frame, each page copies it into its camera); and at 50 the two per-client
 paths: ``direct`` (cheap per-client camera messages) and ``handle`` (viser's public ``client.camera`` setters, the
-stack.md baseline). For ``follow`` a "camera update delivered" is the shared eye pose reaching the page; the page
+measured baseline). For ``follow`` a "camera update delivered" is the shared eye pose reaching the page; the page
 applies it on its next animation frame (<= 16.7 ms later at 60 fps, checked by tests/browser/test_scene.py, not
 timed here).
 

@@ -1,5 +1,5 @@
 """The capture thread: the frame source runs in its own thread, paced at its fps, and each result is handed to
-the asyncio loop with exactly one ``loop.call_soon_threadsafe`` (STYLE.md, "Threads meet asyncio in one place").
+the asyncio loop with exactly one ``loop.call_soon_threadsafe``: the one place where this thread meets asyncio.
 
 ``process`` (frame -> results, e.g. the tracking pipeline's) also runs on this thread, so slow vision work never
 blocks the server's loop. It yields its results (a generator, or any iterable): each is handed over as soon as

@@ -13,7 +13,7 @@ Three paths, chosen by ``SceneSettings.camera_path``:
 
 viser's public ``client.camera.position`` / ``look_at`` / ``up_direction`` setters each re-derive the camera
 orientation with ``tf.SO3`` maths and queue one or two messages, so one pose costs ~4 messages and three
-orientation solves per client (~0.5 ms of Python per client per tick, docs/reference/stack.md). The ``direct``
+orientation solves per client (the ``handle`` path below: bench/scene.py, docs/scene.md). The ``direct``
 path here queues exactly the three messages the browser needs (position, look-at, and the up direction only
 when it changed) into the client's own buffer inside ``client.atomic()``, skips clients whose pose did not
 visibly change since the last send, and flushes that client's buffer at once. The ``handle`` path uses the

@@ -107,7 +107,7 @@ def test_a_command_while_the_link_is_down_is_refused_not_queued(
 
 
 def test_per_message_deflate_is_off_on_both_sites(sites: Any) -> None:
-    """Even when a client offers permessage-deflate, neither site negotiates it (stack.md: it costs CPU and
+    """Even when a client offers permessage-deflate, neither site negotiates it (it costs CPU and
     delay for binary telemetry that does not compress)."""
     from websockets.sync.client import connect
 
