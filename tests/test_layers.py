@@ -245,3 +245,14 @@ def test_the_rules_catch_each_kind_of_leak(tmp_path: Path) -> None:
     assert "between rooms (an import runs back up the layers): app.net -> app.surgery_site -> app.net" in "\n".join(
         violations(tmp_path, rooms)
     )
+
+
+def test_mypy_checks_every_core() -> None:
+    """``[tool.mypy] files`` in pyproject.toml (strict; scripts/test runs it) names every core room."""
+    import tomllib
+
+    files = set(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["mypy"]["files"])
+    cores = [r for r, kind in ROOMS.items() if kind == CORE]
+    paths = {r: r.replace(".", "/") + ("" if (ROOT / r.replace(".", "/")).is_dir() else ".py") for r in cores}
+    missing = sorted(p for p in paths.values() if p not in files)
+    assert not missing, f"add {missing} to [tool.mypy] files in pyproject.toml"

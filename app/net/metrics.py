@@ -30,9 +30,9 @@ class _Families:
     """Metric families by name, created on first use so that empty groups are not declared."""
 
     def __init__(self) -> None:
-        self.by_name: dict[str, Metric] = {}
+        self.by_name: dict[str, Any] = {}  # a Metric, or a Gauge/CounterMetricFamily (add_metric)
 
-    def get(self, cls: type[Metric], name: str, help_text: str, labels: list[str]) -> Any:
+    def get(self, cls: Callable[..., Metric], name: str, help_text: str, labels: list[str]) -> Any:
         fam = self.by_name.get(name)
         if fam is None:
             fam = self.by_name[name] = cls(name, help_text, labels=labels)

@@ -58,13 +58,13 @@ def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
 def _distance_to_polyline(p: npt.NDArray[np.float64], line: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Distance of each point (N, 2) to a polyline (M, 2)."""
     if len(line) == 1:
-        return np.linalg.norm(p - line[0], axis=1)
+        return np.asarray(np.linalg.norm(p - line[0], axis=1), dtype=np.float64)
     a, b = line[:-1], line[1:]
     ab = b - a
     denom = np.maximum((ab * ab).sum(1), 1e-12)
     t = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(2) / denom[None], 0.0, 1.0)
     closest = a[None] + t[..., None] * ab[None]
-    return np.linalg.norm(p[:, None, :] - closest, axis=2).min(axis=1)
+    return np.asarray(np.linalg.norm(p[:, None, :] - closest, axis=2).min(axis=1), dtype=np.float64)
 
 
 def compute_metrics(

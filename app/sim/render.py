@@ -173,7 +173,10 @@ class CameraRenderer:
             light = light + st.light_gradient * (xx / w - 0.5)
         if st.wall_texture > 0:
             tex = np.random.default_rng(self._seed + 202).normal(0.0, 1.0, (h // 4 + 1, w // 4 + 1))
-            tex = cv2.resize(cv2.GaussianBlur(tex.astype(np.float32), (0, 0), 1.5), (w, h), cv2.INTER_CUBIC)
+            # bilinear: what this line always did (an INTER_CUBIC passed where cv2.resize takes ``dst`` was ignored);
+            # cubic would change every textured scene
+            blurred = cv2.GaussianBlur(tex.astype(np.float32), (0, 0), 1.5)
+            tex = np.asarray(cv2.resize(blurred, (w, h), interpolation=cv2.INTER_LINEAR), np.float32)
             tex = tex / max(float(np.std(tex)), 1e-6)
             light = light * (1.0 + st.wall_texture * np.clip(tex, -2.5, 2.5) / 2.5)
         bg = light * trans

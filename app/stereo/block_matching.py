@@ -70,7 +70,7 @@ def _isolate(img: U8, mask: U8, grow_px: int) -> U8:
 def stereo_bm(p: BMParams, min_disp: int, num_disp: int) -> cv2.StereoBM:
     """``cv2.StereoBM`` with the block-matching path's settings (also scored on the Middlebury pair:
     bench/stereo_matrix.py, tests/stereo/test_real_images.py)."""
-    bm = cv2.StereoBM_create(numDisparities=num_disp, blockSize=p.block_size)  # type: ignore[attr-defined]
+    bm: cv2.StereoBM = cv2.StereoBM_create(numDisparities=num_disp, blockSize=p.block_size)  # type: ignore[attr-defined]
     bm.setMinDisparity(min_disp)
     bm.setPreFilterType(cv2.STEREO_BM_PREFILTER_XSOBEL)
     bm.setPreFilterCap(p.prefilter_cap)

@@ -174,10 +174,11 @@ def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, 
     for level in (t for t in params.ladder if t >= floor):
         binary = (darkness > level).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        lab_img, stat_arr = np.asarray(labels, np.int32), np.asarray(stats, np.int32)
         if n <= 1:
             continue
         order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
-        seed = next((int(lab) for lab in order[:5] if _elongated(labels, stats, int(lab), params)), None)
+        seed = next((int(lab) for lab in order[:5] if _elongated(lab_img, stat_arr, int(lab), params)), None)
         if seed is None:
             continue
         contrast = float(np.percentile(darkness[labels == seed], 90))

@@ -255,7 +255,7 @@ def rectify_points(st: StereoCalibration, side: str, pts_px: npt.ArrayLike) -> F
     if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x: only this variant takes the iteration criteria
         out = cv2.undistortPointsIter(p, cam.K, cam.dist, Rr, P, _UNDISTORT)
     else:  # OpenCV 5: undistortPoints took them over (undistortPointsIter is gone)
-        out = cv2.undistortPoints(p, cam.K, cam.dist, R=Rr, P=P, criteria=_UNDISTORT)
+        out = cv2.undistortPoints(p, cam.K, cam.dist, R=Rr, P=P, criteria=_UNDISTORT)  # type: ignore[call-overload, unused-ignore]
     return np.asarray(out, np.float64).reshape(-1, 2)
 
 

@@ -189,7 +189,8 @@ def _best_tube(
             best = (area, lab)
     if best is None:
         return None
-    return labels == best[1], labels
+    lab_img = np.asarray(labels, np.int32)
+    return lab_img == best[1], lab_img
 
 
 def find_catheter(

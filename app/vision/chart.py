@@ -110,7 +110,7 @@ def stretch_contrast(grey: Image) -> Image:
     lo, hi = np.percentile(grey, [0.5, 99.5])
     if hi - lo < 1:
         return grey
-    return np.clip((grey.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+    return np.asarray(np.clip((grey.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255), dtype=np.uint8)
 
 
 def reference_chart_png(image: npt.NDArray[np.generic]) -> bytes:

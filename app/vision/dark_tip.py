@@ -54,7 +54,7 @@ class DarkTipDetector:
     def track(self, image: npt.NDArray[np.uint8], t_capture_ns: int) -> TipObservation:
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3):
             raise TrackingError("the detector takes a uint8 grey (H, W) or BGR (H, W, 3) image")
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        grey = image if image.ndim == 2 else np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), np.uint8)
         _, mask = cv2.threshold(grey, self.tip_max, 255, cv2.THRESH_BINARY_INV)
         n, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:

@@ -116,7 +116,9 @@ def locate_tip(
             return None
         ax: tuple[float, float] = (a0, a1)
     else:
-        found = _tube_end_numpy(pre.binary, labels, stats, settings, px, py, gate, axis)
+        found = _tube_end_numpy(
+            pre.binary, np.asarray(labels, np.int32), np.asarray(stats, np.int32), settings, px, py, gate, axis
+        )
         if found is None:
             return None
         ex, ey, ax = found

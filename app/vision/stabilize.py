@@ -95,12 +95,15 @@ def view_shift(
         if tex >= settings.min_texture:
             cands.append((tex, x0, y0, a))
     cands.sort(key=lambda c: -c[0])
-    pairs = []
+    pairs: list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]] = []
     for _, x0, y0, a in cands[: settings.patches]:
         b = crop_grey(previous, x0, y0, x0 + p, y0 + p)
         s = settings.smooth_sigma
         pairs.append(
-            (cv2.GaussianBlur(a.astype(np.float32), (0, 0), s), cv2.GaussianBlur(b.astype(np.float32), (0, 0), s))
+            (
+                np.asarray(cv2.GaussianBlur(a.astype(np.float32), (0, 0), s), np.float32),
+                np.asarray(cv2.GaussianBlur(b.astype(np.float32), (0, 0), s), np.float32),
+            )
         )
     if not pairs:
         return 0.0, 0.0
@@ -140,12 +143,12 @@ def _refine(
     prev = np.stack([b for _, b in pairs])
     cur = np.stack([a for a, _ in pairs])[:, m:-m, m:-m]
     # inverse-compositional: the gradients (and the 2x2 normal matrix) of the earlier patches are computed once
-    gy, gx = np.gradient(prev, axis=(1, 2))
-    gx, gy = gx[:, m:-m, m:-m], gy[:, m:-m, m:-m]
+    grads: list[npt.NDArray[np.float32]] = list(np.gradient(prev, axis=(1, 2)))
+    gx, gy = grads[1][:, m:-m, m:-m], grads[0][:, m:-m, m:-m]
     hxx, hxy, hyy = float((gx * gx).sum()), float((gx * gy).sum()), float((gy * gy).sum())
     det = hxx * hyy - hxy * hxy
     if det <= 1e-6 * max(hxx * hyy, 1e-12):
-        return 0.0, 0.0  # no texture in two directions: the shift cannot be measured
+        return None  # no texture in two directions: the shift cannot be measured (the docstring; was 0.0, 0.0)
     res2 = 0.0
     for k in range(settings.iterations + 1):
         it = cur - np.stack([_shift_patch(b, d) for b in prev])[:, m:-m, m:-m]
