@@ -256,3 +256,16 @@ def test_mypy_checks_every_core() -> None:
     paths = {r: r.replace(".", "/") + ("" if (ROOT / r.replace(".", "/")).is_dir() else ".py") for r in cores}
     missing = sorted(p for p in paths.values() if p not in files)
     assert not missing, f"add {missing} to [tool.mypy] files in pyproject.toml"
+
+
+def test_readme_lists_every_room() -> None:
+    """README.md's room tables name every room of ROOMS (a package as ``app/x/``, a module as ``app/x.py``)."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = readme[readme.index("## Architecture") : readme.index("## Command reference")]
+    missing = []
+    for room in ROOMS:
+        path = room.replace(".", "/")
+        name = "app/__init__.py" if room == "app" else path + ("/" if (ROOT / path).is_dir() else ".py")
+        if f"`{name}`" not in section:
+            missing.append(name)
+    assert not missing, f"README.md, Architecture: add {missing} to the room tables"
