@@ -10,12 +10,13 @@ One rig, one mover: control is exclusive across *all* sessions of the site, sinc
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
 
 from pydantic import BaseModel
 
 from app.errors import SafetyError
 from app.interfaces import ManipulatorLimits
-from app.ports import SessionRecorder
 from app.protocol.messages import (
     ChartMsg,
     CommandMsg,
@@ -34,7 +35,7 @@ from app.sessions.registry import ControlChange, Invitation, Participant, Sessio
 from app.sessions.roles import Action, PermissionDenied, Role
 from app.sessions.targets import branch_targets_px
 
-__all__ = ["Outbound", "SessionService"]
+__all__ = ["Outbound", "SessionRecorder", "SessionService"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +51,58 @@ class Outbound:
 class _Guards:
     seq: SequenceGuard = field(default_factory=SequenceGuard)
     rate: CommandRateLimit = field(default_factory=CommandRateLimit)
+
+
+class SessionRecorder(Protocol):
+    """Where :class:`app.sessions.service.SessionService` writes what happened in its sessions (the SQLite
+    :class:`app.recording.recorder.Recorder`). Calls come from the operation site's loop and must not block long."""
+
+    @property
+    def path(self) -> Path:
+        """The recording's file (the sessions routes open it read-only for replays and exports)."""
+        ...
+
+    def start_session(self, session_id: str, name: str, created_ns: int) -> None: ...
+
+    def invitation(self, session_id: str, role: str, digest: bytes, expires_unix_ns: int) -> None: ...
+
+    def revoke_invitation(self, session_id: str, role: str) -> None: ...
+
+    def live_invitations(self, now_unix_ns: int) -> list[tuple[str, str, int, bool, str, bytes, int]]:
+        """``(session_id, name, created_ns, ended, role, digest, expires_unix_ns)`` of unexpired invitations."""
+        ...
+
+    def end_session(self, session_id: str, ended_ns: int) -> None: ...
+
+    def telemetry(
+        self,
+        session_id: str,
+        t_ns: int,
+        frame_id: int,
+        tip: tuple[float, float] | None,
+        speed_px_s: float,
+        moving: bool,
+        raw: bytes,
+        force_n: float | None = None,
+        depth_mm: float | None = None,
+        rotation_deg: float | None = None,
+        delay_ms: float | None = None,
+    ) -> None: ...
+
+    def command(
+        self,
+        session_id: str,
+        t_ns: int,
+        participant: str,
+        kind: str,
+        insert_mm_s: float | None,
+        rotate_deg_s: float | None,
+        seq: int | None,
+        accepted: bool,
+        reason: str = "",
+    ) -> None: ...
+
+    def event(self, session_id: str, t_ns: int, kind: str, detail: dict[str, object] | str) -> None: ...
 
 
 class SessionService:
