@@ -1,7 +1,7 @@
 """Benchmark of the 3D scene (docs/scene.md): cost per telemetry frame, added delay, fly-through delivery.
 
 Setup, all on loopback, in one run:
-- the real :class:`app.scene.scene.SceneServer` (real viser 1.1.1, its own thread and port) fed telemetry at
+- the real :class:`app.viewer.scene.SceneServer` (real viser 1.1.1, its own thread and port) fed telemetry at
   ``--hz`` from this process's asyncio loop, exactly as the operation site calls ``on_telemetry``;
 - in the same loop and at the same instant, the 2D canvas path: the operation site's own
   :class:`app.fanout.Fanout` sending the binary frame over plain WebSockets (websockets 16);
@@ -19,7 +19,7 @@ moment the frame reached ``on_telemetry`` / the fan-out. "Delivered" counts (cli
 Runs: N = 1, 10, 50 viewers in overview; the same in fly-through (every viewer flying) on the default ``follow``
 camera path (one shared eye node per frame, each page copies it into its camera); and at 50 the two per-client
 paths: ``direct`` (cheap per-client camera messages) and ``handle`` (viser's public ``client.camera`` setters, the
-stack.md baseline). For ``follow`` a "camera update delivered" is the shared eye pose reaching the page; the page
+measured baseline). For ``follow`` a "camera update delivered" is the shared eye pose reaching the page; the page
 applies it on its next animation frame (<= 16.7 ms later at 60 fps, checked by tests/browser/test_scene.py, not
 timed here).
 
@@ -196,8 +196,8 @@ async def run_config(
     from app.fanout import Fanout
     from app.protocol.messages import HelloMsg
     from app.scene.flythrough import FlyThroughConfig
-    from app.scene.scene import SceneServer, SceneSettings
     from app.scene.vessels import tube_mesh
+    from app.viewer.scene import SceneServer, SceneSettings
 
     eye = [float(v) for v in np.eye(4).reshape(-1)]
     hello = HelloMsg(

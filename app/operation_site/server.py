@@ -33,11 +33,11 @@ from app.fanout import Client, Fanout, close_when_dropped
 from app.inbound import pong, serve_inbound
 from app.interfaces import ManipulatorLimits
 from app.net.jpeg_feedback import relay_image_frame
-from app.operation_site.components import Component, TelemetrySubscriber
 from app.operation_site.link import SurgeryLink
-from app.operation_site.scene_gate import LIVE, SceneGate
 from app.operation_site.scene_proxy import scene_router
+from app.operation_site.sessions_api import make_router
 from app.operation_site.settings import OperationSettings
+from app.ports import Component, TelemetrySubscriber
 from app.protocol.image_frame import KIND_IMAGE, ImageFrame, peek_kind
 from app.protocol.messages import (
     ChartMsg,
@@ -57,13 +57,13 @@ from app.protocol.messages import (
     dump_message,
     parse_message,
 )
-from app.protocol.telemetry import Relay, Telemetry, append_relay, decode_telemetry
+from app.protocol.telemetry import Relay, Telemetry, append_relay, capture_on_operation_clock, decode_telemetry
+from app.recording.recorder import Recorder
+from app.safety.guards import KeyedRateLimit, RateLimited
 from app.serving import api_docs_options, site_lifespan, tune_for_latency
-from app.sessions.api import make_router
-from app.sessions.guards import KeyedRateLimit, RateLimited
-from app.sessions.recorder import Recorder
 from app.sessions.registry import Participant, SessionRegistry, cli_safe_token
 from app.sessions.roles import Action, PermissionDenied, Role
+from app.sessions.scene_gate import LIVE, SceneGate
 from app.sessions.service import Outbound, SessionService
 
 __all__ = ["OperationSite", "create_app"]
@@ -76,7 +76,7 @@ CLOSE_TRY_LATER = 1013
 
 
 class OperationSite:
-    """Implements :class:`app.operation_site.components.SiteContext`; one per app."""
+    """Implements :class:`app.ports.SiteContext`; one per app."""
 
     def __init__(
         self,
@@ -198,10 +198,9 @@ class OperationSite:
         relay = self._relay(t_received_ns)
         out = append_relay(raw, relay)
         frame = dataclasses.replace(frame, relay=relay)
-        # Recorded before it is fanned out: whatever a browser saw is on disk (app/sessions/recorder.py).
-        delay_ms = None
-        if relay.offset_error_ns >= 0:
-            delay_ms = (t_received_ns - (frame.t_capture_ns + relay.offset_ns)) / 1e6
+        # Recorded before it is fanned out: whatever a browser saw is on disk (app/recording/recorder.py).
+        captured = capture_on_operation_clock(frame)
+        delay_ms = None if captured is None else (t_received_ns - captured) / 1e6
         self.sessions.record_telemetry(frame, out, t_received_ns, delay_ms)
         self.fanout.publish_frame(out)
         self.frames_relayed += 1
@@ -277,9 +276,8 @@ class OperationSite:
             self._chart = msg
             self.sessions.on_chart(msg, self.clock_ns())
         elif isinstance(msg, StatusMsg):
-            last = msg.state.get("last_command_seq")
-            if isinstance(last, int) and last >= self._next_seq:
-                self._next_seq = last + 1
+            if msg.state.last_command_seq >= self._next_seq:
+                self._next_seq = msg.state.last_command_seq + 1
             self.deliver(self.sessions.surgery_status(msg))
         elif isinstance(msg, EventMsg):
             self.sessions.surgery_event(msg)
@@ -574,7 +572,7 @@ def create_app(
     async def healthz() -> JSONResponse:
         return JSONResponse({"ok": True, "site": "operation", "link": site.link.state.state})
 
-    from app.scene.replay import ReplayRegistry  # viser: the sessions' routes import it anyway
+    from app.recording.replay import ReplayRegistry  # viser: the sessions' routes import it anyway
 
     replays = ReplayRegistry()
     app.state.replays = replays

@@ -10,6 +10,8 @@ One rig, one mover: control is exclusive across *all* sessions of the site, sinc
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
 
 from pydantic import BaseModel
 
@@ -28,13 +30,12 @@ from app.protocol.messages import (
     WelcomeMsg,
 )
 from app.protocol.telemetry import Telemetry
-from app.sessions.guards import CommandRateLimit, SequenceGuard
-from app.sessions.recorder import Recorder
+from app.safety.guards import CommandRateLimit, SequenceGuard
 from app.sessions.registry import ControlChange, Invitation, Participant, Session, SessionRegistry
 from app.sessions.roles import Action, PermissionDenied, Role
 from app.sessions.targets import branch_targets_px
 
-__all__ = ["Outbound", "SessionService"]
+__all__ = ["Outbound", "SessionRecorder", "SessionService"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,13 +53,65 @@ class _Guards:
     rate: CommandRateLimit = field(default_factory=CommandRateLimit)
 
 
+class SessionRecorder(Protocol):
+    """Where :class:`app.sessions.service.SessionService` writes what happened in its sessions (the SQLite
+    :class:`app.recording.recorder.Recorder`). Calls come from the operation site's loop and must not block long."""
+
+    @property
+    def path(self) -> Path:
+        """The recording's file (the sessions routes open it read-only for replays and exports)."""
+        ...
+
+    def start_session(self, session_id: str, name: str, created_ns: int) -> None: ...
+
+    def invitation(self, session_id: str, role: str, digest: bytes, expires_unix_ns: int) -> None: ...
+
+    def revoke_invitation(self, session_id: str, role: str) -> None: ...
+
+    def live_invitations(self, now_unix_ns: int) -> list[tuple[str, str, int, bool, str, bytes, int]]:
+        """``(session_id, name, created_ns, ended, role, digest, expires_unix_ns)`` of unexpired invitations."""
+        ...
+
+    def end_session(self, session_id: str, ended_ns: int) -> None: ...
+
+    def telemetry(
+        self,
+        session_id: str,
+        t_ns: int,
+        frame_id: int,
+        tip: tuple[float, float] | None,
+        speed_px_s: float,
+        moving: bool,
+        raw: bytes,
+        force_n: float | None = None,
+        depth_mm: float | None = None,
+        rotation_deg: float | None = None,
+        delay_ms: float | None = None,
+    ) -> None: ...
+
+    def command(
+        self,
+        session_id: str,
+        t_ns: int,
+        participant: str,
+        kind: str,
+        insert_mm_s: float | None,
+        rotate_deg_s: float | None,
+        seq: int | None,
+        accepted: bool,
+        reason: str = "",
+    ) -> None: ...
+
+    def event(self, session_id: str, t_ns: int, kind: str, detail: dict[str, object] | str) -> None: ...
+
+
 class SessionService:
     def __init__(
         self,
         registry: SessionRegistry,
         limits: ManipulatorLimits,
         base_url: str,
-        recorder: Recorder | None = None,
+        recorder: SessionRecorder | None = None,
     ) -> None:
         self.registry = registry
         self.limits = limits
@@ -350,10 +403,10 @@ class SessionService:
 
     def surgery_status(self, msg: StatusMsg) -> list[Outbound]:
         """The surgery site's status is the authority on arming; tell the sessions when it changes."""
-        armed = msg.state.get("armed")
-        if not isinstance(armed, bool) or armed == self.armed:
+        armed = msg.state.armed
+        if armed == self.armed:
             return []
-        self.armed, self.disarm_reason = armed, str(msg.state.get("disarm_reason", ""))
+        self.armed, self.disarm_reason = armed, msg.state.disarm_reason
         return [Outbound(s.session_id, self.state(s)) for s in self.registry.sessions()]
 
     # -- recording ------------------------------------------------------------------------------------------
@@ -388,7 +441,7 @@ class SessionService:
 
     def _event(self, session_id: str, t_ns: int, kind: str, detail: dict[str, object] | str) -> None:
         if self.recorder is not None:
-            self.recorder.event(session_id, t_ns, kind, detail)  # type: ignore[arg-type]
+            self.recorder.event(session_id, t_ns, kind, detail)
 
     def role_of(self, p: Participant) -> Role:
         return p.role

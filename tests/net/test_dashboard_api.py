@@ -10,14 +10,15 @@ from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
 
 import httpx
+import pydantic
 import pytest
 from fastapi import FastAPI
 from prometheus_client.parser import text_string_to_metric_families
 
-from app.net.dashboard import DelayMonitor, ImpairmentComponent, dashboard_router
-from app.net.fake_site import FakeSite
-from app.net.impairment import ImpairmentProxy
 from app.net.presets import preset
+from app.netlab.dashboard import DelayMonitor, ImpairmentComponent, dashboard_router
+from app.netlab.fake_site import FakeSite
+from app.netlab.impairment import ImpairmentProxy
 from app.protocol.messages import EventMsg, FeedbackModeMsg, StatusMsg
 
 
@@ -174,7 +175,7 @@ def test_monitor_handles_site_messages_without_client_names(arun: Callable[..., 
 def test_routes_can_be_guarded(serve: Callable[..., Any]) -> None:
     from fastapi import Depends, Header, HTTPException
 
-    from app.net.dashboard import install_dashboard
+    from app.netlab.dashboard import install_dashboard
 
     def instructor(x_key: str = Header(default="")) -> None:
         if x_key != "sesame":
@@ -205,5 +206,6 @@ def test_dashboard_shows_holds_not_disarms(client: tuple[httpx.Client, DelayMoni
     monitor.on_message(StatusMsg(t_ns=5, state={"armed": False, "holding": False, "disarm_reason": "link lost"}))
     ctl = c.get("/api/delays").json()["control"]
     assert not ctl["holding"] and ctl["hold_ms"] == 0.0 and ctl["disarms"] == 1 and not ctl["armed"]
-    monitor.on_message(StatusMsg(t_ns=6, state={"armed": "yes", "holding": 3, "hold_ms": "x"}))  # junk: ignored
+    with pytest.raises(pydantic.ValidationError):  # junk never reaches the monitor: the typed status refuses it
+        StatusMsg(t_ns=6, state={"armed": "yes", "holding": 3, "hold_ms": "x"})
     assert c.get("/api/delays").json()["control"]["disarms"] == 1

@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import shutil
 import subprocess
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +22,7 @@ from app.protocol.telemetry import (
     Relay,
     Stages,
     Telemetry,
+    capture_on_operation_clock,
     decode_telemetry,
     encode_telemetry,
     quantise_shape,
@@ -132,6 +135,44 @@ def test_js_decodes_python_frames_and_reencodes_them_identically() -> None:
     img = out["images"][0]
     assert img["kind"] == 2 and img["camera"] == "front" and img["width"] == 640 and img["jpeg"] == jpeg.hex()
     assert img["relay"] == {"t_received_ns": "1", "t_relayed_ns": "2", "offset_ns": "3", "offset_error_ns": "4"}
+
+
+def test_js_and_python_agree_on_the_capture_time_on_the_operation_clock() -> None:
+    """``captureOnOperationClock`` (protocol.js, the page's delay readout) and ``capture_on_operation_clock``
+    (the operation site, the delay statistics, the 3D scene) give the same time, or both none, for 300 seeded
+    frames: relayed with a synchronised offset, relayed before sync (offset error -1), not relayed, extremes."""
+    rng = random.Random(18)
+    i64 = (-(2**63), 2**63 - 1)
+    frames = []
+    for k in range(300):
+        t_cap = rng.choice([rng.randint(0, 2**53), rng.randint(*i64), 0])
+        relay = None
+        if k % 3:
+            err = rng.choice([-1, 0, rng.randint(1, 10**7)])
+            relay = Relay(rng.randint(*i64), rng.randint(*i64), rng.randint(*i64), err)
+        frames.append(Telemetry(k, t_cap, 0, 0, None, 0.0, False, relay=relay))
+    out = _run_node({"frames": [encode_telemetry(f).hex() for f in frames], "bad": [], "images": []})
+    want = [capture_on_operation_clock(f) for f in frames]
+    assert out["captures"] == [None if w is None else str(w) for w in want]
+    assert [c is None for c in out["capturesNumber"]] == [w is None for w in want]
+    assert sum(w is None for w in want) > 50 and sum(w is not None for w in want) > 50
+
+
+def _json_type(annotation: Any) -> str:
+    args = typing.get_args(annotation)
+    if args:
+        return "|".join("null" if a is type(None) else _json_type(a) for a in args)
+    return {float: "number", int: "number", bool: "boolean", str: "string"}[annotation]
+
+
+def test_js_status_fields_match_the_typed_status() -> None:
+    """The page's list of the status fields (protocol.js STATUS_FIELDS) is the typed StatusMsg.state, name for
+    name and JSON type for type; and a status the surgery site sends parses back to the same model."""
+    out = _run_node({"frames": [], "bad": [], "images": []})
+    expected = {n: _json_type(f.annotation) for n, f in m.SurgeryStatus.model_fields.items()}
+    assert out["statusFields"] == expected
+    sent = m.StatusMsg(t_ns=5, state=m.SurgeryStatus(armed=True, holding=True, hold_ms=12.5, last_command_seq=7))
+    assert m.parse_message(m.dump_message(sent)) == sent
 
 
 def test_js_messages_types_and_required_fields_match_python() -> None:

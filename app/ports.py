@@ -1,6 +1,9 @@
 """Extension points of the operation site: what the 3D scene, the OpenIGTLink bridge, the recorder and the
 delay dashboard plug into, so that each is written without touching the others.
 
+The surgery site's ports (frame sources, trackers, manipulators, worlds) are in :mod:`app.interfaces`; the
+session recorder's is :class:`app.sessions.service.SessionRecorder`.
+
 The operation site owns one :class:`SiteContext` and calls each component's ``start``/``stop`` with it.
 Telemetry reaches subscribers on the operation site's asyncio loop, once per frame, newest first: a
 subscriber must return at once (copy what it needs into its own latest-value slot and let its own task or
