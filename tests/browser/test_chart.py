@@ -49,7 +49,8 @@ def test_page_draws_chart_and_arrowup_advances_tip(
     assert after["path"] >= 2
     page.wait_for_function("() => telecath.delayMs !== null", timeout=t)
     delay = page.evaluate("() => telecath.delayMs")
-    assert 0 < delay < 500, f"implausible loopback delay readout {delay} ms"
+    # what happened, not how fast (timings are bench/delay.py's): a positive age, and the readout shows it
+    assert isinstance(delay, (int, float)) and delay > 0, f"no delay readout: {delay!r}"
     assert "delay" in page.inner_text("#delay")
     # the readout counts every frame id once, drawn or hidden by a newer frame's draw (app/static/ages.js)
     ids = page.evaluate("() => telecath.ageLog.map((r) => r[0])")

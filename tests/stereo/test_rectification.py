@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st_
 
 from app.stereo.loop_zhang import compare_rectifications, distortion_metrics, loop_zhang
@@ -69,6 +69,7 @@ def test_rectified_images_put_a_point_on_one_row(sim_cal, sim_cameras) -> None:
     tx=st_.floats(80, 200),
     ty=st_.floats(-40, 40),
 )
+@example(yaw=0.0, pitch=6.1e-05, roll=0.0, tx=80.0, ty=0.0)
 def test_loop_zhang_rectifies_any_verged_pair(yaw: float, pitch: float, roll: float, tx: float, ty: float) -> None:
     K = np.array([[1000.0, 0, 319.5], [0, 1000.0, 239.5], [0, 0, 1]])
     R = cv2.Rodrigues(np.radians([pitch, yaw, roll]))[0]
@@ -78,10 +79,15 @@ def test_loop_zhang_rectifies_any_verged_pair(yaw: float, pitch: float, roll: fl
     lz = loop_zhang(F, (640, 480))
     X = _points(50, 2) + np.array([0, 0, 500.0])
     a = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, None)[0].reshape(-1, 1, 2)
-    b = cv2.projectPoints(X, cv2.Rodrigues(R)[0], T, K, None)[0].reshape(-1, 1, 2)
+    # Projected with R itself: cv2.Rodrigues(R) returns a zero vector for rotations under 1e-5 rad, which made
+    # the points disagree with F by up to 0.009 px (hypothesis found pitch = 6.1e-05 degrees).
+    xb = (K @ (R @ X.T + T)).T
+    b = (xb[:, :2] / xb[:, 2:]).reshape(-1, 1, 2)
     ya = cv2.perspectiveTransform(a, lz.H1)[:, 0, 1]
     yb = cv2.perspectiveTransform(b, lz.H2)[:, 0, 1]
-    assert np.abs(ya - yb).max() < 1e-3  # px; ~1e-9 unless the epipole is almost at infinity
+    # Rows agree to float precision: 1e-6 px, plus 1e-8 of the coordinate where a near epipole sends points
+    # far outside the frame (3e4 px at yaw 11°).
+    assert (np.abs(ya - yb) <= 1e-6 + 1e-8 * np.abs(ya)).all()
     assert lz.residual < 1e-9
     # Factors: H ∝ S · Us · Ur · Up (fit scale/offset S applied last).
     assert np.allclose(lz.Hp1[:2], np.eye(3)[:2]) and np.allclose(lz.Hs1[1:], np.eye(3)[1:])
