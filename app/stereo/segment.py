@@ -55,7 +55,8 @@ class SegmentParams:
     ``step_px``: spacing of centerline samples. ``background_ksize``: box (half-size px) of the local mean.
     ``ladder``: darkness levels tried, highest first; ``noise_sigmas``: levels under this many darkness-noise
     sigmas are not tried; ``contrast_fraction``: the final cut, as a fraction of the catheter's measured
-    contrast."""
+    contrast; ``max_growth``/``max_leak``: a grown mask larger than this many times the seed / the tightest
+    growth (70 % of the contrast, no bridging) has leaked into the vessel's walls and is cut tighter."""
 
     dark_max: int | None = None
     min_area_px: int = 30
@@ -68,6 +69,7 @@ class SegmentParams:
     min_elongation: float = 3.0
     bridge_px: int = 2
     max_growth: float = 15.0
+    max_leak: float = 3.0
 
     def __post_init__(self) -> None:
         if self.dark_max is not None and not 1 <= self.dark_max <= 254:
@@ -184,10 +186,18 @@ def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, 
         seed_mask = labels == seed
         seed_area = int(stats[seed, cv2.CC_STAT_AREA])
         # Grow from the seed at the lowest cut that does not leak into the vessel's walls (a leak multiplies the
-        # area: the walls are long); each retry cuts higher and bridges less.
+        # area: the walls are long); each retry cuts higher and bridges less. The tightest growth (70 % of the
+        # contrast, no bridging) is the reference: a looser one may widen the tube and reach its faint ends
+        # (about 2x the area) but not take a wall the catheter touches (8x on random verging rig 1011,
+        # bench/stereo_matrix.py tuning rigs: the wall's trace was 180 mm off).
+        tight = _grow(darkness, seed_mask, max(0.7 * contrast, floor), 0)
+        tight_area = np.count_nonzero(tight) if tight is not None else seed_area
         for fraction, bridge in ((params.contrast_fraction, params.bridge_px), (0.5, 1), (0.7, 0)):
             part = _grow(darkness, seed_mask, max(fraction * contrast, floor), bridge)
-            if part is not None and np.count_nonzero(part) <= params.max_growth * seed_area:
+            if part is None:
+                continue
+            area = np.count_nonzero(part)
+            if area <= params.max_growth * seed_area and area <= params.max_leak * max(tight_area, seed_area):
                 return np.where(part, np.uint8(255), np.uint8(0)), contrast, sigma
         return np.where(seed_mask, np.uint8(255), np.uint8(0)), contrast, sigma
     return None, float(np.percentile(darkness, 99.9)), sigma

@@ -44,7 +44,10 @@ class SparseParams:
     two apexes must be this close in rows to be triangulated as the tip; ``border_px``: an apex this close to the
     image border is where the catheter leaves the view; ``apex_disparity_px``: the apexes' disparity must be
     this close to the matched disparities nearest the tip; ``bandwidth_px``: smoothing kernel along the left
-    centerline; ``n_points``: output polyline size."""
+    centerline; ``n_points``: output polyline size; ``end_row_px``: two tip ends inside both images further
+    apart in rows than this are not the same object (the pair is rejected); ``apex_fit_px``, ``tip_tangent_mm``,
+    ``tip_search_mm``: the tip is sought on the line through the curve's last ``tip_tangent_mm`` up to
+    ``tip_search_mm`` either way and must reproject within ``apex_fit_px`` of both apexes."""
 
     segment: SegmentParams = field(default_factory=SegmentParams)
     min_weight: float = 0.2
@@ -54,6 +57,10 @@ class SparseParams:
     bandwidth_px: float = 6.0
     n_points: int = 80
     apex_disparity_px: float = 3.0
+    end_row_px: float = 12.0
+    apex_fit_px: float = 3.0
+    tip_tangent_mm: float = 4.0
+    tip_search_mm: float = 25.0
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -141,8 +148,8 @@ def sparse_reconstruct(
     pr = _orient(pl, pr_raw)
     right_tip = cr.points_px[0] if pr is not pr_raw else cr.points_px[-1]
     # An apex on the image border is where the catheter leaves the view, not its tip.
-    tip_visible = _inside(cl.points_px[-1], st.size, params.border_px) and _inside(right_tip, st.size, params.border_px)
-    return shape_from_rectified(st, pl, pr, params, tip_visible=tip_visible)
+    inside = (_inside(cl.points_px[-1], st.size, params.border_px), _inside(right_tip, st.size, params.border_px))
+    return shape_from_rectified(st, pl, pr, params, tip_visible=all(inside), ends_inside=inside)
 
 
 def _inside(p: F64, size: tuple[int, int], margin: float) -> bool:
@@ -150,12 +157,26 @@ def _inside(p: F64, size: tuple[int, int], margin: float) -> bool:
 
 
 def shape_from_rectified(
-    st: StereoCalibration, pl: F64, pr: F64, params: SparseParams, *, tip_visible: bool = True
+    st: StereoCalibration,
+    pl: F64,
+    pr: F64,
+    params: SparseParams,
+    *,
+    tip_visible: bool = True,
+    ends_inside: tuple[bool, bool] = (False, False),
 ) -> Shape3D | None:
     """Match, triangulate and smooth two ordered rectified centerlines (insertion end first).
 
-    The tip is triangulated from the two apexes when both are visible and lie on the same row (within
+    ``ends_inside``: whether the left and the right traced tip ends lie inside their images (not on the border).
+    When both do, they are the same point and must lie on the same rectified row (within ``params.end_row_px``);
+    otherwise the two traces are not the same object (e.g. one view's segmentation took a vessel wall) and
+    the pair is rejected (``None``) rather than matched into a shape tens of mm off.
+
+    The tip is fitted to both apexes on the line that continues the matched curve's end (see :func:`_fit_tip`);
+    when the apexes do not fit it, they are triangulated directly if they lie on the same row (within
     ``params.apex_row_px``); otherwise it is the end of the smoothed centerline."""
+    if all(ends_inside) and abs(pl[-1, 1] - pr[-1, 1]) > params.end_row_px:
+        return None
     m = match_rows(pl, pr)
     keep = m.weight >= params.min_weight
     if keep.sum() < 3:
@@ -165,26 +186,72 @@ def shape_from_rectified(
         return None
     pts = triangulate_rectified(st, m.x[keep], m.y[keep], m.d[keep])
     s, w = m.s[keep], m.weight[keep]
-    # Tip: the two traced apexes, on the mean row (their row difference is the end-detection noise).
     tip = np.full(3, np.nan)
-    d_apex = float(pl[-1, 0] - pr[-1, 0])
-    # The apexes' disparity must agree with the matched disparities nearest the tip: two apexes that are not the
-    # same point (one view's tip hidden or cut short by the segmentation) triangulate tens to hundreds of mm off
-    # (bench/stereo.py random rigs: the biggest part of the unseen rig's tip error); then the curve's end is
-    # the tip.
-    near = m.d[keep][-5:]
-    if (
-        tip_visible
-        and abs(pl[-1, 1] - pr[-1, 1]) <= params.apex_row_px
-        and abs(d_apex - float(np.median(near))) <= params.apex_disparity_px
-    ):
-        tip = triangulate_rectified(st, [pl[-1, 0]], [0.5 * (pl[-1, 1] + pr[-1, 1])], [d_apex])[0]
+    if tip_visible:
+        body = smooth_centerline(s, pts, w, params.bandwidth_px, params.n_points)
+        if len(body) >= 2 and np.all(np.isfinite(body)):
+            tip = _fit_tip(st, body, pl[-1], pr[-1], params)
+        if not np.all(np.isfinite(tip)):
+            tip = _apex_tip(st, m, keep, pl, pr, params)
     if np.all(np.isfinite(tip)):
         pts = np.vstack([pts, tip])
-        s = np.append(s, m.s[-1])
+        s = np.append(s, max(m.s[-1], float(s.max())))
         w = np.append(w, 1.0)
     curve = smooth_centerline(s, pts, w, params.bandwidth_px, params.n_points)
     if len(curve) < 2 or not np.all(np.isfinite(curve)):
         return None
+    if np.all(np.isfinite(tip)):
+        curve[-1] = tip  # the smoother pulls the end back towards its neighbours; the tip is measured
     tip_t = tuple(float(v) for v in (tip if np.all(np.isfinite(tip)) else curve[-1]))
     return Shape3D(points_mm=curve, tip_mm=(tip_t[0], tip_t[1], tip_t[2]))
+
+
+def _apex_tip(
+    st: StereoCalibration, m: RowMatches, keep: npt.NDArray[np.bool_], pl: F64, pr: F64, params: SparseParams
+) -> F64:
+    """The two apexes triangulated on their mean row, if they agree with the matched disparities near the tip."""
+    d_apex = float(pl[-1, 0] - pr[-1, 0])
+    # The apexes' disparity must agree with the matched disparities nearest the tip: two apexes that are not the
+    # same point (one view's tip hidden or cut short by the segmentation) triangulate tens to hundreds of mm off.
+    near = m.d[keep][-5:]
+    if (
+        abs(pl[-1, 1] - pr[-1, 1]) <= params.apex_row_px
+        and abs(d_apex - float(np.median(near))) <= params.apex_disparity_px
+    ):
+        return triangulate_rectified(st, [pl[-1, 0]], [0.5 * (pl[-1, 1] + pr[-1, 1])], [d_apex])[0]
+    return np.full(3, np.nan)
+
+
+def _project_rect(st: StereoCalibration, X_left: F64) -> tuple[F64, F64]:
+    """Rectified pixels (N, 2) in the left and right views of points (N, 3) in the left camera frame."""
+    h = np.hstack([X_left @ st.R1.T, np.ones((len(X_left), 1))])
+    a, b = h @ st.P1.T, h @ st.P2.T
+    return a[:, :2] / a[:, 2:3], b[:, :2] / b[:, 2:3]
+
+
+def _fit_tip(st: StereoCalibration, body: F64, apex_l: F64, apex_r: F64, params: SparseParams) -> F64:
+    """The tip on the line continuing the matched curve's end, placed to reproject best onto both apexes.
+
+    Triangulating the two apexes directly turns their along-the-tube detection error into disparity wherever
+    the tube's end is not perpendicular to the epipolar lines (0.7 px there is ~1.5 mm of depth on a 130 mm
+    baseline at 550 mm: the largest part of the tip error on the tuning rigs of bench/stereo_matrix.py). On the
+    line the depth comes from the matched centerline and the apexes only say how far along it the tip is.
+    ``nan`` when the apexes do not fit the line (within ``params.apex_fit_px`` in both views)."""
+    arc = arclength(body[::-1])
+    k = int(np.searchsorted(arc, params.tip_tangent_mm))
+    k = min(max(k, 1), len(body) - 1)
+    end = body[-1]
+    direction = end - body[-1 - k]
+    n = float(np.linalg.norm(direction))
+    if not n > 0:
+        return np.full(3, np.nan)
+    direction = direction / n
+    t = np.arange(-params.tip_search_mm, params.tip_search_mm + 1e-9, 0.05)
+    X = end[None, :] + t[:, None] * direction[None, :]
+    ql, qr = _project_rect(st, X)
+    el = np.linalg.norm(ql - apex_l[None, :], axis=1)
+    er = np.linalg.norm(qr - apex_r[None, :], axis=1)
+    i = int(np.argmin(el**2 + er**2))
+    if el[i] > params.apex_fit_px or er[i] > params.apex_fit_px or i in (0, len(t) - 1):
+        return np.full(3, np.nan)
+    return np.asarray(X[i], np.float64)
