@@ -321,6 +321,19 @@ def _tangents(pts: F64) -> F64:
     return np.asarray(t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12), np.float64)
 
 
+def _end_tangent(pts: F64, n: int = 5) -> F64:
+    """Unit direction at the last point of ``pts`` from a quadratic fit (in arc length) to its last ``n``."""
+    q = pts[-n:]
+    if len(q) < 3:
+        return np.asarray(_tangents(pts)[-1], np.float64)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    if s[-1] <= 0:
+        return np.asarray(_tangents(pts)[-1], np.float64)
+    d = np.array([np.polyval(np.polyder(np.polyfit(s, q[:, k], 2)), s[-1]) for k in range(2)])
+    nd = float(np.linalg.norm(d))
+    return np.asarray(d / nd, np.float64) if nd > 0 else np.asarray(_tangents(pts)[-1], np.float64)
+
+
 def _extend_end(bright: F64, p: F64, t: F64, level: float, max_px: float) -> F64:
     """March from ``p`` along ``t`` until the brightness crosses ``level``; the sub-pixel crossing."""
     s = np.arange(0.0, max_px, 0.25)
@@ -387,9 +400,11 @@ def trace_centerline(image: U8, blob: Blob, params: SegmentParams = SegmentParam
     halfwidth = float(np.median(0.5 * (xb - xa)[good])) if good.any() else 1.0
     bg_level = float(np.median(level[good])) if good.any() else float(params.dark_max or 90)
     pts = _smooth(pts, 1.0)
-    tan = _tangents(_smooth(pts, 2.0))
-    first = _extend_end(img, pts[0], -tan[0], bg_level, 4 * hw)
-    last = _extend_end(img, pts[-1], tan[-1], bg_level, 4 * hw)
+    # March past each end along the curve's own end direction (a quadratic through the last samples): the
+    # smoothed tangent lags a bent tip and put the traced apex 0.2-0.6 px beside the tube's end (tuning rigs of
+    # bench/stereo_matrix.py), which is up to ~1.5 mm of depth on a verging rig.
+    first = _extend_end(img, pts[0], -_end_tangent(pts[::-1]), bg_level, 4 * hw)
+    last = _extend_end(img, pts[-1], _end_tangent(pts), bg_level, 4 * hw)
     pts = np.vstack([first, pts, last]) + off
     pts = _resample(pts, params.step_px)
     if len(pts) < 3:
