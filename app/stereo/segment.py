@@ -55,8 +55,11 @@ class SegmentParams:
     ``step_px``: spacing of centerline samples. ``background_ksize``: box (half-size px) of the local mean.
     ``ladder``: darkness levels tried, highest first; ``noise_sigmas``: levels under this many darkness-noise
     sigmas are not tried; ``contrast_fraction``: the final cut, as a fraction of the catheter's measured
-    contrast; ``max_growth``/``max_leak``: a grown mask larger than this many times the seed / the tightest
-    growth (70 % of the contrast, no bridging) has leaked into the vessel's walls and is cut tighter."""
+    contrast; ``max_growth``: a grown mask larger than this many times the tightest growth has leaked and is
+    cut tighter; so is one larger than ``max_leak`` times the tightest growth (70 % of the contrast, no bridging) whose
+    added pixels' upper quartile is under ``leak_darkness`` of the contrast (a wall the catheter touches).
+    ``gap_fraction``: a traced path crossing lumen this much lighter than the tube is split there, the
+    longest piece kept."""
 
     dark_max: int | None = None
     min_area_px: int = 30
@@ -70,6 +73,8 @@ class SegmentParams:
     bridge_px: int = 2
     max_growth: float = 15.0
     max_leak: float = 3.0
+    leak_darkness: float = 0.55
+    gap_fraction: float = 0.35
 
     def __post_init__(self) -> None:
         if self.dark_max is not None and not 1 <= self.dark_max <= 254:
@@ -184,21 +189,30 @@ def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, 
             continue
         contrast = float(np.percentile(darkness[labels == seed], 90))
         seed_mask = labels == seed
-        seed_area = int(stats[seed, cv2.CC_STAT_AREA])
         # Grow from the seed at the lowest cut that does not leak into the vessel's walls (a leak multiplies the
         # area: the walls are long); each retry cuts higher and bridges less. The tightest growth (70 % of the
-        # contrast, no bridging) is the reference: a looser one may widen the tube and reach its faint ends
-        # (about 2x the area) but not take a wall the catheter touches (8x on random verging rig 1011,
-        # bench/stereo_matrix.py tuning rigs: the wall's trace was 180 mm off).
+        # contrast, no bridging) is the reference: a looser one may widen the tube, reach its faint ends and
+        # bridge its noisy fragments (the added pixels are mostly the tube's: their upper quartile is 0.6-0.8
+        # of its contrast), but not take a wall the catheter touches (8x the area, added pixels at 0.46 of the
+        # contrast on random verging rig 1011 of bench/stereo_matrix.py's tuning rigs: the wall's trace was
+        # 180 mm off).
         tight = _grow(darkness, seed_mask, max(0.7 * contrast, floor), 0)
-        tight_area = np.count_nonzero(tight) if tight is not None else seed_area
+        if tight is None:
+            tight = seed_mask
         for fraction, bridge in ((params.contrast_fraction, params.bridge_px), (0.5, 1), (0.7, 0)):
             part = _grow(darkness, seed_mask, max(fraction * contrast, floor), bridge)
             if part is None:
                 continue
             area = np.count_nonzero(part)
-            if area <= params.max_growth * seed_area and area <= params.max_leak * max(tight_area, seed_area):
-                return np.where(part, np.uint8(255), np.uint8(0)), contrast, sigma
+            tight_area = np.count_nonzero(tight | seed_mask)
+            if area > params.max_growth * tight_area:  # (of the seed alone, a seed of 8 px lost the tube)
+                continue
+            added = part & ~tight
+            if area > params.max_leak * tight_area and (
+                float(np.percentile(darkness[added], 75)) < params.leak_darkness * contrast
+            ):
+                continue  # mostly faint pixels far more than the tube: a wall
+            return np.where(part, np.uint8(255), np.uint8(0)), contrast, sigma
         return np.where(seed_mask, np.uint8(255), np.uint8(0)), contrast, sigma
     return None, float(np.percentile(darkness, 99.9)), sigma
 
@@ -321,6 +335,27 @@ def _tangents(pts: F64) -> F64:
     return np.asarray(t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12), np.float64)
 
 
+def _darkest_piece(depth: F64, good: npt.NDArray[np.bool_], fraction: float) -> slice:
+    """The longest run of centerline samples not broken by a gap: two or more consecutive samples whose centre
+    is less than ``fraction`` of the tube's median depth (``hi - centre`` of the cross profile) below the
+    surroundings. The mask's bridging may join the tube's tip to a vessel wall across a few px of lumen (grey
+    30 % tube with noise 5 and texture on the tuning seeds: the trace ran 24 px along the wall); the lumen
+    there is as bright as the surroundings."""
+    if not good.any():
+        return slice(0, len(depth))
+    gap = depth < fraction * float(np.median(depth[good]))
+    cut = gap & (np.r_[gap[1:], False] | np.r_[False, gap[:-1]])  # gaps of at least two samples
+    if not cut.any():
+        return slice(0, len(depth))
+    best, start, best_len = (0, 0), 0, -1
+    for i in range(len(cut) + 1):
+        if i == len(cut) or cut[i]:
+            if i - start > best_len:
+                best, best_len = (start, i), i - start
+            start = i + 1
+    return slice(*best)
+
+
 def _end_tangent(pts: F64, n: int = 5) -> F64:
     """Unit direction at the last point of ``pts`` from a quadratic fit (in arc length) to its last ``n``."""
     q = pts[-n:]
@@ -399,6 +434,9 @@ def trace_centerline(image: U8, blob: Blob, params: SegmentParams = SegmentParam
     pts = pts + shift[:, None] * nrm
     halfwidth = float(np.median(0.5 * (xb - xa)[good])) if good.any() else 1.0
     bg_level = float(np.median(level[good])) if good.any() else float(params.dark_max or 90)
+    pts = pts[_darkest_piece(hi - prof[:, c], good, params.gap_fraction)]
+    if len(pts) < 3:
+        return None
     pts = _smooth(pts, 1.0)
     # March past each end along the curve's own end direction (a quadratic through the last samples): the
     # smoothed tangent lags a bent tip and put the traced apex 0.2-0.6 px beside the tube's end (tuning rigs of
