@@ -103,10 +103,21 @@ def _frames(models: dict[str, object] | None, look: dict[str, object], seed: int
     return out
 
 
+OUTLIER_MM = 3.0
+
+
 def _summary(errs: list[tuple[float, float, np.ndarray] | None]) -> dict[str, object]:
-    """Every frame counts: a frame without a shape is 'not found' and is in the found share."""
+    """Every frame counts: a frame without a shape is 'not found' (``lost``) and is in the found share; a found
+    frame whose tip is more than ``OUTLIER_MM`` off is counted (``tip_over_3mm``) and listed by index."""
     ok = [e for e in errs if e is not None]
-    res: dict[str, object] = {"frames": len(errs), "found": len(ok)}
+    res: dict[str, object] = {
+        "frames": len(errs),
+        "found": len(ok),
+        "lost": len(errs) - len(ok),
+        "lost_frames": [i for i, e in enumerate(errs) if e is None],
+        "tip_over_3mm": sum(1 for e in ok if e[1] > OUTLIER_MM),
+        "tip_over_3mm_frames": [i for i, e in enumerate(errs) if e is not None and e[1] > OUTLIER_MM],
+    }
     if ok:
         cl = np.array([e[0] for e in ok])
         tip = np.array([e[1] for e in ok])
@@ -175,14 +186,15 @@ def rig_matrix(seeds: tuple[int, ...], n: int, calibrate_first: int) -> dict[str
                 shape = sparse_reconstruct(st, f.images["left"], f.images["right"])
                 errs.append(None if shape is None else _errors(shape, f.truth))
             row[name] = _summary(errs)
-        errs2 = []
-        for f in frames:  # no segmentation: the true 2D centerlines
-            c = f.truth["cameras"]
-            pl = rectify_points(true, "left", _visible(np.asarray(c["left"]["shape_px"])))
-            pr = rectify_points(true, "right", _visible(np.asarray(c["right"]["shape_px"])))
-            shape = shape_from_rectified(true, pl, pr, SparseParams()) if len(pl) > 3 and len(pr) > 3 else None
-            errs2.append(None if shape is None else _errors(shape, f.truth))
-        row["true calibration, true 2D centerlines"] = _summary(errs2)
+        for name, st in cals.items():  # no segmentation: the true 2D centerlines (the matching + calibration)
+            errs2 = []
+            for f in frames:
+                c = f.truth["cameras"]
+                pl = rectify_points(st, "left", _visible(np.asarray(c["left"]["shape_px"])))
+                pr = rectify_points(st, "right", _visible(np.asarray(c["right"]["shape_px"])))
+                shape = shape_from_rectified(st, pl, pr, SparseParams()) if len(pl) > 3 and len(pr) > 3 else None
+                errs2.append(None if shape is None else _errors(shape, f.truth))
+            row[f"{name}, true 2D centerlines"] = _summary(errs2)
         out[f"rig {seed}"] = row
         parts = " | ".join(
             f"{n_}: tip {r.get('tip_err_mm_median', float('nan')):.2f} cl {r.get('centerline_rms_mm_median', float('nan')):.2f} "  # noqa: E501
@@ -241,9 +253,17 @@ def middlebury(repeats: int) -> dict[str, object]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--rigs", help="comma-separated rig seeds instead of the evaluation rigs (tuning runs)")
+    ap.add_argument("--worlds", help="comma-separated world seeds instead of the evaluation seeds (tuning runs)")
+    ap.add_argument("--rigs-only", action="store_true", help="only the random-rig matrix (tuning runs)")
+    ap.add_argument("--out", help="results file (default bench/results/stereo_matrix.json)")
     args = ap.parse_args(argv)
     seeds = EVAL_WORLD_SEEDS[:1] if args.quick else EVAL_WORLD_SEEDS
     rigs = EVAL_RIG_SEEDS[:2] if args.quick else EVAL_RIG_SEEDS
+    if args.worlds:
+        seeds = tuple(int(v) for v in args.worlds.split(","))
+    if args.rigs:
+        rigs = tuple(int(v) for v in args.rigs.split(","))
     n = 6 if args.quick else 8
     res: dict[str, object] = {
         "quick": args.quick,
@@ -251,6 +271,13 @@ def main(argv: list[str] | None = None) -> int:
         "evaluation_seeds": {"world": list(seeds), "rigs": list(rigs)},
         "targets": {"tip_err_mm_median": TARGET_TIP_MM, "centerline_rms_mm_median": TARGET_CL_MM},
     }
+    if args.rigs_only:
+        print(f"== random verging rigs {list(rigs)}, grey 30 % catheter, {n} frames each")
+        res["random_rigs"] = rig_matrix(rigs, n, calibrate_first=len(rigs))
+        out = Path(args.out) if args.out else ROOT / "bench" / "results" / "stereo_matrix_tuning.json"
+        write_results(out, res, quick=bool(res.get("quick")))
+        print(f"wrote {out}")
+        return 0
     print("== Middlebury 2014 motorcycle: block matching vs StereoSGBM (one core)")
     mb = middlebury(3)
     for k, v in mb.items():
@@ -284,11 +311,28 @@ def main(argv: list[str] | None = None) -> int:
         "rigs_tip": worst(rig_rows, "tip_err_mm_median"),
         "rigs_centerline": worst(rig_rows, "centerline_rms_mm_median"),
     }
+    # Every row against the targets (all frames found, none off by more than OUTLIER_MM, both medians met).
+    failing = {}
+    for name, r in {**app_rows, **rig_rows}.items():
+        why = []
+        if r["found"] != r["frames"]:
+            why.append(f"{r['lost']} of {r['frames']} frames not found")
+        if r.get("tip_over_3mm"):
+            why.append(f"{r['tip_over_3mm']} frames with the tip > {OUTLIER_MM:g} mm off")
+        if float(r.get("tip_err_mm_median", float("inf"))) > TARGET_TIP_MM:  # type: ignore[arg-type]
+            why.append(f"tip median {r.get('tip_err_mm_median', float('nan')):.2f} mm > {TARGET_TIP_MM:g}")
+        if float(r.get("centerline_rms_mm_median", float("inf"))) > TARGET_CL_MM:  # type: ignore[arg-type]
+            why.append(f"centerline RMS {r.get('centerline_rms_mm_median', float('nan')):.2f} mm > {TARGET_CL_MM:g}")
+        if why:
+            failing[name] = "; ".join(why)
+    res["rows_failing_targets"] = failing
+    for k, v in failing.items():
+        print(f"FAILS {k}: {v}")
     for k, v in res["worst"].items():  # type: ignore[union-attr]
         print(f"worst {k}: {v}")
-    out = ROOT / "bench" / "results" / "stereo_matrix.json"
+    out = Path(args.out) if args.out else ROOT / "bench" / "results" / "stereo_matrix.json"
     write_results(out, res, quick=bool(res.get("quick")))
-    print(f"wrote {out.relative_to(ROOT)}")
+    print(f"wrote {out}")
     return 0
 
 

@@ -96,9 +96,10 @@ def detect_corners(image: npt.NDArray[np.uint8], inner: tuple[int, int]) -> F32 
     return canonical_order(np.asarray(corners, np.float32), inner)
 
 
-def calibration_flags(k3: bool = False) -> int:
-    """The paper's model: k1, k2, p1, p2 (k3 optional), zero skew (OpenCV's camera model has none)."""
-    return 0 if k3 else cv2.CALIB_FIX_K3
+def calibration_flags(k3: bool = False, tangential: bool = True) -> int:
+    """The paper's model: k1, k2, p1, p2 (k3 optional; p1, p2 fixed at 0 with ``tangential=False``), zero skew
+    (OpenCV's camera model has none)."""
+    return (0 if k3 else cv2.CALIB_FIX_K3) | (0 if tangential else cv2.CALIB_ZERO_TANGENT_DIST)
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,6 +170,7 @@ def calibrate_camera(
     outlier_factor: float = 3.0,
     outlier_min_px: float = 1.0,
     min_views: int = 3,
+    tangential: bool = True,
 ) -> CalibrationResult:
     """Calibrate one camera from detected corners (Zhang's method; see the module docstring).
 
@@ -189,7 +191,7 @@ def calibrate_camera(
         else:
             names.append(d.name)
             pts.append(np.asarray(d.corners, np.float32).reshape(-1, 1, 2))
-    flags = calibration_flags(k3)
+    flags = calibration_flags(k3, tangential)
     while True:
         if len(pts) < min_views:
             raise CalibrationError(

@@ -37,6 +37,8 @@ __all__ = [
 ]
 
 F64 = npt.NDArray[np.float64]
+#: p1, p2 within this many standard deviations of 0 in both cameras' own calibrations are fixed at 0.
+TANGENTIAL_SIGMAS = 3.0
 _LM = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-12)
 _UNDISTORT = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 40, 1e-10)
 
@@ -122,12 +124,20 @@ def calibrate_stereo(
     alpha: float = -1.0,
     outlier_factor: float = 3.0,
     outlier_min_px: float = 1.0,
+    tangential: bool | None = None,
 ) -> StereoResult:
     """Calibrate a stereo pair from paired views (``left[i]`` and ``right[i]`` show the board at one pose).
 
     Each camera is calibrated alone (views where it missed the board are rejected for it), then the pairs
     that both cameras kept refine both cameras and give ``R, T, E, F``; a pair whose stereo RMS error is an
     outlier is dropped and the pair re-calibrated. Raises :class:`CalibrationError` when fewer than 3 pairs remain.
+
+    ``tangential``: estimate the paper's tangential terms ``p1, p2`` in the joint refinement (``True``), fix
+    them at 0 (``False``), or ``None`` (default): fix them when neither camera's own calibration finds them
+    significant (both within ``TANGENTIAL_SIGMAS`` standard deviations of 0). With ~24 views ``p1, p2`` trade
+    off against the principal point and the relative rotation: on the tuning rigs of bench/stereo_matrix.py
+    (lenses without decentering) estimating them anyway left 0.5-1.4 mm of 3D error where fixing them left
+    0.1-0.6 mm.
     """
     if len(left) != len(right):
         raise CalibrationError(
@@ -158,7 +168,18 @@ def calibrate_stereo(
     # Joint refinement: the per-camera solutions start it; both views of every pose then constrain all
     # parameters together (on the simulator this halves the principal-point error of 20 views, and the 3D
     # shape error with it, compared with holding the intrinsics fixed).
-    flags = cv2.CALIB_USE_INTRINSIC_GUESS | calibration_flags(k3)
+    if tangential is None:
+        tangential = any(
+            abs(float(m.camera.dist[2 + i])) > TANGENTIAL_SIGMAS * float(m.camera.std[6 + i])
+            for m in (mono_l, mono_r)
+            for i in (0, 1)
+            if m.camera.std.size >= 8
+        )
+    if not tangential:  # the starting intrinsics too: the joint refinement stays near them
+        kw = {"k3": k3, "outlier_factor": outlier_factor, "outlier_min_px": outlier_min_px, "tangential": False}
+        mono_l = calibrate_camera(left, inner, square_mm, size, **kw)  # type: ignore[arg-type]
+        mono_r = calibrate_camera(right, inner, square_mm, size, **kw)  # type: ignore[arg-type]
+    flags = cv2.CALIB_USE_INTRINSIC_GUESS | calibration_flags(k3, tangential)
     while True:
         if len(names) < 3:
             raise CalibrationError(f"only {len(names)} view pairs usable by both cameras (need >= 3); take more views")
