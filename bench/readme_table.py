@@ -171,23 +171,28 @@ def _stereo_matrix() -> Row:
     w = d["worst"]
     at, ac = w["appearance_tip"], w["appearance_centerline"]
     rigs = d["random_rigs"]
-    cal = {name: r["24-view calibration"] for name, r in rigs.items()}
-    worst_tip = max(cal.items(), key=lambda kv: kv[1]["tip_err_mm_median"])
-    worst_cl = max(r["centerline_rms_mm_median"] for r in cal.values())
+    cal = {name: r["24-view calibration"] for name, r in rigs.items() if "24-view calibration" in r}
+    worst_tip = max(cal.items(), key=lambda kv: kv[1].get("tip_err_mm_median", float("inf")))
+    worst_cl = max(cal.items(), key=lambda kv: kv[1].get("centerline_rms_mm_median", float("inf")))
+    frames = sum(r["frames"] for r in cal.values())
+    lost = sum(r["frames"] - r["found"] for r in cal.values())
+    over = sum(r.get("tip_over_3mm", 0) for r in cal.values())
     mb = d["middlebury_motorcycle"]
     bm = next(v for k, v in mb.items() if k.startswith("block matching"))
-    target = d["targets"]["tip_err_mm_median"]
-    verdict = "met" if worst_tip[1]["tip_err_mm_median"] <= target else "**not met**"
+    t_tip, t_cl = d["targets"]["tip_err_mm_median"], d["targets"]["centerline_rms_mm_median"]
+    failing = d.get("rows_failing_targets", {})
+    verdict = "every row meets the targets" if not failing else f"**{len(failing)} rows miss a target**"
     return (
         "stereo, worst rows of the appearance / random-rig matrix (held-out seeds)",
         f"appearance: worst tip median {at['tip_err_mm_median']:.2f} mm ({at['row']}; p90 "
         f"{at['tip_err_mm_p90']:.1f} mm), worst centerline RMS {ac['centerline_rms_mm_median']:.2f} mm ({ac['row']}); "
         f"random verging rigs with a 24-view calibration: worst tip median {worst_tip[1]['tip_err_mm_median']:.2f} mm "
-        f"({worst_tip[0]}; target {target:g}: {verdict}), centerline RMS ≤ {worst_cl:.2f} mm, worst tip p90 "
-        f"{max(r['tip_err_mm_p90'] for r in cal.values()):.0f} mm; Middlebury motorcycle, pixels off > 2 px: "
+        f"({worst_tip[0]}), worst centerline RMS {worst_cl[1]['centerline_rms_mm_median']:.2f} mm ({worst_cl[0]}) "
+        f"(targets {t_tip:g} / {t_cl:g} mm: {verdict}); of {frames} rig frames {lost} not found, {over} with the tip "
+        f"> 3 mm off; Middlebury motorcycle, pixels off > 2 px: "
         f"StereoBM {100 * bm['bad_2px_share']:.1f} % vs StereoSGBM {100 * mb['StereoSGBM']['bad_2px_share']:.1f} %",
         "`bench/stereo_matrix.py`",
-        ["stereo_matrix.json"],
+        ["stereo_matrix.json", "stereo_matrix_tuning.json"],
     )
 
 
