@@ -168,8 +168,6 @@ def _tracking_matrix() -> Row:
 
 def _stereo_matrix() -> Row:
     d = _load("stereo_matrix.json")
-    w = d["worst"]
-    at, ac = w["appearance_tip"], w["appearance_centerline"]
     rigs = d["random_rigs"]
     cal = {name: r["24-view calibration"] for name, r in rigs.items() if "24-view calibration" in r}
     worst_tip = max(cal.items(), key=lambda kv: kv[1].get("tip_err_mm_median", float("inf")))
@@ -181,11 +179,22 @@ def _stereo_matrix() -> Row:
     bm = next(v for k, v in mb.items() if k.startswith("block matching"))
     t_tip, t_cl = d["targets"]["tip_err_mm_median"], d["targets"]["centerline_rms_mm_median"]
     failing = d.get("rows_failing_targets", {})
-    verdict = "every row meets the targets" if not failing else f"**{len(failing)} rows miss a target**"
+    verdict = (
+        "every row meets the targets"
+        if not failing
+        else "**not met in " + "; ".join(f"{k}: {v}" for k, v in failing.items()) + "**"
+    )
+    app = {k: v["sparse"] for k, v in d["appearance"].items()}
+    at = max(app.items(), key=lambda kv: kv[1].get("tip_err_mm_median", float("inf")))
+    ac = max(app.items(), key=lambda kv: kv[1].get("centerline_rms_mm_median", float("inf")))
+    at = {"row": at[0], **at[1]}
+    ac = {"row": ac[0], **ac[1]}
+    tip_max = max(r.get("tip_err_mm_max", 0.0) for r in app.values())
     return (
         "stereo, worst rows of the appearance / random-rig matrix (held-out seeds)",
         f"appearance: worst tip median {at['tip_err_mm_median']:.2f} mm ({at['row']}; p90 "
-        f"{at['tip_err_mm_p90']:.1f} mm), worst centerline RMS {ac['centerline_rms_mm_median']:.2f} mm ({ac['row']}); "
+        f"{at['tip_err_mm_p90']:.1f} mm; worst tip max {tip_max:.1f} mm), worst centerline RMS "
+        f"{ac['centerline_rms_mm_median']:.2f} mm ({ac['row']}); "
         f"random verging rigs with a 24-view calibration: worst tip median {worst_tip[1]['tip_err_mm_median']:.2f} mm "
         f"({worst_tip[0]}), worst centerline RMS {worst_cl[1]['centerline_rms_mm_median']:.2f} mm ({worst_cl[0]}) "
         f"(targets {t_tip:g} / {t_cl:g} mm: {verdict}); of {frames} rig frames {lost} not found, {over} with the tip "
