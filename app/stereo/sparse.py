@@ -218,7 +218,9 @@ def _apex_tip(
         abs(pl[-1, 1] - pr[-1, 1]) <= params.apex_row_px
         and abs(d_apex - float(np.median(near))) <= params.apex_disparity_px
     ):
-        return triangulate_rectified(st, [pl[-1, 0]], [0.5 * (pl[-1, 1] + pr[-1, 1])], [d_apex])[0]
+        return np.asarray(
+            triangulate_rectified(st, [pl[-1, 0]], [0.5 * (pl[-1, 1] + pr[-1, 1])], [d_apex])[0], np.float64
+        )
     return np.full(3, np.nan)
 
 
