@@ -8,7 +8,7 @@ import numpy as np
 from app.sim.cameras import random_verging_rig
 from app.sim.render import RenderSettings
 from app.sim.world import SimWorld
-from app.stereo.simcal import INNER, SQUARE_MM
+from app.sim.simcal import INNER, SQUARE_MM
 from app.stereo.sparse import SparseParams, _fit_tip, _project_rect, shape_from_rectified, trace_view
 from app.stereo.stereo_calibration import calibrate_stereo
 from app.stereo.triangulate import triangulate_rectified
