@@ -154,9 +154,17 @@ class LeaseGate:
     def tick(self, now_ns: int) -> list[LeaseEnd]:
         """The admitted holding lapsed (not renewed within its TTL, by this site's clock)?"""
         if self.active is not None and self.view.lapsed(now_ns):
-            return [self._end(f"the control lease of {self.active.holder} lapsed (not renewed within "
-                              f"{self.active.ttl_ms} ms: site or broker unreachable)")]  # fmt: skip
+            return [
+                self._end(
+                    f"the control lease of {self.active.holder} lapsed (not renewed within "
+                    f"{self.active.ttl_ms} ms: site or broker unreachable)"
+                )
+            ]
         return []
+
+    def lose(self, reason: str) -> list[LeaseEnd]:
+        """This site lost its view of the lease (its broker connection dropped): the admitted holding ends now."""
+        return [self._end(reason)] if self.active is not None else []
 
     def _end(self, reason: str) -> LeaseEnd:
         assert self.active is not None

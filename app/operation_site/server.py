@@ -84,12 +84,17 @@ class OperationSite:
         components: Iterable[Component] = (),
         clock_ns: Callable[[], int] = time.monotonic_ns,
         wall_ns: Callable[[], int] = time.time_ns,
+        broker: Any = None,
     ) -> None:
         self.settings = settings
         self.components = tuple(components)
         self.clock_ns = clock_ns
         self.fanout = Fanout()
-        self.link = SurgeryLink(settings, self._on_frame, self._on_message, self._on_state, clock_ns)
+        self.link: Any = SurgeryLink(settings, self._on_frame, self._on_message, self._on_state, clock_ns)
+        if broker is not None:  # broker mode (app/broker/link.py): the same face, over NATS
+            from app.broker.link import BrokerLink
+
+            self.link = BrokerLink(broker, self._on_frame, self._on_message, self._on_state, clock_ns)
         self._subscribers: list[TelemetrySubscriber] = []
         self._hello: HelloMsg | None = None
         self._chart: ChartMsg | None = None
@@ -542,10 +547,12 @@ def create_app(
     components: Iterable[Component] = (),
     clock_ns: Callable[[], int] = time.monotonic_ns,
     wall_ns: Callable[[], int] = time.time_ns,
+    broker: Any = None,
 ) -> FastAPI:
     """The operation site as an ASGI app; the link and the components start and stop with its lifespan.
-    ``app.state.site`` is the :class:`OperationSite` (the :class:`SiteContext` components receive)."""
-    site = OperationSite(settings, components, clock_ns, wall_ns)
+    ``app.state.site`` is the :class:`OperationSite` (the :class:`SiteContext` components receive). ``broker``
+    (an :class:`app.broker.config.BrokerConfig`) joins the rig through NATS instead of the direct link."""
+    site = OperationSite(settings, components, clock_ns, wall_ns, broker)
 
     app = FastAPI(title="telecath operation site", lifespan=site_lifespan(site), **api_docs_options(settings.api_docs))
     app.state.site = site
@@ -606,5 +613,9 @@ def create_app(
         )
     )
 
+    if broker is not None:
+        from app.broker.api import broker_router
+
+        app.include_router(broker_router(site))
     app.mount("/", StaticFiles(directory=settings.static_dir, html=True), name="static")
     return app

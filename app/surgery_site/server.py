@@ -203,6 +203,7 @@ class SurgerySite:
         self.chart = chart_message(self._reference())
         self._capture: CaptureLoop[Processed] | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self.attachments: list[Any] = []  # started after, stopped before the site: broker mode (app/broker/)
 
     # ---- set-up -----------------------------------------------------------------------------------------------
     def _reference(self) -> np.ndarray:
@@ -237,8 +238,12 @@ class SurgerySite:
         self._capture = CaptureLoop(self.world, loop, self._process, self._deliver, self._on_capture_error)
         self._capture.start()
         self._tasks.append(loop.create_task(self._supervise(), name="surgery-supervisor"))
+        for a in self.attachments:
+            await a.start(self)
 
     async def stop(self) -> None:
+        for a in reversed(self.attachments):
+            await a.stop()
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
@@ -487,14 +492,21 @@ def create_app(
     tracker: Tracker,
     reconstructor: ShapeReconstructor | str | None = "auto",
     clock_ns: Callable[[], int] = time.monotonic_ns,
+    broker: Any = None,
 ) -> FastAPI:
     """The surgery site as an ASGI app. The capture thread starts and stops with the app's lifespan;
     ``app.state.site`` is the :class:`SurgerySite` (for tests and the demo). ``reconstructor="auto"`` builds
     the stereo reconstructor when the settings and the world allow it
-    (:func:`app.surgery_site.world.make_reconstructor`); pass ``None`` for 2D only."""
+    (:func:`app.surgery_site.world.make_reconstructor`); pass ``None`` for 2D only. ``broker`` (an
+    :class:`app.broker.config.BrokerConfig`) also publishes the rig through NATS (``site.broker``)."""
     if isinstance(reconstructor, str):
         reconstructor = make_reconstructor(settings, world)
     site = SurgerySite(settings, world, tracker, reconstructor, clock_ns)
+    if broker is not None:
+        from app.broker.surgery_bridge import SurgeryBridge
+
+        site.broker = SurgeryBridge(broker)  # type: ignore[attr-defined]
+        site.attachments.append(site.broker)  # type: ignore[attr-defined]
 
     app = FastAPI(title="telecath surgery site", lifespan=site_lifespan(site), **api_docs_options(settings.api_docs))
     app.state.site = site
