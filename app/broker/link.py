@@ -104,7 +104,7 @@ class BrokerLink:
                 await self._task
         if self.nc is not None:
             with contextlib.suppress(Exception):
-                await self.nc.close()
+                await asyncio.wait_for(self.nc.close(), 2.0)  # a broker that is away must not hold up shutdown
 
     @property
     def up(self) -> bool:

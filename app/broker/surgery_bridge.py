@@ -82,6 +82,7 @@ class SurgeryBridge:
         self._status_wake = asyncio.Event()
         self.site: Any = None
         self._client: Any = None
+        self._refusals: dict[str, int] = {}  # per sender site: the count ErrorMsg carries
 
     # ---- lifetime ---------------------------------------------------------------------------------------------
     async def start(self, site: Any) -> None:
@@ -102,7 +103,7 @@ class SurgeryBridge:
             self._client = None
         if self.nc is not None:
             with contextlib.suppress(Exception):
-                await self.nc.close()
+                await asyncio.wait_for(self.nc.close(), 2.0)  # a broker that is away must not hold up shutdown
 
     async def _connect(self) -> None:
         opts = connect_options(self.config.credentials, self.config.url, f"telecath-surgery-{self.config.rig}")
@@ -259,11 +260,14 @@ class SurgeryBridge:
             except (ProtocolError, SafetyError) as exc:
                 self.site.bad_messages += 1
                 await self._refuse(sender, exc)
+            except Exception:  # a bug must not end the command loop (stops behind it would never apply)
+                log.exception("broker: applying %r failed", msg)
 
     async def _refuse(self, sender: str, exc: ProtocolError | SafetyError) -> None:
         if not sender or not self.connected:
             return
-        err = ErrorMsg(code=exc.code, detail=str(exc)[:1000])
+        self._refusals[sender] = self._refusals.get(sender, 0) + 1
+        err = ErrorMsg(code=exc.code, detail=str(exc)[:1000], count=self._refusals[sender])
         with contextlib.suppress(NatsError, ValueError):
             await self.nc.publish(self.subjects.errors(sender), dump_message(err).encode())
 

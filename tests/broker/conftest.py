@@ -47,13 +47,14 @@ def config(b: BrokerServer, role: str, site: str = "", **kw: Any) -> BrokerConfi
 def broker_surgery(broker: BrokerServer, serve: Callable[..., Served], link_token: str) -> Callable[..., Served]:
     """``broker_surgery(**settings)``: a surgery site (simple world, armed, lax watchdog) publishing rig1."""
 
-    def _make(**kw: Any) -> Served:
+    def _make(world: Any = None, reconstructor: Any = "auto", **kw: Any) -> Served:
         kw.setdefault("watchdog_ms", 500)
         kw.setdefault("coast_budget_mm", 100.0)
         kw.setdefault("start_armed", True)
         settings = SurgerySettings(link_token=link_token, port=0, **kw)
-        world = SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
-        app = create_surgery_app(settings, world, make_tracker(settings, world), broker=config(broker, "surgery"))
+        world = world or SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
+        tracker = make_tracker(settings, world)
+        app = create_surgery_app(settings, world, tracker, reconstructor, broker=config(broker, "surgery"))
         return serve(app)
 
     return _make
