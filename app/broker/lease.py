@@ -26,11 +26,29 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from app.errors import ProtocolError
+from app.errors import ProtocolError, SafetyError
 
-__all__ = ["Change", "Lease", "LeaseEnd", "LeaseGate", "LeaseView", "Seen", "Write", "offer", "plan", "release"]
+__all__ = [
+    "Change",
+    "Lease",
+    "LeaseEnd",
+    "LeaseGate",
+    "LeaseView",
+    "NotLeaseHolder",
+    "Seen",
+    "Write",
+    "offer",
+    "plan",
+    "release",
+]
 
 MIN_TTL_MS, MAX_TTL_MS = 100, 600_000
+
+
+class NotLeaseHolder(SafetyError):
+    """A command, arm or feedback mode from a site that does not hold the rig (stops are always taken)."""
+
+    code = "not_lease_holder"
 
 
 @dataclass(frozen=True, slots=True)

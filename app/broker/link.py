@@ -31,7 +31,7 @@ from pydantic import BaseModel
 
 from app.broker.config import BrokerConfig
 from app.broker.credentials import connect_options
-from app.broker.lease import Lease, LeaseView, Write, offer, plan, release
+from app.broker.lease import Lease, LeaseView, NotLeaseHolder, Write, offer, plan, release
 from app.broker.subjects import LAST_BUCKET, LEASE_BUCKET
 from app.broker.surgery_bridge import LEASE_HEADER, SITE_HEADER
 from app.errors import ProtocolError, SafetyError
@@ -123,10 +123,9 @@ class BrokerLink:
         urgent = isinstance(msg, StopMsg) or (isinstance(msg, ControlMsg) and msg.action == "emergency_stop")
         if not urgent and not self.holds():
             cur = self.view.current(self.clock_ns())
-            raise SafetyError(
+            raise NotLeaseHolder(
                 f"this site ({self.config.site}) does not hold rig {self.config.rig} (holder: "
-                f"{cur.holder if cur else 'nobody'}); the holder's instructor can hand it over",
-                "not_lease_holder",
+                f"{cur.holder if cur else 'nobody'}); the holder's instructor can hand it over"
             )
         headers = {SITE_HEADER: self.config.site, LEASE_HEADER: self.lease_id}
         await self.nc.publish(self.subjects.control, dump_message(msg).encode(), headers=headers)

@@ -31,7 +31,7 @@ from nats.js.errors import KeyNotFoundError
 
 from app.broker.config import BrokerConfig
 from app.broker.credentials import connect_options
-from app.broker.lease import Lease, LeaseGate
+from app.broker.lease import Lease, LeaseGate, NotLeaseHolder
 from app.broker.subjects import LAST_BUCKET, LEASE_BUCKET
 from app.errors import ProtocolError, SafetyError
 from app.inbound import _moot, _urgent, pong
@@ -203,7 +203,7 @@ class SurgeryBridge:
             await self._refuse(sender, exc)
             return
         if len(self._queue) >= MAX_QUEUED and _urgent(dump_message(parsed), ACCEPTS) is None:
-            await self._refuse(sender, SafetyError("too many commands waiting; slow down", "busy"))
+            await self._refuse(sender, SafetyError("too many commands waiting on the surgery site; slow down"))
             return
         self._queue.append((parsed, sender, str(headers.get(LEASE_HEADER, "")), t1))
         self._wake.set()
@@ -247,10 +247,9 @@ class SurgeryBridge:
                 holder = self.gate.active.holder if self.gate.active is not None else "nobody"
                 await self._refuse(
                     sender,
-                    SafetyError(
+                    NotLeaseHolder(
                         f"site {sender or '?'} does not hold rig {self.config.rig} (holder: {holder}); only stops are "
-                        "taken from it: ask the holder's instructor to hand the rig over",
-                        "not_lease_holder",
+                        "taken from it: ask the holder's instructor to hand the rig over"
                     ),
                 )
                 continue

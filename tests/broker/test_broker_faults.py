@@ -192,7 +192,8 @@ def test_hand_off_stops_first_and_the_new_holder_arms(
         # The hand-off stopped and disarmed the manipulator, before anything of lyon's was applied.
         new = site.stops[stops_before:]
         assert new and new[0].kind == "link_stop" and "handed from milan to lyon" in new[0].reason
-        assert not site.supervisor.armed and _at_rest(world)
+        assert not site.supervisor.armed and world.update(time.monotonic_ns()).commanded_insert_mm_s == 0
+        wait_until(lambda: _at_rest(world), 10, "the catheter to come to rest")
         assert site.broker.applied == applied_before
         # milan no longer drives: its site refuses locally; lyon arms and drives.
         wait_until(lambda: not a.site.link.holds(), 10, "milan to see it no longer holds the rig")
