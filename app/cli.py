@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "app.wiimote.cli",  # wiimote list|watch|decode, pose
     "app.net.cli",  # experiment transmission
     "app.sessions.cli",  # sessions create|list|export
+    "app.broker.cli",  # broker
 )
 
 
@@ -50,6 +51,7 @@ COMMAND_OWNERS = {
     "experiment": "app.net.cli",
     "link": "app.net.cli",
     "sessions": "app.sessions.cli",
+    "broker": "app.broker.cli",
 }
 
 

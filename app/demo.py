@@ -140,12 +140,17 @@ def _die_with_parent() -> None:
         pass
 
 
-async def _start_surgery_process(args: argparse.Namespace, token: str) -> tuple[subprocess.Popen[bytes], int]:
-    """Start the surgery site as a child and return once it accepts connections (or raise ConfigError)."""
+async def _start_surgery_process(
+    args: argparse.Namespace, token: str, extra: list[str] | None = None
+) -> tuple[subprocess.Popen[bytes], int]:
+    """Start the surgery site as a child and return once it accepts connections (or raise ConfigError).
+    ``extra`` flags go to ``telecath surgery-site`` as they are (the broker demo's ``--broker ...``)."""
     port = args.surgery_port or _free_port(args.host)
     env = {**os.environ, "TELECATH_LINK_TOKEN": token}
     # Its own session: a terminal Ctrl-C reaches only this process, which then stops the child once, cleanly.
-    proc = subprocess.Popen(_surgery_argv(args, port), env=env, start_new_session=True, preexec_fn=_die_with_parent)
+    proc = subprocess.Popen(
+        _surgery_argv(args, port) + list(extra or ()), env=env, start_new_session=True, preexec_fn=_die_with_parent
+    )
     deadline = time.monotonic() + 60
     while True:
         if proc.poll() is not None:
@@ -244,6 +249,11 @@ def _run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, stop.set)
+        if getattr(args, "broker", False):  # two operation sites sharing one rig through NATS (app/broker/demo.py)
+            from app.broker.demo import run_broker_demo
+
+            await run_broker_demo(args, stop, lambda lines: print("\n".join(lines), flush=True))
+            return
         await run_demo(args, stop, ready)
 
     asyncio.run(main())
@@ -269,6 +279,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--db", default="recordings/demo.sqlite", help="record the session here (default recordings/demo.sqlite)"
     )
+    p.add_argument(
+        "--broker",
+        action="store_true",
+        help="broker mode: a nats-server, the surgery site and two operation sites (ports 8800, 8801) on one rig",
+    )
+    p.add_argument("--broker-data", default="recordings/broker", help="the broker's data folder (with --broker)")
     add_surgery_arguments(p, prefix="surgery-")
     add_operation_arguments(p, wiimote_default="simulated", impair_default="transparent")
     p.set_defaults(func=_run)

@@ -110,7 +110,7 @@ def _instructor_guard(app_ref: Callable[[], FastAPI]) -> Any:
     return Depends(guard)
 
 
-def build_operation_app(settings: OperationSettings, args: argparse.Namespace) -> FastAPI:
+def build_operation_app(settings: OperationSettings, args: argparse.Namespace, broker: Any = None) -> FastAPI:
     """The operation site with the components the flags ask for. Raises :class:`ConfigError` for bad flags."""
     components: list[Component] = []
     proxy: ImpairmentProxy | None = None
@@ -149,6 +149,6 @@ def build_operation_app(settings: OperationSettings, args: argparse.Namespace) -
             )
         )
     components += igtl_components(args)
-    app = create_app(settings, components=components)
+    app = create_app(settings, components=components, broker=broker)
     install_dashboard(app, monitor, dependencies=[_instructor_guard(the_app)])
     return app

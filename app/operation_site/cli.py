@@ -6,6 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
+from app.broker.config import add_broker_arguments, config_from_args
 from app.operation_site.assemble import add_operation_arguments, build_operation_app
 from app.operation_site.settings import OperationSettings
 from app.serving import add_tls_arguments, serve_forever
@@ -29,10 +30,13 @@ def _run(args: argparse.Namespace) -> int:
         api_docs=True if args.api_docs else None,
         invitation_ttl_s=args.invitation_ttl_h * 3600 if args.invitation_ttl_h is not None else None,
     )
-    app = build_operation_app(settings, args)
+    broker = config_from_args(args, default_site=f"{settings.host}-{settings.port}")
+    app = build_operation_app(settings, args, broker=broker)
     site = app.state.site
     scheme = "https" if args.tls_cert else "http"
     print(f"telecath operation site: {scheme}://{settings.host}:{settings.port}/", flush=True)
+    if broker is not None:
+        print(f"  rig {broker.rig} through {broker.url} as site {broker.site} ({broker.role})", flush=True)
     if not settings.instructor_key:
         # Shown once on the terminal of whoever started the site; never logged.
         print(f"  instructor key (TELECATH_INSTRUCTOR_KEY): {site.instructor_key}", flush=True)
@@ -76,4 +80,5 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     add_tls_arguments(p, "https/wss")
     p.add_argument("--surgery-ca", default=None, help="CA file to verify a wss:// surgery site (default: system)")
     add_operation_arguments(p)
+    add_broker_arguments(p, operation=True)
     p.set_defaults(func=_run)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
+from app.broker.config import add_broker_arguments, config_from_args
 from app.serving import add_tls_arguments, serve_forever
 from app.surgery_site.server import create_app
 from app.surgery_site.settings import (
@@ -99,13 +100,16 @@ def _run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     world = make_world(settings)
     reconstructor = make_reconstructor(settings, world)
-    app = create_app(settings, world, make_tracker(settings, world), reconstructor)
+    broker = config_from_args(args)
+    app = create_app(settings, world, make_tracker(settings, world), reconstructor, broker=broker)
     stereo = "stereo on" if reconstructor is not None else "stereo off"
     scheme = "wss" if args.tls_cert else "ws"
     print(
         f"telecath surgery site on {scheme}://{settings.host}:{settings.port} (source {settings.source}, {stereo})",
         flush=True,
     )
+    if broker is not None:
+        print(f"  publishing rig {broker.rig} through {broker.url}", flush=True)
     return serve_forever(app, settings.host, settings.port, args)
 
 
@@ -119,4 +123,5 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     add_surgery_arguments(p)
     add_tls_arguments(p, "wss://")
+    add_broker_arguments(p, operation=False)
     p.set_defaults(func=_run)
