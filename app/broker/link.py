@@ -92,6 +92,7 @@ class BrokerLink:
         self._answering = False
         self._task: asyncio.Task[None] | None = None
         self._ping_id = 0
+        self._missed = 0  # clock pings unanswered in a row
 
     # ---- lifetime ---------------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -175,6 +176,8 @@ class BrokerLink:
             self._set_state("down", f"broker {self.config.url} unreachable; reconnecting")
         elif not self._hello:
             self._set_state("connecting", f"broker up; waiting for the surgery site of rig {self.config.rig}")
+        elif not self._answering and self._missed < MISSED_PINGS_DOWN:
+            self._set_state("connecting", f"waiting for the surgery site of rig {self.config.rig} to answer")
         elif not self._answering:
             self._set_state("down", f"the surgery site of rig {self.config.rig} does not answer (clock pings)")
         else:
@@ -275,7 +278,7 @@ class BrokerLink:
             self.on_message(parsed)
 
     async def _pinger(self) -> None:
-        sent = missed = 0
+        sent = 0
         while True:
             if self._connected:
                 self._ping_id = (self._ping_id + 1) % 2**32
@@ -288,11 +291,11 @@ class BrokerLink:
                     assert isinstance(pong, PongMsg)
                     if pong.id == self._ping_id and pong.t0_ns == t0:
                         self.clock.add_sample(pong.t0_ns, pong.t1_ns, pong.t2_ns, t3)
-                    missed = 0
+                    self._missed = 0
                     self._answering = True
                 except (NatsError, TimeoutError, ProtocolError):
-                    missed += 1
-                    if missed >= MISSED_PINGS_DOWN:
+                    self._missed += 1
+                    if self._missed >= MISSED_PINGS_DOWN:
                         self._answering = False
                 self._update_state()
             sent += 1
