@@ -9,7 +9,7 @@ COPY pyproject.toml README.md ./
 COPY app ./app
 COPY calibration ./calibration
 RUN pip install .
-RUN useradd --system --uid 10001 telecath && mkdir -p /data && chown telecath /data
+RUN useradd --system --uid 10001 telecath && mkdir -p /data /broker && chown telecath /data /broker
 USER telecath
 EXPOSE 8700 8800
 ENTRYPOINT ["telecath"]

@@ -447,6 +447,9 @@ async def _serve_telemetry(site: SurgerySite, ws: WebSocket) -> None:
 async def _serve_control(site: SurgerySite, ws: WebSocket) -> None:
     if not await authorize(ws, site.settings.link_token):
         return
+    if getattr(site, "broker", None) is not None:  # one controller: the broker's lease holder (app/broker/)
+        await ws.close(code=CLOSE_POLICY, reason="broker mode: commands come through the broker (--broker)")
+        return
     site.control_clients += 1
     detail = "closed by the operation site"
 

@@ -299,3 +299,21 @@ def test_permission_denials(broker: BrokerServer, broker_surgery: Any, broker_op
     asyncio.run(check())
     with join(v.ws_url, v.tokens["observer"], "watcher", tmo(10))[0] as c:
         assert recv_frame(c, tmo(10)).relay is not None
+
+
+def test_in_broker_mode_the_direct_control_socket_is_refused(broker_surgery: Any, link_token: str, tmo: Any) -> None:
+    """Exactly one controller: a surgery site in broker mode closes /ws/control (1008, with the reason); its
+    telemetry socket still serves (read only)."""
+    from websockets.exceptions import ConnectionClosed
+
+    from tests.wsutil import bearer_ws
+
+    s = broker_surgery()
+    with bearer_ws(s.ws_url + "/ws/control", link_token) as c:
+        try:
+            c.recv(timeout=tmo(10))
+            raise AssertionError("the control socket stayed open in broker mode")
+        except ConnectionClosed as exc:
+            assert exc.rcvd is not None and exc.rcvd.code == 1008 and "broker mode" in exc.rcvd.reason
+    with bearer_ws(s.ws_url + "/ws/telemetry", link_token) as t:
+        assert recv_frame(t, tmo(10)).frame_id >= 0
