@@ -1,0 +1,329 @@
+"""Broker mode vs the direct link (issue 19): capture -> browser-received delay through NATS, in one run.
+
+Two phases on this machine, one after the other, the same load each:
+
+- **direct** (the baseline): a surgery site (``--source simple``, 30 Hz) and ``--relays`` operation sites
+  (default 4) linked to it directly, each with ``--browsers`` simulated browsers (default 50, observers);
+- **broker**: a nats-server (:class:`app.broker.server.BrokerServer`, monitoring on loopback), a surgery site
+  publishing rig ``bench`` and the same operation sites joined through the broker, plus one extra relay with
+  no browser (its CPU is the per-relay cost; the difference to a relay with browsers is the per-browser cost).
+
+Each simulated browser (worker processes, ``--procs``) keeps, for every telemetry frame it receives inside the
+measuring window, ``received - t_capture_ns`` (CLOCK_MONOTONIC is shared by the processes of one machine: no
+clock sync is involved) and the frame id. "delivered" = frames received / frames the surgery site captured in
+the window (every frame a browser missed, replaced newest-wins or lost, counts as missed). CPU seconds of every
+process over the window come from /proc; the broker's bytes and messages from its /varz.
+
+    .venv/bin/python bench/broker.py [--quick] [--relays N] [--browsers M] [--measure-s S] [--procs P] [--nice N]
+
+Writes bench/results/broker.json. Loopback only; every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import multiprocessing as mp
+import os
+import secrets
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from load import cpu_s, free_port, wait_http
+from results_io import write_results
+from websockets.asyncio.client import connect
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app.broker.server import BrokerServer  # noqa: E402
+from app.protocol.messages import JoinMsg, dump_message  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results" / "broker.json"
+TELECATH = [sys.executable, "-m", "app.cli"]
+RIG = "bench"
+TARGET_MEDIAN_EXTRA_MS = 1.0
+TARGET_P99_EXTRA_MS = 5.0
+_HEAD = struct.Struct("<BBHIq")  # version, kind, flags, frame id, t_capture_ns (app/protocol/telemetry.py)
+
+
+# ---- simulated browsers (worker processes) ----------------------------------------------------------------------
+async def _browser(url: str, token: str, window: Any, out: dict[str, Any]) -> None:
+    async with connect(url, compression=None, max_size=None, open_timeout=90, ping_interval=None) as ws:
+        await ws.send(dump_message(JoinMsg(token=token, name="observer")))
+        while True:
+            try:
+                async with asyncio.timeout(1.0):
+                    data = await ws.recv()
+            except TimeoutError:
+                if time.monotonic_ns() >= window[1]:
+                    return
+                continue
+            t = time.monotonic_ns()
+            if t >= window[1]:
+                return
+            if not isinstance(data, bytes) or len(data) < _HEAD.size or data[1] != 1:
+                continue
+            _, _, _, fid, t_capture = _HEAD.unpack_from(data, 0)
+            out["seen"] = True
+            if t >= window[0]:
+                out["delay"].append((t - t_capture) / 1e6)
+                out["fid"].append(fid)
+
+
+async def _browsers(urls: list[tuple[str, str]], window: Any, q: Any) -> dict[str, Any]:
+    outs = [{"delay": [], "fid": [], "seen": False} for _ in urls]
+    tasks = [asyncio.create_task(_browser(u, t, window, o)) for (u, t), o in zip(urls, outs, strict=True)]
+    deadline = time.monotonic() + 120
+    while not all(o["seen"] for o in outs) and time.monotonic() < deadline:
+        await asyncio.sleep(0.05)
+    q.put(("ready", sum(bool(o["seen"]) for o in outs)))
+    results = await asyncio.gather(*tasks, return_exceptions=True)
+    return {
+        "delay": [d for o in outs for d in o["delay"]],
+        "frames": [len(o["fid"]) for o in outs],
+        "fid_min": min((min(o["fid"]) for o in outs if o["fid"]), default=-1),
+        "fid_max": max((max(o["fid"]) for o in outs if o["fid"]), default=-1),
+        "errors": [repr(r) for r in results if isinstance(r, BaseException)][:3],
+    }
+
+
+def _browser_proc(urls: list[tuple[str, str]], window: Any, q: Any, nice: int) -> None:
+    if nice:
+        os.nice(nice)
+    try:
+        q.put(("done", asyncio.run(_browsers(urls, window, q))))
+    except BaseException as exc:
+        q.put(("failed", repr(exc)))
+
+
+# ---- sites --------------------------------------------------------------------------------------------------------
+class Phase:
+    """One surgery site and its relays as subprocesses (direct, or through ``broker``)."""
+
+    def __init__(self, tmp: Path, relays: int, broker: BrokerServer | None, nice: int, idle_relay: bool) -> None:
+        self.tmp, self.nice, self.broker = tmp, nice, broker
+        self.key = secrets.token_urlsafe(24)
+        self.env = {
+            **os.environ,
+            "TELECATH_LINK_TOKEN": secrets.token_urlsafe(24),
+            "TELECATH_INSTRUCTOR_KEY": self.key,
+            "TELECATH_JOIN_BURST": "100000",
+        }
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.sp = free_port()
+        extra: list[str] = []
+        if broker is not None:
+            extra = ["--broker", broker.url, "--rig", RIG, "--broker-credentials", str(broker.credentials("surgery"))]
+        self.surgery = self._spawn("surgery-site", "--source", "simple", "--fps", "30", "--port", str(self.sp), *extra)
+        wait_http(f"http://127.0.0.1:{self.sp}/healthz", 120)
+        self.relays: list[tuple[subprocess.Popen[bytes], int, str]] = []  # process, port, observer token
+        for i in range(relays + (1 if idle_relay else 0)):
+            port = free_port()
+            if broker is None:
+                link = ["--surgery", f"ws://127.0.0.1:{self.sp}"]
+            else:
+                link = [
+                    "--broker",
+                    broker.url,
+                    "--rig",
+                    RIG,
+                    "--site-name",
+                    f"relay{i}",
+                    "--broker-credentials",
+                    str(broker.credentials("operation" if i == 0 else "viewer")),
+                ]
+            p = self._spawn("operation-site", "--port", str(port), "--no-3d", "--wiimote", "none", *link)
+            wait_http(f"http://127.0.0.1:{port}/healthz", 120)
+            self.relays.append((p, port, self._session(port)))
+
+    def _spawn(self, *argv: str) -> subprocess.Popen[bytes]:
+        pre = (lambda: os.nice(self.nice)) if self.nice else None
+        log = (self.tmp / f"{argv[0]}-{len(self.procs)}.log").open("wb")
+        p = subprocess.Popen(
+            [*TELECATH, *argv], stdout=log, stderr=subprocess.STDOUT, env=self.env, cwd=ROOT, preexec_fn=pre
+        )
+        log.close()
+        self.procs.append(p)
+        return p
+
+    def _session(self, port: int) -> str:
+        req = urllib.request.Request(
+            f"http://127.0.0.1:{port}/api/sessions",
+            data=json.dumps({"name": "bench"}).encode(),
+            headers={"Content-Type": "application/json", "Authorization": f"Bearer {self.key}"},
+            method="POST",
+        )
+        with urllib.request.urlopen(req, timeout=30) as r:
+            body = json.loads(r.read())
+        return str(body["links"]["observer"].split("#join=")[1])
+
+    def stop(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in self.procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(20)
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+
+
+def _varz(port: int) -> dict[str, Any]:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/varz", timeout=5) as r:
+        return json.loads(r.read())  # type: ignore[no-any-return]
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    if x.size == 0:
+        return {"median_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan")}
+    return {"median_ms": float(np.median(x)), "p99_ms": float(np.percentile(x, 99)), "max_ms": float(x.max())}
+
+
+async def measure(
+    phase: Phase, browsers: int, seconds: float, procs: int, nice: int, http_port: int | None
+) -> dict[str, Any]:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    window = ctx.Array("q", [2**62, 2**62], lock=False)
+    # The broker phase's last relay has no browser: its CPU is the per-relay cost.
+    active = phase.relays[:-1] if phase.broker is not None else phase.relays
+    urls = [(f"ws://127.0.0.1:{port}/ws", tok) for _, port, tok in active for _ in range(browsers)]
+    chunks = [urls[i::procs] for i in range(procs)]
+    workers = [ctx.Process(target=_browser_proc, args=(c, window, q, nice)) for c in chunks if c]
+    for w in workers:
+        w.start()
+    ready = 0
+    for _ in workers:
+        kind, n = await asyncio.to_thread(q.get, True, 180)
+        assert kind == "ready", n
+        ready += n
+    await asyncio.sleep(2.0)  # everyone streams: settle, then measure
+    pids = {"surgery": phase.surgery.pid, **{f"relay{i}": p.pid for i, (p, _, _) in enumerate(phase.relays)}}
+    if phase.broker is not None and phase.broker.proc is not None:
+        pids["nats-server"] = phase.broker.proc.pid
+    cpu0 = {k: cpu_s(v) for k, v in pids.items()}
+    varz0 = _varz(http_port) if http_port else None
+    t0 = time.monotonic_ns()
+    window[0], window[1] = t0, t0 + int(seconds * 1e9)
+    await asyncio.sleep(seconds)
+    cpu1 = {k: cpu_s(v) for k, v in pids.items()}
+    varz1 = _varz(http_port) if http_port else None
+    results = []
+    for _ in workers:
+        kind, r = await asyncio.to_thread(q.get, True, 120)
+        if kind != "done":
+            raise RuntimeError(f"a browser worker failed: {r}")
+        results.append(r)
+    for w in workers:
+        w.join(30)
+    delay = np.asarray([d for r in results for d in r["delay"]], np.float64)
+    fid_min = min(r["fid_min"] for r in results if r["fid_min"] >= 0)
+    fid_max = max(r["fid_max"] for r in results)
+    captured = fid_max - fid_min + 1
+    frames = [f for r in results for f in r["frames"]]
+    out: dict[str, Any] = {
+        "browsers": len(urls),
+        "browsers_ready": ready,
+        "relays_with_browsers": len(active),
+        **_stats(delay),
+        "frames_captured": int(captured),
+        "delivered_min": float(min(frames) / captured) if frames else 0.0,
+        "delivered_mean": float(np.mean(frames) / captured) if frames else 0.0,
+        "cpu_pct": {k: round(100 * (cpu1[k] - cpu0[k]) / seconds, 1) for k in pids},
+        "errors": [e for r in results for e in r["errors"]][:3],
+    }
+    if varz0 and varz1:
+        out["nats"] = {
+            "in_msgs_s": (varz1["in_msgs"] - varz0["in_msgs"]) / seconds,
+            "out_msgs_s": (varz1["out_msgs"] - varz0["out_msgs"]) / seconds,
+            "in_bytes_s": (varz1["in_bytes"] - varz0["in_bytes"]) / seconds,
+            "out_bytes_s": (varz1["out_bytes"] - varz0["out_bytes"]) / seconds,
+            "slow_consumers": varz1.get("slow_consumers", 0),
+        }
+    return out
+
+
+async def run(args: argparse.Namespace) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="telecath-bench-broker-") as tmp_s:
+        tmp = Path(tmp_s)
+        results: dict[str, Any] = {
+            "relays": args.relays,
+            "browsers_per_relay": args.browsers,
+            "fps": 30,
+            "measure_s": args.measure_s,
+        }
+        direct = Phase(tmp, args.relays, None, args.nice, idle_relay=False)
+        try:
+            results["direct"] = await measure(direct, args.browsers, args.measure_s, args.procs, args.nice, None)
+        finally:
+            direct.stop()
+        http_port = free_port()
+        broker = BrokerServer(tmp / "broker", port=0, http_port=http_port).start()
+        try:
+            via = Phase(tmp, args.relays, broker, args.nice, idle_relay=True)
+            try:
+                results["broker"] = await measure(via, args.browsers, args.measure_s, args.procs, args.nice, http_port)
+            finally:
+                via.stop()
+        finally:
+            broker.stop()
+    d, b = results["direct"], results["broker"]
+    cpu = b["cpu_pct"]
+    idle = cpu[f"relay{args.relays}"]
+    loaded = [cpu[f"relay{i}"] for i in range(args.relays)]
+    results["extra_median_ms"] = b["median_ms"] - d["median_ms"]
+    results["extra_p99_ms"] = b["p99_ms"] - d["p99_ms"]
+    results["per_relay_cpu_pct"] = idle
+    results["per_browser_cpu_pct"] = (float(np.mean(loaded)) - idle) / max(1, args.browsers)
+    if "nats" in b:
+        results["frame_bytes"] = b["nats"]["in_bytes_s"] / max(1.0, b["nats"]["in_msgs_s"])
+    results["targets"] = {
+        "median_within_1ms": results["extra_median_ms"] <= TARGET_MEDIAN_EXTRA_MS,
+        "p99_within_5ms": results["extra_p99_ms"] <= TARGET_P99_EXTRA_MS,
+    }
+    return results
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="4 relays x 10 browsers, 10 s")
+    ap.add_argument("--relays", type=int, default=4)
+    ap.add_argument("--browsers", type=int, default=None, help="per relay (default 50; 10 with --quick)")
+    ap.add_argument("--measure-s", type=float, default=None, help="window (default 20 s; 10 with --quick)")
+    ap.add_argument("--procs", type=int, default=4, help="browser worker processes (default 4)")
+    ap.add_argument("--nice", type=int, default=0, help="niceness of every process (e.g. -10, as root)")
+    args = ap.parse_args()
+    args.browsers = args.browsers or (10 if args.quick else 50)
+    args.measure_s = args.measure_s or (10.0 if args.quick else 20.0)
+    if args.nice:
+        os.nice(args.nice)
+    r = asyncio.run(run(args))
+    for mode in ("direct", "broker"):
+        m = r[mode]
+        print(
+            f"{mode:7s} {m['browsers']:4d} browsers: median {m['median_ms']:.2f} ms, p99 {m['p99_ms']:.2f} ms, "
+            f"delivered >= {100 * m['delivered_min']:.1f} % (mean {100 * m['delivered_mean']:.1f} %), "
+            f"cpu {m['cpu_pct']}"
+        )
+    print(
+        f"broker - direct: median {r['extra_median_ms']:+.2f} ms, p99 {r['extra_p99_ms']:+.2f} ms; "
+        f"per relay {r['per_relay_cpu_pct']:.1f} % CPU, per browser {r['per_browser_cpu_pct']:.2f} % CPU"
+    )
+    print(f"wrote {write_results(RESULTS, r, quick=args.quick)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
