@@ -431,6 +431,24 @@ def _sim_record() -> Row:
     )
 
 
+def _broker() -> Row:
+    d = _load("broker.json")
+    a, b = d["direct"], d["broker"]
+    met = d["targets"]["median_within_1ms"] and d["targets"]["p99_within_5ms"]
+    return (
+        f"broker mode (NATS) vs direct, 1 surgery site, {d['relays']} relays × {d['browsers_per_relay']} browsers "
+        f"at {d['fps']} Hz, capture → browser received",
+        f"through NATS {_ms(b['median_ms'])} ms median / {_ms(b['p99_ms'])} ms p99, delivered ≥ "
+        f"{100 * b['delivered_min']:.1f} %; direct {_ms(a['median_ms'])} / {_ms(a['p99_ms'])} ms, ≥ "
+        f"{100 * a['delivered_min']:.1f} % (difference {d['extra_median_ms']:+.2f} / {d['extra_p99_ms']:+.2f} ms: "
+        f"targets +1 / +5 ms {'met' if met else 'not met'} in this run); per relay {d['per_relay_cpu_pct']:.1f} % "
+        f"of a core, per browser {d['per_browser_cpu_pct']:.2f} %; "
+        f"nats-server {b['cpu_pct'].get('nats-server', 0):.1f} %",
+        "`bench/broker.py`",
+        ["broker.json"],
+    )
+
+
 ROWS: list[Callable[[], Row]] = [
     _telemetry_size,
     _tracking,
@@ -450,6 +468,7 @@ ROWS: list[Callable[[], Row]] = [
     _drive,
     _stop,
     _igtl,
+    _broker,
 ]
 
 
