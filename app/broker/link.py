@@ -220,8 +220,14 @@ class BrokerLink:
     async def _run(self) -> None:
         await self._connect()
         js = self.nc.jetstream()
-        self.kv_last = await js.key_value(LAST_BUCKET)
-        self.kv_lease = await js.key_value(LEASE_BUCKET)
+        try:
+            self.kv_last = await js.key_value(LAST_BUCKET)
+            self.kv_lease = await js.key_value(LEASE_BUCKET)
+        except NatsError as exc:
+            self._set_state(
+                "down", f"broker {self.config.url} has no telecath KV buckets ({exc}): start it with `telecath broker`"
+            )
+            return
         await self.nc.subscribe(self.subjects.telemetry, cb=self._on_binary, pending_msgs_limit=TELEMETRY_PENDING)
         await self.nc.subscribe(self.subjects.images, cb=self._on_binary, pending_msgs_limit=TELEMETRY_PENDING)
         await self.nc.subscribe(self.subjects.events, cb=self._on_event)

@@ -121,8 +121,17 @@ class SurgeryBridge:
     async def _run(self) -> None:
         await self._connect()
         js = self.nc.jetstream()
-        self.kv_last = await js.key_value(LAST_BUCKET)
-        self.kv_lease = await js.key_value(LEASE_BUCKET)
+        try:
+            self.kv_last = await js.key_value(LAST_BUCKET)
+            self.kv_lease = await js.key_value(LEASE_BUCKET)
+        except NatsError as exc:
+            log.error(
+                "broker %s has no telecath KV buckets (%s): start it with `telecath broker`; rig %s is not published",
+                self.config.url,
+                exc,
+                self.config.rig,
+            )
+            return
         await self.nc.subscribe(self.subjects.control, cb=self._on_control)
         await self.nc.subscribe(self.subjects.clock, cb=self._on_clock)
         self.connected = True
