@@ -52,6 +52,7 @@ from app.protocol.messages import JoinMsg, dump_message  # noqa: E402
 RESULTS = ROOT / "bench" / "results" / "broker.json"
 TELECATH = [sys.executable, "-m", "app.cli"]
 RIG = "bench"
+STARTUP_S = 300  # a site starting on a 2-core machine at load 30 (other helpers' benches) took over 120 s
 TARGET_MEDIAN_EXTRA_MS = 1.0
 TARGET_P99_EXTRA_MS = 5.0
 _HEAD = struct.Struct("<BBHIq")  # version, kind, flags, frame id, t_capture_ns (app/protocol/telemetry.py)
@@ -125,9 +126,16 @@ class Phase:
         extra: list[str] = []
         if broker is not None:
             extra = ["--broker", broker.url, "--rig", RIG, "--broker-credentials", str(broker.credentials("surgery"))]
-        self.surgery = self._spawn("surgery-site", "--source", "simple", "--fps", "30", "--port", str(self.sp), *extra)
-        wait_http(f"http://127.0.0.1:{self.sp}/healthz", 120)
         self.relays: list[tuple[subprocess.Popen[bytes], int, str]] = []  # process, port, observer token
+        try:
+            self._start(relays, broker, extra, idle_relay)
+        except BaseException:
+            self.stop()  # never leave a site running behind a failed start
+            raise
+
+    def _start(self, relays: int, broker: BrokerServer | None, extra: list[str], idle_relay: bool) -> None:
+        self.surgery = self._spawn("surgery-site", "--source", "simple", "--fps", "30", "--port", str(self.sp), *extra)
+        wait_http(f"http://127.0.0.1:{self.sp}/healthz", STARTUP_S)
         for i in range(relays + (1 if idle_relay else 0)):
             port = free_port()
             if broker is None:
@@ -144,7 +152,7 @@ class Phase:
                     str(broker.credentials("operation" if i == 0 else "viewer")),
                 ]
             p = self._spawn("operation-site", "--port", str(port), "--no-3d", "--wiimote", "none", *link)
-            wait_http(f"http://127.0.0.1:{port}/healthz", 120)
+            wait_http(f"http://127.0.0.1:{port}/healthz", STARTUP_S)
             self.relays.append((p, port, self._session(port)))
 
     def _spawn(self, *argv: str) -> subprocess.Popen[bytes]:
