@@ -49,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 from app.broker.server import BrokerServer  # noqa: E402
 from app.protocol.messages import JoinMsg, dump_message  # noqa: E402
 
-RESULTS = ROOT / "bench" / "results" / "broker.json"
+RESULTS = ROOT / "bench" / "results" / "broker.json"  # broker_quick.json with --quick
 TELECATH = [sys.executable, "-m", "app.cli"]
 RIG = "bench"
 STARTUP_S = 300  # a site starting on a 2-core machine at load 30 (other helpers' benches) took over 120 s
@@ -297,9 +297,13 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
     results["per_browser_cpu_pct"] = (float(np.mean(loaded)) - idle) / max(1, args.browsers)
     if "nats" in b:
         results["frame_bytes"] = b["nats"]["in_bytes_s"] / max(1.0, b["nats"]["in_msgs_s"])
+    for m in (d, b):  # a starved surgery site captures fewer than 30 frames/s: then the run measures the machine
+        m["capture_hz"] = m["frames_captured"] / args.measure_s
     results["targets"] = {
         "median_within_1ms": results["extra_median_ms"] <= TARGET_MEDIAN_EXTRA_MS,
         "p99_within_5ms": results["extra_p99_ms"] <= TARGET_P99_EXTRA_MS,
+        # no frame lost beyond what the direct link's newest-wins drops cost in the same run (1 point of slack)
+        "delivered_not_worse": b["delivered_mean"] >= d["delivered_mean"] - 0.01,
     }
     return results
 
@@ -329,7 +333,8 @@ def main() -> int:
         f"broker - direct: median {r['extra_median_ms']:+.2f} ms, p99 {r['extra_p99_ms']:+.2f} ms; "
         f"per relay {r['per_relay_cpu_pct']:.1f} % CPU, per browser {r['per_browser_cpu_pct']:.2f} % CPU"
     )
-    print(f"wrote {write_results(RESULTS, r, quick=args.quick)}")
+    out = RESULTS.with_name("broker_quick.json") if args.quick else RESULTS
+    print(f"wrote {write_results(out, r, quick=args.quick)}")
     return 0
 
 

@@ -432,20 +432,28 @@ def _sim_record() -> Row:
 
 
 def _broker() -> Row:
-    d = _load("broker.json")
-    a, b = d["direct"], d["broker"]
-    met = d["targets"]["median_within_1ms"] and d["targets"]["p99_within_5ms"]
+    def one(d: Data) -> str:
+        a, b = d["direct"], d["broker"]
+        ok = (
+            b["median_ms"] - a["median_ms"] <= 1.0
+            and b["p99_ms"] - a["p99_ms"] <= 5.0
+            and b["delivered_mean"] >= a["delivered_mean"] - 0.01
+        )
+        return (
+            f"{d['relays']} relays × {d['browsers_per_relay']} browsers: through NATS {_ms(b['median_ms'])} ms "
+            f"median / {_ms(b['p99_ms'])} ms p99, {100 * b['delivered_mean']:.1f} % of frames delivered; direct "
+            f"{_ms(a['median_ms'])} / {_ms(a['p99_ms'])} ms, {100 * a['delivered_mean']:.1f} % (surgery site captured "
+            f"{b['frames_captured'] / d['measure_s']:.0f} / {a['frames_captured'] / d['measure_s']:.0f} frames/s of "
+            f"{d['fps']}); targets (+1 / +5 ms, no extra loss) {'met' if ok else 'not met'}; per relay "
+            f"{d['per_relay_cpu_pct']:.1f} % of a core, per browser {d['per_browser_cpu_pct']:.2f} %"
+        )
+
+    full, quick = _load("broker.json"), _load("broker_quick.json")
     return (
-        f"broker mode (NATS) vs direct, 1 surgery site, {d['relays']} relays × {d['browsers_per_relay']} browsers "
-        f"at {d['fps']} Hz, capture → browser received",
-        f"through NATS {_ms(b['median_ms'])} ms median / {_ms(b['p99_ms'])} ms p99, delivered ≥ "
-        f"{100 * b['delivered_min']:.1f} %; direct {_ms(a['median_ms'])} / {_ms(a['p99_ms'])} ms, ≥ "
-        f"{100 * a['delivered_min']:.1f} % (difference {d['extra_median_ms']:+.2f} / {d['extra_p99_ms']:+.2f} ms: "
-        f"targets +1 / +5 ms {'met' if met else 'not met'} in this run); per relay {d['per_relay_cpu_pct']:.1f} % "
-        f"of a core, per browser {d['per_browser_cpu_pct']:.2f} %; "
-        f"nats-server {b['cpu_pct'].get('nats-server', 0):.1f} %",
+        "broker mode (NATS) vs direct, 1 surgery site at 30 Hz, capture → browser received",
+        f"{one(full)}; quick run {one(quick)}",
         "`bench/broker.py`",
-        ["broker.json"],
+        ["broker.json", "broker_quick.json"],
     )
 
 

@@ -191,7 +191,10 @@ def test_hand_off_stops_first_and_the_new_holder_arms(
         )
         # The hand-off stopped and disarmed the manipulator, before anything of lyon's was applied.
         new = site.stops[stops_before:]
-        assert new and new[0].kind == "link_stop" and "handed from milan to lyon" in new[0].reason
+        # (a watchdog hold may come first: milan's last command is older than the window by now)
+        handed = [e for e in new if e.kind == "link_stop" and "handed from milan to lyon" in e.reason]
+        assert len(handed) == 1 and handed[0].disarmed, new
+        assert all(e.kind in ("hold", "link_stop") for e in new), new
         assert not site.supervisor.armed and world.update(time.monotonic_ns()).commanded_insert_mm_s == 0
         wait_until(lambda: _at_rest(world), 10, "the catheter to come to rest")
         assert site.broker.applied == applied_before
