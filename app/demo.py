@@ -282,9 +282,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--broker",
         action="store_true",
-        help="broker mode: a nats-server, the surgery site and two operation sites (ports 8800, 8801) on one rig",
+        help="broker mode: a nats-server, the surgery site and two operation sites (ports 8800, 8801) on one rig "
+        "(default: off, the direct link)",
     )
-    p.add_argument("--broker-data", default="recordings/broker", help="the broker's data folder (with --broker)")
+    p.add_argument(
+        "--broker-data",
+        default="recordings/broker",
+        help="the broker's data folder (with --broker; default recordings/broker)",
+    )
     add_surgery_arguments(p, prefix="surgery-")
     add_operation_arguments(p, wiimote_default="simulated", impair_default="transparent")
     p.set_defaults(func=_run)

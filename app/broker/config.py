@@ -58,14 +58,16 @@ def add_broker_arguments(p: argparse.ArgumentParser, operation: bool) -> None:
         "--broker",
         default=None,
         help="join the rig through this NATS broker (nats://HOST:PORT or "
-        "tls://HOST:PORT) instead of the direct link; needs --rig",
+        "tls://HOST:PORT) instead of the direct link; needs --rig (default: the direct link)",
     )
-    g.add_argument("--rig", default=None, help="the rig's name on the broker (letters, digits, '-', '_')")
+    g.add_argument(
+        "--rig", default=None, help="the rig's name on the broker (letters, digits, '-', '_'; default: none)"
+    )
     g.add_argument(
         "--broker-credentials",
         default=None,
         help="the credentials file `telecath broker` wrote for "
-        "this site's role (credentials/surgery.json, operation.json or viewer.json)",
+        "this site's role (credentials/surgery.json, operation.json or viewer.json; default: none)",
     )
     if operation:
         g.add_argument("--site-name", default=None, help="this operation site's name on the broker (default HOST-PORT)")
