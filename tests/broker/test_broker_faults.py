@@ -261,38 +261,49 @@ def test_permission_denials(broker: BrokerServer, broker_surgery: Any, broker_op
     site = s.site
 
     async def check() -> None:
-        errors: list[str] = []
+        async def attempt(role: str, subject: str, lease_write: bool = False, denied: bool = True) -> list[str]:
+            """Publish on ``subject`` with ``role``'s credentials; the server's permission errors, in order."""
+            errors: list[str] = []
 
-        async def on_error(exc: Exception) -> None:
-            errors.append(str(exc))
+            async def on_error(exc: Exception) -> None:
+                errors.append(str(exc).lower())
 
-        async def attempt(role: str, subject: str) -> None:
             cr = creds(broker, role)
             nc = await nats.connect(broker.url, user=cr.user, password=cr.password, error_cb=on_error)
             try:
                 await nc.publish(subject, b'{"type":"stop","seq":0}')
                 await nc.flush(timeout=tmo(10))  # the server answered the publish (an -ERR) before this PONG
-                if role == "viewer" and subject == SUBJECTS.control:
-                    js = nc.jetstream(timeout=1)
-                    kv = await js.key_value("telecath_lease")
+                if lease_write:
+                    kv = await nc.jetstream(timeout=tmo(5)).key_value("telecath_lease")
                     try:
-                        await kv.create(RIG, b"{}")
+                        await asyncio.wait_for(kv.create(RIG, b"{}"), tmo(2))
                         raise AssertionError("a viewer wrote the lease")
-                    except nats.errors.TimeoutError:
+                    except (nats.errors.TimeoutError, TimeoutError):
                         pass
+                    await nc.flush(timeout=tmo(10))  # the -ERR of the refused write came before this PONG
+                # nats-py hands each -ERR to error_cb in a task of its own: wait for it (bounded), then close.
+                deadline = time.monotonic() + tmo(5)
+                while denied and len([e for e in errors if "permissions violation" in e]) < 1 + lease_write:
+                    if time.monotonic() > deadline:
+                        break
+                    await asyncio.sleep(0.01)
             finally:
                 await nc.close()
+            return [e for e in errors if "permissions violation" in e]
 
         received = site.broker.received
-        await attempt("viewer", SUBJECTS.control)
-        await attempt("surgery", SUBJECTS.control)
-        await attempt("operation", SUBJECTS.telemetry)
-        await attempt("viewer", SUBJECTS.events)
-        denied = [e for e in errors if "permissions violation" in e.lower()]
-        assert len(denied) == 5, errors  # 4 publishes and the viewer's lease write
+        denied = {
+            "viewer control": await attempt("viewer", SUBJECTS.control, lease_write=True),
+            "surgery control": await attempt("surgery", SUBJECTS.control),
+            "operation telemetry": await attempt("operation", SUBJECTS.telemetry),
+            "viewer events": await attempt("viewer", SUBJECTS.events),
+        }
+        for what, errs in denied.items():
+            assert errs, f"{what}: the server reported no permission violation"
+        assert any("$kv.telecath_lease" in e for e in denied["viewer control"]), denied
         assert site.broker.received == received  # nothing reached the surgery site's command subject
         # The positive control: the same publish with operation credentials does arrive.
-        await attempt("operation", SUBJECTS.control)
+        assert await attempt("operation", SUBJECTS.control, denied=False) == []
         for _ in range(500):
             if site.broker.received > received:
                 break
