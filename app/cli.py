@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "app.wiimote.cli",  # wiimote list|watch|decode, pose
     "app.netlab.cli",  # experiment transmission
     "app.recording.cli",  # sessions create|list|export
+    "app.broker.cli",  # broker
 )
 
 
@@ -50,6 +51,7 @@ COMMAND_OWNERS = {
     "experiment": "app.netlab.cli",
     "link": "app.netlab.cli",
     "sessions": "app.recording.cli",
+    "broker": "app.broker.cli",
 }
 
 

@@ -17,6 +17,7 @@ import argparse
 import asyncio
 import contextlib
 import ctypes
+import dataclasses
 import os
 import signal
 import socket
@@ -140,12 +141,17 @@ def _die_with_parent() -> None:
         pass
 
 
-async def _start_surgery_process(args: argparse.Namespace, token: str) -> tuple[subprocess.Popen[bytes], int]:
-    """Start the surgery site as a child and return once it accepts connections (or raise ConfigError)."""
+async def _start_surgery_process(
+    args: argparse.Namespace, token: str, extra: list[str] | None = None
+) -> tuple[subprocess.Popen[bytes], int]:
+    """Start the surgery site as a child and return once it accepts connections (or raise ConfigError).
+    ``extra`` flags go to ``telecath surgery-site`` as they are (the broker demo's ``--broker ...``)."""
     port = args.surgery_port or _free_port(args.host)
     env = {**os.environ, "TELECATH_LINK_TOKEN": token}
     # Its own session: a terminal Ctrl-C reaches only this process, which then stops the child once, cleanly.
-    proc = subprocess.Popen(_surgery_argv(args, port), env=env, start_new_session=True, preexec_fn=_die_with_parent)
+    proc = subprocess.Popen(
+        _surgery_argv(args, port) + list(extra or ()), env=env, start_new_session=True, preexec_fn=_die_with_parent
+    )
     deadline = time.monotonic() + 60
     while True:
         if proc.poll() is not None:
@@ -234,6 +240,82 @@ async def run_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Call
             await s_task
 
 
+BROKER_RIG = "demo"
+BROKER_SITES = ("milan", "lyon")
+
+
+async def run_broker_demo(args: argparse.Namespace, stop: asyncio.Event, on_ready: Callable[[list[str]], None]) -> None:
+    """``telecath demo --broker``: a nats-server, one surgery site and two operation sites sharing its rig.
+
+    The broker (``telecath broker``'s server, data in ``--broker-data``) starts first on a free loopback port, then
+    the surgery site as a child process publishing rig ``demo``, then two operation sites in this process: ``milan``
+    on ``--operation-port`` (default 8800) and ``lyon`` on the next port (8801), each with its own session and
+    recording. milan takes the rig first (the control lease); its instructor hands it to lyon with
+    ``POST /api/broker/offer {"to": "lyon"}`` and lyon's accepts with ``POST /api/broker/accept``
+    (docs/scaling.md). Each site's instructor link is printed with its label.
+
+    Run the broker, the surgery site and both operation sites until ``stop`` is set; ``on_ready`` gets the
+    lines to print (each site's labelled instructor link among them)."""
+    from app.broker.config import BrokerConfig  # broker mode only: the NATS client loads with it
+    from app.broker.credentials import BrokerCredentials
+    from app.broker.server import BrokerServer
+
+    token = os.environ.get("TELECATH_LINK_TOKEN") or cli_safe_token(24)
+    data = Path(args.broker_data)
+    broker = await asyncio.to_thread(BrokerServer(data, host=args.host, port=0).start)
+    child = None
+    servers: list[tuple[QuietServer, asyncio.Task[None]]] = []
+    try:
+        extra = [
+            "--broker",
+            broker.url,
+            "--rig",
+            BROKER_RIG,
+            "--broker-credentials",
+            str(broker.credentials("surgery")),
+        ]
+        child, s_port = await _start_surgery_process(args, token, extra)
+        creds = BrokerCredentials.read(broker.credentials("operation"))
+        key = os.environ.get("TELECATH_INSTRUCTOR_KEY", "")
+        site_args = dataclasses.replace(args) if dataclasses.is_dataclass(args) else argparse.Namespace(**vars(args))
+        site_args.impair = "off"  # the impairment proxy sits on a direct link; through the broker there is none
+        lines = [
+            f"telecath demo --broker: nats-server {broker.url}, surgery site ws://{args.host}:{s_port} "
+            f"(rig {BROKER_RIG}), credentials in {broker.credentials_dir}"
+        ]
+        links: list[str] = []
+        for i, name in enumerate(BROKER_SITES):
+            port = args.operation_port + i if args.operation_port else 0
+            db = Path(args.db).with_name(f"{Path(args.db).stem}-{name}.sqlite") if args.db else None
+            settings = OperationSettings(link_token=token, host=args.host, port=port, db_path=db, instructor_key=key)
+            cfg = BrokerConfig(broker.url, BROKER_RIG, creds, site=name, take_lease=(i == 0))
+            app = build_operation_app(settings, site_args, broker=cfg)
+            server = QuietServer(make_config(app, args.host, port))
+            servers.append((server, await _start(server, f"operation ({name})")))
+            base = f"http://{args.host}:{bound_port(server)}/"
+            inv = _invitations(app.state.site, base)
+            lines.append(f"  {name}: operation site {base} (site {name} on rig {BROKER_RIG})")
+            if not key:
+                lines.append(f"  {name} instructor key: {app.state.site.instructor_key}")
+            links.append(f"{name} instructor: {inv.get('instructor', base)}")
+        lines += links
+        lines.append(
+            "  milan holds the rig first; hand it over: curl -X POST -H 'Authorization: Bearer <milan key>' "
+            "-H 'Content-Type: application/json' -d '{\"to\":\"lyon\"}' http://HOST:8800/api/broker/offer, then "
+            "lyon: curl -X POST -H 'Authorization: Bearer <lyon key>' http://HOST:8801/api/broker/accept; "
+            "Ctrl-C quits"
+        )
+        on_ready(lines)
+        await stop.wait()
+    finally:
+        for server, task in reversed(servers):
+            server.should_exit = True
+            await task
+        if child is not None:
+            await _stop_process(child)
+        await asyncio.to_thread(broker.stop)
+
+
 def _run(args: argparse.Namespace) -> int:
     def ready(urls: DemoUrls) -> None:
         print("\n".join(ready_lines(urls)), flush=True)
@@ -244,6 +326,9 @@ def _run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, stop.set)
+        if getattr(args, "broker", False):  # two operation sites sharing one rig through NATS (run_broker_demo above)
+            await run_broker_demo(args, stop, lambda lines: print("\n".join(lines), flush=True))
+            return
         await run_demo(args, stop, ready)
 
     asyncio.run(main())
@@ -268,6 +353,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument(
         "--db", default="recordings/demo.sqlite", help="record the session here (default recordings/demo.sqlite)"
+    )
+    p.add_argument(
+        "--broker",
+        action="store_true",
+        help="broker mode: a nats-server, the surgery site and two operation sites (ports 8800, 8801) on one rig "
+        "(default: off, the direct link)",
+    )
+    p.add_argument(
+        "--broker-data",
+        default="recordings/broker",
+        help="the broker's data folder (with --broker; default recordings/broker)",
     )
     add_surgery_arguments(p, prefix="surgery-")
     add_operation_arguments(p, wiimote_default="simulated", impair_default="transparent")

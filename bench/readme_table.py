@@ -480,6 +480,32 @@ def _sim_record() -> Row:
     )
 
 
+def _broker() -> Row:
+    def one(d: Data) -> str:
+        a, b = d["direct"], d["broker"]
+        ok = (
+            b["median_ms"] - a["median_ms"] <= 1.0
+            and b["p99_ms"] - a["p99_ms"] <= 5.0
+            and b["delivered_mean"] >= a["delivered_mean"] - 0.01
+        )
+        return (
+            f"{d['relays']} relays × {d['browsers_per_relay']} browsers: through NATS {_ms(b['median_ms'])} ms "
+            f"median / {_ms(b['p99_ms'])} ms p99, {100 * b['delivered_mean']:.1f} % of frames delivered; direct "
+            f"{_ms(a['median_ms'])} / {_ms(a['p99_ms'])} ms, {100 * a['delivered_mean']:.1f} % (surgery site captured "
+            f"{b['frames_captured'] / d['measure_s']:.0f} / {a['frames_captured'] / d['measure_s']:.0f} frames/s of "
+            f"{d['fps']}); targets (+1 / +5 ms, no extra loss) {'met' if ok else 'not met'}; per relay "
+            f"{d['per_relay_cpu_pct']:.1f} % of a core, per browser {d['per_browser_cpu_pct']:.2f} %"
+        )
+
+    full, quick = _load("broker.json"), _load("broker_quick.json")
+    return (
+        "broker mode (NATS) vs direct, 1 surgery site at 30 Hz, capture → browser received",
+        f"{one(full)}; quick run {one(quick)}",
+        "`bench/broker.py`",
+        ["broker.json", "broker_quick.json"],
+    )
+
+
 ROWS: list[Callable[[], Row]] = [
     _telemetry_size,
     _tracking,
@@ -499,6 +525,7 @@ ROWS: list[Callable[[], Row]] = [
     _drive,
     _stop,
     _igtl,
+    _broker,
 ]
 
 

@@ -54,11 +54,15 @@ ROOMS: dict[str, str] = {
     "app.igtl_server": ADAPTER,
     "app.recording": ADAPTER,
     "app.viewer": ADAPTER,
+    "app.broker": ADAPTER,  # broker mode: NATS client, nats-server, FastAPI routes ...
+    "app.broker.lease": CORE,  # ... around pure rules: the control lease, subject names, permissions
+    "app.broker.subjects": CORE,
+    "app.broker.permissions": CORE,
 }
 
 #: Libraries no core may import (the top-level name, or a dotted module and everything under it).
 FORBIDDEN = ("fastapi", "starlette", "uvicorn", "websockets", "viser", "sqlite3", "socket", "socketserver",
-             "http.server", "httpx")  # fmt: skip
+             "http.server", "httpx", "nats")  # fmt: skip
 #: Calls that open a listening socket (``asyncio.start_server``, ``loop.create_server`` ...).
 SERVER_CALLS = ("start_server", "start_unix_server", "create_server", "create_unix_server")
 #: Rooms a core room must not import although both are cores.
