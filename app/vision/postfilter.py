@@ -59,12 +59,14 @@ class PostfilterSettings:
 @dataclass(frozen=True, slots=True)
 class GradientSummary:
     """``mask``: uint8 0/1 motion pixels of the window. ``area``: their count. ``advance``/``retreat``: summed
-    positive/negative gradient on the mask (grey levels x px; catheter arriving / leaving)."""
+    positive/negative gradient on the mask (grey levels x px; catheter arriving / leaving). ``tip_area``: the
+    motion pixels near the tip (the tracker fills it once the tip is known; None = not measured)."""
 
     mask: Image
     area: int
     advance: float
     retreat: float
+    tip_area: int | None = None
 
 
 def postfilter(

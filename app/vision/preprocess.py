@@ -52,7 +52,8 @@ class PreprocessSettings:
     (the default) = adaptive: the tracker measures the catheter's own contrast against its local background
     (from the acquisition, then from every fix) and thresholds at ``contrast_fraction`` of it, never below
     ``min_threshold`` nor ``noise_sigmas`` times the measured noise — so a black, grey or faint catheter is
-    segmented alike. A number is an expert override (the old fixed 50 suited only the simulator's dark tube,
+    segmented alike; and above the other dark structures near it (``clutter_margin``/``max_fraction``:
+    :meth:`adaptive_threshold`). A number is an expert override (the old fixed 50 suited only the simulator's dark tube,
     ~120-150 darker than its background, with walls at most ~30).
     """
 
@@ -63,6 +64,8 @@ class PreprocessSettings:
     min_threshold: int = 6
     noise_sigmas: float = 4.0
     fallback_threshold: int = 50
+    clutter_margin: float = 0.35
+    max_fraction: float = 0.85
 
     def __post_init__(self) -> None:
         for name in ("blur_ksize", "background_ksize"):
@@ -80,12 +83,18 @@ class PreprocessSettings:
         if not 1 <= self.min_threshold <= 254 or not 1 <= self.fallback_threshold <= 254:
             raise TrackingError("PreprocessSettings.min_threshold and fallback_threshold must be in 1..254")
 
-    def adaptive_threshold(self, contrast: float, noise_sigma: float) -> int:
+    def adaptive_threshold(self, contrast: float, noise_sigma: float, clutter: float = 0.0) -> int:
         """The binary threshold for a catheter ``contrast`` grey levels darker than its background in an image
-        whose darkness noise is ``noise_sigma`` (the override ``threshold`` when set)."""
+        whose darkness noise is ``noise_sigma`` (the override ``threshold`` when set). ``clutter``: how dark the
+        darkest *other* structures near the catheter are (vessel walls, shadows); when they come close to the
+        catheter's contrast (a faint catheter: walls at 75 % of it) the threshold goes ``clutter_margin`` of the
+        way from them to the catheter, so they are not segmented with it, but never above
+        ``max_fraction`` of the contrast (the tube must stay segmentable)."""
         if self.threshold is not None:
             return self.threshold
         t = max(self.contrast_fraction * contrast, self.noise_sigmas * noise_sigma, float(self.min_threshold))
+        if 0.0 < clutter < contrast:
+            t = max(t, min(clutter + self.clutter_margin * (contrast - clutter), self.max_fraction * contrast))
         return int(min(254, round(t)))
 
 

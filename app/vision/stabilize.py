@@ -26,7 +26,7 @@ import numpy.typing as npt
 from app.errors import TrackingError
 from app.vision.preprocess import Roi, Window, crop_grey
 
-__all__ = ["StabilizeSettings", "view_shift"]
+__all__ = ["StabilizeSettings", "anchor_patches", "view_shift"]
 
 Image = npt.NDArray[np.uint8]
 
@@ -52,6 +52,10 @@ class StabilizeSettings:
     smooth_sigma: float = 1.2
     iterations: int = 2
     significance: float = 3.0
+    use_window: bool = True
+    exclude_px: int = 3
+    anchors: int = 6
+    anchor_every: int = 90
 
     def __post_init__(self) -> None:
         if self.patch_px < 16 or self.patches < 1:
@@ -81,10 +85,18 @@ def _shift_patch(b: npt.NDArray[np.float32], d: tuple[float, float]) -> npt.NDAr
 
 
 def view_shift(
-    current: Image, previous: Image, window: Window, roi: Roi, settings: StabilizeSettings
+    current: Image,
+    previous: Image,
+    window: Window,
+    roi: Roi,
+    settings: StabilizeSettings,
+    exclude: Image | None = None,
+    anchors: list[tuple[int, int]] | None = None,
 ) -> tuple[float, float]:
     """The shift ``(dx, dy)`` px of the view from ``previous`` to ``current`` (``current(x) = previous(x - d)``),
-    measured on patches of the phantom around ``window``; ``(0, 0)`` when it cannot be measured."""
+    measured on patches of the phantom around ``window`` and, with ``exclude`` (uint8 window-sized, non-zero on
+    the catheter), on ``window`` itself minus the catheter (the very pixels the time gradient differences, so the
+    shift that matters for it is measured there); ``(0, 0)`` when it cannot be measured."""
     p = settings.patch_px
     if roi.w < p or roi.h < p:
         return 0.0, 0.0
@@ -95,13 +107,32 @@ def view_shift(
         if tex >= settings.min_texture:
             cands.append((tex, x0, y0, a))
     cands.sort(key=lambda c: -c[0])
-    pairs = []
+    s = settings.smooth_sigma
+    pairs: list[_Pair] = []
     for _, x0, y0, a in cands[: settings.patches]:
         b = crop_grey(previous, x0, y0, x0 + p, y0 + p)
-        s = settings.smooth_sigma
-        pairs.append(
-            (cv2.GaussianBlur(a.astype(np.float32), (0, 0), s), cv2.GaussianBlur(b.astype(np.float32), (0, 0), s))
-        )
+        pairs.append((_smooth(a, s), _smooth(b, s), None))
+    n_ring = len(pairs)
+    keep_out = 8  # anchors overlapping the window (where the tip moves) are not used
+    for x0, y0 in anchors or ():
+        if (
+            x0 + p > window.x0 - keep_out
+            and x0 < window.x1 + keep_out
+            and y0 + p > window.y0 - keep_out
+            and (y0 < window.y1 + keep_out)
+        ):
+            continue
+        a = crop_grey(current, x0, y0, x0 + p, y0 + p)
+        b = crop_grey(previous, x0, y0, x0 + p, y0 + p)
+        pairs.append((_smooth(a, s), _smooth(b, s), None))
+    if exclude is not None and settings.use_window and window.width >= 16 and window.height >= 16:
+        a = crop_grey(current, window.x0, window.y0, window.x1, window.y1)
+        b = crop_grey(previous, window.x0, window.y0, window.x1, window.y1)
+        r = settings.exclude_px
+        cat = cv2.dilate((exclude > 0).view(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+        weight = (cat == 0).astype(np.float32)
+        if float(weight.mean()) >= 0.2:
+            pairs.append((_smooth(a, s), _smooth(b, s), weight))
     if not pairs:
         return 0.0, 0.0
     # fine: Gauss-Newton on the brightness constancy of all patches together (phase correlation's sub-pixel
@@ -109,11 +140,11 @@ def view_shift(
     d = _refine(pairs, (0.0, 0.0), settings)
     if d is None:
         return 0.0, 0.0
-    if abs(d[0][0]) > settings.coarse_px or abs(d[0][1]) > settings.coarse_px:
+    if (abs(d[0][0]) > settings.coarse_px or abs(d[0][1]) > settings.coarse_px) and n_ring:
         # a large shift: start from phase correlation (OpenCV), the median over the patches (one patch that
         # disagrees does not pull it), then refine again
         hann = _hann(p)
-        coarse = [cv2.phaseCorrelate(b.copy(), a.copy(), hann) for a, b in pairs]  # it windows inputs in place
+        coarse = [cv2.phaseCorrelate(b.copy(), a.copy(), hann) for a, b, _ in pairs[:n_ring]]  # windows in place
         good = [c for c, r in coarse if r >= settings.min_response]
         if not good:
             return 0.0, 0.0
@@ -130,31 +161,102 @@ def view_shift(
     return (dx if abs(dx) > z * sx else 0.0, dy if abs(dy) > z * sy else 0.0)
 
 
+def anchor_patches(image: Image, roi: Roi, settings: StabilizeSettings) -> list[tuple[int, int]]:
+    """Top-left corners of the ``settings.anchors`` patches of ``roi`` with the most structure in *both*
+    directions (the smaller eigenvalue of the structure tensor, Shi-Tomasi, ``cv2.cornerMinEigenVal``): the
+    whole view's shift is measured on them too, so a search window with edges in one direction only (a straight
+    vessel) still gets its shift along that vessel from elsewhere in the view."""
+    p = settings.patch_px
+    if settings.anchors <= 0 or roi.w < 2 * p or roi.h < 2 * p:
+        return []
+    grey = crop_grey(image, roi.x, roi.y, roi.x + roi.w, roi.y + roi.h)
+    small = cv2.resize(grey, (roi.w // 2, roi.h // 2), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), 1.0)
+    eig = cv2.cornerMinEigenVal(small, 5, 3)
+    q = p // 2
+    score = cv2.blur(eig, (q, q))  # mean corner strength over each patch (at half resolution)
+    out: list[tuple[int, int]] = []
+    taken = np.zeros_like(score, np.uint8)
+    hh, ww = score.shape
+    for _ in range(settings.anchors):
+        masked = np.where(taken > 0, -1.0, score)
+        masked[: q // 2, :] = -1.0
+        masked[hh - q // 2 :, :] = -1.0
+        masked[:, : q // 2] = -1.0
+        masked[:, ww - q // 2 :] = -1.0
+        j = int(np.argmax(masked))
+        cy, cx = divmod(j, ww)
+        if masked[cy, cx] <= 0:
+            break
+        x0 = min(max(roi.x + 2 * cx - p // 2, roi.x), roi.x + roi.w - p)
+        y0 = min(max(roi.y + 2 * cy - p // 2, roi.y), roi.y + roi.h - p)
+        out.append((int(x0), int(y0)))
+        taken[max(0, cy - q) : cy + q + 1, max(0, cx - q) : cx + q + 1] = 1  # patches do not overlap
+    return out
+
+
+_Pair = tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], "npt.NDArray[np.float32] | None"]
+
+
+def _smooth(a: Image, sigma: float) -> npt.NDArray[np.float32]:
+    return np.asarray(cv2.GaussianBlur(a.astype(np.float32), (0, 0), sigma), dtype=np.float32)
+
+
 def _refine(
-    pairs: list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]],
+    pairs: list[_Pair],
     d: tuple[float, float],
     settings: StabilizeSettings,
 ) -> tuple[tuple[float, float], tuple[float, float]] | None:
-    """Gauss-Newton from ``d``: ``(shift, standard errors)``, None without texture in two directions."""
+    """Gauss-Newton from ``d``: ``(shift, standard errors)``, None without texture in two directions. Each pair is
+    (current, previous, optional per-pixel weight) of any size."""
     m = 4  # ignore the border, where the warp replicates
-    prev = np.stack([b for _, b in pairs])
-    cur = np.stack([a for a, _ in pairs])[:, m:-m, m:-m]
-    # inverse-compositional: the gradients (and the 2x2 normal matrix) of the earlier patches are computed once
-    gy, gx = np.gradient(prev, axis=(1, 2))
-    gx, gy = gx[:, m:-m, m:-m], gy[:, m:-m, m:-m]
-    hxx, hxy, hyy = float((gx * gx).sum()), float((gx * gy).sum()), float((gy * gy).sum())
+    prep = []
+    hxx = hxy = hyy = 0.0
+    for a, b, wgt in pairs:
+        # inverse-compositional: the gradients (and the 2x2 normal matrix) of the earlier patch are computed once
+        gy, gx = np.gradient(b)
+        gx, gy = gx[m:-m, m:-m], gy[m:-m, m:-m]
+        w = None if wgt is None else wgt[m:-m, m:-m]
+        if w is not None:
+            gx, gy = gx * w, gy * w  # w is 0/1: weighting the gradients weights the normal equations
+        hxx += float((gx * gx).sum())
+        hxy += float((gx * gy).sum())
+        hyy += float((gy * gy).sum())
+        prep.append((a[m:-m, m:-m], b, gx, gy, w))
     det = hxx * hyy - hxy * hxy
     if det <= 1e-6 * max(hxx * hyy, 1e-12):
-        return 0.0, 0.0  # no texture in two directions: the shift cannot be measured
+        return None  # no texture in two directions: the shift cannot be measured
     res2 = 0.0
+    npx = 0
     for k in range(settings.iterations + 1):
-        it = cur - np.stack([_shift_patch(b, d) for b in prev])[:, m:-m, m:-m]
+        bx = by = 0.0
+        res2 = 0.0
+        npx = 0
+        for cur, prev, gx, gy, w in prep:
+            it = cur - _shift_patch(prev, d)[m:-m, m:-m]
+            if w is not None:
+                it = it * w
+                npx += int(w.sum())
+            else:
+                npx += it.size
+            if k == settings.iterations:
+                res2 += float((it * it).sum())  # the last pass only measures the residual
+                continue
+            bx += float((gx * it).sum())
+            by += float((gy * it).sum())
         if k == settings.iterations:
-            res2 = float((it * it).sum())  # the last pass only measures the residual
             break
-        bx, by = float((gx * it).sum()), float((gy * it).sum())
-        d = (d[0] - (hyy * bx - hxy * by) / det, d[1] - (hxx * by - hxy * bx) / det)
-    npx = cur.size
+        step = (-(hyy * bx - hxy * by) / det, -(hxx * by - hxy * bx) / det)
+        d = (d[0] + step[0], d[1] + step[1])
+        if abs(step[0]) < 1e-3 and abs(step[1]) < 1e-3:
+            # converged: measure the residual at this shift
+            res2 = 0.0
+            for cur, prev, _, _, w in prep:
+                it = cur - _shift_patch(prev, d)[m:-m, m:-m]
+                if w is not None:
+                    it = it * w
+                res2 += float((it * it).sum())
+            break
     # the shift's standard error from the residual (noise, and whatever moved by itself in the patches) and the
     # texture (H^-1); the blur correlates neighbouring pixels (~4 pi sigma^2 per independent sample)
     var = res2 / max(npx, 1) * 4.0 * np.pi * settings.smooth_sigma**2

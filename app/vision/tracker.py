@@ -50,7 +50,7 @@ from app.vision.frame_queue import FrameQueue, QueuedFrame
 from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings, locate_tip
 from app.vision.postfilter import GradientSummary, PostfilterSettings, postfilter
 from app.vision.preprocess import Preprocessed, PreprocessSettings, Roi, Window, check_image, crop_grey, preprocess
-from app.vision.stabilize import StabilizeSettings, view_shift
+from app.vision.stabilize import StabilizeSettings, anchor_patches, view_shift
 from app.vision.time_gradient import GradientSettings, search_window, time_gradient
 
 __all__ = ["PaperTracker", "TrackerSettings"]
@@ -75,6 +75,9 @@ class TrackerSettings:
     previous contrast estimate in the running mean the adaptive threshold follows (per fix; each fix may move it
     by at most -30 / +40 %). ``contrast_gate``: a fix whose tube is fainter than this fraction of the catheter's
     learned contrast is not the catheter (a vessel wall): the tip counts as not found there.
+    ``clutter_percentile``/``clutter_exclude_px``: the darkness of the structures beside the catheter is this
+    percentile of the window outside the catheter's component dilated by this many px (0 = not measured); the
+    adaptive threshold keeps above it (:meth:`app.vision.preprocess.PreprocessSettings.adaptive_threshold`).
     """
 
     preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
@@ -91,6 +94,9 @@ class TrackerSettings:
     stabilize: StabilizeSettings = field(default_factory=StabilizeSettings)
     contrast_memory: float = 0.8
     contrast_gate: float = 0.55
+    clutter_percentile: float = 99.0
+    follow_out: bool = True
+    clutter_exclude_px: int = 3
 
 
 class PaperTracker:
@@ -140,8 +146,12 @@ class PaperTracker:
         self._coast = 0
         self._contrast: float | None = None  # the catheter's darkness against its local background, grey levels
         self._noise = 0.0  # the darkness image's noise sigma (full resolution)
+        self._clutter = 0.0  # how dark the other structures near the catheter are (vessel walls), grey levels
         self._drift = (0.0, 0.0)  # the view's accumulated shift (camera shake), px
         self.last_shift: tuple[float, float] = (0.0, 0.0)
+        self._anchors: list[tuple[int, int]] | None = None  # patches the view's shift is measured on
+        self._anchors_at = 0
+        self._grad_window: Window | None = None
         self.diagnosis: str | None = None
 
     @property
@@ -152,7 +162,7 @@ class PaperTracker:
             return p.threshold
         if self._contrast is None:
             return p.fallback_threshold
-        return p.adaptive_threshold(self._contrast, self._noise)
+        return p.adaptive_threshold(self._contrast, self._noise, self._clutter)
 
     @property
     def contrast(self) -> float | None:
@@ -239,7 +249,10 @@ class PaperTracker:
         self._coast = 0
         if self._lost:
             self._motion.reset()
+        if grad is not None and s.motion.near_tip_px > 0:
+            grad = replace(grad, tip_area=_area_near(grad, self._grad_window, fix.tip, s.motion))
         self._learn_contrast(fix)
+        self._learn_clutter(fix, pre)
         self.diagnosis = None
         dx, dy = self._drift  # the velocity in the stabilised frame: camera shake is not tip motion
         est = self._motion.update(t, replace(fix, tip=(fix.tip[0] - dx, fix.tip[1] - dy)), grad)
@@ -268,6 +281,29 @@ class PaperTracker:
         # drag the threshold down to where the fainter walls come in
         peak = min(max(fix.peak, 0.7 * self._contrast), 1.4 * self._contrast)
         self._contrast = a * self._contrast + (1 - a) * peak
+
+    def _learn_clutter(self, fix: TipFix, pre: Preprocessed) -> None:
+        """Measure how dark the structures beside the catheter are: the darkness of the window outside the
+        catheter's own component (dilated), a high percentile (the walls are a small part of the window). A
+        running mean as the contrast's; the adaptive threshold stays above it (:meth:`adaptive_threshold`)."""
+        s = self.settings
+        if s.clutter_percentile <= 0 or s.preprocess.threshold is not None:
+            return
+        w = pre.window
+        ex, ey = round(fix.end[0]) - w.x0, round(fix.end[1]) - w.y0
+        if not (0 <= ey < w.height and 0 <= ex < w.width) or not pre.binary[ey, ex]:
+            return
+        _, labels = cv2.connectedComponents(pre.binary, connectivity=8)
+        tube = (labels == labels[ey, ex]).astype(np.uint8)
+        r = s.clutter_exclude_px
+        tube = cv2.dilate(tube, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+        other = pre.dark[tube == 0]
+        if other.size < 50:
+            return
+        k = min(other.size - 1, int(other.size * s.clutter_percentile / 100.0))
+        level = float(np.partition(other, k)[k])
+        a = s.contrast_memory
+        self._clutter = level if self._clutter <= 0 else a * self._clutter + (1 - a) * level
 
     def _tracking_jump(self, fix: TipFix, dt: float) -> bool:
         """True when ``fix`` lies farther from the prediction than the tip can move in ``dt`` (while tracking,
@@ -340,6 +376,10 @@ class PaperTracker:
                 return fix, window, pre
             if _roi_side(window, roi, side):
                 return None, window, None  # the tube leaves the ROI there: the tip is outside it
+            if s.follow_out and self._have_tip and not self._lost:
+                # tracking: the tip cannot have left a window that covers its largest move; a tube that runs out
+                # of it is a vessel wall or the catheter's own body, which would lead the tracker away
+                return None, window, None
             half = max(window.width, window.height)
             window = Window.around(fix.end[0], fix.end[1], half, roi)
             predicted, axis = fix.end, fix.axis
@@ -355,7 +395,10 @@ class PaperTracker:
             return None
         shift = (0.0, 0.0)
         if s.stabilize.enabled and self._roi is not None:
-            shift = view_shift(qf.image, prev.image, window, self._roi, s.stabilize)
+            if self._anchors is None or qf.index - self._anchors_at >= s.stabilize.anchor_every:
+                self._anchors = anchor_patches(prev.image, self._roi, s.stabilize)
+                self._anchors_at = qf.index
+            shift = view_shift(qf.image, prev.image, now.window, self._roi, s.stabilize, now.binary, self._anchors)
             if s.gradient.span == 1:
                 self._drift = (self._drift[0] + shift[0], self._drift[1] + shift[1])
         self.last_shift = shift
@@ -372,6 +415,7 @@ class PaperTracker:
         else:
             before = self._aligned(prev.image, now.window, shift, thr)
         g = time_gradient(now.dark, before.dark)
+        self._grad_window = now.window
         return postfilter(g, now.binary, before.binary, s.postfilter)
 
     def _aligned(self, image: Image, window: Window, shift: tuple[float, float], thr: int) -> Preprocessed:
@@ -392,6 +436,15 @@ class PaperTracker:
         mask = None if self._roi_mask is None else np.ascontiguousarray(self._roi_mask[y0:y1, x0:x1])
         pre = preprocess(moved, local, s, mask, thr)
         return Preprocessed(dark=pre.dark, binary=pre.binary, window=window)
+
+
+def _area_near(grad: GradientSummary, window: Window | None, tip: tuple[float, float], m: MotionSettings) -> int:
+    """Motion pixels of ``grad`` (on ``window``) within ``m.near_tip_px`` of ``tip``."""
+    if grad.area == 0 or window is None:
+        return 0
+    ys, xs = np.nonzero(grad.mask)
+    dx, dy = xs + (window.x0 - tip[0]), ys + (window.y0 - tip[1])
+    return int(np.count_nonzero(dx * dx + dy * dy <= m.near_tip_px * m.near_tip_px))
 
 
 def _exit_side(fix: TipFix, w: Window, border: float) -> str | None:
