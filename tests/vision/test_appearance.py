@@ -3,15 +3,18 @@ neither motion nor a moving tip."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.vision.acquire import AcquireFailure, AcquireSettings, find_catheter
-from app.vision.motion import TipSettings
+from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings
+from app.vision.postfilter import GradientSummary
 from app.vision.preprocess import PreprocessSettings, Roi, Window
-from app.vision.stabilize import StabilizeSettings, view_shift
+from app.vision.stabilize import StabilizeSettings, anchor_patches, view_shift
 from app.vision.tracker import PaperTracker, TrackerSettings
 
 from .synth import CURVE, background, render
@@ -155,3 +158,50 @@ def test_camera_shake_of_1_px_is_neither_motion_nor_a_moving_tip() -> None:
     # without the compensation the same shake raises the flag while the catheter stands still
     res0, _ = _shaken(lengths, 1.0, seed=5, stabilize=False)
     assert sum(o.moving for o, _ in res0[36:]) > 10
+
+
+def _vertical_vessel(shift_y: float, rng: np.random.Generator) -> np.ndarray:
+    """A straight vertical vessel (edges in x only) in the middle, a corner-rich textured patch far away."""
+    img = np.full((480, 640), 200.0, np.float32)
+    img[:, 300:302] -= 40.0  # vessel walls: vertical only
+    img[:, 338:340] -= 40.0
+    tex = cv2.GaussianBlur(np.random.default_rng(7).normal(0, 1, (80, 80)).astype(np.float32), (0, 0), 2.0)
+    img[40:120, 40:120] += 30.0 * tex / tex.std()  # structure in both directions, far from the vessel
+    moved = _shifted(np.clip(img, 0, 255).astype(np.uint8), (0.0, shift_y)).astype(np.float32)
+    return np.clip(moved + rng.normal(0, 1.0, img.shape), 0, 255).astype(np.uint8)
+
+
+def test_a_shift_along_a_straight_vessel_is_measured_on_anchor_patches_elsewhere() -> None:
+    # around the tip the view has edges in one direction only: the shift along the vessel can come only from
+    # structure elsewhere in the view (the anchor patches)
+    rng = np.random.default_rng(5)
+    before, after = _vertical_vessel(0.0, rng), _vertical_vessel(0.6, rng)
+    win = Window.around(320, 300, 24, ROI)
+    st = StabilizeSettings()
+    anchors = anchor_patches(before, ROI, st)
+    assert anchors and any(x0 < 130 and y0 < 130 for x0, y0 in anchors)  # the textured corner is chosen
+    dx, dy = view_shift(after, before, win, ROI, st, anchors=anchors)
+    assert abs(dy - 0.6) < 0.1 and abs(dx) < 0.1
+    # without the anchors the same pair gives no shift along the vessel
+    assert view_shift(after, before, win, ROI, replace(st, anchors=0), anchors=[])[1] == 0.0
+
+
+def test_the_threshold_stays_above_walls_nearly_as_dark_as_a_faint_catheter() -> None:
+    p = PreprocessSettings()
+    plain = p.adaptive_threshold(32.0, 0.8)
+    walled = p.adaptive_threshold(32.0, 0.8, clutter=24.0)
+    assert plain == 16 and 24 < walled < 32  # above the walls, below the catheter
+    assert p.adaptive_threshold(32.0, 0.8, clutter=40.0) == plain  # darker clutter (a bubble) is not followed
+    assert p.adaptive_threshold(140.0, 0.8, clutter=24.0) == 70  # a dark catheter: the walls are far below
+    assert replace(p, threshold=33).adaptive_threshold(32.0, 0.8, clutter=24.0) == 33  # the override wins
+
+
+def test_only_motion_pixels_near_the_tip_raise_the_flag() -> None:
+    est = MotionEstimator(MotionSettings())
+    far = GradientSummary(mask=np.ones((2, 2), np.uint8), area=4, advance=40.0, retreat=0.0, tip_area=0)
+    near = replace(far, tip_area=3)
+    fix = TipFix(tip=(100.0, 100.0), axis=(1.0, 0.0), level=100.0, end=(100.0, 100.0))
+    assert not est.update(0, fix, far).moving  # noise elsewhere on the tube
+    assert est.update(33_333_333, fix, near).moving
+    plain = GradientSummary(mask=np.ones((2, 2), np.uint8), area=4, advance=40.0, retreat=0.0)
+    assert est.update(66_666_667, fix, plain).moving  # not measured: the whole window counts (the paper's rule)
