@@ -172,7 +172,7 @@ def anchor_patches(image: Image, roi: Roi, settings: StabilizeSettings) -> list[
     grey = crop_grey(image, roi.x, roi.y, roi.x + roi.w, roi.y + roi.h)
     small = cv2.resize(grey, (roi.w // 2, roi.h // 2), interpolation=cv2.INTER_AREA)
     small = cv2.GaussianBlur(small, (0, 0), 1.0)
-    eig = cv2.cornerMinEigenVal(small, 5, 3)
+    eig = np.asarray(cv2.cornerMinEigenVal(small, 5, ksize=3), dtype=np.float32)
     q = p // 2
     score = cv2.blur(eig, (q, q))  # mean corner strength over each patch (at half resolution)
     out: list[tuple[int, int]] = []
@@ -214,7 +214,7 @@ def _refine(
     hxx = hxy = hyy = 0.0
     for a, b, wgt in pairs:
         # inverse-compositional: the gradients (and the 2x2 normal matrix) of the earlier patch are computed once
-        gy, gx = np.gradient(b)
+        gy, gx = (np.asarray(g, dtype=np.float32) for g in np.gradient(b))
         gx, gy = gx[m:-m, m:-m], gy[m:-m, m:-m]
         w = None if wgt is None else wgt[m:-m, m:-m]
         if w is not None:
