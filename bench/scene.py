@@ -19,11 +19,24 @@ moment the frame reached ``on_telemetry`` / the fan-out. "Delivered" counts (cli
 Runs: N = 1, 10, 50 viewers in overview; the same in fly-through (every viewer flying) on the default ``follow``
 camera path (one shared eye node per frame, each page copies it into its camera); and at 50 the two per-client
 paths: ``direct`` (cheap per-client camera messages) and ``handle`` (viser's public ``client.camera`` setters, the
-stack.md baseline). For ``follow`` a "camera update delivered" is the shared eye pose reaching the page; the page
-applies it on its next animation frame (<= 16.7 ms later at 60 fps, checked by tests/browser/test_scene.py, not
-timed here).
+stack.md baseline). For ``follow`` a "camera update delivered" is the shared eye pose reaching the socket client.
 
-    .venv/bin/python bench/scene.py [--quick] [--hz 30] [--seconds S]
+The page itself (``follow`` fly-through runs, unless ``--no-browser``): one real viser page in headless Debian
+Chromium (Playwright, /usr/bin/chromium, SwiftShader: no GPU here) joins the same server and flies too. An init
+script turns the follower's ``window.__telecathFly.eye`` (set by app/scene/camera_sync.py's follower right after it
+calls ``cameraControl.setLookAt``) into a hook that stamps ``performance.now()`` whenever the camera is applied at
+a new frame's eye (decoded from the eye node's position). Page times are ``timeOrigin + now`` (the system wall
+clock as Chromium read it at navigation) mapped onto CLOCK_MONOTONIC; ``page.evaluate`` round trips check the
+mapping (its residual and the shortest half round trip, the check's bound, are reported; the bound is added to
+the p99). "Page camera applied" counts every frame sent: a frame the page skipped
+(newest-wins: it drew a later one first) counts with the time the page first showed that later frame, i.e.
+the age of what the trainee saw; a frame never followed by any applied camera counts as lost.
+Software WebGL renders this page at a few frames per second on this machine, so the figure is this machine's
+page, not a GPU browser's.
+
+Every percentile is over the samples of all passes pooled (:func:`pool_passes`), not a median of per-pass p99s.
+
+    .venv/bin/python bench/scene.py [--quick] [--hz 30] [--seconds S] [--no-browser]
 """
 
 from __future__ import annotations
@@ -128,6 +141,105 @@ async def _clients(viser_port: int, canvas_port: int, n: int, out: Any, echo_ms:
 # ------------------------------------------------------------------------------------------------ server side
 
 
+# The page-side hook (an init script, so it exists before viser's page and the follower run): the follower keeps
+# its state in window.__telecathFly and sets ``eye`` right after applying the camera; a setter on ``eye`` stamps
+# the first time the camera sits at each new frame's eye (page times: timeOrigin + now, the wall clock).
+_PAGE_HOOK = """
+(() => {
+  const st = window.__telecathFly = window.__telecathFly || {frames: 0};
+  const applied = window.__benchApplied = [];
+  let eye = null, lastK = null;
+  Object.defineProperty(st, "eye", {
+    configurable: true, enumerable: true,
+    get() { return eye; },
+    set(v) {
+      eye = v;
+      const m = window.__viserMutable, o = m && m.nodeRefFromName[st.node];
+      if (!o) return;
+      const k = Math.round((o.position.x + %(back)r - %(tip0)r) / %(step)r);
+      if (k !== lastK) { lastK = k; applied.push([k, performance.timeOrigin + performance.now()]); }
+    },
+  });
+})();
+"""
+
+
+def _browser_main(viser_port: int, conn: Any) -> None:
+    """One real viser page in headless Chromium; reports the (frame, applied at CLOCK_MONOTONIC ns) pairs.
+
+    Page times are ``performance.timeOrigin + performance.now()`` (the system's wall clock, which Chromium reads
+    once at navigation), mapped onto CLOCK_MONOTONIC with this process's ``time.time_ns() - time.monotonic_ns()``;
+    ``page.evaluate`` round trips check the mapping (the mapped page time must fall inside the round trip; the
+    check's error bound is the shortest half round trip)."""
+    from playwright.sync_api import sync_playwright
+
+    wall_minus_mono = time.time_ns() - time.monotonic_ns()
+
+    def check() -> tuple[float, float]:
+        """(page time mapped to monotonic minus the round trip's midpoint, half round trip), ns, best of 5."""
+        best = (0.0, float("inf"))
+        for _ in range(5):
+            a = time.monotonic_ns()
+            b = page.evaluate("() => performance.timeOrigin + performance.now()")
+            c = time.monotonic_ns()
+            if (c - a) / 2 < best[1]:
+                best = (b * 1e6 - wall_minus_mono - (a + c) / 2, (c - a) / 2)
+        return best
+
+    args = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-timer-throttling",
+            "--disable-renderer-backgrounding", "--disable-backgrounding-occluded-windows"]  # fmt: skip
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path="/usr/bin/chromium", args=args, headless=True)
+        try:
+            page = b.new_context(viewport={"width": 480, "height": 320}).new_page()
+            page.add_init_script(_PAGE_HOOK % {"back": BACK_MM, "tip0": TIP0_MM, "step": STEP_MM})
+            page.goto(f"http://127.0.0.1:{viser_port}/")
+            page.wait_for_function(
+                "() => window.__viserMutable && window.__viserMutable.cameraControl", timeout=120_000
+            )
+            conn.send(("ready",))
+            assert conn.recv() == "go"
+            frames0, t0 = page.evaluate("() => [window.__telecathFly.frames, performance.now()]")
+            c0 = check()
+            assert conn.recv() == "stop"
+            raw, frames1, t1 = page.evaluate(
+                "() => [window.__benchApplied, window.__telecathFly.frames, performance.now()]"
+            )
+            c1 = check()
+        finally:
+            b.close()
+    conn.send(
+        (
+            "data",
+            {
+                "applied": [(int(k), int(t * 1e6 - wall_minus_mono)) for k, t in raw],
+                "clock_check_ms": [c0[0] / 1e6, c1[0] / 1e6],
+                "clock_error_bound_ms": min(c0[1], c1[1]) / 1e6,
+                "page_fps": (frames1 - frames0) / ((t1 - t0) / 1e3) if t1 > t0 else float("nan"),
+            },
+        )
+    )
+
+
+def page_camera_delays(arrivals: dict[int, int], applied: list[tuple[int, int]]) -> tuple[list[float], int, int]:
+    """Age (ms) at which each sent frame's camera, or a newer one, was first applied in the page; with the count
+    of frames applied exactly and the count never followed by any applied camera (lost)."""
+    firsts: dict[int, int] = {}
+    for k, t in applied:  # t: CLOCK_MONOTONIC ns
+        if k in arrivals and k not in firsts:
+            firsts[k] = t
+    ks = sorted(firsts)
+    out: list[float] = []
+    lost = 0
+    for k, t_sent in sorted(arrivals.items()):
+        later = [firsts[j] for j in ks if j >= k and firsts[j] >= t_sent]
+        if not later:
+            lost += 1
+            continue
+        out.append((min(later) - t_sent) / 1e6)
+    return out, len(firsts), lost
+
+
 def _tube_tree() -> Any:
     from app.scene.vessels import Branch, VesselTree
 
@@ -189,7 +301,7 @@ def _pct(xs: list[float], q: float) -> float:
 
 
 async def run_config(
-    n: int, mode: str, camera_path: str, hz: float, seconds: float, echo_ms: float = 20.0
+    n: int, mode: str, camera_path: str, hz: float, seconds: float, echo_ms: float = 20.0, browser: bool = False
 ) -> dict[str, Any]:
     import websockets
 
@@ -235,8 +347,14 @@ async def run_config(
     loop = asyncio.get_running_loop()
     msg = await loop.run_in_executor(None, parent.recv)
     assert msg[0] == "connected"
+    page = page_proc = None
+    if browser:
+        page, page_child = ctx.Pipe()
+        page_proc = ctx.Process(target=_browser_main, args=(sc.port, page_child), daemon=True)
+        page_proc.start()
+        assert (await loop.run_in_executor(None, page.recv))[0] == "ready"
     t0 = time.monotonic()
-    while len(sc._clients) < n or len(fan.clients) < n:
+    while len(sc._clients) < n + (1 if browser else 0) or len(fan.clients) < n:
         if time.monotonic() - t0 > 60:
             raise RuntimeError(f"only {len(sc._clients)} viser / {len(fan.clients)} canvas clients registered")
         await asyncio.sleep(0.01)
@@ -244,6 +362,8 @@ async def run_config(
         for cid in sc.viewer_ids:
             sc.set_view_mode(cid, "fly-through")
     await asyncio.sleep(0.5)  # let the replay of late joiners drain
+    if page is not None:
+        page.send("go")
     sc.stats.tick_ms.clear()
     sc.stats.camera_ms.clear()
     arrivals: dict[int, int] = {}
@@ -269,6 +389,11 @@ async def run_config(
     cpu_server = (time.process_time() - cpu0) / wall
     cpu_clients = (_proc_cpu_s(proc.pid) - child0) / wall
     await asyncio.sleep(1.0)  # drain
+    page_data: dict[str, Any] | None = None
+    if page is not None and page_proc is not None:
+        page.send("stop")
+        _t, page_data = await loop.run_in_executor(None, page.recv)
+        page_proc.join(30)
     parent.send("stop")
     _tag, data = await loop.run_in_executor(None, parent.recv)
     proc.join(10)
@@ -291,6 +416,10 @@ async def run_config(
             ds.extend((t - arrivals[f]) / 1e6 for f, t in seen.items())
         return ds, got / (n_frames * n)
 
+    page_d: list[float] = []
+    page_exact = page_lost = 0
+    if page_data is not None:
+        page_d, page_exact, page_lost = page_camera_delays(arrivals, page_data["applied"])
     tip_d, tip_share = delays(data["tips"])
     cam_d, cam_share = delays(data["cams"])
     can_d, can_share = delays(data["canvas"])
@@ -324,6 +453,13 @@ async def run_config(
         "canvas_publish_us_median": statistics.median(publish_us),
         "added_vs_2d_ms_median": _pct(tip_d, 50) - _pct(can_d, 50),
         "added_vs_2d_ms_p99": _pct(tip_d, 99) - _pct(can_d, 99),
+        "page_camera_applied_ms_median": _pct(page_d, 50) if page_data else None,
+        "page_camera_applied_ms_p99": _pct(page_d, 99) if page_data else None,
+        "page_frames_applied_exactly": page_exact / n_frames if page_data else None,
+        "page_frames_lost": page_lost if page_data else None,
+        "page_clock_error_bound_ms": page_data["clock_error_bound_ms"] if page_data else None,
+        "page_clock_check_ms": page_data["clock_check_ms"] if page_data else None,
+        "page_fps": page_data["page_fps"] if page_data else None,
         "cpu_server_cores": cpu_server,
         "cpu_clients_cores": cpu_clients,
         "loadavg_1min": os.getloadavg()[0],
@@ -335,6 +471,7 @@ async def run_config(
             "scene_delay_ms": tip_d,
             "camera_delay_ms": cam_d if mode == "fly-through" else [],
             "canvas_delay_ms": can_d,
+            "page_camera_applied_ms": page_d,
         },
     }
 
@@ -342,7 +479,15 @@ async def run_config(
 #: Figure key -> (sample list, percentile): recomputed over the samples of every pass pooled.
 POOLED = {
     f"{name}_{stat}": (name, q)
-    for name in ("tick_ms", "camera_ms", "update_ms", "scene_delay_ms", "camera_delay_ms", "canvas_delay_ms")
+    for name in (
+        "tick_ms",
+        "camera_ms",
+        "update_ms",
+        "scene_delay_ms",
+        "camera_delay_ms",
+        "canvas_delay_ms",
+        "page_camera_applied_ms",
+    )
     for stat, q in (("median", 50), ("p99", 99))
 }
 
@@ -366,6 +511,14 @@ def pool_passes(rows: list[dict[str, Any]]) -> dict[str, Any]:
     if agg.get("scene_delay_ms_median") is not None and agg.get("canvas_delay_ms_median") is not None:
         agg["added_vs_2d_ms_median"] = agg["scene_delay_ms_median"] - agg["canvas_delay_ms_median"]
         agg["added_vs_2d_ms_p99"] = agg["scene_delay_ms_p99"] - agg["canvas_delay_ms_p99"]
+    if agg.get("page_frames_lost") is not None:
+        agg["page_frames_lost"] = sum(r["page_frames_lost"] or 0 for r in rows)  # a count: summed, not a median
+        agg["page_clock_error_bound_ms"] = max(r["page_clock_error_bound_ms"] or 0.0 for r in rows)
+        if agg.get("page_camera_applied_ms_p99") is not None:
+            # the page's clock is known to +- its bound: the p99 a user could see is at most this much later
+            agg["page_camera_applied_ms_p99_plus_bound"] = (
+                agg["page_camera_applied_ms_p99"] + agg["page_clock_error_bound_ms"]
+            )
     agg["passes"] = len(rows)
     agg["samples_pooled"] = {name: sum(len(r["_samples"][name]) for r in rows) for name in rows[0]["_samples"]}
     return agg
@@ -398,6 +551,9 @@ def main(argv: list[str] | None = None) -> int:
         help="sys.setswitchinterval for the server process (default: what the operation site sets with the 3D "
         "view, app.serving.GIL_SWITCH_INTERVAL_S; Python's own default is 5 ms)",
     )
+    ap.add_argument(
+        "--no-browser", action="store_true", help="skip the headless Chromium page in the fly-through follow runs"
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "scene.json")
     args = ap.parse_args(argv)
     if args.switch_interval_ms is not None:
@@ -415,7 +571,8 @@ def main(argv: list[str] | None = None) -> int:
     for rep in range(repeats):
         one = []
         for n, mode, path in runs:
-            r = asyncio.run(run_config(n, mode, path, args.hz, seconds, args.echo_ms))
+            page = not args.no_browser and mode == "fly-through" and path == "follow"
+            r = asyncio.run(run_config(n, mode, path, args.hz, seconds, args.echo_ms, browser=page))
             one.append(r)
             print(
                 f"  pass {rep + 1}: {n:>2} clients {mode:<11} {path:<6}: update {_fmt(r['update_ms_median'])} ms, "
@@ -450,6 +607,16 @@ def main(argv: list[str] | None = None) -> int:
             f"{_fmt(r['canvas_delay_ms_median'], '.1f'):>8}/{_fmt(r['canvas_delay_ms_p99'], '.1f'):<8} "
             f"{_fmt(r['canvas_delivered'], '.1%'):>8} {r['loadavg_1min']:>5.1f}"
         )
+    for r in results:
+        if r.get("page_camera_applied_ms_median") is not None:
+            print(
+                f"page (headless Chromium, software WebGL, {_fmt(r['page_fps'], '.0f')} frames/s) with {r['clients']} "
+                f"flying: camera applied {_fmt(r['page_camera_applied_ms_median'], '.1f')}/"
+                f"{_fmt(r['page_camera_applied_ms_p99'], '.1f')} ms p50/p99 after the send "
+                f"(clock bound {_fmt(r['page_clock_error_bound_ms'], '.2f')} ms), "
+                f"{_fmt(r['page_frames_applied_exactly'], '.0%')} of frames applied themselves, "
+                f"{r['page_frames_lost']} lost"
+            )
     fly50 = next(
         (
             r

@@ -421,3 +421,131 @@ def test_a_lost_connection_and_an_unreachable_address_say_which() -> None:
         assert f"; is `telecath surgery-site` running at {url}? check --surgery; retrying in 0.1 s" in down.detail
 
     asyncio.run(unreachable())
+
+
+def test_both_sockets_keep_the_keepalive_and_the_control_socket_a_small_write_buffer() -> None:
+    """The websockets keepalive (a ping every 5 s, the link dropped after 10 s without a pong), the message size
+    limit, and the write buffers: 2048 bytes on the control socket, so commands back up in the outbox where a stop
+    overtakes them, and websockets' 32 KiB on telemetry. Read from the live client connections."""
+    from app.operation_site.link import CONTROL_WRITE_LIMIT
+    from app.protocol.messages import MAX_MESSAGE_BYTES
+
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, _ = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up, "the link to come up")
+        control = link._control
+        assert control is not None
+        assert CONTROL_WRITE_LIMIT == 2048
+        async with link._connect(p.url + "/ws/telemetry") as telemetry:  # what _run opens for telemetry
+            await get(p.telemetry)
+            for ws, high in ((control, CONTROL_WRITE_LIMIT), (telemetry, 32768)):
+                assert (ws.ping_interval, ws.ping_timeout) == (5, 10)
+                assert ws.protocol.max_message_size == MAX_MESSAGE_BYTES + 1024
+                assert ws.transport.get_write_buffer_limits()[1] == high
+                assert ws.request is not None and ws.request.headers["Authorization"] == f"Bearer {TEST_TOKEN}"
+
+    run(body)
+
+
+def test_a_handshake_that_never_completes_gives_up_after_open_timeout_and_says_so() -> None:
+    """A port that accepts TCP but never answers the WebSocket handshake: the attempt ends after
+    ``open_timeout_s`` (without it the link would wait there forever) and the state names the timeout."""
+
+    async def main() -> None:
+        held: list[asyncio.StreamWriter] = []
+
+        async def silent(_r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+            held.append(w)
+
+        server = await asyncio.start_server(silent, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        watch = Watch()
+        url = f"ws://127.0.0.1:{port}"
+        link = SurgeryLink(
+            settings(url, open_timeout_s=0.05, backoff_initial_s=60.0, backoff_max_s=60.0),
+            watch.on_frame,
+            watch.on_message,
+            watch.on_state,
+        )
+        link.start()
+        try:
+            down = await watch.until(lambda: next((s for s in watch.states if s.state == "down"), None), "down")
+        finally:
+            await link.stop()
+            for w in held:
+                w.close()
+            server.close()
+            await server.wait_closed()
+        assert down.detail == (
+            f"cannot reach {url}: TimeoutError: timed out during opening handshake; is `telecath surgery-site` "
+            f"running at {url}? check --surgery; retrying in 60 s (attempt 2; back-off capped at 60 s)"
+        )
+        assert link.attempts == 1 and len(held) >= 1
+
+    asyncio.run(main())
+
+
+def test_the_first_five_pings_are_fast_then_the_interval_applies() -> None:
+    """Five pings at the fast cadence, then ``ping_interval_s`` (60 s here): a sixth within the next half second
+    would be a fast ping too many. (Correct code cannot fail this wait; it only catches a longer fast phase.)"""
+
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, _ = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        pings = [await get(p.pings) for _ in range(5)]
+        assert [q.id for q in pings] == [1, 2, 3, 4, 5]
+        with pytest.raises(TimeoutError):
+            await asyncio.wait_for(p.pings.get(), 0.5)
+
+    run(body)
+
+
+def test_unanswered_pings_are_pruned_to_exactly_the_newest_64() -> None:
+    """The link and this test share one event loop, so between the pinger's steps its table of unanswered pings
+    can be read exactly: never more than 64, and once more than 64 went out, exactly the newest 64."""
+
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, _ = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        for n in range(1, 71):
+            ping = await get(p.pings)
+            assert ping.id == n
+            table = link._pings
+            assert len(table) == min(link._ping_id, 64), (n, len(table))
+            assert list(table) == list(range(link._ping_id - len(table) + 1, link._ping_id + 1))
+
+    run(body, ping_interval_s=0.001)
+
+
+def test_messages_still_queued_when_the_link_drops_are_dropped_and_logged(caplog: pytest.LogCaptureFixture) -> None:
+    """Stops queued but not yet taken by the sender when the surgery site closes the control socket never reach
+    the next connection (the surgery site stopped and disarmed on the loss; old messages would be stale), and the
+    loss is logged with their number. The stops are queued from the link's own callback, in the instant before
+    the close is read, so the sender cannot have taken them."""
+    caplog.set_level(logging.WARNING, logger="app.operation_site.link")
+
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        tws, cws = await get(p.telemetry), await get(p.control)
+        await tws.send(HELLO)
+        await watch.until(lambda: link.up, "the link to come up")
+        on_message = link.on_message
+
+        def queue_then_lose(msg: BaseModel) -> None:
+            on_message(msg)
+            if isinstance(msg, EventMsg) and msg.detail == "queue":
+                link.outbox.put(StopMsg(seq=7))
+                link.outbox.put(StopMsg(seq=8))
+
+        link.on_message = queue_then_lose
+        await cws.send(dump_message(EventMsg(kind="stop", detail="queue")))
+        await cws.close()
+        await watch.until(lambda: not link.up, "the link to go down")
+        tws2, _ = await get(p.telemetry), await get(p.control)
+        await tws2.send(HELLO)
+        await watch.until(lambda: link.up and link.connects == 2, "the link to come up again")
+        assert len(link.outbox) == 0 and not any(isinstance(m, StopMsg) for m in p.commands)
+        lost = [(r.levelno, r.getMessage()) for r in caplog.records if "queued" in r.getMessage()]
+        assert lost == [(logging.WARNING, "link down: 2 queued command(s) not sent")]
+
+    run(body, backoff_initial_s=0.01)
