@@ -38,6 +38,20 @@ def test_small_experiment_writes_table_json_and_chart(
         assert all(len(r[mode]["per_frame_ms"]) == 4 for r in result["runs"])
     assert result["images"]["bytes_per_frame"] > 20 * result["coordinates"]["bytes_per_frame"]
     assert result["runs"][0]["coordinates"]["extract_ms_total"] > 0  # extraction is counted
+    for r in result["runs"]:  # each side counts its own compute: the images' encoding too
+        im = r["images"]
+        assert im["encode_ms_total"] > 0
+        assert abs(im["total_ms"] - im["encode_ms_total"] - im["transmit_ms_total"]) < 1e-6
+    if source == "sim":  # the 3D shape goes in its own mode, with the stereo step counted, and its own ratio
+        c3 = result["coordinates_3d"]
+        assert len(c3["ratio_time_per_run"]) == 2 and c3["frames_without_shape"] >= 0
+        for r in result["runs"]:
+            d = r["coordinates_3d"]
+            assert d["stereo_ms_total"] > 0 and len(d["per_frame_ms"]) == 4 - d["frames_without_shape"]
+            assert r["ratio_time_3d"] == pytest.approx(d["images_total_ms_same_frames"] / d["total_ms"])
+        assert c3["bytes_per_frame"] > result["coordinates"]["bytes_per_frame"] + 100  # the shape is in it
+    else:  # synthetic frames have no stereo pair: no 3D figures at all, not 2D ones under a 3D label
+        assert "coordinates_3d" not in result and "bytes_ratio_3d" not in result
     png = cv2.imread(str(tmp_path / "transmission.png"))
     assert png is not None and png.shape[0] > 100 and (png < 250).any()
 
