@@ -12,10 +12,12 @@ extraction and coordinate transmission. Here, per run:
   reconstruction from the left/right pair with ``calibration/sim_stereo.yaml`` and its wire encoding (counted),
   the tip and the 3D shape packed and sent.
 
-Each mode's ratio against images is its own (``ratio_time`` for ``coordinates``, ``ratio_time_3d`` for
-``coordinates_3d``), never a payload with the shape and one without in one figure. A frame where the stereo step
-found no shape is counted (``frames_without_shape``) and left out of the 3D ratio, on both sides, rather than sent
-as a 2D payload inside the 3D figures.
+Compute (encoding, extraction, stereo) is timed as CPU time of the thread (``time.thread_time``: what it costs on
+one core, whatever else the machine runs; its wall time is recorded beside it, ``*_wall_ms``), transmission as
+wall time (the link's delay is the point). Each mode's ratio against images is its own (``ratio_time`` for
+``coordinates``, ``ratio_time_3d`` for ``coordinates_3d``), never a payload with the shape and one without in one
+figure. A frame where the stereo step found no shape is counted (``frames_without_shape``) and left out of the 3D
+ratio, on both sides, rather than sent as a 2D payload inside the 3D figures.
 
 Every message crosses a real TCP connection through :class:`~app.net.impairment.ImpairmentProxy` on loopback,
 one at a time (stop-and-wait, as files are sent one after another); a frame's transmission time is from the
@@ -225,44 +227,59 @@ async def _run_async(cfg: ExperimentConfig, frames: list[_Frame], tick: Callable
             for _run in range(cfg.runs):
                 # images: encode (reported apart), then transmit
                 jpegs, enc_ms = [], []
+                enc_wall: list[float] = []
                 for f in frames:
-                    t0 = time.perf_counter_ns()
+                    t0, w0 = time.thread_time_ns(), time.perf_counter_ns()
                     jpegs.append(encode_jpeg(f.image, cfg.quality))
-                    enc_ms.append((time.perf_counter_ns() - t0) / 1e6)
+                    enc_ms.append((time.thread_time_ns() - t0) / 1e6)
+                    enc_wall.append((time.perf_counter_ns() - w0) / 1e6)
                 img_tx = await _send_all(jpegs, proxy.port, recv, tick)
                 # coordinates: extract (tracker, counted) + pack, then transmit
                 track = _tracker()
-                coords, ext_ms = [], []
+                coords, ext_ms, ext_wall = [], [], []
                 for i, f in enumerate(frames):
-                    t0 = time.perf_counter_ns()
+                    t0, w0 = time.thread_time_ns(), time.perf_counter_ns()
                     obs = track(f.image, f.t_capture_ns)
                     coords.append(coordinates_payload(obs, i, f))
-                    ext_ms.append((time.perf_counter_ns() - t0) / 1e6)
+                    ext_ms.append((time.thread_time_ns() - t0) / 1e6)
+                    ext_wall.append((time.perf_counter_ns() - w0) / 1e6)
                 co_tx = await _send_all(coords, proxy.port, recv, tick)
                 run: dict[str, Any] = {
-                    "images": {"bytes": [len(j) for j in jpegs], "encode_ms": enc_ms, "transmit_ms": img_tx},
-                    "coordinates": {"bytes": [len(c) for c in coords], "extract_ms": ext_ms, "transmit_ms": co_tx},
+                    "images": {
+                        "bytes": [len(j) for j in jpegs],
+                        "encode_ms": enc_ms,
+                        "encode_wall_ms": enc_wall,
+                        "transmit_ms": img_tx,
+                    },
+                    "coordinates": {
+                        "bytes": [len(c) for c in coords],
+                        "extract_ms": ext_ms,
+                        "extract_wall_ms": ext_wall,
+                        "transmit_ms": co_tx,
+                    },
                 }
                 if all(f.stereo is not None for f in frames):
                     # coordinates_3d: extract + stereo reconstruction + wire encoding + pack (counted), transmit
                     track, stereo = _tracker(), _stereo()
-                    c3, e3, s3, has = [], [], [], []
+                    c3, e3, s3, s3_wall, has = [], [], [], [], []
                     for i, f in enumerate(frames):
                         assert f.stereo is not None
-                        t0 = time.perf_counter_ns()
+                        t0 = time.thread_time_ns()
                         obs = track(f.image, f.t_capture_ns)
-                        t1 = time.perf_counter_ns()
+                        t1, w1 = time.thread_time_ns(), time.perf_counter_ns()
                         wire = stereo(*f.stereo)
                         c3.append(coordinates_payload(obs, i, f, wire))
-                        t2 = time.perf_counter_ns()
+                        t2, w2 = time.thread_time_ns(), time.perf_counter_ns()
                         e3.append((t1 - t0) / 1e6)
                         s3.append((t2 - t1) / 1e6)
+                        s3_wall.append((w2 - w1) / 1e6)
                         has.append(wire is not None)
                     c3_tx = await _send_all(c3, proxy.port, recv, tick)
                     run["coordinates_3d"] = {
                         "bytes": [len(c) for c in c3],
                         "extract_ms": e3,
                         "stereo_ms": s3,
+                        "stereo_wall_ms": s3_wall,
                         "transmit_ms": c3_tx,
                         "has_shape": has,
                     }
@@ -323,12 +340,14 @@ def summarise(raw: dict[str, Any], cfg: ExperimentConfig, source: str) -> dict[s
                 "total_ms": img_total,
                 "per_frame_ms": [round(x, 3) for x in img_frame],
                 "encode_ms_total": sum(im["encode_ms"]),
+                "encode_wall_ms_total": sum(im.get("encode_wall_ms", [])),
                 "transmit_ms_total": sum(im["transmit_ms"]),
             },
             "coordinates": {
                 "bytes_per_frame": statistics.fmean(co["bytes"]),
                 "total_ms": co_total,
                 "extract_ms_total": sum(co["extract_ms"]),
+                "extract_wall_ms_total": sum(co.get("extract_wall_ms", [])),
                 "transmit_ms_total": sum(co["transmit_ms"]),
                 "per_frame_ms": [round(x, 3) for x in co_frame],
             },
@@ -345,6 +364,7 @@ def summarise(raw: dict[str, Any], cfg: ExperimentConfig, source: str) -> dict[s
                 "total_ms": c3_total,
                 "extract_ms_total": sum(c3["extract_ms"][i] for i in keep),
                 "stereo_ms_total": sum(c3["stereo_ms"][i] for i in keep),
+                "stereo_wall_ms_total": sum(c3.get("stereo_wall_ms", c3["stereo_ms"])[i] for i in keep),
                 "transmit_ms_total": sum(c3["transmit_ms"][i] for i in keep),
                 "per_frame_ms": [round(c3_frame[i], 3) for i in keep],
                 "frames_without_shape": len(c3["has_shape"]) - len(keep),
@@ -375,6 +395,8 @@ def summarise(raw: dict[str, Any], cfg: ExperimentConfig, source: str) -> dict[s
         "jpeg_quality": cfg.quality,
         "link": cfg.link.to_dict(),
         "counted": {
+            "timing": "compute as CPU time of its thread (time.thread_time; wall time in *_wall_ms), transmission "
+            "as wall time from the first byte written to the last byte read",
             "images": "JPEG encoding + transmission",
             "coordinates": "2D extraction + packing + transmission; tip, speed, velocity, no 3D shape",
             "coordinates_3d": "2D extraction + stereo reconstruction + wire encoding + packing + transmission; "
@@ -400,7 +422,8 @@ def format_table(result: dict[str, Any]) -> str:
     lines = [
         f"transmission experiment: {result['frames']} frames x {result['runs_count']} runs, "
         f"link {result['link']['name']}, source {result['source']}, JPEG q{result['jpeg_quality']}",
-        "each side counts its own compute: images encode + send; 2D extract + send; 3D extract + stereo + send",
+        "each side counts its own compute (CPU time of one core): images encode + send; 2D extract + send; "
+        "3D extract + stereo + send",
         head,
     ]
     for i, r in enumerate(result["runs"], 1):
