@@ -549,3 +549,55 @@ def test_messages_still_queued_when_the_link_drops_are_dropped_and_logged(caplog
         assert lost == [(logging.WARNING, "link down: 2 queued command(s) not sent")]
 
     run(body, backoff_initial_s=0.01)
+
+
+def test_a_new_link_says_connecting_to_its_address_with_nothing_counted() -> None:
+    async def main() -> None:
+        watch = Watch()
+        url = "ws://127.0.0.1:9"
+        link = SurgeryLink(settings(url), watch.on_frame, watch.on_message, watch.on_state)
+        assert link.state == LinkMsg(state="connecting", surgery=url) and not link.up
+        assert (link.connects, link.attempts, link.retry_delay_s, link.bad_messages) == (0, 0, 0.0, 0)
+        assert link.refusals == {} and link._control is None and watch.states == []
+
+    asyncio.run(main())
+
+
+def test_a_long_reason_is_cut_to_the_500_characters_a_link_message_holds() -> None:
+    import socket
+
+    with socket.socket() as probe:  # a port nobody listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+
+    async def main() -> None:
+        watch = Watch()
+        url = f"ws://127.0.0.1:{port}/" + "a" * 600
+        link = SurgeryLink(settings(url, backoff_initial_s=60.0), watch.on_frame, watch.on_message, watch.on_state)
+        link.start()
+        try:
+            down = await watch.until(lambda: next((s for s in watch.states if s.state == "down"), None), "down")
+        finally:
+            await link.stop()
+        assert len(down.detail) == 500 and down.detail.startswith(f"cannot reach {url[:100]}")
+
+    asyncio.run(main())
+
+
+def test_ping_ids_wrap_at_2_to_the_32() -> None:
+    async def body(p: Peer, link: SurgeryLink, watch: Watch) -> None:
+        pings = [await get(p.pings) for _ in range(3)]
+        assert [q.id for q in pings] == [2**32 - 1, 0, 1]
+
+    async def main() -> None:
+        async with peer() as p:
+            watch = Watch()
+            link = SurgeryLink(settings(p.url), watch.on_frame, watch.on_message, watch.on_state, clock_ns=Ticks())
+            link._ping_id = 2**32 - 2  # the counter just before it wraps
+            link.start()
+            try:
+                await asyncio.wait_for(body(p, link, watch), scaled(30))
+            finally:
+                await link.stop()
+
+    asyncio.run(main())
