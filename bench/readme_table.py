@@ -130,15 +130,46 @@ def _stereo() -> Row:
     sparse = [r["shape"]["sparse"] for r in runs]
     bm = [r["shape"]["bm"] for r in runs]
     dist = [r["calibration"]["distance_mm"] for r in runs]
+    targets = d.get("targets", {})
+    missed = [k for k, v in targets.items() if not v["met"]]
+    verdict = (
+        f"; targets {'all met' if not missed else 'not met: ' + ', '.join(missed)} ({len(targets)} checked in code)"
+        if targets
+        else ""
+    )
+    both_ways = (
+        f", truth → reconstruction RMS {_range([s['truth_to_rec_rms_mm_median'] for s in sparse])} mm (worst frame "
+        f"covers {100 * min(s['coverage_min'] for s in sparse):.0f} % of the visible catheter)"
+        if all("truth_to_rec_rms_mm_median" in s for s in sparse)
+        else ""
+    )
     return (
         "stereo (simulated cameras, OpenCV's lens model)",
         f"calibration focal error ≤ {max(c['focal_err_pct'] for c in cams):.2f} %, principal point "
         f"≤ {max(c['pp_err_px'] for c in cams):.1f} px, RMS {_range([c['rms_px'] for c in cams])} px "
-        f"(paper {d['paper_rms_px']:.2f} on real lenses); tip error median "
+        f"(the simulator's lens is OpenCV's own model: not comparable with the paper's {d['paper_rms_px']:.2f} px on "
+        f"real lenses, see the next row); tip error median "
         f"{_range([s['tip_err_mm_median'] for s in sparse])} mm, centerline RMS "
-        f"{_range([s['centerline_rms_mm_median'] for s in sparse])} mm at {min(dist):.0f}–{max(dist):.0f} mm; "
-        f"sparse method {statistics.median(s['fps_one_core'] for s in sparse):.0f} frames/s of one core vs block "
-        f"matching {statistics.median(b['fps_one_core'] for b in bm):.0f}",
+        f"{_range([s['centerline_rms_mm_median'] for s in sparse])} mm{both_ways} at {min(dist):.0f}–{max(dist):.0f} "
+        f"mm; sparse method {statistics.median(s['fps_one_core'] for s in sparse):.0f} frames/s of one core vs block "
+        f"matching {statistics.median(b['fps_one_core'] for b in bm):.0f}{verdict}",
+        "`bench/stereo.py`",
+        ["stereo.json"],
+    )
+
+
+def _stereo_foreign_lens() -> Row:
+    d = _load("stereo.json")
+    fl = d["foreign_lens_500mm"]
+    cams = [(name, side, v[side]) for name, v in fl.items() for side in ("left", "right")]
+    return (
+        "calibration through lenses OpenCV's model does not contain (division model, equidistant fisheye; 500 mm)",
+        f"reprojection RMS {_range([c['rms_px'] for _, _, c in cams], '.2f')} px (paper {d['paper_rms_px']:.2f} px on "
+        f"real lenses), focal error ≤ {max(c['focal_err_pct'] for _, _, c in cams):.2f} %, principal point ≤ "
+        f"{max(c['pp_err_px'] for _, _, c in cams):.1f} px; but the fitted model's rays are off by up to "
+        f"{max(c['ray_err_px_max'] for _, _, c in cams):.1f} px across the image (median "
+        f"{_range([c['ray_err_px_median'] for _, _, c in cams], '.1f')} px): a low RMS does not say the lens is "
+        "modelled",
         "`bench/stereo.py`",
         ["stereo.json"],
     )
@@ -230,16 +261,25 @@ def _transmission() -> Row:
     cj = _load("transmission/china-japan/transmission.json")
     poor = _load("transmission/poor-link/transmission.json")
 
-    def ratios(d: Data) -> list[float]:
-        return [
-            i / c for i, c in zip(d["images"]["total_ms_per_run"], d["coordinates"]["total_ms_per_run"], strict=True)
-        ]
+    def ratios(d: Data, mode: str) -> list[float]:
+        return [i / c for i, c in zip(d["images"]["total_ms_per_run"], d[mode]["total_ms_per_run"], strict=True)]
 
+    if "coordinates_3d" not in cj:  # an older result: one ratio mixing payloads with and without the shape
+        return (
+            "transmission experiment (China–Japan preset)",
+            f"coordinates beat images on every run ({_range(ratios(cj, 'coordinates'))}×; "
+            f"{_range(ratios(poor, 'coordinates'))}× on the poor link); {cj['bytes_ratio']:.0f}× fewer bytes per frame",
+            "`telecath experiment transmission`",
+            ["transmission/china-japan/transmission.json", "transmission/poor-link/transmission.json"],
+        )
+    c3, p3 = cj["coordinates_3d"], poor["coordinates_3d"]
     return (
-        "transmission experiment (China–Japan preset)",
-        f"coordinates beat images on every run ({_range(ratios(cj))}×; {_range(ratios(poor))}× on the poor link); "
-        f"{cj['bytes_ratio']:.0f}× fewer bytes per frame ({cj['coordinates']['bytes_per_frame']:.0f} B with the 3D "
-        f"shape vs a {cj['images']['bytes_per_frame'] / 1000:.1f} kB JPEG)",
+        "transmission experiment, images (JPEG encode + send) vs coordinates (extract + send; 3D: + stereo)",
+        f"China–Japan: 2D coordinates {_range(ratios(cj, 'coordinates'))}× faster than images, 3D coordinates "
+        f"{_range(c3['ratio_time_per_run'])}×; poor link: 2D {_range(ratios(poor, 'coordinates'))}×, 3D "
+        f"{_range(p3['ratio_time_per_run'])}×; bytes per frame: JPEG {cj['images']['bytes_per_frame'] / 1000:.1f} kB, "
+        f"2D {cj['coordinates']['bytes_per_frame']:.0f} B, 3D {c3['bytes_per_frame']:.0f} B "
+        f"({c3['frames_without_shape'] + p3['frames_without_shape']} frames without a shape, left out of the 3D ratio)",
         "`telecath experiment transmission`",
         ["transmission/china-japan/transmission.json", "transmission/poor-link/transmission.json"],
     )
@@ -325,37 +365,73 @@ def _scene() -> Row:
     d = _load("scene.json")
     target = d["target"]
     handle = next(r for r in d["runs"] if r["mode"] == "fly-through" and r["camera_path"] == "handle")
+    page = [r for r in d["runs"] if r.get("page_camera_applied_ms_p99") is not None]
+    page_s = ""
+    if page:
+        w = max(page, key=lambda r: r["page_camera_applied_ms_p99"])
+        page_s = (
+            f"; in a real page (headless Chromium, software WebGL at {w['page_fps']:.0f} frames/s) the camera is "
+            f"applied p99 {w['page_camera_applied_ms_p99_plus_bound']:.0f} ms after the send with {w['clients']} "
+            "flying "
+            f"(median {w['page_camera_applied_ms_median']:.0f} ms, every frame counted, clock bound included)"
+        )
     return (
         f"3D view, {target['clients']} viewers in fly-through at {d['hz']:.0f} Hz",
         f"{100 * target['camera_delivered']:.1f} % of camera updates delivered, p99 "
-        f"{target['camera_delay_ms_p99']:.1f} ms to the socket (viser's per-client camera setters: "
-        f"{100 * handle['camera_delivered']:.1f} %, p99 {handle['camera_delay_ms_p99']:.0f} ms)",
+        f"{target['camera_delay_ms_p99']:.1f} ms to the socket, pooled over {d['repeats']} passes (viser's per-client "
+        f"camera setters: {100 * handle['camera_delivered']:.1f} %, p99 {handle['camera_delay_ms_p99']:.0f} ms)"
+        + page_s,
         "`bench/scene.py`",
         ["scene.json"],
     )
 
 
 def _load_row() -> Row:
-    d, nice = _load("load.json"), _load("load_nice-10.json")
+    d = _load("load.json")
     cuts = d["link_cut"]
     freeze = next(v for k, v in cuts.items() if k.startswith("freeze"))
     kill = next(v for k, v in cuts.items() if k.startswith("kill"))
     return (
         f"{d['load']['observers']} observers + 1 controller at 30 Hz",
         f"fan-out p99 {_ms(d['load']['p99_ms'])} ms ({d['soak']['seconds']:.0f} s soak "
-        f"{_ms(d['soak']['p99_ms'])} ms), memory {'flat' if d['soak']['flat'] else 'growing'}"
-        + (
-            f" (slope {d['soak']['rss_slope_mb_per_min']:.2f} MB/min, target ≤ {d['soak']['slope_target_mb_per_min']})"
-            if "rss_slope_mb_per_min" in d["soak"]
-            else " (no slope: this result predates the slope test)"
-        )
-        + ", "
+        f"{_ms(d['soak']['p99_ms'])} ms), memory {'flat' if d['soak']['flat'] else 'growing'}" + _slope(d) + ", "
         f"{d['recording']['missing_from_recording']} frames missing from the recording, stop "
         f"{freeze['stop_after_last_sent_ms']:.0f} ms (frozen link) / {kill['stop_after_last_sent_ms']:.0f} ms (killed) "
-        f"after the last command; with `--nice -10`: p99 {nice['load']['p99_ms']:.0f} ms "
-        f"(soak {nice['soak']['p99_ms']:.0f} ms)",
+        "after the last command",
         "`bench/load.py`",
-        ["load.json", "load_nice-10.json"],
+        ["load.json"],
+    )
+
+
+def _slope(d: Data) -> str:
+    s = d["soak"]
+    if "rss_slope_mb_per_min" not in s:
+        return " (no slope: this result predates the slope test)"
+    ok = s["rss_slope_mb_per_min"] <= s["slope_target_mb_per_min"]
+    return (
+        f" (slope {s['rss_slope_mb_per_min']:.2f} MB/min over {s['seconds'] / 60:.0f} min, target ≤ "
+        f"{s['slope_target_mb_per_min']}: {'met' if ok else 'NOT met'})"
+    )
+
+
+def _load_nice() -> Row:
+    d = _load("load_nice-10.json")
+    cuts = d["link_cut"]
+    freeze = next(v for k, v in cuts.items() if k.startswith("freeze"))
+    kill = next(v for k, v in cuts.items() if k.startswith("kill"))
+    met = d["targets_met"]
+    missed = [k for k, v in met.items() if not v]
+    return (
+        f"the same with `--nice -10` (ahead of the machine's other jobs): {d['load']['observers']} observers",
+        f"fan-out p99 {_ms(d['load']['p99_ms'])} ms (baseline, 1 observer: "
+        f"{_ms(d['baseline_1_observer']['p99_ms'])} ms; {d['soak']['seconds']:.0f} s soak "
+        f"{_ms(d['soak']['p99_ms'])} ms)"
+        + _slope(d)
+        + f", {d['recording']['missing_from_recording']} frames missing from the recording, stop "
+        f"{freeze['stop_after_last_sent_ms']:.0f} / {kill['stop_after_last_sent_ms']:.0f} ms (frozen / killed); "
+        f"targets {'all met' if not missed else 'not met: ' + ', '.join(missed)}",
+        "`bench/load.py --nice -10`",
+        ["load_nice-10.json"],
     )
 
 
@@ -431,10 +507,26 @@ def _sim_record() -> Row:
     )
 
 
+def _mutation() -> Row:
+    d = _load("mutation.json")
+    mods = d["modules"]
+    low = d["below_minimum"]
+    return (
+        "mutation testing of the safety-critical cores (mutmut)",
+        f"{d['all']['score_pct']:.1f} % of {d['all']['tested']} mutants killed; per module "
+        + ", ".join(f"{Path(m).stem} {v['score_pct']:.1f} %" for m, v in mods.items())
+        + f"; target ≥ {d['minimum_pct']:g} % in every module: "
+        + ("met" if not low else "not met (" + ", ".join(Path(m).stem for m in low) + ")"),
+        "`scripts/mutation`",
+        ["mutation.json"],
+    )
+
+
 ROWS: list[Callable[[], Row]] = [
     _telemetry_size,
     _tracking,
     _stereo,
+    _stereo_foreign_lens,
     _tracking_matrix,
     _stereo_matrix,
     _pose,
@@ -447,9 +539,11 @@ ROWS: list[Callable[[], Row]] = [
     _kernels,
     _scene,
     _load_row,
+    _load_nice,
     _drive,
     _stop,
     _igtl,
+    _mutation,
 ]
 
 
