@@ -58,3 +58,20 @@ def test_reasons_and_rearming_exactly() -> None:
     assert w.check(300 * MS, moving=False) is None  # not moving: nothing to stop, and it stays armed
     assert w.check(300 * MS, moving=True) == "watchdog: no command for 100 ms while moving (limit 100 ms)"
     assert w.check(900 * MS, moving=True) is None and w.fired_count == 3
+
+
+def test_without_a_speed_the_watchdog_assumes_standing_still() -> None:
+    """A small budget (0.05 mm: 50 ms at 1 mm/s) tells "no speed given" (the full window) from any speed."""
+    w = Watchdog(100, coast_budget_mm=0.05)
+    assert w.window_ns() == 100 * MS and w.window_ns(1.0) == 50 * MS
+    w.feed(0)
+    assert w.deadline_ns() == 100 * MS and w.deadline_ns(1.0) == 50 * MS
+    assert w.check(60 * MS, moving=True) is None  # the 100 ms window, not the 50 ms of 1 mm/s
+    assert w.check(100 * MS, moving=True) == "watchdog: no command for 100 ms while moving (limit 100 ms)"
+
+
+def test_the_shortened_window_is_budget_over_speed_in_whole_nanoseconds() -> None:
+    w = Watchdog(100, coast_budget_mm=0.8)
+    assert w.window_ns(8.000000004) == 99_999_999  # just above the budget speed: already shortened
+    speeds = [8.5 + 0.0137 * i for i in range(2000)]
+    assert [w.window_ns(v) for v in speeds] == [int(0.8 / v * 1e9) for v in speeds]
