@@ -404,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     if doc_matrix is not None:
         doc["matrix"] = doc_matrix
+    elif args.out.exists() and "matrix" in (prev := json.loads(args.out.read_text())):
+        doc["matrix"] = prev["matrix"]  # --no-matrix keeps the stored matrix, as --matrix-only keeps the table
     write_results(args.out, doc, quick=args.quick)
     print(f"wrote {args.out}")
     return 0
