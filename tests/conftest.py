@@ -77,6 +77,17 @@ def wait_until(predicate: Callable[[], Any], seconds: float, what: str, interval
         time.sleep(interval_s)
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Files with a ``slow`` test first, then files with a ``browser`` test, then the rest (each in collection
+    order). scripts/test runs pytest-xdist with ``--dist loadfile``, which hands out whole files in this order:
+    the long files start early on both workers instead of one of them finishing alone at the end."""
+    rank: dict[Any, int] = {}
+    for item in items:
+        r = 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("browser") else 2
+        rank[item.path] = min(rank.get(item.path, 2), r)
+    items.sort(key=lambda item: rank[item.path])  # stable: a file's own tests keep their order
+
+
 @pytest.hookimpl(wrapper=True, tryfirst=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Any:
     """pytest-timeout's per-test limit (pyproject's ``timeout``, or a test's ``@pytest.mark.timeout``) scales

@@ -56,6 +56,7 @@ def test_replay_reproduces_the_recorded_path(
 
 
 @pytest.mark.timeout(240)  # two viser pages rendered on the CPU
+@pytest.mark.slow
 def test_replay_page_opens_the_session_in_3d(
     surgery: Any, operation: Any, browser: Any, tmp_path: Path, tmo: Callable[[float], float], wait: Any
 ) -> None:

@@ -126,6 +126,7 @@ def small_page(browser: Any) -> Iterator[Any]:
         context.close()
 
 
+@pytest.mark.slow  # SwiftShader renders the 3D view on the CPU
 @pytest.mark.timeout(240)
 def test_scene_view_connects_shows_nodes_and_flies(
     scene: tuple[SceneServer, Any], small_page: Any, tmo: Callable[[float], float]

@@ -15,6 +15,7 @@ from app.scene.scene_gui import NODE_NAMES
 pytestmark = pytest.mark.browser
 
 
+@pytest.mark.slow  # SwiftShader renders the 3D view on the CPU
 @pytest.mark.timeout(300)
 def test_page_shows_the_3d_view_through_the_sites_own_port(
     surgery: Callable[..., Any],

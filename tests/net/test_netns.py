@@ -174,6 +174,7 @@ def test_tcp_stream_survives_3pct_loss_in_order(link3: KernelLink, tmo: Callable
 
 
 @needs_kernel
+@pytest.mark.slow
 def test_site_link_over_kernel_loss(
     link3: KernelLink,
     operation: Callable[..., Any],

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import httpx
+import pytest
 
 from app.demo import DemoUrls, ready_lines
 
@@ -38,6 +39,7 @@ def test_ready_lines_label_the_instructor_link_and_print_a_random_key() -> None:
     assert any("link token (surgery site): random, not shown; export TELECATH_LINK_TOKEN" in ln for ln in lines)
 
 
+@pytest.mark.slow  # both sites in a subprocess
 def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], float], tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "TELECATH_LINK_TOKEN"}  # the demo makes its own
     env["TELECATH_INSTRUCTOR_KEY"] = key = "demo-instructor-key-0123456789"  # honoured, as docs/configuration.md says

@@ -332,6 +332,7 @@ def test_replay3d_endpoint_without_a_recording(surgery: Callable[..., Any], oper
     assert r.status_code == 404 and "not recording" in r.json()["detail"]
 
 
+@pytest.mark.slow
 def test_replay3d_of_a_live_simulated_session(
     surgery: Callable[..., Any], operation: Callable[..., Any], tmp_path: Path
 ) -> None:

@@ -208,6 +208,7 @@ def test_restarted_surgery_site_refuses_motion_until_armed(surgery: Any, operati
         inst.close()
 
 
+@pytest.mark.slow  # an operation site subprocess per test
 @pytest.mark.parametrize(
     ("sig", "expected"),
     [(signal.SIGKILL, ("link_stop", "hold")), (signal.SIGSTOP, ("hold",))],
@@ -266,6 +267,7 @@ def test_operation_site_lost_while_inserting(
         ctl.close()
 
 
+@pytest.mark.slow
 def test_recording_survives_operation_site_kill(
     surgery: Any,
     operation_process: Callable[..., OperationProcess],

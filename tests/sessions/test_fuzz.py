@@ -192,6 +192,7 @@ OTHER_THREADS_RANDOM = pytest.mark.filterwarnings(
 )
 
 
+@pytest.mark.slow  # 1000 messages over a real socket
 @OTHER_THREADS_RANDOM
 @FUZZ
 @given(case=cases)
@@ -199,6 +200,7 @@ def test_fuzz_browser_socket(live: dict[str, Any], case: str | bytes) -> None:
     live["browser_probe"].send_and_check(case)
 
 
+@pytest.mark.slow  # 1000 messages over a real socket
 @OTHER_THREADS_RANDOM
 @FUZZ
 @given(case=cases)

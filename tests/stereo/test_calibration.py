@@ -10,6 +10,7 @@ from app.stereo.calibration import Detection, board_points, calibrate_camera, de
 from app.stereo.simcal import INNER, SQUARE_MM
 
 
+@pytest.mark.slow  # the session's simulated calibration (tests/stereo/conftest.py)
 def test_calibration_recovers_the_simulators_intrinsics(sim_cal, sim_cameras) -> None:
     for res, cam in ((sim_cal.result.left, sim_cameras[0]), (sim_cal.result.right, sim_cameras[1])):
         K = res.camera.K

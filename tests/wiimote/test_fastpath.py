@@ -27,6 +27,7 @@ def _run(enabled: bool, monkeypatch: pytest.MonkeyPatch) -> list[np.ndarray | No
     return out
 
 
+@pytest.mark.slow  # numba's compile of the kernels on a fresh clone (then its on-disk cache)
 def test_compiled_pipeline_matches_the_numpy_reference(monkeypatch):
     fastpath.warm_up()
     assert fastpath.active()
