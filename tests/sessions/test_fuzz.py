@@ -152,7 +152,9 @@ def live() -> Iterator[dict[str, Any]]:
     token = links["instructor"].split("#join=")[1]
     # The probes' sockets live as long as the module's servers (opened here, closed at its teardown): a
     # connection a test opened and left to the next would count as its leak (tests/leaks.py).
-    browser = connect(o.ws_url + "/ws", compression=None, open_timeout=scaled(5), max_size=None)
+    # ping_interval=None: the probes' own keepalive (a pong within 20 s) is not under test, and on a loaded machine
+    # with a second test worker it closed the probe with 1011 mid-fuzz; every case ends in a ping/pong of its own.
+    browser = connect(o.ws_url + "/ws", compression=None, open_timeout=scaled(5), max_size=None, ping_interval=None)
     browser.send(dump_message(JoinMsg(token=token, name="fuzzer")))
     control = connect(
         s.ws_url + "/ws/control",
@@ -160,6 +162,7 @@ def live() -> Iterator[dict[str, Any]]:
         compression=None,
         open_timeout=scaled(5),
         max_size=None,
+        ping_interval=None,
     )
     try:
         yield {
