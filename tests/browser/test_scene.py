@@ -1,10 +1,13 @@
 """The viser 3D view in Debian Chromium: it connects, the scene nodes exist, and the fly-through camera follows the
-tip and turns with the (simulated) Wiimote. Saves docs/img/scene_overview.png and docs/img/scene_flythrough.png."""
+tip and turns with the (simulated) Wiimote. With ``TELECATH_DOCS_IMG=1`` it saves docs/img/scene_overview.png and
+docs/img/scene_flythrough.png (the pictures in docs/scene.md); otherwise its screenshots go to a temporary folder, so
+a test run never changes the checkout."""
 
 from __future__ import annotations
 
 import asyncio
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -22,6 +25,11 @@ from app.viewer.scene_gui import NODE_NAMES
 
 pytestmark = pytest.mark.browser
 DOCS_IMG = Path(__file__).resolve().parents[2] / "docs" / "img"
+
+
+def _shots(tmp_path: Path) -> Path:
+    """Where the screenshots go: docs/img when ``TELECATH_DOCS_IMG=1`` asks to refresh the docs, else ``tmp_path``."""
+    return DOCS_IMG if os.environ.get("TELECATH_DOCS_IMG") == "1" else tmp_path
 
 
 class _Site:
@@ -129,7 +137,7 @@ def small_page(browser: Any) -> Iterator[Any]:
 @pytest.mark.slow  # SwiftShader renders the 3D view on the CPU
 @pytest.mark.timeout(240)
 def test_scene_view_connects_shows_nodes_and_flies(
-    scene: tuple[SceneServer, Any], small_page: Any, tmo: Callable[[float], float]
+    scene: tuple[SceneServer, Any], small_page: Any, tmo: Callable[[float], float], tmp_path: Path
 ) -> None:
     sc, left = scene
     page = small_page
@@ -155,8 +163,9 @@ def test_scene_view_connects_shows_nodes_and_flies(
     # and, under load, never became "stable" for Playwright's click (the test timed out there on a busy machine).
     page.add_style_tag(content=".mantine-Notification-root, .mantine-Notifications-root { display: none !important; }")
     page.wait_for_timeout(500)  # let the last frames render for the picture (not synchronisation)
-    DOCS_IMG.mkdir(parents=True, exist_ok=True)
-    shot = DOCS_IMG / "scene_overview.png"
+    out = _shots(tmp_path)
+    out.mkdir(parents=True, exist_ok=True)
+    shot = out / "scene_overview.png"
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 20_000, "the overview screenshot looks empty"
 
@@ -204,6 +213,6 @@ def test_scene_view_connects_shows_nodes_and_flies(
     wm.yaw_deg = 4.0  # a gentler look for the picture
     sc.on_pose(wm.sample(time.monotonic_ns()))
     page.wait_for_timeout(600)
-    shot = DOCS_IMG / "scene_flythrough.png"
+    shot = out / "scene_flythrough.png"
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 20_000
