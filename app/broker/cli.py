@@ -9,6 +9,8 @@ runs until Ctrl-C. Sites join with ``--broker URL --rig NAME --broker-credential
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
 from pathlib import Path
 
 from app.broker.server import BrokerServer
@@ -20,26 +22,31 @@ def _run(args: argparse.Namespace) -> int:
     b = BrokerServer(
         Path(args.data), host=args.host, port=args.port, tls_cert=args.tls_cert, tls_key=args.tls_key, ca=args.tls_ca
     )
-    b.start()
-    print(f"telecath broker (nats-server) on {b.url}", flush=True)
-    print(f"  credentials: {b.credentials_dir}/{{surgery,operation,viewer}}.json (hand each site its own)", flush=True)
-    print(
-        f"  surgery site:   telecath surgery-site --broker {b.url} --rig RIG "
-        f"--broker-credentials {b.credentials('surgery')}",
-        flush=True,
-    )
-    print(
-        f"  operation site: telecath operation-site --broker {b.url} --rig RIG --site-name CITY "
-        f"--broker-credentials {b.credentials('operation')}",
-        flush=True,
-    )
+    # Ctrl-C or SIGTERM at any moment (also while starting or printing) ends in b.stop(): the handlers only set
+    # an event, so no KeyboardInterrupt can skip the cleanup and leave nats-server running.
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        assert b.proc is not None
-        b.proc.wait()  # until nats-server exits, or Ctrl-C
-    except KeyboardInterrupt:
-        pass
+        b.start()
+        print(f"telecath broker (nats-server) on {b.url}", flush=True)
+        creds = f"{b.credentials_dir}/{{surgery,operation,viewer}}.json"
+        print(f"  credentials: {creds} (hand each site its own)", flush=True)
+        print(
+            f"  surgery site:   telecath surgery-site --broker {b.url} --rig RIG "
+            f"--broker-credentials {b.credentials('surgery')}",
+            flush=True,
+        )
+        print(
+            f"  operation site: telecath operation-site --broker {b.url} --rig RIG --site-name CITY "
+            f"--broker-credentials {b.credentials('operation')}",
+            flush=True,
+        )
+        while not stop.is_set() and b.running:  # until Ctrl-C / SIGTERM, or nats-server exits
+            stop.wait(0.25)
     finally:
         b.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 

@@ -100,3 +100,47 @@ def test_telecath_broker_prints_its_url_and_credentials_and_stops_on_ctrl_c(
                 proc.wait()
             if proc.stdout is not None:
                 proc.stdout.close()
+
+
+def _servers_for(data: Path) -> list[int]:
+    """Pids of live nats-server processes started with a config under ``data``."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if cmd and cmd[0].endswith(b"nats-server") and any(str(data).encode() in a for a in cmd):
+                pids.append(int(d.name))
+    return pids
+
+
+def test_ctrl_c_stops_nats_server_too_when_started_with_sigint_ignored(
+    tmo: Callable[[float], float], tmp_path: Path
+) -> None:
+    """``telecath broker`` started the way a CI job or ``cmd &`` starts it, with SIGINT ignored (inherited through
+    exec), still stops on Ctrl-C, and takes its nats-server with it (two CI runs waited 56-64 s here: Python keeps
+    an inherited SIG_IGN, so no KeyboardInterrupt came)."""
+    data = tmp_path / "b"
+    argv = [sys.executable, "-m", "app.cli", "broker", "--port", "0", "--data", str(data)]
+    proc = subprocess.Popen(
+        argv,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().startswith("telecath broker (nats-server) on nats://")
+        assert _servers_for(data), "nats-server is not running although the URL was printed"
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(tmo(30)) == 0
+        assert _servers_for(data) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if proc.stdout is not None:
+            proc.stdout.close()
