@@ -13,7 +13,7 @@ neutral pose before the first), and ``buttons`` stay live.
 Usage (the scene helper)::
 
     sim = SimulatedWiimote()                       # or: WiimoteReader(hid_opener())
-    stream = WiimotePoseStream(sim)                # default beacon, calibrated solver, two-model (IMM) filter
+    stream = WiimotePoseStream(sim)                # default beacon, calibrated solver, one-model Kalman filter
     stream.start(asyncio.get_running_loop(), on_sample)   # on_sample(PoseSample) runs on the loop
     sim.nudge(dz=10)                               # 10 mm toward the beacon; thread-safe
     stream.latest()                                # newest PoseSample or None
@@ -92,7 +92,7 @@ class WiimotePoseStream:
         device: WiimoteReader | SimulatedWiimote,
         beacon: Beacon | None = None,
         solver: PoseSolver | None = None,
-        filter: PoseKalman | PoseIMM | str | None = "imm",
+        filter: PoseKalman | PoseIMM | str | None = "kalman",
         camera: IRCamera = PAPER_CAMERA,
         sigma_px: float = 0.58,
     ) -> None:
