@@ -44,7 +44,8 @@ def test_demo_broker_prints_both_labelled_instructor_links(tmo: Callable[[float]
         lines: list[str] = []
         deadline = time.monotonic() + tmo(60)
         while not any(line.startswith("lyon instructor: ") for line in lines):
-            assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
+            if time.monotonic() >= deadline or proc.poll() is not None:  # a wait that gave up, not a timing
+                pytest.fail("".join(lines))
             lines.append(proc.stdout.readline())
         text = "".join(lines)
         links = dict(re.findall(r"^(milan|lyon) instructor: (http://127\.0\.0\.1:\d+/)#join=\S+", text, re.M))
@@ -61,7 +62,8 @@ def test_demo_broker_prints_both_labelled_instructor_links(tmo: Callable[[float]
 
         deadline = time.monotonic() + tmo(30)
         while lease("milan")["held_here"] is not True:
-            assert time.monotonic() < deadline, lease("milan")
+            if time.monotonic() >= deadline:  # a wait that gave up, not a timing
+                pytest.fail(lease("milan"))
             time.sleep(0.05)
         assert lease("lyon")["holder"] == "milan" and lease("lyon")["held_here"] is False
     finally:

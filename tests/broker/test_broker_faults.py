@@ -11,6 +11,7 @@ from typing import Any
 
 import httpx
 import nats
+import pytest
 from websockets.sync.client import ClientConnection
 
 from app.broker.server import BrokerServer
@@ -35,7 +36,8 @@ def _drive_until_moved(c: ClientConnection, world: Any, seq: int, timeout: float
     start = world.update(time.monotonic_ns()).depth_mm
     deadline = time.monotonic() + timeout
     while world.update(time.monotonic_ns()).depth_mm < start + 1.0:
-        assert time.monotonic() < deadline, "the catheter did not move"
+        if time.monotonic() >= deadline:  # a wait that gave up, not a timing
+            pytest.fail("the catheter did not move")
         c.send(command(seq, 10.0))
         seq += 1
         recv_frame(c, timeout, skip_images=True)
