@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import pytest
 from websockets.sync.client import ClientConnection, connect
 
 from app.protocol.image_frame import KIND_IMAGE
@@ -136,7 +137,8 @@ def drive_until_tip_moves(
         assert frame.tip_px is not None and start.tip_px is not None, "a frame without a 2D tip"
         if frame.tip_px[0] >= start.tip_px[0] + px:
             return frame, seq
-        assert time.monotonic() < deadline, "the tip did not advance"
+        if time.monotonic() >= deadline:
+            pytest.fail("the tip did not advance")
         seq += 1
         ctl.send(command(seq, 15.0))
         frame = recv_frame(tel, timeout)

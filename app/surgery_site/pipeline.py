@@ -28,10 +28,12 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, slots=True)
 class CommandRecord:
-    """The last command the manipulator applied: its sequence number and when (surgery clock, ns)."""
+    """The last command the manipulator applied: its sequence number, when it arrived (the time the watchdog's
+    window runs from) and when it was applied (surgery clock, ns)."""
 
     seq: int = 0
     t_applied_ns: int = 0
+    t_arrived_ns: int = 0
 
 
 class Pipeline:

@@ -364,7 +364,7 @@ class SurgerySite:
                 self.announce(ev)
         # The operation site's seq-0 safe stops are not commands of the operator; a late command was not applied.
         if msg.seq > 0 and self.gate.late == late:
-            self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns())
+            self.last_command = CommandRecord(seq=msg.seq, t_applied_ns=self.clock_ns(), t_arrived_ns=now_ns)
 
     def overtaken(self, msgs: list[CommandMsg | ControlMsg]) -> None:
         """Messages a later stop overtook before they were applied (app/inbound.py): never applied; counted."""

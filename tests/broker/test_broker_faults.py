@@ -153,7 +153,8 @@ def test_a_slow_browser_delays_nobody(broker_surgery: Any, broker_operation: Any
             ids: dict[str, list[int]] = {"a": [], "b": []}
             t_give_up = time.monotonic() + tmo(30)
             while stalled_client.dropped_frames < 60:  # 60 frames the stalled browser never got
-                assert time.monotonic() < t_give_up, "the stalled client never stalled: the test proves nothing"
+                if time.monotonic() >= t_give_up:
+                    pytest.fail("the stalled client never stalled: the test proves nothing")
                 for key, c in (("a", fast_a), ("b", fast_b)):
                     ids[key].append(recv_frame(c, tmo(10)).frame_id)
         assert s.site.frames > 0

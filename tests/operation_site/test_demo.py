@@ -68,7 +68,8 @@ def test_demo_prints_url_serves_page_and_stops_on_ctrl_c(tmo: Callable[[float], 
         lines: list[str] = []
         deadline = time.monotonic() + tmo(30)
         while not any(line.startswith("instructor: ") for line in lines):
-            assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
+            if time.monotonic() >= deadline or proc.poll() is not None:
+                pytest.fail("".join(lines))
             lines.append(proc.stdout.readline())
         text = "".join(lines)
         page = re.search(r"^instructor: (http://127\.0\.0\.1:\d+/\S*#join=\S+)", text, re.M)

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import pytest
 from websockets.sync.client import ClientConnection
 
 from app.interfaces import Frame, Shape3D
@@ -191,7 +192,8 @@ def test_stalled_browser_does_not_delay_another(
             t_give_up = time.monotonic() + tmo(20)
             # Keep reading until the stalled client has been skipping frames for a full second.
             while t_stalled is None or time.monotonic() < t_stalled + 1.0:
-                assert time.monotonic() < t_give_up, "the stalled client never stalled: the test proves nothing"
+                if time.monotonic() >= t_give_up:
+                    pytest.fail("the stalled client never stalled: the test proves nothing")
                 m = b.recv(timeout=tmo(2))
                 if not isinstance(m, bytes):
                     continue

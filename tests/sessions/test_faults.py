@@ -131,7 +131,8 @@ def _drive_until_moved(c: ClientConnection, world: Any, seq: int, timeout: float
     start = world.update(time.monotonic_ns()).depth_mm
     deadline = time.monotonic() + timeout
     while world.update(time.monotonic_ns()).depth_mm < start + 1.0:
-        assert time.monotonic() < deadline, "the catheter did not move"
+        if time.monotonic() >= deadline:
+            pytest.fail("the catheter did not move")
         c.send(command(seq, 10.0))
         seq += 1
         recv_frame(c, timeout, skip_images=True)

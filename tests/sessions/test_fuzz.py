@@ -124,7 +124,8 @@ class Probe:
         self.codes = []
         deadline = time.monotonic() + scaled(5)
         while True:
-            assert time.monotonic() < deadline, f"no pong after {case!r}: the connection stopped serving"
+            if time.monotonic() >= deadline:
+                pytest.fail(f"no pong after {case!r}: the connection stopped serving")
             m = self.conn.recv(timeout=scaled(5))
             if isinstance(m, bytes):
                 continue

@@ -13,6 +13,7 @@ from typing import Any
 import cv2
 import httpx
 import numpy as np
+import pytest
 from websockets.sync.client import ClientConnection
 
 from app.protocol.image_frame import KIND_IMAGE, decode_image_frame
@@ -83,7 +84,8 @@ def test_sim_world_is_driven_into_a_branch_by_commands_only(
                 seq += 1
                 ctl.send(command(seq, insert, rotate))
                 recv_frame(tel, tmo(5), skip_images=True)  # paced by the frames, ~30 Hz
-                assert time.monotonic() < deadline, f"did not reach {target}: {truth['path']}"
+                if time.monotonic() >= deadline:
+                    pytest.fail(f"did not reach {target}: {truth['path']}")
             ctl.send(dump_message(StopMsg(seq=seq + 1)))
             assert not sync(ctl, tmo(5))  # no command was refused
     assert truth["path"] == ["descending_aorta", "aortic_arch", target]
@@ -271,12 +273,14 @@ def test_watchdog_holds_within_150_ms_of_the_last_command_when_the_link_is_cut(
             assert ev["kind"] == "hold", ev
             # At 10 mm/s the window is 0.8 mm / 10 mm/s = 80 ms (not the whole 100 ms), checked at its deadline;
             # how soon the hold comes on a busy machine is bench/stop.py's figure, not a test's.
-            quiet_ms = (ev["t_ns"] - s.site.last_command.t_applied_ns) / 1e6
-            # (the window runs from the command's arrival, a fraction of a ms before it was applied)
-            assert "within the 80 ms watchdog window" in ev["detail"] and quiet_ms >= 79, (quiet_ms, ev["detail"])
+            # The window runs from the command's arrival (on a loaded machine it was applied 1.5 ms later), so the
+            # hold never comes before arrival + 80 ms.
+            quiet_ms = (ev["t_ns"] - s.site.last_command.t_arrived_ns) / 1e6
+            assert "within the 80 ms watchdog window" in ev["detail"] and quiet_ms >= 80, (quiet_ms, ev["detail"])
             wait_rest = time.monotonic() + tmo(5)
             while s.site.world.update(time.monotonic_ns()).insert_mm_s != 0:  # braking at 1000 mm/s²
-                assert time.monotonic() < wait_rest, "the catheter did not come to rest after the hold"
+                if time.monotonic() > wait_rest:
+                    pytest.fail("the catheter did not come to rest after the hold")
                 recv_frame(tel, tmo(5), skip_images=True)
             st = recv_json(tel, lambda d: d["type"] == "status" and d["state"]["holding"], tmo(5))
             assert st["state"]["armed"] and "link stalled" in s.site.world.update(time.monotonic_ns()).stopped_reason
@@ -427,7 +431,8 @@ def test_image_frames_reach_a_browser_through_the_operation_site(sites: Any, tmo
             m = b.recv(timeout=tmo(5))
             if isinstance(m, bytes) and m[1] == KIND_IMAGE:
                 break
-            assert time.monotonic() < deadline, "no image frame reached the browser"
+            if time.monotonic() >= deadline:
+                pytest.fail("no image frame reached the browser")
         img = decode_image_frame(m)
         assert img.relay is not None and img.relay.t_received_ns <= img.relay.t_relayed_ns
         assert img.camera == "front" and len(img.jpeg) > 10_000
