@@ -155,7 +155,12 @@ def live() -> Iterator[dict[str, Any]]:
     # connection a test opened and left to the next would count as its leak (tests/leaks.py).
     # ping_interval=None: the probes' own keepalive (a pong within 20 s) is not under test, and on a loaded machine
     # with a second test worker it closed the probe with 1011 mid-fuzz; every case ends in a ping/pong of its own.
-    browser = connect(o.ws_url + "/ws", compression=None, open_timeout=scaled(5), max_size=None, ping_interval=None)
+    # max_queue=None: between tests nobody reads a probe, and with websockets' default high-water mark (16 frames,
+    # half a second of telemetry) its reader thread stopped reading, so it no longer answered the server's own
+    # keepalive pings and, at load 14, the operation site dropped the socket before the next test used it.
+    browser = connect(
+        o.ws_url + "/ws", compression=None, open_timeout=scaled(5), max_size=None, ping_interval=None, max_queue=None
+    )
     browser.send(dump_message(JoinMsg(token=token, name="fuzzer")))
     control = connect(
         s.ws_url + "/ws/control",
@@ -164,6 +169,7 @@ def live() -> Iterator[dict[str, Any]]:
         open_timeout=scaled(5),
         max_size=None,
         ping_interval=None,
+        max_queue=None,
     )
     try:
         yield {
