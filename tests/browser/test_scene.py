@@ -27,9 +27,18 @@ pytestmark = pytest.mark.browser
 DOCS_IMG = Path(__file__).resolve().parents[2] / "docs" / "img"
 
 
+def _docs_img() -> bool:
+    return os.environ.get("TELECATH_DOCS_IMG") == "1"
+
+
 def _shots(tmp_path: Path) -> Path:
     """Where the screenshots go: docs/img when ``TELECATH_DOCS_IMG=1`` asks to refresh the docs, else ``tmp_path``."""
-    return DOCS_IMG if os.environ.get("TELECATH_DOCS_IMG") == "1" else tmp_path
+    return DOCS_IMG if _docs_img() else tmp_path
+
+
+# The docs' pictures are 960x600; the test's own page is a quarter of that: SwiftShader renders on the CPU, so
+# every follower frame and screenshot costs a quarter as much (the test took 24 s of a quiet 2-core run at 960x600).
+VIEWPORT = {"width": 960, "height": 600} if _docs_img() else {"width": 480, "height": 300}
 
 
 class _Site:
@@ -113,6 +122,11 @@ def _drive(sc: SceneServer, left: Any, upto: int, step: int = 4, branch: str = "
     return last
 
 
+def _min_png_bytes() -> int:
+    """A rendered scene's PNG is larger than a blank page's: 20 kB at 960x600, scaled by the pixel count."""
+    return 20_000 * VIEWPORT["width"] * VIEWPORT["height"] // (960 * 600)
+
+
 def _camera(page: Any) -> dict[str, Any]:
     return page.evaluate(
         """() => { const m = window.__viserMutable; const c = m.camera;
@@ -126,8 +140,8 @@ def _camera(page: Any) -> dict[str, Any]:
 
 @pytest.fixture
 def small_page(browser: Any) -> Iterator[Any]:
-    """A 960x600 page: SwiftShader renders on the CPU, and the follower waits on animation frames."""
-    context = browser.new_context(viewport={"width": 960, "height": 600})
+    """A small page (:data:`VIEWPORT`): SwiftShader renders on the CPU, and the follower waits on animation frames."""
+    context = browser.new_context(viewport=VIEWPORT)
     try:
         yield context.new_page()
     finally:
@@ -167,7 +181,7 @@ def test_scene_view_connects_shows_nodes_and_flies(
     out.mkdir(parents=True, exist_ok=True)
     shot = out / "scene_overview.png"
     page.screenshot(path=str(shot))
-    assert shot.stat().st_size > 20_000, "the overview screenshot looks empty"
+    assert shot.stat().st_size > _min_png_bytes(), "the overview screenshot looks empty"
 
     # Fly-through: the page's camera sits on the shared eye node (it follows every animation frame).
     (cid,) = sc.viewer_ids
@@ -200,9 +214,10 @@ def test_scene_view_connects_shows_nodes_and_flies(
     assert 25 < ang < 35, ang
     # Mouse fallback: a drag on the canvas turns this page's view (locally, no server round trip).
     d0 = np.asarray(_camera(page)["dir"])
-    page.mouse.move(400, 400)
+    cx, cy = VIEWPORT["width"] // 2, VIEWPORT["height"] // 2
+    page.mouse.move(cx - 40, cy)
     page.mouse.down()
-    page.mouse.move(480, 400, steps=8)
+    page.mouse.move(cx + 40, cy, steps=8)
     page.mouse.up()
     page.wait_for_function("""() => { const s = window.__telecathFly; return s.dyaw > 15; }""", timeout=t)
     f1 = page.evaluate("() => window.__telecathFly.frames")
@@ -215,4 +230,4 @@ def test_scene_view_connects_shows_nodes_and_flies(
     page.wait_for_timeout(600)
     shot = out / "scene_flythrough.png"
     page.screenshot(path=str(shot))
-    assert shot.stat().st_size > 20_000
+    assert shot.stat().st_size > _min_png_bytes()
