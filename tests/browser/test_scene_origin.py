@@ -28,7 +28,8 @@ def test_page_shows_the_3d_view_through_the_sites_own_port(
     o = operation(surgery(), components=(sc,))
     wait(lambda: sc.server is not None, 30, "the 3D view to start")
     t = int(tmo(60) * 1000)
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    # (a small window: SwiftShader renders viser's canvas on the CPU, and at 1280x800 it starved the page under load)
+    ctx = browser.new_context(viewport={"width": 800, "height": 500})
     try:
         page = ctx.new_page()
         sockets: list[str] = []
@@ -38,8 +39,14 @@ def test_page_shows_the_3d_view_through_the_sites_own_port(
         page.goto(o.join_url("trainee"))
         page.wait_for_function("() => telecath.scene3d && telecath.scene3d.url", timeout=t)
         assert page.is_visible("#scene3d-frame") and page.is_visible("#toggle-3d")
-        deadline = time.monotonic() + tmo(30)
-        while not any(f.url == f"{o.base_url}/3d/" for f in page.frames) and time.monotonic() < deadline:
+        deadline = time.monotonic() + tmo(60)
+        while not any(f.url == f"{o.base_url}/3d/" for f in page.frames):
+            if time.monotonic() > deadline:
+                pytest.fail(
+                    f"the 3D frame never reached {o.base_url}/3d/ (the ticket redeemed): frames "
+                    f"{[f.url for f in page.frames]}, scene3d {page.evaluate('() => telecath.scene3d')}, "
+                    f"requests {[u for u in requests if '/3d' in u]}"
+                )
             page.wait_for_timeout(100)  # polling the frame list (Playwright has no "frame navigated to" wait)
         (scene_frame,) = [f for f in page.frames if f.url == f"{o.base_url}/3d/"]  # the ticket left the URL
         names = ", ".join(repr(n) for n in NODE_NAMES)
