@@ -200,6 +200,16 @@ def test_site_link_over_kernel_loss(
         o = operation(f"ws://127.0.0.1:{port}")
         wait(lambda: o.site.link.up and o.site.latest_chart() is not None, 15, "the link through the namespaces")
         gate = app.state.site.gate
+        # Every state the link passes through, so that a drop (which drops the commands in flight, by design)
+        # is named in the failure rather than seen as "commands missing".
+        states: list[str] = []
+        on_state = o.site.link.on_state
+
+        def record(st: Any) -> None:
+            states.append(f"{st.state}: {st.detail}")
+            on_state(st)
+
+        o.site.link.on_state = record
         c, _ = join(o.ws_url, o.tokens["instructor"], "trainee", tmo(10))
         with c:
             frames = [recv_frame(c, tmo(10), skip_images=True).frame_id]
@@ -214,8 +224,9 @@ def test_site_link_over_kernel_loss(
                 c.send(command(sent, 2.0))
                 frames.append(recv_frame(c, tmo(10), skip_images=True).frame_id)
             assert d["a"] >= 3 and d["b"] >= 3, f"too few packets lost in 60 s: {d}"
+            assert not states, f"the link went down while driving over 3 % loss: {states}"
             wait(lambda: gate.commands + gate.refused >= sent, 15, f"all {sent} commands at the surgery site")
-        assert gate.commands == sent and gate.refused == 0, (gate.commands, gate.refused, sent)
+        assert gate.commands == sent and gate.refused == 0, (gate.commands, gate.refused, sent, states)
         assert frames == sorted(set(frames)), "telemetry frames out of order or repeated"
         assert link3.tcp_stats("a")["RetransSegs"] > 0 and link3.tcp_stats("b")["RetransSegs"] > 0
     finally:
