@@ -8,6 +8,15 @@ offered with a ``key``: a newer snapshot replaces the pending one in its place, 
 reader never piles up copies of the same state. One sender task per
 client does all the awaiting (a plain loop of ``await send_bytes`` over the clients lets one stalled client delay
 every client by seconds). Used by both sites: the surgery site's ``/ws/telemetry`` and the operation site's ``/ws``.
+
+Paced streams (issue 16): a slot only helps if a stale frame is still in it when the next one comes. A
+sender's ``await send`` returns as soon as the bytes are in the socket's buffers, and a kernel send buffer
+holds megabytes (4 MiB here: 16 s of images at 2 Mbit/s), so on a link slower than the stream the frames
+queued there instead, seconds deep, where nothing can drop them (and the keepalive pong behind them timed
+out). A client given ``unsent`` (how many bytes its connection has not yet put on the network) sends a frame
+of a ``paced`` stream only while that is at most ``max_unsent`` bytes: otherwise the frame stays in its slot,
+where the next one replaces it (counted in ``dropped_frames``), and the sender looks again after
+``PACE_RETRY_S`` or at the next wake. Unpaced streams (poses) and control messages never wait for it.
 """
 
 from __future__ import annotations
@@ -25,6 +34,8 @@ log = logging.getLogger(__name__)
 
 SendBytes = Callable[[bytes], Awaitable[None]]
 SendText = Callable[[str], Awaitable[None]]
+#: How soon a sender holding a paced frame looks at its connection's queue again (if nothing wakes it first).
+PACE_RETRY_S = 0.01
 
 
 class Client:
@@ -38,6 +49,9 @@ class Client:
         prepare: Callable[[bytes], bytes] | None = None,
         max_control: int = 256,
         max_control_bytes: int = 4 << 20,
+        unsent: Callable[[], int] | None = None,
+        paced: frozenset[int] = frozenset(),
+        max_unsent: int = 0,
     ) -> None:
         self.name = name
         self._send_bytes = send_bytes
@@ -56,6 +70,11 @@ class Client:
         self.sent_frames = 0
         self.dropped_frames = 0
         self.sent_messages = 0
+        self._unsent = unsent
+        self._paced = paced if unsent is not None else frozenset()
+        self._max_unsent = max_unsent
+        self._retry: asyncio.TimerHandle | None = None
+        self.paced_waits = 0  # times a paced frame stayed in its slot because the connection was still sending
         self.closed = asyncio.Event()
         self.close_reason = ""
         self._task: asyncio.Task[None] | None = None
@@ -114,6 +133,8 @@ class Client:
                     await self._send_text(text)
                     self.sent_messages += 1
                 for stream in sorted(self._slots):
+                    if stream in self._paced and self._busy():
+                        continue  # stays in its slot: a newer frame replaces it, or it goes once the queue empties
                     raw = self._slots.pop(stream, None)
                     if raw is None:
                         continue
@@ -127,6 +148,24 @@ class Client:
         except Exception as exc:  # the socket went away: the endpoint's receive loop notices and removes us
             self._close(f"send failed: {type(exc).__name__}: {exc}")
 
+    def unsent_bytes(self) -> int | None:
+        """What the connection has not yet put on the network (None without ``unsent``)."""
+        return self._unsent() if self._unsent is not None else None
+
+    def _busy(self) -> bool:
+        """True (and a look again scheduled) while the connection holds more than ``max_unsent`` unsent bytes."""
+        assert self._unsent is not None
+        if self._unsent() <= self._max_unsent:
+            return False
+        self.paced_waits += 1
+        if self._retry is None:
+            self._retry = asyncio.get_running_loop().call_later(PACE_RETRY_S, self._look_again)
+        return True
+
+    def _look_again(self) -> None:
+        self._retry = None
+        self._wake.set()
+
     def _close(self, reason: str) -> None:
         if not self.closed.is_set():
             self.close_reason = reason
@@ -135,6 +174,9 @@ class Client:
 
     async def aclose(self) -> None:
         self._close(self.close_reason or "closed")
+        if self._retry is not None:
+            self._retry.cancel()
+            self._retry = None
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -156,11 +198,29 @@ class Fanout:
         self._max_control_bytes = max_control_bytes
         self._seq = 0
 
-    def add(self, send_bytes: SendBytes, send_text: SendText, initial: Iterable[str] = (), name: str = "") -> Client:
-        """Register a client; ``initial`` control messages go out before any frame."""
+    def add(
+        self,
+        send_bytes: SendBytes,
+        send_text: SendText,
+        initial: Iterable[str] = (),
+        name: str = "",
+        unsent: Callable[[], int] | None = None,
+        paced: frozenset[int] = frozenset(),
+        max_unsent: int = 0,
+    ) -> Client:
+        """Register a client; ``initial`` control messages go out before any frame. With ``unsent``, frames of the
+        ``paced`` streams wait in their slot while the connection has more than ``max_unsent`` bytes unsent."""
         self._seq += 1
         client = Client(
-            name or f"c{self._seq}", send_bytes, send_text, self._prepare, self._max_control, self._max_control_bytes
+            name or f"c{self._seq}",
+            send_bytes,
+            send_text,
+            self._prepare,
+            self._max_control,
+            self._max_control_bytes,
+            unsent,
+            paced,
+            max_unsent,
         )
         for text in initial:
             client.offer_json(text)

@@ -9,22 +9,29 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
+import socket
+import struct
 import sys
 from collections.abc import AsyncIterator, Callable, Generator
 from pathlib import Path
 from typing import Any
 
 import uvicorn
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 
 from app.errors import ConfigError
 from app.log_hygiene import install_log_hygiene
 
 __all__ = [
     "GIL_SWITCH_INTERVAL_S",
+    "TRANSPORT_EXTENSION",
     "QuietServer",
+    "TransportWebSocketProtocol",
     "add_tls_arguments",
     "api_docs_options",
     "bound_port",
+    "bounded_send_queue",
     "make_config",
     "serve_forever",
     "site_lifespan",
@@ -36,6 +43,56 @@ __all__ = [
 # waiting for the GIL waits up to 5 ms per hand-over. Measured with 1 ms instead: the 3D update's p99 at 50
 # fly-through viewers fell from 28.6 to 16.8-19.1 ms (bench/scene.py).
 GIL_SWITCH_INTERVAL_S = 0.001
+
+#: The ASGI scope extension under which :class:`TransportWebSocketProtocol` hands an endpoint its connection's
+#: asyncio transport (see :func:`bounded_send_queue`).
+TRANSPORT_EXTENSION = "telecath.transport"
+#: Linux ``SIOCOUTQNSD``: the bytes of a TCP socket's send queue not yet sent (not counting those sent and
+#: waiting for their acknowledgement). Python's socket module does not name it.
+SIOCOUTQNSD = 0x894B
+
+
+class TransportWebSocketProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's default WebSocket protocol (``ws="auto"`` picks it: websockets' sans-I/O core) that also puts the
+    connection's asyncio transport in the ASGI scope, ``scope["extensions"][TRANSPORT_EXTENSION]``, so that an
+    endpoint can bound and read its socket's send queue (:func:`bounded_send_queue`). Nothing else changes."""
+
+    def handle_connect(self, event: Any) -> None:
+        super().handle_connect(event)
+        scope = getattr(self, "scope", None)
+        if scope is not None and self.response.status_code == 101:
+            scope["extensions"][TRANSPORT_EXTENSION] = self.transport
+
+
+def bounded_send_queue(scope: Any, notsent_lowat: int) -> Callable[[], int] | None:
+    """Bound the kernel's queue of a WebSocket served through :func:`make_config` and return how to read what it
+    has not yet put on the network; ``None`` when the server did not hand over its transport.
+
+    Sets ``TCP_NOTSENT_LOWAT`` to ``notsent_lowat`` bytes on the socket: the kernel then takes more only while
+    fewer than that wait unsent (without it, the send buffer grows to ``tcp_wmem``'s maximum, 4 MiB here, 16 s at
+    2 Mbit/s), so further bytes stay in the transport's buffer, where the application sees them. The function
+    returned gives the transport's buffered bytes plus the kernel's unsent ones (``SIOCOUTQNSD``): what a new
+    message would wait behind before it leaves this machine."""
+    transport: Any = (scope.get("extensions") or {}).get(TRANSPORT_EXTENSION)
+    if transport is None or not hasattr(transport, "get_write_buffer_size"):  # asyncio's or uvloop's transport
+        return None
+    sock = transport.get_extra_info("socket")
+    fd = sock.fileno() if sock is not None else -1
+    if fd >= 0:
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NOTSENT_LOWAT, notsent_lowat)
+        except (OSError, AttributeError, ValueError, OverflowError):  # not TCP, or not Linux: the transport's
+            fd = -1  # buffer alone still counts
+    zero = bytes(4)
+
+    def unsent() -> int:
+        n = int(transport.get_write_buffer_size())
+        if fd >= 0 and not transport.is_closing():
+            with contextlib.suppress(OSError):
+                n += int(struct.unpack("i", fcntl.ioctl(fd, SIOCOUTQNSD, zero))[0])
+        return n
+
+    return unsent
 
 
 def tune_for_latency() -> None:
@@ -66,6 +123,7 @@ def make_config(
         port=port,
         log_level=log_level,
         lifespan="on",
+        ws=TransportWebSocketProtocol,
         ws_per_message_deflate=False,
         ws_max_size=2**21,
         access_log=False,

@@ -8,7 +8,9 @@ each chunk may leave; this module only reads, waits and writes.
 Back-pressure: a direction stops reading from its source while more than ``max_queued_bytes`` wait to
 leave, and waits for ``drain()`` on its destination, so a slow link fills the sender's socket buffers and
 the sender's own ``send`` blocks, as over a real slow TCP path (the sender's newest-value-wins slot then
-drops stale frames). The proxy's receive buffers are made small so that this happens early.
+drops stale frames). The proxy's receive buffers are made small so that this happens early: the proxy models
+a bottleneck router whose buffer is ``max_queued_bytes``, and its kernel's receive queue must not add a second,
+hidden one (16 KiB asked, which the kernel doubles; it was 64 KiB, a few tenths of a second at 2 Mbit/s).
 
 Settings change live with :meth:`ImpairmentProxy.update`; invalid settings raise ``ConfigError`` and the
 old ones stay. Listens on loopback only.
@@ -35,7 +37,7 @@ __all__ = ["CHUNK_BYTES", "ImpairmentProxy"]
 log = logging.getLogger(__name__)
 
 CHUNK_BYTES = 8192  # read size: the grain of scheduling (8 KiB = 33 ms at 2 Mbit/s)
-_RCVBUF = 64 * 1024
+_RCVBUF = 16 * 1024  # asked of the kernel (which doubles it): a small hidden queue in front of max_queued_bytes
 _LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 
@@ -170,7 +172,7 @@ class ImpairmentProxy:
 
     def _bind(self) -> socket.socket:
         # Small receive buffers, set before listen/connect so the TCP window is small from the start: the
-        # proxy's back-pressure then reaches the sender after ~64 KiB instead of after megabytes.
+        # proxy's back-pressure then reaches the sender after its queue and a few kB instead of after megabytes.
         host, port = self._listen
         host = "127.0.0.1" if host == "localhost" else host
         lsock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)

@@ -57,7 +57,7 @@ from app.protocol.messages import (
 from app.protocol.telemetry import Telemetry, encode_telemetry, stamp_sent
 from app.safety.supervisor import SafetySupervisor
 from app.safety.watchdog import Watchdog
-from app.serving import api_docs_options, site_lifespan, tune_for_latency
+from app.serving import api_docs_options, bounded_send_queue, site_lifespan, tune_for_latency
 from app.surgery_site.capture_loop import CaptureLoop
 from app.surgery_site.control import CommandGate, GateEvent
 from app.surgery_site.pipeline import CommandRecord, Pipeline
@@ -74,6 +74,12 @@ CLOSE_POLICY = 1008
 #: deadline (CommandGate.next_check_ns), so a hold comes when the window ends, not up to a tick later.
 WATCHDOG_TICK_S = 0.01
 CONTROL_ACCEPTS = (CommandMsg, StopMsg, PingMsg, ControlMsg, FeedbackModeMsg)
+#: A telemetry socket's kernel queue of unsent bytes (TCP_NOTSENT_LOWAT, app/serving.py): about 65 ms at
+#: 2 Mbit/s; beyond it bytes wait in the transport, where the fan-out sees them.
+TELEMETRY_NOTSENT_LOWAT = 16 * 1024
+#: An image goes out only while its telemetry connection has at most this much unsent (app/fanout.py, paced
+#: streams): a few control messages may be ahead of it, never the previous image.
+IMAGE_MAX_UNSENT = 4 * 1024
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -382,8 +388,17 @@ class SurgerySite:
 async def _serve_telemetry(site: SurgerySite, ws: WebSocket) -> None:
     if not await authorize(ws, site.settings.link_token):
         return
+    # Images are paced by the connection's send queue (issue 16): on a link slower than the image stream an image
+    # waits in its newest-wins slot, where the next replaces it, not seconds deep in the socket's buffers (where
+    # the link's keepalive pong waited behind them until the operation site gave up on the link).
     client = site.fanout.add(
-        ws.send_bytes, ws.send_text, initial=(dump_message(site.hello), dump_message(site.chart)), name="telemetry"
+        ws.send_bytes,
+        ws.send_text,
+        initial=(dump_message(site.hello), dump_message(site.chart)),
+        name="telemetry",
+        unsent=bounded_send_queue(ws.scope, TELEMETRY_NOTSENT_LOWAT),
+        paced=frozenset({KIND_IMAGE}),
+        max_unsent=IMAGE_MAX_UNSENT,
     )
     site.telemetry_clients += 1
     watcher = asyncio.create_task(close_when_dropped(client, ws))

@@ -143,3 +143,44 @@ def test_fanout_bounds_a_client_by_bytes_and_replaces_pending_snapshots() -> Non
         await fan.aclose()
 
     asyncio.run(main())
+
+
+def test_fanout_paced_stream_waits_in_its_slot_while_the_connection_is_still_sending() -> None:
+    """Issue 16: an image goes out only while the connection has at most ``max_unsent`` bytes unsent; meanwhile
+    newer images replace it in its slot (newest wins), and poses and control messages are never held back."""
+
+    async def main() -> None:
+        sent: list[bytes] = []
+        texts: list[str] = []
+        backlog = [0]  # what the fake connection has not yet put on the network
+
+        async def send(b: bytes) -> None:
+            sent.append(b)
+            if b.startswith(b"img"):
+                backlog[0] += 30_000  # an image stays unsent until the test "drains" the link
+
+        async def text(t: str) -> None:
+            texts.append(t)
+
+        fan = Fanout()
+        c = fan.add(send, text, unsent=lambda: backlog[0], paced=frozenset({2}), max_unsent=4096)
+        await asyncio.sleep(0)
+        fan.publish_frame(b"img0", 2)
+        await asyncio.sleep(0)
+        assert sent == [b"img0"]  # the link was idle: it goes at once
+        for i in range(1, 10):
+            fan.publish_frame(b"img%d" % i, 2)
+            fan.publish_frame(b"pose%d" % i, 1)
+            fan.publish_json(f"event {i}")
+            await asyncio.sleep(0)
+        assert sent == [b"img0"] + [b"pose%d" % i for i in range(1, 10)]  # poses never waited for the image
+        assert texts == [f"event {i}" for i in range(1, 10)]
+        assert c.dropped_frames == 8 and c.paced_waits >= 9  # img1..img8 replaced in the slot, img9 waits there
+        backlog[0] = 0  # the previous image has left
+        fan.publish_frame(b"pose10", 1)  # any wake (or the sender's own look again) sends the waiting image
+        for _ in range(3):
+            await asyncio.sleep(0)
+        assert sent[-2:] == [b"pose10", b"img9"] and c.sent_frames == 12
+        await fan.aclose()
+
+    asyncio.run(main())
