@@ -462,7 +462,7 @@ def _drive_coords(d: Data) -> dict[str, Any]:
 
 def _drive_pick(coords: dict[str, Any]) -> str:
     return ", ".join(
-        f"{name} {100 * coords[name]['travel_ratio']:.0f} %"
+        f"{name} {100 * coords[name]['travel_ratio']:.1f} %"
         for name in ("china-japan", "poor-link", "kernel-loss-1%", "transparent")
         if name in coords
     )
@@ -480,15 +480,31 @@ def _drive() -> Row:
     rows_with_disarms = sum(1 for m in modes if m["disarms"])
     missed = d["targets_missed"]
     verdict = "all targets met" if not missed else f"{len(missed)} targets missed ({'; '.join(missed)})"
+    poor_images = next(
+        (m for r in d["results"] if r["row"] == "poor-link" for m in r.get("modes", []) if m["mode"] == "images"),
+        None,
+    )
+    disarm_text = (
+        f"0 disarms on all {len(modes)} rows"
+        if not disarms
+        else f"{disarms} disarms in {rows_with_disarms} of {len(modes)} rows"
+    )
+    images = (
+        ""
+        if poor_images is None
+        else f"; image mode over poor-link: {poor_images['disarms']} disarms, capture → drawn "
+        f"{poor_images['capture_drawn_ms']['p50']:.0f} / {poor_images['capture_drawn_ms']['p99']:.0f} ms "
+        f"p50 / p99, travel {100 * poor_images['travel_ratio']:.0f} %"
+    )
     return (
         "a trainee driving 10 s at 3 mm/s in Chromium, every preset + 1 % / 3 % real packet loss (kernel)",
         f"coordinates feedback: {100 * min(ratios):.0f}–{100 * max(ratios):.0f} % of the commanded travel "
-        f"({_drive_pick(coords)}); {disarms} disarms in {rows_with_disarms} of {len(modes)} rows; {verdict} "
+        f"({_drive_pick(coords)}){images}; {disarm_text}; {verdict} "
         "(≥ 98 % china-japan, ≥ 85 % poor-link and 1 % kernel loss, 0 disarms); a repeat of the target rows "
-        f"right after: {_drive_pick(_drive_coords(rep))}, targets {rep_verdict}; on a quieter machine: "
-        f"{_drive_pick(_drive_coords(quiet))}; `--nice -10` with the bench's "
-        f"own autogroups, the link proxy in a thread of its own; the same period with the proxy on the operation "
-        f"site's loop: {in_op}; with nice on the processes only, as before: {before} "
+        f"right after: {_drive_pick(_drive_coords(rep))}, targets {rep_verdict}; `--nice -10` with the bench's "
+        f"own autogroups, the link proxy in a thread of its own; earlier runs (their dates beside them), on a "
+        f"quieter machine: {_drive_pick(_drive_coords(quiet))}; with the proxy on the operation site's loop: "
+        f"{in_op}; with nice on the processes only: {before} "
         '(docs/delay.md "Driving over the link")',
         "`bench/drive.py`",
         [
