@@ -2,6 +2,9 @@
 
 Used by :mod:`app.net.delay_stats`. A window keeps the samples of the last ``window_ns`` (and at most
 ``max_samples``); summaries sort a copy, which at telemetry rates (a few hundred samples) costs microseconds.
+Samples older than the window are dropped as new ones arrive, not only when the window is read: unread (no
+dashboard open) a 10 s window at 30 Hz used to fill up to ``max_samples`` (11 minutes of samples), the
+operation site's memory climb in bench/load.py's soak (issue 21; tests/net/test_delay_stats.py).
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ _EMPTY = Summary(0, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
 
 
 class RollingWindow:
-    """Samples ``(t_ns, value)`` of the last ``window_ns``."""
+    """Samples ``(t_ns, value)`` of the last ``window_ns`` (before the newest sample's time, or a read's ``now_ns``)."""
 
     def __init__(self, window_ns: int, max_samples: int = 20_000) -> None:
         self.window_ns = window_ns
@@ -62,6 +65,11 @@ class RollingWindow:
 
     def add(self, t_ns: int, value: float) -> None:
         self._d.append((t_ns, value))
+        self._trim(t_ns)  # amortised O(1): each sample is dropped once
+
+    def __len__(self) -> int:
+        """Samples held (those of the window up to the newest sample)."""
+        return len(self._d)
 
     def _trim(self, now_ns: int) -> None:
         cut = now_ns - self.window_ns
@@ -111,8 +119,13 @@ class RateMeter:
 
     def add(self, t_ns: int, nbytes: int) -> None:
         self._d.append((t_ns, nbytes))
+        self._trim(t_ns)
         self.total_events += 1
         self.total_bytes += nbytes
+
+    def __len__(self) -> int:
+        """Events held (those of the window up to the newest event)."""
+        return len(self._d)
 
     def _trim(self, now_ns: int) -> None:
         cut = now_ns - self.window_ns

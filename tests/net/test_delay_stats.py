@@ -200,3 +200,26 @@ def test_window_forgets_old_samples_and_rates() -> None:
     for i in range(100):
         j.add(i * 10, i * 10 + (5 if i % 2 else 0))
     assert 4 < j.jitter_ms * 1e6 <= 5
+
+
+def test_unread_windows_stay_within_their_time_span() -> None:
+    """Issue 21: with no dashboard reading them, the 10 s windows and rate meters used to keep every sample up to
+    ``max_samples`` (20 000: 11 minutes at 30 Hz), the operation site's memory climb in bench/load.py's soak. Fed
+    100 s of frames, commands and drawn reports at 30 Hz and never read, each holds at most one window of them."""
+    tr = DelayTracker(window_ns=10 * S_NS, t0_ns=0, max_log_rows=500)
+    n, per_window = 3_000, 10 * 30 + 1  # 100 s at 30 Hz; samples 33.3 ms apart within 10 s
+    for i in range(n):
+        t = i * S_NS // 30
+        tr.on_command("ann", seq=i, t_client_ns=t, now_ns=t, offset_ns=0, offset_error_ns=0)
+        tr.on_frame(mode="coordinates", frame_id=i, nbytes=44, t_capture_ns=t, t_sent_ns=t, t_received_ns=t + 10 * MS,
+                    t_relayed_ns=t + 11 * MS, offset_ns=0, last_command_seq=i, t_command_applied_ns=t,
+                    now_ns=t + 11 * MS)  # fmt: skip
+        tr.on_drawn("ann", frame_id=i, t_received_ns=t + 12 * MS, t_drawn_ns=t + 20 * MS, offset_ns=0,
+                    now_ns=t + 20 * MS)  # fmt: skip
+    for stats in (tr.site, tr.trainees["ann"]):
+        held = {m: len(w) for m, w in stats.windows.items()}
+        assert 0 < max(held.values()) <= per_window, held
+        assert all(len(r) <= per_window for r in stats.rates.values())
+        assert len(stats.commands) <= 256
+    assert len(tr.log) == 500  # the delay log keeps its newest max_log_rows rows
+    assert len(tr._pending) <= 1024
