@@ -100,6 +100,7 @@ class ControlState:
 class DelayMonitor:
     """Collects delays of every frame, drawn report and command of the operation site (one per site).
 
+    ``max_log_rows`` bounds the delay log (the CSV export; ``TELECATH_DELAY_LOG_ROWS``).
     ``send_feedback_mode`` is awaited with a :class:`FeedbackModeMsg` when the dashboard switches modes (the
     operation site forwards it to the surgery site). ``proxy`` is the impairment link, if one runs.
     """
@@ -113,9 +114,10 @@ class DelayMonitor:
         send_feedback_mode: Callable[[FeedbackModeMsg], Awaitable[None]] | None = None,
         window_s: float = 10.0,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        max_log_rows: int = 100_000,
     ) -> None:
         self.clock_ns = clock_ns
-        self.tracker = DelayTracker(window_ns=int(window_s * 1e9), t0_ns=clock_ns())
+        self.tracker = DelayTracker(window_ns=int(window_s * 1e9), t0_ns=clock_ns(), max_log_rows=max_log_rows)
         self.proxy = proxy
         self.send_feedback_mode = send_feedback_mode
         self.mode: Mode = "coordinates"

@@ -127,7 +127,7 @@ def build_operation_app(settings: OperationSettings, args: argparse.Namespace, b
     async def send_mode(msg: FeedbackModeMsg) -> None:
         await the_app().state.site.link.send(msg)
 
-    monitor = DelayMonitor(proxy=proxy, send_feedback_mode=send_mode)
+    monitor = DelayMonitor(proxy=proxy, send_feedback_mode=send_mode, max_log_rows=settings.delay_log_rows)
     components.append(monitor)
     if not getattr(args, "no_3d", False):
         from app.viewer.scene import SceneServer, SceneSettings

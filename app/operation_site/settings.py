@@ -51,6 +51,10 @@ class OperationSettings:
     allowed_hosts: tuple[str, ...] = ()
     invitation_ttl_s: float = 24 * 3600.0  # invitations expire this long after they are issued (docs/sessions.md)
     api_docs: bool = False  # serve FastAPI's /docs and /openapi.json (--api-docs); off: they map the attack surface
+    # Rows the dashboard's delay log keeps (its CSV export; app/net/delay_stats.py), newest first out when full:
+    # ~420 B a row, one per command and per drawn frame (30 Hz each), so 100 000 rows are ~42 MB after ~1 hour.
+    # (TELECATH_DELAY_LOG_ROWS)
+    delay_log_rows: int = 100_000
 
     def __post_init__(self) -> None:
         check_token(self.link_token)
@@ -72,6 +76,8 @@ class OperationSettings:
                 f"join limits must be > 0 (TELECATH_JOIN_RATE {self.join_rate_per_s}, TELECATH_JOIN_BURST "
                 f"{self.join_burst})"
             )
+        if not 100 <= self.delay_log_rows <= 10_000_000:
+            raise ConfigError(f"TELECATH_DELAY_LOG_ROWS must be in [100, 10000000], got {self.delay_log_rows}")
         if not self.static_dir.is_dir():
             raise ConfigError(f"static folder {self.static_dir} does not exist; reinstall telecath")
 
@@ -126,6 +132,7 @@ class OperationSettings:
         for var, field_name, kind in (
             ("TELECATH_JOIN_RATE", "join_rate_per_s", float),
             ("TELECATH_JOIN_BURST", "join_burst", int),
+            ("TELECATH_DELAY_LOG_ROWS", "delay_log_rows", int),
         ):
             if env.get(var):
                 try:

@@ -104,6 +104,23 @@ def test_operation_settings_validate() -> None:
         OperationSettings.from_env({})
 
 
+def test_the_delay_log_bound_comes_from_the_environment_to_the_dashboard() -> None:
+    """TELECATH_DELAY_LOG_ROWS bounds the dashboard's delay log (bench/load.py's soak caps it, issue 21)."""
+    import argparse
+
+    from app.netlab.dashboard import DelayMonitor
+    from app.operation_site.assemble import build_operation_app
+
+    assert OperationSettings(link_token=TOKEN).delay_log_rows == 100_000
+    s = OperationSettings.from_env({"TELECATH_LINK_TOKEN": TOKEN, "TELECATH_DELAY_LOG_ROWS": "2000"})
+    app = build_operation_app(s, argparse.Namespace(impair=None, no_3d=True, wiimote="none", igtl_port=None))
+    (monitor,) = (c for c in app.state.site.components if isinstance(c, DelayMonitor))
+    assert monitor.tracker.log.maxlen == 2000
+    for bad in ("50", "many"):
+        with pytest.raises(ConfigError, match="TELECATH_DELAY_LOG_ROWS"):
+            OperationSettings.from_env({"TELECATH_LINK_TOKEN": TOKEN, "TELECATH_DELAY_LOG_ROWS": bad})
+
+
 def test_fanout_bounds_a_client_by_bytes_and_replaces_pending_snapshots() -> None:
     """Issue 15, item 4: the per-browser queue counted messages, not bytes (256 session lists of 60 kB each
     were 15 MB); and every join queued another whole copy of the session state."""
