@@ -15,7 +15,12 @@ records to SQLite), then:
    **slope**: a least-squares line (numpy.polyfit) through the samples after the first quarter (start-up:
    caches, buffers, the recorder's first pages), in MB/min, against ``TARGET_SLOPE_MB_MIN``; a quick run's
    short soak gives a noisy slope, so only a full run's counts. "flat" (kept) = the last quarter's median
-   within 10 % (and 20 MB) of the second quarter's.
+   within 10 % (and 20 MB) of the second quarter's. The slope is meant as the growth after every bounded structure
+   of the site is full (delay windows, pending frames, plot series: within the first quarter); the one that is
+   not, the dashboard's delay log (100 000 rows of ~420 B, one per command: ~0.76 MB/min at 30 Hz for ~55 min,
+   then flat; bench/soak_trace.py measured it, issue 21), runs with ``TELECATH_DELAY_LOG_ROWS`` =
+   ``SOAK_DELAY_LOG_ROWS`` (full after ~67 s), so the slope shows a leak, not a buffer filling to its ceiling;
+   the result records the cap.
 3. recording: every frame id any observer received is in that session's SQLite recording.
 4. link cut: the controller inserts at 30 Hz, then the operation site is frozen (SIGSTOP: its sockets stay
    open, so only the surgery site's watchdog can stop the catheter: a hold, still armed), resumed, then killed
@@ -73,6 +78,9 @@ TARGET_P99_MS = 20.0
 # A leak shows as a steady climb: 0.5 MB/min is 5 MB over the 10-minute soak (the old 2-minute soak's samples
 # never fell, ~1.4 MB/min, issue 21)
 TARGET_SLOPE_MB_MIN = 0.5
+# The operation site's delay log (TELECATH_DELAY_LOG_ROWS, default 100 000) in this bench: full before the slope's
+# window starts (2 000 rows at 30 commands/s: ~67 s), as every other bounded structure of the site is
+SOAK_DELAY_LOG_ROWS = 2_000
 TARGET_STOP_MS = 150.0
 NEVER = 2**62
 _RELAY_TAIL = struct.Struct("<BHqqqq")  # the RELAY section the operation site appends last: tag, len, 4 x i64
@@ -116,7 +124,14 @@ def wait_http(url: str, seconds: float) -> None:
 class Sites:
     """The surgery site and one operation site (restartable) as subprocesses, with one session per start."""
 
-    def __init__(self, tmp: Path, nice: int = 0, log_dir: Path | None = None, startup_s: float = 30) -> None:
+    def __init__(
+        self,
+        tmp: Path,
+        nice: int = 0,
+        log_dir: Path | None = None,
+        startup_s: float = 30,
+        delay_log_rows: int | None = None,
+    ) -> None:
         self.nice = nice
         self.startup_s = startup_s  # a busy machine starts a site slowly (bench/stop.py waits longer)
         self.log_dir = log_dir
@@ -130,6 +145,8 @@ class Sites:
             # Every observer joins from loopback with one invitation: lift the per-address/-invitation join limit.
             "TELECATH_JOIN_BURST": "100000",
         }
+        if delay_log_rows is not None:
+            self.env["TELECATH_DELAY_LOG_ROWS"] = str(delay_log_rows)
         self.sp = free_port()
         self.surgery = self._spawn("surgery-site", "--source", "simple", "--port", str(self.sp))
         try:
@@ -478,7 +495,7 @@ def recorded_ids(db: Path, session_id: str) -> set[int]:
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         # nice 0 here: the sites inherit this process's nice value and autogroup (bench/cli_common.py)
-        sites = Sites(Path(tmp), 0, Path(args.log_dir) if args.log_dir else None)
+        sites = Sites(Path(tmp), 0, Path(args.log_dir) if args.log_dir else None, delay_log_rows=SOAK_DELAY_LOG_ROWS)
         try:
             sites.start_operation(components=False)
             base = await load_phase(sites, 1, args.measure_s, 1)
@@ -521,6 +538,9 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
             "flat": mem_late <= max(mem_early * 1.1, mem_early + 20),
             "rss_slope_mb_per_min": slope,
             "slope_target_mb_per_min": TARGET_SLOPE_MB_MIN,
+            # the site's delay log ran capped (full before the slope's window); at its default it adds
+            # ~420 B a command until 100 000 rows (bench/soak_trace.py)
+            "delay_log_rows": SOAK_DELAY_LOG_ROWS,
         },
         "load_with_3d_and_simulated_wiimote": comp,
         "recording": recording,
