@@ -250,8 +250,10 @@ def main() -> int:
         "fanout_p99_ms": soak["p99_ms"],
         "fps_per_observer": soak["fps_per_observer"],
     }
-    out = Path(args.out) if args.out else ROOT / "bench" / "results" / "soak_trace.json"
-    out.write_text(json.dumps(res, indent=2) + "\n")
+    from results_io import write_results
+
+    name = "soak_trace.json" if args.delay_log_rows is None else f"soak_trace_log{args.delay_log_rows}.json"
+    out = write_results(Path(args.out) if args.out else ROOT / "bench" / "results" / name, res, quick=False)
     print(f"wrote {out}")
     return 0
 
