@@ -456,6 +456,27 @@ def _load_nice() -> Row:
     )
 
 
+def _soak_trace() -> Row:
+    before = _load("soak_trace_tracemalloc_before_fix.json")
+    full, capped = _load("soak_trace.json"), _load("soak_trace_log2000.json")
+    top = before["tracemalloc_top_growth"][0].split(" <- ")[0].split(": ")[-1]
+    tasks = sorted(r["tasks"] for r in capped["samples"])
+    row = capped["delay_log_row"]["bytes_per_row"]
+    minutes = capped["args"]["soak_s"] / 60
+    return (
+        "where the operation site's memory went in the soak (issue 21; 100 observers + 1 controller)",
+        f"before the fix, Python heap +{before['slopes_per_min']['python_heap_mb']:.2f} MB/min (tracemalloc; "
+        f"largest growth {top}: delay windows read only by the dashboard kept up to 20 000 samples); windows "
+        f"fixed: RSS +{full['slopes_per_min']['rss_mb']:.2f} MB/min over {full['args']['soak_s'] / 60:.0f} min, the "
+        f"delay log filling (100 000 rows, {row:.0f} B a row, one per command); log capped at "
+        f"{capped['args']['delay_log_rows']} rows: RSS +{capped['slopes_per_min']['rss_mb']:.2f} MB/min over "
+        f"{minutes:.0f} min, glibc heap in use +{capped['slopes_per_min']['malloc_in_use_mb']:.2f} MB/min, "
+        f"asyncio tasks: median {tasks[len(tasks) // 2]}, max {tasks[-1]} (no task leak)",
+        "`bench/soak_trace.py [--tracemalloc] [--delay-log-rows 2000]`",
+        ["soak_trace_tracemalloc_before_fix.json", "soak_trace.json", "soak_trace_log2000.json"],
+    )
+
+
 def _drive_coords(d: Data) -> dict[str, Any]:
     return {r["row"]: m for r in d["results"] if "modes" in r for m in r["modes"] if m["mode"] == "coordinates"}
 
@@ -615,6 +636,7 @@ ROWS: list[Callable[[], Row]] = [
     _scene,
     _load_row,
     _load_nice,
+    _soak_trace,
     _drive,
     _stop,
     _igtl,
