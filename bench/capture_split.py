@@ -72,7 +72,7 @@ def main() -> int:
         on_loop.append((fid % 2, (time.monotonic_ns() - t_cap) / 1e6))
 
     world.command(5.0, 10.0, time.monotonic_ns(), None)
-    period = 1e9 / 30
+    period = 1_000_000_000 // 30
     t_next = time.monotonic_ns()
     for i in range(n):
         now = time.monotonic_ns()
