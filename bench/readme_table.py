@@ -429,8 +429,9 @@ def _slope(d: Data) -> str:
     if "rss_slope_mb_per_min" not in s:
         return " (no slope: this result predates the slope test)"
     ok = s["rss_slope_mb_per_min"] <= s["slope_target_mb_per_min"]
+    cap = f", delay log capped at {s['delay_log_rows']:,} rows" if "delay_log_rows" in s else ""
     return (
-        f" (slope {s['rss_slope_mb_per_min']:.2f} MB/min over {s['seconds'] / 60:.0f} min, target ≤ "
+        f" (slope {s['rss_slope_mb_per_min']:.2f} MB/min over {s['seconds'] / 60:.0f} min{cap}, target ≤ "
         f"{s['slope_target_mb_per_min']}: {'met' if ok else 'NOT met'})"
     )
 
