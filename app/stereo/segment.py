@@ -57,7 +57,9 @@ class SegmentParams:
     sigmas are not tried; ``contrast_fraction``: the final cut, as a fraction of the catheter's measured
     contrast; ``max_growth``: a grown mask larger than this many times the tightest growth has leaked and is
     cut tighter; so is one larger than ``max_leak`` times the tightest growth (70 % of the contrast, no bridging) whose
-    added pixels' upper quartile is under ``leak_darkness`` of the contrast (a wall the catheter touches).
+    added pixels' upper quartile is under ``leak_darkness`` of the contrast (a wall the catheter touches), and
+    so is one that adds a piece (beyond ``bridge_px`` of the tightest growth) larger than that growth whose 90th
+    percentile darkness is under ``wall_darkness`` of the contrast (a fainter structure: a vessel's outline).
     ``gap_fraction``: a traced path crossing lumen this much lighter than the tube is split there, the
     longest piece kept."""
 
@@ -74,6 +76,7 @@ class SegmentParams:
     max_growth: float = 15.0
     max_leak: float = 3.0
     leak_darkness: float = 0.55
+    wall_darkness: float = 0.75
     gap_fraction: float = 0.35
 
     def __post_init__(self) -> None:
@@ -171,6 +174,55 @@ def _grow(darkness: U8, seed_mask: npt.NDArray[np.bool_], cut: float, bridge_px:
     return np.asarray(part, bool)
 
 
+def _pieces(
+    part: npt.NDArray[np.bool_], tight: npt.NDArray[np.bool_], bridge_px: int
+) -> tuple[int, npt.NDArray[np.int32], npt.NDArray[np.int32]]:
+    """Connected pieces of ``part`` beyond ``bridge_px`` of ``tight``: ``(count, labels, stats)``."""
+    g = 2 * bridge_px + 1
+    near = cv2.dilate(tight.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (g, g))) > 0
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((part & ~near).astype(np.uint8), connectivity=8)
+    return int(n), np.asarray(labels, np.int32), np.asarray(stats, np.int32)
+
+
+def _drop_faint_pieces(
+    darkness: U8, part: npt.NDArray[np.bool_], tight: npt.NDArray[np.bool_], level: float, bridge_px: int
+) -> npt.NDArray[np.bool_]:
+    """``part`` without its pieces beyond ``bridge_px`` of ``tight`` whose 90th percentile darkness is under
+    ``level``: a few px of vessel wall bridged to the tube's tip. The skeleton's longest path took such a piece
+    instead of the tube's last few px (its tip bends away from the wall), the gap test then cut the wall part
+    off, and the traced tip was 4-7 px short in one view (2.8-4.5 mm of tip error; grey 30 % + gradient +
+    texture + noise 5, evaluation seed 41 frames 3 and 4 of bench/stereo_matrix.py: pieces of 21-24 px at 0.40-0.44
+    of the tube's contrast). The tube's own bridged fragments are at 0.78-0.9 (see :func:`_fainter_piece`)."""
+    if bridge_px == 0:
+        return part
+    n, labels, _ = _pieces(part, tight, bridge_px)
+    out = part.copy()
+    for lab in range(1, n):
+        if float(np.percentile(darkness[labels == lab], 90)) < level:
+            out[labels == lab] = False
+    return out
+
+
+def _fainter_piece(
+    darkness: U8, part: npt.NDArray[np.bool_], tight: npt.NDArray[np.bool_], level: float, bridge_px: int
+) -> bool:
+    """Whether ``part`` adds, beyond ``bridge_px`` of ``tight``, a connected piece larger than ``tight`` whose 90th
+    percentile darkness is under ``level``.
+
+    A fragment of the tube itself (cut off by noise or texture, then bridged) is as dark as the tube: its 90th
+    percentile is 0.78-0.9 of the tube's contrast on the tuning seeds of bench/stereo_matrix.py (grey 30 % +
+    gradient + texture + noise 5), up to 10x the tight growth's area. A vessel's outline is its own, fainter
+    structure: with a 20 %-grey catheter the aorta's rim is 0.68-0.69 of the tube's contrast, so the leak test
+    above (a quartile under 0.55) let the growth take the whole outline, 12-14x the tube's area, and the trace
+    ran along the wall (frame 7 of every tuning seed)."""
+    n, labels, stats = _pieces(part, tight, bridge_px)
+    big = int(np.count_nonzero(tight))
+    for lab in range(1, n):
+        if stats[lab, cv2.CC_STAT_AREA] > big and float(np.percentile(darkness[labels == lab], 90)) < level:
+            return True
+    return False
+
+
 def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, float]:
     """``(binary 0/255 or None, contrast, noise sigma)`` of the adaptive cut (see the module docstring)."""
     from app.vision.acquire import DARKNESS_NOISE_HALF, sensor_noise
@@ -213,6 +265,11 @@ def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, 
                 float(np.percentile(darkness[added], 75)) < params.leak_darkness * contrast
             ):
                 continue  # mostly faint pixels far more than the tube: a wall
+            if _fainter_piece(darkness, part, tight | seed_mask, params.wall_darkness * contrast, params.bridge_px):
+                continue
+            part = _drop_faint_pieces(
+                darkness, part, tight | seed_mask, params.leak_darkness * contrast, params.bridge_px
+            )
             return np.where(part, np.uint8(255), np.uint8(0)), contrast, sigma
         return np.where(seed_mask, np.uint8(255), np.uint8(0)), contrast, sigma
     return None, float(np.percentile(darkness, 99.9)), sigma

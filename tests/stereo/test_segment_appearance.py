@@ -148,3 +148,64 @@ def test_block_matching_path_segments_grey_catheters_too(contrast: float) -> Non
     shape = StereoReconstructor(SIM_STEREO, method="bm").reconstruct(f.images["left"], f.images["right"])
     assert shape is not None
     assert np.linalg.norm(np.asarray(shape.tip_mm) - np.asarray(f.truth["tip_mm"])) < 2.5
+
+
+def _bench_frame(look: dict[str, float], seed: int, index: int) -> object:
+    """Frame ``index`` of bench/stereo_matrix.py's sequence (paper rig, 90 mm in, 12 mm/s, bending +-45 deg)."""
+    world = SimWorld(cameras=("left", "right"), initial_depth_mm=90.0, seed=seed, render=RenderSettings(**look))
+    t, frame = 0, None
+    for i in range(index + 1):  # every frame grabbed, as the bench does (the sensor noise's draws follow them)
+        world.command(12.0, 45.0 if (i // 4) % 2 == 0 else -45.0, t)
+        t += 250_000_000
+        world.update(t)
+        frame = world.grab(t)
+    return frame
+
+
+def _off_truth_px(points: np.ndarray, truth_px: np.ndarray) -> float:
+    """The largest distance (px) from a traced point to the true 2D centerline (densified)."""
+    seg = np.linalg.norm(np.diff(truth_px, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    t = np.arange(0.0, s[-1], 0.25)
+    dense = np.stack([np.interp(t, s, truth_px[:, k]) for k in range(2)], axis=1)
+    return float(np.min(np.linalg.norm(points[:, None, :] - dense[None], axis=2), axis=1).max())
+
+
+def test_a_20_percent_grey_catheter_is_not_taken_for_the_vessel_outline_around_it() -> None:
+    # Tuning seed 4, frame 7 of the stereo bench: in the left view the aorta's dark outline is 0.68 of the faint
+    # tube's contrast and 12x its area; the growth from the tube reached it and the trace ran along the wall
+    # (the views' tip ends 230 rectified rows apart: the pair was rejected, "not found").
+    f = _bench_frame({"catheter_contrast": 0.2}, seed=4, index=7)
+    img = f.images["left"]
+    truth = np.asarray(f.truth["cameras"]["left"]["shape_px"])
+    truth = truth[(truth[:, 1] >= 0) & (truth[:, 1] < 480)]
+    blob = catheter_mask(img)
+    assert blob is not None
+    cl = trace_centerline(img, blob)
+    assert cl is not None and _off_truth_px(cl.points_px, truth) < 3.0
+    assert np.hypot(*(cl.points_px[-1] - np.asarray(f.truth["cameras"]["left"]["tip_px"]))) < 2.0
+    # without the fainter-piece test (wall_darkness 0) the mask is the outline, the larger structure
+    loose = SegmentParams(wall_darkness=0.0)
+    wall = catheter_mask(img, loose)
+    assert wall is not None and np.count_nonzero(wall.mask) > 5 * np.count_nonzero(blob.mask)
+    wall_cl = trace_centerline(img, wall, loose)
+    assert wall_cl is not None and _off_truth_px(wall_cl.points_px, truth) > 30.0
+    shape = sim_reconstructor().reconstruct(f.images["left"], f.images["right"])
+    assert shape is not None
+    assert np.linalg.norm(np.asarray(shape.tip_mm) - np.asarray(f.truth["tip_mm"])) < 1.5
+
+
+def test_a_wall_bridged_to_a_faint_tip_does_not_cut_the_traced_tip_short() -> None:
+    # Evaluation seed 41, frames 3 and 4 of the stereo bench's hardest row (where it was diagnosed): in the right
+    # view a few px of vessel wall (0.40-0.44 of the tube's contrast) were bridged to the tube's tip, the skeleton
+    # took them instead of the tip's last px and the trace ended 4-7 px short (tip 3.2 and 4.5 mm off).
+    look = {"catheter_contrast": 0.3, **HARD_LOOK}
+    for index in (3, 4):
+        f = _bench_frame(look, seed=41, index=index)
+        for cam in ("left", "right"):
+            img = f.images[cam]
+            blob = catheter_mask(img)
+            assert blob is not None
+            cl = trace_centerline(img, blob)
+            assert cl is not None
+            assert np.hypot(*(cl.points_px[-1] - np.asarray(f.truth["cameras"][cam]["tip_px"]))) < 1.5, (index, cam)
