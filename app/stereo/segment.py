@@ -58,8 +58,9 @@ class SegmentParams:
     contrast; ``max_growth``: a grown mask larger than this many times the tightest growth has leaked and is
     cut tighter; so is one larger than ``max_leak`` times the tightest growth (70 % of the contrast, no bridging) whose
     added pixels' upper quartile is under ``leak_darkness`` of the contrast (a wall the catheter touches), and
-    so is one that adds a piece (beyond ``bridge_px`` of the tightest growth) larger than that growth whose 90th
-    percentile darkness is under ``wall_darkness`` of the contrast (a fainter structure: a vessel's outline).
+    so is one that adds a piece (beyond ``bridge_px`` of the tightest growth) more than ``max_leak`` times that
+    growth whose 90th percentile darkness is under ``wall_darkness`` of the contrast (a fainter structure: a
+    vessel's outline); smaller bridged pieces under ``leak_darkness`` are dropped from the mask.
     ``gap_fraction``: a traced path crossing lumen this much lighter than the tube is split there, the
     longest piece kept."""
 
@@ -192,7 +193,7 @@ def _drop_faint_pieces(
     instead of the tube's last few px (its tip bends away from the wall), the gap test then cut the wall part
     off, and the traced tip was 4-7 px short in one view (2.8-4.5 mm of tip error; grey 30 % + gradient +
     texture + noise 5, evaluation seed 41 frames 3 and 4 of bench/stereo_matrix.py: pieces of 21-24 px at 0.40-0.44
-    of the tube's contrast). The tube's own bridged fragments are at 0.78-0.9 (see :func:`_fainter_piece`)."""
+    of the tube's contrast). The tube's own bridged fragments are at 0.74-0.9 (see :func:`_fainter_piece`)."""
     if bridge_px == 0:
         return part
     n, labels, _ = _pieces(part, tight, bridge_px)
@@ -204,19 +205,21 @@ def _drop_faint_pieces(
 
 
 def _fainter_piece(
-    darkness: U8, part: npt.NDArray[np.bool_], tight: npt.NDArray[np.bool_], level: float, bridge_px: int
+    darkness: U8, part: npt.NDArray[np.bool_], tight: npt.NDArray[np.bool_], level: float, params: SegmentParams
 ) -> bool:
-    """Whether ``part`` adds, beyond ``bridge_px`` of ``tight``, a connected piece larger than ``tight`` whose 90th
-    percentile darkness is under ``level``.
+    """Whether ``part`` adds, beyond ``params.bridge_px`` of ``tight``, a connected piece more than
+    ``params.max_leak`` times ``tight``'s area whose 90th percentile darkness is under ``level``.
 
     A fragment of the tube itself (cut off by noise or texture, then bridged) is as dark as the tube: its 90th
     percentile is 0.78-0.9 of the tube's contrast on the tuning seeds of bench/stereo_matrix.py (grey 30 % +
     gradient + texture + noise 5), up to 10x the tight growth's area. A vessel's outline is its own, fainter
     structure: with a 20 %-grey catheter the aorta's rim is 0.68-0.69 of the tube's contrast, so the leak test
     above (a quartile under 0.55) let the growth take the whole outline, 12-14x the tube's area, and the trace
-    ran along the wall (frame 7 of every tuning seed)."""
-    n, labels, stats = _pieces(part, tight, bridge_px)
-    big = int(np.count_nonzero(tight))
+    ran along the wall (frame 7 of every tuning seed). A small piece may be as faint and still the tube's: with a
+    tight growth of 38 px (a noisy grey 30 % tube in a rectified view of the bm path, tuning seed 13) a 44 px
+    piece of the tube's tip was at 0.74; refusing it put the tip 15 mm off."""
+    n, labels, stats = _pieces(part, tight, params.bridge_px)
+    big = params.max_leak * int(np.count_nonzero(tight))
     for lab in range(1, n):
         if stats[lab, cv2.CC_STAT_AREA] > big and float(np.percentile(darkness[labels == lab], 90)) < level:
             return True
@@ -265,7 +268,7 @@ def _adaptive_dark(small: U8, params: SegmentParams) -> tuple[U8 | None, float, 
                 float(np.percentile(darkness[added], 75)) < params.leak_darkness * contrast
             ):
                 continue  # mostly faint pixels far more than the tube: a wall
-            if _fainter_piece(darkness, part, tight | seed_mask, params.wall_darkness * contrast, params.bridge_px):
+            if _fainter_piece(darkness, part, tight | seed_mask, params.wall_darkness * contrast, params):
                 continue
             part = _drop_faint_pieces(
                 darkness, part, tight | seed_mask, params.leak_darkness * contrast, params.bridge_px
