@@ -231,6 +231,7 @@ async def delay_run(n_frames: int, fps: float, stalled: bool = False) -> dict[st
             str(int(stalled)),
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
+            limit=16 << 20,  # the child's result is one JSON line of every frame's times (1,800 frames: > 64 KiB)
         )
         assert child.stdout is not None
         assert (await child.stdout.readline()).strip() == b"ready"
