@@ -23,7 +23,7 @@ import numpy as np
 
 from app.jit import AVAILABLE, njit
 
-__all__ = ["AVAILABLE", "active", "enabled", "postfilter_mask", "tube_end", "warm_up"]
+__all__ = ["AVAILABLE", "active", "enabled", "postfilter_mask", "refine_shift", "tube_end", "warm_up"]
 
 enabled = AVAILABLE
 _ready = False
@@ -55,6 +55,10 @@ def warm_up() -> float:
     grad = np.zeros((20, 30), np.int16)
     grad[10, 5:9] = (20, -30, 40, 3)
     postfilter_mask(grad, binary, binary, 5.0, 3.0, 2, 1)
+    patch = np.arange(16 * 16, dtype=np.float32) % 7
+    offs = np.zeros(1, np.int64)
+    size = np.full(1, 16, np.int64)
+    refine_shift(patch, patch, np.ones(16 * 16, np.float32), offs, size, size, 0.0, 0.0, 2, 1.2)
     _ready = True
     return time.perf_counter() - t0
 
@@ -263,3 +267,138 @@ def postfilter_mask(
                 elif g < 0:
                     ret -= g
     return mask, area, adv, ret
+
+
+
+@njit(cache=True)
+def _warp_q(d: float) -> int:
+    """The offset (1/32 px) at which cv2.warpAffine's fixed-point linear warp samples for a shift ``d``:
+    ``dst(x) = src(x - d)`` reads ``src`` at ``x + q/32`` (``AB_BITS`` 10, ``INTER_BITS`` 5, rounded as
+    ``saturate_cast<int>``)."""
+    return (int(np.rint(-d * 1024.0)) + 16) >> 5
+
+
+@njit(cache=True, fastmath=True)
+def _gn_pass(
+    cur: np.ndarray, prev: np.ndarray, wgt: np.ndarray, gx: np.ndarray, gy: np.ndarray,
+    offs: np.ndarray, hs: np.ndarray, ws: np.ndarray, m: int, dx: float, dy: float,
+) -> tuple[float, float, float, float]:  # fmt: skip
+    """One pass over all patches, the earlier one warped by (dx, dy) as ``stabilize._shift_patch`` does
+    (bilinear, 1/32-px steps, replicated border): (bx, by, residual^2, weighted pixels). A translation samples
+    every pixel at the same fraction, so the four weights are the same for the whole patch; while the columns'
+    samples stay inside the patch (shifts under ``m`` px) a row is one vectorisable loop without clamping."""
+    qx = _warp_q(dx)
+    qy = _warp_q(dy)
+    one = np.float32(1.0)
+    tx = np.float32((qx & 31) / 32.0)
+    ty = np.float32((qy & 31) / 32.0)
+    w00 = (one - ty) * (one - tx)
+    w01 = (one - ty) * tx
+    w10 = ty * (one - tx)
+    w11 = ty * tx
+    sx = qx >> 5
+    sy = qy >> 5
+    inside = -m <= sx <= m - 1
+    bx = 0.0
+    by = 0.0
+    res2 = 0.0
+    npx = 0.0
+    for k in range(offs.shape[0]):
+        o, h, w = offs[k], hs[k], ws[k]
+        n = w - 2 * m
+        for i in range(m, h - m):
+            r0 = o + min(max(i + sy, 0), h - 1) * w
+            r1 = o + min(max(i + sy + 1, 0), h - 1) * w
+            base = o + i * w + m
+            fbx = np.float32(0.0)
+            fby = np.float32(0.0)
+            fr2 = np.float32(0.0)
+            fnp = np.float32(0.0)
+            if inside:
+                a = cur[base : base + n]
+                ww = wgt[base : base + n]
+                ggx = gx[base : base + n]
+                ggy = gy[base : base + n]
+                p00 = prev[r0 + m + sx : r0 + m + sx + n]
+                p01 = prev[r0 + m + sx + 1 : r0 + m + sx + 1 + n]
+                p10 = prev[r1 + m + sx : r1 + m + sx + n]
+                p11 = prev[r1 + m + sx + 1 : r1 + m + sx + 1 + n]
+                for j in range(n):
+                    v = p00[j] * w00 + p01[j] * w01 + p10[j] * w10 + p11[j] * w11
+                    it = (a[j] - v) * ww[j]
+                    fnp += ww[j]
+                    fr2 += it * it
+                    fbx += ggx[j] * it
+                    fby += ggy[j] * it
+            else:
+                for j in range(n):
+                    x0 = min(max(m + j + sx, 0), w - 1)
+                    x1 = min(max(m + j + sx + 1, 0), w - 1)
+                    v = prev[r0 + x0] * w00 + prev[r0 + x1] * w01 + prev[r1 + x0] * w10 + prev[r1 + x1] * w11
+                    it = (cur[base + j] - v) * wgt[base + j]
+                    fnp += wgt[base + j]
+                    fr2 += it * it
+                    fbx += gx[base + j] * it
+                    fby += gy[base + j] * it
+            bx += fbx
+            by += fby
+            res2 += fr2
+            npx += fnp
+    return bx, by, res2, npx
+
+
+@njit(cache=True, fastmath=True)
+def refine_shift(
+    cur: np.ndarray, prev: np.ndarray, wgt: np.ndarray, offs: np.ndarray, hs: np.ndarray, ws: np.ndarray,
+    dx: float, dy: float, iterations: int, smooth_sigma: float,
+) -> tuple[bool, float, float, float, float]:  # fmt: skip
+    """Mirror of ``stabilize._refine_numpy`` on patches stacked flat (patch k: ``hs[k] x ws[k]`` float32 at
+    ``offs[k]`` of ``cur``/``prev``/``wgt``; an unweighted patch has weight 1): ``(ok, dx, dy, sx, sy)``.
+    Equal up to floating-point summation order (``tests/vision/test_stabilize.py``)."""
+    m = 4
+    n = cur.shape[0]
+    gx = np.zeros(n, np.float32)
+    gy = np.zeros(n, np.float32)
+    hxx = 0.0
+    hxy = 0.0
+    hyy = 0.0
+    half = np.float32(0.5)
+    for k in range(offs.shape[0]):
+        o, h, w = offs[k], hs[k], ws[k]
+        for i in range(m, h - m):
+            base = o + i * w
+            fxx = np.float32(0.0)
+            fxy = np.float32(0.0)
+            fyy = np.float32(0.0)
+            for j in range(base + m, base + w - m):
+                # np.gradient's central differences in float32, weighted as the reference does
+                ax = ((prev[j + 1] - prev[j - 1]) * half) * wgt[j]
+                ay = ((prev[j + w] - prev[j - w]) * half) * wgt[j]
+                gx[j] = ax
+                gy[j] = ay
+                fxx += ax * ax
+                fxy += ax * ay
+                fyy += ay * ay
+            hxx += fxx
+            hxy += fxy
+            hyy += fyy
+    det = hxx * hyy - hxy * hxy
+    if det <= 1e-6 * max(hxx * hyy, 1e-12):
+        return False, 0.0, 0.0, 0.0, 0.0
+    res2 = 0.0
+    npx = 0.0
+    for k in range(iterations + 1):
+        bx, by, r2, npx = _gn_pass(cur, prev, wgt, gx, gy, offs, hs, ws, m, dx, dy)
+        if k == iterations:
+            res2 = r2
+            break
+        sx = -(hyy * bx - hxy * by) / det
+        sy = -(hxx * by - hxy * bx) / det
+        dx += sx
+        dy += sy
+        if abs(sx) < 1e-3 and abs(sy) < 1e-3:
+            _, _, res2, _ = _gn_pass(cur, prev, wgt, gx, gy, offs, hs, ws, m, dx, dy)
+            break
+    var = res2 / max(npx, 1.0) * 4.0 * math.pi * smooth_sigma**2
+    return True, dx, dy, math.sqrt(var * hyy / det), math.sqrt(var * hxx / det)
+

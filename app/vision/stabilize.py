@@ -24,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import TrackingError
+from app.vision import fastpath
 from app.vision.preprocess import Roi, Window, crop_grey
 
 __all__ = ["StabilizeSettings", "anchor_patches", "view_shift"]
@@ -40,7 +41,10 @@ class StabilizeSettings:
     measured shifts are treated as unreliable (0 applied). ``min_texture``: grey-level standard deviation a patch
     needs to be used at all. ``smooth_sigma``: Gaussian blur of the patches (sensor noise out).
     ``iterations``: Gauss-Newton refinements of the coarse phase-correlation shift. ``significance``: an axis
-    whose shift is within this many standard errors of zero is left unmoved."""
+    whose shift is within this many standard errors of zero is left unmoved. ``grid_px``: the ring patches' corners
+    and the window pair's rectangle snap to this grid (the window's own pixels only are weighted), so while the tip
+    moves by less than a grid step the earlier frame's smoothed patches are the ones already made (0: exact
+    positions, every patch of the earlier frame smoothed anew when the window moved)."""
 
     enabled: bool = True
     patch_px: int = 48
@@ -56,26 +60,41 @@ class StabilizeSettings:
     exclude_px: int = 3
     anchors: int = 6
     anchor_every: int = 90
+    grid_px: int = 8
 
     def __post_init__(self) -> None:
         if self.patch_px < 16 or self.patches < 1:
             raise TrackingError("StabilizeSettings: patch_px >= 16 and patches >= 1")
 
 
-def _candidates(window: Window, roi: Roi, p: int) -> list[tuple[int, int]]:
-    """Top-left corners of the patches in a ring around ``window``, inside ``roi``."""
+_RING = [(float(np.cos(k * np.pi / 4.0)), float(np.sin(k * np.pi / 4.0))) for k in range(8)]
+
+
+def _candidates(window: Window, roi: Roi, p: int, grid: int = 0) -> list[tuple[int, int]]:
+    """Top-left corners of the patches in a ring around ``window``, inside ``roi`` (on a ``grid``-px grid)."""
     cx, cy = (window.x0 + window.x1) / 2.0, (window.y0 + window.y1) / 2.0
     r = max(window.width, window.height) / 2.0 + p / 2.0 + 4.0
     out: list[tuple[int, int]] = []
-    for k in range(8):
-        a = k * np.pi / 4.0
-        x0 = round(cx + r * np.cos(a) - p / 2.0)
-        y0 = round(cy + r * np.sin(a) - p / 2.0)
+    for c, sn in _RING:
+        x0 = round(cx + r * c - p / 2.0)
+        y0 = round(cy + r * sn - p / 2.0)
+        if grid > 1:
+            x0, y0 = grid * round(x0 / grid), grid * round(y0 / grid)
         x0 = min(max(x0, roi.x), roi.x + roi.w - p)
         y0 = min(max(y0, roi.y), roi.y + roi.h - p)
         if x0 >= roi.x and y0 >= roi.y and (x0, y0) not in out:
             out.append((x0, y0))
     return out
+
+
+def _snapped(window: Window, roi: Roi, grid: int) -> Window:
+    """``window`` grown outwards to the ``grid`` (inside ``roi``); itself when ``grid`` <= 1."""
+    if grid <= 1:
+        return window
+    x0, y0 = max(roi.x, window.x0 // grid * grid), max(roi.y, window.y0 // grid * grid)
+    x1 = min(roi.x + roi.w, -(-window.x1 // grid) * grid)
+    y1 = min(roi.y + roi.h, -(-window.y1 // grid) * grid)
+    return Window(x0, y0, x1, y1)
 
 
 def _shift_patch(b: npt.NDArray[np.float32], d: tuple[float, float]) -> npt.NDArray[np.float32]:
@@ -92,26 +111,53 @@ def view_shift(
     settings: StabilizeSettings,
     exclude: Image | None = None,
     anchors: list[tuple[int, int]] | None = None,
+    cache: PatchCache | None = None,
+    frames: tuple[int, int] = (0, 0),
 ) -> tuple[float, float]:
     """The shift ``(dx, dy)`` px of the view from ``previous`` to ``current`` (``current(x) = previous(x - d)``),
     measured on patches of the phantom around ``window`` and, with ``exclude`` (uint8 window-sized, non-zero on
     the catheter), on ``window`` itself minus the catheter (the very pixels the time gradient differences, so the
-    shift that matters for it is measured there); ``(0, 0)`` when it cannot be measured."""
+    shift that matters for it is measured there); ``(0, 0)`` when it cannot be measured. ``cache`` with
+    ``frames`` (the two frames' indexes): smoothed patches are kept, so a frame's patches serve again when it is
+    the earlier frame of the next call (same result, half the work)."""
     p = settings.patch_px
+    s = settings.smooth_sigma
+    if cache is None:
+        cache = PatchCache()
+        frames = (0, 1)
+
     if roi.w < p or roi.h < p:
         return 0.0, 0.0
+    fc, fp = frames
+    corners = _candidates(window, roi, p, settings.grid_px)
+    pw = _snapped(window, roi, settings.grid_px)
+    # one grey conversion of the box around the ring and the window per frame (the patches are views of it;
+    # cvtColor is per pixel, so this is the same grey as converting each patch)
+    bx0 = min([pw.x0] + [x for x, _ in corners])
+    by0 = min([pw.y0] + [y for _, y in corners])
+    bx1 = max([pw.x1] + [x + p for x, _ in corners])
+    by1 = max([pw.y1] + [y + p for _, y in corners])
+    boxes: dict[int, Image] = {fc: crop_grey(current, bx0, by0, bx1, by1)}
+
+    def smooth(image: Image, frame: int, x0: int, y0: int, x1: int, y1: int) -> npt.NDArray[np.float32]:
+        if bx0 <= x0 and by0 <= y0 and x1 <= bx1 and y1 <= by1:
+            box = boxes.get(frame)
+            if box is None and not cache.has(frame, x0, y0, x1, y1):
+                box = boxes[frame] = crop_grey(image, bx0, by0, bx1, by1)
+            grey = None if box is None else box[y0 - by0 : y1 - by0, x0 - bx0 : x1 - bx0]
+            return cache.smoothed(image, frame, x0, y0, x1, y1, s, grey)
+        return cache.smoothed(image, frame, x0, y0, x1, y1, s)
+
     cands = []
-    for x0, y0 in _candidates(window, roi, p):
-        a = crop_grey(current, x0, y0, x0 + p, y0 + p)
-        tex = float(cv2.meanStdDev(a)[1][0, 0])
+    grey_now = boxes[fc]
+    for x0, y0 in corners:
+        tex = float(cv2.meanStdDev(grey_now[y0 - by0 : y0 - by0 + p, x0 - bx0 : x0 - bx0 + p])[1][0, 0])
         if tex >= settings.min_texture:
-            cands.append((tex, x0, y0, a))
+            cands.append((tex, x0, y0))
     cands.sort(key=lambda c: -c[0])
-    s = settings.smooth_sigma
     pairs: list[_Pair] = []
-    for _, x0, y0, a in cands[: settings.patches]:
-        b = crop_grey(previous, x0, y0, x0 + p, y0 + p)
-        pairs.append((_smooth(a, s), _smooth(b, s), None))
+    for _, x0, y0 in cands[: settings.patches]:
+        pairs.append((smooth(current, fc, x0, y0, x0 + p, y0 + p), smooth(previous, fp, x0, y0, x0 + p, y0 + p), None))
     n_ring = len(pairs)
     keep_out = 8  # anchors overlapping the window (where the tip moves) are not used
     for x0, y0 in anchors or ():
@@ -122,17 +168,18 @@ def view_shift(
             and (y0 < window.y1 + keep_out)
         ):
             continue
-        a = crop_grey(current, x0, y0, x0 + p, y0 + p)
-        b = crop_grey(previous, x0, y0, x0 + p, y0 + p)
-        pairs.append((_smooth(a, s), _smooth(b, s), None))
+        pairs.append((smooth(current, fc, x0, y0, x0 + p, y0 + p), smooth(previous, fp, x0, y0, x0 + p, y0 + p), None))
     if exclude is not None and settings.use_window and window.width >= 16 and window.height >= 16:
-        a = crop_grey(current, window.x0, window.y0, window.x1, window.y1)
-        b = crop_grey(previous, window.x0, window.y0, window.x1, window.y1)
         r = settings.exclude_px
         cat = cv2.dilate((exclude > 0).view(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
         weight = (cat == 0).astype(np.float32)
         if float(weight.mean()) >= 0.2:
-            pairs.append((_smooth(a, s), _smooth(b, s), weight))
+            if pw != window:  # the snapped rectangle: only the window's own pixels count
+                full = np.zeros((pw.height, pw.width), np.float32)
+                full[window.y0 - pw.y0 : window.y1 - pw.y0, window.x0 - pw.x0 : window.x1 - pw.x0] = weight
+                weight = full
+            wx0, wy0, wx1, wy1 = pw.x0, pw.y0, pw.x1, pw.y1
+            pairs.append((smooth(current, fc, wx0, wy0, wx1, wy1), smooth(previous, fp, wx0, wy0, wx1, wy1), weight))
     if not pairs:
         return 0.0, 0.0
     # fine: Gauss-Newton on the brightness constancy of all patches together (phase correlation's sub-pixel
@@ -195,6 +242,34 @@ def anchor_patches(image: Image, roi: Roi, settings: StabilizeSettings) -> list[
     return out
 
 
+class PatchCache:
+    """Smoothed grey patches by (frame index, rectangle), for the last two frames a tracker measured on."""
+
+    def __init__(self) -> None:
+        self._frames: dict[int, dict[tuple[int, int, int, int], npt.NDArray[np.float32]]] = {}
+
+    def has(self, frame: int, x0: int, y0: int, x1: int, y1: int) -> bool:
+        return (x0, y0, x1, y1) in self._frames.get(frame, {})
+
+    def smoothed(
+        self, image: Image, frame: int, x0: int, y0: int, x1: int, y1: int, sigma: float, grey: Image | None = None
+    ) -> npt.NDArray[np.float32]:
+        """``_smooth`` of the grey crop ``[y0:y1, x0:x1]`` of ``image`` (frame ``frame``; ``grey``: that crop,
+        when the caller has it)."""
+        got = self._frames.get(frame)
+        if got is None:
+            if len(self._frames) >= 2:
+                del self._frames[min(self._frames)]
+            got = self._frames[frame] = {}
+        key = (x0, y0, x1, y1)
+        out = got.get(key)
+        if grey is not None and out is None:
+            grey = np.ascontiguousarray(grey)
+        if out is None:
+            out = got[key] = _smooth(crop_grey(image, x0, y0, x1, y1) if grey is None else grey, sigma)
+        return out
+
+
 _Pair = tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], "npt.NDArray[np.float32] | None"]
 
 
@@ -208,7 +283,33 @@ def _refine(
     settings: StabilizeSettings,
 ) -> tuple[tuple[float, float], tuple[float, float]] | None:
     """Gauss-Newton from ``d``: ``(shift, standard errors)``, None without texture in two directions. Each pair is
-    (current, previous, optional per-pixel weight) of any size."""
+    (current, previous, optional per-pixel 0/1 weight) of any size. The compiled kernel
+    (:func:`app.vision.fastpath.refine_shift`, all patches in one pass) once warmed up, else the reference."""
+    if not fastpath.active():
+        return _refine_numpy(pairs, d, settings)
+    sizes = [a.size for a, _, _ in pairs]
+    offs = np.zeros(len(pairs), np.int64)
+    np.cumsum(sizes[:-1], out=offs[1:])
+    cur = np.concatenate([a.ravel() for a, _, _ in pairs])
+    prev = np.concatenate([b.ravel() for _, b, _ in pairs])
+    wgt = np.concatenate([_ones(a.size) if w is None else w.ravel() for a, _, w in pairs])
+    hs = np.array([a.shape[0] for a, _, _ in pairs], np.int64)
+    ws = np.array([a.shape[1] for a, _, _ in pairs], np.int64)
+    ok, dx, dy, sx, sy = fastpath.refine_shift(
+        cur, prev, wgt.astype(np.float32, copy=False), offs, hs, ws, float(d[0]), float(d[1]),
+        settings.iterations, float(settings.smooth_sigma),
+    )  # fmt: skip
+    if not ok:
+        return None
+    return (dx, dy), (sx, sy)
+
+
+def _refine_numpy(
+    pairs: list[_Pair],
+    d: tuple[float, float],
+    settings: StabilizeSettings,
+) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """The reference code of :func:`_refine` (and of :func:`app.vision.fastpath.refine_shift`)."""
     m = 4  # ignore the border, where the warp replicates
     prep = []
     hxx = hxy = hyy = 0.0
@@ -261,6 +362,15 @@ def _refine(
     # texture (H^-1); the blur correlates neighbouring pixels (~4 pi sigma^2 per independent sample)
     var = res2 / max(npx, 1) * 4.0 * np.pi * settings.smooth_sigma**2
     return d, (float(np.sqrt(var * hyy / det)), float(np.sqrt(var * hxx / det)))
+
+
+_ONES: dict[int, npt.NDArray[np.float32]] = {}
+
+
+def _ones(n: int) -> npt.NDArray[np.float32]:
+    if n not in _ONES:
+        _ONES[n] = np.ones(n, np.float32)
+    return _ONES[n]
 
 
 _HANN: dict[int, npt.NDArray[np.float32]] = {}

@@ -50,7 +50,7 @@ from app.vision.frame_queue import FrameQueue, QueuedFrame
 from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings, locate_tip
 from app.vision.postfilter import GradientSummary, PostfilterSettings, postfilter
 from app.vision.preprocess import Preprocessed, PreprocessSettings, Roi, Window, check_image, crop_grey, preprocess
-from app.vision.stabilize import StabilizeSettings, anchor_patches, view_shift
+from app.vision.stabilize import PatchCache, StabilizeSettings, anchor_patches, view_shift
 from app.vision.time_gradient import GradientSettings, search_window, time_gradient
 
 __all__ = ["PaperTracker", "TrackerSettings"]
@@ -151,6 +151,7 @@ class PaperTracker:
         self.last_shift: tuple[float, float] = (0.0, 0.0)
         self._anchors: list[tuple[int, int]] | None = None  # patches the view's shift is measured on
         self._anchors_at = 0
+        self._patches = PatchCache()  # smoothed patches of the last two frames (the view-shift measurement's)
         self._grad_window: Window | None = None
         self.diagnosis: str | None = None
 
@@ -398,7 +399,10 @@ class PaperTracker:
             if self._anchors is None or qf.index - self._anchors_at >= s.stabilize.anchor_every:
                 self._anchors = anchor_patches(prev.image, self._roi, s.stabilize)
                 self._anchors_at = qf.index
-            shift = view_shift(qf.image, prev.image, now.window, self._roi, s.stabilize, now.binary, self._anchors)
+            shift = view_shift(
+                qf.image, prev.image, now.window, self._roi, s.stabilize, now.binary, self._anchors,
+                self._patches, (qf.index, prev.index),
+            )  # fmt: skip
             if s.gradient.span == 1:
                 self._drift = (self._drift[0] + shift[0], self._drift[1] + shift[1])
         self.last_shift = shift
