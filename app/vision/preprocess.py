@@ -66,6 +66,7 @@ class PreprocessSettings:
     fallback_threshold: int = 50
     clutter_margin: float = 0.35
     max_fraction: float = 0.85
+    clutter_floor: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("blur_ksize", "background_ksize"):
@@ -89,12 +90,18 @@ class PreprocessSettings:
         darkest *other* structures near the catheter are (vessel walls, shadows); when they come close to the
         catheter's contrast (a faint catheter: walls at 75 % of it) the threshold goes ``clutter_margin`` of the
         way from them to the catheter, so they are not segmented with it, but never above
-        ``max_fraction`` of the contrast (the tube must stay segmentable)."""
+        ``max_fraction`` of the contrast (the tube must stay segmentable) — and never under ``clutter`` +
+        ``clutter_floor`` (the walls themselves are not segmented, even when the catheter's contrast has drifted
+        down to just above theirs)."""
         if self.threshold is not None:
             return self.threshold
         t = max(self.contrast_fraction * contrast, self.noise_sigmas * noise_sigma, float(self.min_threshold))
         if 0.0 < clutter < contrast:
             t = max(t, min(clutter + self.clutter_margin * (contrast - clutter), self.max_fraction * contrast))
+            # ... and never under the walls themselves: when the catheter's measured contrast drifts down (it
+            # lies along a wall, which darkens its local background) the cap would put the threshold under them
+            if self.clutter_floor > 0:  # 0: the earlier rule, without this floor
+                t = max(t, clutter + self.clutter_floor)
         return int(min(254, round(t)))
 
 

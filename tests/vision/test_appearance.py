@@ -17,7 +17,7 @@ from app.vision.preprocess import PreprocessSettings, Roi, Window
 from app.vision.stabilize import StabilizeSettings, anchor_patches, view_shift
 from app.vision.tracker import PaperTracker, TrackerSettings
 
-from .synth import CURVE, background, render
+from .synth import BAR, CURVE, background, render
 
 BG = background()
 # a phantom with structure in every direction (the plain one has only horizontal walls, against which a sideways
@@ -210,3 +210,32 @@ def test_only_motion_pixels_near_the_tip_raise_the_flag() -> None:
     assert est.update(33_333_333, fix, near).moving
     plain = GradientSummary(mask=np.ones((2, 2), np.uint8), area=4, advance=40.0, retreat=0.0)
     assert est.update(66_666_667, fix, plain).moving  # not measured: the whole window counts (the paper's rule)
+
+
+def test_the_threshold_never_sinks_under_the_walls_when_the_faint_catheters_contrast_drifts_down() -> None:
+    # measured on tuning seed 102 (faint 20 %): lying along a wall in a branch the catheter's measured contrast
+    # drifted from 32 to 26 grey levels, the cap at 85 % of it put the threshold at 22, under the walls' 24.6,
+    # the walls were segmented with the tube and the tracker locked on to something else 283 px away
+    p = PreprocessSettings()
+    assert p.adaptive_threshold(26.4, 0.6, clutter=24.6) >= 25.6  # the walls' darkness + clutter_floor
+    assert replace(p, clutter_floor=0.0).adaptive_threshold(26.4, 0.6, clutter=24.6) == 22  # the old rule
+    assert p.adaptive_threshold(140.0, 0.8, clutter=24.0) == 70  # a dark catheter: unchanged
+
+
+def test_a_faint_20_percent_catheter_beside_a_wall_is_tracked() -> None:
+    # a catheter only 20 % darker than the lumen, advancing 3 px beside a wall of ~2/3 its darkness, then still
+    bg = np.full((480, 640), 200.0, np.float32)
+    bg[244:246, 200:] -= 30.0
+    bg[150:152, :] -= 30.0
+    rng = np.random.default_rng(0)
+    tracker = PaperTracker(SETTINGS)
+    lengths = [150 + 3 * i for i in range(80)] + [390.0] * 20
+    res = []
+    for i, length in enumerate(lengths):
+        img, truth = render(BAR, length, bg=bg, rng=rng, contrast=0.2, noise=2.0)
+        res.append((tracker.track(img, _t(i)), truth))
+    assert all(o.tip_px is not None for o, _ in res)
+    err = np.array([np.hypot(o.tip_px[0] - t[0], o.tip_px[1] - t[1]) for o, t in res])
+    assert np.percentile(err, 95) < 3.0 and err.max() < 3.0
+    moving = [o.moving for o, _ in res]
+    assert sum(moving[3:80]) >= 70 and sum(moving[85:]) <= 2
