@@ -44,7 +44,11 @@ class StabilizeSettings:
     whose shift is within this many standard errors of zero is left unmoved. ``grid_px``: the ring patches' corners
     and the window pair's rectangle snap to this grid (the window's own pixels only are weighted), so while the tip
     moves by less than a grid step the earlier frame's smoothed patches are the ones already made (0: exact
-    positions, every patch of the earlier frame smoothed anew when the window moved)."""
+    positions, every patch of the earlier frame smoothed anew when the window moved). ``still_after``/
+    ``still_every``: once the measured shift has been (0, 0) for ``still_after`` frames in a row (a camera standing
+    still) it is measured on every ``still_every``-th frame only, the others taking (0, 0); the first non-zero
+    measurement goes back to every frame (0 = measure every frame). On the tuning seeds' default look and with
+    the shake of 1 px this left every tip and flag unchanged (``bench/tracking.py``)."""
 
     enabled: bool = True
     patch_px: int = 48
@@ -61,6 +65,8 @@ class StabilizeSettings:
     anchors: int = 6
     anchor_every: int = 90
     grid_px: int = 8
+    still_after: int = 10
+    still_every: int = 3
 
     def __post_init__(self) -> None:
         if self.patch_px < 16 or self.patches < 1:
@@ -160,14 +166,19 @@ def view_shift(
         pairs.append((smooth(current, fc, x0, y0, x0 + p, y0 + p), smooth(previous, fp, x0, y0, x0 + p, y0 + p), None))
     n_ring = len(pairs)
     keep_out = 8  # anchors overlapping the window (where the tip moves) are not used
-    for x0, y0 in anchors or ():
-        if (
+    used = [
+        (x0, y0)
+        for x0, y0 in anchors or ()
+        if not (
             x0 + p > window.x0 - keep_out
             and x0 < window.x1 + keep_out
             and y0 + p > window.y0 - keep_out
-            and (y0 < window.y1 + keep_out)
-        ):
-            continue
+            and y0 < window.y1 + keep_out
+        )
+    ]
+    cache.prefetch(current, fc, used, p, s)
+    cache.prefetch(previous, fp, used, p, s)
+    for x0, y0 in used:
         pairs.append((smooth(current, fc, x0, y0, x0 + p, y0 + p), smooth(previous, fp, x0, y0, x0 + p, y0 + p), None))
     if exclude is not None and settings.use_window and window.width >= 16 and window.height >= 16:
         r = settings.exclude_px
@@ -247,6 +258,17 @@ class PatchCache:
 
     def __init__(self) -> None:
         self._frames: dict[int, dict[tuple[int, int, int, int], npt.NDArray[np.float32]]] = {}
+
+    def prefetch(self, image: Image, frame: int, corners: list[tuple[int, int]], p: int, sigma: float) -> None:
+        """Make the ``p`` x ``p`` patches at ``corners`` of ``image`` that are not kept yet, with one grey
+        conversion for all of them (the crops stacked; cvtColor is per pixel: the same grey)."""
+        got = self._frames.get(frame, {})
+        miss = [(x0, y0) for x0, y0 in corners if (x0, y0, x0 + p, y0 + p) not in got]
+        if len(miss) < 2 or image.ndim != 3:
+            return
+        stack = crop_grey(np.concatenate([image[y0 : y0 + p, x0 : x0 + p] for x0, y0 in miss]), 0, 0, p, p * len(miss))
+        for k, (x0, y0) in enumerate(miss):
+            self.smoothed(image, frame, x0, y0, x0 + p, y0 + p, sigma, stack[k * p : (k + 1) * p])
 
     def has(self, frame: int, x0: int, y0: int, x1: int, y1: int) -> bool:
         return (x0, y0, x1, y1) in self._frames.get(frame, {})

@@ -151,6 +151,7 @@ class PaperTracker:
         self.last_shift: tuple[float, float] = (0.0, 0.0)
         self._anchors: list[tuple[int, int]] | None = None  # patches the view's shift is measured on
         self._anchors_at = 0
+        self._still = 0  # frames since the view's shift was last measured non-zero
         self._patches = PatchCache()  # smoothed patches of the last two frames (the view-shift measurement's)
         self._grad_window: Window | None = None
         self.diagnosis: str | None = None
@@ -399,10 +400,17 @@ class PaperTracker:
             if self._anchors is None or qf.index - self._anchors_at >= s.stabilize.anchor_every:
                 self._anchors = anchor_patches(prev.image, self._roi, s.stabilize)
                 self._anchors_at = qf.index
-            shift = view_shift(
-                qf.image, prev.image, now.window, self._roi, s.stabilize, now.binary, self._anchors,
-                self._patches, (qf.index, prev.index),
-            )  # fmt: skip
+            st = s.stabilize
+            idle = st.still_after > 0 and self._still >= st.still_after and self._still % st.still_every != 0
+            if idle:
+                # the view has stood still for a while: measured on every ``still_every``-th frame only
+                self._still += 1
+            else:
+                shift = view_shift(
+                    qf.image, prev.image, now.window, self._roi, st, now.binary, self._anchors,
+                    self._patches, (qf.index, prev.index),
+                )  # fmt: skip
+                self._still = self._still + 1 if shift == (0.0, 0.0) else 0
             if s.gradient.span == 1:
                 self._drift = (self._drift[0] + shift[0], self._drift[1] + shift[1])
         self.last_shift = shift

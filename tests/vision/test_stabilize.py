@@ -114,3 +114,45 @@ def test_the_view_shift_is_measured_as_accurately_on_the_grid(grid: int) -> None
         true = (shifts[k][0] - shifts[k - 1][0], shifts[k][1] - shifts[k - 1][1])
         errs += [abs(got[0] - true[0]), abs(got[1] - true[1])]
     assert max(errs) < 0.1, max(errs)
+
+
+def test_a_still_view_is_measured_on_every_third_frame_and_a_shake_on_every_frame(monkeypatch) -> None:  # noqa: ANN001
+    import app.vision.tracker as tracker_mod
+    from app.vision.tracker import PaperTracker, TrackerSettings
+
+    from .synth import CURVE, background, render
+
+    calls: list[tuple[float, float]] = []
+    real = tracker_mod.view_shift
+
+    def counting(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        calls.append(real(*args, **kwargs))
+        return calls[-1]
+
+    monkeypatch.setattr(tracker_mod, "view_shift", counting)
+    tex = _texture(np.random.default_rng(2), 480, 640, 4.0)
+    bg = (background() * (1 + 0.8 * tex)).astype(np.float32)
+    rng = np.random.default_rng(1)
+    tracker = PaperTracker(TrackerSettings())
+    n_still, n_shake = 40, 20
+    for i in range(n_still + n_shake):
+        img, _ = render(CURVE, 330.0, bg=bg, rng=rng)
+        if i >= n_still:  # the camera starts shaking by a pixel
+            d = 1.0 if i % 2 else -1.0
+            m = np.array([[1.0, 0.0, d], [0.0, 1.0, 0.5 * d]])
+            img = cv2.warpAffine(img, m, (640, 480), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        n_before = len(calls)
+        zeros = 0  # measured zero shifts in a row before this frame
+        for c in reversed(calls):
+            if c != (0.0, 0.0):
+                break
+            zeros += 1
+        tracker.track(img, round(i * 1e9 / 30))
+        measured = len(calls) == n_before + 1
+        if i >= 1 and not measured:
+            assert zeros >= 10 and tracker.last_shift == (0.0, 0.0), i  # skipped only after 10 zeros in a row
+        if i == n_still - 1:
+            still_calls = len(calls)
+        if i >= n_still + 3:
+            assert measured and tracker.last_shift != (0.0, 0.0), i  # shaking: measured on every frame
+    assert still_calls < n_still - 1 - 5, still_calls  # still: some frames were not measured
