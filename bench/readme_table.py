@@ -105,6 +105,19 @@ def _telemetry_size() -> Row:
     )
 
 
+def _shake_speed(d: dict[str, Any]) -> str:
+    """The tracker's frames/s with a shaking camera (the view's shift measured on every frame), when stored."""
+    sh = d.get("shake_speed")
+    if not sh:
+        return ""
+    r = sh["results"]
+    paper, full = r["paper (ROI time gradient)"], r["baseline: full-frame time gradient"]
+    return (
+        f"; camera shaking {sh['shake_px']:g} px: {paper['fps_cpu_median']:,.0f} frames/s vs "
+        f"{full['fps_cpu_median']:,.0f} for the full-frame baseline"
+    )
+
+
 def _tracking() -> Row:
     d = _load("tracking.json")
     r, hard = d["results"], d["hard_case"]
@@ -117,7 +130,7 @@ def _tracking() -> Row:
         f"({hard['bubbles']} bubbles, seed {hard['seed']}): median {hp['median_px']:.2f}, p95 {hp['p95_px']:.2f} px; "
         f"{p['fps_cpu_median']:,.0f} frames/s of one core (full-frame gradient baseline "
         f"{r['baseline: full-frame time gradient']['fps_cpu_median']:,.0f}, dark blob "
-        f"{r['baseline: whole-frame dark blob']['fps_cpu_median']:,.0f})",
+        f"{r['baseline: whole-frame dark blob']['fps_cpu_median']:,.0f}){_shake_speed(d)}",
         "`bench/tracking.py`",
         ["tracking.json"],
     )

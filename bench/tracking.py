@@ -357,6 +357,17 @@ def main(argv: list[str] | None = None) -> int:
     # the hard case: drifting bubbles/glints that look like a tip, on one more seed (not part of the targets)
     hard_run = simulate(200, args.quick, bubbles=HARD_BUBBLES)
     hard = {name: summarize([evaluate(make, hard_run, 1)]) for name, make in list(trackers.items())[:3]}
+    # the cost with a shaking camera (the view's shift is then measured on every frame; in a still view only on
+    # every third once it has stood still, StabilizeSettings.still_after): seed 100's session with the matrix's
+    # 1 px shake, the paper's tracker (best of ``passes``) and the full-frame baseline on the same frames
+    shake_run = simulate(100, args.quick, render=RenderSettings(shake_px=1.0))
+    shake = {
+        name: summarize([evaluate(make, shake_run, passes if k == 0 else 1)])
+        for k, (name, make) in enumerate(list(trackers.items())[:2])
+    }
+    print(f"\nshaking camera (1 px), seed {shake_run.seed}, {len(shake_run.images)} frames")
+    for name, r in shake.items():
+        print(f"{name:38s} flag {100 * r['flag_accuracy']:6.2f} %  fps cpu {r['fps_cpu_median']:8.0f}")
     targets = {"median_px": 1.0, "p95_px": 3.0, "flag_accuracy": 0.98, "lost_after_1s": 0, "fps_cpu_median": 1000.0}
     paper = results["paper (ROI time gradient)"]
     head = f"{'tracker':38s} {'med px':>7s} {'p95 px':>7s} {'max px':>7s} {'lost':>5s} {'lost>1s':>7s} "
@@ -399,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"python": sys.version.split()[0], "platform": platform.platform(), "opencv": cv2.__version__},
         "results": results,
         "hard_case": {"bubbles": HARD_BUBBLES, "seed": hard_run.seed, "results": hard},
+        "shake_speed": {"shake_px": 1.0, "seed": shake_run.seed, "results": shake},
         "targets": targets,
         "targets_met": met,
     }

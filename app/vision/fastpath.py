@@ -269,7 +269,6 @@ def postfilter_mask(
     return mask, area, adv, ret
 
 
-
 @njit(cache=True)
 def _warp_q(d: float) -> int:
     """The offset (1/32 px) at which cv2.warpAffine's fixed-point linear warp samples for a shift ``d``:
@@ -340,10 +339,10 @@ def _gn_pass(
                     fr2 += it * it
                     fbx += gx[base + j] * it
                     fby += gy[base + j] * it
-            bx += fbx
-            by += fby
-            res2 += fr2
-            npx += fnp
+            bx += float(fbx)
+            by += float(fby)
+            res2 += float(fr2)
+            npx += float(fnp)
     return bx, by, res2, npx
 
 
@@ -379,9 +378,9 @@ def refine_shift(
                 fxx += ax * ax
                 fxy += ax * ay
                 fyy += ay * ay
-            hxx += fxx
-            hxy += fxy
-            hyy += fyy
+            hxx += float(fxx)
+            hxy += float(fxy)
+            hyy += float(fyy)
     det = hxx * hyy - hxy * hxy
     if det <= 1e-6 * max(hxx * hyy, 1e-12):
         return False, 0.0, 0.0, 0.0, 0.0
@@ -401,4 +400,3 @@ def refine_shift(
             break
     var = res2 / max(npx, 1.0) * 4.0 * math.pi * smooth_sigma**2
     return True, dx, dy, math.sqrt(var * hyy / det), math.sqrt(var * hxx / det)
-

@@ -116,7 +116,7 @@ def test_the_view_shift_is_measured_as_accurately_on_the_grid(grid: int) -> None
     assert max(errs) < 0.1, max(errs)
 
 
-def test_a_still_view_is_measured_on_every_third_frame_and_a_shake_on_every_frame(monkeypatch) -> None:  # noqa: ANN001
+def test_a_still_view_is_measured_on_every_third_frame_and_a_shake_on_every_frame(monkeypatch) -> None:
     import app.vision.tracker as tracker_mod
     from app.vision.tracker import PaperTracker, TrackerSettings
 
@@ -125,7 +125,7 @@ def test_a_still_view_is_measured_on_every_third_frame_and_a_shake_on_every_fram
     calls: list[tuple[float, float]] = []
     real = tracker_mod.view_shift
 
-    def counting(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+    def counting(*args, **kwargs):
         calls.append(real(*args, **kwargs))
         return calls[-1]
 
