@@ -46,9 +46,11 @@ class StabilizeSettings:
     moves by less than a grid step the earlier frame's smoothed patches are the ones already made (0: exact
     positions, every patch of the earlier frame smoothed anew when the window moved). ``still_after``/
     ``still_every``: once the measured shift has been (0, 0) for ``still_after`` frames in a row (a camera standing
-    still) it is measured on every ``still_every``-th frame only, the others taking (0, 0); the first non-zero
-    measurement goes back to every frame (0 = measure every frame). On the tuning seeds' default look and with
-    the shake of 1 px this left every tip and flag unchanged (``bench/tracking.py``)."""
+    still) the frames in between take (0, 0) and only every ``still_every``-th frame is checked, against the last
+    frame measured (whose smoothed patches are kept) on the ring and anchor patches; a move found there is
+    measured on the frame pair as usual, and the first non-zero shift goes back to every frame (0 = measure every
+    frame). On the tuning seeds' default look and with the shake of 1 px this left every tip and flag unchanged
+    (``bench/tracking.py``)."""
 
     enabled: bool = True
     patch_px: int = 48

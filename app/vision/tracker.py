@@ -24,7 +24,10 @@ why (the contrast seen, the noise, what to try).
 Shake-proof: before the time gradient the view's own shift since the previous frame is measured on the phantom
 around the search window (:mod:`app.vision.stabilize`) and removed — the earlier window is re-sampled onto the
 current one and the tip history that gives the velocity is kept in a stabilised frame — so a camera vibrating by
-a pixel is neither motion nor a moving tip.
+a pixel is neither motion nor a moving tip. The measurement's Gauss-Newton runs compiled over all patches at once
+(:func:`app.vision.fastpath.refine_shift`), each frame's smoothed patches are kept for the next frame, and once
+the view has stood still for ``StabilizeSettings.still_after`` frames only every ``still_every``-th frame is
+checked (its cost: ``bench/tracking.py``, still and shaking camera).
 
 Use::
 
@@ -152,6 +155,7 @@ class PaperTracker:
         self._anchors: list[tuple[int, int]] | None = None  # patches the view's shift is measured on
         self._anchors_at = 0
         self._still = 0  # frames since the view's shift was last measured non-zero
+        self._measured: tuple[int, Image] | None = None  # the last frame the view's shift was measured on
         self._patches = PatchCache()  # smoothed patches of the last two frames (the view-shift measurement's)
         self._grad_window: Window | None = None
         self.diagnosis: str | None = None
@@ -401,16 +405,31 @@ class PaperTracker:
                 self._anchors = anchor_patches(prev.image, self._roi, s.stabilize)
                 self._anchors_at = qf.index
             st = s.stabilize
-            idle = st.still_after > 0 and self._still >= st.still_after and self._still % st.still_every != 0
-            if idle:
-                # the view has stood still for a while: measured on every ``still_every``-th frame only
+            measure = True
+            if st.still_after > 0 and self._still >= st.still_after:
+                # the view has stood still for a while: only every ``still_every``-th frame is checked, against
+                # the last frame measured (its patches are kept, so the check smooths only this frame's), on the
+                # patches around the window and the anchors; a move found there is measured properly below
                 self._still += 1
-            else:
+                measure = False
+                last = self._measured
+                if self._still % st.still_every == 0 and last is not None and last[0] != prev.index:
+                    check = replace(st, use_window=False)
+                    moved = view_shift(
+                        qf.image, last[1], now.window, self._roi, check, None, self._anchors, self._patches,
+                        (qf.index, last[0]),
+                    )  # fmt: skip
+                    self._measured = (qf.index, qf.image)
+                    measure = moved != (0.0, 0.0)
+                elif self._still % st.still_every == 0:
+                    measure = True
+            if measure:
                 shift = view_shift(
                     qf.image, prev.image, now.window, self._roi, st, now.binary, self._anchors,
                     self._patches, (qf.index, prev.index),
                 )  # fmt: skip
                 self._still = self._still + 1 if shift == (0.0, 0.0) else 0
+                self._measured = (qf.index, qf.image)
             if s.gradient.span == 1:
                 self._drift = (self._drift[0] + shift[0], self._drift[1] + shift[1])
         self.last_shift = shift

@@ -116,18 +116,20 @@ def test_the_view_shift_is_measured_as_accurately_on_the_grid(grid: int) -> None
     assert max(errs) < 0.1, max(errs)
 
 
-def test_a_still_view_is_measured_on_every_third_frame_and_a_shake_on_every_frame(monkeypatch) -> None:
+def test_a_still_view_is_only_checked_on_every_third_frame_and_a_shake_measured_on_every_frame(monkeypatch) -> None:
     import app.vision.tracker as tracker_mod
     from app.vision.tracker import PaperTracker, TrackerSettings
 
     from .synth import CURVE, background, render
 
-    calls: list[tuple[float, float]] = []
+    calls: list[tuple[float, float]] = []  # the full measurements (on the window too), not the still checks
     real = tracker_mod.view_shift
 
     def counting(*args, **kwargs):
-        calls.append(real(*args, **kwargs))
-        return calls[-1]
+        got = real(*args, **kwargs)
+        if args[4].use_window:
+            calls.append(got)
+        return got
 
     monkeypatch.setattr(tracker_mod, "view_shift", counting)
     tex = _texture(np.random.default_rng(2), 480, 640, 4.0)
@@ -155,4 +157,4 @@ def test_a_still_view_is_measured_on_every_third_frame_and_a_shake_on_every_fram
             still_calls = len(calls)
         if i >= n_still + 3:
             assert measured and tracker.last_shift != (0.0, 0.0), i  # shaking: measured on every frame
-    assert still_calls < n_still - 1 - 5, still_calls  # still: some frames were not measured
+    assert still_calls < 0.6 * (n_still - 1), still_calls  # still: most frames after the first ten not measured
