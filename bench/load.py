@@ -48,23 +48,23 @@ import secrets
 import signal
 import socket
 import sqlite3
-import struct
 import subprocess
 import sys
 import tempfile
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from cli_common import add_nice_argument, apply_nice
 from driver import Driver
+from observer import Stamps, observe
 from results_io import write_results
 from websockets.asyncio.client import connect
 
-from app.protocol.messages import JoinMsg, dump_message
-from app.protocol.telemetry import TAG_RELAY, decode_telemetry
+from app.protocol.telemetry import decode_telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "load.json"
@@ -75,8 +75,6 @@ TARGET_P99_MS = 20.0
 TARGET_SLOPE_MB_MIN = 0.5
 TARGET_STOP_MS = 150.0
 NEVER = 2**62
-_RELAY_TAIL = struct.Struct("<BHqqqq")  # the RELAY section the operation site appends last: tag, len, 4 x i64
-_FRAME_ID = struct.Struct("<I")
 
 
 def free_port() -> int:
@@ -202,40 +200,29 @@ class Sites:
 
 
 # ---- observers (worker processes) -----------------------------------------------------------------------------
-async def _observe(url: str, token: str, window: Any, ready: asyncio.Event, out: dict[str, Any]) -> None:
-    """One browser stand-in: joins as observer and keeps every frame's delays inside the window
-    (``window[0]``..``window[1]``, monotonic ns, set by the main process once everybody streams)."""
-    async with connect(url, compression=None, max_size=None, open_timeout=60, ping_interval=None) as ws:
-        await ws.send(dump_message(JoinMsg(token=token, name="observer")))
-        while True:
-            try:
-                async with asyncio.timeout(1.0):
-                    data = await ws.recv()
-            except TimeoutError:
-                if time.monotonic_ns() >= window[1]:
-                    return
-                continue
-            t = time.monotonic_ns()
-            if t >= window[1]:
-                return
-            if not isinstance(data, bytes) or len(data) < 44 + _RELAY_TAIL.size or data[1] != 1:
-                continue
-            tag, _, t_received, t_relayed, _, _ = _RELAY_TAIL.unpack_from(data, len(data) - _RELAY_TAIL.size)
-            if tag != TAG_RELAY:
-                continue
-            fid = _FRAME_ID.unpack_from(data, 4)[0]
-            out["ids"].add(fid)
-            ready.set()
-            if t >= window[0]:
-                out["fid"].append(fid)
-                out["fanout"].append((t - t_relayed) / 1e6)
-                out["through"].append((t - t_received) / 1e6)
+def _keep(window: Any, ready: asyncio.Event, out: dict[str, Any]) -> Callable[[Stamps, int], None]:
+    """One browser stand-in's bookkeeping (bench/observer.py calls it for every relayed frame): every frame's
+    delays inside the window (``window[0]``..``window[1]``, monotonic ns, set by the main process once
+    everybody streams)."""
+
+    def on_frame(s: Stamps, t: int) -> None:
+        out["ids"].add(s.frame_id)
+        ready.set()
+        if t >= window[0]:
+            out["fid"].append(s.frame_id)
+            out["fanout"].append((t - s.t_relayed_ns) / 1e6)
+            out["through"].append((t - s.t_received_ns) / 1e6)
+
+    return on_frame
 
 
 async def _observe_many(url: str, token: str, n: int, window: Any, q: Any) -> dict[str, Any]:
-    outs = [{"ids": set(), "fid": [], "fanout": [], "through": []} for _ in range(n)]
+    outs: list[dict[str, Any]] = [{"ids": set(), "fid": [], "fanout": [], "through": []} for _ in range(n)]
     readies = [asyncio.Event() for _ in range(n)]
-    tasks = [asyncio.create_task(_observe(url, token, window, r, o)) for r, o in zip(readies, outs, strict=True)]
+    tasks = [
+        asyncio.create_task(observe(url, token, window, _keep(window, r, o)))
+        for r, o in zip(readies, outs, strict=True)
+    ]
     waiting = asyncio.gather(*(r.wait() for r in readies))
     with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(asyncio.shield(waiting), 90)
