@@ -26,18 +26,9 @@ def _observer() -> ModuleType:
     return sys.modules[key]
 
 
-def _frame(**kw: object) -> bytes:
-    t = Telemetry(
-        frame_id=7,
-        t_capture_ns=1_000,
-        t_processed_ns=2_000,
-        t_sent_ns=3_000,
-        tip_px=(1.0, 2.0),
-        speed_px_s=0.0,
-        moving=False,
-        **kw,
-    )  # type: ignore[arg-type]
-    return encode_telemetry(t)
+def _frame(force_n: float | None = None) -> bytes:
+    """Frame 7: captured at 1 us, processed at 2 us, sent at 3 us."""
+    return encode_telemetry(Telemetry(7, 1_000, 2_000, 3_000, (1.0, 2.0), 0.0, False, force_n=force_n))
 
 
 def test_relay_times_reads_the_head_and_the_relay_section() -> None:

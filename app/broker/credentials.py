@@ -1,4 +1,8 @@
-"""A site's broker credentials file (JSON, written 0600 by ``telecath broker``) and connecting with it.
+"""A site's broker credentials file (JSON, written 0600 by ``telecath broker``) and connecting with it: the
+client options (:func:`connect_options`), the first connection, retried until the broker answers
+(:func:`connect_retrying`), and telecath's KV buckets on it (:func:`buckets`). Both sides use them: the
+operation site's :class:`~app.broker.link.BrokerLink` and the surgery site's
+:class:`~app.broker.surgery_bridge.SurgeryBridge`.
 
 ``{"url": "nats://HOST:PORT", "role": "operation", "user": "...", "password": "...", "ca": null}``: one file per
 role, so a viewer-only relay is handed the viewer's file and nothing more. ``ca`` names the CA bundle that
@@ -7,16 +11,24 @@ checks a ``tls://`` broker's certificate (None: the system's).
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import ssl
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import nats
+from nats.errors import Error as NatsError
+
+from app.broker.subjects import LAST_BUCKET, LEASE_BUCKET
 from app.errors import ConfigError
 
-__all__ = ["BrokerCredentials", "connect_options"]
+__all__ = ["BrokerCredentials", "buckets", "connect_options", "connect_retrying"]
+
+RETRY_FIRST_S, RETRY_MAX_S = 0.1, 2.0  # the first connection's back-off: doubled per failure up to the cap
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,3 +84,24 @@ def connect_options(creds: BrokerCredentials | None, url: str, name: str) -> dic
     elif not url.startswith("nats://"):
         raise ConfigError(f"--broker must be nats://HOST:PORT or tls://HOST:PORT, got {url!r}")
     return opts
+
+
+async def connect_retrying(opts: dict[str, Any], on_failure: Callable[[Exception, int, float], None]) -> Any:
+    """``nats.connect(**opts)``, tried again until it succeeds (nats-py's own reconnection covers only a
+    connection that was up once); ``on_failure(exc, attempt, retry_in_s)`` after each failed attempt."""
+    delay, attempt = RETRY_FIRST_S, 0
+    while True:
+        attempt += 1
+        try:
+            return await nats.connect(**opts)
+        except (NatsError, OSError, TimeoutError) as exc:
+            on_failure(exc, attempt, delay)
+            await asyncio.sleep(delay)
+            delay = min(delay * 2, RETRY_MAX_S)
+
+
+async def buckets(nc: Any) -> tuple[Any, Any]:
+    """The ``telecath_last`` and ``telecath_lease`` KV buckets on the connection ``nc``; nats' error when the
+    broker has not got them (not started by ``telecath broker``)."""
+    js = nc.jetstream()
+    return await js.key_value(LAST_BUCKET), await js.key_value(LEASE_BUCKET)

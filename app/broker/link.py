@@ -24,15 +24,13 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import nats
 from nats.errors import Error as NatsError
 from nats.js.errors import KeyNotFoundError, KeyWrongLastSequenceError
 from pydantic import BaseModel
 
 from app.broker.config import BrokerConfig
-from app.broker.credentials import connect_options
+from app.broker.credentials import buckets, connect_options, connect_retrying
 from app.broker.lease import Lease, LeaseView, NotLeaseHolder, Write, offer, plan, release
-from app.broker.subjects import LAST_BUCKET, LEASE_BUCKET
 from app.broker.surgery_bridge import LEASE_HEADER, SITE_HEADER
 from app.errors import ProtocolError, SafetyError
 from app.net.clock import ClockSync
@@ -199,30 +197,21 @@ class BrokerLink:
     async def _on_error(self, exc: Exception) -> None:
         log.warning("broker: %s", exc)
 
-    async def _connect(self) -> None:
-        opts = connect_options(self.config.credentials, self.config.url, f"telecath-operation-{self.config.site}")
-        opts.update(disconnected_cb=self._on_disconnected, reconnected_cb=self._on_reconnected, error_cb=self._on_error)
-        delay = 0.1
-        while True:
-            self.attempts += 1
-            try:
-                self.nc = await nats.connect(**opts)
-                return
-            except (NatsError, OSError, TimeoutError) as exc:
-                self._set_state(
-                    "down",
-                    f"cannot reach broker {self.config.url}: {exc}; attempt {self.attempts}, "
-                    f"retrying in {delay:.2g} s; is `telecath broker` running there? check --broker",
-                )
-                await asyncio.sleep(delay)
-                delay = min(delay * 2, 2.0)
+    def _on_connect_failure(self, exc: Exception, attempt: int, retry_in_s: float) -> None:
+        self.attempts = attempt
+        self._set_state(
+            "down",
+            f"cannot reach broker {self.config.url}: {exc}; attempt {attempt}, "
+            f"retrying in {retry_in_s:.2g} s; is `telecath broker` running there? check --broker",
+        )
 
     async def _run(self) -> None:
-        await self._connect()
-        js = self.nc.jetstream()
+        opts = connect_options(self.config.credentials, self.config.url, f"telecath-operation-{self.config.site}")
+        opts.update(disconnected_cb=self._on_disconnected, reconnected_cb=self._on_reconnected, error_cb=self._on_error)
+        self.nc = await connect_retrying(opts, self._on_connect_failure)
+        self.attempts += 1  # the one that succeeded
         try:
-            self.kv_last = await js.key_value(LAST_BUCKET)
-            self.kv_lease = await js.key_value(LEASE_BUCKET)
+            self.kv_last, self.kv_lease = await buckets(self.nc)
         except NatsError as exc:
             self._set_state(
                 "down", f"broker {self.config.url} has no telecath KV buckets ({exc}): start it with `telecath broker`"

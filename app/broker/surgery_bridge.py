@@ -25,14 +25,12 @@ import logging
 from collections import deque
 from typing import Any
 
-import nats
 from nats.errors import Error as NatsError
 from nats.js.errors import KeyNotFoundError
 
 from app.broker.config import BrokerConfig
-from app.broker.credentials import connect_options
+from app.broker.credentials import buckets, connect_options, connect_retrying
 from app.broker.lease import Lease, LeaseGate, NotLeaseHolder
-from app.broker.subjects import LAST_BUCKET, LEASE_BUCKET
 from app.errors import ProtocolError, SafetyError
 from app.inbound import _moot, _urgent, pong
 from app.protocol.image_frame import KIND_IMAGE, peek_kind
@@ -105,25 +103,15 @@ class SurgeryBridge:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self.nc.close(), 2.0)  # a broker that is away must not hold up shutdown
 
-    async def _connect(self) -> None:
-        opts = connect_options(self.config.credentials, self.config.url, f"telecath-surgery-{self.config.rig}")
-        opts.update(disconnected_cb=self._on_disconnected, reconnected_cb=self._on_reconnected, error_cb=self._on_error)
-        delay = 0.1
-        while True:
-            try:
-                self.nc = await nats.connect(**opts)
-                return
-            except (NatsError, OSError, TimeoutError) as exc:
-                log.warning("broker %s unreachable (%s); retrying in %.1f s", self.config.url, exc, delay)
-                await asyncio.sleep(delay)
-                delay = min(delay * 2, 2.0)
+    def _on_connect_failure(self, exc: Exception, attempt: int, retry_in_s: float) -> None:
+        log.warning("broker %s unreachable (%s); retrying in %.1f s", self.config.url, exc, retry_in_s)
 
     async def _run(self) -> None:
-        await self._connect()
-        js = self.nc.jetstream()
+        opts = connect_options(self.config.credentials, self.config.url, f"telecath-surgery-{self.config.rig}")
+        opts.update(disconnected_cb=self._on_disconnected, reconnected_cb=self._on_reconnected, error_cb=self._on_error)
+        self.nc = await connect_retrying(opts, self._on_connect_failure)
         try:
-            self.kv_last = await js.key_value(LAST_BUCKET)
-            self.kv_lease = await js.key_value(LEASE_BUCKET)
+            self.kv_last, self.kv_lease = await buckets(self.nc)
         except NatsError as exc:
             log.error(
                 "broker %s has no telecath KV buckets (%s): start it with `telecath broker`; rig %s is not published",
