@@ -556,6 +556,15 @@ def _sim_record() -> Row:
     )
 
 
+def _broker_link_stage(direct: Data, broker: Data) -> str:
+    """The link's own stage (surgery site sent -> operation site received) of both phases, median / p99."""
+    x, y = direct["stages"]["sent_to_received"], broker["stages"]["sent_to_received"]
+    return (
+        f"; the link alone (sent → received) {_ms(y['median_ms'])} / {_ms(y['p99_ms'])} ms through NATS, "
+        f"{_ms(x['median_ms'])} / {_ms(x['p99_ms'])} ms direct"
+    )
+
+
 def _broker() -> Row:
     def one(d: Data) -> str:
         a, b = d["direct"], d["broker"]
@@ -571,6 +580,7 @@ def _broker() -> Row:
             f"{b['frames_captured'] / d['measure_s']:.0f} / {a['frames_captured'] / d['measure_s']:.0f} frames/s of "
             f"{d['fps']}); targets (+1 / +5 ms, no extra loss) {'met' if ok else 'not met'}; per relay "
             f"{d['per_relay_cpu_pct']:.1f} % of a core, per browser {d['per_browser_cpu_pct']:.2f} %"
+            + (_broker_link_stage(a, b) if "stages" in b else "")
         )
 
     full, quick = _load("broker.json"), _load("broker_quick.json")
