@@ -187,11 +187,23 @@ def test_scene_view_connects_shows_nodes_and_flies(
     (cid,) = sc.viewer_ids
     sc.set_view_mode(cid, "fly-through")
     _drive(sc, left, 215)
-    # SwiftShader renders this scene at a few frames per second here: wait for two follower frames after the
-    # last update, then the camera must sit on the eye.
+    # SwiftShader renders this scene at a few frames per second here, and the eye keeps gliding to its last
+    # pose for a while after the last update: wait (on the condition, not a frame count) until the eye has come
+    # to rest (unchanged since the previous follower frame) with the camera on it.
     page.wait_for_function("() => window.__telecathFly && window.__telecathFly.frames > 0", timeout=t)
-    f0 = page.evaluate("() => window.__telecathFly.frames")
-    page.wait_for_function(f"() => window.__telecathFly.frames > {f0 + 2}", timeout=t)
+    page.wait_for_function(
+        """() => { const m = window.__viserMutable; const c = m.camera; const fly = window.__telecathFly;
+          const o = m.nodeRefFromName['/flythrough/wiimote'];
+          const p = new c.position.constructor(); o.updateWorldMatrix(true, false); o.getWorldPosition(p);
+          const w = window.__restCheck || (window.__restCheck = {frames: -1, eye: null, still: 0});
+          if (fly.frames !== w.frames) {
+            w.still = w.eye && w.eye.distanceTo(p) < 1e-4 ? w.still + 1 : 0;
+            w.frames = fly.frames; w.eye = p.clone();
+          }
+          return w.still >= 2 && c.position.distanceTo(p) < 0.05; }""",
+        timeout=t,
+        polling=50,
+    )
     c = _camera(page)
     assert np.linalg.norm(np.subtract(c["cam"], c["eye"])) < 0.05, c
     # Turn the (simulated) Wiimote 10 degrees to the right: the page's view turns 30 (gain 3).
