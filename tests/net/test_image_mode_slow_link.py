@@ -28,7 +28,8 @@ from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
 from app.surgery_site.world import make_tracker
 
-IMAGES = 40  # images the operation site must receive through the slow link (about 10 s of it)
+IMAGES = 15  # images the operation site must receive through the slow link (about 4 s of it; made inert, the
+# socket held megabytes within the first second)
 
 
 class OnTheLoop:
