@@ -509,6 +509,7 @@ def _drive() -> Row:
     in_op = _drive_pick(_drive_coords(_load("drive_link_in_operation_site.json")))
     rep, quiet = _load("drive_repeat.json"), _load("drive_quiet.json")
     rep_verdict = "all met" if not rep["targets_missed"] else f"{len(rep['targets_missed'])} missed"
+    quiet_verdict = "all met" if not quiet["targets_missed"] else f"{len(quiet['targets_missed'])} missed"
     ratios = [m["travel_ratio"] for m in coords.values()]
     modes = [m for r in d["results"] if "modes" in r for m in r["modes"]]
     disarms = sum(m["disarms"] for m in modes)
@@ -537,8 +538,9 @@ def _drive() -> Row:
         f"({_drive_pick(coords)}){images}; {disarm_text}; {verdict} "
         "(≥ 98 % china-japan, ≥ 85 % poor-link and 1 % kernel loss, 0 disarms); a repeat of the target rows "
         f"right after: {_drive_pick(_drive_coords(rep))}, targets {rep_verdict}; `--nice -10` with the bench's "
-        f"own autogroups, the link proxy in a thread of its own; earlier runs (their dates beside them), on a "
-        f"quieter machine: {_drive_pick(_drive_coords(quiet))}; with the proxy on the operation site's loop: "
+        f"own autogroups, the link proxy in a thread of its own; a full run on a quieter machine: "
+        f"{_drive_pick(_drive_coords(quiet))}, targets {quiet_verdict}; older runs (their dates beside them), "
+        f"with the proxy on the operation site's loop: "
         f"{in_op}; with nice on the processes only: {before} "
         '(docs/delay.md "Driving over the link")',
         "`bench/drive.py`",
