@@ -51,7 +51,7 @@ class OperationSettings:
     allowed_hosts: tuple[str, ...] = ()
     invitation_ttl_s: float = 24 * 3600.0  # invitations expire this long after they are issued (docs/sessions.md)
     api_docs: bool = False  # serve FastAPI's /docs and /openapi.json (--api-docs); off: they map the attack surface
-    # Rows the dashboard's delay log keeps (its CSV export; app/net/delay_stats.py), newest first out when full:
+    # Rows the dashboard's delay log keeps (its CSV export; app/net/delay_stats.py), the oldest dropped when full:
     # ~420 B a row, one per command and per drawn frame (30 Hz each), so 100 000 rows are ~42 MB after ~1 hour.
     # (TELECATH_DELAY_LOG_ROWS)
     delay_log_rows: int = 100_000
