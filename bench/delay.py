@@ -585,9 +585,11 @@ def main() -> int:
         "bytes_ratio_ge_100": img_b / co_b >= 100,
         "poor_link_coordinates_p99_le_link_p99_plus_10ms": pc["p99"] <= pp["p99"] + 10.0,
         "poor_link_coordinates_median_le_link_median_plus_10ms": pc["median"] <= pp["median"] + 10.0,
-        # image mode's delay grows: far above the link's own, and still rising at the end of the run
-        "poor_link_images_grow": pi["median"] > pp["median"] + 50
-        and pi["last_quarter_median"] > pi["first_quarter_median"],
+        # image mode is far slower than the link's own delay (the paper's finding) but, since the surgery site
+        # paces images by its socket's queue (issue 16, app/fanout.py), its delay no longer grows through the run
+        # (it did: 3.3 -> 10.1 s before, the JPEGs queueing in the kernel's send buffer)
+        "poor_link_images_slower_than_the_link": pi["median"] > pp["median"] + 50,
+        "poor_link_images_do_not_grow": pi["last_quarter_median"] <= 1.5 * pi["first_quarter_median"],
         "clock_error_p99_le_1ms": tr["site_clock_error_ms"] <= 1.0 and max(browser_err) <= 1.0,
     }
     result = {

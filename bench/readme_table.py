@@ -373,7 +373,10 @@ def _poor_link() -> Row:
         f"{_ms(old['median'])} / "
         f"{_ms(old['p99'])}) against the link's own {_ms(link['median'])} / {_ms(link['p99'])} (16-byte probes, "
         f"newest-wins, {link['replaced']} of {link['n']} replaced); image mode {img['age_ms']['median'] / 1000:.1f} s "
-        f"median, growing from {img['first_quarter_median'] / 1000:.1f} to {img['last_quarter_median'] / 1000:.1f} s",
+        f"median ({img['first_quarter_median'] / 1000:.2f} s in the run's first quarter, "
+        f"{img['last_quarter_median'] / 1000:.2f} s in its last: "
+        + ("growing" if img["last_quarter_median"] > 1.5 * img["first_quarter_median"] else "not growing")
+        + "; the surgery site paces images by its socket's queue)",
         "`bench/delay.py`",
         ["delay.json"],
     )
