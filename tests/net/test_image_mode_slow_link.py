@@ -10,7 +10,6 @@ operation site; what is checked is what happened (states, events, counts, bytes 
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -22,11 +21,11 @@ from app.netlab.dashboard import ImpairmentComponent
 from app.netlab.impairment import ImpairmentProxy
 from app.netlab.netns import kernel_link, unavailable_reason
 from app.protocol.messages import FeedbackModeMsg, StopMsg
-from app.serving import QuietServer, make_config
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
 from app.surgery_site.world import make_tracker
+from tests.net.netns_site import surgery_site_in_a
 
 IMAGES = 15  # images the operation site must receive through the slow link (about 4 s of it; made inert, the
 # socket held megabytes within the first second)
@@ -111,20 +110,7 @@ def test_paced_images_over_the_kernel_link(
         settings = SurgerySettings(link_token=link_token, port=0, watchdog_ms=500, start_armed=True)
         world = SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
         app = create_surgery_app(settings, world, make_tracker(settings, world), reconstructor=None)
-        sock = klink.listen("a")
-        server = QuietServer(make_config(app, klink.a_addr, sock.getsockname()[1]))
-        thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-        thread.start()
-        o = None
-        try:
-            wait(lambda: server.started, 10, "the surgery site in namespace A")
-            port = klink.forward(klink.a_addr, sock.getsockname()[1])
-            o = operation(f"ws://127.0.0.1:{port}", components=(OnTheLoop(),))
+        with surgery_site_in_a(klink, app, operation, wait, tmo) as dial:
+            o = dial(components=(OnTheLoop(),))
             wait(lambda: o.site.link.up, 15, "the link through the namespaces")
             _stream_images_and_stop(o, app.state.site, wait, tmo)
-        finally:
-            if o is not None:  # first, while its peer still answers (as in tests/net/test_netns.py)
-                o.stop()
-            server.should_exit = True
-            thread.join(tmo(10))
-            sock.close()

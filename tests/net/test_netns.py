@@ -28,11 +28,11 @@ from app.netlab.netns import (
     teardown_commands,
     unavailable_reason,
 )
-from app.serving import QuietServer, make_config
 from app.surgery_site.server import create_app as create_surgery_app
 from app.surgery_site.settings import SurgerySettings
 from app.surgery_site.simple_world import SimpleWorld
 from app.surgery_site.world import make_tracker
+from tests.net.netns_site import surgery_site_in_a
 from tests.wsutil import command, join, recv_frame
 
 SO_RCVBUFFORCE = 33  # Linux (Python names only SO_RCVBUF): root may exceed rmem_max
@@ -189,15 +189,8 @@ def test_site_link_over_kernel_loss(
     )
     world = SimpleWorld(limits=settings.limits, fps=settings.fps, now_ns=time.monotonic_ns())
     app = create_surgery_app(settings, world, make_tracker(settings, world))
-    sock = link3.listen("a")
-    server = QuietServer(make_config(app, link3.a_addr, sock.getsockname()[1]))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    o = None
-    try:
-        wait(lambda: server.started, 10, "the surgery site in namespace A")
-        port = link3.forward(link3.a_addr, sock.getsockname()[1])
-        o = operation(f"ws://127.0.0.1:{port}")
+    with surgery_site_in_a(link3, app, operation, wait, tmo) as dial:
+        o = dial()
         wait(lambda: o.site.link.up and o.site.latest_chart() is not None, 15, "the link through the namespaces")
         gate = app.state.site.gate
         # Every state the link passes through, so that a drop (which drops the commands in flight, by design)
@@ -229,14 +222,6 @@ def test_site_link_over_kernel_loss(
         assert gate.commands == sent and gate.refused == 0, (gate.commands, gate.refused, sent, states)
         assert frames == sorted(set(frames)), "telemetry frames out of order or repeated"
         assert link3.tcp_stats("a")["RetransSegs"] > 0 and link3.tcp_stats("b")["RetransSegs"] > 0
-    finally:
-        # The operation site first, while its link's peer still answers: stopped after the surgery site, its
-        # link kept redialling through the forwarder and its shutdown outlasted the fixture's wait.
-        if o is not None:
-            o.stop()
-        server.should_exit = True
-        thread.join(tmo(10))
-        sock.close()
 
 
 @needs_kernel

@@ -273,10 +273,11 @@ def test_watchdog_holds_within_150_ms_of_the_last_command_when_the_link_is_cut(
             assert ev["kind"] == "hold", ev
             # At 10 mm/s the window is 0.8 mm / 10 mm/s = 80 ms (not the whole 100 ms), checked at its deadline;
             # how soon the hold comes on a busy machine is bench/stop.py's figure, not a test's.
-            # The window runs from the command's arrival (on a loaded machine it was applied 1.5 ms later), so the
-            # hold never comes before arrival + 80 ms.
-            quiet_ms = (ev["t_ns"] - s.site.last_command.t_arrived_ns) / 1e6
-            assert "within the 80 ms watchdog window" in ev["detail"] and quiet_ms >= 80, (quiet_ms, ev["detail"])
+            # An order of the site's own events, not a timing: the window runs from the command's arrival (on a
+            # loaded machine it was applied 1.5 ms later), and the hold never comes before that window has ended.
+            assert "within the 80 ms watchdog window" in ev["detail"], ev
+            window_end_ns = s.site.last_command.t_arrived_ns + 80_000_000
+            assert ev["t_ns"] >= window_end_ns, (ev, s.site.last_command)
             wait_rest = time.monotonic() + tmo(5)
             while s.site.world.update(time.monotonic_ns()).insert_mm_s != 0:  # braking at 1000 mm/s²
                 if time.monotonic() > wait_rest:
