@@ -132,7 +132,10 @@ def test_one_operation_site_killed_the_other_sites_browsers_see_no_gap(
     # Every frame missing at lyon's browser was replaced (newest wins) at the surgery site or at lyon's own fan-out.
     assert gaps <= dropped + browser.dropped_frames, (ids, dropped, browser.dropped_frames)
     wait_until(lambda: not s.site.supervisor.armed, 10, "milan's lapsed lease to disarm the rig")
-    assert any("lapsed" in r for r in s.site.broker.lease_ends)
+    # milan's holding ended: the surgery site saw it lapse, or (when lyon's clock saw the lapse first and lyon
+    # took the rig before the surgery site's next look) saw it handed to lyon; either ends it and disarms
+    ends = s.site.broker.lease_ends
+    assert any("of milan lapsed" in r or "handed from milan to lyon" in r for r in ends), ends
 
 
 def test_a_slow_browser_delays_nobody(broker_surgery: Any, broker_operation: Any, tmo: Any) -> None:
@@ -276,20 +279,23 @@ def test_permission_denials(broker: BrokerServer, broker_surgery: Any, broker_op
             try:
                 await nc.publish(subject, b'{"type":"stop","seq":0}')
                 await nc.flush(timeout=tmo(10))  # the server answered the publish (an -ERR) before this PONG
+                write = None
                 if lease_write:
                     kv = await nc.jetstream(timeout=tmo(5)).key_value("telecath_lease")
-                    try:
-                        await asyncio.wait_for(kv.create(RIG, b"{}"), tmo(2))
-                        raise AssertionError("a viewer wrote the lease")
-                    except (nats.errors.TimeoutError, TimeoutError):
-                        pass
+                    # a refused write gets no reply (only the -ERR below): its request runs until cancelled
+                    write = asyncio.ensure_future(kv.create(RIG, b"{}"))
                     await nc.flush(timeout=tmo(10))  # the -ERR of the refused write came before this PONG
                 # nats-py hands each -ERR to error_cb in a task of its own: wait for it (bounded), then close.
                 deadline = time.monotonic() + tmo(5)
                 while denied and len([e for e in errors if "permissions violation" in e]) < 1 + lease_write:
-                    if time.monotonic() > deadline:
+                    if time.monotonic() > deadline or (write is not None and write.done()):
                         break
                     await asyncio.sleep(0.01)
+                if write is not None:
+                    if write.done() and not write.cancelled() and write.exception() is None:
+                        raise AssertionError("a viewer wrote the lease")
+                    write.cancel()
+                    await asyncio.gather(write, return_exceptions=True)
             finally:
                 await nc.close()
             return [e for e in errors if "permissions violation" in e]

@@ -84,7 +84,10 @@ def test_replay_page_opens_the_session_in_3d(
     url = page.evaluate("() => replay.scene3d.url")
     # Through the operation site's own origin: the ticket is redeemed and leaves the address bar.
     assert url.startswith("/3d/replay/") and "?ticket=" in url
-    popup.wait_for_url(o.base_url + url.split("?", 1)[0], timeout=t)
+    # "commit": the address bar is what this checks; viser's client (megabytes of script) loads and renders on
+    # the CPU below, with its own timeout (a "load" here waited for all of it within 20 s, and missed beside
+    # the other worker's 3D test)
+    popup.wait_for_url(o.base_url + url.split("?", 1)[0], timeout=t, wait_until="commit")
     x, y = tips[0][:2]  # paused at the start: the first recorded tip
     popup.wait_for_function(
         f"""() => {{ const m = window.__viserMutable; const o = m && m.nodeRefFromName['/catheter/tip'];

@@ -82,7 +82,8 @@ def test_page_shows_the_3d_view_through_the_sites_own_port(
         with ctx.expect_page(timeout=t) as popup_info:
             page.click("#view-3d", timeout=t)
         tab = popup_info.value
-        tab.wait_for_url(f"{o.base_url}/3d/", timeout=t)  # the ticket was redeemed and left the address bar
+        # the ticket was redeemed and left the address bar ("commit": the page's loading is waited for below)
+        tab.wait_for_url(f"{o.base_url}/3d/", timeout=t, wait_until="commit")
         tab.wait_for_function("() => !!window.__viserMutable", timeout=t)  # viser's client, not the 401 page
         tab.close()
     finally:
