@@ -12,7 +12,11 @@ detected."
   where the tip apex is (half-darkness falls a little behind the apex of a round cap), measured on the simulator.
 - :class:`MotionEstimator` turns the fixes into the velocity (least squares over the last frames, with their
   capture times), its signed component along the axis (positive = advancing), and the motion flag from the
-  post-filtered gradient area near the tip and the speed.
+  post-filtered gradient area near the tip and the speed, and a slow-motion test on a longer history: a steady
+  drift whose frame-to-frame change stays under the noise (a slow pull-back, or any slow move in a shaking or
+  faint view, where the gradient near the tip thins out) but whose longer least-squares slope stands out of the
+  fit's own residuals, and whose last few fixes still go that way (so a stop ends the flag within a few frames,
+  not after the long window).
 """
 
 from __future__ import annotations
@@ -253,6 +257,16 @@ class MotionSettings:
     motion pixel within 8 px of the tip, the nearest one at 0.5-2.3 px), while the noise that passes the
     threshold is anywhere on the tube in the window (half of the wrong flags under sensor noise sigma 6 had no
     pixel within 8 px). 0 = the whole window counts (the paper's rule).
+
+    The slow-motion test (``slow_frames`` = 0 turns it off): over the last ``slow_frames`` fixes the
+    least-squares speed must exceed ``slow_sigmas`` standard errors of itself (from the fit's own residuals, so a
+    noisier, shaking or fainter view raises the bar by itself) and ``slow_min_px_s``, and the slope of the last
+    ``slow_tail_frames`` fixes along that direction must be at least ``slow_tail_fraction`` of it (a tip that
+    stopped is not flagged for the rest of the long window). Why: a 4.4 mm/s pull-back is 6.6 px/s on the
+    simulator's front camera, right at ``min_speed_px_s``, and under a 1 px shake or a 20 % contrast the gradient
+    near the tip shows it in only 1-29 % of those frames (bench/tracking.py's matrix, docs/tracking.md). Values
+    set a priori (a 3-sigma test over ~0.27 s): on the tuning seeds' default look every combination tried scored
+    within one frame of the others and of no test at all.
     """
 
     fit_frames: int = 3
@@ -260,10 +274,20 @@ class MotionSettings:
     min_speed_px_s: float = 6.0
     mm_per_px: float | None = None
     near_tip_px: float = 6.0
+    slow_frames: int = 8
+    slow_sigmas: float = 3.0
+    slow_min_px_s: float = 3.0
+    slow_tail_frames: int = 3
+    slow_tail_fraction: float = 0.3
 
     def __post_init__(self) -> None:
         if self.fit_frames < 2:
             raise TrackingError(f"MotionSettings.fit_frames must be >= 2, got {self.fit_frames}")
+        if self.slow_frames and not 3 <= self.slow_tail_frames < self.slow_frames:
+            raise TrackingError(
+                f"MotionSettings.slow_tail_frames must be in 3..slow_frames-1 ({self.slow_frames - 1}), "
+                f"got {self.slow_tail_frames} (slow_frames=0 turns the slow-motion test off)"
+            )
         if self.mm_per_px is not None and not self.mm_per_px > 0:
             raise TrackingError(f"MotionSettings.mm_per_px must be > 0, got {self.mm_per_px}")
 
@@ -281,31 +305,58 @@ class MotionEstimator:
 
     def __init__(self, settings: MotionSettings) -> None:
         self.settings = settings
-        self._hist: deque[tuple[int, float, float]] = deque(maxlen=settings.fit_frames)
+        self._hist: deque[tuple[int, float, float]] = deque(maxlen=max(settings.fit_frames, settings.slow_frames))
 
     def reset(self) -> None:
         self._hist.clear()
 
     def update(self, t_ns: int, fix: TipFix, gradient: GradientSummary | None) -> MotionEstimate:
         self._hist.append((t_ns, fix.tip[0], fix.tip[1]))
-        vx = vy = 0.0
-        n = len(self._hist)
-        if n >= 2:  # least-squares slope of x(t), y(t) over the last fixes (a handful: plain Python is fastest)
-            t_last = self._hist[-1][0]
-            ts = [(h[0] - t_last) * 1e-9 for h in self._hist]
-            tm = sum(ts) / n
-            xm = sum(h[1] for h in self._hist) / n
-            ym = sum(h[2] for h in self._hist) / n
-            den = sum((t - tm) ** 2 for t in ts)
-            if den > 0:
-                vx = sum((t - tm) * (h[1] - xm) for t, h in zip(ts, self._hist, strict=True)) / den
-                vy = sum((t - tm) * (h[2] - ym) for t, h in zip(ts, self._hist, strict=True)) / den
-        speed = vx * fix.axis[0] + vy * fix.axis[1]
         s = self.settings
+        hist = list(self._hist)
+        vx, vy, _ = _slope(hist[-s.fit_frames :])
+        speed = vx * fix.axis[0] + vy * fix.axis[1]
         # any motion: the gradient near the tip, or a fitted velocity (either direction: a rotating angled tip
-        # moves sideways) too slow for the frame-to-frame gradient to pass the noise
+        # moves sideways) too slow for the frame-to-frame gradient to pass the noise, or a slow steady drift
         fast = math.hypot(vx, vy) >= s.min_speed_px_s
         area = 0 if gradient is None else gradient.area if gradient.tip_area is None else gradient.tip_area
-        moving = area >= s.min_area_px or fast
+        moving = area >= s.min_area_px or fast or self._slow_drift(hist)
         mm = speed * s.mm_per_px if s.mm_per_px is not None else None
         return MotionEstimate(velocity_px_s=(vx, vy), speed_px_s=speed, speed_mm_s=mm, moving=bool(moving))
+
+    def _slow_drift(self, hist: list[tuple[int, float, float]]) -> bool:
+        """The slow-motion test of :class:`MotionSettings` on the last ``slow_frames`` fixes."""
+        s = self.settings
+        if s.slow_frames < 3 or len(hist) < s.slow_frames:
+            return False
+        vx, vy, se = _slope(hist[-s.slow_frames :])
+        v = math.hypot(vx, vy)
+        if not (v >= s.slow_min_px_s and v > s.slow_sigmas * se):
+            return False
+        tx, ty, _ = _slope(hist[-s.slow_tail_frames :])
+        return (tx * vx + ty * vy) / v > s.slow_tail_fraction * v
+
+
+def _slope(hist: list[tuple[int, float, float]]) -> tuple[float, float, float]:
+    """Least-squares velocity (px/s) of x(t), y(t) over ``hist`` (t in ns) and the standard error of its
+    components from the fit's residuals (both axes pooled; inf with fewer than 3 fixes). A handful of points:
+    plain Python is fastest."""
+    n = len(hist)
+    if n < 2:
+        return 0.0, 0.0, math.inf
+    t_last = hist[-1][0]
+    ts = [(h[0] - t_last) * 1e-9 for h in hist]
+    tm = sum(ts) / n
+    xm = sum(h[1] for h in hist) / n
+    ym = sum(h[2] for h in hist) / n
+    den = sum((t - tm) ** 2 for t in ts)
+    if den <= 0:
+        return 0.0, 0.0, math.inf
+    vx = sum((t - tm) * (h[1] - xm) for t, h in zip(ts, hist, strict=True)) / den
+    vy = sum((t - tm) * (h[2] - ym) for t, h in zip(ts, hist, strict=True)) / den
+    if n < 3:
+        return vx, vy, math.inf
+    res = sum(
+        (h[1] - xm - vx * (t - tm)) ** 2 + (h[2] - ym - vy * (t - tm)) ** 2 for t, h in zip(ts, hist, strict=True)
+    )
+    return vx, vy, math.sqrt(res / (2 * (n - 2)) / den)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from app.errors import TrackingError
 from app.vision.acquire import AcquireSettings, acquire
@@ -87,3 +89,49 @@ def test_acquire_on_noise_only_and_with_the_tip_outside_the_roi() -> None:
     img, _ = render(BAR, 700.0, bg=BG, rng=np.random.default_rng(4))  # crosses the whole frame
     assert acquire(img, ROI, AcquireSettings()) is None
     assert acquire(img, Roi(0, 0, 400, 480), AcquireSettings()) is None  # enters and leaves the ROI
+
+
+NO_GRADIENT = GradientSummary(mask=np.zeros((2, 2), np.uint8), area=0, advance=0.0, retreat=0.0)
+
+
+def _flags(xs: list[float], settings: MotionSettings | None = None) -> list[bool]:
+    """The motion flag per fix of a tip at ``xs`` (px, 30 fps, along its axis), with no gradient at all."""
+    est = MotionEstimator(settings or MotionSettings())
+    return [est.update(int(i * 1e9 / 30), _fix(x), NO_GRADIENT).moving for i, x in enumerate(xs)]
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    speed=st.floats(3.5, 5.0),  # px/s: under min_speed_px_s (6), too slow for the 3-fix speed alone
+    sign=st.sampled_from([-1.0, 1.0]),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_a_slow_steady_drift_is_motion_and_its_stop_ends_the_flag_within_the_tail(
+    speed: float, sign: float, seed: int
+) -> None:
+    """A slow pull-back whose frame-to-frame change no gradient shows: flagged once the long window has it, and
+    no longer flagged a few frames after it stopped (not after the whole long window)."""
+    rng = np.random.default_rng(seed)
+    s = MotionSettings()
+    moving = [100.0 + sign * speed * i / 30 for i in range(40)]
+    still = [moving[-1]] * 20
+    xs = [x + float(rng.normal(0, 0.02)) for x in moving + still]
+    flags = _flags(xs)
+    assert all(flags[s.slow_frames : 40]), flags[:40]  # every frame once the long window is full
+    assert not any(flags[40 + s.slow_tail_frames + 1 :]), flags[40:]
+    # without the test the 3-fix speed alone misses most of it
+    assert sum(_flags(xs, MotionSettings(slow_frames=0))[s.slow_frames : 40]) < (40 - s.slow_frames) / 2
+
+
+def test_a_slow_drift_hidden_in_large_fix_noise_is_not_motion() -> None:
+    """The bar is the fit's own standard error: under 1 px of fix noise (a view shaking, a faint tube) the same
+    4 px/s drift is flagged by the slow test (the 3-fix speed switched off to see it alone) in a small share of
+    frames, far fewer than with a fixed speed bar; a still tip without noise never."""
+    rng = np.random.default_rng(7)
+    drift = [100.0 + 4.0 * i / 30 + float(rng.normal(0, 1.0)) for i in range(300)]
+    with_bar = sum(_flags(drift, MotionSettings(min_speed_px_s=1e9)))
+    fixed_bar = sum(_flags(drift, MotionSettings(min_speed_px_s=1e9, slow_sigmas=0.0)))
+    assert with_bar <= 0.15 * len(drift) and with_bar < fixed_bar / 2, (with_bar, fixed_bar)
+    assert sum(_flags([100.0] * 50)) == 0
+    with pytest.raises(TrackingError, match="slow_tail_frames"):
+        MotionSettings(slow_frames=4, slow_tail_frames=4)
