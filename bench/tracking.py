@@ -201,7 +201,11 @@ def summarize(parts: list[dict[str, object]]) -> dict[str, float]:
 # render is the baseline; the tracker's parameters were set on the main table's seeds (TUNING_SEEDS) and the
 # default look, and the matrix runs on EVAL_SEEDS, never used to choose a parameter.
 TUNING_SEEDS = (100, 101, 102)
-EVAL_SEEDS = (301, 302, 303)
+# 301-303 were the evaluation seeds until 2026-12-24, when the motion flag's slow-motion test was designed by
+# looking at where that matrix's flags went wrong (seeds 301-302): from then on they are design seeds and the
+# matrix is reported on 401-403, which no design or parameter choice has seen
+DESIGN_SEEDS = (301, 302, 303)
+EVAL_SEEDS = (401, 402, 403)
 MATRIX: dict[str, tuple[str, RenderSettings, float]] = {
     "baseline": ("the simulator's default look (dark tube, ~85 % contrast, 4 px)", RenderSettings(), 1.0),
     "grey 50 %": ("catheter 50 % darker than its background", RenderSettings(catheter_contrast=0.5), 1.0),
@@ -320,6 +324,10 @@ def main(argv: list[str] | None = None) -> int:
             "tuning_seeds": list(TUNING_SEEDS),
             "tuning_scenes": "the default look (row 'baseline') on the tuning seeds; no parameter was set on a matrix "
             "row or on an evaluation seed",
+            "design_seeds": list(DESIGN_SEEDS),
+            "design_note": "the motion flag's slow-motion test (app/vision/motion.py) was designed on the matrix of "
+            "seeds 301-302 (its parameters set a priori, the tuning seeds could not tell them apart); the matrix is "
+            "reported on the evaluation seeds, which no design saw",
             "row_targets": ROW_TARGETS,
             "row_targets_note": "flag accuracy 95 % per row (issue 17's shake target); the main table keeps 98 %",
             "worst_row": worst_row(matrix),
