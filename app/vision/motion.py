@@ -52,6 +52,11 @@ class TipSettings:
     ``profile_floor``: darkness subtracted before the sub-pixel fit, so faint vessel walls beside the tube do
     not add to its profile. ``border_px``: a coarse end this close to the window edge (axis pointing out)
     may continue outside it: the tracker widens the window, or, at the ROI edge, reports the tip lost.
+    ``ahead_from_px``/``ahead_max_fraction``: the wall-aware end fit (``locate_tip(..., walls=True)``, which the
+    tracker asks for when the walls are nearly as dark as the catheter): the tube's end is where the profile
+    falls half-way from the tube's level to the lowest profile level from ``ahead_from_px`` past the coarse end
+    on (the lumen, ~0, in front of a free tip; the wall the tip has run onto, otherwise), that lower level
+    taken as at most ``ahead_max_fraction`` of the tube's (a wall crossing right in front of the tip).
     """
 
     min_area_px: int = 6
@@ -64,6 +69,8 @@ class TipSettings:
     tip_offset_px: float = -0.4
     border_px: float = 1.5
     profile_floor: float = 0.0
+    ahead_from_px: float = 1.0
+    ahead_max_fraction: float = 0.75
 
     def __post_init__(self) -> None:
         if self.min_area_px < 1 or self.gate_px <= 0 or self.axis_px < 2 or self.half_width_px < 1:
@@ -98,11 +105,18 @@ def locate_tip(
     axis: tuple[float, float] | None,
     settings: TipSettings,
     gate_px: float | None = None,
+    walls: bool = False,
 ) -> TipFix | None:
     """Find the catheter's free end in ``pre`` near ``predicted`` (frame px); ``axis`` is the previous unit
     body-to-tip direction (``None`` = unknown: taken from the component's principal direction, pointing away
     from its centroid). ``gate_px`` overrides ``settings.gate_px`` (the tracker widens it while the tip is
-    lost). Returns ``None`` when no catheter is near enough."""
+    lost). ``walls``: the vessel walls are nearly as dark as the catheter (a faint one): the end fit is
+    wall-aware (:class:`TipSettings` ``ahead_*``). Returns ``None`` when no catheter is near enough.
+
+    Why ``walls``: at 20 % contrast the catheter is ~30 grey levels darker than the lumen, the walls (2-3 px
+    lines) ~23-25. Where the tip runs onto a wall the darkness summed across the tube falls from ~100 to the
+    wall's ~65-70, above half the tube's level, so the half-level end ran ~4-5 px along the wall (tuning seeds
+    100-103, bench/tracking.py's "faint 20 %" row, entering a branch at image ~(290-325, 140-170))."""
     win = pre.window
     n, labels, stats, _ = cv2.connectedComponentsWithStats(pre.binary, connectivity=8)
     if n <= 1:
@@ -126,7 +140,7 @@ def locate_tip(
         if found is None:
             return None
         ex, ey, ax = found
-    fix = _subpixel_end(pre.dark, ex, ey, ax, settings)
+    fix = _subpixel_end(pre.dark, ex, ey, ax, settings, walls)
     if fix is None:
         return None
     tx, ty, level, peak = fix
@@ -201,9 +215,15 @@ def _principal_axis(
 
 
 def _subpixel_end(
-    dark: npt.NDArray[np.uint8], ex: float, ey: float, ax: tuple[float, float], s: TipSettings
+    dark: npt.NDArray[np.uint8],
+    ex: float,
+    ey: float,
+    ax: tuple[float, float],
+    s: TipSettings,
+    walls: bool = False,
 ) -> tuple[float, float, float, float] | None:
-    """Fit the tube end along ``ax`` through the coarse end (ex, ey) of window ``dark``: (x, y, level, peak)."""
+    """Fit the tube end along ``ax`` through the coarse end (ex, ey) of window ``dark``: (x, y, level, peak).
+    ``walls``: the half level lies between the tube's and the lowest level ahead of it (see :class:`TipSettings`)."""
     ss = np.arange(-s.profile_back_px, s.profile_fwd_px + 1e-9, _PROFILE_STEP, dtype=np.float32)
     uu = np.arange(-s.half_width_px, s.half_width_px + 1, 1.0, dtype=np.float32)
     nx, ny = -ax[1], ax[0]
@@ -221,6 +241,10 @@ def _subpixel_end(
     cross = samp[:, back].max(axis=0)  # the darkest across the tube, per step behind the end
     peak = float(np.partition(cross, cross.size // 2)[cross.size // 2]) + float(s.profile_floor)
     half = 0.5 * level
+    if walls:
+        ahead = profile[ss >= s.ahead_from_px]
+        if ahead.size:
+            half = 0.5 * (level + min(max(float(ahead.min()), 0.0), s.ahead_max_fraction * level))
     # last index (going forward from the body) where the profile is still above half
     start = int(np.argmax(ss >= -2.0))
     k = start

@@ -65,7 +65,7 @@ class PreprocessSettings:
     noise_sigmas: float = 4.0
     fallback_threshold: int = 50
     clutter_margin: float = 0.35
-    max_fraction: float = 0.85
+    max_fraction: float = 0.8
     clutter_floor: float = 1.0
 
     def __post_init__(self) -> None:
@@ -92,7 +92,16 @@ class PreprocessSettings:
         way from them to the catheter, so they are not segmented with it, but never above
         ``max_fraction`` of the contrast (the tube must stay segmentable) — and never under ``clutter`` +
         ``clutter_floor`` (the walls themselves are not segmented, even when the catheter's contrast has drifted
-        down to just above theirs)."""
+        down to just above theirs), unless that is above ``max_fraction`` of the contrast too: then the tube's
+        segmentation wins. Why (tuning seeds 100-103, "faint 20 %", full session): where the tip pauses at a wall
+        junction the walls' measured darkness rises to 26-27 against the catheter's 28, the floor put the
+        threshold at 28 and the tube vanished (seed 103: 13 frames lost); capped at 0.8 of the contrast (0.85
+        before, for the margin rule alone) and with the wall-aware end fit (:func:`app.vision.motion.locate_tip`)
+        that keeps a tube merged with a wall from running along it: lost after 1 s 12 / 13 / 7 / 3 -> 0 on all
+        four, p95 5.1 / 4.9 / 5.0 / 5.0 -> 2.2 / 1.8 / 2.2 / 2.0 px. Neither alone: the cap without the
+        wall-aware fit (``TrackerSettings.wall_ratio`` off) let the walls in and the tip ran off along them on all
+        four seeds (p95 258-281 px); the wall-aware fit with the floor capped only at the contrast itself
+        (``max_fraction`` 1.0) locked on 260-280 px away on seeds 102/103; 0.85 / 0.9 lost 2 / 5 frames on seed 100."""
         if self.threshold is not None:
             return self.threshold
         t = max(self.contrast_fraction * contrast, self.noise_sigmas * noise_sigma, float(self.min_threshold))
@@ -100,8 +109,10 @@ class PreprocessSettings:
             t = max(t, min(clutter + self.clutter_margin * (contrast - clutter), self.max_fraction * contrast))
             # ... and never under the walls themselves: when the catheter's measured contrast drifts down (it
             # lies along a wall, which darkens its local background) the cap would put the threshold under them
+            # (up to ``max_fraction`` of the contrast too: on a faint catheter lying along a wall the walls' measured
+            # darkness comes within a grey level or two of the catheter's, and a threshold at it loses the tube)
             if self.clutter_floor > 0:  # 0: the earlier rule, without this floor
-                t = max(t, clutter + self.clutter_floor)
+                t = max(t, min(clutter + self.clutter_floor, self.max_fraction * contrast))
         return int(min(254, round(t)))
 
 

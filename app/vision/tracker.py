@@ -81,6 +81,9 @@ class TrackerSettings:
     ``clutter_percentile``/``clutter_exclude_px``: the darkness of the structures beside the catheter is this
     percentile of the window outside the catheter's component dilated by this many px (0 = not measured); the
     adaptive threshold keeps above it (:meth:`app.vision.preprocess.PreprocessSettings.adaptive_threshold`).
+    ``wall_ratio``: when that darkness is at least this fraction of the catheter's contrast (a faint catheter: walls
+    at 73-88 % of it; 17-22 % on the default look, ~50-60 % for grey 30 %) the tube-end fit is wall-aware
+    (:func:`app.vision.motion.locate_tip` ``walls``).
     """
 
     preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
@@ -100,6 +103,7 @@ class TrackerSettings:
     clutter_percentile: float = 99.0
     follow_out: bool = True
     clutter_exclude_px: int = 3
+    wall_ratio: float = 0.6
 
 
 class PaperTracker:
@@ -276,6 +280,11 @@ class PaperTracker:
             lost_frames=0,
         )
 
+    def _walls(self) -> bool:
+        """The walls beside the catheter are nearly as dark as it (``wall_ratio``): the wall-aware end fit."""
+        c = self._contrast
+        return c is not None and c > 0 and self._clutter >= self.settings.wall_ratio * c > 0
+
     def _learn_contrast(self, fix: TipFix) -> None:
         if fix.peak <= 0:
             return
@@ -362,7 +371,7 @@ class PaperTracker:
         for _ in range(4):
             pre = preprocess(image, window, s.preprocess, self._roi_mask, self.threshold)
             gate = s.tip.gate_px * s.gradient.grow ** min(self._lost, 8)  # widens with the search while lost
-            fix = locate_tip(pre, predicted, axis, s.tip, gate_px=gate)
+            fix = locate_tip(pre, predicted, axis, s.tip, gate_px=gate, walls=self._walls())
             if fix is None:
                 if self._have_tip or self._first_tip is not None:
                     c = f"{self._contrast:.0f}" if self._contrast is not None else "unknown"

@@ -11,9 +11,9 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from app.vision.acquire import AcquireFailure, AcquireSettings, find_catheter
-from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings
+from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings, locate_tip
 from app.vision.postfilter import GradientSummary
-from app.vision.preprocess import PreprocessSettings, Roi, Window
+from app.vision.preprocess import Preprocessed, PreprocessSettings, Roi, Window
 from app.vision.stabilize import StabilizeSettings, anchor_patches, view_shift
 from app.vision.tracker import PaperTracker, TrackerSettings
 
@@ -201,6 +201,46 @@ def test_the_threshold_stays_above_walls_nearly_as_dark_as_a_faint_catheter() ->
     assert replace(p, threshold=33).adaptive_threshold(32.0, 0.8, clutter=24.0) == 33  # the override wins
 
 
+def _tube_onto_wall(tube: float, wall: float, threshold: float = 26.0) -> Preprocessed:
+    """A darkness window (frame px 100-150, 200-250): a 4-px tube coming up from below, its end at (125, 225),
+    and a 2.5-px wall line 2 px to its right running on from just behind the end to the top — how the faint
+    catheter enters a branch on the simulator (bench/tracking.py, faint 20 %, front camera ~(290-325, 140-170))."""
+
+    def line(p0: tuple[float, float], p1: tuple[float, float], width: float, level: float) -> np.ndarray:
+        big = np.zeros((51 * 4, 51 * 4), np.uint8)
+        q0, q1 = ((round((x + 0.5) * 4 - 0.5), round((y + 0.5) * 4 - 0.5)) for x, y in (p0, p1))
+        cv2.line(big, q0, q1, 255, round(width * 4))
+        return cv2.resize(big, (51, 51), interpolation=cv2.INTER_AREA).astype(np.float32) / 255 * level
+
+    dark = np.maximum(line((25, 60), (25, 25), 4.0, tube), line((27, -10), (27, 27), 2.5, wall))
+    dark8 = np.clip(cv2.GaussianBlur(dark, (3, 3), 0) + 0.5, 0, 255).astype(np.uint8)
+    return Preprocessed(dark=dark8, binary=(dark8 > threshold).view(np.uint8), window=Window(100, 200, 151, 251))
+
+
+def test_the_wall_aware_end_fit_stops_where_a_faint_tube_runs_onto_a_wall() -> None:
+    # a faint catheter (30 grey levels) whose tip has run onto a wall of 24 (their ratio on the simulator at 20 %
+    # contrast): summed across the tube the darkness falls from the tube's ~100 only to the wall's ~65, above
+    # half the tube's level, so the half-level end runs on along the wall
+    pre = _tube_onto_wall(30.0, 24.0)
+    tip = TipSettings(tip_offset_px=1.4)  # the synthetic tube's round cap (test_tracker)
+    plain = locate_tip(pre, (125.0, 230.0), (0.0, -1.0), tip)
+    aware = locate_tip(pre, (125.0, 230.0), (0.0, -1.0), tip, walls=True)
+    assert plain is not None and aware is not None
+    assert 225.0 - plain.tip[1] > 3.0  # 3.6 px along the wall
+    assert np.hypot(aware.tip[0] - 125.0, aware.tip[1] - 225.0) < 1.0  # 0.4 px short, 0.6 px towards the wall
+    # a free tip (no wall ahead) is fitted the same either way: the level ahead of it is the lumen's, ~0
+    free = _tube_onto_wall(30.0, 0.0)
+    a = locate_tip(free, (125.0, 230.0), (0.0, -1.0), tip)
+    b = locate_tip(free, (125.0, 230.0), (0.0, -1.0), tip, walls=True)
+    assert a is not None and b is not None and np.hypot(a.tip[0] - b.tip[0], a.tip[1] - b.tip[1]) < 0.05
+    # the tracker asks for it only when the walls are nearly as dark as the catheter
+    tracker = PaperTracker(SETTINGS)
+    tracker._contrast, tracker._clutter = 32.0, 24.0
+    assert tracker._walls()
+    tracker._contrast = 140.0  # the default look: walls at 17-22 % of the catheter
+    assert not tracker._walls()
+
+
 def test_only_motion_pixels_near_the_tip_raise_the_flag() -> None:
     est = MotionEstimator(MotionSettings())
     far = GradientSummary(mask=np.ones((2, 2), np.uint8), area=4, advance=40.0, retreat=0.0, tip_area=0)
@@ -217,8 +257,14 @@ def test_the_threshold_never_sinks_under_the_walls_when_the_faint_catheters_cont
     # drifted from 32 to 26 grey levels, the cap at 85 % of it put the threshold at 22, under the walls' 24.6,
     # the walls were segmented with the tube and the tracker locked on to something else 283 px away
     p = PreprocessSettings()
-    assert p.adaptive_threshold(26.4, 0.6, clutter=24.6) >= 25.6  # the walls' darkness + clutter_floor
-    assert replace(p, clutter_floor=0.0).adaptive_threshold(26.4, 0.6, clutter=24.6) == 22  # the old rule
+    assert p.adaptive_threshold(32.0, 0.6, clutter=24.6) >= 25.6  # the walls' darkness + clutter_floor
+    assert replace(p, clutter_floor=0.0, max_fraction=0.85).adaptive_threshold(26.4, 0.6, clutter=24.6) == 22
+    # ... but not above 80 % of the catheter's contrast: paused at a wall junction (tuning seed 103, faint 20 %)
+    # the walls measured 26.6 against the catheter's 27.8, a threshold at 28 lost the tube for 13 frames; the
+    # wall-aware end fit (test_the_wall_aware_end_fit_stops_where_a_faint_tube_runs_onto_a_wall) keeps the walls
+    # that then come in from running the tip off along them
+    assert p.adaptive_threshold(27.8, 0.6, clutter=26.6) == 22
+    assert p.adaptive_threshold(26.4, 0.6, clutter=24.6) == 21
     assert p.adaptive_threshold(140.0, 0.8, clutter=24.0) == 70  # a dark catheter: unchanged
 
 
