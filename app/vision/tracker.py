@@ -83,7 +83,9 @@ class TrackerSettings:
     adaptive threshold keeps above it (:meth:`app.vision.preprocess.PreprocessSettings.adaptive_threshold`).
     ``wall_ratio``: when that darkness is at least this fraction of the catheter's contrast (a faint catheter: walls
     at 73-88 % of it; 17-22 % on the default look, ~50-60 % for grey 30 %) the tube-end fit is wall-aware
-    (:func:`app.vision.motion.locate_tip` ``walls``).
+    (:func:`app.vision.motion.locate_tip` ``walls``), until it falls under ``wall_ratio_off`` (hysteresis: the two
+    fits of a still tip differ by up to ~0.5 px, and switching between them each frame near the ratio read as
+    motion; a synthetic tube beside a wall at 60 % of its darkness: 5 of 15 still frames flagged, none with it).
     """
 
     preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
@@ -104,6 +106,7 @@ class TrackerSettings:
     follow_out: bool = True
     clutter_exclude_px: int = 3
     wall_ratio: float = 0.6
+    wall_ratio_off: float = 0.5
 
 
 class PaperTracker:
@@ -154,6 +157,7 @@ class PaperTracker:
         self._contrast: float | None = None  # the catheter's darkness against its local background, grey levels
         self._noise = 0.0  # the darkness image's noise sigma (full resolution)
         self._clutter = 0.0  # how dark the other structures near the catheter are (vessel walls), grey levels
+        self._wall_fit = False  # the wall-aware end fit is on (TrackerSettings.wall_ratio)
         self._drift = (0.0, 0.0)  # the view's accumulated shift (camera shake), px
         self.last_shift: tuple[float, float] = (0.0, 0.0)
         self._anchors: list[tuple[int, int]] | None = None  # patches the view's shift is measured on
@@ -281,9 +285,15 @@ class PaperTracker:
         )
 
     def _walls(self) -> bool:
-        """The walls beside the catheter are nearly as dark as it (``wall_ratio``): the wall-aware end fit."""
+        """The walls beside the catheter are nearly as dark as it (``wall_ratio``, then until under
+        ``wall_ratio_off``): the wall-aware end fit."""
         c = self._contrast
-        return c is not None and c > 0 and self._clutter >= self.settings.wall_ratio * c > 0
+        s = self.settings
+        if c is None or c <= 0 or self._clutter <= 0:
+            self._wall_fit = False
+        else:
+            self._wall_fit = self._clutter >= (s.wall_ratio_off if self._wall_fit else s.wall_ratio) * c
+        return self._wall_fit
 
     def _learn_contrast(self, fix: TipFix) -> None:
         if fix.peak <= 0:

@@ -235,10 +235,34 @@ def test_the_wall_aware_end_fit_stops_where_a_faint_tube_runs_onto_a_wall() -> N
     assert a is not None and b is not None and np.hypot(a.tip[0] - b.tip[0], a.tip[1] - b.tip[1]) < 0.05
     # the tracker asks for it only when the walls are nearly as dark as the catheter
     tracker = PaperTracker(SETTINGS)
-    tracker._contrast, tracker._clutter = 32.0, 24.0
+    tracker._contrast, tracker._clutter = 40.0, 22.0  # walls at 55 %: not yet ...
+    assert not tracker._walls()
+    tracker._contrast = 32.0
+    assert tracker._walls()
+    tracker._contrast = 40.0  # ... but once on, on until under 50 % (wall_ratio_off)
     assert tracker._walls()
     tracker._contrast = 140.0  # the default look: walls at 17-22 % of the catheter
     assert not tracker._walls()
+
+
+def test_a_still_faint_tip_beside_a_wall_at_the_wall_fits_switching_ratio_is_not_flagged_as_moving() -> None:
+    # walls at ~60 % of the catheter's darkness (TrackerSettings.wall_ratio): switching between the plain and the
+    # wall-aware end fit from frame to frame moved a still tip by ~0.5 px, read as motion in 5 of 15 still frames
+    bg = np.full((480, 640), 200.0, np.float32)
+    bg[242:244, 330:] -= 36.0  # a wall 2 px beside the tube's centre line, from x = 330 on
+    bg[150:152, :] -= 36.0
+    rng = np.random.default_rng(0)
+    tracker = PaperTracker(SETTINGS)
+    lengths = [200 + 3 * i for i in range(70)] + [410.0] * 20
+    res = []
+    for i, length in enumerate(lengths):
+        img, truth = render(BAR, length, bg=bg, rng=rng, contrast=0.2, noise=2.0)
+        res.append((tracker.track(img, _t(i)), truth))
+    assert all(o.tip_px is not None for o, _ in res)
+    err = np.array([np.hypot(o.tip_px[0] - t[0], o.tip_px[1] - t[1]) for o, t in res])
+    assert np.percentile(err, 95) < 2.0
+    moving = [o.moving for o, _ in res]
+    assert sum(moving[3:70]) >= 65 and sum(moving[75:]) <= 1
 
 
 def test_only_motion_pixels_near_the_tip_raise_the_flag() -> None:
