@@ -95,7 +95,7 @@ class PreprocessSettings:
         down to just above theirs), unless that is above ``max_fraction`` of the contrast too: then the tube's
         segmentation wins. Why (tuning seeds 100-103, "faint 20 %", full session): where the tip pauses at a wall
         junction the walls' measured darkness rises to 26-27 against the catheter's 28, the floor put the
-        threshold at 28 and the tube vanished (seed 103: 13 frames lost); capped at 0.8 of the contrast (0.85
+        threshold at 28 and the tube vanished (seed 103, frames 614-650); capped at 0.8 of the contrast (0.85
         before, for the margin rule alone) and with the wall-aware end fit (:func:`app.vision.motion.locate_tip`)
         that keeps a tube merged with a wall from running along it: lost after 1 s 12 / 13 / 7 / 3 -> 0 on all
         four, p95 5.1 / 4.9 / 5.0 / 5.0 -> 2.2 / 1.8 / 2.2 / 2.0 px. Neither alone: the cap without the

@@ -284,7 +284,7 @@ def test_the_threshold_never_sinks_under_the_walls_when_the_faint_catheters_cont
     assert p.adaptive_threshold(32.0, 0.6, clutter=24.6) >= 25.6  # the walls' darkness + clutter_floor
     assert replace(p, clutter_floor=0.0, max_fraction=0.85).adaptive_threshold(26.4, 0.6, clutter=24.6) == 22
     # ... but not above 80 % of the catheter's contrast: paused at a wall junction (tuning seed 103, faint 20 %)
-    # the walls measured 26.6 against the catheter's 27.8, a threshold at 28 lost the tube for 13 frames; the
+    # the walls measured 26.6 against the catheter's 27.8, a threshold at 28 lost the tube (frames 614-650); the
     # wall-aware end fit (test_the_wall_aware_end_fit_stops_where_a_faint_tube_runs_onto_a_wall) keeps the walls
     # that then come in from running the tip off along them
     assert p.adaptive_threshold(27.8, 0.6, clutter=26.6) == 22
