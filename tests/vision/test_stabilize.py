@@ -54,9 +54,11 @@ def test_the_compiled_refinement_equals_the_numpy_reference(case: tuple, iterati
     assert (ref is None) == (got is None)
     if ref is None or got is None:
         return
-    # the same samples of cv2.warpAffine's 1/32-px grid; only the summation order differs
+    # the same samples of cv2.warpAffine's 1/32-px grid; only the summation order differs. The standard errors
+    # of a noise-free exact shift are ~0: there float32 sums of thousands of residuals differ by ~1e-6 px
+    # (hypothesis found 1.36e-6 against the 1e-6 this allowed before), still 1e-4 of the 0.01 px that matters
     assert got[0] == pytest.approx(ref[0], abs=1e-4)
-    assert got[1] == pytest.approx(ref[1], rel=1e-3, abs=1e-6)
+    assert got[1] == pytest.approx(ref[1], rel=1e-3, abs=1e-5)
 
 
 def _frames(rng: np.random.Generator, n: int, amp: float) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
