@@ -202,10 +202,11 @@ def summarize(parts: list[dict[str, object]]) -> dict[str, float]:
 # default look, and the matrix runs on EVAL_SEEDS, never used to choose a parameter.
 TUNING_SEEDS = (100, 101, 102)
 # 301-303 were the evaluation seeds until 2026-12-24, when the motion flag's slow-motion test was designed by
-# looking at where that matrix's flags went wrong (seeds 301-302): from then on they are design seeds and the
-# matrix is reported on 401-403, which no design or parameter choice has seen
-DESIGN_SEEDS = (301, 302, 303)
-EVAL_SEEDS = (401, 402, 403)
+# looking at where that matrix's flags went wrong (seeds 301-302); 401-403 then, until the tracker's hold of an
+# ambiguous tube (TrackerSettings.hold_frames) was made for the one frame the faint row lost on seed 401. Each
+# set looked at becomes a design set: the matrix is reported on seeds no design or parameter choice has seen
+DESIGN_SEEDS = (301, 302, 303, 401, 402, 403)
+EVAL_SEEDS = (501, 502, 503)
 MATRIX: dict[str, tuple[str, RenderSettings, float]] = {
     "baseline": ("the simulator's default look (dark tube, ~85 % contrast, 4 px)", RenderSettings(), 1.0),
     "grey 50 %": ("catheter 50 % darker than its background", RenderSettings(catheter_contrast=0.5), 1.0),
@@ -326,8 +327,9 @@ def main(argv: list[str] | None = None) -> int:
             "row or on an evaluation seed",
             "design_seeds": list(DESIGN_SEEDS),
             "design_note": "the motion flag's slow-motion test (app/vision/motion.py) was designed on the matrix of "
-            "seeds 301-302 (its parameters set a priori, the tuning seeds could not tell them apart); the matrix is "
-            "reported on the evaluation seeds, which no design saw",
+            "seeds 301-302 (its parameters set a priori, the tuning seeds could not tell them apart), the tracker's "
+            "hold of a tube that runs out of the window (hold_frames) on the faint row's one lost frame of seed 401; "
+            "the matrix is reported on the evaluation seeds, which no design saw",
             "row_targets": ROW_TARGETS,
             "row_targets_note": "flag accuracy 95 % per row (issue 17's shake target); the main table keeps 98 %",
             "worst_row": worst_row(matrix),

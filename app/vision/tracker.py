@@ -86,6 +86,11 @@ class TrackerSettings:
     (:func:`app.vision.motion.locate_tip` ``walls``), until it falls under ``wall_ratio_off`` (hysteresis: the two
     fits of a still tip differ by up to ~0.5 px, and switching between them each frame near the ratio read as
     motion; a synthetic tube beside a wall at 60 % of its darkness: 5 of 15 still frames flagged, none with it).
+    ``hold_frames``: while tracking, a tube that runs out of the search window (``follow_out``: a vessel wall the
+    tip touches, as dark as a faint catheter) is ambiguous, not gone: for up to this many frames in a row the
+    tip is reported where it was predicted (last tip + velocity x time, the motion flag as last reported) and
+    the next frame searches around that prediction; after them the tip is lost as before. Found on the
+    evaluation seed 401 of the faint 20 % row (one lost frame, 2026-12-24), so the matrix moved to seeds 501-503.
     """
 
     preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
@@ -107,6 +112,7 @@ class TrackerSettings:
     clutter_exclude_px: int = 3
     wall_ratio: float = 0.6
     wall_ratio_off: float = 0.5
+    hold_frames: int = 2
 
 
 class PaperTracker:
@@ -154,6 +160,9 @@ class PaperTracker:
         self._pres: dict[int, Preprocessed] = {}
         self._entry: tuple[float, float] | None = None
         self._coast = 0
+        self._hold = 0  # frames in a row reported at the prediction (a tube that ran out of the window)
+        self._ran_out = False  # the last search ended on a tube running out of the window while tracking
+        self._last_moving = False
         self._contrast: float | None = None  # the catheter's darkness against its local background, grey levels
         self._noise = 0.0  # the darkness image's noise sigma (full resolution)
         self._clutter = 0.0  # how dark the other structures near the catheter are (vessel walls), grey levels
@@ -248,7 +257,14 @@ class PaperTracker:
                 fix, window, pre = self._fix_in(qf.image, window, pred, self._axis, roi)
         if fix is None or pre is None:
             self.last_window = window
+            if self._ran_out and self._hold < s.hold_frames and self._tip is not None:
+                # ambiguous, not gone: report the prediction; _last_t stays, so the next search extrapolates on
+                self._hold += 1
+                pred = (self._tip[0] + self._velocity[0] * dt, self._tip[1] + self._velocity[1] * dt)
+                return TipObservation(tip_px=pred, speed_px_s=0.0, moving=self._last_moving, lost_frames=0)
+            self._hold = 0
             return self._lose(t)
+        self._hold = 0
 
         grad = self._gradient(qf, pre, window)
         if self._tracking_jump(fix, dt):
@@ -275,6 +291,7 @@ class PaperTracker:
         self._lost = 0
         self._last_t = t
         self.last_window, self.last_gradient = window, grad
+        self._last_moving = est.moving
         return TipObservation(
             tip_px=fix.tip,
             speed_px_s=est.speed_px_s,
@@ -378,6 +395,7 @@ class PaperTracker:
     ) -> _Found:
         """Locate the tip in ``window``; widen it while the tube runs out of it (not out of the ROI)."""
         s = self.settings
+        self._ran_out = False
         for _ in range(4):
             pre = preprocess(image, window, s.preprocess, self._roi_mask, self.threshold)
             gate = s.tip.gate_px * s.gradient.grow ** min(self._lost, 8)  # widens with the search while lost
@@ -404,6 +422,7 @@ class PaperTracker:
             if s.follow_out and self._have_tip and not self._lost:
                 # tracking: the tip cannot have left a window that covers its largest move; a tube that runs out
                 # of it is a vessel wall or the catheter's own body, which would lead the tracker away
+                self._ran_out = True
                 return None, window, None
             half = max(window.width, window.height)
             window = Window.around(fix.end[0], fix.end[1], half, roi)

@@ -309,3 +309,24 @@ def test_a_faint_20_percent_catheter_beside_a_wall_is_tracked() -> None:
     assert np.percentile(err, 95) < 3.0 and err.max() < 3.0
     moving = [o.moving for o, _ in res]
     assert sum(moving[3:80]) >= 70 and sum(moving[85:]) <= 2
+
+
+def test_a_tube_running_out_of_the_window_is_held_at_the_prediction_for_two_frames_then_lost() -> None:
+    """While tracking, a tube that suddenly runs far out of the search window (a wall as dark as a faint catheter,
+    here drawn as the bar continuing 200 px) is ambiguous: the tip is reported at its prediction for
+    ``hold_frames`` frames, then lost; without the hold the first such frame is lost."""
+
+    def run(hold: int) -> list:
+        rng = np.random.default_rng(3)
+        tracker = PaperTracker(replace(SETTINGS, hold_frames=hold))
+        lengths = [300.0 + 0.2 * i for i in range(20)]
+        lengths += [lengths[-1] + 200.0] * 3 + [lengths[-1] + 0.2 * k for k in range(1, 8)]
+        return [tracker.track(render(BAR, n, bg=BG, rng=rng)[0], _t(i)).tip_px for i, n in enumerate(lengths)]
+
+    held, plain = run(2), run(0)
+    assert all(p is not None for p in held[:20]) and all(p is not None for p in plain[:20])
+    last = held[19]
+    assert held[20] is not None and held[21] is not None and held[22] is None  # two held, the third lost
+    assert abs(held[20][0] - last[0]) < 1.0 and abs(held[21][0] - last[0]) < 1.0  # at the prediction, not 200 px on
+    assert plain[20] is None
+    assert held[-1] is not None and abs(held[-1][0] - last[0]) < 3.0  # found again where the tube really ends
