@@ -17,6 +17,7 @@ Reuse them from any test folder:
 
 from __future__ import annotations
 
+import asyncio
 import os
 import threading
 import time
@@ -161,10 +162,27 @@ class Served:
             assert not self.thread.is_alive(), "server did not stop within 10 s"
 
 
+class PromptServer(QuietServer):
+    """The tests' uvicorn server: it looks at ``should_exit`` every 10 ms, not on uvicorn's 100 ms tick (the suite
+    starts and stops hundreds of servers; stopping one took 170-200 ms, up to 100 of them waiting for the
+    tick). ``on_tick`` still runs every 100 ms, so the Date header and ``limit_max_requests`` behave as uvicorn's."""
+
+    async def main_loop(self) -> None:
+        counter = 0
+        should_exit = await self.on_tick(counter)
+        while not should_exit:
+            for _ in range(10):
+                await asyncio.sleep(0.01)
+                if self.should_exit:
+                    return
+            counter = (counter + 1) % 864000
+            should_exit = await self.on_tick(counter)
+
+
 def start_server(app: Any, port: int = 0, **config: Any) -> Served:
     """Start ``app`` under uvicorn on 127.0.0.1:``port`` in a thread; returns once it listens. ``config`` goes
     to :func:`make_config` (e.g. ``tls_cert``/``tls_key``)."""
-    server = QuietServer(make_config(app, "127.0.0.1", port, **config))
+    server = PromptServer(make_config(app, "127.0.0.1", port, **config))
     failure: list[BaseException] = []
 
     def run() -> None:
