@@ -248,21 +248,27 @@ def test_the_wall_aware_end_fit_stops_where_a_faint_tube_runs_onto_a_wall() -> N
 def test_a_still_faint_tip_beside_a_wall_at_the_wall_fits_switching_ratio_is_not_flagged_as_moving() -> None:
     # walls at ~60 % of the catheter's darkness (TrackerSettings.wall_ratio): switching between the plain and the
     # wall-aware end fit from frame to frame moved a still tip by ~0.5 px, read as motion in 5 of 15 still frames
+    # a wall 2 px beside the tube's centre line, from x = 330 on
+    err, moving = _faint_bar_beside_a_wall(slice(242, 244), 330, 36.0, [200 + 3 * i for i in range(70)] + [410.0] * 20)
+    assert np.percentile(err, 95) < 2.0
+    assert sum(moving[3:70]) >= 65 and sum(moving[75:]) <= 1
+
+
+def _faint_bar_beside_a_wall(rows: slice, x0: int, depth: float, lengths: list[float]) -> tuple[np.ndarray, list[bool]]:
+    """A 20 % catheter (the bar) at ``lengths`` on a plain 200-grey lumen with a wall ``depth`` grey levels dark
+    on ``rows`` from ``x0`` on (and another far off): every frame's tip error and motion flag; every tip found."""
     bg = np.full((480, 640), 200.0, np.float32)
-    bg[242:244, 330:] -= 36.0  # a wall 2 px beside the tube's centre line, from x = 330 on
-    bg[150:152, :] -= 36.0
+    bg[rows, x0:] -= depth
+    bg[150:152, :] -= depth
     rng = np.random.default_rng(0)
     tracker = PaperTracker(SETTINGS)
-    lengths = [200 + 3 * i for i in range(70)] + [410.0] * 20
     res = []
     for i, length in enumerate(lengths):
         img, truth = render(BAR, length, bg=bg, rng=rng, contrast=0.2, noise=2.0)
         res.append((tracker.track(img, _t(i)), truth))
     assert all(o.tip_px is not None for o, _ in res)
     err = np.array([np.hypot(o.tip_px[0] - t[0], o.tip_px[1] - t[1]) for o, t in res])
-    assert np.percentile(err, 95) < 2.0
-    moving = [o.moving for o, _ in res]
-    assert sum(moving[3:70]) >= 65 and sum(moving[75:]) <= 1
+    return err, [o.moving for o, _ in res]
 
 
 def test_only_motion_pixels_near_the_tip_raise_the_flag() -> None:
@@ -294,20 +300,8 @@ def test_the_threshold_never_sinks_under_the_walls_when_the_faint_catheters_cont
 
 def test_a_faint_20_percent_catheter_beside_a_wall_is_tracked() -> None:
     # a catheter only 20 % darker than the lumen, advancing 3 px beside a wall of ~2/3 its darkness, then still
-    bg = np.full((480, 640), 200.0, np.float32)
-    bg[244:246, 200:] -= 30.0
-    bg[150:152, :] -= 30.0
-    rng = np.random.default_rng(0)
-    tracker = PaperTracker(SETTINGS)
-    lengths = [150 + 3 * i for i in range(80)] + [390.0] * 20
-    res = []
-    for i, length in enumerate(lengths):
-        img, truth = render(BAR, length, bg=bg, rng=rng, contrast=0.2, noise=2.0)
-        res.append((tracker.track(img, _t(i)), truth))
-    assert all(o.tip_px is not None for o, _ in res)
-    err = np.array([np.hypot(o.tip_px[0] - t[0], o.tip_px[1] - t[1]) for o, t in res])
+    err, moving = _faint_bar_beside_a_wall(slice(244, 246), 200, 30.0, [150 + 3 * i for i in range(80)] + [390.0] * 20)
     assert np.percentile(err, 95) < 3.0 and err.max() < 3.0
-    moving = [o.moving for o, _ in res]
     assert sum(moving[3:80]) >= 70 and sum(moving[85:]) <= 2
 
 
