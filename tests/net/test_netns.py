@@ -207,21 +207,28 @@ def test_site_link_over_kernel_loss(
         with c:
             frames = [recv_frame(c, tmo(10), skip_images=True).frame_id]
             sent = 0
-            # Drive until both directions have lost packets (at 3 % that takes a few hundred packets).
+            # Drive until both directions have lost packets and both kernels have retransmitted (at 3 % that takes
+            # a few hundred packets; B mostly sends ACKs, whose loss a later ACK covers, so its first retransmit
+            # may come later than its first loss)
             deadline = time.monotonic() + tmo(60)
+            retrans = {"a": 0, "b": 0}
             while True:
                 d = link3.dropped()
-                if (d["a"] >= 3 and d["b"] >= 3 and sent >= 100) or time.monotonic() > deadline:
+                if d["a"] >= 3 and d["b"] >= 3 and sent >= 100 and sent % 10 == 0:
+                    retrans = {side: link3.tcp_stats(side)["RetransSegs"] for side in ("a", "b")}
+                    if retrans["a"] > 0 and retrans["b"] > 0:
+                        break
+                if time.monotonic() > deadline:
                     break
                 sent += 1
                 c.send(command(sent, 2.0))
                 frames.append(recv_frame(c, tmo(10), skip_images=True).frame_id)
             assert d["a"] >= 3 and d["b"] >= 3, f"too few packets lost in 60 s: {d}"
+            assert retrans["a"] > 0 and retrans["b"] > 0, f"no retransmission on a side in 60 s: {retrans}, {d}"
             assert not states, f"the link went down while driving over 3 % loss: {states}"
             wait(lambda: gate.commands + gate.refused >= sent, 15, f"all {sent} commands at the surgery site")
         assert gate.commands == sent and gate.refused == 0, (gate.commands, gate.refused, sent, states)
         assert frames == sorted(set(frames)), "telemetry frames out of order or repeated"
-        assert link3.tcp_stats("a")["RetransSegs"] > 0 and link3.tcp_stats("b")["RetransSegs"] > 0
 
 
 @needs_kernel
