@@ -287,9 +287,7 @@ class PatchCache:
             got = self._frames[frame] = {}
         key = (x0, y0, x1, y1)
         out = got.get(key)
-        if grey is not None and out is None:
-            grey = np.ascontiguousarray(grey)
-        if out is None:
+        if out is None:  # _smooth copies to float32, so a view of a larger grey box will do
             out = got[key] = _smooth(crop_grey(image, x0, y0, x1, y1) if grey is None else grey, sigma)
         return out
 
