@@ -17,7 +17,12 @@ its local mean each pixel is) is thresholded at a falling ladder of levels, from
 (:func:`sensor_noise`, blind to smooth shading and texture), and the first level at which a
 thin, elongated component appears wins: a black catheter is found at the first rung as before, a grey one
 (~20 % contrast) a few rungs lower, and the faint vessel walls, which are less contrasted than the catheter,
-come in only below it. The result carries the catheter's contrast and the image's noise, from which the tracker
+come in only below it. Each rung is a hysteresis threshold (as in Canny's edge linking): a component is taken
+at ``grow_fraction`` of the rung, and it counts only by its pixels darker than the rung itself, so the strongest
+tube wins, not the longest. A faint catheter's ridge barely clears the rung it first shows at and breaks into
+pieces there, while at the next rung down the vessel walls, nearly as dark, come in long: "the largest
+component at the first rung with one" took a wall ~260 px away on seed 502 of ``bench/tracking.py``'s faint
+row (`tests/vision/test_appearance.py::test_a_faint_catheter_broken_by_noise_wins_over_longer_fainter_walls`). The result carries the catheter's contrast and the image's noise, from which the tracker
 sets its own threshold; :func:`find_catheter` says, when nothing is found, what the strongest dark structure's
 contrast was and what to try.
 """
@@ -47,7 +52,9 @@ class AcquireSettings:
     ``min_elongation``: area / (pi * half-width^2) at least this. ``threshold``: ``None`` = the adaptive
     ladder ``ladder`` (grey levels at half resolution, highest first; rungs under ``noise_sigmas`` x the
     measured noise or ``min_threshold`` are skipped, and on a re-acquisition those under ``expect_fraction`` of the
-    contrast the catheter had while tracked); a number is an expert override (one fixed level)."""
+    contrast the catheter had while tracked); a number is an expert override (one fixed level).
+    ``grow_fraction``: each rung's components are taken at this fraction of it and ranked by their pixels above the
+    rung (hysteresis; 0.75 is about the ladder's own step, so a component grows down to the next rung)."""
 
     scale: int = 2
     background_ksize: int = 15
@@ -56,6 +63,7 @@ class AcquireSettings:
     noise_sigmas: float = 4.0
     min_threshold: int = 6
     expect_fraction: float = 0.3
+    grow_fraction: float = 0.75
     min_length_px: float = 12.0
     max_half_width_px: float = 8.0
     min_elongation: float = 4.0
@@ -63,6 +71,8 @@ class AcquireSettings:
     def __post_init__(self) -> None:
         if self.scale < 1 or self.background_ksize % 2 == 0 or self.background_ksize < 3:
             raise TrackingError("AcquireSettings: scale >= 1 and an odd background_ksize >= 3")
+        if not 0.0 < self.grow_fraction <= 1.0:
+            raise TrackingError(f"AcquireSettings.grow_fraction must be in (0, 1], got {self.grow_fraction}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,29 +178,33 @@ def sensor_noise(grey: Image) -> float:
 
 
 def _best_tube(
-    binary: npt.NDArray[np.uint8], settings: AcquireSettings, k: int
+    darkness: Image, level: float, grow: float, settings: AcquireSettings, k: int
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.int32]] | None:
-    """The largest thin, elongated component of ``binary`` (its mask) or None."""
+    """The strongest thin, elongated component of ``darkness > grow`` (its mask) or None: the one with the most
+    pixels above ``level``, of which it needs at least a minimal catheter's length (hysteresis thresholding; the
+    ranking by seed count is why this is not ``skimage.filters.apply_hysteresis_threshold``, which gives only the
+    mask). With ``grow == level`` the largest component at ``level``."""
+    binary = (darkness > grow).view(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
     if n <= 1:
         return None
+    seeds = np.bincount(labels[darkness > level], minlength=n)
     dt = cv2.distanceTransform(binary, cv2.DIST_L2, 3)
-    best: tuple[float, int] | None = None
+    best: tuple[int, float, int] | None = None
     min_area = settings.min_length_px / k
     max_hw = settings.max_half_width_px / k
-    for lab in range(1, n):
+    for lab in np.flatnonzero(seeds[1:] >= min_area) + 1:
         area = float(stats[lab, cv2.CC_STAT_AREA])
-        if area < min_area:
-            continue
         hw = float(dt[labels == lab].max())
         if hw > max_hw + 0.5 or area < settings.min_elongation * np.pi * max(hw, 1.0) ** 2:
             continue
-        if best is None or area > best[0]:
-            best = (area, lab)
+        key = (int(seeds[lab]), area, int(lab))
+        if best is None or key[:2] > best[:2]:
+            best = key
     if best is None:
         return None
     lab_img = np.asarray(labels, np.int32)
-    return lab_img == best[1], lab_img
+    return lab_img == best[2], lab_img
 
 
 def find_catheter(
@@ -218,6 +232,7 @@ def find_catheter(
     darkness = cv2.subtract(bg, small)
     if settings.threshold is not None:
         levels: tuple[int, ...] = (settings.threshold,)
+        floor = float(settings.threshold)  # an expert's fixed level: no hysteresis below it
     else:
         floor = max(float(settings.min_threshold), settings.noise_sigmas * DARKNESS_NOISE_HALF * sigma)
         if expect_contrast is not None:
@@ -226,7 +241,8 @@ def find_catheter(
     found = None
     level = levels[0]
     for level in levels:
-        found = _best_tube((darkness > level).view(np.uint8), settings, k)
+        grow = max(floor, settings.grow_fraction * level)
+        found = _best_tube(darkness, level, grow, settings, k)
         if found is not None:
             break
     if found is None:

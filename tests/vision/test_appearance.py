@@ -10,7 +10,7 @@ import numpy as np
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from app.vision.acquire import AcquireFailure, AcquireSettings, find_catheter
+from app.vision.acquire import AcquireFailure, AcquireSettings, Acquisition, find_catheter
 from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings, locate_tip
 from app.vision.postfilter import GradientSummary
 from app.vision.preprocess import Preprocessed, PreprocessSettings, Roi, Window
@@ -324,3 +324,25 @@ def test_a_tube_running_out_of_the_window_is_held_at_the_prediction_for_two_fram
     assert abs(held[20][0] - last[0]) < 1.0 and abs(held[21][0] - last[0]) < 1.0  # at the prediction, not 200 px on
     assert plain[20] is None
     assert held[-1] is not None and abs(held[-1][0] - last[0]) < 3.0  # found again where the tube really ends
+
+
+def test_a_faint_catheter_broken_by_noise_wins_over_longer_fainter_walls() -> None:
+    """Seed 502 of the faint row: at the first rung of the acquisition's ladder the faint catheter's ridge broke
+    into pieces, and at the next rung down the vessel walls, nearly as dark, came in long: the largest component
+    there was a wall ~260 px away. Each rung is a hysteresis threshold now, and the tube with the most pixels above
+    the rung wins (``AcquireSettings.grow_fraction``). Here: a 3 px catheter 28 grey levels dark inside a U of
+    2 px walls 30 grey levels dark (fainter than it at the ladder's half resolution)."""
+    path = np.array([[300.0, 420.0], [300.0, 340.0]])
+    bg = np.full((480, 640), 200.0, np.float32)
+    bg[100:380, 200:202] -= 30.0
+    bg[100:380, 400:402] -= 30.0
+    bg[100:102, 200:402] -= 30.0
+    new = old = 0
+    for seed in range(6):
+        img, tip = render(path, 80.0, bg=bg, rng=np.random.default_rng(seed), contrast=0.14, noise=1.5, width=3.0)
+        for grow, _ in ((AcquireSettings().grow_fraction, "hysteresis"), (1.0, "largest at the first rung")):
+            found = find_catheter(img, ROI, AcquireSettings(grow_fraction=grow))
+            hit = isinstance(found, Acquisition) and np.hypot(found.tip[0] - tip[0], found.tip[1] - tip[1]) < 6.0
+            new, old = (new + hit, old) if grow < 1.0 else (new, old + hit)
+    assert new == 6
+    assert old <= 2  # the rule before: a wall
