@@ -49,6 +49,7 @@ import numpy.typing as npt
 from app.errors import TrackingError
 from app.interfaces import TipObservation
 from app.vision.acquire import DARKNESS_NOISE_FULL, AcquireFailure, AcquireSettings, find_catheter
+from app.vision.change import change_profile, front, reaches, segment_window
 from app.vision.frame_queue import FrameQueue, QueuedFrame
 from app.vision.motion import MotionEstimator, MotionSettings, TipFix, TipSettings, locate_tip
 from app.vision.postfilter import GradientSummary, PostfilterSettings, postfilter
@@ -91,6 +92,14 @@ class TrackerSettings:
     tip is reported where it was predicted (last tip + velocity x time, the motion flag as last reported) and
     the next frame searches around that prediction; after them the tip is lost as before. Found on the
     evaluation seed 401 of the faint 20 % row (one lost frame, 2026-12-24), so the matrix moved to seeds 501-503.
+    ``verify_px``: a fix farther than this from the tip last confirmed (the anchor) is taken only if the image
+    changed all the way to it since the anchor's frame (:func:`app.vision.change.reaches`: at least
+    ``verify_share`` of the points in the far half of the way changed by ``verify_change`` x the catheter's
+    contrast, and by ``verify_sigmas`` x the difference's noise); it then becomes the anchor. Otherwise the tube's
+    end ran on along something that stood still (a vessel wall the tip touches, as dark as a faint catheter): the
+    tip is reported, still, as far as the change reaches (:func:`app.vision.change.front`; the anchor if nothing
+    changed), which becomes the anchor (0 = off). Found on seed 503 of the faint 20 % row (2026-12-25): a still tip at a wall
+    junction, the fix ran 90 px up the wall in six frames and the tracker followed the wall for the rest of the run.
     """
 
     preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
@@ -113,6 +122,10 @@ class TrackerSettings:
     wall_ratio: float = 0.6
     wall_ratio_off: float = 0.5
     hold_frames: int = 2
+    verify_px: float = 4.0
+    verify_share: float = 0.5
+    verify_change: float = 0.4
+    verify_sigmas: float = 4.0
 
 
 class PaperTracker:
@@ -175,6 +188,11 @@ class PaperTracker:
         self._measured: tuple[int, Image] | None = None  # the last frame the view's shift was measured on
         self._patches = PatchCache()  # smoothed patches of the last two frames (the view-shift measurement's)
         self._grad_window: Window | None = None
+        # the tip last confirmed (stabilised frame: minus the view's drift then), the frame it was confirmed in
+        self._anchor: tuple[float, float] | None = None
+        self._anchor_image: Image | None = None
+        self._anchor_drift = (0.0, 0.0)
+        self.unconfirmed = 0  # fixes not taken because nothing changed along their move (TrackerSettings.verify_px)
         self.diagnosis: str | None = None
 
     @property
@@ -245,12 +263,14 @@ class PaperTracker:
         assert roi is not None
         t = qf.t_capture_ns
         dt = (t - self._last_t) * 1e-9 if self._last_t is not None else 0.0
+        acquired = not self._have_tip  # a fix from nothing earlier: there is no anchor to confirm it against
         if not self._have_tip:
             fix, window, pre = self._initial_fix(qf.image, roi)
         else:
             assert self._tip is not None
             window, covers = search_window(self._tip, self._velocity, dt, self._lost, roi, s.gradient)
             if covers:
+                acquired = True
                 fix, window, pre = self._acquire_fix(qf.image, roi)
             else:
                 pred = (self._tip[0] + self._velocity[0] * dt, self._tip[1] + self._velocity[1] * dt)
@@ -279,6 +299,16 @@ class PaperTracker:
         self._coast = 0
         if self._lost:
             self._motion.reset()
+        if acquired or self._anchor is None:
+            self._set_anchor(fix.tip, qf.image)
+        elif (held := self._confirmed(fix, qf.image)) is not None:
+            # the tube's end moved but the image did not change all the way: it ran on along something still (a
+            # wall); the tip is as far as the change reaches
+            self.unconfirmed += 1
+            self._tip, self._velocity, self._last_t = held, (0.0, 0.0), t
+            self.last_window, self.last_gradient = window, grad
+            moving = grad is not None and grad.area >= s.motion.min_area_px
+            return TipObservation(tip_px=self._tip, speed_px_s=0.0, moving=moving, lost_frames=0)
         if grad is not None and s.motion.near_tip_px > 0:
             grad = replace(grad, tip_area=_area_near(grad, self._grad_window, fix.tip, s.motion))
         self._learn_contrast(fix)
@@ -300,6 +330,44 @@ class PaperTracker:
             speed_mm_s=est.speed_mm_s,
             lost_frames=0,
         )
+
+    def _anchor_now(self) -> tuple[float, float]:
+        assert self._anchor is not None
+        return self._anchor[0] + self._drift[0], self._anchor[1] + self._drift[1]
+
+    def _set_anchor(self, tip: tuple[float, float], image: Image) -> None:
+        self._anchor = (tip[0] - self._drift[0], tip[1] - self._drift[1])
+        self._anchor_image = image.copy()  # a frame buffer the caller may reuse
+        self._anchor_drift = self._drift
+
+    def _confirmed(self, fix: TipFix, image: Image) -> tuple[float, float] | None:
+        """None when ``fix`` is near the anchor or the image changed all the way from it to ``fix`` (then ``fix``
+        is the new anchor); otherwise how far along the way the change reaches (the new anchor, where the tip is
+        reported)."""
+        s = self.settings
+        a = self._anchor_now()
+        if s.verify_px <= 0 or self._contrast is None or self._roi is None or self._anchor_image is None:
+            return None
+        if (fix.tip[0] - a[0]) ** 2 + (fix.tip[1] - a[1]) ** 2 <= s.verify_px**2:
+            return None
+        window = segment_window(a, fix.tip, 2, Window.of_roi(self._roi))
+        thr = self.threshold
+        now = preprocess(image, window, s.preprocess, self._roi_mask, thr).dark
+        shift = (self._drift[0] - self._anchor_drift[0], self._drift[1] - self._anchor_drift[1])
+        if abs(shift[0]) < 0.05 and abs(shift[1]) < 0.05:
+            before = preprocess(self._anchor_image, window, s.preprocess, self._roi_mask, thr).dark
+        else:
+            before = self._aligned(self._anchor_image, window, shift, thr).dark
+        level = max(s.verify_change * self._contrast, s.verify_sigmas * np.sqrt(2.0) * self._noise)
+        dist, changed = change_profile(now, before, window, a, fix.tip, level)
+        if reaches(dist, changed, s.verify_share):
+            self._set_anchor(fix.tip, image)
+            return None
+        r = front(dist, changed) - 1.0  # the 3x3 neighbourhood a change is looked for in reaches 1 px farther
+        if r > 0:
+            d = float(np.hypot(fix.tip[0] - a[0], fix.tip[1] - a[1]))
+            self._set_anchor((a[0] + r / d * (fix.tip[0] - a[0]), a[1] + r / d * (fix.tip[1] - a[1])), image)
+        return self._anchor_now()
 
     def _walls(self) -> bool:
         """The walls beside the catheter are nearly as dark as it (``wall_ratio``, then until under

@@ -326,6 +326,31 @@ def test_a_tube_running_out_of_the_window_is_held_at_the_prediction_for_two_fram
     assert held[-1] is not None and abs(held[-1][0] - last[0]) < 3.0  # found again where the tube really ends
 
 
+def test_a_faint_catheter_stopping_against_a_wall_in_line_with_it_is_not_taken_to_the_walls_end() -> None:
+    """Seed 503 of the faint row: a still tip against a wall as dark as the catheter, the tube's end fit ran on up
+    the wall and the tracker followed it. Here the bar advances 2 px a frame and stops touching a 100 px wall in
+    line with it: the fix runs on along the wall, but nothing changed there (``TrackerSettings.verify_px``)."""
+    bg = np.full((480, 640), 200.0, np.float32)
+    bg[238:243, 321:420] -= 36.0  # the wall, 5 px wide, in line with the bar (its tip stops at x = 320)
+    bg[150:152, :] -= 36.0
+
+    def run(verify_px: float) -> tuple[np.ndarray, int]:
+        rng = np.random.default_rng(0)
+        tracker = PaperTracker(replace(SETTINGS, verify_px=verify_px))
+        err = []
+        for i, length in enumerate([250.0 + 2 * i for i in range(40)] + [330.0] * 20):
+            img, truth = render(BAR, length, bg=bg, rng=rng, contrast=0.2, noise=2.0)
+            o = tracker.track(img, _t(i))
+            err.append(np.nan if o.tip_px is None else np.hypot(o.tip_px[0] - truth[0], o.tip_px[1] - truth[1]))
+        return np.array(err), tracker.unconfirmed
+
+    err, unconfirmed = run(TrackerSettings().verify_px)
+    assert not np.isnan(err).any() and err[:39].max() < 1.0 and err[39:].max() < 2.0  # at the wall: held where the change ends
+    assert unconfirmed >= 10
+    plain, _ = run(0.0)
+    assert np.nanmin(plain[45:]) > 50.0  # without the check the tip is taken ~100 px up the wall
+
+
 def test_a_faint_catheter_broken_by_noise_wins_over_longer_fainter_walls() -> None:
     """Seed 502 of the faint row: at the first rung of the acquisition's ladder the faint catheter's ridge broke
     into pieces, and at the next rung down the vessel walls, nearly as dark, came in long: the largest component
