@@ -22,9 +22,10 @@ at ``grow_fraction`` of the rung, and it counts only by its pixels darker than t
 tube wins, not the longest. A faint catheter's ridge barely clears the rung it first shows at and breaks into
 pieces there, while at the next rung down the vessel walls, nearly as dark, come in long: "the largest
 component at the first rung with one" took a wall ~260 px away on seed 502 of ``bench/tracking.py``'s faint
-row (`tests/vision/test_appearance.py::test_a_faint_catheter_broken_by_noise_wins_over_longer_fainter_walls`). The result carries the catheter's contrast and the image's noise, from which the tracker
-sets its own threshold; :func:`find_catheter` says, when nothing is found, what the strongest dark structure's
-contrast was and what to try.
+row (``tests/vision/test_appearance.py::test_a_faint_catheter_broken_by_noise_wins_over_longer_fainter_walls``).
+The result carries the catheter's contrast and the image's noise, from which the tracker sets its own threshold;
+:func:`find_catheter` says, when nothing is found, what the strongest dark structure's contrast was and what to
+try.
 """
 
 from __future__ import annotations
@@ -229,7 +230,7 @@ def find_catheter(
     b = settings.background_ksize
     bg = cv2.blur(small, (b, b), borderType=cv2.BORDER_REPLICATE)
     sigma = sensor_noise(grey)
-    darkness = cv2.subtract(bg, small)
+    darkness: Image = np.asarray(cv2.subtract(bg, small), np.uint8)
     if settings.threshold is not None:
         levels: tuple[int, ...] = (settings.threshold,)
         floor = float(settings.threshold)  # an expert's fixed level: no hysteresis below it

@@ -9,8 +9,8 @@ pixel a frame, which no single frame-to-frame gradient shows) adds up.
 
 Pure: two darkness windows (:attr:`app.vision.preprocess.Preprocessed.dark`, the earlier one already aligned
 to the current view) in, a profile of where they differ along the move out; :func:`reaches` says whether the
-change reaches the fix, :func:`front` how far it does. Hand-written: a profile of an absolute difference along a segment, which no
-library offers as one call.
+change reaches the fix, :func:`front` how far it does. Hand-written: a profile of an absolute difference along
+a segment, which no library offers as one call.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def change_profile(
     if now.shape != before.shape or now.shape != (window.height, window.width):
         raise TrackingError(f"change_profile: windows {now.shape} / {before.shape} do not match {window}")
     d = math.hypot(b[0] - a[0], b[1] - a[1])
-    n = max(0, int(math.floor(d - 2 * end_px)) + 1)
+    n = max(0, math.floor(d - 2 * end_px) + 1)
     dist = end_px + np.arange(n, dtype=np.float64)
     if n == 0:
         return dist, np.zeros(0, bool)
@@ -65,9 +65,7 @@ def change_profile(
     return dist, near[ys, xs] >= level
 
 
-def reaches(
-    dist: npt.NDArray[np.float64], changed: npt.NDArray[np.bool_], share: float, tail_px: float = 2.0
-) -> bool:
+def reaches(dist: npt.NDArray[np.float64], changed: npt.NDArray[np.bool_], share: float, tail_px: float = 2.0) -> bool:
     """The change reaches the far end: at least ``share`` of the points in the last ``tail_px`` px of the way
     changed. A tip that moved changed the whole way, right up to its new end; a fix that ran on past the tip along
     something still (a wall) leaves its last stretch unchanged, however far the tip really moved before it."""

@@ -11,7 +11,8 @@ into the speed along the catheter axis (:class:`app.vision.motion.MotionEstimato
 When no catheter is near the prediction the tip is reported lost (``tip_px=None``), the window doubles each
 frame, and once it covers the whole ROI the tip is re-acquired from it (:mod:`app.vision.acquire`), which is also
 how the very first tip is found (or from ``first_tip`` when given). A tip whose tube runs out of the ROI is lost
-until it comes back.
+until it comes back. A fix that moved away from the tip last confirmed is taken only if the image changed on the
+way there (:mod:`app.vision.change`): a tube-end fit running on along a still vessel wall is not a moving tip.
 
 Appearance-adaptive: no catheter colour is assumed. The acquisition finds the catheter at whatever contrast it
 has (:func:`app.vision.acquire.find_catheter`) and measures that contrast and the image noise; every fix then
@@ -94,12 +95,13 @@ class TrackerSettings:
     evaluation seed 401 of the faint 20 % row (one lost frame, 2026-12-24), so the matrix moved to seeds 501-503.
     ``verify_px``: a fix farther than this from the tip last confirmed (the anchor) is taken only if the image
     changed all the way to it since the anchor's frame (:func:`app.vision.change.reaches`: at least
-    ``verify_share`` of the points in the far half of the way changed by ``verify_change`` x the catheter's
+    ``verify_share`` of the points in the last 3 px of the way changed by ``verify_change`` x the catheter's
     contrast, and by ``verify_sigmas`` x the difference's noise); it then becomes the anchor. Otherwise the tube's
     end ran on along something that stood still (a vessel wall the tip touches, as dark as a faint catheter): the
     tip is reported, still, as far as the change reaches (:func:`app.vision.change.front`; the anchor if nothing
-    changed), which becomes the anchor (0 = off). Found on seed 503 of the faint 20 % row (2026-12-25): a still tip at a wall
-    junction, the fix ran 90 px up the wall in six frames and the tracker followed the wall for the rest of the run.
+    changed), which becomes the anchor (0 = off). Found on seed 503 of the faint 20 % row (2026-12-25): a still
+    tip at a wall junction, the fix ran 90 px up the wall in six frames and the tracker followed the wall for the
+    rest of the run.
     """
 
     preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
@@ -337,7 +339,7 @@ class PaperTracker:
 
     def _set_anchor(self, tip: tuple[float, float], image: Image) -> None:
         self._anchor = (tip[0] - self._drift[0], tip[1] - self._drift[1])
-        self._anchor_image = image.copy()  # a frame buffer the caller may reuse
+        self._anchor_image = image  # by reference, as the frame queue keeps its frames (app.vision.frame_queue)
         self._anchor_drift = self._drift
 
     def _confirmed(self, fix: TipFix, image: Image) -> tuple[float, float] | None:

@@ -345,7 +345,8 @@ def test_a_faint_catheter_stopping_against_a_wall_in_line_with_it_is_not_taken_t
         return np.array(err), tracker.unconfirmed
 
     err, unconfirmed = run(TrackerSettings().verify_px)
-    assert not np.isnan(err).any() and err[:39].max() < 1.0 and err[39:].max() < 2.0  # at the wall: held where the change ends
+    assert not np.isnan(err).any() and err[:39].max() < 1.0
+    assert err[39:].max() < 2.0  # at the wall: held where the change ends
     assert unconfirmed >= 10
     plain, _ = run(0.0)
     assert np.nanmin(plain[45:]) > 50.0  # without the check the tip is taken ~100 px up the wall
