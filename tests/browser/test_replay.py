@@ -86,8 +86,10 @@ def test_replay_page_opens_the_session_in_3d(
     assert url.startswith("/3d/replay/") and "?ticket=" in url
     # "commit": the address bar is what this checks; viser's client (megabytes of script) loads and renders on
     # the CPU below, with its own timeout (a "load" here waited for all of it within 20 s, and missed beside
-    # the other worker's 3D test)
-    popup.wait_for_url(o.base_url + url.split("?", 1)[0], timeout=t, wait_until="commit")
+    # the other worker's 3D test). The commit itself waits for the page the site proxies from the replay's
+    # viser server, started by the click: no navigation at all came within 20 s once (2026-12-25, beside the
+    # other worker's 3D test), so it gets the same time as the client's render below
+    popup.wait_for_url(o.base_url + url.split("?", 1)[0], timeout=int(tmo(60) * 1000), wait_until="commit")
     x, y = tips[0][:2]  # paused at the start: the first recorded tip
     popup.wait_for_function(
         f"""() => {{ const m = window.__viserMutable; const o = m && m.nodeRefFromName['/catheter/tip'];
