@@ -199,12 +199,26 @@ def _tracking_matrix() -> Row:
         else ""
     )
     unmet = [name for name, r in rows.items() if not r["met"]]
+    verdict = (
+        f"not met on {len(unmet)} of {len(rows)} rows ({', '.join(unmet)})"
+        if unmet
+        else f"all {len(rows)} rows meet them"
+    )
+    ws = w["worst_seed"]
+    wide = m.get("wide")
+    if wide is not None:
+        n = len(wide["seeds"])
+        verdict += (
+            f"; {wide['row']} on {n} more fresh seeds: {wide['defaults']['seeds_met']} of {n} meet every target "
+            f"(worst p95 {wide['defaults']['worst_p95_px']:.2f} px; without the acquisition's hysteresis and the "
+            f"move check, the tracker before 2026-12-25: {wide['without_checks']['seeds_met']} of {n})"
+        )
     return (
         "2D tracker, worst row of the appearance / disturbance matrix (held-out seeds)",
-        f"{m['worst_row']} ({w['what']}): p95 {w['p95_px']:.0f} px, {w['lost_after_1s']} frames lost after 1 s, "
-        f"motion flag {100 * w['flag_accuracy']:.0f} %{shake_txt}; targets (p95 ≤ "
+        f"{m['worst_row']} ({w['what']}): worst seed p95 {ws['p95_px']:.2f} px, motion flag "
+        f"{100 * ws['flag_accuracy']:.1f} %, {w['lost_after_1s']} frames lost after 1 s{shake_txt}; targets (p95 ≤ "
         f"{m['row_targets']['p95_px']:g} px, flag ≥ {100 * m['row_targets']['flag_accuracy']:.0f} %, none lost) "
-        f"not met on {len(unmet)} of {len(rows)} rows",
+        f"{verdict}",
         "`bench/tracking.py` (`matrix`)",
         ["tracking.json"],
     )

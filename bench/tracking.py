@@ -15,7 +15,9 @@ The appearance/disturbance matrix (issue 17): the paper's tracker on the same ki
 varied per row — catheter grey level (contrast 50 / 30 / 20 %), width 2 and 6 px, a lighting gradient, wall
 texture, sensor noise, camera shake (+-1 px), faster motion, and everything at once — each row against the
 baseline row of the same run, on *evaluation* seeds that no parameter was tuned on (the tuning seeds are the
-main table's; the JSON says which is which). The README quotes the worst row.
+main table's; the JSON says which is which). The README quotes the worst row. The faint row also runs on ten
+more fresh seeds (``WIDE_SEEDS``), with the tracker's defaults and with the two checks made for that row turned
+off, on the same sessions (``matrix.wide``).
 
     .venv/bin/python bench/tracking.py            # 3 seeds, ~35 s of simulated session each, two branches
     .venv/bin/python bench/tracking.py --quick    # 1 seed, one branch (matrix: 2 evaluation seeds)
@@ -33,6 +35,7 @@ import platform
 import sys
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -43,8 +46,9 @@ from app.interfaces import ManipulatorLimits, Tracker
 from app.sim.catheter import rotation_for_branch
 from app.sim.render import HardCases, RenderSettings
 from app.sim.world import SimWorld
+from app.vision.acquire import AcquireSettings
 from app.vision.baseline import DarkBlobTracker, FullFrameGradientTracker
-from app.vision.tracker import PaperTracker
+from app.vision.tracker import PaperTracker, TrackerSettings
 
 FPS = 30.0
 RESULTS = Path(__file__).resolve().parent / "results" / "tracking.json"
@@ -203,10 +207,13 @@ def summarize(parts: list[dict[str, object]]) -> dict[str, float]:
 TUNING_SEEDS = (100, 101, 102)
 # 301-303 were the evaluation seeds until 2026-12-24, when the motion flag's slow-motion test was designed by
 # looking at where that matrix's flags went wrong (seeds 301-302); 401-403 then, until the tracker's hold of an
-# ambiguous tube (TrackerSettings.hold_frames) was made for the one frame the faint row lost on seed 401. Each
-# set looked at becomes a design set: the matrix is reported on seeds no design or parameter choice has seen
-DESIGN_SEEDS = (301, 302, 303, 401, 402, 403)
-EVAL_SEEDS = (501, 502, 503)
+# ambiguous tube (TrackerSettings.hold_frames) was made for the one frame the faint row lost on seed 401; 501-503
+# then, until the acquisition's hysteresis (AcquireSettings.grow_fraction, seed 502) and the check that the image
+# changed along a tip's move (TrackerSettings.verify_px, seed 503) were made for the faint row's failures there
+# (2026-12-25). Each set looked at becomes a design set: the matrix is reported on seeds no design or parameter
+# choice has seen
+DESIGN_SEEDS = (301, 302, 303, 401, 402, 403, 501, 502, 503)
+EVAL_SEEDS = (601, 602, 603)
 MATRIX: dict[str, tuple[str, RenderSettings, float]] = {
     "baseline": ("the simulator's default look (dark tube, ~85 % contrast, 4 px)", RenderSettings(), 1.0),
     "grey 50 %": ("catheter 50 % darker than its background", RenderSettings(catheter_contrast=0.5), 1.0),
@@ -233,6 +240,65 @@ MATRIX: dict[str, tuple[str, RenderSettings, float]] = {
     ),
 }  # fmt: skip
 ROW_TARGETS = {"median_px": 1.0, "p95_px": 3.0, "flag_accuracy": 0.95, "lost_after_1s": 0}
+# The faint row failed on two of three fresh seeds once (501-503) after meeting its targets on the three sets
+# before, so three seeds say little about it: it also runs on ten more fresh seeds, with the tracker as it is and
+# with the two checks made for it on 502/503 turned off (the acquisition's hysteresis, the check that a move
+# changed the image), on the same sessions
+WIDE_ROW = "faint 20 %"
+WIDE_SEEDS = tuple(range(701, 711))
+WITHOUT_CHECKS = TrackerSettings(verify_px=0.0, acquire=AcquireSettings(grow_fraction=1.0))
+
+
+def _met(p: dict[str, object]) -> bool:
+    return (
+        float(p["median_px"]) <= ROW_TARGETS["median_px"]  # type: ignore[arg-type]
+        and float(p["p95_px"]) <= ROW_TARGETS["p95_px"]  # type: ignore[arg-type]
+        and float(p["flag_accuracy"]) >= ROW_TARGETS["flag_accuracy"]  # type: ignore[arg-type]
+        and int(p["lost_after_1s"]) <= ROW_TARGETS["lost_after_1s"]  # type: ignore[call-overload]
+    )
+
+
+def run_wide(seeds: tuple[int, ...], quick: bool) -> dict[str, object]:
+    """:data:`WIDE_ROW` on ``seeds``, per seed, with the tracker's defaults and with :data:`WITHOUT_CHECKS`."""
+    what, render, speed = MATRIX[WIDE_ROW]
+    per: dict[str, list[dict[str, object]]] = {"defaults": [], "without_checks": []}
+    for seed in seeds:
+        run = simulate(seed, quick, render=render, speed=speed)
+        for key, settings in (("defaults", TrackerSettings()), ("without_checks", WITHOUT_CHECKS)):
+            r = summarize([evaluate(partial(PaperTracker, settings), run, 1)])
+            per[key].append(
+                {
+                    "seed": seed,
+                    **{k: r[k] for k in ("median_px", "p95_px", "max_px", "lost_after_1s", "flag_accuracy")},
+                    "met": _met(r),
+                }
+            )
+    return {
+        "row": WIDE_ROW,
+        "what": what,
+        "seeds": list(seeds),
+        "without_checks": "TrackerSettings(verify_px=0, acquire=AcquireSettings(grow_fraction=1.0)): the tracker "
+        "before 2026-12-25",
+        **{
+            key: {
+                "seeds_met": sum(bool(p["met"]) for p in rows),
+                "worst_p95_px": max(float(p["p95_px"]) for p in rows),  # type: ignore[arg-type]
+                "lost_after_1s": sum(int(p["lost_after_1s"]) for p in rows),  # type: ignore[call-overload]
+                "per_seed": rows,
+            }
+            for key, rows in per.items()
+        },
+    }
+
+
+def print_wide(wide: dict[str, object]) -> None:
+    for key in ("defaults", "without_checks"):
+        w = wide[key]
+        assert isinstance(w, dict)
+        cells = " ".join(f"{p['seed']}:{p['p95_px']:.1f}{'' if p['met'] else '!'}" for p in w["per_seed"])
+        seeds = f"{wide['row']} on seeds {wide['seeds'][0]}-{wide['seeds'][-1]}, {key:14s}"
+        worst = f"worst p95 {w['worst_p95_px']:.2f} px"
+        print(f"{seeds}: {w['seeds_met']}/{len(w['per_seed'])} seeds met, {worst} | {cells}")
 
 
 def run_matrix(seeds: tuple[int, ...], quick: bool) -> dict[str, dict[str, object]]:
@@ -318,6 +384,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"appearance/disturbance matrix, evaluation seeds {list(eval_seeds)} ({time.perf_counter() - t_m:.0f} s)")
         print_matrix(matrix)
         print(f"worst row: {worst_row(matrix)}\n")
+        wide = run_wide(WIDE_SEEDS[:2] if args.quick else WIDE_SEEDS, args.quick)
+        print_wide(wide)
+        print()
     doc_matrix = None
     if matrix is not None:
         doc_matrix = {
@@ -328,12 +397,15 @@ def main(argv: list[str] | None = None) -> int:
             "design_seeds": list(DESIGN_SEEDS),
             "design_note": "the motion flag's slow-motion test (app/vision/motion.py) was designed on the matrix of "
             "seeds 301-302 (its parameters set a priori, the tuning seeds could not tell them apart), the tracker's "
-            "hold of a tube that runs out of the window (hold_frames) on the faint row's one lost frame of seed 401; "
-            "the matrix is reported on the evaluation seeds, which no design saw",
+            "hold of a tube that runs out of the window (hold_frames) on the faint row's one lost frame of seed 401, "
+            "the acquisition's hysteresis (AcquireSettings.grow_fraction) on the faint row's seed 502 and the check "
+            "that the image changed along a tip's move (TrackerSettings.verify_px) on its seed 503; the matrix is "
+            "reported on the evaluation seeds, which no design saw",
             "row_targets": ROW_TARGETS,
             "row_targets_note": "flag accuracy 95 % per row (issue 17's shake target); the main table keeps 98 %",
             "worst_row": worst_row(matrix),
             "rows": matrix,
+            "wide": wide,
         }
     if args.matrix_only:
         if doc_matrix is None:
