@@ -7,9 +7,10 @@ not timed), then each tracker runs over the same frames on one thread (``cv2.set
 
 Reported per tracker: tip error (median, p95, max px, over frames where the truth tip is visible and the
 tracker gives one), lost frames (truth visible, no tip) overall and after the first second, motion-flag accuracy
-against the truth ``moving``, and throughput: frames/s of ``track`` alone, best of the timing passes, both on the
-wall clock and on this process's CPU time (``time.process_time``; single thread, so CPU frames/s is frames/s
-on one core, and it does not drop when other work shares the machine, as wall-clock frames/s does).
+against the truth ``moving`` (every frame; the wrong ones also by why, :func:`flag_errors`), and throughput:
+frames/s of ``track`` alone, best of the timing passes, both on the wall clock and on this process's CPU time
+(``time.process_time``; single thread, so CPU frames/s is frames/s on one core, and it does not drop when other
+work shares the machine, as wall-clock frames/s does).
 
 The appearance/disturbance matrix (issue 17): the paper's tracker on the same kind of session with one thing
 varied per row — catheter grey level (contrast 50 / 30 / 20 %), width 2 and 6 px, a lighting gradient, wall
@@ -155,6 +156,30 @@ def simulate(seed: int, quick: bool, bubbles: int = 0, render: RenderSettings | 
     return Run(seed, images, np.array(tips), np.array(vis), np.array(mov), br)
 
 
+# Why a motion flag is wrong (the figure still counts every frame): the truth moving while its 2D tip moved less
+# than UNSEEN_STEP_PX since the previous frame (a rotation turning the bent tip towards or away from the camera:
+# nothing in the image to see), or the truth still within JUST_STOPPED frames of moving (the time gradient is a
+# backward difference: it sees the last interval's motion). Set a priori: a tenth of a pixel, two frames.
+UNSEEN_STEP_PX = 0.1
+JUST_STOPPED = 2
+
+
+def flag_errors(flags: np.ndarray, moving: np.ndarray, tip_px: np.ndarray) -> dict[str, int]:
+    """The wrong flags of a run, by why: ``unseen`` move, ``just_stopped``, ``other``."""
+    wrong = flags != moving
+    step = np.r_[np.inf, np.hypot(*np.diff(tip_px, axis=0).T)]
+    unseen = wrong & moving & (step < UNSEEN_STEP_PX)
+    recent = np.zeros(moving.size, bool)
+    for k in range(1, JUST_STOPPED + 1):
+        recent[k:] |= moving[:-k]
+    stopped = wrong & ~moving & recent
+    return {
+        "unseen": int(unseen.sum()),
+        "just_stopped": int(stopped.sum()),
+        "other": int((wrong & ~unseen & ~stopped).sum()),
+    }
+
+
 def evaluate(make: type | object, run: Run, passes: int) -> dict[str, object]:
     best = best_cpu = math.inf
     obs = []
@@ -171,7 +196,8 @@ def evaluate(make: type | object, run: Run, passes: int) -> dict[str, object]:
     ok = run.visible & got
     lost = run.visible & ~got
     first_s = np.arange(n) >= round(FPS)
-    flag = np.array([o.moving for o in obs]) == run.moving
+    flags = np.array([o.moving for o in obs])
+    flag = flags == run.moving
     return {
         "frames": n,
         "errors": err[ok],
@@ -179,6 +205,7 @@ def evaluate(make: type | object, run: Run, passes: int) -> dict[str, object]:
         "lost_after_1s": int((lost & first_s).sum()),
         "false_tip": int((~run.visible & got).sum()),
         "flag_right": int(flag.sum()),
+        "flag_wrong": flag_errors(flags, run.moving, run.tip_px),
         "fps": n / best,
         "fps_cpu": n / best_cpu if best_cpu > 0 else math.inf,
     }
@@ -196,6 +223,10 @@ def summarize(parts: list[dict[str, object]]) -> dict[str, float]:
         "lost_after_1s": sum(int(p["lost_after_1s"]) for p in parts),  # type: ignore[call-overload]
         "false_tip_frames": sum(int(p["false_tip"]) for p in parts),  # type: ignore[call-overload]
         "flag_accuracy": sum(int(p["flag_right"]) for p in parts) / frames,  # type: ignore[call-overload]
+        **{
+            f"flag_wrong_{why}": sum(int(p["flag_wrong"][why]) for p in parts)  # type: ignore[index]
+            for why in ("unseen", "just_stopped", "other")
+        },
         "fps_median": float(np.median([float(p["fps"]) for p in parts])),  # type: ignore[arg-type]
         "fps_cpu_median": float(np.median([float(p["fps_cpu"]) for p in parts])),  # type: ignore[arg-type]
     }
@@ -479,6 +510,12 @@ def main(argv: list[str] | None = None) -> int:
         "fps_cpu_median": paper["fps_cpu_median"] >= targets["fps_cpu_median"],
     }
     print("targets met:", ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in met.items()))
+    wrong = {why: int(paper[f"flag_wrong_{why}"]) for why in ("unseen", "just_stopped", "other")}
+    print(
+        f"paper's motion flag wrong on {sum(wrong.values())} of {int(paper['frames'])} frames: {wrong['unseen']} a "
+        f"move the 2D image cannot show (tip < {UNSEEN_STEP_PX} px since the previous frame), "
+        f"{wrong['just_stopped']} within {JUST_STOPPED} frames of a stop, {wrong['other']} other"
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     doc = {
         "bench": "tracking",
