@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
 from app.recording.recorder import iter_telemetry, open_recording
 
@@ -88,8 +89,14 @@ def test_replay_page_opens_the_session_in_3d(
     # the CPU below, with its own timeout (a "load" here waited for all of it within 20 s, and missed beside
     # the other worker's 3D test). The commit itself waits for the page the site proxies from the replay's
     # viser server, started by the click: no navigation at all came within 20 s once (2026-12-25, beside the
-    # other worker's 3D test), so it gets the same time as the client's render below
-    popup.wait_for_url(o.base_url + url.split("?", 1)[0], timeout=int(tmo(60) * 1000), wait_until="commit")
+    # other worker's 3D test), and once within 60 s either (cause not found: the file passes alone, and the
+    # whole suite passed on the next two runs), so it gets the render's time and says where the popup is
+    want = o.base_url + url.split("?", 1)[0]
+    try:
+        popup.wait_for_url(want, timeout=int(tmo(60) * 1000), wait_until="commit")
+    except PlaywrightTimeoutError:
+        # twice in five suite runs on 2026-12-25 no navigation came at all: say where the popup is instead
+        pytest.fail(f"the 3D popup never reached {want}: it is at {popup.url!r}, showing {popup.content()[:300]!r}")
     x, y = tips[0][:2]  # paused at the start: the first recorded tip
     popup.wait_for_function(
         f"""() => {{ const m = window.__viserMutable; const o = m && m.nodeRefFromName['/catheter/tip'];
