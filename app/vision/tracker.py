@@ -307,7 +307,7 @@ class PaperTracker:
             # the tube's end moved but the image did not change all the way: it ran on along something still (a
             # wall); the tip is as far as the change reaches
             self.unconfirmed += 1
-            self._tip, self._velocity, self._last_t = held, (0.0, 0.0), t
+            self._tip, self._velocity, self._last_t, self._lost = held, (0.0, 0.0), t, 0
             self.last_window, self.last_gradient = window, grad
             moving = grad is not None and grad.area >= s.motion.min_area_px
             return TipObservation(tip_px=self._tip, speed_px_s=0.0, moving=moving, lost_frames=0)
