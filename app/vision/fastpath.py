@@ -99,17 +99,24 @@ def _principal_axis(
     return True, a0, a1
 
 
+# Pixels this close along the axis are equally far (px): the first of them wins. An axis along a pixel row or column
+# comes out of the principal axis as cos(+-pi/2) = +-6e-17 for the other component, its sign set by the summation
+# order's rounding of a zero covariance, which would otherwise pick the row's first or last pixel (kernel and numpy
+# reference disagreed on a symmetric 13 x 4 blob, hypothesis, 2026-12-25).
+TIE_PX = 1e-9
+
+
 @njit(cache=True)
 def _farthest(cx: np.ndarray, cy: np.ndarray, n: int, px: float, py: float, ax0: float, ax1: float) -> int:
-    """Index of the pixel farthest along the axis from (px, py); the first of equals, as ``np.argmax``."""
-    j = 0
+    """Index of the pixel farthest along the axis from (px, py): the first within ``TIE_PX`` of the farthest, as
+    ``motion._farthest_numpy``."""
     smax = -np.inf
     for k in range(n):
-        s = (cx[k] - px) * ax0 + (cy[k] - py) * ax1
-        if s > smax:
-            smax = s
-            j = k
-    return j
+        smax = max(smax, (cx[k] - px) * ax0 + (cy[k] - py) * ax1)
+    for k in range(n):
+        if (cx[k] - px) * ax0 + (cy[k] - py) * ax1 >= smax - TIE_PX:
+            return k
+    return 0
 
 
 @njit(cache=True)
@@ -129,7 +136,7 @@ def tube_end(
 ) -> tuple[int, float, float, float, float]:
     """The catheter's coarse end in window coordinates: ``(status, ex, ey, ax0, ax1)``; status 1 = found,
     0 = no tube-like component within ``sqrt(gate2)`` of ``(px, py)``, -1 = the component has no axis.
-    Mirrors ``motion._tube_end_numpy`` (pixels in row-major order, first index on ties, as numpy's)."""
+    Mirrors ``motion._tube_end_numpy`` (pixels in row-major order, the first on ties within ``TIE_PX``)."""
     h, w = binary.shape
     n_comp = stats.shape[0]
     ok = np.zeros(n_comp, np.bool_)

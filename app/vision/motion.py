@@ -184,17 +184,24 @@ def _tube_end_numpy(
             ax = (-ax[0], -ax[1])
     # coarse end, then the local axis from the tube behind it, then the coarse end again along that axis
     for _ in range(2):
-        s = (cx - px) * ax[0] + (cy - py) * ax[1]
-        j = int(np.argmax(s))
+        j = _farthest_numpy(cx, cy, px, py, ax)
         ex, ey = cx[j], cy[j]
         near = (cx - ex) ** 2 + (cy - ey) ** 2 <= settings.axis_px**2
         new_ax = _principal_axis(cx[near], cy[near], ax)
         if new_ax is None:
             break
         ax = new_ax
-    s = (cx - px) * ax[0] + (cy - py) * ax[1]
-    j = int(np.argmax(s))
+    j = _farthest_numpy(cx, cy, px, py, ax)
     return float(cx[j]), float(cy[j]), ax
+
+
+def _farthest_numpy(
+    cx: npt.NDArray[np.float64], cy: npt.NDArray[np.float64], px: float, py: float, ax: tuple[float, float]
+) -> int:
+    """Index of the pixel farthest along ``ax`` from (px, py): the first within ``fastpath.TIE_PX`` of the farthest
+    (equal pixels must not be told apart by rounding)."""
+    s = (cx - px) * ax[0] + (cy - py) * ax[1]
+    return int(np.argmax(s >= s.max() - fastpath.TIE_PX))
 
 
 def _principal_axis(

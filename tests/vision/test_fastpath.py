@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from app.vision import fastpath
@@ -39,6 +39,14 @@ def windows(draw: st.DrawFn) -> tuple[np.ndarray, float, float, tuple[float, flo
     return img, px, py, axis
 
 
+# found by hypothesis (2026-12-25): a 13 x 4 blob symmetric top to bottom, its covariance's zero summed in another
+# order by numpy and the kernel, so the axis's x component came out +6e-17 in one and -6e-17 in the other and the
+# top row's last or first pixel was taken (fastpath.TIE_PX)
+_SYMMETRIC = np.zeros((13, 12), np.uint8)
+_SYMMETRIC[:, :4] = 1
+_SYMMETRIC[[0, 12], 3] = 0
+
+
 def _both(img: np.ndarray, px: float, py: float, axis: tuple[float, float] | None, gate: float) -> tuple:
     _, labels, stats, _ = cv2.connectedComponentsWithStats(img, connectivity=8)
     ref = _tube_end_numpy(img, labels, stats, S, px, py, gate, axis)
@@ -53,6 +61,7 @@ def _both(img: np.ndarray, px: float, py: float, axis: tuple[float, float] | Non
 @pytest.mark.slow  # ~45 s quiet (numba's compile plus the numpy reference per window); `-m "not slow"` skips it
 @settings(max_examples=250, deadline=None)
 @given(windows(), st.sampled_from([4.0, 12.0, 40.0]))
+@example((_SYMMETRIC, 0.0, 0.0, None), 4.0)  # an axis along a column: its x component is +-6e-17 by rounding
 def test_kernel_matches_the_numpy_reference(win: tuple, gate: float) -> None:
     fastpath.warm_up()
     img, px, py, axis = win
