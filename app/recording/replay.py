@@ -352,10 +352,11 @@ class SceneReplay:
                 f"{'–' if delay is None else f'{delay:.1f} ms'} · force "
                 f"{'–' if frame.force_n is None else f'{frame.force_n:.2f} N'}"
             )
-            if sg["status"].content != text:
-                sg["status"].content = text
+            # The bar first: once the status line names a frame, the bar already shows that frame's force.
             force = frame.force_n or 0.0
             sg["force"].value = float(np.clip(force / max(self.scene.limits.max_force_n, 1e-6) * 100, 0, 100))
+            if sg["status"].content != text:
+                sg["status"].content = text
 
     # ------------------------------------------------------------------ worker thread
 
