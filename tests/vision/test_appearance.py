@@ -363,12 +363,14 @@ def test_a_faint_catheter_broken_by_noise_wins_over_longer_fainter_walls() -> No
     bg[100:380, 200:202] -= 30.0
     bg[100:380, 400:402] -= 30.0
     bg[100:102, 200:402] -= 30.0
-    new = old = 0
-    for seed in range(6):
-        img, tip = render(path, 80.0, bg=bg, rng=np.random.default_rng(seed), contrast=0.14, noise=1.5, width=3.0)
-        for grow, _ in ((AcquireSettings().grow_fraction, "hysteresis"), (1.0, "largest at the first rung")):
-            found = find_catheter(img, ROI, AcquireSettings(grow_fraction=grow))
-            hit = isinstance(found, Acquisition) and np.hypot(found.tip[0] - tip[0], found.tip[1] - tip[1]) < 6.0
-            new, old = (new + hit, old) if grow < 1.0 else (new, old + hit)
-    assert new == 6
-    assert old <= 2  # the rule before: a wall
+    frames = [
+        render(path, 80.0, bg=bg, rng=np.random.default_rng(seed), contrast=0.14, noise=1.5, width=3.0)
+        for seed in range(6)
+    ]
+
+    def hits(grow: float) -> int:
+        found = [(find_catheter(img, ROI, AcquireSettings(grow_fraction=grow)), tip) for img, tip in frames]
+        return sum(isinstance(f, Acquisition) and np.hypot(f.tip[0] - t[0], f.tip[1] - t[1]) < 6.0 for f, t in found)
+
+    assert hits(AcquireSettings().grow_fraction) == 6  # hysteresis: the catheter every time
+    assert hits(1.0) <= 2  # the rule before, the largest component at the first rung: a wall
